@@ -1,0 +1,668 @@
+"""Evaluators of the model's expression trees (MODEL.md, "Arithmetic").
+
+All of them compile the trees of :mod:`roverguard.gateway.model`; none restates a formula.
+
+- :func:`exact_term` / :func:`exact_comparison`: rationals (``fractions.Fraction``), every
+  float input converted exactly, ``abs`` and ``max`` exact. The reference.
+- :func:`compile_interval`: straight-line Python generated from the tree, interval
+  arithmetic on floats with every bound rounded outward, three-valued comparisons. Where
+  a comparison is unknown and the inputs are points, that one comparison is decided by
+  the exact evaluator (the filtered-exact-predicate technique): the verdict is then that
+  of the real-valued formula. For boxes, unknown stays unknown and counts as failed.
+- :func:`compile_float`: the same tree in plain round-to-nearest floats. Unsound; kept for
+  margins (which are for people, never used to decide) and for the benchmark.
+- :func:`compile_numpy`: the interval evaluator over numpy arrays, for audits of whole
+  logs; unknown rows are decided exactly one by one.
+
+Generated code is built once per monitor at import time and cached.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from fractions import Fraction
+from typing import TYPE_CHECKING, Any
+
+from roverguard.gateway.arith import FALSE_I, INF, NINF, TRUE_I, UNKNOWN_I
+from roverguard.gateway.expr import And, Cmp, Const, Formula, Monitor, Op, Term, Var
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+# -- exact ------------------------------------------------------------------------------
+
+ExactEnv = dict[str, Fraction]
+NodeKey = tuple[Any, ...]
+
+
+def node_key(term: Term) -> NodeKey:
+    """A structural key: equal subterms built separately share one evaluation."""
+    if isinstance(term, Var):
+        return ("var", term.name)
+    if isinstance(term, Const):
+        return ("const", term.value)
+    assert isinstance(term, Op)
+    return (term.op, *(node_key(arg) for arg in term.args))
+
+
+def exact_term(term: Term, env: ExactEnv, memo: dict[NodeKey, Fraction] | None = None) -> Fraction:
+    """The term's exact rational value for the exact inputs ``env``."""
+    if memo is None:
+        memo = {}
+    key = node_key(term)
+    found = memo.get(key)
+    if found is not None:
+        return found
+    if isinstance(term, Var):
+        value = env[term.name]
+    elif isinstance(term, Const):
+        value = term.value
+    else:
+        assert isinstance(term, Op)
+        args = [exact_term(arg, env, memo) for arg in term.args]
+        op = term.op
+        if op == "+":
+            value = args[0] + args[1]
+        elif op == "-":
+            value = args[0] - args[1]
+        elif op == "*":
+            value = args[0] * args[1]
+        elif op == "/":
+            value = args[0] / args[1]
+        elif op == "neg":
+            value = -args[0]
+        elif op == "sq":
+            value = args[0] * args[0]
+        elif op == "abs":
+            value = abs(args[0])
+        elif op == "max":
+            value = max(args[0], args[1])
+        else:  # pragma: no cover - OpName is a closed Literal
+            raise AssertionError(op)
+    memo[key] = value
+    return value
+
+
+def exact_comparison(cmp: Cmp, env: ExactEnv, memo: dict[NodeKey, Fraction] | None = None) -> bool:
+    """The real-valued truth of one comparison."""
+    if memo is None:
+        memo = {}
+    lhs = exact_term(cmp.lhs, env, memo)
+    rhs = exact_term(cmp.rhs, env, memo)
+    return lhs <= rhs if cmp.op == "<=" else lhs < rhs
+
+
+def exact_formula(
+    formula: Formula, env: ExactEnv, memo: dict[NodeKey, Fraction] | None = None
+) -> bool:
+    if memo is None:
+        memo = {}
+    if isinstance(formula, Cmp):
+        return exact_comparison(formula, env, memo)
+    if isinstance(formula, And):
+        return all(exact_formula(part, env, memo) for part in formula.parts)
+    return any(exact_formula(part, env, memo) for part in formula.parts)
+
+
+def exact_env(values: dict[str, float]) -> ExactEnv:
+    """Floats to the rationals they denote, exactly; non-finite input is an error."""
+    env: ExactEnv = {}
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise ValueError(f"input {name} is not a finite number: {value!r}")
+        env[name] = Fraction(value)
+    return env
+
+
+# -- code generation shared by the compiled evaluators ----------------------------------
+
+
+@dataclass
+class _Program:
+    """Straight-line code for a monitor: one local (or lo/hi pair) per distinct subterm."""
+
+    monitor: Monitor
+    lines: list[str] = field(default_factory=list)
+    names: dict[NodeKey, str] = field(default_factory=dict)
+    comparisons: list[Cmp] = field(default_factory=list)
+    counter: int = 0
+
+    def fresh(self) -> str:
+        self.counter += 1
+        return f"n{self.counter}"
+
+
+def _formula_code(formula: Formula, cmp_index: dict[int, int]) -> str:
+    """Kleene logic on 0/1/2 truth values: and is min, or is max."""
+    if isinstance(formula, Cmp):
+        return f"s{cmp_index[id(formula)]}"
+    inner = ", ".join(_formula_code(part, cmp_index) for part in formula.parts)
+    return f"min({inner})" if isinstance(formula, And) else f"max({inner})"
+
+
+def _collect(monitor: Monitor) -> tuple[list[Cmp], dict[int, int]]:
+    cmps: list[Cmp] = []
+    index: dict[int, int] = {}
+
+    def walk(formula: Formula) -> None:
+        if isinstance(formula, Cmp):
+            index[id(formula)] = len(cmps)
+            cmps.append(formula)
+        else:
+            for part in formula.parts:
+                walk(part)
+
+    for clause in monitor.clauses:
+        walk(clause.formula)
+    return cmps, index
+
+
+# -- interval code ----------------------------------------------------------------------
+
+_MUL = """\
+if {al} >= 0.0:
+    if {bl} >= 0.0: {l} = {al} * {bl}; {h} = {ah} * {bh}
+    elif {bh} <= 0.0: {l} = {ah} * {bl}; {h} = {al} * {bh}
+    else: {l} = {ah} * {bl}; {h} = {ah} * {bh}
+elif {ah} <= 0.0:
+    if {bl} >= 0.0: {l} = {al} * {bh}; {h} = {ah} * {bl}
+    elif {bh} <= 0.0: {l} = {ah} * {bh}; {h} = {al} * {bl}
+    else: {l} = {al} * {bh}; {h} = {al} * {bl}
+else:
+    if {bl} >= 0.0: {l} = {al} * {bh}; {h} = {ah} * {bh}
+    elif {bh} <= 0.0: {l} = {ah} * {bl}; {h} = {al} * {bl}
+    else:
+        {l} = {al} * {bh}; {h} = {al} * {bl}
+        _p = {ah} * {bl}
+        if _p < {l}: {l} = _p
+        _p = {ah} * {bh}
+        if _p > {h}: {h} = _p
+if {l} != {l}: {l} = NINF
+else: {l} = _dn({l}, NINF)
+if {h} != {h}: {h} = INF
+else: {h} = _nx({h}, INF)"""
+
+_MUL_CONST_POS = """\
+{l} = _dn({al} * {c}, NINF); {h} = _nx({ah} * {c}, INF)"""
+
+_DIV = """\
+if {bl} > 0.0:
+    if {al} >= 0.0: {l} = {al} / {bh}; {h} = {ah} / {bl}
+    elif {ah} <= 0.0: {l} = {al} / {bl}; {h} = {ah} / {bh}
+    else: {l} = {al} / {bl}; {h} = {ah} / {bl}
+    {l} = _dn({l}, NINF); {h} = _nx({h}, INF)
+elif {bh} < 0.0:
+    if {al} >= 0.0: {l} = {ah} / {bh}; {h} = {al} / {bl}
+    elif {ah} <= 0.0: {l} = {ah} / {bl}; {h} = {al} / {bh}
+    else: {l} = {ah} / {bh}; {h} = {al} / {bh}
+    {l} = _dn({l}, NINF); {h} = _nx({h}, INF)
+else:
+    {l} = NINF; {h} = INF"""
+
+_SQ = """\
+if {al} >= 0.0: {l} = _dn({al} * {al}, NINF); {h} = _nx({ah} * {ah}, INF)
+elif {ah} <= 0.0: {l} = _dn({ah} * {ah}, NINF); {h} = _nx({al} * {al}, INF)
+else:
+    {l} = 0.0; {h} = {al} * {al}
+    _p = {ah} * {ah}
+    if _p > {h}: {h} = _p
+    {h} = _nx({h}, INF)
+if {l} < 0.0: {l} = 0.0"""
+
+_ABS = """\
+if {al} >= 0.0: {l} = {al}; {h} = {ah}
+elif {ah} <= 0.0: {l} = -{ah}; {h} = -{al}
+else:
+    {l} = 0.0; {h} = -{al}
+    if {ah} > {h}: {h} = {ah}"""
+
+
+def _interval_term(prog: _Program, term: Term) -> tuple[str, str]:
+    key = node_key(term)
+    found = prog.names.get(key)
+    if found is not None:
+        return f"{found}l", f"{found}h"
+    if isinstance(term, Var):
+        name = f"{term.name}_"
+        prog.names[key] = name
+        return f"{name}l", f"{name}h"
+    name = prog.fresh()
+    l, h = f"{name}l", f"{name}h"
+    if isinstance(term, Const):
+        value = float(term.value)
+        if Fraction(value) != term.value:  # pragma: no cover - the model uses small integers
+            raise AssertionError(f"constant {term.value} is not a float")
+        prog.lines.append(f"{l} = {h} = {value!r}")
+    else:
+        assert isinstance(term, Op)
+        args = [_interval_term(prog, arg) for arg in term.args]
+        (al, ah) = args[0]
+        (bl, bh) = args[1] if len(args) > 1 else ("", "")
+        fmt = {"l": l, "h": h, "al": al, "ah": ah, "bl": bl, "bh": bh}
+        op = term.op
+        if op == "+":
+            prog.lines.append(f"{l} = _dn({al} + {bl}, NINF); {h} = _nx({ah} + {bh}, INF)")
+        elif op == "-":
+            prog.lines.append(f"{l} = _dn({al} - {bh}, NINF); {h} = _nx({ah} - {bl}, INF)")
+        elif op == "*":
+            const = _positive_const(term.args[1]) or _positive_const(term.args[0])
+            if const is not None:
+                other = args[0] if _positive_const(term.args[1]) else args[1]
+                prog.lines.append(
+                    _MUL_CONST_POS.format(l=l, h=h, al=other[0], ah=other[1], c=repr(const))
+                )
+            else:
+                prog.lines.append(_MUL.format(**fmt))
+        elif op == "/":
+            const = _positive_const(term.args[1])
+            if const is not None:
+                prog.lines.append(
+                    f"{l} = _dn({al} / {const!r}, NINF); {h} = _nx({ah} / {const!r}, INF)"
+                )
+            else:
+                prog.lines.append(_DIV.format(**fmt))
+        elif op == "neg":
+            prog.lines.append(f"{l} = -{ah}; {h} = -{al}")
+        elif op == "sq":
+            prog.lines.append(_SQ.format(**fmt))
+        elif op == "abs":
+            prog.lines.append(_ABS.format(**fmt))
+        elif op == "max":
+            prog.lines.append(
+                f"{l} = {al} if {al} > {bl} else {bl}; {h} = {ah} if {ah} > {bh} else {bh}"
+            )
+        else:  # pragma: no cover
+            raise AssertionError(op)
+    prog.names[key] = name
+    return l, h
+
+
+def _positive_const(term: Term) -> float | None:
+    if isinstance(term, Const) and term.value > 0:
+        return float(term.value)
+    return None
+
+
+ExactResolver = Callable[[int, tuple[float, ...]], int]
+
+
+@dataclass(frozen=True)
+class CompiledMonitor:
+    """A monitor compiled to an interval function.
+
+    ``function(*bounds)`` takes ``lo, hi`` per input in ``monitor.inputs`` order and
+    returns ``(clause_states, comparison_states)`` as 0/1/2 (FALSE/UNKNOWN/TRUE)
+    tuples. ``source`` is the generated code, for review.
+    """
+
+    monitor: Monitor
+    comparisons: tuple[Cmp, ...]
+    function: Callable[..., tuple[tuple[int, ...], tuple[int, ...]]]
+    source: str
+    exact_calls: list[int]
+
+
+def compile_interval(monitor: Monitor) -> CompiledMonitor:
+    """Generate the sound evaluator of ``monitor`` (filter, then exact where unknown)."""
+    prog = _Program(monitor)
+    cmps, index = _collect(monitor)
+    prog.comparisons = cmps
+    # The inputs are passed on to the exact resolver only in the rare unknown case.
+    bounds_tuple = "(" + "".join(f"{name}_l, {name}_h, " for name in monitor.inputs) + ")"
+    for i, cmp in enumerate(cmps):
+        ll, lh = _interval_term(prog, cmp.lhs)
+        rl, rh = _interval_term(prog, cmp.rhs)
+        if cmp.op == "<=":
+            true_test, false_test = f"{lh} <= {rl}", f"{ll} > {rh}"
+        else:
+            true_test, false_test = f"{lh} < {rl}", f"{ll} >= {rh}"
+        # NaN never passes either test, so it reaches the exact evaluator (points) or
+        # stays unknown (boxes): it cannot produce a certain answer.
+        prog.lines.append(
+            f"s{i} = {TRUE_I} if {true_test} else ({FALSE_I} if {false_test} else "
+            f"_resolve_at({i}, {bounds_tuple}))"
+        )
+    clause_codes = [_formula_code(clause.formula, index) for clause in monitor.clauses]
+    states = ", ".join(f"s{i}" for i in range(len(cmps)))
+    params = ", ".join(f"{name}_l, {name}_h" for name in monitor.inputs)
+    body = "\n".join(prog.lines).split("\n")
+    body.append(f"return ({', '.join(clause_codes)},), ({states},)")
+    source = "\n".join([f"def evaluate({params}):"] + ["    " + line for line in body])
+    exact_calls = [0]
+    resolver = _make_resolver(monitor, cmps, exact_calls)
+    namespace: dict[str, Any] = {
+        "_dn": math.nextafter,
+        "_nx": math.nextafter,
+        "INF": INF,
+        "NINF": NINF,
+        "_resolve_at": resolver,
+    }
+    exec(compile(source, f"<interval {monitor.name}>", "exec"), namespace)
+    return CompiledMonitor(monitor, tuple(cmps), namespace["evaluate"], source, exact_calls)
+
+
+def _make_resolver(monitor: Monitor, cmps: Sequence[Cmp], counter: list[int]) -> ExactResolver:
+    names = monitor.inputs
+    exact_program: list[CompiledExact] = []  # compiled on first use: rarely needed
+
+    def resolve(index: int, bounds: tuple[float, ...]) -> int:
+        # Boxes stay unknown: the formula must hold at every point, which one exact
+        # evaluation cannot show. Points are decided exactly.
+        values: list[Fraction] = []
+        for j in range(len(names)):
+            lo, hi = bounds[2 * j], bounds[2 * j + 1]
+            if lo != hi or not math.isfinite(lo):
+                return UNKNOWN_I
+            values.append(Fraction(lo))
+        if not exact_program:
+            exact_program.append(compile_exact(monitor))
+        counter[0] += 1
+        _clauses, truths = exact_program[0].function(*values)
+        return TRUE_I if truths[index] else FALSE_I
+
+    return resolve
+
+
+# -- naive floats -------------------------------------------------------------------------
+
+
+def _float_term(prog: _Program, term: Term) -> str:
+    key = node_key(term)
+    found = prog.names.get(key)
+    if found is not None:
+        return found
+    if isinstance(term, Var):
+        prog.names[key] = term.name + "_"
+        return term.name + "_"
+    name = prog.fresh()
+    if isinstance(term, Const):
+        prog.lines.append(f"{name} = {float(term.value)!r}")
+    else:
+        assert isinstance(term, Op)
+        args = [_float_term(prog, arg) for arg in term.args]
+        op = term.op
+        if op in ("+", "-", "*", "/"):
+            expr = f"{args[0]} {op} {args[1]}"
+            if op == "/":
+                expr = f"({args[0]} / {args[1]} if {args[1]} != 0.0 else math.nan)"
+            prog.lines.append(f"{name} = {expr}")
+        elif op == "neg":
+            prog.lines.append(f"{name} = -{args[0]}")
+        elif op == "sq":
+            prog.lines.append(f"{name} = {args[0]} * {args[0]}")
+        elif op == "abs":
+            prog.lines.append(f"{name} = abs({args[0]})")
+        elif op == "max":
+            prog.lines.append(f"{name} = {args[0]} if {args[0]} > {args[1]} else {args[1]}")
+        else:  # pragma: no cover
+            raise AssertionError(op)
+    prog.names[key] = name
+    return name
+
+
+@dataclass(frozen=True)
+class CompiledFloat:
+    """The monitor in round-to-nearest floats: ``function(*values)`` returns
+    ``(clause_ok, comparison_ok, margins)``; margins are ``rhs - lhs`` per comparison."""
+
+    monitor: Monitor
+    comparisons: tuple[Cmp, ...]
+    function: Callable[..., tuple[tuple[bool, ...], tuple[bool, ...], tuple[float, ...]]]
+    source: str
+
+
+def compile_float(monitor: Monitor) -> CompiledFloat:
+    """Generate the naive float evaluator: UNSOUND, for margins and benchmarks only."""
+    prog = _Program(monitor)
+    cmps, index = _collect(monitor)
+    body: list[str] = []
+    margins: list[str] = []
+    for i, cmp in enumerate(cmps):
+        lhs = _float_term(prog, cmp.lhs)
+        rhs = _float_term(prog, cmp.rhs)
+        prog.lines.append(f"s{i} = {lhs} {cmp.op} {rhs}")
+        margins.append(f"{rhs} - {lhs}")
+    body.extend(prog.lines)
+    clause_codes = [
+        _formula_code(clause.formula, index).replace("min(", "_all(").replace("max(", "_any(")
+        for clause in monitor.clauses
+    ]
+    body.append(
+        f"return ({', '.join(clause_codes)},), ({', '.join(f's{i}' for i in range(len(cmps)))},),"
+        f" ({', '.join(margins)},)"
+    )
+    params = ", ".join(f"{name}_" for name in monitor.inputs)
+    source = "\n".join([f"def evaluate({params}):"] + ["    " + line for line in body])
+    namespace: dict[str, Any] = {
+        "math": math,
+        "_all": lambda *parts: all(parts),
+        "_any": lambda *parts: any(parts),
+    }
+    exec(compile(source, f"<float {monitor.name}>", "exec"), namespace)
+    return CompiledFloat(monitor, tuple(cmps), namespace["evaluate"], source)
+
+
+# -- numpy batches ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CompiledNumpy:
+    """The interval evaluator over arrays. ``function(columns)`` takes a dict of float64
+    arrays (lo == hi: points) per input and returns ``(clause_states, comparison_states)``
+    as int8 arrays of shape (n_clauses, n) and (n_comparisons, n), before exact
+    resolution; :func:`evaluate_batch` resolves the unknowns."""
+
+    monitor: Monitor
+    comparisons: tuple[Cmp, ...]
+    function: Callable[[dict[str, npt.NDArray[Any]]], tuple[Any, Any]]
+    source: str
+
+
+def compile_numpy(monitor: Monitor) -> CompiledNumpy:
+    import numpy as np
+
+    prog = _Program(monitor)
+    cmps, _index = _collect(monitor)
+
+    def term(t: Term) -> tuple[str, str]:
+        key = node_key(t)
+        found = prog.names.get(key)
+        if found is not None:
+            return f"{found}l", f"{found}h"
+        if isinstance(t, Var):
+            prog.lines.append(f"{t.name}_l = {t.name}_h = cols[{t.name!r}]")
+            prog.names[key] = f"{t.name}_"
+            return f"{t.name}_l", f"{t.name}_h"
+        name = prog.fresh()
+        l, h = f"{name}l", f"{name}h"
+        if isinstance(t, Const):
+            prog.lines.append(f"{l} = {h} = {float(t.value)!r}")
+        else:
+            assert isinstance(t, Op)
+            args = [term(arg) for arg in t.args]
+            (al, ah) = args[0]
+            (bl, bh) = args[1] if len(args) > 1 else ("", "")
+            op = t.op
+            if op == "+":
+                prog.lines.append(f"{l} = dn({al} + {bl}); {h} = nx({ah} + {bh})")
+            elif op == "-":
+                prog.lines.append(f"{l} = dn({al} - {bh}); {h} = nx({ah} - {bl})")
+            elif op == "*":
+                prog.lines.append(f"{l}, {h} = mul({al}, {ah}, {bl}, {bh})")
+            elif op == "/":
+                prog.lines.append(f"{l}, {h} = div({al}, {ah}, {bl}, {bh})")
+            elif op == "neg":
+                prog.lines.append(f"{l} = -{ah}; {h} = -{al}")
+            elif op == "sq":
+                prog.lines.append(f"{l}, {h} = square({al}, {ah})")
+            elif op == "abs":
+                prog.lines.append(f"{l}, {h} = absolute({al}, {ah})")
+            elif op == "max":
+                prog.lines.append(f"{l} = np.maximum({al}, {bl}); {h} = np.maximum({ah}, {bh})")
+            else:  # pragma: no cover
+                raise AssertionError(op)
+        prog.names[key] = name
+        return l, h
+
+    lines: list[str] = []
+    for i, cmp in enumerate(cmps):
+        ll, lh = term(cmp.lhs)
+        rl, rh = term(cmp.rhs)
+        if cmp.op == "<=":
+            true_test, false_test = f"{lh} <= {rl}", f"{ll} > {rh}"
+        else:
+            true_test, false_test = f"{lh} < {rl}", f"{ll} >= {rh}"
+        prog.lines.append(
+            f"s{i} = np.where({true_test}, {TRUE_I}, np.where({false_test}, {FALSE_I}, {UNKNOWN_I}))"
+            ".astype(np.int8)"
+        )
+    lines.extend(prog.lines)
+    lines.append(f"return np.stack([{', '.join(f's{i}' for i in range(len(cmps)))}])")
+    source = "\n".join(
+        ["def evaluate(cols):"] + ["    " + line for line in "\n".join(lines).split("\n")]
+    )
+    namespace: dict[str, Any] = {"np": np, **_numpy_ops()}
+    exec(compile(source, f"<numpy {monitor.name}>", "exec"), namespace)
+    raw = namespace["evaluate"]
+    clause_parts = [_clause_reducer(clause.formula, _index) for clause in monitor.clauses]
+
+    def evaluate(cols: dict[str, Any]) -> tuple[Any, Any]:
+        states = raw(cols)
+        clauses = np.stack([reduce(states) for reduce in clause_parts])
+        return clauses, states
+
+    return CompiledNumpy(monitor, tuple(cmps), evaluate, source)
+
+
+def _clause_reducer(formula: Formula, index: dict[int, int]) -> Callable[[Any], Any]:
+    import numpy as np
+
+    if isinstance(formula, Cmp):
+        i = index[id(formula)]
+        return lambda states: states[i]
+    parts = [_clause_reducer(part, index) for part in formula.parts]
+    combine = np.minimum if isinstance(formula, And) else np.maximum
+
+    def reduce(states: Any) -> Any:
+        result = parts[0](states)
+        for part in parts[1:]:
+            result = combine(result, part(states))
+        return result
+
+    return reduce
+
+
+def _numpy_ops() -> dict[str, Callable[..., Any]]:
+    import numpy as np
+
+    def dn(value: Any) -> Any:
+        return np.nextafter(value, -np.inf)
+
+    def nx(value: Any) -> Any:
+        return np.nextafter(value, np.inf)
+
+    def mul(al: Any, ah: Any, bl: Any, bh: Any) -> Any:
+        with np.errstate(invalid="ignore", over="ignore"):
+            p = np.stack(np.broadcast_arrays(al * bl, al * bh, ah * bl, ah * bh))
+        nan = np.isnan(p)
+        lo = np.where(nan, -np.inf, p).min(axis=0)
+        hi = np.where(nan, np.inf, p).max(axis=0)
+        return dn(lo), nx(hi)
+
+    def div(al: Any, ah: Any, bl: Any, bh: Any) -> Any:
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            p = np.stack(np.broadcast_arrays(al / bl, al / bh, ah / bl, ah / bh))
+        nan = np.isnan(p)
+        lo = np.where(nan, -np.inf, p).min(axis=0)
+        hi = np.where(nan, np.inf, p).max(axis=0)
+        straddles = (np.asarray(bl) <= 0.0) & (np.asarray(bh) >= 0.0)
+        return np.where(straddles, -np.inf, dn(lo)), np.where(straddles, np.inf, nx(hi))
+
+    def square(al: Any, ah: Any) -> Any:
+        with np.errstate(over="ignore"):
+            l2, h2 = al * al, ah * ah
+        lo = np.where(al >= 0.0, l2, np.where(ah <= 0.0, h2, 0.0))
+        hi = np.maximum(l2, h2)
+        return np.maximum(dn(lo), 0.0), nx(hi)
+
+    def absolute(al: Any, ah: Any) -> Any:
+        lo = np.where(al >= 0.0, al, np.where(ah <= 0.0, -ah, 0.0))
+        hi = np.maximum(np.abs(al), np.abs(ah))
+        return lo, hi
+
+    return {"dn": dn, "nx": nx, "mul": mul, "div": div, "square": square, "absolute": absolute}
+
+
+# -- exact, compiled ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CompiledExact:
+    """The monitor over rationals, as straight-line code: ``function(*fractions)``
+    returns ``(clause_truths, comparison_truths)`` as bools. Same result as
+    :func:`exact_formula` per clause, without walking the tree per call."""
+
+    monitor: Monitor
+    comparisons: tuple[Cmp, ...]
+    function: Callable[..., tuple[tuple[bool, ...], tuple[bool, ...]]]
+    source: str
+
+    def __call__(self, values: Sequence[float]) -> tuple[tuple[bool, ...], tuple[bool, ...]]:
+        """Evaluate at float inputs (monitor input order), each converted exactly."""
+        return self.function(*(Fraction(value) for value in values))
+
+
+def compile_exact(monitor: Monitor) -> CompiledExact:
+    prog = _Program(monitor)
+    cmps, index = _collect(monitor)
+
+    def term(t: Term) -> str:
+        key = node_key(t)
+        found = prog.names.get(key)
+        if found is not None:
+            return found
+        if isinstance(t, Var):
+            prog.names[key] = f"{t.name}_"
+            return f"{t.name}_"
+        name = prog.fresh()
+        if isinstance(t, Const):
+            prog.lines.append(f"{name} = _F({t.value.numerator}, {t.value.denominator})")
+        else:
+            assert isinstance(t, Op)
+            args = [term(arg) for arg in t.args]
+            op = t.op
+            if op in ("+", "-", "*", "/"):
+                prog.lines.append(f"{name} = {args[0]} {op} {args[1]}")
+            elif op == "neg":
+                prog.lines.append(f"{name} = -{args[0]}")
+            elif op == "sq":
+                prog.lines.append(f"{name} = {args[0]} * {args[0]}")
+            elif op == "abs":
+                prog.lines.append(f"{name} = abs({args[0]})")
+            elif op == "max":
+                prog.lines.append(f"{name} = max({args[0]}, {args[1]})")
+            else:  # pragma: no cover
+                raise AssertionError(op)
+        prog.names[key] = name
+        return name
+
+    for i, cmp in enumerate(cmps):
+        lhs, rhs = term(cmp.lhs), term(cmp.rhs)
+        prog.lines.append(f"s{i} = {lhs} {cmp.op} {rhs}")
+    clause_codes = [
+        _formula_code(clause.formula, index).replace("min(", "_all(").replace("max(", "_any(")
+        for clause in monitor.clauses
+    ]
+    states = ", ".join(f"s{i}" for i in range(len(cmps)))
+    body = [*prog.lines, f"return ({', '.join(clause_codes)},), ({states},)"]
+    params = ", ".join(f"{name}_" for name in monitor.inputs)
+    source = "\n".join([f"def evaluate({params}):"] + ["    " + line for line in body])
+    namespace: dict[str, Any] = {
+        "_F": Fraction,
+        "_all": lambda *parts: all(parts),
+        "_any": lambda *parts: any(parts),
+    }
+    exec(compile(source, f"<exact {monitor.name}>", "exec"), namespace)
+    return CompiledExact(monitor, tuple(cmps), namespace["evaluate"], source)
