@@ -1,0 +1,903 @@
+"""The MCAP decision log: every gateway decision, hash-chained, written off the hot path.
+
+Why it looks like this:
+  * The gateway must never wait on a disk. ``DecisionLogWriter.write`` only assigns a
+    sequence number and enqueues; one background thread encodes (msgspec.json), chains
+    and writes. A full queue drops the record, counts it, and a ``GapRecord`` naming the
+    exact missing seqs follows in the log: the caller is never blocked and nothing is
+    lost silently.
+  * Tamper evidence is a BLAKE2b-256 hash chain (keyed when ``hmac_key`` is given) over
+    the exact record bytes, one chain per run across topics and rotated files; the
+    formula and wire framing are in ``roverguard.schemas.log``. ``verify_chain`` returns
+    the first broken link.
+  * Crash safety: chunks are finalized and the file flushed every ``flush_interval_s``
+    (0.2 s), so after ``kill -9`` only the records of the last unfinished chunk are lost
+    (the page cache holds what was flushed); ``fsync`` every ``fsync_interval_s`` (1 s)
+    bounds the loss on power failure too. A torn file has no summary, so
+    ``mcap.reader.make_reader`` refuses it; ``recover`` rewrites every complete record
+    into a valid file.
+  * Channels are JSON with JSON Schemas, so Foxglove opens the log as is.
+
+One exception type, ``DecisionLogError``, names the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import queue
+import struct
+import threading
+import time
+import uuid
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO, Any, NamedTuple
+
+import msgspec
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from roverguard.schemas.log import (
+    CHAIN_KEYED,
+    CHAIN_PERSON_PREFIX,
+    CHAIN_UNKEYED,
+    GAP_TOPIC,
+    LOG_FORMAT,
+    META_CHAIN,
+    META_FILE_INDEX,
+    META_FILE_NAME,
+    META_FORMAT,
+    META_LOG,
+    META_NEXT_SEQ,
+    META_PREVIOUS_FILE,
+    META_PREVIOUS_LINK,
+    META_RUN,
+    META_RUN_ID,
+    META_STARTED_UTC,
+    Envelope,
+    GapRecord,
+    LogCounters,
+)
+
+__all__ = [
+    "ChainBreak",
+    "DecisionLogError",
+    "DecisionLogWriter",
+    "LogEntry",
+    "RecoverReport",
+    "is_torn",
+    "iter_entries",
+    "log_files",
+    "open_log",
+    "recover",
+    "verify_chain",
+]
+
+DEFAULT_QUEUE_LIMIT = 65_536
+"""About a minute of decisions at 1 kHz: rides out a stalled disk without dropping."""
+DEFAULT_FLUSH_INTERVAL_S = 0.2
+"""Chunk finalize + flush period: the kill -9 loss window (measured ~0.2-0.3 s)."""
+DEFAULT_FSYNC_INTERVAL_S = 1.0
+"""fsync period: the power-loss window; fsync is slow on SD cards, so not every flush."""
+DEFAULT_CHUNK_BYTES = 1 << 20
+"""Upper bound of a chunk between flushes (uncompressed)."""
+
+_POLL_S = 0.005
+"""Writer thread's sleep when the queue is empty; adds at most this to the loss window."""
+_MAGIC = b"\x89MCAP0\r\n"
+_FOOTER_OPCODE = 0x02
+_FOOTER_RECORD_LEN = 1 + 8 + 20  # opcode, length, summary_start, offset_start, crc
+_LINK_BYTES = 32
+_CHAIN_HEADER = struct.Struct("<QQI")  # seq, log_time_ns, len(topic)
+_RECOVER_CMD = "roverguard recover"
+_ENVELOPE: Any = Envelope  # subscripted with runtime types, which mypy cannot check
+
+
+class DecisionLogError(Exception):
+    """Anything wrong with a decision log: the message names the file and the fault."""
+
+
+# --------------------------------------------------------------------------- chain
+
+
+def _check_key(hmac_key: bytes | None) -> bytes:
+    """BLAKE2b takes keys of 1-64 bytes; an empty key means unkeyed."""
+    if hmac_key is None:
+        return b""
+    if not 1 <= len(hmac_key) <= 64:
+        raise DecisionLogError(f"hmac_key must be 1-64 bytes for BLAKE2b, got {len(hmac_key)}")
+    return hmac_key
+
+
+def genesis_link(run_id: str, hmac_key: bytes | None = None) -> bytes:
+    """The link before seq 0, bound to the run so two runs' chains cannot be spliced."""
+    key = _check_key(hmac_key)
+    return hashlib.blake2b(
+        CHAIN_PERSON_PREFIX + run_id.encode(), digest_size=_LINK_BYTES, key=key
+    ).digest()
+
+
+def chain_link(
+    previous: bytes, seq: int, log_time_ns: int, topic: str, record: bytes, key: bytes
+) -> bytes:
+    """link[i] = BLAKE2b-256(key, link[i-1] || seq || log_time || topic || record)."""
+    topic_bytes = topic.encode()
+    h = hashlib.blake2b(previous, digest_size=_LINK_BYTES, key=key)
+    h.update(_CHAIN_HEADER.pack(seq, log_time_ns, len(topic_bytes)))
+    h.update(topic_bytes)
+    h.update(record)
+    return h.digest()
+
+
+def _frame(seq: int, link: bytes, record: bytes) -> bytes:
+    """The envelope's exact bytes; verification rebuilds and compares them."""
+    return b'{"seq":%d,"link":"%s","record":%s}' % (seq, link.hex().encode(), record)
+
+
+def _envelope_schema(struct_type: type[msgspec.Struct]) -> bytes:
+    """JSON Schema of ``Envelope[struct_type]`` with the root inlined (no top-level
+    ``$ref``), which is the shape viewers such as Foxglove expect."""
+    schema: dict[str, Any] = msgspec.json.schema(_ENVELOPE[struct_type])
+    defs: dict[str, Any] = dict(schema.get("$defs", {}))
+    ref = schema.get("$ref", "")
+    root: dict[str, Any] = dict(defs.pop(ref.rsplit("/", 1)[-1])) if ref else dict(schema)
+    root["title"] = f"roverguard envelope of {struct_type.__name__}"
+    root["description"] = "seq: run-wide sequence number; link: hash-chain link; record"
+    root = {"$schema": "https://json-schema.org/draft/2020-12/schema", **root}
+    if defs:
+        root["$defs"] = defs
+    return msgspec.json.encode(root)
+
+
+# --------------------------------------------------------------------------- writer
+
+
+@dataclass(frozen=True, slots=True)
+class _Topic:
+    struct_type: type[msgspec.Struct]
+    schema_name: str
+    schema: bytes
+
+
+_Item = tuple[int, str, msgspec.Struct, int]  # seq, topic, record, log_time_ns
+_STOP = object()
+
+
+class _OpenFile:
+    """One MCAP file being written, and what the chain needs to know about it."""
+
+    def __init__(self, path: Path, stream: IO[bytes], writer: Writer) -> None:
+        self.path = path
+        self.stream = stream
+        self.writer = writer
+        self.channels: dict[str, int] = {}
+        self.opened_at = time.monotonic()
+        self.pending = 0  # uncompressed bytes added since the last flush
+        self.ratio = 1.0  # compressed / uncompressed of the last flushed chunk
+
+
+class DecisionLogWriter:
+    """Writes hash-chained records to MCAP from a background thread.
+
+    ``write`` is safe from any thread and never blocks on I/O. Records must be frozen
+    Structs (``register`` refuses others): encoding happens later on the writer thread,
+    so a record mutated after ``write`` would be logged in its mutated form.
+
+    Files: ``<stem>-<run start, UTC, %Y%m%dT%H%M%SZ>-<index:04d>.mcap`` in ``directory``;
+    one per run unless ``rotate_bytes`` (approximate, compressed) or ``rotate_seconds``
+    is set. Every file carries the ``META_LOG`` and ``META_RUN`` metadata and every
+    attachment, so any one file is self-describing for an audit.
+    """
+
+    def __init__(
+        self,
+        directory: Path,
+        *,
+        stem: str,
+        rotate_bytes: int | None = None,
+        rotate_seconds: float | None = None,
+        metadata: dict[str, str] | None = None,
+        attachments: list[tuple[str, bytes]] | None = None,
+        hmac_key: bytes | None = None,
+        queue_limit: int = DEFAULT_QUEUE_LIMIT,
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+        fsync_interval_s: float = DEFAULT_FSYNC_INTERVAL_S,
+        chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        compression: CompressionType = CompressionType.ZSTD,
+        library: str = "roverguard",
+        run_id: str | None = None,
+    ) -> None:
+        directory = Path(directory)
+        if not directory.is_dir():
+            raise DecisionLogError(f"{directory}: log directory does not exist")
+        if not stem or "/" in stem:
+            raise DecisionLogError(f"{directory}: stem must be a non-empty name, got {stem!r}")
+        if rotate_bytes is not None and rotate_bytes < 4096:
+            raise DecisionLogError(f"{directory}: rotate_bytes must be >= 4096, got {rotate_bytes}")
+        if rotate_seconds is not None and rotate_seconds <= 0:
+            raise DecisionLogError(f"{directory}: rotate_seconds must be > 0, got {rotate_seconds}")
+        if queue_limit < 1:
+            raise DecisionLogError(f"{directory}: queue_limit must be >= 1, got {queue_limit}")
+        self._key = _check_key(hmac_key)
+        self._directory = directory
+        self._stem = stem
+        self._rotate_bytes = rotate_bytes
+        self._rotate_seconds = rotate_seconds
+        self._metadata = dict(metadata or {})
+        self._attachments = list(attachments or [])
+        self._queue_limit = queue_limit
+        self._flush_interval = flush_interval_s
+        self._fsync_interval = fsync_interval_s
+        self._chunk_bytes = chunk_bytes
+        self._compression = compression
+        self._library = library
+        self.run_id = run_id or uuid.uuid4().hex
+        started = datetime.now(UTC)
+        self._started_utc = started.isoformat()
+        self._stamp = started.strftime("%Y%m%dT%H%M%SZ")
+
+        self._topics: dict[str, _Topic] = {}
+        self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue[_Item | object] = queue.SimpleQueue()
+        self._next_seq = 0
+        self._closed = False
+        self._stopped = False  # writer thread has consumed _STOP
+        self._pending_gaps: list[list[int]] = []  # inclusive [first, last], under _lock
+        self._dropped = 0
+        self._written = 0
+        self._gaps = 0
+        self._bytes_closed = 0
+        self._bytes = 0
+        self._files = 0
+        self._failed = ""
+        self._paths: list[Path] = []
+        self._link = genesis_link(self.run_id, hmac_key)
+        self._last_seq = -1
+
+        self.register(GAP_TOPIC, GapRecord)
+        # The first file opens on the caller's thread so a bad directory fails here.
+        self._file = self._open_file(0, previous_file="")
+        self._thread = threading.Thread(target=self._run, name="decision-log", daemon=True)
+        self._thread.start()
+
+    # ---------------------------------------------------------------- caller side
+
+    def register(self, topic: str, struct_type: type[msgspec.Struct]) -> None:
+        """Declare a topic and its record type; its channel appears in every file."""
+        config = getattr(struct_type, "__struct_config__", None)
+        if config is None or not config.frozen:
+            raise DecisionLogError(
+                f"{self._directory}: topic {topic!r}: {struct_type!r} must be a frozen "
+                "msgspec.Struct (records are encoded after write() returns)"
+            )
+        known = self._topics.get(topic)
+        if known is not None:
+            if known.struct_type is not struct_type:
+                raise DecisionLogError(
+                    f"{self._directory}: topic {topic!r} is already registered with "
+                    f"{known.struct_type.__name__}, got {struct_type.__name__}"
+                )
+            return
+        name = f"{struct_type.__module__}.{struct_type.__qualname__}"
+        self._topics = {
+            **self._topics,
+            topic: _Topic(struct_type, name, _envelope_schema(struct_type)),
+        }
+
+    def write(self, topic: str, record: msgspec.Struct, log_time_ns: int) -> int:
+        """Assign ``record`` the next seq and enqueue it; return the seq.
+
+        Never blocks on I/O and never encodes. If the queue is full (or the writer
+        thread failed) the record is dropped and counted; a gap record follows.
+        """
+        spec = self._topics.get(topic)
+        if spec is None:
+            raise DecisionLogError(f"{self._directory}: topic {topic!r} is not registered")
+        if type(record) is not spec.struct_type:
+            raise DecisionLogError(
+                f"{self._directory}: topic {topic!r} expects {spec.struct_type.__name__}, "
+                f"got {type(record).__name__}"
+            )
+        with self._lock:
+            if self._closed:
+                raise DecisionLogError(f"{self._directory}: write on a closed log ({topic!r})")
+            seq = self._next_seq
+            self._next_seq = seq + 1
+            if self._failed or self._queue.qsize() >= self._queue_limit:
+                self._drop_locked(seq)
+            else:
+                self._queue.put((seq, topic, record, log_time_ns))
+        return seq
+
+    def _drop_locked(self, seq: int) -> None:
+        self._dropped += 1
+        gaps = self._pending_gaps
+        if gaps and gaps[-1][1] == seq - 1:
+            gaps[-1][1] = seq
+        else:
+            gaps.append([seq, seq])
+
+    def counters(self) -> LogCounters:
+        """A consistent-enough snapshot for a status line (read without the lock)."""
+        return LogCounters(
+            written=self._written,
+            dropped=self._dropped,
+            gaps=self._gaps,
+            queued=self._queue.qsize(),
+            bytes=self._bytes,
+            files=self._files,
+            failed=self._failed,
+        )
+
+    @property
+    def paths(self) -> list[Path]:
+        """Files of this run so far, in chain order."""
+        return list(self._paths)
+
+    def close(self, timeout_s: float = 30.0) -> LogCounters:
+        """Drain the queue, write any pending gap record, finish and fsync the file.
+
+        Raises ``DecisionLogError`` if the writer thread failed, so a broken log is
+        never mistaken for a complete one.
+        """
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._queue.put(_STOP)
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            raise DecisionLogError(
+                f"{self._file.path}: writer thread did not finish within {timeout_s} s"
+            )
+        if self._failed:
+            raise DecisionLogError(f"{self._file.path}: decision log failed: {self._failed}")
+        return self.counters()
+
+    def __enter__(self) -> DecisionLogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------- writer thread
+
+    def _open_file(self, index: int, previous_file: str) -> _OpenFile:
+        path = self._directory / f"{self._stem}-{self._stamp}-{index:04d}.mcap"
+        try:
+            stream: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in _close_file
+        except OSError as exc:
+            raise DecisionLogError(f"{path}: cannot create log file: {exc}") from exc
+        writer = Writer(stream, chunk_size=self._chunk_bytes, compression=self._compression)
+        writer.start(profile="", library=self._library)
+        writer.add_metadata(
+            META_LOG,
+            {
+                META_FORMAT: LOG_FORMAT,
+                META_RUN_ID: self.run_id,
+                META_FILE_INDEX: str(index),
+                META_FILE_NAME: path.name,
+                META_PREVIOUS_FILE: previous_file,
+                META_PREVIOUS_LINK: self._link.hex(),
+                META_CHAIN: CHAIN_KEYED if self._key else CHAIN_UNKEYED,
+                META_NEXT_SEQ: str(self._last_seq + 1),
+                META_STARTED_UTC: self._started_utc,
+            },
+        )
+        writer.add_metadata(META_RUN, self._metadata)
+        now_ns = time.time_ns()
+        for name, data in self._attachments:
+            writer.add_attachment(now_ns, now_ns, name, "application/octet-stream", data)
+        opened = _OpenFile(path, stream, writer)
+        self._sync_channels(opened)
+        writer.flush()  # type: ignore[no-untyped-call]
+        stream.flush()
+        os.fsync(stream.fileno())
+        self._paths.append(path)
+        self._files += 1
+        self._bytes = self._bytes_closed + stream.tell()
+        return opened
+
+    def _channel(self, opened: _OpenFile, topic: str) -> int:
+        channel = opened.channels.get(topic)
+        if channel is None:
+            spec = self._topics[topic]
+            schema_id = opened.writer.register_schema(spec.schema_name, "jsonschema", spec.schema)
+            channel = opened.writer.register_channel(topic, "json", schema_id)
+            opened.channels[topic] = channel
+        return channel
+
+    def _sync_channels(self, opened: _OpenFile) -> None:
+        """Give the file a channel for every registered topic, written to or not, so a
+        viewer lists them all; ``register`` runs on the caller's thread, so this catches
+        up from the writer thread."""
+        if len(opened.channels) != len(self._topics):
+            for topic in self._topics:
+                self._channel(opened, topic)
+
+    def _close_file(self, opened: _OpenFile) -> None:
+        self._sync_channels(opened)
+        opened.writer.finish()  # type: ignore[no-untyped-call]
+        opened.stream.flush()
+        os.fsync(opened.stream.fileno())
+        self._bytes_closed += opened.stream.tell()
+        self._bytes = self._bytes_closed
+        opened.stream.close()
+
+    def _flush(self, opened: _OpenFile, fsync: bool) -> None:
+        before = opened.stream.tell()
+        opened.writer.flush()  # type: ignore[no-untyped-call]  # finalizes the chunk, flushes
+        if opened.pending:
+            opened.ratio = max(0.01, (opened.stream.tell() - before) / opened.pending)
+        opened.pending = 0
+        if fsync:
+            os.fsync(opened.stream.fileno())
+        self._bytes = self._bytes_closed + opened.stream.tell()
+
+    def _write_item(self, item: _Item) -> None:
+        seq, topic, record, log_time_ns = item
+        opened = self._file
+        data = msgspec.json.encode(record)
+        link = chain_link(self._link, seq, log_time_ns, topic, data, self._key)
+        message = _frame(seq, link, data)
+        opened.writer.add_message(
+            self._channel(opened, topic),
+            log_time=log_time_ns,
+            data=message,
+            publish_time=log_time_ns,
+            sequence=seq & 0xFFFFFFFF,
+        )
+        self._link = link
+        self._last_seq = seq
+        self._written += 1
+        opened.pending += len(message)
+        if (
+            self._rotate_bytes is not None
+            and opened.stream.tell() + opened.pending * opened.ratio >= self._rotate_bytes
+        ):
+            self._rotate()
+
+    def _rotate(self) -> None:
+        previous = self._file
+        self._close_file(previous)
+        self._file = self._open_file(len(self._paths), previous_file=previous.path.name)
+
+    def _take_gap_locked(self) -> tuple[int, GapRecord] | None:
+        if not self._pending_gaps:
+            return None
+        missing = [(first, last) for first, last in self._pending_gaps]
+        self._pending_gaps = []
+        count = sum(last - first + 1 for first, last in missing)
+        seq = self._next_seq
+        self._next_seq = seq + 1
+        return seq, GapRecord(missing=missing, count=count, dropped_total=self._dropped)
+
+    def _enqueue_gap(self) -> None:
+        """Gap records go through the queue (past its limit) so file order stays seq
+        order; they are never dropped. Once closed, _STOP is queued, so the gap is left
+        for the final write after it."""
+        with self._lock:
+            if self._closed:
+                return
+            gap = self._take_gap_locked()
+            if gap is not None:
+                self._queue.put((gap[0], GAP_TOPIC, gap[1], time.time_ns()))
+                self._gaps += 1
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception as exc:
+            # Sticky failure: later writes are counted as dropped, close() raises.
+            with self._lock:
+                self._failed = f"{type(exc).__name__}: {exc}"
+            self._drain_failed()
+
+    def _drain_failed(self) -> None:
+        while not self._stopped:
+            item = self._queue.get()
+            if item is _STOP:
+                self._stopped = True
+                return
+            with self._lock:
+                self._dropped += 1
+
+    def _loop(self) -> None:
+        next_flush = time.monotonic() + self._flush_interval
+        next_fsync = time.monotonic() + self._fsync_interval
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                # Poll instead of blocking in get(): a blocked consumer is woken by every
+                # put(), and the GIL hand-off that follows lands on the caller's write().
+                time.sleep(max(0.0, min(_POLL_S, next_flush - time.monotonic())))
+                item = None
+            if item is _STOP:
+                self._stopped = True
+                break
+            self._sync_channels(self._file)
+            if item is not None:
+                self._write_item(item)  # type: ignore[arg-type]
+            if self._pending_gaps:
+                self._enqueue_gap()
+            now = time.monotonic()
+            if now >= next_flush:
+                fsync = now >= next_fsync
+                self._flush(self._file, fsync)
+                next_flush = now + self._flush_interval
+                if fsync:
+                    next_fsync = now + self._fsync_interval
+                if (
+                    self._rotate_seconds is not None
+                    and now - self._file.opened_at >= self._rotate_seconds
+                ):
+                    self._rotate()
+        # _STOP is the last item: nothing can be enqueued after it, so the final gap
+        # record (if any) takes the last seq and is written directly.
+        with self._lock:
+            gap = self._take_gap_locked()
+        if gap is not None:
+            self._gaps += 1
+            self._write_item((gap[0], GAP_TOPIC, gap[1], time.time_ns()))
+        self._close_file(self._file)
+
+
+# --------------------------------------------------------------------------- reading
+
+
+class LogEntry(NamedTuple):
+    """One logged record as read back: unpacks as ``topic, seq, log_time_ns, envelope``."""
+
+    topic: str
+    seq: int
+    log_time_ns: int
+    envelope: Envelope[Any]
+
+
+@dataclass(frozen=True, slots=True)
+class ChainBreak:
+    """The first place a chain fails to verify."""
+
+    seq: int  # seq of the offending record (-1 if the file has none)
+    topic: str
+    file: str
+    position: int  # index of the message within its file, 0-based
+    reason: str
+
+    def __str__(self) -> str:
+        return (
+            f"{self.file}: chain broken at seq {self.seq} ({self.topic!r}, message "
+            f"{self.position}): {self.reason}"
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class RecoverReport:
+    """What ``recover`` salvaged from a torn file."""
+
+    source: Path
+    output: Path
+    torn: bool  # False if the source was already a complete file
+    records: int  # messages copied
+    first_seq: int | None
+    last_seq: int | None
+    schemas: int
+    channels: int
+    metadata: int
+    attachments: int
+    stopped_by: str  # why reading the source ended early ("" if it did not)
+
+
+class _Scan(NamedTuple):
+    header: Header | None
+    records: list[Schema | Channel | Message | Metadata | Attachment]
+    stopped_by: str
+
+
+def _scan(path: Path) -> _Scan:
+    """Read the data section in file order, tolerating a tear at the end.
+
+    Any exception while reading marks the tear: a chunk is only yielded whole, so a
+    chunk cut by a crash contributes nothing rather than garbage.
+    """
+    records: list[Schema | Channel | Message | Metadata | Attachment] = []
+    header: Header | None = None
+    stopped_by = ""
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Header):
+                    header = record
+                elif isinstance(record, Schema | Channel | Message | Metadata | Attachment):
+                    records.append(record)
+                elif isinstance(record, DataEnd):
+                    break  # the summary repeats schemas and channels; skip it
+    except OSError as exc:
+        raise DecisionLogError(f"{path}: cannot read log file: {exc}") from exc
+    except Exception as exc:
+        stopped_by = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    if header is None:
+        raise DecisionLogError(f"{path}: not an MCAP file (no header): {stopped_by}")
+    return _Scan(header, records, stopped_by)
+
+
+def is_torn(path: Path | str) -> bool:
+    """True if the file lacks a valid footer and summary, as after a crash."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            size = f.seek(0, os.SEEK_END)
+            if size < len(_MAGIC) * 2 + _FOOTER_RECORD_LEN:
+                return True
+            f.seek(size - len(_MAGIC) - _FOOTER_RECORD_LEN)
+            tail = f.read()
+            if tail[-len(_MAGIC) :] != _MAGIC or tail[0] != _FOOTER_OPCODE:
+                return True
+            f.seek(0)
+            make_reader(f).get_summary()
+    except OSError as exc:
+        raise DecisionLogError(f"{path}: cannot read log file: {exc}") from exc
+    except (McapError, ValueError, struct.error):
+        return True
+    return False
+
+
+def _require_whole(path: Path) -> None:
+    if is_torn(path):
+        raise DecisionLogError(
+            f"{path}: log file is torn (no summary; the writer was killed or crashed); "
+            f"run `{_RECOVER_CMD} {path}` to rewrite its complete records into a valid file"
+        )
+
+
+def _log_meta(path: Path, records: Sequence[object]) -> dict[str, str]:
+    for record in records:
+        if isinstance(record, Metadata) and record.name == META_LOG:
+            if record.metadata.get(META_FORMAT) != LOG_FORMAT:
+                raise DecisionLogError(
+                    f"{path}: unknown log format {record.metadata.get(META_FORMAT)!r}, "
+                    f"expected {LOG_FORMAT!r}"
+                )
+            return dict(record.metadata)
+    raise DecisionLogError(f"{path}: no {META_LOG!r} metadata; not a roverguard decision log")
+
+
+_RAW_ENVELOPE = msgspec.json.Decoder(Envelope[msgspec.Raw])
+
+
+def open_log(
+    path: Path | str, types: dict[str, type[msgspec.Struct]] | None = None
+) -> Iterator[LogEntry]:
+    """Yield every record of a complete log file in file order.
+
+    ``types`` maps topics to Struct types to decode into; other topics decode to plain
+    JSON values (the gap topic always decodes to ``GapRecord``). A torn file raises
+    ``DecisionLogError`` naming the file and the recover command.
+    """
+    path = Path(path)
+    _require_whole(path)
+    decoders: dict[str, msgspec.json.Decoder[Any]] = {
+        GAP_TOPIC: msgspec.json.Decoder(Envelope[GapRecord])
+    }
+    for topic, struct_type in (types or {}).items():
+        decoders[topic] = msgspec.json.Decoder(_ENVELOPE[struct_type])
+    fallback: msgspec.json.Decoder[Any] = msgspec.json.Decoder(Envelope[Any])
+    channels: dict[int, str] = {}
+    for record in _scan(path).records:
+        if isinstance(record, Channel):
+            channels[record.id] = record.topic
+        elif isinstance(record, Message):
+            topic = channels[record.channel_id]
+            try:
+                envelope = decoders.get(topic, fallback).decode(record.data)
+            except msgspec.DecodeError as exc:
+                raise DecisionLogError(
+                    f"{path}: record on {topic!r} at log time {record.log_time} does not "
+                    f"decode: {exc}"
+                ) from exc
+            yield LogEntry(topic, envelope.seq, record.log_time, envelope)
+
+
+def log_files(directory: Path | str, stem: str | None = None) -> list[Path]:
+    """The ``.mcap`` files of a directory in name order (run stamp, then index)."""
+    directory = Path(directory)
+    pattern = f"{stem}-*.mcap" if stem else "*.mcap"
+    return sorted(directory.glob(pattern))
+
+
+def verify_chain(
+    path_or_records: Path | str | Sequence[Path | str],
+    hmac_key: bytes | None = None,
+) -> ChainBreak | None:
+    """Check the hash chain of one file or of a run's files in order (or a directory).
+
+    Returns the first break (seq, topic, file, position, reason) or None if every link
+    holds, every file continues the previous one, and every hole in the numbering is
+    declared by a gap record. A lone file with index > 0 is checked from the link its
+    metadata names; file 0 from the run's genesis link.
+    """
+    if isinstance(path_or_records, str | Path):
+        single = Path(path_or_records)
+        paths = log_files(single) if single.is_dir() else [single]
+    else:
+        paths = [Path(p) for p in path_or_records]
+    if not paths:
+        raise DecisionLogError(f"{path_or_records}: no log files to verify")
+    key = _check_key(hmac_key)
+
+    link: bytes | None = None
+    previous_name = ""
+    last_seq = -1
+    undeclared: list[tuple[int, int]] = []  # holes not yet explained by a gap record
+    gap_decoder = msgspec.json.Decoder(GapRecord)
+    last_topic, last_file, last_position = "", "", -1
+    for path in paths:
+        _require_whole(path)
+        records = _scan(path).records
+        meta = _log_meta(path, records)
+        start = bytes.fromhex(meta[META_PREVIOUS_LINK])
+        if meta[META_FILE_INDEX] == "0":
+            if link is not None:
+                return ChainBreak(last_seq + 1, "", str(path), 0, "file 0 follows another file")
+            # Start from the genesis we compute, not the stored one: a wrong key or an
+            # edited run id then shows up as a broken link at seq 0.
+            start = genesis_link(meta[META_RUN_ID], hmac_key)
+        elif link is not None and (start != link or meta[META_PREVIOUS_FILE] != previous_name):
+            return ChainBreak(
+                last_seq + 1,
+                "",
+                str(path),
+                0,
+                f"file does not continue {previous_name!r} (previous_file "
+                f"{meta[META_PREVIOUS_FILE]!r}, previous_link mismatch: {start != link})",
+            )
+        link = start
+        channels: dict[int, str] = {}
+        position = -1
+        for record in records:
+            if isinstance(record, Channel):
+                channels[record.id] = record.topic
+                continue
+            if not isinstance(record, Message):
+                continue
+            position += 1
+            topic = channels.get(record.channel_id, "")
+            where = (str(path), position)
+            try:
+                envelope = _RAW_ENVELOPE.decode(record.data)
+            except msgspec.DecodeError as exc:
+                return ChainBreak(-1, topic, *where, f"envelope does not decode: {exc}")
+            seq, raw = envelope.seq, bytes(envelope.record)
+            if seq <= last_seq:
+                return ChainBreak(seq, topic, *where, f"seq {seq} does not follow {last_seq}")
+            stored = bytes.fromhex(envelope.link)
+            if _frame(seq, stored, raw) != bytes(record.data):
+                return ChainBreak(seq, topic, *where, "envelope bytes are not canonical")
+            computed = chain_link(link, seq, record.log_time, topic, raw, key)
+            if computed != stored:
+                return ChainBreak(
+                    seq, topic, *where, "link does not match the record (altered, or wrong key)"
+                )
+            if seq > last_seq + 1:
+                undeclared.append((last_seq + 1, seq - 1))
+            if topic == GAP_TOPIC:
+                gap = gap_decoder.decode(raw)
+                declared = set(gap.missing)
+                undeclared = [hole for hole in undeclared if not _covered(hole, declared)]
+            link, last_seq = computed, seq
+            last_topic, last_file, last_position = topic, str(path), position
+        previous_name = meta[META_FILE_NAME]
+    if undeclared:
+        first = undeclared[0][0]
+        return ChainBreak(
+            first,
+            last_topic,
+            last_file,
+            last_position,
+            f"seqs {undeclared[0][0]}..{undeclared[0][1]} are missing and no gap record "
+            "declares them",
+        )
+    return None
+
+
+def _covered(hole: tuple[int, int], declared: set[tuple[int, int]]) -> bool:
+    """A hole is explained if some declared range contains it."""
+    return any(first <= hole[0] and hole[1] <= last for first, last in declared)
+
+
+# --------------------------------------------------------------------------- recovery
+
+
+def recover(torn: Path | str, out: Path | str) -> RecoverReport:
+    """Rewrite every complete record of ``torn`` (schemas, channels, messages, metadata,
+    attachments, in file order) into a valid, indexed MCAP file at ``out``.
+
+    The chain survives: messages are copied byte for byte with their log times, so
+    ``verify_chain(out)`` holds for everything recovered.
+    """
+    torn, out = Path(torn), Path(out)
+    if out.resolve() == torn.resolve():
+        raise DecisionLogError(f"{out}: recover output must differ from its input")
+    was_torn = is_torn(torn)
+    scan = _scan(torn)
+    assert scan.header is not None  # _scan raises otherwise
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    counts = {"schemas": 0, "channels": 0, "metadata": 0, "attachments": 0, "records": 0}
+    first_seq: int | None = None
+    last_seq: int | None = None
+    try:
+        stream = open(out, "xb")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise DecisionLogError(f"{out}: cannot create recovered file: {exc}") from exc
+    with stream:
+        writer = Writer(stream, compression=CompressionType.ZSTD)
+        writer.start(profile=scan.header.profile, library=scan.header.library)
+        for record in scan.records:
+            if isinstance(record, Schema):
+                schema_ids[record.id] = writer.register_schema(
+                    record.name, record.encoding, record.data
+                )
+                counts["schemas"] += 1
+            elif isinstance(record, Channel):
+                channel_ids[record.id] = writer.register_channel(
+                    record.topic,
+                    record.message_encoding,
+                    schema_ids.get(record.schema_id, 0),
+                    record.metadata,
+                )
+                counts["channels"] += 1
+            elif isinstance(record, Message):
+                if record.channel_id not in channel_ids:
+                    raise DecisionLogError(
+                        f"{torn}: message on unknown channel {record.channel_id}"
+                    )
+                writer.add_message(
+                    channel_ids[record.channel_id],
+                    log_time=record.log_time,
+                    data=record.data,
+                    publish_time=record.publish_time,
+                    sequence=record.sequence,
+                )
+                counts["records"] += 1
+                try:
+                    seq = _RAW_ENVELOPE.decode(record.data).seq
+                except msgspec.DecodeError:
+                    continue  # not a roverguard envelope: copied, not counted in seqs
+                first_seq = seq if first_seq is None else first_seq
+                last_seq = seq
+            elif isinstance(record, Metadata):
+                writer.add_metadata(record.name, record.metadata)
+                counts["metadata"] += 1
+            else:
+                writer.add_attachment(
+                    record.create_time,
+                    record.log_time,
+                    record.name,
+                    record.media_type,
+                    record.data,
+                )
+                counts["attachments"] += 1
+        writer.finish()  # type: ignore[no-untyped-call]
+        stream.flush()
+        os.fsync(stream.fileno())
+    return RecoverReport(
+        source=torn,
+        output=out,
+        torn=was_torn,
+        first_seq=first_seq,
+        last_seq=last_seq,
+        stopped_by=scan.stopped_by,
+        **counts,
+    )
+
+
+def iter_entries(paths: Iterable[Path | str]) -> Iterator[LogEntry]:
+    """``open_log`` over several files in order (a rotated run)."""
+    for path in paths:
+        yield from open_log(path)

@@ -1,0 +1,119 @@
+"""The decision log's own records: the envelope around every logged record, the gap
+record, and the metadata keys written on every file.
+
+Wire format (one MCAP message per logged record, JSON channel, JSON Schema)::
+
+    {"seq":<int>,"link":"<64 hex chars>","record":<the record's msgspec.json bytes>}
+
+The envelope is framed by hand, not encoded, so the bytes under ``record`` are exactly
+the bytes the hash chain covers; a verifier rebuilds the framing from ``seq``, ``link``
+and the raw record and refuses any message whose bytes differ.
+
+Chain (one per run, across topics and rotated files, in the order written)::
+
+    link[-1] = BLAKE2b-256(key, CHAIN_PERSON_PREFIX + run_id)
+    link[i]  = BLAKE2b-256(key, link[i-1] || u64le(seq) || u64le(log_time_ns)
+                                 || u32le(len(topic)) || topic || record bytes)
+
+``key`` is empty for an unkeyed chain. ``log_time_ns`` is covered so a reordering of
+MCAP log times is caught too.
+
+Schema evolution (old logs must still decode):
+  * a key or field is only ever added, never renamed, retyped or removed;
+  * ``LOG_FORMAT`` changes only when the framing or the chain formula changes, and
+    readers keep accepting every earlier value they know;
+  * ``GapRecord`` fields added later get defaults.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Generic, TypeVar
+
+import msgspec
+
+T = TypeVar("T")
+
+# Sequence numbers: one counter per run, across all topics, starting at 0.
+Seq = Annotated[int, msgspec.Meta(ge=0, description="sequence number within the run")]
+# Hash-chain link as lowercase hex of a 32-byte BLAKE2b digest.
+LinkHex = Annotated[
+    str, msgspec.Meta(pattern="^[0-9a-f]{64}$", description="BLAKE2b-256 link, hex")
+]
+
+LOG_FORMAT = "roverguard-decision-log/1"
+"""Value of ``META_FORMAT``; names the framing and the chain formula above."""
+
+CHAIN_UNKEYED = "blake2b-256"
+CHAIN_KEYED = "blake2b-256-keyed"
+CHAIN_PERSON_PREFIX = b"roverguard/decision-log/1\x00"
+"""Prefix of the genesis input, so a chain cannot be spliced onto another protocol's."""
+
+GAP_TOPIC = "/roverguard/log/gap"
+"""Reserved topic of ``GapRecord``; the writer registers it itself."""
+
+# Metadata record written first on every file: where the file sits in its run's chain.
+META_LOG = "roverguard.log"
+META_FORMAT = "format"
+META_RUN_ID = "run_id"
+META_FILE_INDEX = "file_index"
+META_FILE_NAME = "file_name"
+META_PREVIOUS_FILE = "previous_file"  # "" on file 0
+META_PREVIOUS_LINK = "previous_link"  # genesis link on file 0
+META_CHAIN = "chain"  # CHAIN_UNKEYED or CHAIN_KEYED
+META_NEXT_SEQ = "next_seq"  # first seq this file can hold
+META_STARTED_UTC = "run_started_utc"
+
+META_RUN = "roverguard.run"
+"""Second metadata record on every file: the caller's config and version strings,
+kept apart from ``META_LOG`` so caller keys can never shadow chain keys."""
+
+
+class Envelope(msgspec.Struct, Generic[T], frozen=True, forbid_unknown_fields=True):
+    """One logged record as it appears on the wire; ``Envelope[R]`` gives a channel's
+    JSON Schema, ``Envelope[msgspec.Raw]`` gives the exact record bytes to verify."""
+
+    seq: Seq
+    link: LinkHex
+    record: T
+
+
+class GapRecord(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Sequence numbers the writer dropped because its queue was full.
+
+    Written on ``GAP_TOPIC`` after the drops, with its own seq, so a reader that sees a
+    hole in the numbering finds it explained later in the log, never silently.
+    """
+
+    missing: list[tuple[Seq, Seq]]
+    """Inclusive ranges ``(first, last)`` of dropped seqs, ascending, non-overlapping."""
+    count: Annotated[int, msgspec.Meta(ge=1)]
+    """Number of seqs in ``missing``."""
+    dropped_total: Annotated[int, msgspec.Meta(ge=1)]
+    """Drops in the whole run so far, this record included."""
+
+    def __post_init__(self) -> None:
+        total = 0
+        previous_last = -2
+        for first, last in self.missing:
+            if first > last or first <= previous_last + 1:
+                raise ValueError(f"gap ranges must be ascending and disjoint, got {self.missing!r}")
+            total += last - first + 1
+            previous_last = last
+        if total != self.count:
+            raise ValueError(f"gap count {self.count} != {total} seqs in {self.missing!r}")
+
+    def seqs(self) -> list[int]:
+        """Every missing seq, expanded (for tests and audits of small gaps)."""
+        return [s for first, last in self.missing for s in range(first, last + 1)]
+
+
+class LogCounters(msgspec.Struct, frozen=True, kw_only=True):
+    """Snapshot of the writer for a status display; counts since the writer started."""
+
+    written: int  # records on disk (or in the open chunk), gap records included
+    dropped: int  # records refused because the queue was full or the writer failed
+    gaps: int  # gap records written
+    queued: int  # records waiting for the writer thread
+    bytes: int  # bytes in all files of this run, as of the last flush
+    files: int  # files opened
+    failed: str  # "" while healthy; the writer thread's error otherwise

@@ -1,0 +1,416 @@
+"""Decision log: round trip, schemas, sequence numbers, gaps, rotation, chain, crashes."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import DataEnd, Header, Message
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
+from roverguard.gateway.decision_log import (
+    DecisionLogError,
+    DecisionLogWriter,
+    is_torn,
+    open_log,
+    recover,
+    verify_chain,
+)
+from roverguard.schemas.log import GAP_TOPIC, META_LOG, GapRecord
+
+
+class Verdict(msgspec.Struct, frozen=True):
+    v: float
+    w: float
+    clause: str
+
+
+class Tick(msgspec.Struct, frozen=True):
+    n: int
+
+
+def make_writer(tmp_path: Path, **kwargs: object) -> DecisionLogWriter:
+    options: dict[str, object] = {
+        "stem": "run",
+        "metadata": {"config": "speed=1.0", "version": "0.1.0"},
+        "attachments": [("plan.toml", b"[plan]\nx = 1\n")],
+    }
+    options.update(kwargs)
+    writer = DecisionLogWriter(tmp_path, **options)  # type: ignore[arg-type]
+    writer.register("/verdict", Verdict)
+    writer.register("/tick", Tick)
+    return writer
+
+
+def messages(path: Path) -> list[tuple[str, dict[str, object], int]]:
+    """(topic, decoded envelope, log_time) through mcap's own make_reader."""
+    with open(path, "rb") as f:
+        return [
+            (channel.topic, json.loads(message.data), message.log_time)
+            for _, channel, message in make_reader(f).iter_messages(log_time_order=False)
+        ]
+
+
+def copy_mcap(src: Path, dst: Path, alter_seq: int | None = None, drop_seq: int | None = None):
+    """Rewrite a log with mcap's Writer, optionally altering or dropping one message."""
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        writer = Writer(fout)
+        for record in StreamReader(fin).records:
+            if isinstance(record, Header):
+                writer.start(record.profile, record.library)
+            elif isinstance(record, DataEnd):
+                break
+            elif type(record).__name__ == "Schema":
+                writer.register_schema(record.name, record.encoding, record.data)
+            elif type(record).__name__ == "Channel":
+                writer.register_channel(record.topic, record.message_encoding, record.schema_id)
+            elif type(record).__name__ == "Metadata":
+                writer.add_metadata(record.name, record.metadata)
+            elif isinstance(record, Message):
+                seq = json.loads(record.data)["seq"]
+                data = record.data
+                if seq == drop_seq:
+                    continue
+                if seq == alter_seq:
+                    data = data.replace(b'"v":', b'"v":1', 1)  # v=0.5 becomes v=10.5
+                    assert data != record.data
+                writer.add_message(record.channel_id, record.log_time, data, record.publish_time)
+        writer.finish()
+
+
+def test_round_trip_through_make_reader(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path)
+    seqs = [
+        writer.write("/verdict", Verdict(v=0.5 * i, w=-0.1, clause="3"), 1000 + i)
+        for i in range(50)
+    ]
+    seqs.append(writer.write("/tick", Tick(n=7), 2000))
+    counters = writer.close()
+    assert seqs == list(range(51))
+    assert counters.written == 51 and counters.dropped == 0 and counters.files == 1
+    (path,) = writer.paths
+    assert path.name.startswith("run-") and path.name.endswith("-0000.mcap")
+    got = messages(path)
+    assert [env["seq"] for _, env, _ in got] == list(range(51))
+    assert got[3][0] == "/verdict" and got[3][1]["record"] == {"v": 1.5, "w": -0.1, "clause": "3"}
+    assert got[3][2] == 1003
+    assert got[-1][0] == "/tick" and got[-1][1]["record"] == {"n": 7}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = [(a.name, a.data) for a in reader.iter_attachments()]
+    assert meta["roverguard.run"] == {"config": "speed=1.0", "version": "0.1.0"}
+    assert meta[META_LOG]["file_index"] == "0" and meta[META_LOG]["previous_file"] == ""
+    assert attachments == [("plan.toml", b"[plan]\nx = 1\n")]
+    decoded = list(open_log(path, {"/verdict": Verdict}))
+    topic, seq, log_time, envelope = decoded[3]
+    assert (topic, seq, log_time) == ("/verdict", 3, 1003)
+    assert envelope.record == Verdict(v=1.5, w=-0.1, clause="3")
+    assert decoded[-1].envelope.record == {"n": 7}
+    assert verify_chain(path) is None
+
+
+def test_channels_are_json_with_valid_json_schemas(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path)
+    writer.write("/verdict", Verdict(v=1.0, w=2.0, clause="1"), 1)
+    writer.close()
+    with open(writer.paths[0], "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    by_topic = {c.topic: c for c in summary.channels.values()}
+    assert set(by_topic) == {"/verdict", "/tick", GAP_TOPIC}
+    for channel in by_topic.values():
+        assert channel.message_encoding == "json"
+        schema = summary.schemas[channel.schema_id]
+        assert schema.encoding == "jsonschema"
+        body = json.loads(schema.data)
+        assert body["type"] == "object" and "$ref" not in body
+        assert body["required"] == ["seq", "link", "record"]
+        ref = body["properties"]["record"]["$ref"]
+        assert ref.startswith("#/$defs/") and ref.split("/")[-1] in body["$defs"]
+    verdict = json.loads(summary.schemas[by_topic["/verdict"].schema_id].data)
+    assert verdict["$defs"]["Verdict"] == msgspec.json.schema(Verdict)["$defs"]["Verdict"]
+    # every message carries exactly the schema's properties
+    (_, envelope, _) = messages(writer.paths[0])[0]
+    assert set(envelope) == set(verdict["properties"])
+    assert set(envelope["record"]) == set(verdict["$defs"]["Verdict"]["required"])
+
+
+def test_write_rejects_unregistered_topic_wrong_type_and_unfrozen(tmp_path: Path) -> None:
+    class Loose(msgspec.Struct):
+        x: int
+
+    writer = make_writer(tmp_path)
+    with pytest.raises(DecisionLogError, match="'/nope' is not registered"):
+        writer.write("/nope", Tick(n=1), 0)
+    with pytest.raises(DecisionLogError, match="expects Verdict, got Tick"):
+        writer.write("/verdict", Tick(n=1), 0)
+    with pytest.raises(DecisionLogError, match=r"must be a frozen msgspec\.Struct"):
+        writer.register("/loose", Loose)
+    writer.close()
+    with pytest.raises(DecisionLogError, match="closed log"):
+        writer.write("/tick", Tick(n=1), 0)
+
+
+def test_sequence_numbers_contiguous_across_threads(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path)
+
+    def burst(topic: str) -> None:
+        for i in range(500):
+            if topic == "/tick":
+                writer.write(topic, Tick(n=i), i)
+            else:
+                writer.write(topic, Verdict(v=i, w=0.0, clause="2"), i)
+
+    threads = [threading.Thread(target=burst, args=(t,)) for t in ("/tick", "/verdict") * 2]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    writer.close()
+    seqs = [env["seq"] for _, env, _ in messages(writer.paths[0])]
+    assert seqs == list(range(2000))  # file order is seq order
+    assert verify_chain(writer.paths[0]) is None
+
+
+def test_overflow_writes_gap_record_with_exact_missing_seqs(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path, queue_limit=5)
+    release = threading.Event()
+    original = writer._write_item
+
+    def paused(item):  # type: ignore[no-untyped-def]
+        release.wait(10)
+        original(item)
+
+    writer._write_item = paused  # type: ignore[method-assign]
+    assert writer.write("/tick", Tick(n=0), 0) == 0
+    deadline = time.monotonic() + 5
+    while writer.counters().queued and time.monotonic() < deadline:
+        time.sleep(0.001)  # writer thread holds seq 0, paused
+    for n in range(1, 9):
+        writer.write("/tick", Tick(n=n), n)  # 1..5 fit, 6..8 are dropped
+    assert writer.counters().dropped == 3
+    release.set()
+    while writer.counters().queued and time.monotonic() < deadline:
+        time.sleep(0.001)  # let the writer catch up, else the tiny queue drops again
+    for n in range(9, 12):
+        writer.write("/tick", Tick(n=n), n)
+    counters = writer.close()
+    assert counters.dropped == 3 and counters.gaps == 1
+    got = messages(writer.paths[0])
+    gaps = [
+        msgspec.convert(env["record"], GapRecord) for topic, env, _ in got if topic == GAP_TOPIC
+    ]
+    assert gaps == [GapRecord(missing=[(6, 8)], count=3, dropped_total=3)]
+    assert gaps[0].seqs() == [6, 7, 8]
+    seqs = [env["seq"] for _, env, _ in got]
+    assert seqs == sorted(seqs)
+    assert sorted([*seqs, 6, 7, 8]) == list(range(13))  # 12 writes + the gap's own seq
+    assert verify_chain(writer.paths[0]) is None  # the hole is declared
+
+
+def test_gap_pending_at_close_is_written(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path, queue_limit=1)
+    for n in range(2000):
+        writer.write("/tick", Tick(n=n), n)
+    counters = writer.close()
+    got = messages(writer.paths[0])
+    written = {env["seq"] for topic, env, _ in got if topic != GAP_TOPIC}
+    declared = set()
+    for topic, env, _ in got:
+        if topic == GAP_TOPIC:
+            declared |= set(msgspec.convert(env["record"], GapRecord).seqs())
+    assert counters.dropped == len(declared) > 0
+    assert written | declared == set(range(2000))
+    assert not written & declared
+    assert verify_chain(writer.paths[0]) is None
+
+
+def test_size_rotation_chains_end_to_end(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path, rotate_bytes=8192)
+    for i in range(3000):
+        writer.write("/verdict", Verdict(v=i * 0.001, w=float(i), clause=str(i % 7)), i)
+    counters = writer.close()
+    paths = writer.paths
+    assert len(paths) >= 3 and counters.files == len(paths)
+    assert [p.name[-10:] for p in paths] == [f"-{i:04d}.mcap" for i in range(len(paths))]
+    seqs = [env["seq"] for p in paths for _, env, _ in messages(p)]
+    assert seqs == list(range(3000))
+    for previous, path in itertools.pairwise(paths):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}[META_LOG]
+            assert [a.name for a in reader.iter_attachments()] == ["plan.toml"]
+        assert meta["previous_file"] == previous.name
+        assert meta["previous_link"] == messages(previous)[-1][1]["link"]
+        assert os.path.getsize(path) < 8192 * 2
+    assert verify_chain(paths) is None
+    assert verify_chain(tmp_path) is None  # a directory verifies in name order
+    # a missing middle file is caught at the next file
+    broken = verify_chain([paths[0], paths[2]])
+    assert broken is not None and broken.file == str(paths[2])
+    assert "does not continue" in broken.reason
+
+
+def test_time_rotation(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path, rotate_seconds=0.25)
+    for i in range(60):
+        writer.write("/tick", Tick(n=i), i)
+        time.sleep(0.01)
+    writer.close()
+    assert len(writer.paths) >= 2
+    assert verify_chain(writer.paths) is None
+
+
+def test_altered_record_breaks_chain_at_that_seq(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path)
+    for i in range(100):
+        writer.write("/verdict", Verdict(v=0.5, w=float(i), clause="4"), i)
+    writer.close()
+    tampered = tmp_path / "tampered.mcap"
+    copy_mcap(writer.paths[0], tampered, alter_seq=42)
+    assert messages(tampered)[42][1]["record"]["v"] == 10.5
+    broken = verify_chain(tampered)
+    assert broken is not None
+    assert (broken.seq, broken.topic, broken.position) == (42, "/verdict", 42)
+    assert broken.reason.startswith("link does not match the record")
+    assert "seq 42" in str(broken)
+    # an untouched copy verifies, so the break is the alteration and not the copying
+    clean = tmp_path / "clean.mcap"
+    copy_mcap(writer.paths[0], clean)
+    assert verify_chain(clean) is None
+
+
+def test_removed_record_is_an_undeclared_hole(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path)
+    for i in range(20):
+        writer.write("/tick", Tick(n=i), i)
+    writer.close()
+    cut = tmp_path / "cut.mcap"
+    copy_mcap(writer.paths[0], cut, drop_seq=7)
+    broken = verify_chain(cut)
+    assert broken is not None and broken.seq == 8  # seq 8's link no longer follows
+    assert broken.reason.startswith("link does not match the record")
+
+
+def test_keyed_chain_needs_the_right_key(tmp_path: Path) -> None:
+    key = b"k" * 32
+    writer = make_writer(tmp_path, hmac_key=key)
+    for i in range(10):
+        writer.write("/tick", Tick(n=i), i)
+    writer.close()
+    path = writer.paths[0]
+    assert verify_chain(path, hmac_key=key) is None
+    for wrong in (b"x" * 32, None):
+        broken = verify_chain(path, hmac_key=wrong)
+        assert broken is not None and broken.file == str(path)
+        assert (broken.seq, broken.topic, broken.position) == (0, "/tick", 0)
+    with pytest.raises(DecisionLogError, match="1-64 bytes"):
+        verify_chain(path, hmac_key=b"")
+
+
+def test_torn_file_is_recognised_and_recovered(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path, flush_interval_s=0.01)
+    for i in range(300):
+        writer.write("/tick", Tick(n=i), i)
+        time.sleep(0.001)  # spread over many chunks, so a cut leaves whole ones
+    writer.close()
+    whole = writer.paths[0]
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(whole.read_bytes()[: os.path.getsize(whole) * 2 // 3])
+    assert is_torn(torn) and not is_torn(whole)
+    with pytest.raises(DecisionLogError, match=r"torn\.mcap.*roverguard recover .*torn\.mcap"):
+        list(open_log(torn))
+    report = recover(torn, tmp_path / "fixed.mcap")
+    assert report.torn and report.records > 0 and report.stopped_by
+    assert report.first_seq == 0 and report.last_seq == report.records - 1
+    assert report.metadata == 2 and report.attachments == 1
+    assert not is_torn(report.output)
+    assert verify_chain(report.output) is None
+    with pytest.raises(DecisionLogError, match="must differ"):
+        recover(torn, torn)
+
+
+CHILD = textwrap.dedent(
+    """
+    import sys, time, msgspec
+    from pathlib import Path
+    from roverguard.gateway.decision_log import DecisionLogWriter
+
+    class Decision(msgspec.Struct, frozen=True):
+        t: float
+        fields: dict[str, float]
+        notes: list[str]
+
+    w = DecisionLogWriter(Path(sys.argv[1]), stem="crash", metadata={"k": "v"},
+                          attachments=[("plan.toml", b"p")])
+    w.register("/decision", Decision)
+    print("ready", flush=True)
+    start = time.monotonic()
+    i = 0
+    while True:
+        d = Decision(t=i * 1e-3, fields={f"f{k}": k * 0.5 for k in range(12)},
+                     notes=["clause 3", "admissible"])
+        seq = w.write("/decision", d, time.time_ns())
+        print(seq, time.monotonic(), flush=True)
+        i += 1
+        time.sleep(max(0.0, start + i * 1e-3 - time.monotonic()))
+    """
+)
+
+
+@pytest.mark.slow
+def test_kill_9_loses_at_most_the_last_second(tmp_path: Path) -> None:
+    out_path = tmp_path / "child.out"
+    log_dir = tmp_path / "log"
+    log_dir.mkdir()
+    with open(out_path, "w") as out:
+        child = subprocess.Popen(
+            [sys.executable, "-c", CHILD, str(log_dir)], stdout=out, stderr=subprocess.PIPE
+        )
+    try:
+        deadline = time.monotonic() + 20
+        while "ready" not in out_path.read_text() and time.monotonic() < deadline:
+            assert child.poll() is None, child.stderr.read() if child.stderr else ""
+            time.sleep(0.01)
+        time.sleep(1.5)
+        killed_at = time.monotonic()
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(10)
+    finally:
+        if child.poll() is None:
+            os.kill(child.pid, signal.SIGKILL)
+            child.wait(10)
+    enqueued = [
+        (int(seq), float(t))
+        for seq, t in (line.split() for line in out_path.read_text().splitlines()[1:])
+        if t.replace(".", "").isdigit()
+    ]
+    assert len(enqueued) > 1000  # ~1000/s for 1.5 s
+    (torn,) = log_dir.glob("crash-*.mcap")
+    assert is_torn(torn)
+    with open(torn, "rb") as f, pytest.raises(McapError):
+        list(make_reader(f).iter_messages())
+    report = recover(torn, tmp_path / "recovered.mcap")
+    seqs = [env["seq"] for _, env, _ in messages(report.output)]
+    assert seqs == list(range(len(seqs)))
+    must_have = [seq for seq, t in enqueued if t < killed_at - 1.0]
+    assert must_have and set(must_have) <= set(seqs)
+    assert report.last_seq == seqs[-1] and report.attachments == 1
+    assert verify_chain(report.output) is None
+    lost = [t for seq, t in enqueued if seq > seqs[-1]]
+    window = killed_at - min(lost) if lost else 0.0
+    print(f"kill -9 loss window: {window * 1e3:.0f} ms ({len(lost)} records)")
+    assert window < 1.0
