@@ -1,0 +1,26 @@
+"""The paper's three simulation worlds as plan files (MODEL.md "Reference settings").
+
+Each ``<name>.toml`` is a plan in the format of ``roverguard.schemas.plan``; load one
+with ``roverguard.gateway.plan.load_plan(world_path("rect"))``.
+"""
+
+from __future__ import annotations
+
+from importlib.resources import files
+from pathlib import Path
+
+WORLD_NAMES: tuple[str, ...] = ("rect", "turns", "clover")
+
+
+def world_path(name: str) -> Path:
+    """The path of the shipped world ``name`` (one of ``WORLD_NAMES``, case-insensitive)."""
+    key = name.lower()
+    if key not in WORLD_NAMES:
+        raise ValueError(f"unknown world {name!r}; known worlds: {', '.join(WORLD_NAMES)}")
+    # Package data of a normal or editable install is a real file; a zipped install is
+    # not supported, and saying so beats handing out a path that does not exist.
+    resource = files(__name__).joinpath(f"{key}.toml")
+    path = Path(str(resource))
+    if not path.is_file():
+        raise FileNotFoundError(f"world {key!r} is not installed as a file: {resource}")
+    return path
