@@ -16,12 +16,18 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import numpy as np
+import numpy.typing as npt
 from roverguard.gateway.arith import TRUE_I, UNKNOWN_I
 from roverguard.gateway.evaluate import (
+    CompiledExact,
     CompiledFloat,
     CompiledMonitor,
+    CompiledNumpy,
+    compile_exact,
     compile_float,
     compile_interval,
+    compile_numpy,
 )
 from roverguard.gateway.expr import Monitor
 from roverguard.gateway.model import CTRL_MONITOR, FEAS, GO, INVARIANT, PLANT_MONITOR
@@ -250,3 +256,64 @@ def _boxes_in_order(
 
 
 _ALL_TRUE_CTRL = tuple(TRUE_I for _ in CTRL_MONITOR.clauses)
+
+
+def check_batch(compiled: _Compiled, columns: Mapping[str, npt.NDArray[np.float64]]) -> BatchResult:
+    """Clause truths for many points at once (numpy intervals, exact where unknown).
+
+    ``columns`` maps every input of the monitor to a float64 array (all of one length).
+    Rows whose interval verdict is unknown in any comparison are re-decided with the
+    exact evaluator, so the result equals the real-valued formula row by row.
+    """
+    numpy_monitor = _numpy_compiled(compiled)
+    cols = {
+        name: np.asarray(columns[name], dtype=np.float64) for name in compiled.sound.monitor.inputs
+    }
+    n = len(next(iter(cols.values()))) if cols else 0
+    finite = np.ones(n, dtype=bool)
+    for values in cols.values():
+        finite &= np.isfinite(values)
+    clauses, _states = numpy_monitor.function(cols)
+    clause_ok = clauses == TRUE_I
+    undecided = np.flatnonzero(np.any(clauses == UNKNOWN_I, axis=0) & finite)
+    exact = _exact_compiled(compiled)
+    names = compiled.sound.monitor.inputs
+    for row in undecided:
+        truths, _ = exact([float(cols[name][row]) for name in names])
+        clause_ok[:, row] = truths
+    clause_ok[:, ~finite] = False
+    return BatchResult(
+        clause_names=compiled.clause_names, clause_ok=clause_ok, exact_rows=len(undecided)
+    )
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """``clause_ok[i, j]``: clause i holds at row j. ``exact_rows``: rows decided exactly."""
+
+    clause_names: tuple[str, ...]
+    clause_ok: npt.NDArray[np.bool_]
+    exact_rows: int
+
+    @property
+    def ok(self) -> npt.NDArray[np.bool_]:
+        result: npt.NDArray[np.bool_] = np.all(self.clause_ok, axis=0)
+        return result
+
+
+_NUMPY_CACHE: dict[str, CompiledNumpy] = {}
+_EXACT_CACHE: dict[str, CompiledExact] = {}
+
+
+def _numpy_compiled(compiled: _Compiled) -> CompiledNumpy:
+    name = compiled.sound.monitor.name
+    if name not in _NUMPY_CACHE:
+        _NUMPY_CACHE[name] = compile_numpy(compiled.sound.monitor)
+    return _NUMPY_CACHE[name]
+
+
+def _exact_compiled(compiled: _Compiled) -> CompiledExact:
+    name = compiled.sound.monitor.name
+    if name not in _EXACT_CACHE:
+        _EXACT_CACHE[name] = compile_exact(compiled.sound.monitor)
+    return _EXACT_CACHE[name]
