@@ -242,6 +242,14 @@ INVARIANT = Monitor(
 """J: holds before every decision (MODEL.md, "Loop invariant J")."""
 
 
+ANNULUS = Monitor(
+    name="ann",
+    inputs=("x", "y", "k", "eps"),
+    clauses=(Clause("Ann", ann(), "on the annulus of curvature k (isAnnulus, onAnnulus)"),),
+)
+"""Ann alone: whether a curvature keeps the waypoint on its annulus (for the fallback)."""
+
+
 # -- safety property and fallback (MODEL.md, "Theorems", "Fallback") ---------------------
 GOAL_BALL = Monitor(
     name="goal",

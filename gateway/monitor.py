@@ -30,7 +30,7 @@ from roverguard.gateway.evaluate import (
     compile_numpy,
 )
 from roverguard.gateway.expr import Monitor
-from roverguard.gateway.model import CTRL_MONITOR, FEAS, GO, INVARIANT, PLANT_MONITOR
+from roverguard.gateway.model import ANNULUS, CTRL_MONITOR, FEAS, GO, INVARIANT, PLANT_MONITOR
 from roverguard.schemas.model import ModelParams, RelativeWaypoint, Verdict
 
 Box = tuple[float, float]
@@ -61,11 +61,12 @@ PLANT = _compile(PLANT_MONITOR)
 FEASIBLE = _compile(FEAS)
 GO_ONLY = _compile(GO)
 J = _compile(INVARIANT)
+ANN = _compile(ANNULUS)
 
 
 def exact_fallback_count() -> int:
     """How many comparisons the exact evaluator has decided in this process."""
-    return sum(c.sound.exact_calls[0] for c in (CTRL, PLANT, FEASIBLE, GO_ONLY, J))
+    return sum(c.sound.exact_calls[0] for c in (CTRL, PLANT, FEASIBLE, GO_ONLY, J, ANN))
 
 
 def _verdict(
@@ -223,6 +224,11 @@ def check_invariant(params: ModelParams, v: float, waypoint: RelativeWaypoint, k
         params.eps,
     )
     return evaluate_points(J, values)
+
+
+def check_annulus_box(eps: float, x: Box, y: Box, k: float) -> Verdict:
+    """Ann over a box of waypoint positions: does curvature k keep every point on it?"""
+    return evaluate_boxes(ANN, (x, y, (k, k), (eps, eps)))
 
 
 def check_ctrl_box(

@@ -1,0 +1,599 @@
+"""The decision engine: pure, transport-free, clock handed in (MODEL.md; h11-style).
+
+Inputs are events -- a state sample, a proposed setpoint, a clock tick, a malformed
+payload, shutdown -- each with the ``Clock`` reading at which it happened. Outputs are
+records and commands. The engine never reads a clock, opens a socket or starts a
+thread, so tests drive it with a fake clock and the simulator drives the same engine.
+
+Rules, in the order they are applied to a setpoint (any failure rejects it):
+
+1. the engine is stopped (after shutdown)                        -> ``stopped``
+2. it names another vehicle                                      -> ``vehicle``
+3. its own stamp is older than ``max_setpoint_age_s``            -> ``stale``
+4. its stamp is ahead of our wall clock by > ``max_clock_skew_s`` -> ``future``
+5. no state sample, or the newest is older than ``max_state_age_s`` -> ``no-state`` / ``state-stale``
+6. the waypoint it names is neither the current target nor a successor in the plan -> ``out-of-plan``
+7. the controller monitor, Feas and Go at the sensed speed, on the box of the relative
+   waypoint (frame rounding and sensing error included), is not certainly true -> ``monitor``
+8. else: accepted, forwarded unchanged.
+
+A rejected setpoint is replaced by the fallback (policy ``brake``: MODEL.md "Fallback",
+a = max(-B, -v/T), steering k* = 2y/(x^2+y^2) toward the waypoint when k* keeps Ann on
+the whole box, else the last accepted k; policy ``project``: the admissible a nearest
+the proposal, with the proposed k, if Feas holds for it and the full monitor then
+accepts -- else ``brake``). Every command is valid for T from its decision.
+
+State samples run the plant monitor against the decision in force and advance the plan
+when the target is within eps (at a branch: the successor the controller named last,
+else the first). The watchdog (tick) issues a fallback when no decision was made for
+T minus ``watchdog_guard_s``: the model assumes a decision at least every T.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from typing import Literal, NamedTuple
+
+import msgspec
+from roverguard.gateway.admissible import project
+from roverguard.gateway.frames import relative_waypoint
+from roverguard.gateway.model import fallback_acceleration, steering_curvature
+from roverguard.gateway.monitor import (
+    Box,
+    check_annulus_box,
+    check_ctrl_box,
+    check_feasible,
+    check_plant_box,
+)
+from roverguard.gateway.plan import Plan
+from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
+from roverguard.schemas.model import RelativeWaypoint, Verdict
+from roverguard.schemas.records import DecisionKind, DecisionRecord, RelativeBox, StateRecord
+
+# Relative error bound of the frame transform (two subtractions, one rotation with
+# correctly rounded products and sums, sin/cos within 1 ulp): well under 8 ulps of
+# |dx| + |dy|; 2^-48 (16x that) is used, plus the smallest normal for underflow.
+FRAME_REL_ERROR = 2.0**-48
+FRAME_ABS_ERROR = 2.2250738585072014e-308
+# Policy "project" aims this far (relative) inside the boundary; see _projected.
+PROJECTION_MARGIN = 1e-9
+
+
+class Clock(NamedTuple):
+    """A clock reading handed to the engine: monotonic and wall time, integer ns."""
+
+    mono_ns: int
+    wall_ns: int
+
+
+class EngineError(Exception):
+    """An impossible step (a programming error in the shell, never bad input)."""
+
+
+@dataclass(frozen=True)
+class DecisionOutcome:
+    record: DecisionRecord
+    command: Command | None
+
+
+@dataclass(frozen=True)
+class StateOutcome:
+    record: StateRecord
+    advanced: bool
+
+
+@dataclass
+class _InForce:
+    """The decision in force, which the plant monitor checks states against."""
+
+    seq: int
+    waypoint: str
+    k: float
+    a: float
+    decided_mono_ns: int
+
+
+@dataclass
+class _Sensed:
+    sample: StateSample
+    received: Clock
+
+
+@dataclass
+class Counters:
+    decisions: int = 0
+    accepted: int = 0
+    fallbacks: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    malformed: int = 0
+    states: int = 0
+    plant_failures: int = 0
+    waypoints_reached: int = 0
+    watchdog: int = 0
+
+
+EngineState = Literal["waiting", "running", "fallback", "stopped"]
+
+
+def config_hash(config: EngineConfig) -> str:
+    """A short, stable hash of the configuration, for status and log metadata."""
+    return hashlib.sha256(msgspec.json.encode(config)).hexdigest()[:16]
+
+
+class Engine:
+    """The gateway's decision engine (see the module docstring for its rules)."""
+
+    def __init__(self, config: EngineConfig, plan: Plan) -> None:
+        self.config = config
+        self.plan = plan
+        self.params = config.params
+        successors = plan.successors(plan.start_id)
+        if not successors:
+            raise EngineError(f"plan {plan.name!r}: the start waypoint has no successor")
+        self._current = successors[0]
+        self._sensed: _Sensed | None = None
+        self._in_force: _InForce | None = None
+        self._last_decision_mono: int | None = None
+        self._last_accepted_k = 0.0
+        self._named_successor: str | None = None
+        self._seq = 0
+        self._state_seq = 0
+        self._command_seq = 0
+        self._state: EngineState = "waiting"
+        self.counters = Counters()
+        self._T_ns = round(self.params.T * 1e9)
+        self._watchdog_ns = round((self.params.T - config.watchdog_guard_s) * 1e9)
+        self._hash = config_hash(config)
+
+    # -- queries ---------------------------------------------------------------------
+    @property
+    def current_waypoint(self) -> str:
+        return self._current
+
+    @property
+    def state(self) -> EngineState:
+        return self._state
+
+    def status(self) -> Status:
+        c = self.counters
+        return Status(
+            vehicle=self.config.vehicle,
+            healthy=self._state in ("running", "waiting"),
+            state=self._state,
+            decisions=c.decisions,
+            accepted=c.accepted,
+            fallbacks=c.fallbacks,
+            rejected_setpoints=sum(c.rejected.values()),
+            malformed=c.malformed,
+            plant_failures=c.plant_failures,
+            current_waypoint=self._current,
+            waypoints_reached=c.waypoints_reached,
+            config_hash=self._hash,
+        )
+
+    def next_deadline_ns(self) -> int | None:
+        """Monotonic time by which the watchdog must run (for the shell's timer)."""
+        if self._state == "stopped" or self._last_decision_mono is None:
+            return None
+        return self._last_decision_mono + self._watchdog_ns
+
+    # -- events ----------------------------------------------------------------------
+    def on_state(self, sample: StateSample, now: Clock) -> StateOutcome:
+        """A sensed state: plant monitor against the decision in force; plan progress."""
+        self.counters.states += 1
+        self._state_seq += 1
+        if sample.vehicle != self.config.vehicle:
+            record = StateRecord(
+                seq=self._state_seq,
+                vehicle=self.config.vehicle,
+                received_mono_ns=now.mono_ns,
+                received_wall_ns=now.wall_ns,
+                sample=sample,
+                rejected="vehicle",
+                current_waypoint=self._current,
+            )
+            return StateOutcome(record, advanced=False)
+        skew_ns = sample.stamp_ns - now.wall_ns
+        if skew_ns > self.config.max_clock_skew_s * 1e9:
+            record = StateRecord(
+                seq=self._state_seq,
+                vehicle=self.config.vehicle,
+                received_mono_ns=now.mono_ns,
+                received_wall_ns=now.wall_ns,
+                sample=sample,
+                rejected="future",
+                current_waypoint=self._current,
+            )
+            return StateOutcome(record, advanced=False)
+        previous = self._sensed
+        if previous is not None and sample.stamp_ns < previous.sample.stamp_ns:
+            # Out of order: an older measurement never replaces a newer one.
+            record = StateRecord(
+                seq=self._state_seq,
+                vehicle=self.config.vehicle,
+                received_mono_ns=now.mono_ns,
+                received_wall_ns=now.wall_ns,
+                sample=sample,
+                rejected="out-of-order",
+                current_waypoint=self._current,
+            )
+            return StateOutcome(record, advanced=False)
+        self._sensed = _Sensed(sample, now)
+        if self._state == "waiting":
+            self._state = "running"
+
+        plant: Verdict | None = None
+        relative: RelativeBox | None = None
+        t: float | None = None
+        in_force = self._in_force
+        if in_force is not None:
+            relative = self._relative(sample, in_force.waypoint)
+            t = (now.mono_ns - in_force.decided_mono_ns) / 1e9
+            plant = check_plant_box(
+                self.params, self._plant_boxes(relative, in_force, t), margins=True
+            )
+            if not plant.ok:
+                self.counters.plant_failures += 1
+
+        advanced_to = self._advance(sample, in_force)
+        record = StateRecord(
+            seq=self._state_seq,
+            vehicle=self.config.vehicle,
+            received_mono_ns=now.mono_ns,
+            received_wall_ns=now.wall_ns,
+            sample=sample,
+            decision_seq=None if in_force is None else in_force.seq,
+            t=t,
+            relative=relative,
+            k=None if in_force is None else in_force.k,
+            a=None if in_force is None else in_force.a,
+            plant=plant,
+            current_waypoint=self._current,
+            advanced_to=advanced_to,
+        )
+        return StateOutcome(record, advanced=advanced_to is not None)
+
+    def on_setpoint(self, setpoint: Setpoint, now: Clock) -> DecisionOutcome:
+        """A proposed decision: accept it unchanged, or replace it by the fallback."""
+        reason = self._screen(setpoint, now)
+        if reason is not None:
+            return self._reject(now, kind="setpoint", reasons=(reason,), setpoint=setpoint)
+        sensed = self._sensed
+        assert sensed is not None  # _screen guarantees a fresh state
+        relative = self._relative(sensed.sample, setpoint.waypoint)
+        verdict = check_ctrl_box(
+            self.params, self._ctrl_boxes(relative, setpoint.k, setpoint.a), margins=True
+        )
+        if not verdict.ok:
+            return self._reject(
+                now,
+                kind="setpoint",
+                reasons=("monitor",),
+                setpoint=setpoint,
+                relative=relative,
+                verdict=verdict,
+            )
+        if setpoint.waypoint != self._current:
+            self._named_successor = setpoint.waypoint
+        command = self._command(
+            now, "accepted", "accepted", setpoint.waypoint, setpoint.k, setpoint.a, relative.v
+        )
+        self._last_accepted_k = setpoint.k
+        self.counters.accepted += 1
+        if self._state == "fallback":
+            self._state = "running"
+        record = self._record(
+            now,
+            kind="setpoint",
+            outcome="accepted",
+            setpoint=setpoint,
+            relative=relative,
+            verdict=verdict,
+            command=command,
+        )
+        return DecisionOutcome(record, command)
+
+    def on_malformed(self, error: str, now: Clock) -> DecisionOutcome:
+        """A payload on the setpoint channel that did not decode: rejected, fail closed."""
+        self.counters.malformed += 1
+        return self._reject(now, kind="malformed", reasons=("malformed",), setpoint_error=error)
+
+    def on_tick(self, now: Clock) -> DecisionOutcome | None:
+        """The watchdog: a fallback if no decision was made for T minus the guard."""
+        deadline = self.next_deadline_ns()
+        if deadline is None or now.mono_ns < deadline:
+            return None
+        self.counters.watchdog += 1
+        return self._reject(now, kind="watchdog", reasons=("watchdog",))
+
+    def on_shutdown(self, now: Clock) -> DecisionOutcome:
+        """Stop accepting; issue the fallback one last time."""
+        outcome = self._reject(now, kind="shutdown", reasons=("shutdown",))
+        self._state = "stopped"
+        return outcome
+
+    # -- rules -----------------------------------------------------------------------
+    def _screen(self, setpoint: Setpoint, now: Clock) -> str | None:
+        """Rules 1-6 of the module docstring; None if the setpoint may be checked."""
+        config = self.config
+        if self._state == "stopped":
+            return "stopped"
+        if setpoint.vehicle != config.vehicle:
+            return "vehicle"
+        age_ns = now.wall_ns - setpoint.stamp_ns
+        if age_ns > config.max_setpoint_age_s * 1e9:
+            return "stale"
+        if -age_ns > config.max_clock_skew_s * 1e9:
+            return "future"
+        sensed = self._sensed
+        if sensed is None:
+            return "no-state"
+        if now.mono_ns - sensed.received.mono_ns > config.max_state_age_s * 1e9:
+            return "state-stale"
+        if setpoint.waypoint != self._current and setpoint.waypoint not in self.plan.successors(
+            self._current
+        ):
+            return "out-of-plan"
+        return None
+
+    def _relative(self, sample: StateSample, waypoint_id: str) -> RelativeBox:
+        """The waypoint in the robot frame, with the half-widths that make it sound."""
+        wp = self.plan.waypoint(waypoint_id)
+        x, y = relative_waypoint(sample.east, sample.north, sample.psi, wp.east, wp.north)
+        spread = abs(wp.east - sample.east) + abs(wp.north - sample.north)
+        dxy = spread * FRAME_REL_ERROR + FRAME_ABS_ERROR + sample.pos_err
+        return RelativeBox(x=x, y=y, vl=wp.vl, vh=wp.vh, v=sample.v, dxy=dxy, dv=sample.v_err)
+
+    @staticmethod
+    def _xy_boxes(relative: RelativeBox) -> tuple[Box, Box]:
+        d = relative.dxy
+        x_box = (
+            math.nextafter(relative.x - d, -math.inf),
+            math.nextafter(relative.x + d, math.inf),
+        )
+        y_box = (
+            math.nextafter(relative.y - d, -math.inf),
+            math.nextafter(relative.y + d, math.inf),
+        )
+        return x_box, y_box
+
+    @staticmethod
+    def _v_box(relative: RelativeBox) -> Box:
+        if relative.dv == 0.0:
+            return (relative.v, relative.v)
+        return (
+            max(0.0, math.nextafter(relative.v - relative.dv, -math.inf)),
+            math.nextafter(relative.v + relative.dv, math.inf),
+        )
+
+    def _ctrl_boxes(self, relative: RelativeBox, k: float, a: float) -> dict[str, Box]:
+        x_box, y_box = self._xy_boxes(relative)
+        return {
+            "x": x_box,
+            "y": y_box,
+            "v": self._v_box(relative),
+            "k": (k, k),
+            "a": (a, a),
+            "vl": (relative.vl, relative.vl),
+            "vh": (relative.vh, relative.vh),
+        }
+
+    def _plant_boxes(self, relative: RelativeBox, in_force: _InForce, t: float) -> dict[str, Box]:
+        boxes = self._ctrl_boxes(relative, in_force.k, in_force.a)
+        boxes["t"] = (t, t)
+        return boxes
+
+    def _advance(self, sample: StateSample, in_force: _InForce | None) -> str | None:
+        """Plan progress: the target is reached when within eps (MODEL.md, goal ball)."""
+        eps = self.params.eps
+        targets = [self._current]
+        if in_force is not None and in_force.waypoint != self._current:
+            targets.append(in_force.waypoint)  # a successor the controller already heads for
+        for target in targets:
+            wp = self.plan.waypoint(target)
+            de, dn = wp.east - sample.east, wp.north - sample.north
+            if de * de + dn * dn <= eps * eps:
+                successors = self.plan.successors(target)
+                if not successors:
+                    return None
+                named = self._named_successor
+                chosen = named if named in successors else successors[0]
+                assert chosen is not None
+                self._current = chosen
+                self._named_successor = None
+                self.counters.waypoints_reached += 1
+                return chosen
+        return None
+
+    # -- decisions -------------------------------------------------------------------
+    def _reject(
+        self,
+        now: Clock,
+        *,
+        kind: DecisionKind,
+        reasons: tuple[str, ...],
+        setpoint: Setpoint | None = None,
+        setpoint_error: str | None = None,
+        relative: RelativeBox | None = None,
+        verdict: Verdict | None = None,
+    ) -> DecisionOutcome:
+        if setpoint is not None:
+            self.counters.rejected[reasons[0]] = self.counters.rejected.get(reasons[0], 0) + 1
+        command, fallback_verdict, why = self._fallback(now, setpoint, relative)
+        if self._state != "stopped":
+            self._state = "fallback"
+        self.counters.fallbacks += 1
+        record = self._record(
+            now,
+            kind=kind,
+            outcome="rejected",
+            setpoint=setpoint,
+            setpoint_error=setpoint_error,
+            relative=relative,
+            verdict=verdict,
+            reasons=(*reasons, why),
+            command=command,
+            fallback_verdict=fallback_verdict,
+        )
+        return DecisionOutcome(record, command)
+
+    def _fallback(
+        self, now: Clock, setpoint: Setpoint | None, relative: RelativeBox | None
+    ) -> tuple[Command, Verdict | None, str]:
+        """The trusted fallback (MODEL.md, "Fallback"), by the configured policy."""
+        params = self.params
+        sensed = self._sensed
+        state_fresh = sensed is not None and (
+            now.mono_ns - sensed.received.mono_ns <= self.config.max_state_age_s * 1e9
+        )
+        target = self._current
+        if sensed is not None and relative is None:
+            relative = self._relative(sensed.sample, target)
+        elif relative is not None and setpoint is not None:
+            target = setpoint.waypoint
+
+        if (
+            self.config.fallback_policy == "project"
+            and setpoint is not None
+            and relative is not None
+            and state_fresh
+        ):
+            projected = self._projected(relative, setpoint)
+            if projected is not None:
+                a, verdict = projected
+                command = self._command(
+                    now, "fallback", "projected", target, setpoint.k, a, relative.v
+                )
+                return command, verdict, "projected"
+
+        if sensed is None or relative is None:
+            # No state ever sensed: brake at B, wheels straight.
+            command = self._command(now, "fallback", "brake-blind", target, 0.0, -params.B, 0.0)
+            return command, None, "brake-blind"
+        if not state_fresh:
+            # The speed may have grown since the last sample: brake at the full rate B
+            # (the actuators never reverse) and hold the last accepted curvature.
+            k = self._last_accepted_k
+            command = self._command(
+                now, "fallback", "brake-stale", target, k, -params.B, relative.v
+            )
+            return command, None, "brake-stale"
+        v_high = relative.v + relative.dv  # brake for the fastest speed the box allows
+        a = fallback_acceleration(v_high, params.B, params.T)
+        k_star = steering_curvature(relative.x, relative.y)
+        x_box, y_box = self._xy_boxes(relative)
+        if relative.x > 0 and check_annulus_box(params.eps, x_box, y_box, k_star).ok:
+            k, why = k_star, "brake-steer"
+        else:
+            k, why = self._last_accepted_k, "brake-hold"
+        command = self._command(now, "fallback", why, target, k, a, relative.v)
+        return command, None, why
+
+    def _projected(self, relative: RelativeBox, setpoint: Setpoint) -> tuple[float, Verdict] | None:
+        """Policy project: nearest admissible a with the proposed k, re-checked in full."""
+        if relative.dxy > 1e-6 or relative.dv > 0:
+            # project() works on points; with real sensing error fall back to braking.
+            return None
+        waypoint = RelativeWaypoint(x=relative.x, y=relative.y, vl=relative.vl, vh=relative.vh)
+        if not check_feasible(self.params, waypoint, setpoint.k).ok:
+            return None
+        # Go depends on the position only through d = |(x, y)|inf: project at the box's
+        # nearest corner, pulled in by a further 1e-9 relative, so that the answer holds
+        # on the whole box with a margin that the interval filter can certify (an answer
+        # exactly on the boundary would be "unknown" on a box, hence rejected).
+        nearest = RelativeWaypoint(
+            x=_toward_zero(
+                relative.x, relative.dxy + PROJECTION_MARGIN * max(1.0, abs(relative.x))
+            ),
+            y=_toward_zero(
+                relative.y, relative.dxy + PROJECTION_MARGIN * max(1.0, abs(relative.y))
+            ),
+            vl=relative.vl,
+            vh=relative.vh,
+        )
+        a = project(self.params, relative.v, nearest, setpoint.k, setpoint.a)
+        if a is None:
+            return None
+        verdict = check_ctrl_box(
+            self.params, self._ctrl_boxes(relative, setpoint.k, a), margins=True
+        )
+        if not verdict.ok:
+            return None
+        return a, verdict
+
+    def _command(
+        self,
+        now: Clock,
+        source: Literal["accepted", "fallback"],
+        reason: str,
+        waypoint: str,
+        k: float,
+        a: float,
+        v: float,
+    ) -> Command:
+        self._command_seq += 1
+        self._seq += 1
+        self._last_decision_mono = now.mono_ns
+        self._in_force = _InForce(self._seq, waypoint, k, a, now.mono_ns)
+        self.counters.decisions += 1
+        return Command(
+            vehicle=self.config.vehicle,
+            seq=self._command_seq,
+            decision_seq=self._seq,
+            source=source,
+            reason=reason,
+            waypoint=waypoint,
+            k=k,
+            a=a,
+            v_target=max(0.0, v + a * self.params.T),
+            decided_ns=now.mono_ns,
+            valid_until_ns=now.mono_ns + self._T_ns,
+            valid_until_wall_ns=now.wall_ns + self._T_ns,
+        )
+
+    def _record(
+        self,
+        now: Clock,
+        *,
+        kind: DecisionKind,
+        outcome: Literal["accepted", "rejected"],
+        setpoint: Setpoint | None = None,
+        setpoint_error: str | None = None,
+        relative: RelativeBox | None = None,
+        verdict: Verdict | None = None,
+        reasons: tuple[str, ...] = (),
+        command: Command | None = None,
+        fallback_verdict: Verdict | None = None,
+    ) -> DecisionRecord:
+        sensed = self._sensed
+        return DecisionRecord(
+            seq=self._seq,
+            vehicle=self.config.vehicle,
+            kind=kind,
+            decided_mono_ns=now.mono_ns,
+            decided_wall_ns=now.wall_ns,
+            received_mono_ns=now.mono_ns if kind in ("setpoint", "malformed") else None,
+            received_wall_ns=now.wall_ns if kind in ("setpoint", "malformed") else None,
+            setpoint=setpoint,
+            setpoint_error=setpoint_error,
+            state=None if sensed is None else sensed.sample,
+            state_received_mono_ns=None if sensed is None else sensed.received.mono_ns,
+            current_waypoint=self._current,
+            waypoint=None if setpoint is None else setpoint.waypoint,
+            params=self.params,
+            relative=relative,
+            verdict=verdict,
+            outcome=outcome,
+            reasons=reasons,
+            command=command,
+            fallback_verdict=fallback_verdict,
+        )
+
+
+def _toward_zero(value: float, by: float) -> float:
+    """|value| shrunk by ``by`` (and one more ulp), keeping the sign; never past zero."""
+    magnitude = max(0.0, math.nextafter(abs(value) - by, -math.inf))
+    return math.copysign(magnitude, value)

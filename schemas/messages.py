@@ -1,0 +1,115 @@
+"""Messages between the controller, the vehicle, the gateway and the actuators.
+
+Every payload on every transport is one of these frozen msgspec Structs: msgpack by
+default, JSON selectable; ``msgspec.json.schema`` gives each its JSON Schema.
+
+Frames and units (MODEL.md, "Frame and variables"): positions in a local ENU frame in
+metres (east, north), heading ``psi`` counter-clockwise from +east in radians, speed in
+m/s (>= 0), curvature ``k`` in 1/m (> 0 turns left), acceleration ``a`` in m/s^2, times
+in integer nanoseconds. Wall-clock stamps are Unix-epoch nanoseconds.
+
+Schema evolution: fields are only added, always with a default, never renamed, retyped
+or removed; tags never change. Inputs forbid unknown fields, so a peer on a newer
+schema is rejected loudly instead of half-understood.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+import msgspec
+
+VehicleId = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+Nanoseconds = Annotated[int, msgspec.Meta(ge=0, description="integer nanoseconds")]
+SeqNo = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+WaypointRef = Annotated[str, msgspec.Meta(min_length=1, max_length=200)]
+
+
+def _finite(struct: msgspec.Struct, names: tuple[str, ...]) -> None:
+    for name in names:
+        value = getattr(struct, name)
+        if not math.isfinite(value):
+            raise ValueError(f"`{name}` must be a finite number, got {value!r}")
+
+
+class StateSample(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The sensed vehicle state (trusted sensing): pose in local ENU and forward speed."""
+
+    vehicle: VehicleId
+    seq: SeqNo
+    stamp_ns: Annotated[Nanoseconds, msgspec.Meta(description="wall-clock time of the measurement")]
+    east: Annotated[float, msgspec.Meta(description="m, local ENU")]
+    north: Annotated[float, msgspec.Meta(description="m, local ENU")]
+    psi: Annotated[float, msgspec.Meta(description="heading, rad, counter-clockwise from east")]
+    v: Annotated[float, msgspec.Meta(ge=0.0, description="forward speed, m/s")]
+    # Optional error bounds of the sensing (half-widths); 0 = exact sensing as in the paper.
+    pos_err: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    v_err: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+
+    def __post_init__(self) -> None:
+        _finite(self, ("east", "north", "psi", "v", "pos_err", "v_err"))
+
+
+class Setpoint(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A decision proposed by the untrusted controller, in the model's terms (k, a),
+    naming the plan waypoint it heads for."""
+
+    vehicle: VehicleId
+    seq: SeqNo
+    stamp_ns: Annotated[
+        Nanoseconds, msgspec.Meta(description="controller wall-clock time at sending")
+    ]
+    waypoint: Annotated[WaypointRef, msgspec.Meta(description="id of a plan waypoint")]
+    k: Annotated[float, msgspec.Meta(description="curvature, 1/m, > 0 turns left")]
+    a: Annotated[float, msgspec.Meta(description="acceleration, m/s^2")]
+
+    def __post_init__(self) -> None:
+        _finite(self, ("k", "a"))
+
+
+CommandSource = Literal["accepted", "fallback"]
+
+
+class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What goes to the actuators: a checked setpoint or the trusted fallback.
+
+    The actuator side must stop using it after ``valid_until_ns`` (monotonic clock of the
+    gateway host, and ``valid_until_wall_ns`` on the wall clock): the model assumes a
+    new decision at least every T.
+    """
+
+    vehicle: VehicleId
+    seq: SeqNo
+    decision_seq: SeqNo
+    source: CommandSource
+    reason: str
+    waypoint: str
+    k: float
+    a: float
+    v_target: Annotated[
+        float, msgspec.Meta(ge=0.0, description="speed at the end of the cycle, m/s")
+    ]
+    decided_ns: Nanoseconds
+    valid_until_ns: Nanoseconds
+    valid_until_wall_ns: Nanoseconds
+
+
+class Status(msgspec.Struct, frozen=True):
+    """The gateway's health, for the ``status`` queryable and the console line."""
+
+    vehicle: str
+    healthy: bool
+    state: str
+    decisions: int
+    accepted: int
+    fallbacks: int
+    rejected_setpoints: int
+    malformed: int
+    plant_failures: int
+    current_waypoint: str
+    waypoints_reached: int
+    config_hash: str
+    log_records: int = 0
+    log_dropped: int = 0
+    log_bytes: int = 0

@@ -1,0 +1,103 @@
+"""The decision log's records (MCAP channels /decision, /state, /setpoint, /plan).
+
+Each is a frozen msgspec Struct written as JSON with its JSON Schema, so Foxglove opens
+the log and the audit can recompute every decision from what is recorded here.
+
+Schema evolution: fields are only added, with defaults; never renamed, retyped or
+removed, so old logs still decode.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import msgspec
+from roverguard.schemas.messages import Command, Setpoint, StateSample
+from roverguard.schemas.model import ModelParams, Verdict
+
+DecisionKind = Literal["setpoint", "watchdog", "malformed", "shutdown"]
+Outcome = Literal["accepted", "rejected"]
+
+
+class RelativeBox(msgspec.Struct, frozen=True):
+    """The waypoint in the robot frame (MODEL.md) with the half-widths of its box.
+
+    The box covers the rounding of the frame transform and the sensing error bounds:
+    the monitor accepts only if the formula holds on the whole box.
+    """
+
+    x: float
+    y: float
+    vl: float
+    vh: float
+    v: float
+    dxy: float = 0.0
+    dv: float = 0.0
+
+
+class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):
+    """One decision: what was proposed, what the state was, what the monitor said,
+    and what was sent (MODEL.md, "Controller monitor", "Fallback")."""
+
+    seq: int
+    vehicle: str
+    kind: DecisionKind
+    decided_mono_ns: int
+    decided_wall_ns: int
+    received_mono_ns: int | None = None
+    received_wall_ns: int | None = None
+    setpoint: Setpoint | None = None
+    setpoint_error: str | None = None
+    state: StateSample | None = None
+    state_received_mono_ns: int | None = None
+    current_waypoint: str
+    waypoint: str | None = None
+    params: ModelParams
+    relative: RelativeBox | None = None
+    verdict: Verdict | None = None
+    outcome: Outcome
+    reasons: tuple[str, ...] = ()
+    command: Command | None = None
+    fallback_verdict: Verdict | None = None
+
+
+class StateRecord(msgspec.Struct, frozen=True, kw_only=True):
+    """A state sample with its plant-monitor verdict against the decision in force."""
+
+    seq: int
+    vehicle: str
+    received_mono_ns: int
+    received_wall_ns: int
+    sample: StateSample
+    decision_seq: int | None = None
+    t: float | None = None
+    relative: RelativeBox | None = None
+    k: float | None = None
+    a: float | None = None
+    plant: Verdict | None = None
+    rejected: str | None = None
+    current_waypoint: str
+    advanced_to: str | None = None
+
+
+class SetpointRecord(msgspec.Struct, frozen=True, kw_only=True):
+    """A setpoint as it arrived, including malformed input and its error."""
+
+    received_mono_ns: int
+    received_wall_ns: int
+    transport: str
+    raw: str | None = None
+    setpoint: Setpoint | None = None
+    error: str | None = None
+    decision_seq: int | None = None
+
+
+class PlanRecord(msgspec.Struct, frozen=True, kw_only=True):
+    """The trusted plan in force (its file is also attached to the log)."""
+
+    name: str
+    source: str
+    sha256: str
+    start: str
+    waypoints: int
+    segments: int

@@ -1,0 +1,296 @@
+"""The decision engine's rules, driven directly with a fake clock (no sockets)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from roverguard.gateway.engine import Clock, Engine
+from roverguard.gateway.model import steering_curvature
+from roverguard.gateway.monitor import check_ctrl
+from roverguard.gateway.plan import Plan, plan_from_dict
+from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.messages import Setpoint, StateSample
+from roverguard.schemas.model import ModelParams, RelativeWaypoint
+
+PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
+MS = 1_000_000
+WALL0 = 1_800_000_000 * 10**9
+
+
+def branching_plan() -> Plan:
+    return plan_from_dict(
+        {
+            "name": "branch",
+            "start": "a",
+            "waypoints": [
+                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
+                {"id": "b", "east": 20.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
+                {"id": "c", "east": 20.0, "north": 20.0, "vl": 0.0, "vh": 3.0},
+                {"id": "d", "east": 20.0, "north": -20.0, "vl": 0.0, "vh": 3.0},
+            ],
+            "segments": [
+                {"kind": "line", "from": "a", "to": "b"},
+                {"kind": "arc", "from": "b", "to": "c", "k": 0.1, "large": True},
+                {"kind": "arc", "from": "b", "to": "d", "k": -0.1, "large": True},
+                {"kind": "line", "from": "c", "to": "a"},
+                {"kind": "line", "from": "d", "to": "a"},
+            ],
+        }
+    )
+
+
+class Rig:
+    """An engine with a fake clock, and helpers to feed it."""
+
+    def __init__(self, **config: object) -> None:
+        self.config = EngineConfig(vehicle="r1", params=PARAMS, **config)  # type: ignore[arg-type]
+        self.plan = branching_plan()
+        self.engine = Engine(self.config, self.plan)
+        self.mono = 5_000 * MS
+        self.wall = WALL0
+        self.seq = 0
+
+    def now(self) -> Clock:
+        return Clock(self.mono, self.wall)
+
+    def advance(self, ms: float) -> None:
+        self.mono += round(ms * MS)
+        self.wall += round(ms * MS)
+
+    def state(self, east: float, north: float, psi: float = 0.0, v: float = 2.0, **kw: object):  # type: ignore[no-untyped-def]
+        self.seq += 1
+        sample = StateSample(
+            vehicle="r1",
+            seq=self.seq,
+            stamp_ns=self.wall,
+            east=east,
+            north=north,
+            psi=psi,
+            v=v,
+            **kw,  # type: ignore[arg-type]
+        )
+        return self.engine.on_state(sample, self.now())
+
+    def setpoint(
+        self,
+        k: float = 0.0,
+        a: float = 0.5,
+        waypoint: str | None = None,
+        stamp_offset_ms: float = 0,
+        vehicle: str = "r1",
+    ):  # type: ignore[no-untyped-def]
+        self.seq += 1
+        sp = Setpoint(
+            vehicle=vehicle,
+            seq=self.seq,
+            stamp_ns=self.wall + round(stamp_offset_ms * MS),
+            waypoint=waypoint or self.engine.current_waypoint,
+            k=k,
+            a=a,
+        )
+        return self.engine.on_setpoint(sp, self.now())
+
+
+def test_fresh_setpoint_is_forwarded_unchanged() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0, v=2.0)
+    out = rig.setpoint(k=0.0, a=0.5)
+    assert out.record.outcome == "accepted"
+    assert out.command is not None and out.command.source == "accepted"
+    assert (out.command.k, out.command.a) == (0.0, 0.5)
+    assert out.command.valid_until_ns == rig.mono + 100 * MS
+    assert out.command.v_target == pytest.approx(2.05)
+    assert out.record.verdict is not None and out.record.verdict.ok
+
+
+@pytest.mark.parametrize(
+    ("offset_ms", "reason"), [(-51, "stale"), (-49, None), (21, "future"), (19, None)]
+)
+def test_setpoint_age_and_skew(offset_ms: float, reason: str | None) -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0)
+    out = rig.setpoint(stamp_offset_ms=offset_ms)
+    if reason is None:
+        assert out.record.outcome == "accepted"
+    else:
+        assert out.record.outcome == "rejected" and out.record.reasons[0] == reason
+        assert out.command is not None and out.command.source == "fallback"
+
+
+def test_stale_state_and_no_state() -> None:
+    rig = Rig()
+    out = rig.setpoint()
+    assert out.record.reasons == ("no-state", "brake-blind")
+    assert out.command is not None and out.command.a == -PARAMS.B
+    rig.state(0.0, 0.0, v=3.0)
+    rig.advance(51)
+    out = rig.setpoint()
+    assert out.record.reasons == ("state-stale", "brake-stale")
+    assert out.command is not None and out.command.a == -PARAMS.B
+
+
+def test_wrong_vehicle_and_out_of_plan() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0)
+    assert rig.setpoint(vehicle="r2").record.reasons[0] == "vehicle"
+    assert rig.setpoint(waypoint="c").record.reasons[0] == "out-of-plan"
+    assert rig.setpoint(waypoint="nonexistent").record.reasons[0] == "out-of-plan"
+
+
+def test_monitor_rejection_brakes_and_steers_toward_the_waypoint() -> None:
+    rig = Rig()
+    rig.state(18.0, 0.5, v=4.9)  # waypoint b is 2 m ahead, 0.5 m to the right
+    out = rig.setpoint(k=0.0, a=3.5)  # past vh = 5 this close to b: Go.upper fails
+    assert out.record.outcome == "rejected" and out.record.reasons[0] == "monitor"
+    assert out.record.verdict is not None and "Go.upper" in out.record.verdict.failed
+    cmd = out.command
+    assert cmd is not None and cmd.source == "fallback" and cmd.reason == "brake-steer"
+    assert cmd.a == max(-PARAMS.B, -4.9 / PARAMS.T)
+    x, y = 2.0, -0.5
+    assert cmd.k == pytest.approx(2 * y / (x * x + y * y))
+
+
+def test_fallback_holds_last_k_when_k_star_leaves_the_annulus() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0, v=1.0)
+    assert rig.setpoint(k=0.001, a=0.0).record.outcome == "accepted"
+    # Now the waypoint is beside the robot: x <= 0 for b, so k* is not used.
+    rig.advance(10)
+    rig.state(20.0, 5.0, psi=math.pi / 2, v=1.0)
+    out = rig.setpoint(k=0.0, a=0.0)
+    assert out.command is not None and out.command.reason == "brake-hold"
+    assert out.command.k == 0.001
+
+
+def test_watchdog_fires_at_T_minus_guard() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0, v=2.0)
+    assert rig.setpoint().record.outcome == "accepted"
+    decided = rig.mono
+    rig.advance(30)
+    rig.state(0.06, 0.0, v=2.0)
+    rig.advance(59)  # 89 ms after the decision: not yet
+    assert rig.engine.on_tick(rig.now()) is None
+    rig.advance(1)  # 90 ms = T - guard
+    out = rig.engine.on_tick(rig.now())
+    assert out is not None and out.record.kind == "watchdog"
+    assert out.command is not None and out.command.source == "fallback"
+    assert out.command.decided_ns - decided == 90 * MS
+    # The next watchdog fallback follows T - guard after this one.
+    rig.advance(89)
+    assert rig.engine.on_tick(rig.now()) is None
+    rig.advance(1)
+    assert rig.engine.on_tick(rig.now()) is not None
+
+
+def test_plant_monitor_against_the_decision_in_force() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0, v=2.0)
+    rig.setpoint(k=0.0, a=0.5)
+    rig.advance(50)
+    ok = rig.state(0.1, 0.0, v=2.025)
+    assert ok.record.plant is not None and ok.record.plant.ok
+    rig.advance(60)  # 110 ms after the decision: t > T
+    late = rig.state(0.2, 0.0, v=2.05)
+    assert late.record.plant is not None and "PM.time" in late.record.plant.failed
+    assert rig.engine.counters.plant_failures == 1
+
+
+def test_plan_progress_and_branch_choice() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0, v=2.0)
+    assert rig.engine.current_waypoint == "b"
+    # The controller names the right branch (a successor of b) before b is reached.
+    rig.state(18.0, 0.0, v=2.0)
+    k_arc = steering_curvature(30.0 - 18.0, -10.0)  # the exact arc to b~d#1 at (30, -10)
+    out = rig.setpoint(k=k_arc, a=0.0, waypoint="b~d#1")
+    assert out.record.outcome == "accepted", out.record.verdict
+    reached = rig.state(19.5, 0.0, v=2.0)
+    assert reached.advanced and rig.engine.current_waypoint == "b~d#1"
+    assert rig.engine.counters.waypoints_reached == 1
+
+
+def test_plan_progress_default_successor() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0, v=2.0)
+    rig.setpoint()
+    rig.state(19.2, 0.3, v=2.0)
+    assert rig.engine.current_waypoint == "b~c#1"
+
+
+def test_project_policy_returns_a_checked_acceleration() -> None:
+    rig = Rig(fallback_policy="project")
+    rig.state(18.0, 0.0, v=4.9)
+    out = rig.setpoint(k=0.0, a=3.5)
+    assert out.record.reasons == ("monitor", "projected")
+    cmd = out.command
+    assert cmd is not None and cmd.reason == "projected" and cmd.k == 0.0 and cmd.a < 3.5
+    waypoint = RelativeWaypoint(x=2.0, y=0.0, vl=0.0, vh=5.0)
+    assert check_ctrl(PARAMS, 4.9, waypoint, 0.0, cmd.a).ok
+    assert out.record.fallback_verdict is not None and out.record.fallback_verdict.ok
+
+
+def test_project_policy_brakes_when_feas_fails() -> None:
+    rig = Rig(fallback_policy="project")
+    rig.state(0.0, 0.0, v=2.0)
+    out = rig.setpoint(k=0.5, a=0.0)  # |k| eps <= 1 but b is far off that circle
+    assert out.record.reasons[0] == "monitor"
+    assert out.command is not None and out.command.reason.startswith("brake")
+
+
+def test_shutdown_stops_accepting() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0)
+    out = rig.engine.on_shutdown(rig.now())
+    assert out.record.kind == "shutdown" and out.command is not None
+    assert out.command.source == "fallback"
+    assert rig.setpoint().record.reasons[0] == "stopped"
+    assert rig.engine.on_tick(Clock(rig.mono + 10**9, rig.wall)) is None
+
+
+def test_out_of_order_and_future_states_are_not_used() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0)
+    rig.advance(10)
+    sample = StateSample(
+        vehicle="r1", seq=99, stamp_ns=rig.wall - 20 * MS, east=5.0, north=0.0, psi=0.0, v=1.0
+    )
+    out = rig.engine.on_state(sample, rig.now())
+    assert out.record.rejected == "out-of-order"
+    future = StateSample(
+        vehicle="r1", seq=100, stamp_ns=rig.wall + 50 * MS, east=5.0, north=0.0, psi=0.0, v=1.0
+    )
+    assert rig.engine.on_state(future, rig.now()).record.rejected == "future"
+
+
+def test_sensing_error_box_makes_acceptance_stricter() -> None:
+    rig = Rig()
+    # Right at the limit: v = vh - a T would pass exactly; with speed error it must not.
+    rig.state(18.8, 0.0, v=4.95)
+    assert rig.setpoint(k=0.0, a=0.4).record.outcome == "accepted"
+    rig.advance(5)
+    rig.state(18.8, 0.0, v=4.95, v_err=0.1)
+    out = rig.setpoint(k=0.0, a=0.4)
+    assert out.record.outcome == "rejected" and out.record.reasons[0] == "monitor"
+
+
+def test_malformed_payload_fails_closed() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0)
+    out = rig.engine.on_malformed("Expected `float`, got `str` - at `$.k`", rig.now())
+    assert out.record.kind == "malformed" and out.record.outcome == "rejected"
+    assert out.command is not None and out.command.source == "fallback"
+    assert rig.engine.counters.malformed == 1
+
+
+def test_every_setpoint_gets_exactly_one_decision_with_increasing_seq() -> None:
+    rig = Rig()
+    seqs = []
+    for i in range(50):
+        rig.advance(20)
+        rig.state(0.04 * i, 0.0, v=2.0)
+        seqs.append(rig.setpoint(a=(3.5 if i % 7 == 0 else 0.0)).record.seq)
+    assert seqs == list(range(1, 51))
+    status = rig.engine.status()
+    assert status.decisions == 50 and status.accepted + status.fallbacks == 50
