@@ -72,6 +72,72 @@ def check(
     raise typer.Exit(1 if stats.malformed else 0)
 
 
+@app.command()
+def gateway(
+    config: Annotated[
+        Path, typer.Option("--config", "-c", help="gateway TOML file (see deploy/gateway.toml)")
+    ],
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no live status line")] = False,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="stop after this many seconds (tests, demos)")
+    ] = None,
+) -> None:
+    """Run the gateway: check every setpoint, enforce T, send the fallback, log to MCAP.
+
+    The config file holds: plan (the trusted plan file); [engine] vehicle,
+    max_setpoint_age_s, max_clock_skew_s, max_state_age_s, watchdog_guard_s,
+    fallback_policy (brake|project); [engine.params] A, B, T, eps; [log] directory,
+    enabled, stem, rotate_mib, rotate_s, hmac_key_file, queue_limit; [zenoh] enabled, mode
+    (peer|client), connect, listen, prefix, encoding (msgpack|json), multicast_scouting;
+    [mavlink] controller, vehicle (pymavlink connection strings), wp_speed and the
+    allowlists; status_interval_s; tick_s. SIGINT/SIGTERM: fallback, flush, exit 0.
+    """
+    from roverguard.gateway.service import run
+
+    raise typer.Exit(run(config, quiet=quiet, duration_s=duration))
+
+
+@app.command()
+def recover(
+    file: Annotated[Path, typer.Argument(help="a torn MCAP log (e.g. after kill -9)")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="output file")] = None,
+) -> None:
+    """Rewrite a torn decision log into a valid one holding every complete record."""
+    from roverguard.gateway.decision_log import DecisionLogError
+    from roverguard.gateway.decision_log import recover as recover_log
+
+    target = out or file.with_suffix(".recovered.mcap")
+    try:
+        report = recover_log(file, target)
+    except DecisionLogError as error:
+        typer.echo(f"roverguard recover: {error}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(
+        f"recovered {report.records} records (seq {report.first_seq}..{report.last_seq}) "
+        f"from {file} into {target}"
+    )
+
+
+@app.command()
+def verify(
+    paths: Annotated[list[Path], typer.Argument(help="log files or a directory of them")],
+    key_file: Annotated[Path | None, typer.Option("--key-file", help="hash-chain key file")] = None,
+) -> None:
+    """Check a decision log's hash chain: exit 1 at the first broken link."""
+    from roverguard.gateway.decision_log import DecisionLogError, verify_chain
+
+    key = key_file.read_bytes().strip() if key_file is not None else None
+    try:
+        broken = verify_chain(paths if len(paths) > 1 else paths[0], hmac_key=key)
+    except DecisionLogError as error:
+        typer.echo(f"roverguard verify: {error}", err=True)
+        raise typer.Exit(2) from None
+    if broken is not None:
+        typer.echo(f"broken chain: {broken}")
+        raise typer.Exit(1)
+    typer.echo("chain intact")
+
+
 def main() -> None:
     app()
 

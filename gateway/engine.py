@@ -181,6 +181,18 @@ class Engine:
         return self._last_decision_mono + self._watchdog_ns
 
     # -- events ----------------------------------------------------------------------
+    def replace_plan(self, plan: Plan) -> None:
+        """A new trusted plan: progress restarts at its start's first successor. The
+        decision in force names a waypoint of the old plan, so the plant monitor waits
+        for the next decision."""
+        successors = plan.successors(plan.start_id)
+        if not successors:
+            raise EngineError(f"plan {plan.name!r}: the start waypoint has no successor")
+        self.plan = plan
+        self._current = successors[0]
+        self._named_successor = None
+        self._in_force = None
+
     def on_state(self, sample: StateSample, now: Clock) -> StateOutcome:
         """A sensed state: plant monitor against the decision in force; plan progress."""
         self.counters.states += 1

@@ -452,7 +452,7 @@ class CompiledNumpy:
     """The interval evaluator over arrays. ``function(columns)`` takes a dict of float64
     arrays (lo == hi: points) per input and returns ``(clause_states, comparison_states)``
     as int8 arrays of shape (n_clauses, n) and (n_comparisons, n), before exact
-    resolution; :func:`evaluate_batch` resolves the unknowns."""
+    resolution; :func:`roverguard.gateway.monitor.check_batch` resolves the unknowns."""
 
     monitor: Monitor
     comparisons: tuple[Cmp, ...]

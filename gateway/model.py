@@ -178,7 +178,13 @@ def _feas_clauses() -> tuple[Clause, ...]:
 CTRL_MONITOR = Monitor(
     name="ctrl",
     inputs=CTRL_INPUTS,
-    clauses=(*_feas_clauses(), *_go_clauses()),
+    clauses=(
+        *_feas_clauses(),
+        *_go_clauses(),
+        # The proof assumes v >= 0 (plant domain); KeYmaera X's derived monitor ends
+        # with (v>=0 & 0<=T): a negative sensed speed is outside the model.
+        Clause("v>=0", v.ge(0, "v>=0"), "sensed speed not negative (ModelPlex: v>=0)"),
+    ),
 )
 """ctrl monitor = Feas and Go, at the current sensed v (MODEL.md, "Controller monitor")."""
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import msgspec
+from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import VehicleId
 from roverguard.schemas.model import ModelParams
+from roverguard.schemas.zenoh import ZenohConfig
 
 Seconds = Annotated[float, msgspec.Meta(ge=0.0, le=3600.0, description="seconds")]
 FallbackPolicy = Literal["brake", "project"]
@@ -38,3 +40,42 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             raise ValueError(
                 f"`watchdog_guard_s` ({self.watchdog_guard_s}) must be less than T ({self.params.T})"
             )
+
+
+class LogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The MCAP decision log: one file per run, rotated by size or time."""
+
+    # Directory for the log files (relative paths are relative to the config file).
+    directory: str = "logs"
+    enabled: bool = True
+    # File name stem: <stem>-<UTC start>-<index>.mcap
+    stem: str = "roverguard"
+    # Rotate after this many MiB (0 = never) or seconds (0 = never).
+    rotate_mib: Annotated[float, msgspec.Meta(ge=0.0)] = 256.0
+    rotate_s: Annotated[float, msgspec.Meta(ge=0.0)] = 3600.0
+    # A file holding the key of the hash chain (HMAC-style BLAKE2b); empty = unkeyed.
+    # Keys come from files only, never from this configuration's text.
+    hmac_key_file: str = ""
+    # Records that may wait for the writer thread before new ones are dropped (and
+    # reported in a gap record).
+    queue_limit: Annotated[int, msgspec.Meta(ge=16)] = 65536
+
+
+class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """``roverguard gateway --config FILE``: everything the sidecar needs.
+
+    ``plan`` is the trusted plan file (TOML or JSON; relative to the config file).
+    ``[engine]`` the decision rules with ``[engine.params]`` the model's A, B, T, eps;
+    ``[log]`` the decision log; ``[zenoh]`` and ``[mavlink]`` the transports (either or
+    both). ``status_interval_s``: how often the console status line and the structured
+    summary log line are refreshed.
+    """
+
+    plan: str
+    engine: EngineConfig
+    log: LogConfig = msgspec.field(default_factory=LogConfig)
+    zenoh: ZenohConfig | None = None
+    mavlink: MavlinkConfig | None = None
+    status_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 1.0
+    # Watchdog resolution: the fallback goes out within T plus one tick of silence.
+    tick_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.05)] = 0.002

@@ -101,3 +101,15 @@ class PlanRecord(msgspec.Struct, frozen=True, kw_only=True):
     start: str
     waypoints: int
     segments: int
+
+
+class RejectedInputRecord(msgspec.Struct, frozen=True, kw_only=True):
+    """An input that never reached the engine (undecodable state or plan, a filtered
+    MAVLink frame): what, where, and why."""
+
+    received_mono_ns: int
+    received_wall_ns: int
+    transport: str
+    channel: str
+    error: str
+    raw: str | None = None

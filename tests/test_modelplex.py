@@ -364,11 +364,6 @@ def test_agreement_test_can_fail(cases: list[Case]) -> None:
 NEGATIVE_SPEED = Case(REFERENCE, -0.1, RelativeWaypoint(x=50.0, y=0.0, vl=0.0, vh=18.0), 0.0, 3.5)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: check_ctrl has no v >= 0 clause, KeYmaera X's monitor has `v>=0` "
-    "(the safety proof assumes it; J has it). Remove this mark once check_ctrl rejects v < 0.",
-)
 def test_negative_speed_is_rejected_like_modelplex() -> None:
     """A sensed v < 0 is outside the model: ModelPlex's monitor rejects it (`v>=0`)."""
     assert not kyx_monitor()(NEGATIVE_SPEED)

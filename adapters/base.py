@@ -1,0 +1,57 @@
+"""The one interface every transport implements (mavlink-router's endpoints).
+
+An adapter turns bytes into schema structs, hands them to the gateway, and writes out
+what the gateway answers. It decides nothing about safety: the checks it does before
+the gateway (wrong system id, unsigned frame, undecodable payload) only ever end in
+"filtered" (not ours, dropped and counted) or "rejected" (handed to the gateway as
+malformed, which fails closed) -- never in forwarding.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
+from roverguard.schemas.records import DecisionRecord
+
+
+class GatewayPort(Protocol):
+    """What an adapter may call on the gateway (thread-safe; see gateway/runtime.py)."""
+
+    def on_setpoint(
+        self, setpoint: Setpoint, *, transport: str, raw: bytes | None = None
+    ) -> None: ...
+
+    def on_malformed_setpoint(
+        self, error: str, *, transport: str, raw: bytes | None = None
+    ) -> None: ...
+
+    def on_state(self, sample: StateSample, *, transport: str) -> None: ...
+
+    def on_rejected_input(
+        self, channel: str, error: str, *, transport: str, raw: bytes | None = None
+    ) -> None: ...
+
+    def latest_state(self) -> StateSample | None: ...
+
+    def current_waypoint(self) -> str: ...
+
+    def status(self) -> Status: ...
+
+
+class CommandSink(Protocol):
+    """Where decisions go: the actuator side (commands) and observers (decisions)."""
+
+    name: str
+
+    def send_command(self, command: Command, record: DecisionRecord) -> None: ...
+
+    def send_decision(self, record: DecisionRecord) -> None: ...
+
+
+class Adapter(CommandSink, Protocol):
+    """A transport endpoint: started with the gateway port, closed at shutdown."""
+
+    def start(self, port: GatewayPort) -> None: ...
+
+    def close(self) -> None: ...

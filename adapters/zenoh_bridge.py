@@ -1,0 +1,214 @@
+"""The Zenoh bridge: key expressions under ``<prefix>/<vehicle>/``.
+
+| key          | direction | payload                          |
+|--------------|-----------|----------------------------------|
+| ``setpoint`` | in        | ``Setpoint`` (untrusted)         |
+| ``state``    | in        | ``StateSample`` (trusted sensing)|
+| ``plan``     | in        | a plan file as JSON (trusted)    |
+| ``command``  | out       | ``Command``, express, REAL_TIME  |
+| ``decision`` | out       | ``DecisionRecord``               |
+| ``status``   | queryable | ``Status``                       |
+
+Payloads are msgspec Structs from ``schemas/``, msgpack by default, JSON selectable.
+Multicast scouting and gossip are off unless configured on: peers are found only at
+the configured endpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Callable
+from typing import Any, Literal
+
+import msgspec
+import zenoh
+from roverguard.adapters.base import GatewayPort
+from roverguard.schemas.messages import Command, Setpoint, StateSample
+from roverguard.schemas.records import DecisionRecord
+from roverguard.schemas.zenoh import ZenohConfig
+
+Encoding = Literal["msgpack", "json"]
+
+
+def session_config(
+    *,
+    mode: str = "peer",
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    multicast_scouting: bool = False,
+) -> zenoh.Config:
+    """A Zenoh config with explicit endpoints; scouting off unless asked for."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", msgspec.json.encode(mode).decode())
+    conf.insert_json5("connect/endpoints", msgspec.json.encode(connect or []).decode())
+    conf.insert_json5("listen/endpoints", msgspec.json.encode(listen or []).decode())
+    flag = "true" if multicast_scouting else "false"
+    conf.insert_json5("scouting/multicast/enabled", flag)
+    conf.insert_json5("scouting/gossip/enabled", flag)
+    return conf
+
+
+def open_session(config: ZenohConfig) -> zenoh.Session:
+    return zenoh.open(
+        session_config(
+            mode=config.mode,
+            connect=list(config.connect),
+            listen=list(config.listen),
+            multicast_scouting=config.multicast_scouting,
+        )
+    )
+
+
+class Codec:
+    """msgpack or JSON encoding of schema structs, one decoder per type."""
+
+    def __init__(self, encoding: Encoding) -> None:
+        self.encoding = encoding
+        self._encoder: Any = (
+            msgspec.msgpack.Encoder() if encoding == "msgpack" else msgspec.json.Encoder()
+        )
+        self._decoders: dict[type[Any], Any] = {}
+
+    def encode(self, value: msgspec.Struct) -> bytes:
+        data: bytes = self._encoder.encode(value)
+        return data
+
+    def decode(self, data: bytes, struct_type: type[Any]) -> Any:
+        decoder = self._decoders.get(struct_type)
+        if decoder is None:
+            decoder = (
+                msgspec.msgpack.Decoder(struct_type)
+                if self.encoding == "msgpack"
+                else msgspec.json.Decoder(struct_type)
+            )
+            self._decoders[struct_type] = decoder
+        return decoder.decode(data)
+
+
+def keys(prefix: str, vehicle: str) -> dict[str, str]:
+    base = f"{prefix.rstrip('/')}/{vehicle}"
+    return {
+        name: f"{base}/{name}"
+        for name in ("setpoint", "state", "plan", "command", "decision", "status")
+    }
+
+
+class ZenohBridge:
+    """Adapter: Zenoh subscriptions in, command and decision publications out."""
+
+    name = "zenoh"
+
+    def __init__(
+        self,
+        config: ZenohConfig,
+        vehicle: str,
+        *,
+        session: zenoh.Session | None = None,
+        on_plan: Callable[[bytes], str | None] | None = None,
+    ) -> None:
+        self.config = config
+        self.vehicle = vehicle
+        self.codec = Codec(config.encoding)
+        self.keys = keys(config.prefix, vehicle)
+        self._own_session = session is None
+        self._session = session
+        self._on_plan = on_plan
+        self._port: GatewayPort | None = None
+        self._declared: list[Any] = []
+        self._command_pub: Any = None
+        self._decision_pub: Any = None
+        self._lock = threading.Lock()
+        self.counters = {"setpoints": 0, "states": 0, "malformed": 0, "commands": 0, "plans": 0}
+
+    def start(self, port: GatewayPort) -> None:
+        self._port = port
+        if self._session is None:
+            self._session = open_session(self.config)
+        session = self._session
+        self._command_pub = session.declare_publisher(
+            self.keys["command"],
+            express=True,
+            priority=zenoh.Priority.REAL_TIME,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        self._decision_pub = session.declare_publisher(
+            self.keys["decision"], priority=zenoh.Priority.DATA
+        )
+        self._declared += [
+            session.declare_subscriber(self.keys["setpoint"], self._on_setpoint),
+            session.declare_subscriber(self.keys["state"], self._on_state),
+            session.declare_subscriber(self.keys["plan"], self._on_plan_sample),
+            session.declare_queryable(self.keys["status"], self._on_status),
+            self._command_pub,
+            self._decision_pub,
+        ]
+
+    # -- in ----------------------------------------------------------------------------
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        port = self._port
+        if port is None:
+            return
+        raw = sample.payload.to_bytes()
+        self.counters["setpoints"] += 1
+        try:
+            setpoint = self.codec.decode(raw, Setpoint)
+        except (msgspec.ValidationError, msgspec.DecodeError) as error:
+            self.counters["malformed"] += 1
+            port.on_malformed_setpoint(
+                f"at {sample.key_expr}: {error}", transport=self.name, raw=raw
+            )
+            return
+        port.on_setpoint(setpoint, transport=self.name, raw=raw)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        port = self._port
+        if port is None:
+            return
+        raw = sample.payload.to_bytes()
+        self.counters["states"] += 1
+        try:
+            state = self.codec.decode(raw, StateSample)
+        except (msgspec.ValidationError, msgspec.DecodeError) as error:
+            self.counters["malformed"] += 1
+            port.on_rejected_input(
+                "state", f"at {sample.key_expr}: {error}", transport=self.name, raw=raw
+            )
+            return
+        port.on_state(state, transport=self.name)
+
+    def _on_plan_sample(self, sample: zenoh.Sample) -> None:
+        port = self._port
+        raw = sample.payload.to_bytes()
+        self.counters["plans"] += 1
+        error = "no plan handler" if self._on_plan is None else self._on_plan(raw)
+        if error is not None and port is not None:
+            port.on_rejected_input("plan", error, transport=self.name, raw=raw)
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        port = self._port
+        if port is None:
+            return
+        query.reply(self.keys["status"], self.codec.encode(port.status()))
+
+    # -- out ---------------------------------------------------------------------------
+    def send_command(self, command: Command, record: DecisionRecord) -> None:
+        if self._command_pub is None:
+            return
+        self._command_pub.put(self.codec.encode(command))
+        self.counters["commands"] += 1
+
+    def send_decision(self, record: DecisionRecord) -> None:
+        if self._decision_pub is None:
+            return
+        self._decision_pub.put(self.codec.encode(record))
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            with contextlib.suppress(Exception):  # already gone with the session
+                entity.undeclare()
+        self._declared.clear()
+        self._command_pub = self._decision_pub = None
+        if self._own_session and self._session is not None:
+            self._session.close()  # type: ignore[no-untyped-call]
+            self._session = None

@@ -1,0 +1,250 @@
+"""The imperative shell around the engine: clocks, a lock, the watchdog thread, the log.
+
+Adapters call the ``on_*`` methods from their own threads. Each call stamps its receipt
+with the real clocks, runs the pure engine under one lock (decisions are serialised, as
+the model's controller is), hands the command to every sink and enqueues the records
+for the decision log (whose writer thread does the encoding and I/O, off this path).
+"""
+
+from __future__ import annotations
+
+import base64
+import threading
+import time
+from collections.abc import Callable
+
+import msgspec
+from roverguard.adapters.base import CommandSink
+from roverguard.gateway.decision_log import DecisionLogWriter
+from roverguard.gateway.engine import Clock, DecisionOutcome, Engine
+from roverguard.gateway.plan import Plan
+from roverguard.schemas.messages import Setpoint, StateSample, Status
+from roverguard.schemas.records import (
+    DecisionRecord,
+    PlanRecord,
+    RejectedInputRecord,
+    SetpointRecord,
+    StateRecord,
+)
+
+DECISION_TOPIC = "/decision"
+STATE_TOPIC = "/state"
+SETPOINT_TOPIC = "/setpoint"
+PLAN_TOPIC = "/plan"
+REJECTED_TOPIC = "/rejected"
+
+LOG_TOPICS: dict[str, type[msgspec.Struct]] = {
+    DECISION_TOPIC: DecisionRecord,
+    STATE_TOPIC: StateRecord,
+    SETPOINT_TOPIC: SetpointRecord,
+    PLAN_TOPIC: PlanRecord,
+    REJECTED_TOPIC: RejectedInputRecord,
+}
+
+
+def raw_text(raw: bytes | None) -> str | None:
+    """Raw input for the log: UTF-8 text as is, anything else as ``base64:...``."""
+    if raw is None:
+        return None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return "base64:" + base64.b64encode(raw).decode("ascii")
+
+
+def system_clock() -> Clock:
+    """The host's monotonic and wall clocks, read together."""
+    return Clock(time.monotonic_ns(), time.time_ns())
+
+
+def register_log_topics(log: DecisionLogWriter) -> None:
+    for topic, struct_type in LOG_TOPICS.items():
+        log.register(topic, struct_type)
+
+
+class Gateway:
+    """Thread-safe port between adapters and the engine (adapters.base.GatewayPort)."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        *,
+        log: DecisionLogWriter | None = None,
+        clock: Callable[[], Clock] = system_clock,
+        tick_s: float = 0.002,
+    ) -> None:
+        self.engine = engine
+        self.log = log
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._sinks: list[CommandSink] = []
+        self._latest_state: StateSample | None = None
+        self._tick_s = tick_s
+        self._stop = threading.Event()
+        self._watchdog: threading.Thread | None = None
+        self._closed = False
+        self.sink_errors = 0
+        self.rejected_inputs = 0
+
+    def attach(self, sink: CommandSink) -> None:
+        with self._lock:
+            self._sinks.append(sink)
+
+    # -- GatewayPort -------------------------------------------------------------------
+    def on_setpoint(self, setpoint: Setpoint, *, transport: str, raw: bytes | None = None) -> None:
+        now = self._clock()
+        with self._lock:
+            outcome = self.engine.on_setpoint(setpoint, now)
+            self._emit(outcome, now)
+            self._log_setpoint(now, transport, raw, setpoint, None, outcome.record.seq)
+
+    def on_malformed_setpoint(
+        self, error: str, *, transport: str, raw: bytes | None = None
+    ) -> None:
+        now = self._clock()
+        with self._lock:
+            outcome = self.engine.on_malformed(f"{transport}: {error}", now)
+            self._emit(outcome, now)
+            self._log_setpoint(now, transport, raw, None, error, outcome.record.seq)
+
+    def on_state(self, sample: StateSample, *, transport: str) -> None:
+        now = self._clock()
+        with self._lock:
+            outcome = self.engine.on_state(sample, now)
+            if outcome.record.rejected is None:
+                self._latest_state = sample
+            if self.log is not None:
+                self.log.write(STATE_TOPIC, outcome.record, now.wall_ns)
+
+    def on_rejected_input(
+        self, channel: str, error: str, *, transport: str, raw: bytes | None = None
+    ) -> None:
+        """An input dropped before the engine (undecodable state, filtered frame): logged."""
+        now = self._clock()
+        self.rejected_inputs += 1
+        if self.log is not None:
+            record = RejectedInputRecord(
+                received_mono_ns=now.mono_ns,
+                received_wall_ns=now.wall_ns,
+                transport=transport,
+                channel=channel,
+                error=error,
+                raw=raw_text(raw),
+            )
+            self.log.write(REJECTED_TOPIC, record, now.wall_ns)
+
+    def latest_state(self) -> StateSample | None:
+        return self._latest_state
+
+    def current_waypoint(self) -> str:
+        return self.engine.current_waypoint
+
+    def status(self) -> Status:
+        with self._lock:
+            status = self.engine.status()
+        if self.log is not None:
+            counters = self.log.counters()
+            status = msgspec.structs.replace(
+                status,
+                log_records=counters.written,
+                log_dropped=counters.dropped,
+                log_bytes=counters.bytes,
+            )
+        return status
+
+    # -- life cycle ----------------------------------------------------------------------
+    def log_plan(self, record: PlanRecord) -> None:
+        if self.log is not None:
+            self.log.write(PLAN_TOPIC, record, self._clock().wall_ns)
+
+    def replace_plan(self, plan: Plan, record: PlanRecord) -> None:
+        """Swap in a new trusted plan (from the plan channel) and log it."""
+        with self._lock:
+            self.engine.replace_plan(plan)
+        self.log_plan(record)
+
+    def tick(self) -> DecisionOutcome | None:
+        """Run the watchdog once (the watchdog thread calls this every tick)."""
+        now = self._clock()
+        with self._lock:
+            outcome = self.engine.on_tick(now)
+            if outcome is not None:
+                self._emit(outcome, now)
+        return outcome
+
+    def start_watchdog(self) -> None:
+        """A thread that wakes at the engine's deadline (or every tick) and runs it."""
+        if self._watchdog is not None:
+            return
+        self._watchdog = threading.Thread(
+            target=self._watch, name="roverguard-watchdog", daemon=True
+        )
+        self._watchdog.start()
+
+    def _watch(self) -> None:
+        while not self._stop.is_set():
+            deadline = self.engine.next_deadline_ns()
+            wait = self._tick_s
+            if deadline is not None:
+                wait = min(wait, max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+            if wait > 0:
+                self._stop.wait(wait)
+            if self._stop.is_set():
+                break
+            self.tick()
+
+    def shutdown(self) -> DecisionOutcome | None:
+        """Stop accepting, send the fallback, stop the watchdog, flush and close the log."""
+        if self._closed:
+            return None
+        self._closed = True
+        self._stop.set()
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=2.0)
+        now = self._clock()
+        with self._lock:
+            outcome = self.engine.on_shutdown(now)
+            self._emit(outcome, now)
+        if self.log is not None:
+            self.log.close()
+        return outcome
+
+    # -- internals -----------------------------------------------------------------------
+    def _emit(self, outcome: DecisionOutcome, now: Clock) -> None:
+        record = outcome.record
+        command = outcome.command
+        for sink in self._sinks:
+            try:
+                if command is not None:
+                    sink.send_command(command, record)
+                sink.send_decision(record)
+            except Exception:  # a broken transport must not stop the others or the log
+                self.sink_errors += 1
+        if self.log is not None:
+            self.log.write(DECISION_TOPIC, record, now.wall_ns)
+
+    def _log_setpoint(
+        self,
+        now: Clock,
+        transport: str,
+        raw: bytes | None,
+        setpoint: Setpoint | None,
+        error: str | None,
+        decision_seq: int,
+    ) -> None:
+        if self.log is None:
+            return
+        text = raw_text(raw)
+        self.log.write(
+            SETPOINT_TOPIC,
+            SetpointRecord(
+                received_mono_ns=now.mono_ns,
+                received_wall_ns=now.wall_ns,
+                transport=transport,
+                raw=text,
+                setpoint=setpoint,
+                error=error,
+                decision_seq=decision_seq,
+            ),
+            now.wall_ns,
+        )

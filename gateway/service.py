@@ -1,0 +1,247 @@
+"""``roverguard gateway``: load the configuration, assemble the process, run, stop cleanly.
+
+Start-up validates everything before any transport opens: the config file (msgspec,
+errors naming the file and field), the plan (PlanError), the key file. Then the log,
+the engine, the gateway port and the adapters. SIGINT/SIGTERM: stop accepting, send the
+fallback, close the adapters, flush and close the log, exit 0.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from importlib.metadata import version
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import msgspec
+from roverguard.adapters.base import Adapter
+from roverguard.gateway.decision_log import DecisionLogWriter
+from roverguard.gateway.engine import Engine, config_hash
+from roverguard.gateway.plan import Plan, PlanError, load_plan, plan_from_bytes
+from roverguard.gateway.runtime import Gateway, register_log_topics
+from roverguard.schemas.config import GatewayConfig
+from roverguard.schemas.records import PlanRecord
+
+logger = logging.getLogger("roverguard")
+
+
+class ConfigError(Exception):
+    """A configuration that cannot be used; the message names the file and field."""
+
+
+def load_config(path: Path) -> GatewayConfig:
+    """Parse and validate a gateway TOML file."""
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise ConfigError(f"config {path}: cannot read: {error.strerror}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"config {path}: not valid TOML: {error}") from None
+    try:
+        return msgspec.convert(data, GatewayConfig)
+    except msgspec.ValidationError as error:
+        raise ConfigError(f"config {path}: {error}") from None
+
+
+def resolve(base: Path, value: str) -> Path:
+    candidate = Path(value).expanduser()
+    return candidate if candidate.is_absolute() else (base.parent / candidate)
+
+
+def read_key(path: Path, what: str) -> bytes:
+    try:
+        key = path.read_bytes().strip()
+    except OSError as error:
+        raise ConfigError(f"{what} {path}: cannot read: {error.strerror}") from None
+    if not 1 <= len(key) <= 64:
+        raise ConfigError(f"{what} {path}: a key must be 1 to 64 bytes, got {len(key)}")
+    return key
+
+
+def plan_record(plan: Plan, source: Path, data: bytes) -> PlanRecord:
+    return PlanRecord(
+        name=plan.name,
+        source=str(source),
+        sha256=hashlib.sha256(data).hexdigest(),
+        start=plan.start_id,
+        waypoints=len(plan.waypoints),
+        segments=plan.segment_count,
+    )
+
+
+@dataclass
+class Service:
+    """The assembled gateway process."""
+
+    config: GatewayConfig
+    config_path: Path
+    gateway: Gateway
+    adapters: list[Adapter] = field(default_factory=list)
+    log: DecisionLogWriter | None = None
+
+    def start(self) -> None:
+        """Open the transports, connect them to the gateway, start the watchdog."""
+        for adapter in self.adapters:
+            adapter.start(self.gateway)
+            self.gateway.attach(adapter)
+        self.gateway.start_watchdog()
+
+    def close(self) -> None:
+        self.gateway.shutdown()  # the fallback goes out while adapters are still up
+        for adapter in self.adapters:
+            adapter.close()
+
+
+def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
+    """Everything up to running: validated config, plan, log, engine, adapters."""
+    config = load_config(config_path)
+    plan_path = resolve(config_path, config.plan)
+    try:
+        plan_bytes = plan_path.read_bytes()
+    except OSError as error:
+        raise ConfigError(
+            f"config {config_path}: at `$.plan`: cannot read {plan_path}: {error.strerror}"
+        ) from None
+    try:
+        plan = load_plan(plan_path)
+    except PlanError as error:
+        raise ConfigError(str(error)) from None
+    engine = Engine(config.engine, plan)
+
+    log: DecisionLogWriter | None = None
+    if config.log.enabled:
+        key = None
+        if config.log.hmac_key_file:
+            key = read_key(resolve(config_path, config.log.hmac_key_file), "log key file")
+        directory = log_directory or resolve(config_path, config.log.directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        log = DecisionLogWriter(
+            directory,
+            stem=config.log.stem,
+            rotate_bytes=int(config.log.rotate_mib * 2**20) or None,
+            rotate_seconds=config.log.rotate_s or None,
+            metadata={
+                "config": json.dumps(msgspec.to_builtins(config)),
+                "config_hash": config_hash(config.engine),
+                "version": version("roverguard"),
+                "plan": str(plan_path),
+            },
+            attachments=[(plan_path.name, plan_bytes)],
+            hmac_key=key,
+            queue_limit=config.log.queue_limit,
+        )
+        register_log_topics(log)
+    gateway = Gateway(engine, log=log, tick_s=config.tick_s)
+    gateway.log_plan(plan_record(plan, plan_path, plan_bytes))
+    service = Service(config=config, config_path=config_path, gateway=gateway, log=log)
+
+    if config.zenoh is not None and config.zenoh.enabled:
+        from roverguard.adapters.zenoh_bridge import ZenohBridge
+
+        def on_plan(data: bytes) -> str | None:
+            try:
+                new_plan = plan_from_bytes(data, "json", source="zenoh plan")
+            except PlanError as error:
+                return str(error)
+            gateway.replace_plan(new_plan, plan_record(new_plan, Path("zenoh:plan"), data))
+            return None
+
+        service.adapters.append(ZenohBridge(config.zenoh, config.engine.vehicle, on_plan=on_plan))
+    if config.mavlink is not None and config.mavlink.enabled:
+        from roverguard.adapters.mavlink_bridge import MavlinkBridge
+
+        service.adapters.append(MavlinkBridge(config.mavlink, config.engine))
+    return service
+
+
+class JsonLogFormatter(logging.Formatter):
+    """One JSON object per line: journald keeps it, jq reads it."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        entry: dict[str, Any] = {
+            "ts": round(record.created, 6),
+            "level": record.levelname.lower(),
+            "msg": record.getMessage(),
+        }
+        extra = getattr(record, "fields", None)
+        if isinstance(extra, dict):
+            entry.update(extra)
+        return json.dumps(entry, separators=(",", ":"))
+
+
+def status_line(service: Service, rate: float) -> str:
+    status = service.gateway.status()
+    accepted = 100.0 * status.accepted / status.decisions if status.decisions else 0.0
+    return (
+        f"{rate:7.1f} dec/s  accepted {accepted:5.1f}%  fallbacks {status.fallbacks}  "
+        f"plant-fail {status.plant_failures}  wp {status.current_waypoint} "
+        f"({status.waypoints_reached} reached)  log {status.log_bytes / 1e6:.1f} MB"
+        f"{'  DROPPED ' + str(status.log_dropped) if status.log_dropped else ''}"
+    )
+
+
+def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = None) -> int:
+    """Run the gateway until SIGINT/SIGTERM (or ``duration_s``); returns the exit code."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonLogFormatter())
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        service = build(config_path)
+    except (ConfigError, PlanError) as error:
+        print(f"roverguard gateway: {error}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        service.start()
+    except Exception as error:  # a transport that cannot open: fail closed, clearly
+        print(f"roverguard gateway: cannot start transports: {error}", file=sys.stderr)
+        service.close()
+        return 2
+    engine_config = service.config.engine
+    logger.info(
+        "started",
+        extra={
+            "fields": {
+                "vehicle": engine_config.vehicle,
+                "config_hash": config_hash(engine_config),
+                "adapters": [a.name for a in service.adapters],
+                "log": [str(p) for p in service.log.paths] if service.log else [],
+            }
+        },
+    )
+    started = time.monotonic()
+    last_decisions, last_time = 0, started
+    interactive = sys.stderr.isatty() and not quiet
+    try:
+        while not stop.wait(service.config.status_interval_s):
+            now = time.monotonic()
+            status = service.gateway.status()
+            rate = (status.decisions - last_decisions) / max(now - last_time, 1e-9)
+            last_decisions, last_time = status.decisions, now
+            if interactive:
+                print("\r" + status_line(service, rate), end="", file=sys.stderr, flush=True)
+            if duration_s is not None and now - started >= duration_s:
+                break
+    finally:
+        service.close()
+        if interactive:
+            print(file=sys.stderr)
+        status = service.gateway.status()
+        logger.info("stopped", extra={"fields": msgspec.to_builtins(status)})
+    return 0

@@ -1,0 +1,205 @@
+"""The gateway over real Zenoh sessions on 127.0.0.1 (scouting off, explicit endpoints)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import pytest
+from netutil import client_session, free_port, wait_for
+from roverguard.gateway.decision_log import open_log
+from roverguard.gateway.service import build
+from roverguard.schemas.messages import Command, Setpoint, StateSample
+from roverguard.schemas.records import DecisionRecord, SetpointRecord
+
+pytestmark = pytest.mark.network
+
+PLAN = Path(__file__).resolve().parent.parent / "sim" / "worlds" / "rect.toml"
+
+
+def write_config(tmp_path: Path, port: int, encoding: str = "msgpack") -> Path:
+    config = tmp_path / "gateway.toml"
+    config.write_text(
+        f"""
+plan = "{PLAN}"
+[engine]
+vehicle = "rover1"
+[engine.params]
+A = 3.5
+B = 1.5
+T = 0.1
+eps = 1.0
+[log]
+directory = "{tmp_path / "logs"}"
+[zenoh]
+listen = ["tcp/127.0.0.1:{port}"]
+encoding = "{encoding}"
+"""
+    )
+    return config
+
+
+class Client:
+    """The untrusted controller and the actuator side, on one test session."""
+
+    def __init__(self, port: int, encoding: str = "msgpack") -> None:
+        self.session = client_session(port)
+        self.enc = msgspec.msgpack.Encoder() if encoding == "msgpack" else msgspec.json.Encoder()
+        self.dec = (
+            msgspec.msgpack.Decoder(Command)
+            if encoding == "msgpack"
+            else msgspec.json.Decoder(Command)
+        )
+        self.commands: list[tuple[int, Command]] = []
+        self.lock = threading.Lock()
+        self.setpoint_pub = self.session.declare_publisher("roverguard/rover1/setpoint")
+        self.state_pub = self.session.declare_publisher("roverguard/rover1/state")
+        self.sub = self.session.declare_subscriber("roverguard/rover1/command", self._on_command)
+        self.seq = 0
+
+    def _on_command(self, sample: object) -> None:
+        command = self.dec.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        with self.lock:
+            self.commands.append((time.monotonic_ns(), command))
+
+    def state(self, east: float, v: float = 2.0) -> None:
+        self.seq += 1
+        self.state_pub.put(
+            self.enc.encode(
+                StateSample(
+                    vehicle="rover1",
+                    seq=self.seq,
+                    stamp_ns=time.time_ns(),
+                    east=east,
+                    north=0.0,
+                    psi=0.0,
+                    v=v,
+                )
+            )
+        )
+
+    def setpoint(
+        self,
+        *,
+        a: float = 0.0,
+        k: float = 0.0,
+        waypoint: str = "s_mid",
+        stamp_offset_s: float = 0.0,
+    ) -> None:
+        self.seq += 1
+        stamp = time.time_ns() + int(stamp_offset_s * 1e9)
+        self.setpoint_pub.put(
+            self.enc.encode(
+                Setpoint(
+                    vehicle="rover1", seq=self.seq, stamp_ns=stamp, waypoint=waypoint, k=k, a=a
+                )
+            )
+        )
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@pytest.mark.parametrize("encoding", ["msgpack", "json"])
+def test_zenoh_end_to_end(tmp_path: Path, encoding: str) -> None:
+    port = free_port()
+    service = build(write_config(tmp_path, port, encoding))
+    service.start()
+    client = Client(port, encoding)
+    try:
+        # Wait until the sessions see each other: a state round trip reaches the engine.
+        assert wait_for(lambda: (client.state(30.0), service.gateway.latest_state() is not None)[1])
+        kinds = []
+        east = 30.0
+        # 50 Hz for 2 s: mostly good setpoints, with bad ones mixed in.
+        for i in range(100):
+            east += 0.04
+            client.state(east)
+            mode = i % 10
+            if mode == 3:
+                client.setpoint(stamp_offset_s=-1.0)  # stale
+            elif mode == 5:
+                client.setpoint(stamp_offset_s=+1.0)  # future
+            elif mode == 7:
+                client.setpoint(waypoint="n_mid")  # out of plan
+            elif mode == 9:
+                client.setpoint_pub.put(b"\x00garbage")  # malformed
+            else:
+                client.setpoint(a=0.2)
+            kinds.append(mode)
+            time.sleep(0.02)
+        assert wait_for(lambda: len(client.commands) >= 100, timeout=5)
+        # The controller goes silent: the watchdog's fallback arrives within T + a tick.
+        with client.lock:
+            last_before_silence = client.commands[-1][0]
+        assert wait_for(
+            lambda: any(
+                c.reason != "accepted" and c.source == "fallback" and t > last_before_silence
+                for t, c in list(client.commands)
+            ),
+            timeout=2,
+        )
+        with client.lock:
+            after = [(t, c) for t, c in client.commands if t > last_before_silence]
+        first_fallback_delay = (after[0][0] - last_before_silence) / 1e9
+        assert after[0][1].source == "fallback"
+        assert first_fallback_delay <= 0.1 + 0.002 + 0.03  # T + tick (+ loopback margin)
+    finally:
+        client.close()
+        service.close()
+
+    records = list(
+        open_log(
+            next((tmp_path / "logs").glob("*.mcap")),
+            {"/decision": DecisionRecord, "/setpoint": SetpointRecord},
+        )
+    )
+    decisions = [e.envelope.record for e in records if e.topic == "/decision"]
+    setpoint_records = [e.envelope.record for e in records if e.topic == "/setpoint"]
+    by_kind = [d for d in decisions if d.kind in ("setpoint", "malformed")]
+    # Every setpoint has exactly one decision.
+    assert len(by_kind) == 100 == len(setpoint_records)
+    assert sorted(s.decision_seq for s in setpoint_records) == sorted(d.seq for d in by_kind)
+    for mode, decision in zip(kinds, by_kind, strict=True):
+        if mode in (3, 5, 7, 9):
+            assert decision.outcome == "rejected"
+            assert decision.command is not None and decision.command.source == "fallback"
+            expected = {3: "stale", 5: "future", 7: "out-of-plan", 9: "malformed"}[mode]
+            assert decision.reasons[0] == expected
+        else:
+            assert decision.outcome == "accepted", decision.verdict
+    # What reached the actuator side is exactly what the log says was sent.
+    sent = {d.command.seq: d.command for d in decisions if d.command is not None}
+    for _, command in client.commands:
+        assert sent[command.seq] == command
+        if command.source == "accepted":
+            assert next(d for d in decisions if d.seq == command.decision_seq).outcome == "accepted"
+    assert any(d.kind == "watchdog" for d in decisions)
+    assert decisions[-1].kind == "shutdown"
+
+
+def test_status_queryable(tmp_path: Path) -> None:
+    port = free_port()
+    service = build(write_config(tmp_path, port))
+    service.start()
+    client = Client(port)
+    try:
+        from roverguard.schemas.messages import Status
+
+        def query() -> list[Status]:
+            replies = client.session.get("roverguard/rover1/status", timeout=1.0)
+            return [
+                msgspec.msgpack.decode(r.ok.payload.to_bytes(), type=Status)
+                for r in replies
+                if r.ok
+            ]
+
+        assert wait_for(lambda: bool(query()), timeout=5)
+        status = query()[0]
+        assert status.vehicle == "rover1" and status.current_waypoint == "s_mid"
+        assert len(status.config_hash) == 16
+    finally:
+        client.close()
+        service.close()
