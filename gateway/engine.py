@@ -477,20 +477,22 @@ class Engine:
             if projected is not None:
                 a, verdict = projected
                 command = self._command(
-                    now, "fallback", "projected", target, setpoint.k, a, relative.v
+                    now, "fallback", "projected", target, setpoint.k, a, relative.v, setpoint
                 )
                 return command, verdict, "projected"
 
         if sensed is None or relative is None:
             # No state ever sensed: brake at B, wheels straight.
-            command = self._command(now, "fallback", "brake-blind", target, 0.0, -params.B, 0.0)
+            command = self._command(
+                now, "fallback", "brake-blind", target, 0.0, -params.B, 0.0, setpoint
+            )
             return command, None, "brake-blind"
         if not state_fresh:
             # The speed may have grown since the last sample: brake at the full rate B
             # (the actuators never reverse) and hold the last accepted curvature.
             k = self._last_accepted_k
             command = self._command(
-                now, "fallback", "brake-stale", target, k, -params.B, relative.v
+                now, "fallback", "brake-stale", target, k, -params.B, relative.v, setpoint
             )
             return command, None, "brake-stale"
         v_high = relative.v + relative.dv  # brake for the fastest speed the box allows
@@ -501,7 +503,7 @@ class Engine:
             k, why = k_star, "brake-steer"
         else:
             k, why = self._last_accepted_k, "brake-hold"
-        command = self._command(now, "fallback", why, target, k, a, relative.v)
+        command = self._command(now, "fallback", why, target, k, a, relative.v, setpoint)
         return command, None, why
 
     def _projected(self, relative: RelativeBox, setpoint: Setpoint) -> tuple[float, Verdict] | None:
@@ -545,6 +547,7 @@ class Engine:
         k: float,
         a: float,
         v: float,
+        setpoint: Setpoint | None = None,
     ) -> Command:
         self._command_seq += 1
         self._seq += 1
@@ -564,6 +567,7 @@ class Engine:
             decided_ns=now.mono_ns,
             valid_until_ns=now.mono_ns + self._T_ns,
             valid_until_wall_ns=now.wall_ns + self._T_ns,
+            setpoint_seq=None if setpoint is None else setpoint.seq,
         )
 
     def _record(

@@ -93,6 +93,8 @@ class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     decided_ns: Nanoseconds
     valid_until_ns: Nanoseconds
     valid_until_wall_ns: Nanoseconds
+    # The controller's seq of the setpoint this decision answers (None: watchdog etc.).
+    setpoint_seq: int | None = None
 
 
 class Status(msgspec.Struct, frozen=True):

@@ -1,0 +1,134 @@
+"""The gateway as a process: SIGTERM shuts down cleanly; kill -9 then recover loses at
+most the last second of records."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from netutil import free_port, wait_for
+from roverguard.gateway.decision_log import is_torn, open_log, recover, verify_chain
+from roverguard.schemas.records import DecisionRecord
+from test_zenoh_gateway import Client, write_config
+
+pytestmark = [pytest.mark.network, pytest.mark.slow]
+
+
+def start_gateway(config: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "roverguard.gateway.cli",
+            "gateway",
+            "--config",
+            str(config),
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+
+
+def drive(client: Client, seconds: float) -> None:
+    east = 30.0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        east += 0.04
+        client.state(east)
+        client.setpoint(a=0.1)
+        time.sleep(0.02)
+
+
+def test_sigterm_sends_fallback_and_closes_the_log(tmp_path: Path) -> None:
+    port = free_port()
+    proc = start_gateway(write_config(tmp_path, port))
+    client = None
+    try:
+        client = Client(port)
+        assert wait_for(
+            lambda: (client.state(30.0), client.setpoint(), bool(client.commands))[2], timeout=15
+        )
+        drive(client, 0.5)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=15) == 0
+        assert wait_for(lambda: client.commands[-1][1].reason != "accepted", timeout=2)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if client is not None:
+            client.close()
+    log = next((tmp_path / "logs").glob("*.mcap"))
+    with log.open("rb") as stream:
+        make_reader(stream).get_summary()  # a finished, valid MCAP
+    decisions = [
+        e.envelope.record
+        for e in open_log(log, {"/decision": DecisionRecord})
+        if e.topic == "/decision"
+    ]
+    assert decisions[-1].kind == "shutdown"
+    assert verify_chain(log) is None
+
+
+def test_kill_9_then_recover(tmp_path: Path) -> None:
+    port = free_port()
+    proc = start_gateway(write_config(tmp_path, port))
+    client = None
+    try:
+        client = Client(port)
+        assert wait_for(
+            lambda: (client.state(30.0), client.setpoint(), bool(client.commands))[2], timeout=15
+        )
+        drive(client, 2.5)
+        killed_at = time.monotonic_ns()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        with client.lock:
+            seen = [(t, c) for t, c in client.commands]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if client is not None:
+            client.close()
+    torn = next((tmp_path / "logs").glob("*.mcap"))
+    assert is_torn(torn)
+    out = tmp_path / "recovered.mcap"
+    report = recover(torn, out)
+    assert report.records > 0
+    with out.open("rb") as stream:
+        make_reader(stream).get_summary()
+    assert verify_chain(out) is None
+    logged = {
+        e.envelope.record.seq
+        for e in open_log(out, {"/decision": DecisionRecord})
+        if e.topic == "/decision"
+    }
+    older = [c for t, c in seen if killed_at - t > 1_000_000_000]
+    assert len(older) > 30
+    missing = [c.decision_seq for c in older if c.decision_seq not in logged]
+    assert not missing, f"decisions older than 1 s lost: {missing[:10]}"
+    # The CLI command the torn-file error names works too.
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "roverguard.gateway.cli",
+            "recover",
+            str(torn),
+            "-o",
+            str(tmp_path / "cli.mcap"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "recovered" in result.stdout
