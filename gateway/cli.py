@@ -138,6 +138,89 @@ def verify(
     typer.echo("chain intact")
 
 
+@app.command()
+def demo(
+    out: Annotated[
+        Path, typer.Option("--out", help="directory for logs, plans and the picture")
+    ] = Path("roverguard-demo"),
+    budget: Annotated[float, typer.Option("--budget", help="seconds of driving at most")] = 45.0,
+    time_scale: Annotated[
+        float,
+        typer.Option("--time-scale", help="run the worlds this many times faster (model-exact)"),
+    ] = 2.0,
+    controller: Annotated[
+        str, typer.Option("--controller", help="BB, PD1, PD2, PD3, liveness")
+    ] = "PD3",
+    vehicle: Annotated[str, typer.Option("--vehicle", help="ideal or bicycle")] = "ideal",
+    worlds: Annotated[str, typer.Option("--worlds", help="comma-separated: rect,turns,clover")] = (
+        "rect,turns,clover"
+    ),
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress display")] = False,
+) -> None:
+    """Gateway + simulated vehicles + PD controllers over Zenoh on 127.0.0.1, all three
+    worlds at once; then the audit summary and a PNG of the trajectories. Exit 0 only if
+    there was no safety violation."""
+    from roverguard.sim.demo import run_demo
+
+    result = run_demo(
+        out,
+        worlds=tuple(w.strip() for w in worlds.split(",") if w.strip()),
+        controller=controller,
+        vehicle_kind=vehicle,
+        time_scale=time_scale,
+        budget_s=budget,
+        progress=not quiet,
+    )
+    typer.echo(result.summary)
+    for line in _audit_lines(out / "logs"):
+        typer.echo(line)
+    if result.picture is not None:
+        typer.echo(f"picture: {result.picture}")
+    else:
+        typer.echo("picture: skipped (install the plot extra: pip install 'roverguard[plot]')")
+    raise typer.Exit(1 if result.violations else 0)
+
+
+def _audit_lines(logs: Path) -> list[str]:
+    """The audit's verdict on the demo's logs (empty if the audit is unavailable)."""
+    try:
+        from roverguard.gateway.audit import summary_lines
+    except ImportError:
+        return []
+    return summary_lines(sorted(logs.glob("*.mcap")))
+
+
+sim_app = typer.Typer(no_args_is_help=True, help="Simulation: the paper's study in-process.")
+app.add_typer(sim_app, name="sim")
+
+
+@sim_app.command("study")
+def sim_study(
+    worlds: Annotated[str, typer.Option(help="comma-separated worlds")] = "rect,turns,clover",
+    controllers: Annotated[
+        str, typer.Option(help="comma-separated controllers")
+    ] = "BB,PD1,PD2,PD3,liveness",
+    seeds: Annotated[str, typer.Option(help="comma-separated seeds")] = "1,2,3",
+    vehicle: Annotated[str, typer.Option(help="bicycle or ideal")] = "bicycle",
+    csv: Annotated[Path | None, typer.Option(help="write the table as CSV here")] = None,
+    markdown: Annotated[Path | None, typer.Option(help="write the table as Markdown here")] = None,
+) -> None:
+    """Every world x controller x seed, in-process: the paper's Table II, measured."""
+    from roverguard.sim.study import study_main
+
+    typer.echo(
+        study_main(
+            tuple(worlds.split(",")),
+            tuple(controllers.split(",")),
+            tuple(int(s) for s in seeds.split(",")),
+            vehicle,
+            processes=2,
+            csv_path=csv,
+            markdown_path=markdown,
+        )
+    )
+
+
 def main() -> None:
     app()
 

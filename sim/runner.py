@@ -154,7 +154,7 @@ class RunResult:
         return self.goal_violations + self.annulus_violations
 
 
-class _TruthTracker:
+class TruthTracker:
     """Follows the plan on ground truth (first successors), independent of the
     controller and the engine; checks the safety property of MODEL.md "Theorems"."""
 
@@ -215,7 +215,7 @@ class _TruthTracker:
 
 
 @dataclass(frozen=True)
-class _DecisionCircle:
+class DecisionCircle:
     """The circle (k != 0) or line (k = 0) a decision drives, through the sensed pose it
     was made at, tangent to its heading (MODEL.md "Plant")."""
 
@@ -278,7 +278,7 @@ def run(
     end_ns = _period_ns(settings.max_sim_time_s)
     stuck_ns = _period_ns(settings.stuck_after_s)
 
-    tracker = _TruthTracker(plan, params.eps)
+    tracker = TruthTracker(plan, params.eps)
     next_sensor = next_tick = next_control = next_check = next_trajectory = 0
     latest: StateSample | None = None
     sensor_seq = 0
@@ -288,7 +288,7 @@ def run(
     truth = vehicle.truth()
     previous_position = (truth.east, truth.north)
 
-    circle: _DecisionCircle | None = None
+    circle: DecisionCircle | None = None
     outside_annulus = False
 
     def apply(command: Command | None, record: DecisionRecord) -> None:
@@ -299,7 +299,7 @@ def run(
             circle = (
                 None
                 if sensed is None
-                else _DecisionCircle(sensed.east, sensed.north, sensed.psi, command.k)
+                else DecisionCircle(sensed.east, sensed.north, sensed.psi, command.k)
             )
             result.decisions += 1
             if command.source == "fallback":
