@@ -29,7 +29,8 @@ class ZenohConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # A Zenoh JSON5 configuration file merged *under* the settings above: mode,
     # scouting and (when non-empty) connect/listen above win over the file's.
     config_file: str = ""
-    # One line ``user:password``: this session's identity for the router's ACL.
+    # One line ``user:password``: this session's identity for the router's ACL; with
+    # mode "router", the accepted identities, one ``user:password`` line each.
     usrpwd_file: str = ""
     # TLS: the CA that signs the router's (and peers') certificates, and this
     # session's own certificate and private key (mutual TLS when both are given).
