@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Literal
 
 import msgspec
@@ -49,15 +50,13 @@ def session_config(
     return conf
 
 
-def open_session(config: ZenohConfig) -> zenoh.Session:
-    return zenoh.open(
-        session_config(
-            mode=config.mode,
-            connect=list(config.connect),
-            listen=list(config.listen),
-            multicast_scouting=config.multicast_scouting,
-        )
-    )
+def open_session(config: ZenohConfig, *, base_dir: str | Path | None = None) -> zenoh.Session:
+    """A session from our config: endpoints, scouting off, and the security settings
+    (TLS, user-password identity, access control) of adapters/zenoh_security.py."""
+    # Imported here: zenoh_security builds on session_config from this module.
+    from roverguard.adapters.zenoh_security import build_config
+
+    return zenoh.open(build_config(config, base_dir=base_dir))
 
 
 class Codec:
@@ -106,6 +105,7 @@ class ZenohBridge:
         *,
         session: zenoh.Session | None = None,
         on_plan: Callable[[bytes], str | None] | None = None,
+        base_dir: Path | None = None,
     ) -> None:
         self.config = config
         self.vehicle = vehicle
@@ -114,6 +114,7 @@ class ZenohBridge:
         self._own_session = session is None
         self._session = session
         self._on_plan = on_plan
+        self._base_dir = base_dir
         self._port: GatewayPort | None = None
         self._declared: list[Any] = []
         self._command_pub: Any = None
@@ -124,7 +125,7 @@ class ZenohBridge:
     def start(self, port: GatewayPort) -> None:
         self._port = port
         if self._session is None:
-            self._session = open_session(self.config)
+            self._session = open_session(self.config, base_dir=self._base_dir)
         session = self._session
         self._command_pub = session.declare_publisher(
             self.keys["command"],

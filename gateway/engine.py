@@ -11,6 +11,8 @@ Rules, in the order they are applied to a setpoint (any failure rejects it):
 2. it names another vehicle                                      -> ``vehicle``
 3. its own stamp is older than ``max_setpoint_age_s``            -> ``stale``
 4. its stamp is ahead of our wall clock by > ``max_clock_skew_s`` -> ``future``
+4a. its stamp is not newer than the newest setpoint already screened (a duplicate, a
+   replay or a reordered packet)                                -> ``out-of-order``
 5. no state sample, or the newest is older than ``max_state_age_s`` -> ``no-state`` / ``state-stale``
 6. the waypoint it names is neither the current target nor a successor in the plan -> ``out-of-plan``
 7. the controller monitor, Feas and Go at the sensed speed, on the box of the relative
@@ -139,6 +141,7 @@ class Engine:
         self._last_decision_mono: int | None = None
         self._last_accepted_k = 0.0
         self._named_successor: str | None = None
+        self._newest_setpoint_ns: int | None = None
         self._seq = 0
         self._state_seq = 0
         self._command_seq = 0
@@ -340,6 +343,9 @@ class Engine:
             return "stale"
         if -age_ns > config.max_clock_skew_s * 1e9:
             return "future"
+        if self._newest_setpoint_ns is not None and setpoint.stamp_ns <= self._newest_setpoint_ns:
+            return "out-of-order"
+        self._newest_setpoint_ns = setpoint.stamp_ns
         sensed = self._sensed
         if sensed is None:
             return "no-state"

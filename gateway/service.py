@@ -155,7 +155,11 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
             gateway.replace_plan(new_plan, plan_record(new_plan, Path("zenoh:plan"), data))
             return None
 
-        service.adapters.append(ZenohBridge(config.zenoh, config.engine.vehicle, on_plan=on_plan))
+        service.adapters.append(
+            ZenohBridge(
+                config.zenoh, config.engine.vehicle, on_plan=on_plan, base_dir=config_path.parent
+            )
+        )
     if config.mavlink is not None and config.mavlink.enabled:
         from roverguard.adapters.mavlink_bridge import MavlinkBridge
 

@@ -84,7 +84,8 @@ class Rig:
         sp = Setpoint(
             vehicle=vehicle,
             seq=self.seq,
-            stamp_ns=self.wall + round(stamp_offset_ms * MS),
+            # + seq ns: successive setpoints at one fake instant stay in order.
+            stamp_ns=self.wall + round(stamp_offset_ms * MS) + self.seq,
             waypoint=waypoint or self.engine.current_waypoint,
             k=k,
             a=a,
@@ -294,3 +295,16 @@ def test_every_setpoint_gets_exactly_one_decision_with_increasing_seq() -> None:
     assert seqs == list(range(1, 51))
     status = rig.engine.status()
     assert status.decisions == 50 and status.accepted + status.fallbacks == 50
+
+
+def test_duplicates_replays_and_reordered_setpoints_are_rejected() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0)
+    first = Setpoint(vehicle="r1", seq=1, stamp_ns=rig.wall, waypoint="b", k=0.0, a=0.1)
+    assert rig.engine.on_setpoint(first, rig.now()).record.outcome == "accepted"
+    assert rig.engine.on_setpoint(first, rig.now()).record.reasons[0] == "out-of-order"
+    rig.advance(5)
+    older = Setpoint(vehicle="r1", seq=2, stamp_ns=rig.wall - 10 * MS, waypoint="b", k=0.0, a=0.1)
+    assert rig.engine.on_setpoint(older, rig.now()).record.reasons[0] == "out-of-order"
+    newer = Setpoint(vehicle="r1", seq=3, stamp_ns=rig.wall, waypoint="b", k=0.0, a=0.1)
+    assert rig.engine.on_setpoint(newer, rig.now()).record.outcome == "accepted"
