@@ -1,0 +1,213 @@
+"""The audit report of ``roverguard audit`` (``--json``): one Struct per part, with its
+JSON Schema (:func:`audit_json_schema`).
+
+What each part answers (MODEL.md section in brackets):
+  * ``FileReport``, ``ChainReport``, ``GapReport``: is the log whole, untampered and
+    complete (the decision log's hash chain and gap records, ``roverguard.schemas.log``);
+  * ``ReverifyReport``: does every recorded verdict agree with the controller monitor
+    recomputed from the recorded inputs ["Controller monitor", "Arithmetic"];
+  * ``CommandReport``: was every command sent the accepted setpoint or the fallback the
+    model defines for that state ["Fallback"];
+  * ``TimingReport``: did a decision follow at least every T, and did the clocks behave
+    ["Plant", t <= T];
+  * ``Stats``: the shape of the paper's Table II ["Reference settings"].
+
+Units: times in seconds (``_s``), speeds in m/s, shares in percent (``_pct``).
+
+Schema evolution (old reports must still decode): fields are only added, with defaults;
+never renamed, retyped or removed; ``REPORT_FORMAT`` changes only if a meaning changes.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import msgspec
+
+REPORT_FORMAT = "roverguard-audit/1"
+
+Count = Annotated[int, msgspec.Meta(ge=0)]
+Percent = Annotated[float, msgspec.Meta(ge=0.0, le=100.0)]
+SeqRange = tuple[int, int]
+
+FindingKind = Literal[
+    "torn",  # the file has no summary (crash); recover it first
+    "unreadable",  # not an MCAP decision log, or a record that does not decode
+    "chain",  # the hash chain is broken, or could not be checked
+    "gap",  # sequence numbers missing (declared by gap records or not)
+    "missing-file",  # a rotated file of the run is absent
+    "unsound-accept",  # recorded accepted, the monitor rejects: the headline failure
+    "verdict-mismatch",  # recorded rejected by the monitor, but the monitor accepts
+    "command-mismatch",  # the command sent is neither the setpoint nor the fallback
+    "unchecked-command",  # the fallback could not be recomputed (no plan, unknown waypoint)
+    "T-breach",  # more than T between two decisions
+    "clock",  # a clock went backwards, or wall and monotonic time disagree
+]
+
+FAILING_KINDS: frozenset[str] = frozenset(
+    {"torn", "unreadable", "chain", "gap", "missing-file", "unsound-accept", "command-mismatch"}
+)
+"""Findings that make ``roverguard audit`` exit non-zero."""
+STRICT_KINDS: frozenset[str] = frozenset({"T-breach"})
+"""Findings that also make it exit non-zero with ``--strict``."""
+
+
+class Finding(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """One problem found, where it is, and what it means."""
+
+    kind: FindingKind
+    file: str
+    seq: int | None = None
+    message: str
+
+
+class FileReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """One MCAP file of a run."""
+
+    path: str
+    run_id: str
+    file_index: int
+    torn: bool = False
+    recover_command: str | None = None  # the command that makes a torn file readable
+    messages: Count = 0
+    first_seq: int | None = None
+    last_seq: int | None = None
+
+
+class ChainReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The hash chain across the run's files; ``following_*`` describe what comes after
+    the first broken link: how many records, how many of them still chain onto their
+    stored predecessor (a single altered record leaves the rest consistent), and the
+    seqs of further breaks (the first few)."""
+
+    status: Literal["intact", "broken", "unverified"]
+    keyed: bool  # the log declares a keyed chain
+    key_given: bool
+    break_seq: int | None = None
+    break_topic: str | None = None
+    break_file: str | None = None
+    break_position: int | None = None
+    reason: str | None = None
+    following_records: Count = 0
+    following_consistent: Count = 0
+    following_breaks: list[int] = msgspec.field(default_factory=list)
+
+
+class GapReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Holes in the run's sequence numbers, and the gap records that declare them."""
+
+    holes: list[SeqRange] = msgspec.field(default_factory=list)
+    declared: list[SeqRange] = msgspec.field(default_factory=list)
+    undeclared: list[SeqRange] = msgspec.field(default_factory=list)
+    gap_records: Count = 0
+    missing: Count = 0
+
+
+class ReverifyReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Every monitored decision recomputed: points with the vectorised interval filter
+    and the exact evaluator for undecided rows; boxes (dxy or dv > 0) as boxes, with the
+    engine's own box evaluator for undecided rows (unknown counts as failed)."""
+
+    checked: Count = 0
+    points: Count = 0
+    boxes: Count = 0
+    exact_rows: Count = 0  # point rows the interval filter left to the exact evaluator
+    box_rows_rechecked: Count = 0  # box rows left to the scalar box evaluator
+    unsound_accepts: Count = 0
+    unverifiable_accepts: Count = 0  # accepted without recorded inputs: counted unsound
+    rejected_but_admissible: Count = 0
+    decode_s: float = 0.0
+    verify_s: float = 0.0
+
+
+class CommandReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Every command checked against the accepted setpoint or the defined fallback."""
+
+    accepted_checked: Count = 0
+    fallback_checked: Count = 0
+    mismatches: Count = 0
+    unchecked: Count = 0
+    by_reason: dict[str, int] = msgspec.field(default_factory=dict)
+
+
+class TimingReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Intervals between decisions (monotonic), ages, watchdog and clock behaviour."""
+
+    T_s: float | None = None
+    max_interval_s: float = 0.0
+    T_breaches: Count = 0
+    max_setpoint_age_s: float | None = None
+    max_state_age_s: float | None = None
+    watchdog_fallbacks: Count = 0
+    mono_backwards: Count = 0
+    wall_backwards: Count = 0
+    clock_disagreements: Count = 0
+    max_clock_disagreement_s: float = 0.0
+
+
+class Stats(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Table II of the paper: counts (summable across runs) and the shares built from
+    them. ``ctrl_failures``: decisions whose recomputed controller monitor failed;
+    ``plant_failures``: state samples whose recorded plant monitor failed."""
+
+    decisions: Count = 0
+    accepted: Count = 0
+    ctrl_failures: Count = 0
+    plant_checks: Count = 0
+    plant_failures: Count = 0
+    duration_s: float = 0.0
+    fallback_time_s: float = 0.0
+    speed_sum: float = 0.0
+    speed_samples: Count = 0
+    waypoints_reached: Count = 0
+    clause_failures: dict[str, int] = msgspec.field(default_factory=dict)
+    accepted_pct: Percent = 0.0
+    ctrl_failures_pct: Percent = 0.0
+    plant_failures_pct: Percent = 0.0
+    fallback_time_pct: Percent = 0.0
+    average_speed: float = 0.0
+
+
+class RunReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """One run (the files sharing a run id, in chain order)."""
+
+    run_id: str
+    vehicle: str
+    files: list[FileReport]
+    chain: ChainReport
+    gaps: GapReport
+    reverify: ReverifyReport
+    commands: CommandReport
+    timing: TimingReport
+    stats: Stats
+    findings: list[Finding] = msgspec.field(default_factory=list)
+    findings_total: dict[str, int] = msgspec.field(default_factory=dict)
+    plot: str | None = None
+    ok: bool = True  # no failing finding (strict findings included under --strict)
+
+
+class Summary(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Runs of one vehicle (or of the whole fleet, ``vehicle == "*"``) added up."""
+
+    vehicle: str
+    runs: Count
+    stats: Stats
+    findings_total: dict[str, int] = msgspec.field(default_factory=dict)
+    ok: bool = True
+
+
+class AuditReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The whole audit: per run, per vehicle, in total, and the exit code."""
+
+    format: Literal["roverguard-audit/1"] = "roverguard-audit/1"
+    strict: bool = False
+    runs: list[RunReport] = msgspec.field(default_factory=list)
+    vehicles: list[Summary] = msgspec.field(default_factory=list)
+    total: Summary
+    exit_code: int = 0
+
+
+def audit_json_schema() -> dict[str, Any]:
+    """The JSON Schema of :class:`AuditReport` (``msgspec.json.schema``)."""
+    schema: dict[str, Any] = msgspec.json.schema(AuditReport)
+    return schema

@@ -1,0 +1,498 @@
+"""roverguard audit: integrity, re-verification, commands, timing, fleets, pictures.
+
+Logs come from the real engine and decision log driven with a fake clock (no sockets),
+or are written record by record with the DecisionLogWriter for forged cases.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+from mcap.records import DataEnd, Header, Message
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
+from roverguard.gateway.audit import (
+    audit,
+    audit_command,
+    check_ctrl_rows,
+    compile_box_numpy,
+    relative_bounds,
+)
+from roverguard.gateway.decision_log import DecisionLogWriter
+from roverguard.gateway.engine import Clock, Engine
+from roverguard.gateway.frames import relative_waypoint
+from roverguard.gateway.model import ANNULUS, CTRL_MONITOR, steering_curvature
+from roverguard.gateway.monitor import CTRL, check_batch, check_ctrl_box
+from roverguard.gateway.plan import load_plan
+from roverguard.gateway.runtime import DECISION_TOPIC, Gateway, register_log_topics
+from roverguard.schemas.audit import AuditReport, audit_json_schema
+from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.messages import Command, Setpoint, StateSample
+from roverguard.schemas.model import ModelParams, Verdict
+from roverguard.schemas.records import DecisionRecord, RelativeBox
+
+ROOT = Path(__file__).resolve().parent.parent
+PLAN = ROOT / "sim" / "worlds" / "rect.toml"
+PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
+MS = 1_000_000
+WALL0 = 1_800_000_000 * 10**9
+MONO0 = 5_000 * MS
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.ns = 0
+        self.wall_skew = 0
+
+    def __call__(self) -> Clock:
+        return Clock(MONO0 + self.ns, WALL0 + self.ns + self.wall_skew)
+
+
+def simulate(
+    directory: Path,
+    steps: int = 300,
+    *,
+    silent: tuple[int, int] | None = None,
+    key: bytes | None = None,
+    vehicle: str = "r1",
+    rotate_bytes: int | None = None,
+    drop_at: int | None = None,
+) -> list[Path]:
+    """Drive the real engine along Rect at 50 Hz: state, then a setpoint, every 20 ms.
+    ``silent=(a, b)``: no setpoints and no watchdog from step a to b (a T breach)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    plan = load_plan(PLAN)
+    config = EngineConfig(vehicle=vehicle, params=PARAMS)
+    engine = Engine(config, plan)
+    writer = DecisionLogWriter(
+        directory,
+        stem=vehicle,
+        metadata={"config": json.dumps({"engine": msgspec.to_builtins(config)})},
+        attachments=[(PLAN.name, PLAN.read_bytes())],
+        hmac_key=key,
+        rotate_bytes=rotate_bytes,
+    )
+    register_log_topics(writer)
+    clock = FakeClock()
+    gateway = Gateway(engine, log=writer, clock=clock)
+    east, north, psi, v = 30.0, 0.0, 0.0, 0.0
+    k, a = 0.0, 0.0
+    dt = 0.02
+    for step in range(steps):
+        if drop_at is not None and step == drop_at:
+            with writer._lock:  # what write() does when its queue is full
+                seq = writer._next_seq
+                writer._next_seq += 1
+                writer._drop_locked(seq)
+        gateway.on_state(
+            StateSample(
+                vehicle=vehicle,
+                seq=step,
+                stamp_ns=clock().wall_ns,
+                east=east,
+                north=north,
+                psi=psi,
+                v=v,
+            ),
+            transport="test",
+        )
+        quiet = silent is not None and silent[0] <= step < silent[1]
+        if not quiet:
+            wp = plan.waypoint(engine.current_waypoint)
+            x, y = relative_waypoint(east, north, psi, wp.east, wp.north)
+            target = (wp.vl + wp.vh) / 2
+            proposal_a = 1.5 if v < target - 0.5 else (-1.0 if v > target + 0.5 else 0.0)
+            if step % 37 == 5:
+                proposal_a = 9.0  # outside -B <= a <= A: the monitor must reject it
+            gateway.on_setpoint(
+                Setpoint(
+                    vehicle=vehicle,
+                    seq=step,
+                    stamp_ns=clock().wall_ns,
+                    waypoint=engine.current_waypoint,
+                    k=steering_curvature(x, y),
+                    a=proposal_a,
+                ),
+                transport="test",
+            )
+            k, a = engine._in_force.k, engine._in_force.a  # type: ignore[union-attr]
+        # the plant: constant k and a for dt (MODEL.md "Plant", closed form, v >= 0)
+        s = max(0.0, v * dt + a * dt * dt / 2) if v + a * dt >= 0 else v * v / (2 * -a)
+        th = k * s
+        if k == 0.0:
+            east, north = east + s * math.cos(psi), north + s * math.sin(psi)
+        else:
+            east += (math.sin(psi + th) - math.sin(psi)) / k
+            north += (math.cos(psi) - math.cos(psi + th)) / k
+        psi += th
+        v = max(0.0, v + a * dt)
+        clock.ns += 20 * MS
+    gateway.shutdown()
+    return writer.paths
+
+
+def run_audit(paths: list[Path] | Path, **kwargs: object) -> AuditReport:
+    return audit([paths] if isinstance(paths, Path) else paths, **kwargs)  # type: ignore[arg-type]
+
+
+def copy_mcap(src: Path, dst: Path, edit: object = None) -> None:
+    """Rewrite a log with mcap's Writer; ``edit(seq, data) -> data | None`` per message."""
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        writer = Writer(fout)
+        for record in StreamReader(fin).records:
+            if isinstance(record, Header):
+                writer.start(record.profile, record.library)
+            elif isinstance(record, DataEnd):
+                break
+            elif type(record).__name__ == "Schema":
+                writer.register_schema(record.name, record.encoding, record.data)
+            elif type(record).__name__ == "Channel":
+                writer.register_channel(record.topic, record.message_encoding, record.schema_id)
+            elif type(record).__name__ == "Metadata":
+                writer.add_metadata(record.name, record.metadata)
+            elif type(record).__name__ == "Attachment":
+                writer.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                )
+            elif isinstance(record, Message):
+                data = record.data
+                if edit is not None:
+                    data = edit(json.loads(data)["seq"], data)  # type: ignore[operator]
+                    if data is None:
+                        continue
+                writer.add_message(record.channel_id, record.log_time, data, record.publish_time)
+        writer.finish()
+
+
+@pytest.fixture(scope="module")
+def clean_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    (path,) = simulate(tmp_path_factory.mktemp("clean"))
+    return path
+
+
+# ------------------------------------------------------------------ the fast evaluator
+
+
+def _random_boxes(
+    n: int, seed: int, width: float
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-5.0, 40.0, n)
+    kk = rng.uniform(-0.2, 0.2, n)
+    y = np.where(
+        rng.random(n) < 0.7, kk * x * x / 2 + rng.uniform(-1.2, 1.2, n), rng.uniform(-10, 10, n)
+    )
+    vl = rng.uniform(0.0, 6.0, n)
+    vh = vl + rng.uniform(0.0, 12.0, n)
+    v = rng.uniform(0.0, 1.3, n) * vh
+    dxy = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(0, width, n))
+    dv = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(0, width, n))
+    lo, hi = relative_bounds(x, y, v, dxy, dv)
+    lo.update(k=kk, a=rng.uniform(-2.0, 4.0, n), vl=vl, vh=vh)
+    return lo, hi
+
+
+def test_fast_filter_equals_check_batch_on_points() -> None:
+    rng = np.random.default_rng(3)
+    n = 20_000
+    cols = {
+        "x": rng.uniform(-5.0, 40.0, n),
+        "y": rng.uniform(-10.0, 10.0, n),
+        "v": rng.uniform(0.0, 20.0, n),
+        "k": rng.uniform(-0.5, 0.5, n),
+        "a": rng.uniform(-2.0, 4.0, n),
+        "vl": rng.uniform(0.0, 8.0, n),
+        "vh": rng.uniform(0.0, 20.0, n),
+    }
+    # boundary cases: exactly on Go.range, Go.brake, Ann.curvature and the limits
+    cols["a"][:500] = -1.5
+    cols["a"][500:1000] = -cols["v"][500:1000] / 0.1
+    cols["k"][1000:1500] = 1.0
+    cols["vh"][1500:2000] = cols["vl"][1500:2000] + 0.35
+    cols["v"][2000:2500] = cols["vh"][2000:2500]
+    params = {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}
+    reference = check_batch(
+        CTRL, {**cols, **{name: np.full(n, value) for name, value in params.items()}}
+    )
+    got = check_ctrl_rows(params, cols, cols)
+    assert np.array_equal(got.clause_ok, reference.clause_ok)
+    assert got.box_rows == 0
+
+
+@pytest.mark.parametrize(
+    "params", [(3.5, 1.5, 0.1, 1.0), (1.0, 3.0, 0.05, 0.3), (0.1, 0.1, 1 / 3, 2.5)]
+)
+def test_fast_filter_equals_the_engine_box_evaluator(params: tuple[float, ...]) -> None:
+    A, B, T, eps = params
+    lo, hi = _random_boxes(3000, seed=int(A * 10), width=0.5)
+    got = check_ctrl_rows({"A": A, "B": B, "T": T, "eps": eps}, lo, hi)
+    model = ModelParams(A=A, B=B, T=T, eps=eps)
+    names = [clause.name for clause in CTRL_MONITOR.clauses]
+    for row in range(3000):
+        boxes = {
+            name: (float(lo[name][row]), float(hi.get(name, lo[name])[row]))
+            for name in ("x", "y", "v")
+        }
+        boxes.update({name: (float(lo[name][row]),) * 2 for name in ("k", "a", "vl", "vh")})
+        verdict = check_ctrl_box(model, boxes)
+        assert list(got.clause_ok[:, row]) == [name not in verdict.failed for name in names], row
+
+
+def test_fast_filter_is_sound_and_counts_undecided() -> None:
+    """Certainly-true rows hold at the box corners in exact arithmetic; undecided point
+    rows go to the exact evaluator."""
+    from roverguard.gateway.evaluate import compile_exact
+
+    lo, hi = _random_boxes(2000, seed=9, width=1e-9)
+    program = compile_box_numpy(
+        CTRL_MONITOR, {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}, ("k", "a", "vl", "vh")
+    )
+    certain_t, certain_f = program.function(lo, hi)
+    assert not (certain_t & certain_f).any()
+    exact = compile_exact(CTRL_MONITOR)
+    for row in range(0, 2000, 7):
+        for corner in ("lo", "hi"):
+            pick = lo if corner == "lo" else hi
+            values = [
+                float(pick[n][row])
+                if n in ("x", "y", "v")
+                else float(lo[n][row])
+                if n in lo
+                else {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}[n]
+                for n in CTRL_MONITOR.inputs
+            ]
+            truths, _ = exact(values)
+            for c, truth in enumerate(truths):
+                if certain_t[c, row]:
+                    assert truth
+                if certain_f[c, row]:
+                    assert not truth
+    # the annulus monitor compiles from the same trees
+    ann = compile_box_numpy(ANNULUS, {"eps": 1.0}, ("k",))
+    t, f = ann.function(
+        {"x": np.array([10.0]), "y": np.array([0.0]), "k": np.array([0.0])},
+        {"x": np.array([10.0]), "y": np.array([0.0])},
+    )
+    assert t.all() and not f.any()
+
+
+# ------------------------------------------------------------------ whole logs
+
+
+def test_clean_log_passes(clean_log: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    report = run_audit(clean_log)
+    (run,) = report.runs
+    assert report.exit_code == 0 and run.ok, run.findings
+    assert run.chain.status == "intact"
+    assert run.reverify.checked > 200 and run.reverify.unsound_accepts == 0
+    assert run.reverify.boxes == run.reverify.checked  # the engine always checks boxes
+    assert run.commands.mismatches == 0 and run.commands.unchecked == 0
+    assert run.commands.fallback_checked > 0  # a = 9 proposals were replaced
+    assert run.stats.ctrl_failures > 0 and run.stats.clause_failures.get("Go.range", 0) > 0
+    assert run.timing.T_breaches == 0
+    assert run.stats.decisions == run.commands.accepted_checked + run.commands.fallback_checked
+    assert run.stats.average_speed > 0
+    assert audit_command([clean_log], False, False, None, None) == 0
+    out = capsys.readouterr().out
+    assert "PASS" in out and "Table II" in out
+
+
+def test_json_report_validates_against_its_schema(
+    clean_log: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert audit_command([clean_log], True, True, None, None) == 0
+    text = capsys.readouterr().out
+    report = msgspec.json.decode(text, type=AuditReport)
+    assert report.total.stats.decisions == report.runs[0].stats.decisions
+    schema = audit_json_schema()
+    assert schema["$ref"].endswith("/AuditReport")
+    assert "Finding" in schema["$defs"]
+
+
+def test_altered_record_is_found_at_its_link(clean_log: Path, tmp_path: Path) -> None:
+    target = 57
+
+    def edit(seq: int, data: bytes) -> bytes:
+        if seq == target:
+            assert b'"v":' in data
+            return data.replace(b'"v":', b'"v":1', 1)
+        return data
+
+    tampered = tmp_path / "tampered.mcap"
+    copy_mcap(clean_log, tampered, edit)
+    report = run_audit(tampered)
+    run = report.runs[0]
+    assert report.exit_code == 1
+    assert run.chain.status == "broken" and run.chain.break_seq == target
+    assert run.chain.break_position == target  # messages are in seq order in the file
+    assert run.chain.following_records > 0
+    # only one record was altered: every later record still chains onto its stored
+    # predecessor, so the alteration is isolated to that one link
+    assert run.chain.following_consistent == run.chain.following_records
+    assert run.chain.following_breaks == []
+    assert any(f.kind == "chain" and f.seq == target for f in run.findings)
+
+
+def test_keyed_chain(tmp_path: Path) -> None:
+    key = b"s" * 32
+    paths = simulate(tmp_path / "k", steps=40, key=key)
+    assert run_audit(paths, key=key).exit_code == 0
+    no_key = run_audit(paths)
+    assert no_key.exit_code == 1 and no_key.runs[0].chain.status == "unverified"
+    wrong = run_audit(paths, key=b"w" * 32).runs[0].chain
+    assert wrong.status == "broken" and wrong.break_seq == 0
+
+
+def _record(
+    seq: int, *, a: float, outcome: str, command_a: float | None = None, k: float = 0.0
+) -> DecisionRecord:
+    state = StateSample(
+        vehicle="r1", seq=seq, stamp_ns=WALL0 + seq * 20 * MS, east=30.0, north=0.0, psi=0.0, v=5.0
+    )
+    setpoint = Setpoint(
+        vehicle="r1", seq=seq, stamp_ns=WALL0 + seq * 20 * MS, waypoint="s_mid", k=k, a=a
+    )
+    relative = RelativeBox(x=90.0, y=0.0, vl=8.0, vh=18.0, v=5.0, dxy=1e-12)
+    mono = MONO0 + seq * 20 * MS
+    source = "accepted" if outcome == "accepted" else "fallback"
+    command = Command(
+        vehicle="r1",
+        seq=seq + 1,
+        decision_seq=seq + 1,
+        source=source,
+        reason=source,
+        waypoint="s_mid",
+        k=k,
+        a=a if command_a is None else command_a,
+        v_target=5.0,
+        decided_ns=mono,
+        valid_until_ns=mono + 100 * MS,
+        valid_until_wall_ns=WALL0 + seq * 20 * MS + 100 * MS,
+    )
+    return DecisionRecord(
+        seq=seq + 1,
+        vehicle="r1",
+        kind="setpoint",
+        decided_mono_ns=mono,
+        decided_wall_ns=WALL0 + seq * 20 * MS,
+        setpoint=setpoint,
+        state=state,
+        state_received_mono_ns=mono,
+        current_waypoint="s_mid",
+        waypoint="s_mid",
+        params=PARAMS,
+        relative=relative,
+        verdict=Verdict(ok=outcome == "accepted"),
+        outcome=outcome,
+        reasons=() if outcome == "accepted" else ("monitor", "brake-steer"),  # type: ignore[arg-type]
+        command=command,
+    )
+
+
+def _write(directory: Path, records: list[DecisionRecord]) -> Path:
+    directory.mkdir()
+    writer = DecisionLogWriter(
+        directory, stem="forged", attachments=[(PLAN.name, PLAN.read_bytes())]
+    )
+    register_log_topics(writer)
+    for record in records:
+        writer.write(DECISION_TOPIC, record, record.decided_wall_ns)
+    writer.close()
+    return writer.paths[0]
+
+
+def test_forged_accept_is_an_unsound_accept(tmp_path: Path) -> None:
+    good = [_record(i, a=0.5, outcome="accepted") for i in range(5)]
+    forged = _record(5, a=9.0, outcome="accepted")  # a > A: the model rejects it
+    path = _write(tmp_path / "f", [*good, forged])
+    run = run_audit(path).runs[0]
+    assert run.chain.status == "intact"  # written by the real writer: only the audit sees it
+    assert run.reverify.unsound_accepts == 1
+    (finding,) = [f for f in run.findings if f.kind == "unsound-accept"]
+    assert finding.seq == forged.seq and "Go.range" in finding.message
+    assert audit_command([path], True, False, None, None) == 1
+
+
+def test_command_neither_setpoint_nor_fallback_is_flagged(tmp_path: Path) -> None:
+    records = [
+        _record(0, a=0.5, outcome="accepted"),
+        _record(1, a=0.5, outcome="accepted", command_a=0.6),  # sent other than accepted
+        _record(2, a=9.0, outcome="rejected", command_a=1.0),  # "fallback" that accelerates
+        _record(3, a=9.0, outcome="rejected", command_a=-1.5),  # the defined fallback
+    ]
+    path = _write(tmp_path / "c", records)
+    run = run_audit(path).runs[0]
+    bad = sorted(f.seq for f in run.findings if f.kind == "command-mismatch")
+    assert bad == [2, 3]
+    assert run.commands.fallback_checked == 2 and run.reverify.unsound_accepts == 0
+    assert run_audit(path).exit_code == 1
+
+
+def test_torn_log_is_named_with_the_recover_command(clean_log: Path, tmp_path: Path) -> None:
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(clean_log.read_bytes()[: clean_log.stat().st_size // 2])
+    report = run_audit(torn)
+    run = report.runs[0]
+    assert report.exit_code == 1 and run.files[0].torn
+    assert run.files[0].recover_command == f"roverguard recover {torn}"
+    assert any(f.kind == "torn" and f"roverguard recover {torn}" in f.message for f in run.findings)
+
+
+def test_gap_is_reported(tmp_path: Path) -> None:
+    paths = simulate(tmp_path / "g", steps=30, drop_at=10)
+    run = run_audit(paths).runs[0]
+    assert run.chain.status == "intact"  # the hole is declared by a gap record
+    assert run.gaps.gap_records == 1 and run.gaps.missing == 1 and not run.gaps.undeclared
+    assert any(f.kind == "gap" for f in run.findings)
+    assert run_audit(paths).exit_code == 1
+    # a record removed after the fact: an undeclared hole and a broken chain
+    cut = tmp_path / "cut.mcap"
+    copy_mcap(paths[0], cut, lambda seq, data: None if seq == 20 else data)
+    cut_run = run_audit(cut).runs[0]
+    assert cut_run.gaps.undeclared == [(20, 20)] and cut_run.chain.status == "broken"
+
+
+def test_T_breach_fails_only_with_strict(tmp_path: Path) -> None:
+    paths = simulate(tmp_path / "t", steps=60, silent=(20, 30))
+    plain, strict = run_audit(paths), run_audit(paths, strict=True)
+    assert plain.runs[0].timing.T_breaches == 1
+    assert plain.runs[0].timing.max_interval_s == pytest.approx(0.22)
+    assert plain.exit_code == 0 and strict.exit_code == 1
+    assert any(f.kind == "T-breach" for f in strict.runs[0].findings)
+
+
+def test_fleet_groups_rotated_files_and_sums_per_vehicle(tmp_path: Path) -> None:
+    rotated = simulate(tmp_path / "fleet" / "a", steps=200, rotate_bytes=8192, vehicle="r1")
+    assert len(rotated) > 1
+    simulate(tmp_path / "fleet" / "b", steps=50, vehicle="r2")
+    for path in (tmp_path / "fleet").glob("*/*.mcap"):
+        shutil.move(path, tmp_path / "fleet" / path.name)
+    report = audit([tmp_path / "fleet"])
+    assert report.exit_code == 0, [r.findings for r in report.runs]
+    assert sorted(len(r.files) for r in report.runs) == [1, len(rotated)]
+    assert [v.vehicle for v in report.vehicles] == ["r1", "r2"]
+    assert report.total.stats.decisions == sum(r.stats.decisions for r in report.runs)
+    # one rotated file missing: reported, and the run fails
+    missing = sorted((tmp_path / "fleet").glob("r1-*.mcap"))[1]
+    missing.unlink()
+    broken = audit([str(tmp_path / "fleet" / "r1-*.mcap")])
+    assert broken.exit_code == 1
+    assert "missing-file" in broken.runs[0].findings_total
+
+
+def test_plot_is_written(clean_log: Path, tmp_path: Path) -> None:
+    out = tmp_path / "audit.png"
+    assert audit_command([clean_log], False, False, out, None) == 0
+    assert out.stat().st_size > 10_000
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_no_such_file_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert audit_command([tmp_path / "nope.mcap"], False, False, None, None) == 2
+    assert "nope.mcap: no such file" in capsys.readouterr().err
