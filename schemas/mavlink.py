@@ -1,10 +1,27 @@
-"""Configuration of the MAVLink bridge (adapters/mavlink_bridge.py)."""
+"""Configuration and status of the MAVLink bridge (adapters/mavlink_bridge.py).
+
+Schema evolution: fields are only added, always with a default, never renamed, retyped
+or removed. The config forbids unknown fields, so a typo is an error naming the field.
+"""
 
 from __future__ import annotations
 
-from typing import Annotated
+import math
+import re
+from typing import Annotated, Literal
 
 import msgspec
+
+SystemId = Annotated[int, msgspec.Meta(ge=1, le=255, description="MAVLink system id")]
+ComponentId = Annotated[int, msgspec.Meta(ge=0, le=255, description="MAVLink component id")]
+PositiveSeconds = Annotated[float, msgspec.Meta(gt=0.0, le=60.0, description="seconds")]
+NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
+
+# pymavlink connection strings the bridge accepts: UDP/TCP on host:port, or a serial
+# device path (its baud rate in ``baud``).
+_CONNECTION = re.compile(r"^(?:(?:udpin|udpout|udp|tcp|tcpin):[^:\s]+:\d{1,5}|/dev/\S+|COM\d+)$")
+# ArduPilot Rover HOLD (4) and GUIDED (15); PX4 OFFBOARD (main mode 6 << 16).
+DEFAULT_ALLOWED_MODES = (4, 15, 6 << 16)
 
 
 class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -17,3 +34,92 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     enabled: bool = True
     # Speed that SET_ATTITUDE_TARGET thrust +-1 stands for (ArduPilot Rover WP_SPEED), m/s.
     wp_speed: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
+    # Baud rate of a serial link (either side).
+    baud: Annotated[int, msgspec.Meta(gt=0)] = 115200
+    # Controller system ids whose messages are accepted; empty = any. Others: filtered.
+    controller_system_ids: list[SystemId] = msgspec.field(default_factory=list)
+    # The flight controller's system and component id; None = learned from the first
+    # autopilot HEARTBEAT on the vehicle link (setpoints are rejected until then).
+    vehicle_system_id: SystemId | None = None
+    vehicle_component_id: ComponentId = 1
+    # The gateway's own ids, for the messages it originates (setpoints it sends, its
+    # HEARTBEAT on the vehicle link). 191 = MAV_COMP_ID_ONBOARD_COMPUTER.
+    gateway_system_id: SystemId = 240
+    gateway_component_id: ComponentId = 191
+    # Velocity-only and heading targets: the turn rate the vehicle would use to reach
+    # the target heading, psi_dot = heading_gain * heading error (ArduPilot's steering
+    # angle P gain), 1/s.
+    heading_gain: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 2.0
+    # Frame of the velocity setpoints the gateway sends: body_ned (vx = forward speed;
+    # correct on ArduPilot and PX4 whatever the heading) or local_ned (velocity along the
+    # heading in NED; ArduPilot reads a negative vx as reverse, see the bridge docstring).
+    command_frame: Literal["body_ned", "local_ned"] = "body_ned"
+    # Custom modes a controller may switch to (SET_MODE, MAV_CMD_DO_SET_MODE).
+    allowed_custom_modes: list[int] = msgspec.field(
+        default_factory=lambda: list(DEFAULT_ALLOWED_MODES)
+    )
+    # Further controller -> vehicle message names to relay (default-deny otherwise).
+    relay_extra: list[str] = msgspec.field(default_factory=list)
+    # Where the state comes from: LOCAL_POSITION_NED + ATTITUDE, or ODOMETRY.
+    state_source: Literal["local_position_ned", "odometry"] = "local_position_ned"
+    # LOCAL_POSITION_NED is paired with an ATTITUDE at most this old.
+    max_attitude_age_s: PositiveSeconds = 0.1
+    # Sensing error bounds written into each StateSample (half-widths, m and m/s).
+    pos_err_m: NonNegative = 0.0
+    v_err_mps: NonNegative = 0.0
+    # The gateway's HEARTBEAT period on the vehicle link, s.
+    heartbeat_period_s: PositiveSeconds = 1.0
+    # Receive threads wake at least this often to notice close(), s.
+    recv_timeout_s: PositiveSeconds = 0.05
+    # MAVLink 2 signing keys (issue 6): not implemented yet; setting one is an error.
+    controller_signing_key_file: str | None = None
+    vehicle_signing_key_file: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("controller", "vehicle"):
+            value = getattr(self, name)
+            if not _CONNECTION.match(value):
+                raise ValueError(
+                    f"mavlink: `{name}` must be a pymavlink connection string such as "
+                    f"udpin:127.0.0.1:14540 or /dev/ttyACM0, got {value!r}"
+                )
+        for name in ("wp_speed", "pos_err_m", "v_err_mps"):
+            value = getattr(self, name)
+            if not math.isfinite(value):
+                raise ValueError(f"mavlink: `{name}` must be a finite number, got {value!r}")
+        for mode in self.allowed_custom_modes:
+            if not 0 <= mode < 2**32:
+                raise ValueError(
+                    f"mavlink: `allowed_custom_modes` entries must be uint32, got {mode!r}"
+                )
+        for name in ("controller_signing_key_file", "vehicle_signing_key_file"):
+            if getattr(self, name) is not None:
+                raise ValueError(
+                    f"mavlink: `{name}` is set, but MAVLink signing is not implemented "
+                    "yet (issue 6); remove it"
+                )
+
+
+class LinkCounters(msgspec.Struct, frozen=True):
+    """Per-link counters (aggregated, never logged per message)."""
+
+    received: int = 0
+    relayed: int = 0
+    setpoints: int = 0
+    mapped: int = 0
+    rejected: int = 0
+    blocked: int = 0
+    filtered: int = 0
+    states: int = 0
+    sent: int = 0
+    unsent: int = 0
+
+
+class MavlinkStatus(msgspec.Struct, frozen=True):
+    """The bridge's status: both links' counters and what it learned of the vehicle."""
+
+    controller: LinkCounters
+    vehicle: LinkCounters
+    vehicle_system_id: int | None
+    vehicle_autopilot: int | None
+    running: bool

@@ -1,0 +1,581 @@
+"""MAVLink <-> model mapping: pure functions, no I/O (the bridge and the emulator use them).
+
+Frames and signs (gateway/frames.py): MAVLink's local frame is NED, its yaw is clockwise
+from north and its yaw rates are clockwise-positive (z down); the model's heading psi is
+counter-clockwise from east and k > 0 turns left, psi_dot = k v (MODEL.md "Plant"). So
+psi_dot = -r for a MAVLink yaw rate r, and a clockwise (right) turn is k < 0.
+
+Setpoints (controller -> gateway), each mapped to the model's (k, a)
+----------------------------------------------------------------------
+With ``yaw`` the sensed NED heading, ``v`` the gateway's latest sensed forward speed,
+``A``, ``B``, ``T`` the model's constants:
+
+| message / type_mask                | v_cmd (m/s)                     | psi_dot (rad/s, ccw)     |
+|------------------------------------|---------------------------------|--------------------------|
+| SET_POSITION_TARGET_LOCAL_NED,     | forward component of (vx, vy):  | -yaw_rate                |
+| velocity + yaw rate (1511; 1479    | local frames (1, 7): vx cos yaw |                          |
+| with vz used, MAVSDK body)         | + vy sin yaw; body frames (8,   |                          |
+|                                    | 9): vx                          |                          |
+| ... velocity only (3559)           | \\|(vx, vy)\\|                    | -heading_gain * e, e =   |
+|                                    |                                 | wrap(bearing(vx,vy)-yaw) |
+|                                    |                                 | (body frames: bearing is |
+|                                    |                                 | relative to the heading) |
+| ... velocity + yaw (2535)          | forward component, as 1511      | -heading_gain * e, e =   |
+|                                    |                                 | wrap(yaw_target - yaw)   |
+| SET_ATTITUDE_TARGET, yaw rate +    | wp_speed * clamp(thrust, -1, 1) | -body_yaw_rate           |
+| thrust (163; ArduPilot Rover)      |                                 |                          |
+| ... attitude + thrust (yaw rate    | wp_speed * clamp(thrust, -1, 1) | -heading_gain * e, e =   |
+| ignored)                           |                                 | wrap(yaw(q) - yaw)       |
+
+then ``k = psi_dot / v_cmd`` (k = 0 when v_cmd = 0 and psi_dot = 0) and
+``a = clamp((v_cmd - v) / T, -B, A)``: the model's robot holds the curvature k through
+the cycle while its speed ramps from v towards v_cmd, reaching it after T unless clamped.
+(A vehicle that holds the yaw rate instead turns tighter than k while it accelerates;
+that mismatch is the plant monitor's to catch.) e is wrapped to (-pi, pi].
+
+Rejected (reported to the gateway as malformed, which answers with the fallback):
+- v_cmd < 0 (reverse: thrust < 0, a negative forward component, a bearing more than
+  90 degrees off the heading): the model's v is never negative;
+- psi_dot != 0 at v_cmd = 0 (turning in place: not an arc);
+- position targets (any of x, y, z used: ArduPilot never times them out), acceleration or
+  force targets, yaw and yaw rate both used, vx / vy partly ignored, no velocity at all
+  (heading-only or yaw-rate-only: turning in place), frames other than LOCAL_NED (1),
+  LOCAL_OFFSET_NED (7), BODY_NED (8), BODY_OFFSET_NED (9), non-finite fields, a
+  SET_ATTITUDE_TARGET with the throttle ignored;
+- SET_POSITION_TARGET_GLOBAL_INT: always (position or global-frame targets);
+- no sensed state yet (heading and speed are needed to map).
+vz is ignored (a ground vehicle has no vertical control), as ArduPilot does.
+
+Commands (gateway -> vehicle)
+-----------------------------
+Every command (accepted or fallback) goes out as SET_POSITION_TARGET_LOCAL_NED with type
+mask 1511 (velocity + yaw rate), speed ``command.v_target`` = max(0, v + a T) forward and
+yaw rate ``r = -k v_target`` (clockwise-positive). By default in MAV_FRAME_BODY_NED
+(vx = v_target, vy = 0): ArduPilot Rover takes the speed's sign from vx in every frame,
+so "along the heading" in LOCAL_NED would read as reverse whenever the heading points
+south of east-west; BODY_NED is heading-independent on ArduPilot and PX4. LOCAL_NED
+(vx, vy = v_target (cos yaw, sin yaw)) is selectable. Mapping that message back gives
+exactly the checked (k, a) whenever a was not clamped: what reaches the vehicle is what
+was checked, so accepted setpoints are always re-encoded, never forwarded as received.
+
+State (vehicle -> gateway)
+--------------------------
+LOCAL_POSITION_NED (x north, y east, vx, vy) with ATTITUDE.yaw, or ODOMETRY (position in
+LOCAL_NED, quaternion, velocity in the body frame or in LOCAL_NED): pose in local ENU via
+``ned_to_enu_pose``; v = the velocity projected on the heading, clamped to >= 0.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Collection, Sequence
+from typing import NamedTuple, Protocol
+
+from roverguard.gateway.frames import (
+    Pose,
+    ned_to_enu_pose,
+    wrap_pi,
+    yaw_rate_ccw_to_ned,
+    yaw_rate_from_curvature,
+    yaw_rate_ned_to_ccw,
+)
+from roverguard.schemas.messages import Command
+from roverguard.schemas.model import ModelParams
+
+
+class MavlinkError(Exception):
+    """The MAVLink bridge's one error: an unmappable message or a bad configuration.
+    The message says what was expected, what was got and where."""
+
+
+# -- MAVLink constants (common.xml), named as there ----------------------------------
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_LOCAL_OFFSET_NED = 7
+MAV_FRAME_BODY_NED = 8
+MAV_FRAME_BODY_OFFSET_NED = 9
+LOCAL_FRAMES = frozenset({MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED})
+BODY_FRAMES = frozenset({MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED})
+MAV_FRAME_BODY_FRD = 12
+
+# POSITION_TARGET_TYPEMASK: a set bit means "ignore this field".
+PT_X, PT_Y, PT_Z = 1, 2, 4
+PT_VX, PT_VY, PT_VZ = 8, 16, 32
+PT_AX, PT_AY, PT_AZ = 64, 128, 256
+PT_FORCE_SET = 512
+PT_YAW, PT_YAW_RATE = 1024, 2048
+PT_POSITION = PT_X | PT_Y | PT_Z
+PT_ACCELERATION = PT_AX | PT_AY | PT_AZ
+MASK_VELOCITY = 3559  # ArduPilot Rover "Use Velocity"
+MASK_VELOCITY_YAW = 2535  # "Use Vel+Yaw"
+MASK_VELOCITY_YAW_RATE = 1511  # "Use Vel+Yaw Rate": what the gateway sends
+
+# ATTITUDE_TARGET_TYPEMASK
+AT_ROLL_RATE, AT_PITCH_RATE, AT_YAW_RATE = 1, 2, 4
+AT_THRUST_BODY = 32
+AT_THROTTLE = 64
+AT_ATTITUDE = 128
+MASK_ATTITUDE_YAW_RATE_THRUST = 163  # ArduPilot Rover: yaw rate + thrust
+
+
+class Sensed(NamedTuple):
+    """What the mapping needs of the vehicle: NED heading (rad, clockwise from north)
+    and forward speed (m/s, >= 0)."""
+
+    yaw: float
+    v: float
+
+
+class Intent(NamedTuple):
+    """A setpoint in the model's terms: the commanded forward speed (m/s), turn rate
+    psi_dot (rad/s, ccw), curvature k (1/m, > 0 left) and acceleration a (m/s^2)."""
+
+    kind: str
+    v_cmd: float
+    yaw_rate_ccw: float
+    k: float
+    a: float
+
+
+class VelocitySetpoint(NamedTuple):
+    """The fields of the SET_POSITION_TARGET_LOCAL_NED the gateway sends."""
+
+    coordinate_frame: int
+    type_mask: int
+    vx: float
+    vy: float
+    yaw_rate: float  # MAVLink, clockwise-positive, rad/s
+
+
+class PositionTargetLocalNed(Protocol):
+    """The fields of SET_POSITION_TARGET_LOCAL_NED the mapping reads (pymavlink's
+    message objects have them)."""
+
+    coordinate_frame: int
+    type_mask: int
+    vx: float
+    vy: float
+    yaw: float
+    yaw_rate: float
+
+
+class AttitudeTarget(Protocol):
+    """The fields of SET_ATTITUDE_TARGET the mapping reads."""
+
+    type_mask: int
+    q: Sequence[float]
+    body_yaw_rate: float
+    thrust: float
+
+
+def _finite(where: str, **values: float) -> None:
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise MavlinkError(f"{where}: `{name}` must be finite, got {value!r}")
+
+
+def acceleration_toward(v_cmd: float, v: float, params: ModelParams) -> float:
+    """a = clamp((v_cmd - v) / T, -B, A): the model's acceleration that reaches the
+    commanded speed at the end of the cycle, within the vehicle's limits."""
+    return min(params.A, max(-params.B, (v_cmd - v) / params.T))
+
+
+def intent(
+    kind: str, v_cmd: float, yaw_rate_ccw: float, sensed: Sensed, params: ModelParams
+) -> Intent:
+    """(v_cmd, psi_dot) as the model's (k, a); rejects reverse and turning in place."""
+    if v_cmd < 0.0:
+        raise MavlinkError(
+            f"{kind}: reverse (commanded forward speed {v_cmd:.3g} m/s) is not "
+            "representable: the model's v is never negative"
+        )
+    if v_cmd == 0.0:
+        if yaw_rate_ccw != 0.0:
+            raise MavlinkError(
+                f"{kind}: turning in place (yaw rate {yaw_rate_ccw:.3g} rad/s at speed 0) "
+                "is not representable: not an arc"
+            )
+        k = 0.0
+    else:
+        k = yaw_rate_ccw / v_cmd
+    a = acceleration_toward(v_cmd, sensed.v, params)
+    if not (math.isfinite(k) and math.isfinite(a)):
+        raise MavlinkError(f"{kind}: (k, a) = ({k!r}, {a!r}) is not finite")
+    return Intent(kind, v_cmd, yaw_rate_ccw, k, a)
+
+
+def body_velocity(frame: int, vx: float, vy: float, yaw: float) -> tuple[float, float]:
+    """The horizontal velocity (forward, right) in m/s of a setpoint in ``frame``:
+    local frames are rotated by the NED heading yaw, body frames are already so."""
+    if frame in BODY_FRAMES:
+        return (vx, vy)
+    if frame in LOCAL_FRAMES:
+        c, s = math.cos(yaw), math.sin(yaw)
+        return (vx * c + vy * s, -vx * s + vy * c)
+    raise MavlinkError(
+        f"SET_POSITION_TARGET_LOCAL_NED: coordinate_frame must be one of 1, 7, 8, 9 "
+        f"(LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED, BODY_OFFSET_NED), got {frame}"
+    )
+
+
+def heading_turn_rate(error_cw: float, gain: float, kind: str) -> float:
+    """psi_dot (ccw) that steers toward a heading ``error_cw`` (rad, clockwise-positive)
+    away: -gain * error. More than 90 degrees away is a U-turn or reverse: rejected."""
+    error = wrap_pi(error_cw)
+    if abs(error) > math.pi / 2.0:
+        raise MavlinkError(
+            f"{kind}: target heading {math.degrees(error):.1f} deg off the vehicle's "
+            "heading (more than 90): reverse or a U-turn is not representable"
+        )
+    return yaw_rate_ned_to_ccw(gain * error)
+
+
+def map_position_target_local_ned(
+    msg: PositionTargetLocalNed, sensed: Sensed, params: ModelParams, heading_gain: float
+) -> Intent:
+    """SET_POSITION_TARGET_LOCAL_NED as (k, a) (module docstring table); MavlinkError
+    for anything the model cannot represent."""
+    mask = int(msg.type_mask)
+    where = f"SET_POSITION_TARGET_LOCAL_NED type_mask {mask}"
+    # (1) position targets win on ArduPilot and never time out there: never ours.
+    if mask & PT_POSITION != PT_POSITION:
+        raise MavlinkError(f"{where}: position targets are not accepted (x, y or z used)")
+    # (2) acceleration and force targets: ArduPilot ignores the message, we reject it.
+    if mask & PT_ACCELERATION != PT_ACCELERATION or mask & PT_FORCE_SET:
+        raise MavlinkError(f"{where}: acceleration/force targets are not accepted")
+    # (3) a velocity, whole: heading-only and yaw-rate-only targets turn in place.
+    ignored_velocity = mask & (PT_VX | PT_VY)
+    if ignored_velocity == PT_VX | PT_VY:
+        raise MavlinkError(f"{where}: no velocity (turning in place is not an arc)")
+    if ignored_velocity:
+        raise MavlinkError(f"{where}: vx and vy must both be used")
+    # (4) a heading target and a turn rate at once: ArduPilot ignores the message.
+    yaw_used = not mask & PT_YAW
+    rate_used = not mask & PT_YAW_RATE
+    if yaw_used and rate_used:
+        raise MavlinkError(f"{where}: yaw and yaw rate both used (ambiguous)")
+    # (5) the frame decides how (vx, vy) meets the heading.
+    frame = int(msg.coordinate_frame)
+    vx, vy = float(msg.vx), float(msg.vy)
+    _finite(where, vx=vx, vy=vy)
+    forward, right = body_velocity(frame, vx, vy, sensed.yaw)
+    if rate_used:
+        yaw_rate = float(msg.yaw_rate)
+        _finite(where, yaw_rate=yaw_rate)
+        return intent("velocity+yaw_rate", forward, yaw_rate_ned_to_ccw(yaw_rate), sensed, params)
+    if yaw_used:
+        target = float(msg.yaw)
+        _finite(where, yaw=target)
+        error = target if frame in BODY_FRAMES else target - sensed.yaw
+        return intent(
+            "velocity+yaw", forward, heading_turn_rate(error, heading_gain, where), sensed, params
+        )
+    speed = math.hypot(forward, right)
+    if speed == 0.0:
+        return intent("velocity", 0.0, 0.0, sensed, params)
+    bearing = math.atan2(right, forward)  # clockwise from the heading
+    return intent(
+        "velocity", speed, heading_turn_rate(bearing, heading_gain, where), sensed, params
+    )
+
+
+def quaternion_yaw(q: Sequence[float]) -> float:
+    """The yaw (rad, clockwise from north, in (-pi, pi]) of a MAVLink quaternion
+    (w, x, y, z) from LOCAL_NED to the body frame."""
+    w, x, y, z = (float(c) for c in q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def map_attitude_target(
+    msg: AttitudeTarget,
+    sensed: Sensed,
+    params: ModelParams,
+    wp_speed: float,
+    heading_gain: float,
+) -> Intent:
+    """SET_ATTITUDE_TARGET as ArduPilot Rover reads it: thrust +-1 is +-wp_speed (m/s),
+    body yaw rate (or the quaternion's heading when the yaw rate is ignored)."""
+    mask = int(msg.type_mask)
+    where = f"SET_ATTITUDE_TARGET type_mask {mask}"
+    if mask & AT_THROTTLE:
+        raise MavlinkError(f"{where}: throttle ignored (ArduPilot Rover needs thrust)")
+    thrust = float(msg.thrust)
+    _finite(where, thrust=thrust)
+    v_cmd = wp_speed * min(1.0, max(-1.0, thrust))
+    if not mask & AT_YAW_RATE:
+        rate = float(msg.body_yaw_rate)
+        _finite(where, body_yaw_rate=rate)
+        return intent("attitude:yaw_rate+thrust", v_cmd, yaw_rate_ned_to_ccw(rate), sensed, params)
+    if mask & AT_ATTITUDE:
+        raise MavlinkError(f"{where}: neither yaw rate nor attitude used")
+    q = [float(c) for c in msg.q]
+    _finite(where, **{f"q[{i}]": c for i, c in enumerate(q)})
+    error = quaternion_yaw(q) - sensed.yaw
+    return intent(
+        "attitude:heading+thrust",
+        v_cmd,
+        heading_turn_rate(error, heading_gain, where),
+        sensed,
+        params,
+    )
+
+
+def velocity_setpoint(command: Command, frame: str, yaw: float | None) -> VelocitySetpoint:
+    """The SET_POSITION_TARGET_LOCAL_NED (mask 1511) that carries ``command``: forward
+    speed v_target, yaw rate -k v_target (clockwise-positive). ``frame`` "body_ned" needs
+    no heading; "local_ned" needs the sensed NED heading ``yaw`` (None: stop)."""
+    speed = command.v_target
+    rate_cw = yaw_rate_ccw_to_ned(yaw_rate_from_curvature(command.k, speed))
+    if frame == "body_ned":
+        return VelocitySetpoint(MAV_FRAME_BODY_NED, MASK_VELOCITY_YAW_RATE, speed, 0.0, rate_cw)
+    if frame == "local_ned":
+        if yaw is None:
+            return VelocitySetpoint(MAV_FRAME_LOCAL_NED, MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0)
+        return VelocitySetpoint(
+            MAV_FRAME_LOCAL_NED,
+            MASK_VELOCITY_YAW_RATE,
+            speed * math.cos(yaw),
+            speed * math.sin(yaw),
+            rate_cw,
+        )
+    raise MavlinkError(f"command_frame must be body_ned or local_ned, got {frame!r}")
+
+
+# -- state --------------------------------------------------------------------------
+def forward_speed(vn: float, ve: float, yaw: float) -> float:
+    """The NED velocity (vn, ve) projected on the heading yaw, clamped to >= 0 (m/s)."""
+    return max(0.0, vn * math.cos(yaw) + ve * math.sin(yaw))
+
+
+def state_from_local_position(
+    north: float, east: float, vn: float, ve: float, yaw: float
+) -> tuple[Pose, float]:
+    """LOCAL_POSITION_NED (x, y, vx, vy) with ATTITUDE.yaw as (ENU pose, forward speed)."""
+    _finite("LOCAL_POSITION_NED/ATTITUDE", x=north, y=east, vx=vn, vy=ve, yaw=yaw)
+    return (ned_to_enu_pose(north, east, yaw), forward_speed(vn, ve, yaw))
+
+
+def state_from_odometry(
+    frame_id: int,
+    child_frame_id: int,
+    north: float,
+    east: float,
+    q: Sequence[float],
+    vx: float,
+    vy: float,
+) -> tuple[Pose, float]:
+    """ODOMETRY as (ENU pose, forward speed). The pose must be in LOCAL_NED; the velocity
+    in the body frame (BODY_FRD / BODY_NED: v = vx) or in LOCAL_NED (projected)."""
+    where = f"ODOMETRY frame_id {frame_id} child_frame_id {child_frame_id}"
+    if frame_id != MAV_FRAME_LOCAL_NED:
+        raise MavlinkError(f"{where}: the pose must be in LOCAL_NED (1)")
+    _finite(where, x=north, y=east, vx=vx, vy=vy, **{f"q[{i}]": float(c) for i, c in enumerate(q)})
+    yaw = quaternion_yaw(q)
+    if child_frame_id in (MAV_FRAME_BODY_FRD, MAV_FRAME_BODY_NED):
+        v = max(0.0, vx)
+    elif child_frame_id == MAV_FRAME_LOCAL_NED:
+        v = forward_speed(vx, vy, yaw)
+    else:
+        raise MavlinkError(f"{where}: velocity frame must be BODY_FRD, BODY_NED or LOCAL_NED")
+    return (ned_to_enu_pose(north, east, yaw), v)
+
+
+# -- routing (controller -> vehicle), mavlink-router style ---------------------------
+class Verdict(enum.Enum):
+    """What happens to a message from the controller."""
+
+    RELAY = "relay"  # harmless: forwarded to the vehicle unchanged
+    SETPOINT = "setpoint"  # a setpoint: mapped and checked by the gateway, never forwarded
+    BLOCK = "block"  # could move the vehicle unchecked: dropped, reported as malformed
+    FILTER = "filter"  # not ours or unknown: dropped and counted
+
+
+class Route(NamedTuple):
+    verdict: Verdict
+    reason: str
+
+
+class MessageFacts(NamedTuple):
+    """What routing reads of a message (the bridge extracts it from pymavlink's)."""
+
+    name: str
+    src_system: int
+    target_system: int | None = None
+    command: int | None = None  # COMMAND_LONG / COMMAND_INT
+    params: tuple[float, ...] = ()  # param1.. of COMMAND_LONG / COMMAND_INT
+    custom_mode: int | None = None  # SET_MODE
+
+
+class RoutePolicy(NamedTuple):
+    controller_system_ids: Collection[int]  # empty: any
+    vehicle_system_id: int | None
+    allowed_custom_modes: Collection[int]
+    relay_extra: Collection[str] = ()
+
+
+SETPOINT_MESSAGES = frozenset(
+    {"SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"}
+)
+
+# Everything else that can make the vehicle move (or change what moving means) without
+# the gateway's check: blocked and reported, so the gateway answers with the fallback.
+MOTION_MESSAGES = frozenset(
+    {
+        # actuators and sticks, directly
+        "MANUAL_CONTROL",
+        "RC_CHANNELS_OVERRIDE",
+        "MANUAL_SETPOINT",
+        "SET_ACTUATOR_CONTROL_TARGET",
+        "HIL_ACTUATOR_CONTROLS",
+        "HIL_CONTROLS",
+        "HIL_RC_INPUTS_RAW",
+        # modes and missions: AUTO / RTL / guided waypoints drive without setpoints
+        "SET_MODE",
+        "MISSION_ITEM",
+        "MISSION_ITEM_INT",
+        "MISSION_COUNT",
+        "MISSION_SET_CURRENT",
+        "MISSION_CLEAR_ALL",
+        "MISSION_WRITE_PARTIAL_LIST",
+        "FENCE_POINT",
+        "RALLY_POINT",
+        "SET_HOME_POSITION",
+        "SET_GPS_GLOBAL_ORIGIN",
+        "FOLLOW_TARGET",
+        "LANDING_TARGET",
+        # parameters (WP_SPEED, failsafes, servo functions, gains), files, shells
+        "PARAM_SET",
+        "PARAM_EXT_SET",
+        "PARAM_MAP_RC",
+        "FILE_TRANSFER_PROTOCOL",
+        "SERIAL_CONTROL",
+        "DEVICE_OP_WRITE",
+        "SECURE_COMMAND",
+        "SETUP_SIGNING",
+        # sensor injection: a spoofed estimate moves the vehicle as surely as a setpoint
+        "HIL_STATE",
+        "HIL_STATE_QUATERNION",
+        "HIL_SENSOR",
+        "HIL_GPS",
+        "HIL_OPTICAL_FLOW",
+        "GPS_INPUT",
+        "GPS_INJECT_DATA",
+        "GPS_RTCM_DATA",
+        "VISION_POSITION_ESTIMATE",
+        "VISION_SPEED_ESTIMATE",
+        "GLOBAL_VISION_POSITION_ESTIMATE",
+        "VICON_POSITION_ESTIMATE",
+        "ATT_POS_MOCAP",
+        "ODOMETRY",
+        "DISTANCE_SENSOR",
+        "OBSTACLE_DISTANCE",
+    }
+)
+
+# Harmless controller -> vehicle messages (requests, time, liveness): relayed.
+RELAY_MESSAGES = frozenset(
+    {
+        "HEARTBEAT",
+        "PING",
+        "TIMESYNC",
+        "SYSTEM_TIME",
+        "PARAM_REQUEST_READ",
+        "PARAM_REQUEST_LIST",
+        "PARAM_EXT_REQUEST_READ",
+        "PARAM_EXT_REQUEST_LIST",
+        "REQUEST_DATA_STREAM",
+        "MISSION_REQUEST_LIST",
+        "MISSION_REQUEST",
+        "MISSION_REQUEST_INT",
+        "MISSION_ACK",
+        "LOG_REQUEST_LIST",
+        "LOG_REQUEST_DATA",
+        "LOG_REQUEST_END",
+        "AUTOPILOT_VERSION_REQUEST",
+        "COMMAND_ACK",
+        "COMMAND_CANCEL",
+        "STATUSTEXT",
+        "RADIO_STATUS",
+    }
+)
+
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_FLIGHTTERMINATION = 185
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+# COMMAND_LONG / COMMAND_INT commands known not to move the vehicle. Every other command
+# is blocked: NAV_* (waypoint, RTL, loiter), DO_REPOSITION, DO_SET_SERVO / REPEAT_SERVO,
+# DO_SET_ACTUATOR, DO_SET_RELAY / REPEAT_RELAY, DO_MOTOR_TEST, DO_CHANGE_SPEED (changes
+# what thrust means), DO_SET_REVERSE, NAV_SET_YAW_SPEED, CONDITION_YAW, DO_FOLLOW,
+# MISSION_START, DO_SET_MISSION_CURRENT, DO_JUMP, DO_AUX_FUNCTION, DO_SEND_SCRIPT_MESSAGE,
+# DO_SET_HOME, DO_FENCE_ENABLE, DO_GUIDED_LIMITS, PREFLIGHT_* and anything unknown.
+ALLOWED_COMMANDS = frozenset(
+    {
+        MAV_CMD_COMPONENT_ARM_DISARM,  # arming alone does not move a vehicle in GUIDED
+        MAV_CMD_DO_SET_MODE,  # only to an allowed custom mode (checked below)
+        MAV_CMD_DO_FLIGHTTERMINATION,  # stops the vehicle
+        410,  # GET_HOME_POSITION
+        510,  # GET_MESSAGE_INTERVAL
+        511,  # SET_MESSAGE_INTERVAL
+        512,  # REQUEST_MESSAGE
+        519,  # REQUEST_PROTOCOL_VERSION
+        520,  # REQUEST_AUTOPILOT_CAPABILITIES
+        528,  # REQUEST_FLIGHT_INFORMATION
+    }
+)
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+
+
+def route_controller_message(facts: MessageFacts, policy: RoutePolicy) -> Route:
+    """The routing verdict for one message from the controller. Checks in order; the
+    last line rejects everything not known to be harmless."""
+    name = facts.name
+    # (1) undecodable frames (bad CRC, unknown id): dropped, never guessed at.
+    if name == "BAD_DATA" or name.startswith("UNKNOWN"):
+        return Route(Verdict.FILTER, "undecodable")
+    # (2) only allowlisted controllers may speak through the gateway.
+    if policy.controller_system_ids and facts.src_system not in policy.controller_system_ids:
+        return Route(Verdict.FILTER, f"system id {facts.src_system} not allowed")
+    motion = name in SETPOINT_MESSAGES or name in MOTION_MESSAGES
+    motion = motion or name in ("COMMAND_LONG", "COMMAND_INT")
+    # (3) motion addressed to another system is not ours: dropped, not forwarded.
+    target = facts.target_system
+    if (
+        motion
+        and target not in (None, 0)
+        and policy.vehicle_system_id is not None
+        and target != policy.vehicle_system_id
+    ):
+        return Route(Verdict.FILTER, f"targets system {target}, not ours")
+    # (4) setpoints: to the gateway.
+    if name in SETPOINT_MESSAGES:
+        return Route(Verdict.SETPOINT, name)
+    # (5) mode changes only to an allowed mode.
+    if name == "SET_MODE":
+        if facts.custom_mode is not None and facts.custom_mode in policy.allowed_custom_modes:
+            return Route(Verdict.RELAY, f"SET_MODE to allowed mode {facts.custom_mode}")
+        return Route(Verdict.BLOCK, f"SET_MODE to mode {facts.custom_mode} is not allowed")
+    # (6) anything else that moves the vehicle directly.
+    if name in MOTION_MESSAGES:
+        return Route(Verdict.BLOCK, f"{name} could move the vehicle unchecked")
+    # (7) commands: an allowlist, and mode changes only to allowed modes.
+    if name in ("COMMAND_LONG", "COMMAND_INT"):
+        command = facts.command
+        if command == MAV_CMD_DO_SET_MODE:
+            p = facts.params
+            ok = (
+                len(p) >= 2
+                and int(p[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                and math.isfinite(p[1])
+                and int(p[1]) in policy.allowed_custom_modes
+            )
+            if ok:
+                return Route(Verdict.RELAY, f"DO_SET_MODE to allowed mode {int(p[1])}")
+            return Route(Verdict.BLOCK, f"{name} DO_SET_MODE {p[:2]} to a mode not allowed")
+        if command in ALLOWED_COMMANDS:
+            return Route(Verdict.RELAY, f"{name} {command}")
+        return Route(Verdict.BLOCK, f"{name} command {command} is not on the allowlist")
+    # (8) known harmless messages.
+    if name in RELAY_MESSAGES or name in policy.relay_extra:
+        return Route(Verdict.RELAY, name)
+    # (9) reject everything else.
+    return Route(Verdict.FILTER, f"{name} is not on the relay allowlist")
