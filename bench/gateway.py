@@ -1,0 +1,843 @@
+"""Gateway latency and cost: the gateway vs a plain relay vs nothing, interleaved.
+
+    python -m bench.gateway [--rates 50,1000,5000] [--rounds 5] [--duration 2]
+                            [--sweep 1000,2000,3000,5000,7000] [--sweep-duration 3]
+
+This process is both the untrusted controller and the actuator side. It publishes
+``Setpoint`` messages at each rate and takes, per setpoint, one-way latency = receipt
+of the answering message - the setpoint's send time, both on this host's monotonic
+clock, matched by seq (``Command.setpoint_seq``). Three setups, over Zenoh on
+127.0.0.1 (multicast scouting and gossip off, explicit ``tcp/127.0.0.1:PORT`` endpoints
+on ports picked at run time):
+
+* ``gateway``: ``roverguard gateway --config FILE --quiet`` as a process, logging on;
+  commands come back on ``roverguard/rover1/command``;
+* ``relay``: ``python -m bench.relay`` as a process, the same libraries republishing
+  every setpoint as a Command, unchecked (express, REAL_TIME, as the gateway);
+* ``direct``: the setpoints received straight by the actuator-side session.
+
+The controller and actuator sides are two Zenoh sessions (for ``direct`` the actuator
+listens and the controller connects). State samples go out at 100 Hz -- a rover
+driving the first straight of sim/worlds/rect.toml at 2 m/s (wrapped to stay short of
+``s_mid``) -- and each setpoint is stamped at sending, a = 0.1 m/s^2, which the monitor
+accepts. Pacing uses absolute deadlines (no drift): sleep until ~80 us before the
+deadline, then spin; after a stall the missed setpoints go out at once, stamped when
+sent. The setups run interleaved, rotated each round, one invocation: compare figures
+only within a round, as differences and ratios, and read medians over rounds (the
+machine stalls for 10-150 ms at a time).
+
+Per setup, rate and round: p50/p90/p99/p99.9/max latency (us), drops (setpoints with no
+answer within the grace time), rejections (fallback answers), the process's CPU time
+(utime+stime of /proc/<pid>/stat, over the run and its grace) and peak RSS (VmHWM).
+Then the gateway's difference and ratio to the relay per round, and medians over rounds.
+Finally a rate sweep through the gateway alone, for the highest rate without loss
+(no missing command, no log record dropped, per the status queryable).
+
+MAVLink is not measured yet: the MAVLink bridge (adapters/mavlink_bridge.py) does not
+exist at the time of writing; ``--transport mavlink`` says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+import zenoh
+from roverguard.adapters.zenoh_bridge import keys, session_config
+from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
+
+ROOT = Path(__file__).resolve().parent.parent
+PLAN = ROOT / "sim" / "worlds" / "rect.toml"
+VEHICLE = "rover1"
+PREFIX = "roverguard"
+KEYS = keys(PREFIX, VEHICLE)
+SETUPS = ("gateway", "relay", "direct")
+# Diagnostic gateway variants (--setups ...,gw-nolog,gw-swi): (log on, GIL switch interval
+# in s or None for CPython's 5 ms default; set through the ``serve`` wrapper below).
+GATEWAYS: dict[str, tuple[bool, float | None]] = {
+    "gateway": (True, None),
+    "gw-nolog": (False, None),
+    "gw-swi": (True, 2e-4),
+}
+ALL_SETUPS = (*SETUPS, "gw-nolog", "gw-swi")
+SWITCH_ENV = "ROVERGUARD_BENCH_SWITCH_INTERVAL"
+STATE_PERIOD_NS = 10_000_000  # 100 Hz
+SPIN_NS = 80_000  # spin the last 80 us before a deadline
+WARMUP_S = 0.3
+GRACE_S = 1.0  # an answer later than this after the last send is a drop
+# Each setpoint's seq rides in its curvature too, k = seq * 2^-40 (< 1e-6 1/m, which the
+# monitor accepts as straight ahead): the gateway forwards an accepted setpoint's k
+# unchanged, so an accepted Command names its setpoint even where ``setpoint_seq`` is
+# left unset (gateway/engine.py passes no setpoint to _command on the accepted path).
+K_PER_SEQ = 2.0**-40
+PCTS = (50.0, 90.0, 99.0, 99.9)
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+# -- processes and /proc --------------------------------------------------------------
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of the whole process (all threads), in seconds."""
+    text = Path(f"/proc/{pid}/stat").read_text()
+    fields = text[text.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def peak_rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def set_timer_slack(ns: int = 1000) -> None:
+    """Linux: tighten the sleep overshoot of this thread (PR_SET_TIMERSLACK)."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0)
+
+
+def write_config(directory: Path, port: int, *, log: bool = True, name: str = "gateway") -> Path:
+    config = directory / f"{name}.toml"
+    config.write_text(
+        f"""
+plan = "{PLAN}"
+[engine]
+vehicle = "{VEHICLE}"
+[engine.params]
+A = 3.5
+B = 1.5
+T = 0.1
+eps = 1.0
+[log]
+enabled = {str(log).lower()}
+directory = "{directory / "logs" if name == "gateway" else directory / ("logs-" + name)}"
+[zenoh]
+listen = ["tcp/127.0.0.1:{port}"]
+"""
+    )
+    return config
+
+
+def stop_process(proc: subprocess.Popen[Any], timeout: float = 15.0) -> int | None:
+    """SIGTERM to this pid, then SIGKILL to this pid if it does not exit."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+    return proc.returncode
+
+
+# -- sessions ---------------------------------------------------------------------------
+class Setup:
+    """One path from the controller session to the actuator session."""
+
+    def __init__(
+        self,
+        name: str,
+        ctrl: zenoh.Session,
+        act: zenoh.Session,
+        answer_key: str,
+        proc: subprocess.Popen[Any] | None,
+    ) -> None:
+        self.name = name
+        self.ctrl = ctrl
+        self.act = act
+        self.proc = proc
+        self.setpoint_pub = ctrl.declare_publisher(KEYS["setpoint"])
+        self.state_pub = ctrl.declare_publisher(KEYS["state"])
+        self.received: list[tuple[int, bytes]] = []
+        self.sub = act.declare_subscriber(answer_key, self._on_answer)
+        self._direct = answer_key == KEYS["setpoint"]
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.proc is None else self.proc.pid
+
+    def _on_answer(self, sample: zenoh.Sample) -> None:
+        # Kept minimal: stamp and keep the bytes; decoding happens after the run.
+        self.received.append((time.monotonic_ns(), sample.payload.to_bytes()))
+
+    def take(self) -> list[tuple[int, bytes]]:
+        got, self.received = self.received, []
+        return got
+
+    def answers(self, got: list[tuple[int, bytes]]) -> Iterator[tuple[int, int, bool]]:
+        """(receipt ns, setpoint seq, accepted) per answer that names a setpoint."""
+        if self._direct:
+            sp_dec = msgspec.msgpack.Decoder(Setpoint)
+            for t, raw in got:
+                yield t, sp_dec.decode(raw).seq, True
+            return
+        cmd_dec = msgspec.msgpack.Decoder(Command)
+        for t, raw in got:
+            command = cmd_dec.decode(raw)
+            if command.setpoint_seq is not None:
+                yield t, command.setpoint_seq, command.source == "accepted"
+            elif command.source == "accepted":
+                yield t, round(command.k / K_PER_SEQ), True
+
+    def status(self) -> Status | None:
+        """The gateway's status queryable (None for the others, or no reply)."""
+        if self.name not in GATEWAYS:
+            return None
+        for reply in self.ctrl.get(KEYS["status"], timeout=2.0):
+            if reply.ok is not None:
+                status: Status = msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=Status)
+                return status
+        return None
+
+    def close(self) -> None:
+        for entity in (self.sub, self.setpoint_pub, self.state_pub):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+
+
+class Controller:
+    """Message factory and the drift-free pacing loop (one thread: this one)."""
+
+    def __init__(self) -> None:
+        self.enc = msgspec.msgpack.Encoder()
+        self.seq = 0
+        self.state_seq = 0
+        self.t0 = time.monotonic()
+
+    def state(self, setup: Setup) -> None:
+        self.state_seq += 1
+        t = time.monotonic() - self.t0
+        east = 30.0 + (2.0 * t) % 70.0  # 2 m/s along sw_out -> s_mid, wrapped short of it
+        setup.state_pub.put(
+            self.enc.encode(
+                StateSample(
+                    vehicle=VEHICLE,
+                    seq=self.state_seq,
+                    stamp_ns=time.time_ns(),
+                    east=east,
+                    north=0.0,
+                    psi=0.0,
+                    v=2.0,
+                )
+            )
+        )
+
+    def setpoint(self, setup: Setup) -> tuple[int, int]:
+        """Send one setpoint; returns (seq, send time on the monotonic clock)."""
+        self.seq += 1
+        data = self.enc.encode(
+            Setpoint(
+                vehicle=VEHICLE,
+                seq=self.seq,
+                stamp_ns=time.time_ns(),
+                waypoint="s_mid",
+                k=self.seq * K_PER_SEQ,
+                a=0.1,
+            )
+        )
+        sent = time.monotonic_ns()
+        setup.setpoint_pub.put(data)
+        return self.seq, sent
+
+    def pace(self, setup: Setup, rate: float, count: int) -> tuple[int, list[int], int]:
+        """``count`` setpoints at ``rate`` on absolute deadlines, states at 100 Hz.
+
+        Returns (first seq, send times, late sends: more than a period past deadline).
+        """
+        period = 1e9 / rate
+        sends = [0] * count
+        start = time.monotonic_ns() + 1_000_000
+        next_state = start
+        first = self.seq + 1
+        late = 0
+        i = 0
+        sleep = time.sleep
+        clock = time.monotonic_ns
+        while i < count:
+            now = clock()
+            if now >= next_state:
+                self.state(setup)
+                next_state += STATE_PERIOD_NS
+                while next_state <= now:
+                    next_state += STATE_PERIOD_NS
+                continue
+            deadline = start + int(i * period)
+            if now >= deadline:
+                if now - deadline > period:
+                    late += 1
+                _, sends[i] = self.setpoint(setup)
+                i += 1
+                continue
+            wake = min(deadline, next_state)
+            if wake - now > SPIN_NS:
+                sleep((wake - now - SPIN_NS) / 1e9)
+        return first, sends, late
+
+    def prime(self, setup: Setup, timeout: float = 30.0) -> None:
+        """Until a setpoint comes back answered: the sessions see each other."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.state(setup)
+            seq, _ = self.setpoint(setup)
+            time.sleep(0.02)
+            got = setup.take()
+            if any(s >= seq - 5 for _, s, _ in setup.answers(got)):
+                return
+        raise RuntimeError(f"{setup.name}: no answer to setpoints within {timeout} s")
+
+
+# -- one run ------------------------------------------------------------------------
+@dataclass
+class Run:
+    setup: str
+    rate: float
+    round: int
+    sent: int
+    received: int
+    drops: int
+    rejected: int
+    late: int
+    achieved_hz: float
+    pcts_us: dict[str, float] = field(default_factory=dict)
+    max_us: float = float("nan")
+    cpu_s: float | None = None
+    peak_rss_mib: float | None = None
+    log_dropped: int | None = None
+    log_lag: int | None = None
+
+
+def pct_label(p: float) -> str:
+    return f"p{p:g}"
+
+
+def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_no: int) -> Run:
+    count = max(1, round(rate * duration))
+    before = setup.status()
+    states_before = ctl.state_seq
+    # Warm-up: fresh states and a few setpoints (not measured) so the gateway runs.
+    warm_end = time.monotonic() + WARMUP_S
+    while time.monotonic() < warm_end:
+        ctl.state(setup)
+        ctl.setpoint(setup)
+        time.sleep(0.01)
+    time.sleep(0.02)
+    setup.take()
+    pid = setup.pid
+    cpu0 = cpu_seconds(pid) if pid else None
+    first, sends, late = ctl.pace(setup, rate, count)
+    elapsed = (sends[-1] - sends[0]) / 1e9 if count > 1 else 0.0
+    # Grace: until every setpoint is answered, or GRACE_S after the last send.
+    latency = np.full(count, np.nan)
+    accepted = np.zeros(count, dtype=bool)
+    end = time.monotonic() + GRACE_S
+    pending = count
+    while True:
+        for t, seq, ok in setup.answers(setup.take()):
+            index = seq - first
+            if 0 <= index < count and np.isnan(latency[index]):
+                latency[index] = (t - sends[index]) / 1e3
+                accepted[index] = ok
+                pending -= 1
+        if pending == 0 or time.monotonic() >= end:
+            break
+        time.sleep(0.01)
+    cpu = None if cpu0 is None or pid is None else cpu_seconds(pid) - cpu0
+    rss = peak_rss_mib(pid) if pid else None
+    got = latency[~np.isnan(latency)]
+    run = Run(
+        setup=setup.name,
+        rate=rate,
+        round=round_no,
+        sent=count,
+        received=int(got.size),
+        drops=count - int(got.size),
+        rejected=int(got.size - accepted[~np.isnan(latency)].sum()),
+        late=late,
+        achieved_hz=(count - 1) / elapsed if elapsed > 0 else float("nan"),
+        cpu_s=cpu,
+        peak_rss_mib=rss,
+    )
+    if got.size:
+        values = np.percentile(got, PCTS)
+        run.pcts_us = {pct_label(p): float(v) for p, v in zip(PCTS, values, strict=True)}
+        run.max_us = float(got.max())
+    after = setup.status()
+    if before is not None and after is not None:
+        run.log_dropped = after.log_dropped - before.log_dropped
+        setpoint_records = (after.accepted + after.rejected_setpoints + after.malformed) - (
+            before.accepted + before.rejected_setpoints + before.malformed
+        )
+        states_sent = ctl.state_seq - states_before
+        enqueued = (after.decisions - before.decisions) + setpoint_records + states_sent
+        handled = (after.log_records + after.log_dropped) - (
+            before.log_records + before.log_dropped
+        )
+        # Records still queued for the writer thread when the run ended (states lost
+        # in transit would count here too).
+        run.log_lag = enqueued - handled
+    return run
+
+
+# -- printing -----------------------------------------------------------------------
+def fmt(value: float | None, width: int = 8, digits: int = 0) -> str:
+    if value is None or (isinstance(value, float) and np.isnan(value)):
+        return "-".rjust(width)
+    return f"{value:{width}.{digits}f}"
+
+
+HEADER = (
+    f"{'setup':8} {'rate':>5} {'rnd':>3} {'sent':>6} {'drops':>5} {'rej':>5} {'late':>5}"
+    + "".join(f"{pct_label(p):>8}" for p in PCTS)
+    + f"{'max':>9} {'cpu ms':>7} {'cpu us/sp':>9} {'RSS MiB':>7}"
+)
+
+
+def run_line(run: Run) -> str:
+    cpu_ms = None if run.cpu_s is None else run.cpu_s * 1e3
+    per_sp = None if run.cpu_s is None else run.cpu_s * 1e6 / run.sent
+    return (
+        f"{run.setup:8} {run.rate:5.0f} {run.round:3d} {run.sent:6d} {run.drops:5d} "
+        f"{run.rejected:5d} {run.late:5d}"
+        + "".join(fmt(run.pcts_us.get(pct_label(p))) for p in PCTS)
+        + fmt(run.max_us, 9)
+        + " "
+        + fmt(cpu_ms, 7)
+        + " "
+        + fmt(per_sp, 9, 1)
+        + " "
+        + fmt(run.peak_rss_mib, 7, 1)
+    )
+
+
+def compare_line(gw: Run, relay: Run) -> str:
+    parts = []
+    for p in (50.0, 99.0):
+        label = pct_label(p)
+        g, r = gw.pcts_us.get(label, float("nan")), relay.pcts_us.get(label, float("nan"))
+        parts.append(f"{label} {g - r:+7.0f} us x{g / r:5.2f}")
+    if gw.cpu_s is not None and relay.cpu_s:
+        parts.append(f"cpu x{gw.cpu_s / relay.cpu_s:5.2f}")
+    return f"  {gw.setup}-relay @{gw.rate:.0f} Hz rnd {gw.round}: " + "  ".join(parts)
+
+
+def median(values: Sequence[float | None]) -> float | None:
+    clean = [v for v in values if v is not None and not np.isnan(v)]
+    return statistics.median(clean) if clean else None
+
+
+def summary(runs: list[Run], rates: Sequence[float]) -> list[str]:
+    lines = ["", "Summary: medians over rounds", HEADER.replace(" rnd", "  n ")]
+    for rate in rates:
+        for name in ALL_SETUPS:
+            mine = [r for r in runs if r.setup == name and r.rate == rate]
+            if not mine:
+                continue
+            cpu = median([r.cpu_s for r in mine])
+            per = median([None if r.cpu_s is None else r.cpu_s * 1e6 / r.sent for r in mine])
+            line = (
+                f"{name:8} {rate:5.0f} {len(mine):3d} {median([r.sent for r in mine]):6.0f} "
+                f"{sum(r.drops for r in mine):5d} {sum(r.rejected for r in mine):5d} "
+                f"{sum(r.late for r in mine):5d}"
+                + "".join(fmt(median([r.pcts_us.get(pct_label(p)) for r in mine])) for p in PCTS)
+                + fmt(median([r.max_us for r in mine]), 9)
+                + " "
+                + fmt(None if cpu is None else cpu * 1e3, 7)
+                + " "
+                + fmt(per, 9, 1)
+                + " "
+                + fmt(max((r.peak_rss_mib or 0.0) for r in mine) or None, 7, 1)
+            )
+            lines.append(line)
+    lines.append("  (drops, rej, late: totals over rounds; RSS: the highest VmHWM)")
+    lines.append("")
+    lines.append("Gateway vs relay, per-round differences and ratios, medians over rounds:")
+    for name, rate in [(n, r) for n in GATEWAYS for r in rates]:
+        pairs = paired(runs, rate, "relay", name)
+        if not pairs:
+            continue
+        cells = []
+        for p in PCTS:
+            label = pct_label(p)
+            d = median(
+                [g.pcts_us.get(label, np.nan) - r.pcts_us.get(label, np.nan) for g, r in pairs]
+            )
+            x = median(
+                [g.pcts_us.get(label, np.nan) / r.pcts_us.get(label, np.nan) for g, r in pairs]
+            )
+            cells.append(f"{label} {fmt(d, 6)} us x{fmt(x, 4, 2)}")
+        cpu_x = median([g.cpu_s / r.cpu_s for g, r in pairs if g.cpu_s and r.cpu_s])
+        gd = median(
+            [
+                (g.pcts_us.get("p50", np.nan) - d.pcts_us.get("p50", np.nan))
+                for g, d in paired(runs, rate, "direct", name)
+            ]
+        )
+        lines.append(
+            f"  {name:8} {rate:5.0f} Hz: " + "  ".join(cells) + f"  cpu x{fmt(cpu_x, 4, 2)}"
+            f"  (gateway-direct p50 {fmt(gd, 6)} us)"
+        )
+    return lines
+
+
+def paired(
+    runs: list[Run], rate: float, other: str = "relay", name: str = "gateway"
+) -> list[tuple[Run, Run]]:
+    out = []
+    for g in runs:
+        if g.setup == name and g.rate == rate:
+            match = [r for r in runs if r.setup == other and r.rate == rate and r.round == g.round]
+            if match and g.pcts_us and match[0].pcts_us:
+                out.append((g, match[0]))
+    return out
+
+
+def targets(runs: list[Run]) -> list[str]:
+    pairs = paired(runs, 1000.0)
+    if not pairs:
+        return []
+    d50 = median([g.pcts_us["p50"] - r.pcts_us["p50"] for g, r in pairs])
+    x99 = median([g.pcts_us["p99"] / r.pcts_us["p99"] for g, r in pairs])
+    drops = sum(g.drops for g, _ in pairs)
+    ok = lambda c: "met" if c else "MISSED"  # noqa: E731
+    return [
+        "",
+        "Targets at 1000 Hz (measured, not asserted; medians of per-round figures):",
+        f"  gateway p50 - relay p50 = {d50:+.0f} us (target <= +100 us): {ok(d50 <= 100)}",
+        f"  gateway p99 / relay p99 = x{x99:.2f} (target <= x1.5): {ok(x99 <= 1.5)}",
+        f"  gateway drops = {drops} (target 0): {ok(drops == 0)}",
+    ]
+
+
+# -- sweep ----------------------------------------------------------------------------
+@dataclass
+class Step:
+    rate: float
+    run: Run
+    lossless: bool
+
+
+def sweep(
+    ctl: Controller,
+    setup: Setup,
+    rates: Sequence[float],
+    duration: float,
+    out: Callable[[str], None],
+) -> list[Step]:
+    out("")
+    out(f"Rate sweep through the gateway alone, {duration:g} s a step:")
+    out(HEADER + f" {'log drop':>8} {'log lag':>7}  verdict")
+    steps = []
+    for rate in rates:
+        run = run_once(ctl, setup, rate, duration, 0)
+        run.setup = "gw-sweep"
+        lossless = run.drops == 0 and (run.log_dropped or 0) == 0
+        behind = run.log_lag is not None and run.log_lag > 0.5 * 3 * rate
+        verdict = "lossless" if lossless else "LOSS"
+        if lossless and behind:
+            verdict += " (log writer behind)"
+        out(run_line(run) + f" {fmt(run.log_dropped, 8)} {fmt(run.log_lag, 7)}  {verdict}")
+        steps.append(Step(rate, run, lossless))
+        time.sleep(0.5)  # let a backlog drain before the next step
+    return steps
+
+
+# -- the whole benchmark ------------------------------------------------------------
+@dataclass
+class Report:
+    runs: list[Run]
+    steps: list[Step]
+    max_lossless_hz: float | None
+    gap_records: int | None
+    exit_codes: dict[str, int | None]
+
+
+def count_gap_records(log_dir: Path) -> int | None:
+    """Gap records in the gateway's finished log files (from the MCAP statistics)."""
+    from mcap.reader import make_reader
+
+    total = 0
+    for path in sorted(log_dir.glob("*.mcap")):
+        with path.open("rb") as stream:
+            summary = make_reader(stream).get_summary()
+        if summary is None or summary.statistics is None:
+            return None
+        for channel_id, channel in summary.channels.items():
+            if "gap" in channel.topic:
+                total += summary.statistics.channel_message_counts.get(channel_id, 0)
+    return total
+
+
+def open_peer(*, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Session:
+    return zenoh.open(session_config(mode="peer", connect=list(connect), listen=list(listen)))
+
+
+def wait_listening(port: int, proc: subprocess.Popen[Any], timeout: float = 30.0) -> None:
+    """Until something accepts TCP connections on 127.0.0.1:port (the gateway's listener)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the gateway exited with code {proc.returncode}")
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
+
+
+def wait_ready_line(proc: subprocess.Popen[str], what: str, timeout: float = 30.0) -> None:
+    box: list[str] = []
+    reader = threading.Thread(target=lambda: box.append(proc.stdout.readline()), daemon=True)  # type: ignore[union-attr]
+    reader.start()
+    reader.join(timeout)
+    if not box or box[0].strip() != "ready":
+        raise RuntimeError(f"{what} did not start (exit code {proc.poll()})")
+
+
+def run_benchmark(
+    *,
+    rates: Sequence[float],
+    rounds: int,
+    duration: float,
+    min_samples: int,
+    sweep_rates: Sequence[float],
+    sweep_duration: float,
+    setups: Sequence[str] = SETUPS,
+    out: Callable[[str], None] = print,
+    keep: Path | None = None,
+) -> Report:
+    set_timer_slack()
+    sys.setswitchinterval(1e-4)  # callbacks on Zenoh threads get the GIL promptly
+    tmp = Path(tempfile.mkdtemp(prefix="roverguard-bench-")) if keep is None else keep
+    procs: dict[str, subprocess.Popen[Any]] = {}
+    sessions: list[zenoh.Session] = []
+    made: dict[str, Setup] = {}
+    runs: list[Run] = []
+    steps: list[Step] = []
+    codes: dict[str, int | None] = {}
+    gaps: int | None = None
+    ctl = Controller()
+    try:
+        wanted = [g for g in GATEWAYS if g in setups or (g == "gateway" and sweep_rates)]
+        for name in wanted:
+            log_on, switch = GATEWAYS[name]
+            port = free_port()
+            config = str(write_config(tmp, port, log=log_on, name=name))
+            env = dict(os.environ)
+            if switch is None:
+                cmd = ["-m", "roverguard.gateway.cli", "gateway", "--config", config, "--quiet"]
+            else:  # the same service through the wrapper that sets the switch interval
+                cmd = ["-m", "bench.gateway", "serve", "--config", config]
+                env[SWITCH_ENV] = str(switch)
+            procs[name] = subprocess.Popen(
+                [sys.executable, *cmd],
+                cwd=ROOT,
+                env=env,
+                stdout=(tmp / f"{name}.out").open("wb"),
+                stderr=(tmp / f"{name}.err").open("wb"),
+            )
+            wait_listening(port, procs[name])
+            ctrl, act = (
+                open_peer(connect=[f"tcp/127.0.0.1:{port}"]),
+                open_peer(connect=[f"tcp/127.0.0.1:{port}"]),
+            )
+            sessions += [ctrl, act]
+            made[name] = Setup(name, ctrl, act, KEYS["command"], procs[name])
+        if "relay" in setups:
+            port = free_port()
+            procs["relay"] = subprocess.Popen(
+                [sys.executable, "-m", "bench.relay", "--listen", f"tcp/127.0.0.1:{port}"],
+                cwd=ROOT,
+                stdout=subprocess.PIPE,
+                stderr=(tmp / "relay.err").open("wb"),
+                text=True,
+            )
+            wait_ready_line(procs["relay"], "bench.relay")
+            ctrl, act = (
+                open_peer(connect=[f"tcp/127.0.0.1:{port}"]),
+                open_peer(connect=[f"tcp/127.0.0.1:{port}"]),
+            )
+            sessions += [ctrl, act]
+            made["relay"] = Setup("relay", ctrl, act, KEYS["command"], procs["relay"])
+        if "direct" in setups:
+            port = free_port()
+            act = open_peer(listen=[f"tcp/127.0.0.1:{port}"])
+            ctrl = open_peer(connect=[f"tcp/127.0.0.1:{port}"])
+            sessions += [ctrl, act]
+            made["direct"] = Setup("direct", ctrl, act, KEYS["setpoint"], None)
+        for setup in made.values():
+            ctl.prime(setup)
+        pids = ", ".join(f"{n} pid {p.pid}" for n, p in procs.items())
+        out(f"Zenoh on 127.0.0.1, scouting and gossip off; {pids}; files in {tmp}")
+
+        order = [s for s in ALL_SETUPS if s in setups]
+        if order and rates and rounds:
+            out("")
+            out(
+                "Per run: one-way latency in us (receipt - send, same monotonic clock); "
+                "drops = unanswered setpoints; rej = fallback answers; late = sends more "
+                "than a period past their deadline; cpu = the process's utime+stime over "
+                "the run (relay/gateway only)."
+            )
+            out(HEADER)
+        for round_no in range(1, rounds + 1):
+            for rate in rates:
+                shift = (round_no - 1) % len(order) if order else 0
+                rotated = order[shift:] + order[:shift]
+                this_round = []
+                for name in rotated:
+                    run = run_once(
+                        ctl, made[name], rate, max(duration, min_samples / rate), round_no
+                    )
+                    runs.append(run)
+                    this_round.append(run)
+                    out(run_line(run))
+                r = [r for r in this_round if r.setup == "relay"]
+                for g in [g for g in this_round if g.setup in GATEWAYS]:
+                    if r and g.pcts_us and r[0].pcts_us:
+                        out(compare_line(g, r[0]))
+        if runs:
+            for line in summary(runs, rates):
+                out(line)
+            for line in targets(runs):
+                out(line)
+        if sweep_rates:
+            steps = sweep(ctl, made["gateway"], sweep_rates, sweep_duration, out)
+    finally:
+        for setup in made.values():
+            setup.close()
+        for session in sessions:
+            with contextlib.suppress(Exception):
+                session.close()  # type: ignore[no-untyped-call]
+        for name, proc in procs.items():
+            codes[name] = stop_process(proc)
+    if "gateway" in procs:
+        with contextlib.suppress(Exception):
+            gaps = count_gap_records(tmp / "logs")
+    max_ok = None
+    for step in steps:
+        if not step.lossless:
+            break
+        max_ok = step.rate
+    if steps:
+        out("")
+        out(
+            f"Highest swept rate without loss: {fmt(max_ok, 0)} Hz "
+            f"(gap records in the gateway's log: {fmt(gaps, 0)}; "
+            f"exit codes {', '.join(f'{n} {c}' for n, c in codes.items())})"
+        )
+    if keep is None:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+    return Report(runs, steps, max_ok, gaps, codes)
+
+
+def floats(text: str) -> list[float]:
+    return [float(v) for v in text.split(",") if v.strip()]
+
+
+def serve(argv: list[str]) -> int:
+    """``python -m bench.gateway serve --config FILE``: the gateway service as
+    ``roverguard gateway --quiet`` runs it, with the GIL switch interval taken from
+    $ROVERGUARD_BENCH_SWITCH_INTERVAL (seconds) -- a diagnostic, not a product setting."""
+    from roverguard.gateway.service import run
+
+    parser = argparse.ArgumentParser(prog="python -m bench.gateway serve")
+    parser.add_argument("--config", type=Path, required=True)
+    args = parser.parse_args(argv)
+    switch = os.environ.get(SWITCH_ENV)
+    if switch:
+        sys.setswitchinterval(float(switch))
+    return run(args.config, quiet=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["serve"]:
+        return serve(argv[1:])
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.gateway", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("--transport", default="zenoh", choices=["zenoh", "mavlink"])
+    parser.add_argument("--rates", type=floats, default=[50.0, 1000.0, 5000.0])
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--duration", type=float, default=2.0, help="seconds a run")
+    parser.add_argument(
+        "--min-samples", type=int, default=200, help="a low-rate run lasts for at least this many"
+    )
+    parser.add_argument(
+        "--setups",
+        default=",".join(SETUPS),
+        help=f"comma-separated, of {', '.join(ALL_SETUPS)} (gw-nolog: log off; gw-swi: "
+        "GIL switch interval 0.2 ms; both diagnostics)",
+    )
+    parser.add_argument(
+        "--sweep",
+        type=floats,
+        default=[1000.0, 2000.0, 3000.0, 5000.0, 7000.0],
+        help="gateway-only rate steps, Hz ('' for none)",
+    )
+    parser.add_argument("--sweep-duration", type=float, default=3.0)
+    parser.add_argument("--keep", type=Path, help="keep config, logs and process output here")
+    parser.add_argument("--json", type=Path, help="write every run as JSON here")
+    args = parser.parse_args(argv)
+    if args.transport == "mavlink":
+        print(
+            "bench.gateway: MAVLink is pending -- adapters/mavlink_bridge.py does not exist yet",
+            file=sys.stderr,
+        )
+        return 2
+    setups = [s for s in args.setups.split(",") if s]
+    unknown = set(setups) - set(ALL_SETUPS)
+    if unknown:
+        parser.error(f"unknown setups: {sorted(unknown)}")
+    if args.keep:
+        args.keep.mkdir(parents=True, exist_ok=True)
+    report = run_benchmark(
+        rates=args.rates,
+        rounds=args.rounds,
+        duration=args.duration,
+        min_samples=args.min_samples,
+        sweep_rates=args.sweep,
+        sweep_duration=args.sweep_duration,
+        setups=setups,
+        keep=args.keep,
+    )
+    if args.json:
+        args.json.write_text(
+            msgspec.json.encode(
+                {
+                    "runs": [asdict(r) for r in report.runs],
+                    "sweep": [asdict(s) for s in report.steps],
+                    "max_lossless_hz": report.max_lossless_hz,
+                    "gap_records": report.gap_records,
+                }
+            ).decode()
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
