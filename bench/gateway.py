@@ -552,9 +552,13 @@ def sweep(
     for rate in rates:
         run = run_once(ctl, setup, rate, duration, 0)
         run.setup = "gw-sweep"
-        lossless = run.drops == 0 and (run.log_dropped or 0) == 0
+        # Loss: a setpoint with no command, or a log record dropped. A setpoint answered
+        # by a fallback (stale on arrival: the gateway fell behind) counts as lost too.
+        lossless = run.drops == 0 and (run.log_dropped or 0) == 0 and run.rejected == 0
         behind = run.log_lag is not None and run.log_lag > 0.5 * 3 * rate
         verdict = "lossless" if lossless else "LOSS"
+        if lossless is False and run.drops == 0 and not run.log_dropped:
+            verdict += " (stale-rejected: fell behind)"
         if lossless and behind:
             verdict += " (log writer behind)"
         out(run_line(run) + f" {fmt(run.log_dropped, 8)} {fmt(run.log_lag, 7)}  {verdict}")
