@@ -139,6 +139,30 @@ def verify(
 
 
 @app.command()
+def audit(
+    paths: Annotated[list[str], typer.Argument(help="MCAP logs, directories or globs")],
+    json_out: Annotated[bool, typer.Option("--json", help="print the report as JSON")] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="also fail on any breach of T")] = False,
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="write a PNG of the run(s) here")
+    ] = None,
+    key_file: Annotated[Path | None, typer.Option("--key-file", help="hash-chain key file")] = None,
+) -> None:
+    """Re-verify every decision of a log without trusting the gateway that wrote it:
+    integrity (MCAP, gaps, hash chain), unsound accepts, fallbacks, T, Table II figures.
+    Exit 1 on an unsound accept, a broken chain or a gap (and on T with --strict)."""
+    from roverguard.gateway.audit import audit_command
+    from roverguard.gateway.service import ConfigError, read_key
+
+    try:
+        key = read_key(key_file, "key file") if key_file is not None else None
+    except ConfigError as error:
+        typer.echo(f"roverguard audit: {error}", err=True)
+        raise typer.Exit(2) from None
+    raise typer.Exit(audit_command([Path(p) for p in paths], json_out, strict, plot, key))
+
+
+@app.command()
 def demo(
     out: Annotated[
         Path, typer.Option("--out", help="directory for logs, plans and the picture")

@@ -127,7 +127,7 @@ def run_vehicle(args: argparse.Namespace) -> int:
                 )
             )
     finally:
-        subscriber.undeclare()
+        subscriber.undeclare()  # type: ignore[no-untyped-call]
         session.close()  # type: ignore[no-untyped-call]
     return 0
 
@@ -172,7 +172,7 @@ def run_controller(args: argparse.Namespace) -> int:
             setpoint = controller.propose(state, time.time_ns())
             setpoint_pub.put(encoder.encode(setpoint))
     finally:
-        subscriber.undeclare()
+        subscriber.undeclare()  # type: ignore[no-untyped-call]
         session.close()  # type: ignore[no-untyped-call]
     return 0
 
