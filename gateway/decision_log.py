@@ -179,6 +179,9 @@ class _OpenFile:
         self.opened_at = time.monotonic()
         self.pending = 0  # uncompressed bytes added since the last flush
         self.ratio = 1.0  # compressed / uncompressed of the last flushed chunk
+        # File size at the last flush: the rotation check uses it instead of calling
+        # tell() per record (a system call that cost the decision path at kHz rates).
+        self.flushed_size = 0
 
 
 class DecisionLogWriter:
@@ -399,7 +402,8 @@ class DecisionLogWriter:
         os.fsync(stream.fileno())
         self._paths.append(path)
         self._files += 1
-        self._bytes = self._bytes_closed + stream.tell()
+        opened.flushed_size = stream.tell()
+        self._bytes = self._bytes_closed + opened.flushed_size
         return opened
 
     def _channel(self, opened: _OpenFile, topic: str) -> int:
@@ -431,12 +435,13 @@ class DecisionLogWriter:
     def _flush(self, opened: _OpenFile, fsync: bool) -> None:
         before = opened.stream.tell()
         opened.writer.flush()  # type: ignore[no-untyped-call]  # finalizes the chunk, flushes
+        opened.flushed_size = opened.stream.tell()
         if opened.pending:
-            opened.ratio = max(0.01, (opened.stream.tell() - before) / opened.pending)
+            opened.ratio = max(0.01, (opened.flushed_size - before) / opened.pending)
         opened.pending = 0
         if fsync:
             os.fsync(opened.stream.fileno())
-        self._bytes = self._bytes_closed + opened.stream.tell()
+        self._bytes = self._bytes_closed + opened.flushed_size
 
     def _write_item(self, item: _Item) -> None:
         seq, topic, record, log_time_ns = item
@@ -457,7 +462,7 @@ class DecisionLogWriter:
         opened.pending += len(message)
         if (
             self._rotate_bytes is not None
-            and opened.stream.tell() + opened.pending * opened.ratio >= self._rotate_bytes
+            and opened.flushed_size + opened.pending * opened.ratio >= self._rotate_bytes
         ):
             self._rotate()
 

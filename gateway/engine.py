@@ -294,7 +294,14 @@ class Engine:
         if setpoint.waypoint != self._current:
             self._named_successor = setpoint.waypoint
         command = self._command(
-            now, "accepted", "accepted", setpoint.waypoint, setpoint.k, setpoint.a, relative.v
+            now,
+            "accepted",
+            "accepted",
+            setpoint.waypoint,
+            setpoint.k,
+            setpoint.a,
+            relative.v,
+            setpoint,
         )
         self._last_accepted_k = setpoint.k
         self.counters.accepted += 1

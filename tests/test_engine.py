@@ -102,6 +102,7 @@ def test_fresh_setpoint_is_forwarded_unchanged() -> None:
     assert (out.command.k, out.command.a) == (0.0, 0.5)
     assert out.command.valid_until_ns == rig.mono + 100 * MS
     assert out.command.v_target == pytest.approx(2.05)
+    assert out.command.setpoint_seq == rig.seq  # the actuator side can match it
     assert out.record.verdict is not None and out.record.verdict.ok
 
 
