@@ -173,7 +173,8 @@ class Gateway:
         return outcome
 
     def start_watchdog(self) -> None:
-        """A thread that wakes at the engine's deadline (or every tick) and runs it."""
+        """A thread that wakes at the engine's deadline (or every tick until there is
+        one) and runs the watchdog."""
         if self._watchdog is not None:
             return
         self._watchdog = threading.Thread(
@@ -183,10 +184,13 @@ class Gateway:
 
     def _watch(self) -> None:
         while not self._stop.is_set():
+            # Sleep until the engine's deadline (it only ever moves later, when a new
+            # decision is made), or one tick while there is none: one wake-up per T
+            # instead of one per tick, and the fallback still on time.
             deadline = self.engine.next_deadline_ns()
             wait = self._tick_s
             if deadline is not None:
-                wait = min(wait, max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+                wait = max(0.0, (deadline - time.monotonic_ns()) / 1e9)
             if wait > 0:
                 self._stop.wait(wait)
             if self._stop.is_set():
