@@ -214,6 +214,58 @@ def _audit_lines(logs: Path) -> list[str]:
     return summary_lines(sorted(logs.glob("*.mcap")))
 
 
+plan_app = typer.Typer(no_args_is_help=True, help="Plans: validate a plan file.")
+app.add_typer(plan_app, name="plan")
+
+
+@plan_app.command("check")
+def plan_check(
+    file: Annotated[Path, typer.Argument(help="plan file, TOML or JSON")],
+    A: Annotated[float, typer.Option("--A", help="maximum acceleration, m/s^2")] = 3.5,
+    B: Annotated[float, typer.Option("--B", help="maximum braking, m/s^2")] = 1.5,
+    T: Annotated[float, typer.Option("--T", help="decision period bound, s")] = 0.1,
+    eps: Annotated[float, typer.Option("--eps", help="path width and goal radius, m")] = 1.0,
+) -> None:
+    """Load and validate a plan (errors name the file and field), then report waypoints
+    whose speed window is too narrow for A, B, T, segments whose speed limits cannot be
+    met in time, and kinks. Exit 1 on any finding, 2 if the file is invalid."""
+    from roverguard.gateway.plan import (
+        PlanError,
+        check_limits,
+        load_plan,
+        speed_conflicts,
+        tangent_breaks,
+    )
+
+    try:
+        plan = load_plan(file)
+    except PlanError as error:
+        typer.echo(str(error), err=True)
+        raise typer.Exit(2) from None
+    narrow = check_limits(plan, A, B, T)
+    conflicts = speed_conflicts(plan, A, B, eps)
+    kinks = tangent_breaks(plan)
+    typer.echo(
+        f"plan {plan.name}: {len(plan.waypoints)} waypoints, {plan.segment_count} segments "
+        f"(after splitting arcs), start {plan.start_id}"
+    )
+    for waypoint in narrow:
+        typer.echo(f"  speed window too narrow at {waypoint}: needs vh - vl >= max(A, B) T")
+    for conflict in conflicts:
+        typer.echo(
+            f"  {conflict.bound} limit of {conflict.to_id} unreachable from {conflict.from_id or 'rest'}: "
+            f"needs {conflict.needed:.1f} m, has {conflict.available:.1f} m"
+        )
+    for kink in kinks:
+        typer.echo(
+            f"  kink at {kink.waypoint_id} ({kink.arriving_from} -> {kink.leaving_to}): "
+            f"{kink.angle:+.3f} rad"
+        )
+    findings = len(narrow) + len(conflicts) + len(kinks)
+    typer.echo("ok" if not findings else f"{findings} finding(s)")
+    raise typer.Exit(1 if findings else 0)
+
+
 sim_app = typer.Typer(no_args_is_help=True, help="Simulation: the paper's study in-process.")
 app.add_typer(sim_app, name="sim")
 
