@@ -200,9 +200,12 @@ class ZenohBridge:
         self.counters["commands"] += 1
 
     def send_decision(self, record: DecisionRecord) -> None:
-        if self._decision_pub is None:
+        publisher = self._decision_pub
+        # Encoding a decision costs the decision path a few microseconds: skip it when
+        # nobody subscribes (the log has every decision anyway).
+        if publisher is None or not publisher.matching_status.matching:
             return
-        self._decision_pub.put(self.codec.encode(record))
+        publisher.put(self.codec.encode(record))
 
     def close(self) -> None:
         for entity in reversed(self._declared):
