@@ -200,39 +200,15 @@ class Engine:
         """A sensed state: plant monitor against the decision in force; plan progress."""
         self.counters.states += 1
         self._state_seq += 1
-        if sample.vehicle != self.config.vehicle:
+        reason = self._screen_state(sample, now)
+        if reason is not None:
             record = StateRecord(
                 seq=self._state_seq,
                 vehicle=self.config.vehicle,
                 received_mono_ns=now.mono_ns,
                 received_wall_ns=now.wall_ns,
                 sample=sample,
-                rejected="vehicle",
-                current_waypoint=self._current,
-            )
-            return StateOutcome(record, advanced=False)
-        skew_ns = sample.stamp_ns - now.wall_ns
-        if skew_ns > self.config.max_clock_skew_s * 1e9:
-            record = StateRecord(
-                seq=self._state_seq,
-                vehicle=self.config.vehicle,
-                received_mono_ns=now.mono_ns,
-                received_wall_ns=now.wall_ns,
-                sample=sample,
-                rejected="future",
-                current_waypoint=self._current,
-            )
-            return StateOutcome(record, advanced=False)
-        previous = self._sensed
-        if previous is not None and sample.stamp_ns < previous.sample.stamp_ns:
-            # Out of order: an older measurement never replaces a newer one.
-            record = StateRecord(
-                seq=self._state_seq,
-                vehicle=self.config.vehicle,
-                received_mono_ns=now.mono_ns,
-                received_wall_ns=now.wall_ns,
-                sample=sample,
-                rejected="out-of-order",
+                rejected=reason,
                 current_waypoint=self._current,
             )
             return StateOutcome(record, advanced=False)
@@ -362,6 +338,19 @@ class Engine:
             self._current
         ):
             return "out-of-plan"
+        return None
+
+    def _screen_state(self, sample: StateSample, now: Clock) -> str | None:
+        """Why a state sample cannot be used, or None: another vehicle's, from the future
+        beyond the skew bound, or older than the newest (an older measurement never
+        replaces a newer one)."""
+        if sample.vehicle != self.config.vehicle:
+            return "vehicle"
+        if sample.stamp_ns - now.wall_ns > self.config.max_clock_skew_s * 1e9:
+            return "future"
+        previous = self._sensed
+        if previous is not None and sample.stamp_ns < previous.sample.stamp_ns:
+            return "out-of-order"
         return None
 
     def _relative(self, sample: StateSample, waypoint_id: str) -> RelativeBox:
