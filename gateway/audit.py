@@ -616,7 +616,7 @@ def _exact_ctrl() -> Any:
 def relative_bounds(
     x: FloatArray, y: FloatArray, v: FloatArray, dxy: FloatArray, dv: FloatArray
 ) -> tuple[dict[str, FloatArray], dict[str, FloatArray]]:
-    """The boxes the engine checks, built the same way (``Engine._xy_boxes``/``_v_box``):
+    """The boxes the engine checks, built the same way as ``roverguard.gateway.engine.xy_boxes``/``v_box``:
     x, y widened by dxy and v by dv, each bound one ulp outward; v's lower bound at least
     0; rows with dxy == 0 (dv == 0) keep x, y (v) as points."""
     with np.errstate(all="ignore"):
@@ -1216,36 +1216,14 @@ def _engine_config(run_meta: Mapping[str, str]) -> dict[str, Any]:
 
 
 def _relative_box(plan: Any, sample: _Sample, waypoint_id: str) -> RelativeBox | None:
-    """The relative box the engine builds for a fallback without a monitored setpoint
-    (``Engine._relative``: frame transform plus its error bound)."""
-    from roverguard.gateway.engine import FRAME_ABS_ERROR, FRAME_REL_ERROR
-    from roverguard.gateway.frames import relative_waypoint
+    """The relative box the engine builds for a fallback without a monitored setpoint:
+    the engine's own ``relative_box`` (frame transform plus its error bound)."""
+    from roverguard.gateway.engine import relative_box
 
     try:
-        wp = plan.waypoint(waypoint_id)
+        return relative_box(plan, sample, waypoint_id)
     except KeyError:
         return None
-    x, y = relative_waypoint(sample.east, sample.north, sample.psi, wp.east, wp.north)
-    spread = abs(wp.east - sample.east) + abs(wp.north - sample.north)
-    dxy = spread * FRAME_REL_ERROR + FRAME_ABS_ERROR + sample.pos_err
-    return RelativeBox(x=x, y=y, vl=wp.vl, vh=wp.vh, v=sample.v, dxy=dxy, dv=sample.v_err)
-
-
-def _xy_boxes(relative: RelativeBox) -> tuple[tuple[float, float], tuple[float, float]]:
-    d = relative.dxy
-    return (
-        (math.nextafter(relative.x - d, -math.inf), math.nextafter(relative.x + d, math.inf)),
-        (math.nextafter(relative.y - d, -math.inf), math.nextafter(relative.y + d, math.inf)),
-    )
-
-
-def _v_box(relative: RelativeBox) -> tuple[float, float]:
-    if relative.dv == 0.0:
-        return (relative.v, relative.v)
-    return (
-        max(0.0, math.nextafter(relative.v - relative.dv, -math.inf)),
-        math.nextafter(relative.v + relative.dv, math.inf),
-    )
 
 
 def _check_commands(
@@ -1256,6 +1234,7 @@ def _check_commands(
     file: str,
 ) -> tuple[CommandReport, set[int]]:
     """Every command is the accepted setpoint or the fallback of MODEL.md "Fallback"."""
+    from roverguard.gateway.engine import v_box, xy_boxes
     from roverguard.gateway.model import fallback_acceleration, steering_curvature
     from roverguard.gateway.monitor import check_annulus_box, check_ctrl_box
     from roverguard.schemas.model import ModelParams
@@ -1320,7 +1299,7 @@ def _check_commands(
                 if a is None:
                     a = accel_cache[cache_key] = fallback_acceleration(v_high, p.B, p.T)
                 k_star = steering_curvature(relative.x, relative.y)
-                x_box, y_box = _xy_boxes(relative)
+                x_box, y_box = xy_boxes(relative)
                 if relative.x > 0 and check_annulus_box(p.eps, x_box, y_box, k_star).ok:
                     candidates.append(("brake-steer", k_star, a))
                 else:
@@ -1331,7 +1310,7 @@ def _check_commands(
                     boxes = {
                         "x": x_box,
                         "y": y_box,
-                        "v": _v_box(relative),
+                        "v": v_box(relative),
                         "k": (cmd.k, cmd.k),
                         "a": (cmd.a, cmd.a),
                         "vl": (relative.vl, relative.vl),

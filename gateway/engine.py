@@ -36,7 +36,7 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass, field
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, Protocol
 
 import msgspec
 from roverguard.gateway.admissible import project
@@ -62,6 +62,52 @@ FRAME_REL_ERROR = 2.0**-48
 FRAME_ABS_ERROR = 2.2250738585072014e-308
 # Policy "project" aims this far (relative) inside the boundary; see _projected.
 PROJECTION_MARGIN = 1e-9
+
+
+class SensedPose(Protocol):
+    """What the frame transform needs of a state sample (a StateSample, or the audit's
+    lighter decoding of one)."""
+
+    @property
+    def east(self) -> float: ...
+    @property
+    def north(self) -> float: ...
+    @property
+    def psi(self) -> float: ...
+    @property
+    def v(self) -> float: ...
+    @property
+    def pos_err(self) -> float: ...
+    @property
+    def v_err(self) -> float: ...
+
+
+def relative_box(plan: Plan, sample: SensedPose, waypoint_id: str) -> RelativeBox:
+    """The waypoint in the robot frame (MODEL.md), with the half-widths that make the
+    monitor's verdict sound: the frame transform's rounding and the sensing error."""
+    wp = plan.waypoint(waypoint_id)
+    x, y = relative_waypoint(sample.east, sample.north, sample.psi, wp.east, wp.north)
+    spread = abs(wp.east - sample.east) + abs(wp.north - sample.north)
+    dxy = spread * FRAME_REL_ERROR + FRAME_ABS_ERROR + sample.pos_err
+    return RelativeBox(x=x, y=y, vl=wp.vl, vh=wp.vh, v=sample.v, dxy=dxy, dv=sample.v_err)
+
+
+def xy_boxes(relative: RelativeBox) -> tuple[Box, Box]:
+    """The x and y boxes of a relative waypoint, one more ulp outward."""
+    d = relative.dxy
+    x_box = (math.nextafter(relative.x - d, -math.inf), math.nextafter(relative.x + d, math.inf))
+    y_box = (math.nextafter(relative.y - d, -math.inf), math.nextafter(relative.y + d, math.inf))
+    return x_box, y_box
+
+
+def v_box(relative: RelativeBox) -> Box:
+    """The speed box: the point when sensing is exact, never below 0."""
+    if relative.dv == 0.0:
+        return (relative.v, relative.v)
+    return (
+        max(0.0, math.nextafter(relative.v - relative.dv, -math.inf)),
+        math.nextafter(relative.v + relative.dv, math.inf),
+    )
 
 
 class Clock(NamedTuple):
@@ -354,41 +400,14 @@ class Engine:
         return None
 
     def _relative(self, sample: StateSample, waypoint_id: str) -> RelativeBox:
-        """The waypoint in the robot frame, with the half-widths that make it sound."""
-        wp = self.plan.waypoint(waypoint_id)
-        x, y = relative_waypoint(sample.east, sample.north, sample.psi, wp.east, wp.north)
-        spread = abs(wp.east - sample.east) + abs(wp.north - sample.north)
-        dxy = spread * FRAME_REL_ERROR + FRAME_ABS_ERROR + sample.pos_err
-        return RelativeBox(x=x, y=y, vl=wp.vl, vh=wp.vh, v=sample.v, dxy=dxy, dv=sample.v_err)
-
-    @staticmethod
-    def _xy_boxes(relative: RelativeBox) -> tuple[Box, Box]:
-        d = relative.dxy
-        x_box = (
-            math.nextafter(relative.x - d, -math.inf),
-            math.nextafter(relative.x + d, math.inf),
-        )
-        y_box = (
-            math.nextafter(relative.y - d, -math.inf),
-            math.nextafter(relative.y + d, math.inf),
-        )
-        return x_box, y_box
-
-    @staticmethod
-    def _v_box(relative: RelativeBox) -> Box:
-        if relative.dv == 0.0:
-            return (relative.v, relative.v)
-        return (
-            max(0.0, math.nextafter(relative.v - relative.dv, -math.inf)),
-            math.nextafter(relative.v + relative.dv, math.inf),
-        )
+        return relative_box(self.plan, sample, waypoint_id)
 
     def _ctrl_boxes(self, relative: RelativeBox, k: float, a: float) -> dict[str, Box]:
-        x_box, y_box = self._xy_boxes(relative)
+        x_box, y_box = xy_boxes(relative)
         return {
             "x": x_box,
             "y": y_box,
-            "v": self._v_box(relative),
+            "v": v_box(relative),
             "k": (k, k),
             "a": (a, a),
             "vl": (relative.vl, relative.vl),
@@ -500,7 +519,7 @@ class Engine:
         v_high = relative.v + relative.dv  # brake for the fastest speed the box allows
         a = fallback_acceleration(v_high, params.B, params.T)
         k_star = steering_curvature(relative.x, relative.y)
-        x_box, y_box = self._xy_boxes(relative)
+        x_box, y_box = xy_boxes(relative)
         if relative.x > 0 and check_annulus_box(params.eps, x_box, y_box, k_star).ok:
             k, why = k_star, "brake-steer"
         else:
