@@ -29,8 +29,13 @@ each message one verdict:
   DO_MOTOR_TEST, ...; the full lists are in the mapping module): dropped, counted,
   reported as a malformed setpoint (so the gateway brakes), and a command is answered
   with COMMAND_ACK DENIED;
-- filter: not ours (a controller system id off the allowlist, motion addressed to
-  another system) or unknown / undecodable: dropped and counted.
+- filter: not ours (a controller system or component id off its allowlist, motion
+  addressed to another system) or unknown / undecodable: dropped and counted.
+
+Mode changes: SET_MODE's custom_mode, and MAV_CMD_DO_SET_MODE's param2 on ArduPilot or
+(main << 16 | sub << 24) from param2 / param3 on PX4 (the vehicle's HEARTBEAT says
+which), must be on ``allowed_custom_modes`` (default: Rover HOLD and GUIDED, PX4 OFFBOARD
+and HOLD -- what MAVSDK's offboard start / stop ask for).
 
 Gateway -> vehicle: ``send_command`` turns every command (accepted or fallback) into
 SET_POSITION_TARGET_LOCAL_NED, velocity + yaw rate (mask 1511), target = the vehicle's
@@ -44,11 +49,17 @@ reaches the vehicle is exactly the checked (k, a).
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import hmac
 import math
 import os
+import stat
+import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink reads it at import and at set_dialect
@@ -58,6 +69,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.base import GatewayPort
 from roverguard.adapters.mavlink_mapping import (
+    MOTION_MESSAGES,
+    SETPOINT_MESSAGES,
     MavlinkError,
     MessageFacts,
     RoutePolicy,
@@ -76,7 +89,18 @@ from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.records import DecisionRecord
 
-__all__ = ["MavlinkBridge", "MavlinkError", "bound_port", "open_link"]
+__all__ = [
+    "MavlinkBridge",
+    "MavlinkError",
+    "Signer",
+    "bound_port",
+    "load_signing_key",
+    "open_link",
+    "reframe",
+    "require_signatures",
+    "signature_failure",
+    "signing_timestamp_now",
+]
 
 DIALECT = "ardupilotmega"
 MAV_AUTOPILOT_INVALID = 8
@@ -84,6 +108,186 @@ MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_STATE_ACTIVE = 4
 MAV_RESULT_DENIED = 2
+MAV_AUTOPILOT_PX4 = 12
+
+# -- MAVLink 2 signing -------------------------------------------------------------------
+MAVLINK_STX_V1 = 0xFE
+MAVLINK_STX_V2 = 0xFD
+IFLAG_SIGNED = 0x01
+SIGNATURE_LEN = 13  # link id (1), timestamp (6), signature (6)
+SIGNING_EPOCH_S = 1420070400  # 2015-01-01 00:00:00 UTC; timestamps count 10 us from it
+NEW_STREAM_LAG = 6_000_000  # a new stream may be one minute behind (pymavlink, the spec)
+KEY_BYTES = 32
+
+
+def signing_timestamp_now() -> int:
+    """Now, in MAVLink signing's units (10 microseconds since 2015-01-01 UTC)."""
+    return max(0, (time.time_ns() // 10_000) - SIGNING_EPOCH_S * 100_000)
+
+
+def load_signing_key(path: Path | str, what: str = "signing key file") -> bytes:
+    """A 32-byte MAVLink 2 signing key from ``path``: 32 raw bytes, or 64 hex digits
+    (whitespace around them ignored). Refused, as ssh refuses a private key: a file that
+    is not regular, or that group or others may read, write or execute; an all-zero key
+    (MAVLink's "signing off")."""
+    resolved = Path(path)
+    try:
+        info = resolved.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise MavlinkError(f"mavlink: {what} {resolved}: not a regular file")
+        if info.st_mode & 0o077:
+            raise MavlinkError(
+                f"mavlink: {what} {resolved}: permissions {stat.S_IMODE(info.st_mode):04o} "
+                "are too open (group or others may access it); run chmod 600 on it"
+            )
+        data = resolved.read_bytes()
+    except OSError as error:
+        raise MavlinkError(f"mavlink: {what} {resolved}: cannot read: {error.strerror}") from None
+    key: bytes | None = None
+    if len(data) == KEY_BYTES:
+        key = data
+    else:
+        text = data.strip()
+        if len(text) == 2 * KEY_BYTES:
+            with contextlib.suppress(ValueError):
+                key = bytes.fromhex(text.decode("ascii"))
+    if key is None:
+        raise MavlinkError(
+            f"mavlink: {what} {resolved}: must hold a 32-byte key (32 raw bytes or 64 hex "
+            f"digits), got {len(data)} bytes"
+        )
+    if not any(key):
+        raise MavlinkError(f"mavlink: {what} {resolved}: an all-zero key turns signing off")
+    return key
+
+
+class Signer:
+    """One link's outgoing signing state: key, link id and the last timestamp used
+    (wall clock in 10 us units, strictly increasing). Not thread-safe: the link's lock."""
+
+    def __init__(self, key: bytes, link_id: int) -> None:
+        self.key = key
+        self.link_id = link_id
+        self.timestamp = 0
+        self.signed = 0
+
+    def signature(self, frame: bytes) -> bytes:
+        """The 13-byte signature block for an unsigned-length frame with the signed flag."""
+        self.timestamp = max(self.timestamp + 1, signing_timestamp_now())
+        block = struct.pack("<BQ", self.link_id, self.timestamp)[:7]
+        self.signed += 1
+        return block + hashlib.sha256(self.key + frame + block).digest()[:6]
+
+
+def _crc(header_and_payload: bytes, crc_extra: int) -> int:
+    crc = mavlink2.x25crc(header_and_payload[1:])
+    crc.accumulate(bytes([crc_extra]))
+    return int(crc.crc)
+
+
+def reframe(buf: bytes | bytearray, signer: Signer | None) -> bytes:
+    """A received frame as it goes out on another link: header (sequence, system,
+    component, message id) and payload unchanged; signed with ``signer`` (a MAVLink 1
+    frame becomes MAVLink 2 to carry the signature), or without: a signature from the
+    other link stripped, anything else byte for byte as received."""
+    data = bytes(buf)
+    if len(data) < 8:
+        raise MavlinkError("mavlink: frame too short to relay")
+    if data[0] == MAVLINK_STX_V1:
+        if signer is None:
+            return data
+        length, seq, sysid, compid, msgid = data[1], data[2], data[3], data[4], data[5]
+        payload = data[6 : 6 + length]
+        compat = 0
+    elif data[0] == MAVLINK_STX_V2:
+        length, incompat, compat = data[1], data[2], data[3]
+        if signer is None and not incompat & IFLAG_SIGNED:
+            return data
+        seq, sysid, compid = data[4], data[5], data[6]
+        msgid = data[7] | (data[8] << 8) | (data[9] << 16)
+        payload = data[10 : 10 + length]
+    else:
+        raise MavlinkError(f"mavlink: not a MAVLink frame (start byte 0x{data[0]:02x})")
+    msg_type = mavlink2.mavlink_map.get(msgid)
+    if msg_type is None:
+        raise MavlinkError(f"mavlink: unknown message id {msgid}, not relayed")
+    flags = IFLAG_SIGNED if signer is not None else 0
+    header = bytes(
+        [
+            MAVLINK_STX_V2,
+            len(payload),
+            flags,
+            compat,
+            seq,
+            sysid,
+            compid,
+            msgid & 0xFF,
+            (msgid >> 8) & 0xFF,
+            (msgid >> 16) & 0xFF,
+        ]
+    )
+    frame = header + payload
+    frame += struct.pack("<H", _crc(frame, msg_type.crc_extra))
+    if signer is not None:
+        frame += signer.signature(frame)
+    return frame
+
+
+def require_signatures(link: Any, key: bytes) -> None:
+    """Verify MAVLink 2 signatures on ``link``'s incoming frames (pymavlink's
+    ``setup_signing``; outgoing frames are signed by ``reframe``, not by pymavlink).
+    Every frame is still decoded -- the bridge drops those whose ``get_signed()`` is
+    false, knowing their type -- and the signature is checked before the stream's
+    timestamp moves (see the module docstring)."""
+    link.setup_signing(
+        key,
+        sign_outgoing=False,
+        allow_unsigned_callback=lambda _mav, _msg_id: True,
+        initial_timestamp=signing_timestamp_now(),
+        link_id=0,
+    )
+    mav = link.mav
+
+    def check_signature(msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        signing = mav.signing
+        block = bytes(msgbuf[-SIGNATURE_LEN:])
+        expected = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(expected, block[7:]):
+            return False
+        link_id = block[0]
+        timestamp = int.from_bytes(block[1:7], "little")
+        stream = (link_id, src_system, src_component)
+        last = signing.stream_timestamps.get(stream)
+        if last is not None:
+            if timestamp <= last:
+                return False
+        elif timestamp + NEW_STREAM_LAG < max(signing.timestamp, signing_timestamp_now()):
+            return False
+        signing.stream_timestamps[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+    mav.check_signature = check_signature
+
+
+def signature_failure(msg: Any, key: bytes) -> str | None:
+    """Why a frame read on a signing link is not accepted (None: validly signed):
+    "unsigned", "bad_signature" (wrong key, corrupted) or "replayed" (a valid signature
+    whose timestamp is not newer than its stream's last)."""
+    if msg.get_signed():
+        return None
+    buf = bytes(msg.get_msgbuf())
+    if buf[0] != MAVLINK_STX_V2 or not buf[2] & IFLAG_SIGNED or len(buf) < SIGNATURE_LEN + 12:
+        return "unsigned"
+    expected = hashlib.sha256(key + buf[:-6]).digest()[:6]
+    return "replayed" if hmac.compare_digest(expected, buf[-6:]) else "bad_signature"
+
+
+_SIGNATURE_REASONS = {
+    "unsigned": "unsigned frame (the link requires MAVLink 2 signing)",
+    "bad_signature": "bad signature (wrong key or corrupted frame)",
+    "replayed": "replayed frame (signature valid, timestamp not newer than the stream's last)",
+}
 
 
 def open_link(
@@ -115,13 +319,15 @@ def bound_port(link: Any) -> int | None:
 
 
 class _Writer:
-    """A file-like ``write`` for pymavlink's encoder, serialised by the link's lock."""
+    """A file-like ``write`` for pymavlink's encoder, serialised by the link's lock;
+    signs each frame when the link has a key."""
 
-    def __init__(self, link: Any) -> None:
+    def __init__(self, link: Any, signer: Signer | None = None) -> None:
         self.link = link
+        self.signer = signer
 
     def write(self, buf: bytes) -> None:
-        self.link.write(buf)
+        self.link.write(buf if self.signer is None else reframe(buf, self.signer))
 
 
 @dataclass
@@ -136,6 +342,9 @@ class _Counters:
     states: int = 0
     sent: int = 0
     unsent: int = 0
+    unsigned: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
 
     def snapshot(self) -> LinkCounters:
         return LinkCounters(**{f.name: getattr(self, f.name) for f in fields(self)})
@@ -157,6 +366,7 @@ def _facts(msg: Any) -> MessageFacts:
         command=None if command is None else int(command),
         params=params,
         custom_mode=custom_mode,
+        src_component=int(msg.get_srcComponent()),
     )
 
 
@@ -166,11 +376,30 @@ class MavlinkBridge:
     name = "mavlink"
 
     def __init__(
-        self, config: MavlinkConfig, engine: EngineConfig, *, transport: str = "mavlink"
+        self,
+        config: MavlinkConfig,
+        engine: EngineConfig,
+        *,
+        transport: str = "mavlink",
+        base_dir: Path | str | None = None,
     ) -> None:
         """``engine`` gives the vehicle id the Setpoints and StateSamples carry and the
-        model's A, B, T for the mapping."""
+        model's A, B, T for the mapping. Signing key files are read here (before any
+        link opens), relative paths against ``base_dir`` (the config file's folder;
+        default the working directory); a bad key file raises MavlinkError."""
         self.config = config
+        self._controller_key = self._key(config.controller_signing_key_file, "controller", base_dir)
+        self._vehicle_key = self._key(config.vehicle_signing_key_file, "vehicle", base_dir)
+        self._controller_signer = (
+            None
+            if self._controller_key is None
+            else Signer(self._controller_key, config.controller_signing_link_id)
+        )
+        self._vehicle_signer = (
+            None
+            if self._vehicle_key is None
+            else Signer(self._vehicle_key, config.vehicle_signing_link_id)
+        )
         self.params: ModelParams = engine.params
         self.transport = transport
         self._vehicle_id: str = engine.vehicle
@@ -217,8 +446,12 @@ class MavlinkBridge:
         except MavlinkError:
             self._vehicle.close()
             raise
+        if self._vehicle_key is not None:
+            require_signatures(self._vehicle, self._vehicle_key)
+        if self._controller_key is not None:
+            require_signatures(self._controller, self._controller_key)
         self._gateway_mav = mavlink2.MAVLink(
-            _Writer(self._vehicle),
+            _Writer(self._vehicle, self._vehicle_signer),
             srcSystem=cfg.gateway_system_id,
             srcComponent=cfg.gateway_component_id,
         )
@@ -277,6 +510,15 @@ class MavlinkBridge:
         """Decisions are not sent over MAVLink (the decision log has them); counted."""
         self.decisions += 1
 
+    @staticmethod
+    def _key(name: str | None, link: str, base_dir: Path | str | None) -> bytes | None:
+        if name is None:
+            return None
+        path = Path(name).expanduser()
+        if not path.is_absolute() and base_dir is not None:
+            path = Path(base_dir) / path
+        return load_signing_key(path, f"{link}_signing_key_file")
+
     # -- status ----------------------------------------------------------------------------
     def status(self) -> MavlinkStatus:
         with self._counters_lock:
@@ -334,13 +576,38 @@ class MavlinkBridge:
                 self._malformed(f"internal error handling {msg.get_type()}: {error!r}", msg)
 
     # -- vehicle side ----------------------------------------------------------------------
+    def _authenticated(
+        self,
+        msg: Any,
+        key: bytes | None,
+        counters: _Counters,
+        report: Callable[[str, Any], None],
+    ) -> bool:
+        """On a link with a key: False (counted, reported) unless validly signed."""
+        if key is None:
+            return True
+        failure = signature_failure(msg, key)
+        if failure is None:
+            return True
+        self._count(counters, failure)
+        report(f"{_SIGNATURE_REASONS[failure]}: {msg.get_type()}", msg)
+        return False
+
     def _on_vehicle_message(self, msg: Any) -> None:
         name = msg.get_type()
         if name == "BAD_DATA" or name.startswith("UNKNOWN"):
             self._count(self._vehicle_counters, "filtered")
             return
+        if not self._authenticated(
+            msg,
+            self._vehicle_key,
+            self._vehicle_counters,
+            lambda error, m: self._rejected_input("vehicle", error, m),
+        ):
+            self._count(self._vehicle_counters, "filtered")
+            return
         with self._controller_lock:
-            self._controller.write(bytes(msg.get_msgbuf()))
+            self._controller.write(reframe(msg.get_msgbuf(), self._controller_signer))
         self._count(self._vehicle_counters, "relayed")
         src = int(msg.get_srcSystem())
         if name == "HEARTBEAT" and self._vehicle_system_id is None:
@@ -410,15 +677,37 @@ class MavlinkBridge:
             vehicle_system_id=self._vehicle_system_id,
             allowed_custom_modes=frozenset(cfg.allowed_custom_modes),
             relay_extra=frozenset(cfg.relay_extra),
+            controller_component_ids=frozenset(cfg.controller_component_ids),
+            px4_modes=self._vehicle_autopilot == MAV_AUTOPILOT_PX4,
         )
+
+    def _reject_unauthenticated(self, error: str, msg: Any) -> None:
+        """A controller frame that failed signing: a setpoint, motion message or command
+        is a malformed setpoint (fail closed); anything else a rejected input."""
+        name = msg.get_type()
+        if name in SETPOINT_MESSAGES or name in MOTION_MESSAGES or name.startswith("COMMAND_"):
+            self._count(self._controller_counters, "rejected")
+            self._malformed(error, msg)
+        else:
+            self._count(self._controller_counters, "filtered")
+            self._rejected_input("controller", error, msg)
 
     def _on_controller_message(self, msg: Any) -> None:
         received_ns = time.time_ns()
         counters = self._controller_counters
+        name = msg.get_type()
+        if name == "BAD_DATA" or name.startswith("UNKNOWN"):
+            self._count(counters, "filtered")
+            self._rejected_input("controller", "filtered: undecodable", msg)
+            return
+        if not self._authenticated(
+            msg, self._controller_key, counters, self._reject_unauthenticated
+        ):
+            return
         route = route_controller_message(_facts(msg), self._policy())
         if route.verdict is Verdict.RELAY:
             with self._vehicle_lock:
-                self._vehicle.write(bytes(msg.get_msgbuf()))
+                self._vehicle.write(reframe(msg.get_msgbuf(), self._vehicle_signer))
             self._count(counters, "relayed")
         elif route.verdict is Verdict.FILTER:
             self._count(counters, "filtered")
@@ -489,7 +778,7 @@ class MavlinkBridge:
         if vehicle is None:
             return
         mav = mavlink2.MAVLink(
-            _Writer(self._controller),
+            _Writer(self._controller, self._controller_signer),
             srcSystem=vehicle,
             srcComponent=self.config.vehicle_component_id,
         )

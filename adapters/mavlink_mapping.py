@@ -404,6 +404,7 @@ class MessageFacts(NamedTuple):
     command: int | None = None  # COMMAND_LONG / COMMAND_INT
     params: tuple[float, ...] = ()  # param1.. of COMMAND_LONG / COMMAND_INT
     custom_mode: int | None = None  # SET_MODE
+    src_component: int | None = None
 
 
 class RoutePolicy(NamedTuple):
@@ -411,6 +412,10 @@ class RoutePolicy(NamedTuple):
     vehicle_system_id: int | None
     allowed_custom_modes: Collection[int]
     relay_extra: Collection[str] = ()
+    controller_component_ids: Collection[int] = ()  # empty: any
+    # The vehicle is PX4: DO_SET_MODE's param2 / param3 are its main / sub mode (custom
+    # mode = main << 16 | sub << 24); else (ArduPilot, unknown) param2 is the custom mode.
+    px4_modes: bool = False
 
 
 SETPOINT_MESSAGES = frozenset(
@@ -525,6 +530,26 @@ ALLOWED_COMMANDS = frozenset(
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 
 
+def _integral(value: float, low: int, high: int) -> bool:
+    return math.isfinite(value) and value == int(value) and low <= int(value) <= high
+
+
+def set_mode_custom_mode(params: Sequence[float], px4: bool) -> int | None:
+    """The custom mode MAV_CMD_DO_SET_MODE asks for, or None when the command does not
+    name one (custom mode flag clear, non-integral or out-of-range params). PX4 reads
+    param2 as its main mode and param3 as its sub mode (NaN: 0); ArduPilot param2."""
+    if len(params) < 2 or not math.isfinite(params[0]):
+        return None
+    if not int(params[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return None
+    if not px4:
+        return int(params[1]) if _integral(params[1], 0, 2**32 - 1) else None
+    sub = params[2] if len(params) > 2 and math.isfinite(params[2]) else 0.0
+    if not (_integral(params[1], 0, 255) and _integral(sub, 0, 255)):
+        return None
+    return (int(params[1]) << 16) | (int(sub) << 24)
+
+
 def route_controller_message(facts: MessageFacts, policy: RoutePolicy) -> Route:
     """The routing verdict for one message from the controller. Checks in order; the
     last line rejects everything not known to be harmless."""
@@ -535,6 +560,10 @@ def route_controller_message(facts: MessageFacts, policy: RoutePolicy) -> Route:
     # (2) only allowlisted controllers may speak through the gateway.
     if policy.controller_system_ids and facts.src_system not in policy.controller_system_ids:
         return Route(Verdict.FILTER, f"system id {facts.src_system} not allowed")
+    if policy.controller_component_ids and (
+        facts.src_component not in policy.controller_component_ids
+    ):
+        return Route(Verdict.FILTER, f"component id {facts.src_component} not allowed")
     motion = name in SETPOINT_MESSAGES or name in MOTION_MESSAGES
     motion = motion or name in ("COMMAND_LONG", "COMMAND_INT")
     # (3) motion addressed to another system is not ours: dropped, not forwarded.
@@ -561,16 +590,11 @@ def route_controller_message(facts: MessageFacts, policy: RoutePolicy) -> Route:
     if name in ("COMMAND_LONG", "COMMAND_INT"):
         command = facts.command
         if command == MAV_CMD_DO_SET_MODE:
+            mode = set_mode_custom_mode(facts.params, policy.px4_modes)
+            if mode is not None and mode in policy.allowed_custom_modes:
+                return Route(Verdict.RELAY, f"DO_SET_MODE to allowed mode {mode}")
             p = facts.params
-            ok = (
-                len(p) >= 2
-                and int(p[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                and math.isfinite(p[1])
-                and int(p[1]) in policy.allowed_custom_modes
-            )
-            if ok:
-                return Route(Verdict.RELAY, f"DO_SET_MODE to allowed mode {int(p[1])}")
-            return Route(Verdict.BLOCK, f"{name} DO_SET_MODE {p[:2]} to a mode not allowed")
+            return Route(Verdict.BLOCK, f"{name} DO_SET_MODE {p[:3]} to a mode not allowed")
         if command in ALLOWED_COMMANDS:
             return Route(Verdict.RELAY, f"{name} {command}")
         return Route(Verdict.BLOCK, f"{name} command {command} is not on the allowlist")

@@ -20,8 +20,11 @@ NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
 # pymavlink connection strings the bridge accepts: UDP/TCP on host:port, or a serial
 # device path (its baud rate in ``baud``).
 _CONNECTION = re.compile(r"^(?:(?:udpin|udpout|udp|tcp|tcpin):[^:\s]+:\d{1,5}|/dev/\S+|COM\d+)$")
-# ArduPilot Rover HOLD (4) and GUIDED (15); PX4 OFFBOARD (main mode 6 << 16).
-DEFAULT_ALLOWED_MODES = (4, 15, 6 << 16)
+# PX4's custom_mode: main mode in bits 16-23, sub mode in bits 24-31.
+PX4_OFFBOARD = 6 << 16
+PX4_HOLD = (4 << 16) | (3 << 24)  # AUTO_LOITER: a rover holds (MAVSDK's offboard stop)
+# ArduPilot Rover HOLD (4) and GUIDED (15); PX4 OFFBOARD and HOLD.
+DEFAULT_ALLOWED_MODES = (4, 15, PX4_OFFBOARD, PX4_HOLD)
 
 
 class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -38,6 +41,8 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     baud: Annotated[int, msgspec.Meta(gt=0)] = 115200
     # Controller system ids whose messages are accepted; empty = any. Others: filtered.
     controller_system_ids: list[SystemId] = msgspec.field(default_factory=list)
+    # Controller component ids whose messages are accepted; empty = any. Others: filtered.
+    controller_component_ids: list[ComponentId] = msgspec.field(default_factory=list)
     # The flight controller's system and component id; None = learned from the first
     # autopilot HEARTBEAT on the vehicle link (setpoints are rejected until then).
     vehicle_system_id: SystemId | None = None
@@ -71,9 +76,20 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     heartbeat_period_s: PositiveSeconds = 1.0
     # Receive threads wake at least this often to notice close(), s.
     recv_timeout_s: PositiveSeconds = 0.05
-    # MAVLink 2 signing keys (issue 6): not implemented yet; setting one is an error.
+    # MAVLink 2 signing, per link: the path of a file holding the link's 32-byte secret
+    # key (32 raw bytes, or 64 hex digits and optional whitespace), never the key itself;
+    # relative paths are against the config file's folder. A file that group or others
+    # may access is refused (as ssh refuses a private key). With a key, every frame the
+    # gateway writes on that link is signed (relayed ones re-signed), and every frame it
+    # reads there must carry a valid signature with a newer timestamp than the last of
+    # its stream (link id, system, component): unsigned, wrongly signed and replayed
+    # frames are dropped and counted (setpoints and motion messages reported to the
+    # gateway as malformed, others as rejected inputs).
     controller_signing_key_file: str | None = None
     vehicle_signing_key_file: str | None = None
+    # The link ids the gateway signs with (MAVLink signing's link_id, 0-255).
+    controller_signing_link_id: ComponentId = 0
+    vehicle_signing_link_id: ComponentId = 1
 
     def __post_init__(self) -> None:
         for name in ("controller", "vehicle"):
@@ -93,10 +109,10 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                     f"mavlink: `allowed_custom_modes` entries must be uint32, got {mode!r}"
                 )
         for name in ("controller_signing_key_file", "vehicle_signing_key_file"):
-            if getattr(self, name) is not None:
+            value = getattr(self, name)
+            if value is not None and not value.strip():
                 raise ValueError(
-                    f"mavlink: `{name}` is set, but MAVLink signing is not implemented "
-                    "yet (issue 6); remove it"
+                    f"mavlink: `{name}` must be the path of a key file (or left out), got {value!r}"
                 )
 
 
@@ -113,6 +129,11 @@ class LinkCounters(msgspec.Struct, frozen=True):
     states: int = 0
     sent: int = 0
     unsent: int = 0
+    # MAVLink 2 signing (a link with a key): frames dropped for no signature, a wrong
+    # signature (wrong key or corrupted), or a valid signature with an old timestamp.
+    unsigned: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
 
 
 class MavlinkStatus(msgspec.Struct, frozen=True):

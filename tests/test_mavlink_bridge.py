@@ -462,3 +462,43 @@ def test_emulator_runs_as_a_module() -> None:
     finally:
         proc.terminate()
         proc.wait(timeout=5.0)
+
+
+def test_px4_mode_changes_and_component_allowlist() -> None:
+    """PX4's DO_SET_MODE names main / sub mode (MAVSDK: offboard 1, 6, 0; hold 129, 4,
+    3); ArduPilot's names the mode number. Component ids have an allowlist too."""
+    from roverguard.adapters.mavlink_mapping import (
+        MessageFacts,
+        RoutePolicy,
+        Verdict,
+        route_controller_message,
+        set_mode_custom_mode,
+    )
+    from roverguard.schemas.mavlink import DEFAULT_ALLOWED_MODES, PX4_HOLD, PX4_OFFBOARD
+
+    nan = float("nan")
+    assert set_mode_custom_mode((1.0, 6.0, 0.0, nan), px4=True) == PX4_OFFBOARD
+    assert set_mode_custom_mode((129.0, 4.0, 3.0), px4=True) == PX4_HOLD
+    assert set_mode_custom_mode((1.0, 6.0, nan), px4=True) == PX4_OFFBOARD
+    assert set_mode_custom_mode((1.0, 15.0), px4=False) == 15
+    assert set_mode_custom_mode((0.0, 6.0, 0.0), px4=True) is None  # no custom mode flag
+    assert set_mode_custom_mode((1.0, 6.5, 0.0), px4=True) is None
+    assert set_mode_custom_mode((1.0, 300.0, 0.0), px4=True) is None
+    policy = RoutePolicy((), 1, DEFAULT_ALLOWED_MODES, px4_modes=True)
+
+    def verdict(params: tuple[float, ...], p: RoutePolicy = policy) -> Verdict:
+        return route_controller_message(MessageFacts("COMMAND_LONG", 245, 1, 176, params), p)[0]
+
+    assert verdict((1.0, 6.0, 0.0)) is Verdict.RELAY  # OFFBOARD
+    assert verdict((129.0, 4.0, 3.0)) is Verdict.RELAY  # HOLD (AUTO_LOITER)
+    assert verdict((1.0, 4.0, 4.0)) is Verdict.BLOCK  # AUTO_MISSION
+    assert verdict((1.0, 4.0, 5.0)) is Verdict.BLOCK  # AUTO_RTL
+    assert verdict((1.0, 1.0, 0.0)) is Verdict.BLOCK  # MANUAL
+    ardupilot = policy._replace(px4_modes=False)
+    assert verdict((1.0, 6.0, 0.0), ardupilot) is Verdict.BLOCK  # Rover RTL
+    assert verdict((1.0, 15.0, 0.0), ardupilot) is Verdict.RELAY  # GUIDED
+    only_190 = policy._replace(controller_component_ids=(190,))
+    heartbeat = MessageFacts("HEARTBEAT", 245, src_component=190)
+    assert route_controller_message(heartbeat, only_190).verdict is Verdict.RELAY
+    other = route_controller_message(heartbeat._replace(src_component=191), only_190)
+    assert other == (Verdict.FILTER, "component id 191 not allowed")

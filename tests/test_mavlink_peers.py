@@ -1,0 +1,301 @@
+"""Real MAVLink peers around the gateway (the process ``roverguard gateway`` builds:
+service.build with its decision log), on 127.0.0.1 with free ports picked at run time:
+
+- MAVSDK-Python (``pip install mavsdk``, the native binding, v4) as the untrusted
+  controller: sim/mavsdk_offboard.py, which never heard of roverguard, connects to the
+  gateway's controller link as to a PX4 rover, arms, starts offboard, streams velocity
+  setpoints (some far too tight a turn), stops offboard, disarms;
+- MAVProxy (``pip install mavproxy``) as a router between the gateway's vehicle link and
+  the vehicle emulator, with a scripted pymavlink offboard client, both links signed.
+
+Each test: the run completes, the log audits clean (roverguard.gateway.audit), every
+setpoint that violates the monitor was answered by the fallback, and every setpoint the
+vehicle got came from the gateway within the model's curvature bound. Every process a
+test starts is stopped by the test (by pid, in a finally).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from roverguard.adapters.mavlink_bridge import MavlinkBridge
+from roverguard.gateway.audit import audit
+from roverguard.gateway.decision_log import open_log
+from roverguard.gateway.service import Service, build
+from roverguard.schemas.records import DecisionRecord
+from roverguard.sim.mavlink_vehicle import PX4_HOLD, MavlinkVehicle
+from test_mavlink_bridge import CLIENT_SYSID, PARAMS, Client, velocity, wait_for
+
+pytestmark = [pytest.mark.network, pytest.mark.slow]
+
+GATEWAY_SYSID = 240
+KEY = bytes(range(7, 39))
+VEHICLE_KEY = bytes(range(50, 82))
+
+PLAN = """
+name = "line"
+start = "a"
+waypoints = [
+  { id = "a", east = 0.0, north = 0.0, vl = 0.0, vh = 5.0 },
+  { id = "b", east = 100.0, north = 0.0, vl = 0.0, vh = 5.0 },
+]
+segments = [{ kind = "line", from = "a", to = "b" }]
+"""
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+def write_config(tmp_path: Path, controller: str, vehicle: str, mavlink_extra: str = "") -> Path:
+    (tmp_path / "plan.toml").write_text(PLAN)
+    config = tmp_path / "gateway.toml"
+    # State and setpoint ages generous for a loaded 2-core machine (setpoints are
+    # stamped at receipt; the state comes at 50 Hz).
+    config.write_text(
+        f"""
+plan = "plan.toml"
+tick_s = 0.002
+[engine]
+vehicle = "rover1"
+max_setpoint_age_s = 0.2
+max_clock_skew_s = 0.05
+max_state_age_s = 0.2
+[engine.params]
+A = {PARAMS.A}
+B = {PARAMS.B}
+T = {PARAMS.T}
+eps = {PARAMS.eps}
+[log]
+directory = "{tmp_path / "logs"}"
+[mavlink]
+controller = "{controller}"
+vehicle = "{vehicle}"
+max_attitude_age_s = 0.2
+{mavlink_extra}
+"""
+    )
+    return config
+
+
+def bridge_of(service: Service) -> MavlinkBridge:
+    return next(a for a in service.adapters if isinstance(a, MavlinkBridge))
+
+
+def stop(proc: subprocess.Popen[Any]) -> None:
+    """Stop a process this test started, by pid: SIGTERM, then SIGKILL."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5.0)
+
+
+def check_log(tmp_path: Path, vehicle: MavlinkVehicle) -> list[DecisionRecord]:
+    """The log audits clean; monitor violations got the fallback; the vehicle got only
+    the gateway's setpoints, each within the curvature bound |k| eps <= 1."""
+    paths = sorted((tmp_path / "logs").glob("*.mcap"))
+    assert paths, "no decision log"
+    report = audit(paths)
+    assert report.exit_code == 0, report
+    decisions = [
+        e.envelope.record
+        for path in paths
+        for e in open_log(path, {"/decision": DecisionRecord})
+        if e.topic == "/decision"
+    ]
+    setpoints = [d for d in decisions if d.kind == "setpoint" and d.setpoint is not None]
+    unsafe = [d for d in setpoints if abs(d.setpoint.k) * PARAMS.eps > 1.0]  # type: ignore[union-attr]
+    assert unsafe, "the unsafe setpoints never reached the gateway"
+    for d in unsafe:
+        assert d.outcome == "rejected" and "monitor" in d.reasons, d
+        assert d.command is not None and d.command.source == "fallback"
+    accepted = [d for d in setpoints if d.outcome == "accepted"]
+    assert accepted, "no setpoint was accepted"
+    assert decisions[-1].kind == "shutdown"
+    received = vehicle.setpoints()
+    assert received
+    for s in received:
+        assert s.name == "SET_POSITION_TARGET_LOCAL_NED" and s.src_system == GATEWAY_SYSID
+        assert abs(s.fields["yaw_rate"]) <= s.fields["vx"] / PARAMS.eps + 1e-6, s
+    return decisions
+
+
+# -- MAVSDK as the untrusted controller -------------------------------------------------
+def mavsdk_v4() -> None:
+    mavsdk = pytest.importorskip("mavsdk", reason="mavsdk is not installed (pip install mavsdk)")
+    major = int(str(getattr(mavsdk, "__version__", "0")).split(".")[0] or 0)
+    if major < 4:
+        pytest.skip(f"mavsdk {mavsdk.__version__}: sim/mavsdk_offboard.py needs the v4 binding")
+
+
+@pytest.fixture
+def px4_vehicle() -> Iterator[MavlinkVehicle]:
+    sim = MavlinkVehicle(
+        "udpin:127.0.0.1:0", params=PARAMS, autopilot="px4", mode=PX4_HOLD, timeout_s=0.3
+    ).start()
+    try:
+        yield sim
+    finally:
+        sim.close()
+
+
+def test_mavsdk_offboard_through_the_gateway(tmp_path: Path, px4_vehicle: MavlinkVehicle) -> None:
+    mavsdk_v4()
+    assert px4_vehicle.port is not None
+    port = free_udp_port()
+    # MAVSDK listens (udpin, as for PX4 SITL on 14540); the gateway sends to it.
+    service = build(
+        write_config(tmp_path, f"udpout:127.0.0.1:{port}", f"udpout:127.0.0.1:{px4_vehicle.port}")
+    )
+    stdout = (tmp_path / "mavsdk.out").open("w")
+    stderr = (tmp_path / "mavsdk.err").open("w")
+    proc: subprocess.Popen[Any] | None = None
+    try:
+        service.start()
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "roverguard.sim.mavsdk_offboard",
+                "--connect",
+                f"udpin://127.0.0.1:{port}",
+                "--timeout",
+                "15",
+            ],
+            stdout=stdout,
+            stderr=stderr,
+        )
+        try:
+            code = proc.wait(timeout=45.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        events = [json.loads(line) for line in (tmp_path / "mavsdk.out").read_text().splitlines()]
+        diagnostics = f"{events}\n{(tmp_path / 'mavsdk.err').read_text()[-3000:]}"
+        assert code == 0, diagnostics
+        names = [e["event"] for e in events]
+        for step in ("connected", "position", "armed", "offboard_started", "offboard_stopped"):
+            assert step in names, diagnostics
+        # The vehicle followed: armed, was in OFFBOARD, moved east, is back in HOLD.
+        assert px4_vehicle.mode == PX4_HOLD
+        assert px4_vehicle.snapshot()[0].east > 0.5
+        assert any(s.used for s in px4_vehicle.setpoints())
+        status = bridge_of(service).status()
+        assert status.controller.mapped > 50 and status.controller.blocked == 0, status
+        assert status.vehicle.relayed > 100
+    finally:
+        if proc is not None:
+            stop(proc)
+        service.close()
+        stdout.close()
+        stderr.close()
+    decisions = check_log(tmp_path, px4_vehicle)
+    # MAVSDK's own requests (AUTOPILOT_VERSION, HOME_POSITION, message intervals, the
+    # mode changes) went through untouched: nothing it sent was blocked.
+    assert not [d for d in decisions if d.kind == "malformed"]
+
+
+# -- MAVProxy as a router on the vehicle side --------------------------------------------
+def mavproxy_command() -> list[str]:
+    pytest.importorskip("MAVProxy", reason="MAVProxy is not installed (pip install mavproxy)")
+    return [sys.executable, "-m", "MAVProxy.mavproxy"]
+
+
+def test_mavproxy_router_between_gateway_and_vehicle(tmp_path: Path) -> None:
+    mavproxy = mavproxy_command()
+    sim = MavlinkVehicle(
+        "udpin:127.0.0.1:0", params=PARAMS, signing_key=VEHICLE_KEY, timeout_s=0.3
+    ).start()
+    assert sim.port is not None
+    router_port = free_udp_port()
+    for name, key in (("controller.key", KEY), ("vehicle.key", VEHICLE_KEY)):
+        (tmp_path / name).write_bytes(key.hex().encode())
+        (tmp_path / name).chmod(0o600)
+    config = write_config(
+        tmp_path,
+        "udpin:127.0.0.1:0",
+        f"udpout:127.0.0.1:{router_port}",
+        f'controller_signing_key_file = "{tmp_path / "controller.key"}"\n'
+        f'vehicle_signing_key_file = "{tmp_path / "vehicle.key"}"\n'
+        f"controller_system_ids = [{CLIENT_SYSID}]\n",
+    )
+    service = build(config)
+    log = (tmp_path / "mavproxy.log").open("w")
+    proc: subprocess.Popen[Any] | None = None
+    client: Client | None = None
+    try:
+        # MAVProxy: master = the vehicle, out = the gateway's vehicle link (which sends
+        # first). Headless: --daemon, no state files, no extra modules.
+        proc = subprocess.Popen(
+            [
+                *mavproxy,
+                f"--master=udpout:127.0.0.1:{sim.port}",
+                f"--out=udpin:127.0.0.1:{router_port}",
+                "--daemon",
+                "--no-state",
+                "--nowait",
+                "--default-modules=link",
+                "--source-system=250",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            cwd=tmp_path,
+        )
+        service.start()
+        bridge = bridge_of(service)
+        assert bridge.controller_port is not None
+        client = Client(bridge.controller_port)
+        client.link.setup_signing(KEY, sign_outgoing=True, link_id=4)
+        client.heartbeat()
+        # Through MAVProxy: the vehicle's signed frames reach the gateway, which learns
+        # the vehicle and its state; they reach the client re-signed.
+        assert wait_for(lambda: service.gateway.latest_state() is not None, timeout=25.0), (
+            (tmp_path / "mavproxy.log").read_text()[-3000:],
+            bridge.status(),
+        )
+        assert wait_for(lambda: bool(client.messages("HEARTBEAT")), timeout=5.0)
+        assert all(m.get_signed() for m in client.messages("HEARTBEAT"))
+        client.send(mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+        assert wait_for(lambda: sim.armed, timeout=5.0)
+        assert wait_for(lambda: any(a.command == 400 for a in client.messages("COMMAND_ACK")))
+        # Safe, too tight a turn (k = -2 1/m), safe again, then silence.
+        client.stream = lambda: velocity(1.0)
+        assert wait_for(lambda: sim.snapshot()[1] > 0.9, timeout=5.0)
+        client.stream = lambda: velocity(1.0, yaw_rate=2.0)
+        time.sleep(0.6)
+        client.stream = lambda: velocity(1.0)
+        time.sleep(0.6)
+        client.stream = None
+        assert wait_for(lambda: sim.snapshot()[1] < 1e-3, timeout=5.0)  # braked to a stop
+        status = bridge.status()
+        assert status.controller.mapped > 40 and status.controller.unsigned == 0, status
+        assert status.vehicle.bad_signature == 0 and status.vehicle.states > 50, status
+        # Every setpoint reached the vehicle signed with the vehicle key.
+        assert all(s.signed for s in sim.setpoints())
+    finally:
+        if client is not None:
+            client.close()
+        if proc is not None:
+            stop(proc)
+        service.close()
+        sim.close()
+        log.close()
+    check_log(tmp_path, sim)
