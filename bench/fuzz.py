@@ -90,35 +90,13 @@ PATHS = (
 DISAGREEMENTS = ("mf-decoded:", "wf-rejected:")
 # Findings already reported (signature -> short description). Tests fail on others.
 KNOWN_BUGS: dict[str, str] = {
-    # TOML nested ~1000 deep: tomllib recursion, RecursionError escapes.
-    "crash:plan-toml:RecursionError": "deep TOML nesting: RecursionError, not PlanError",
-    "crash:config-toml:RecursionError": "deep TOML nesting: RecursionError, not ConfigError",
-    # load_config: path.read_text(encoding="utf-8") raises UnicodeDecodeError, uncaught.
-    "crash:config-toml:UnicodeDecodeError": "config not UTF-8: UnicodeDecodeError, not ConfigError",
-    # msgspec typed decode into a tagged union (CheckLine, Segment) of deep JSON arrays.
-    "crash:plan-json:RecursionError": "deep JSON in a tagged union: RecursionError, not PlanError",
-    "crash:check:RecursionError": "deep JSON in CheckLine: RecursionError, not CheckError",
-    # plan _split: an arc with a subnormal k (radius inf): ceil(inf or nan).
-    "crash:plan-json:OverflowError": "arc k = 5e-324: OverflowError in _split",
-    "crash:plan-json:ValueError": "arc k = 5e-324: ValueError (NaN to int) in _split",
-    "crash:plan-toml:OverflowError": "arc k = 5e-324: OverflowError in _split",
-    "crash:plan-toml:ValueError": "arc k = 5e-324: ValueError (NaN to int) in _split",
-    # check_line(admissible=True): admissible.breakpoints computes (1 + |k| eps) ** 2.
-    "crash:check:OverflowError": "--admissible, k = 1.8e308: OverflowError in breakpoints",
-    # Engine: a finite but huge sensed pose makes the relative box NaN; evaluate_boxes
-    # raises ValueError in on_state and on every later setpoint (no decision at all).
-    "crash:state-msgpack:ValueError": "huge finite pose: ValueError, no record",
-    "crash:state-json:ValueError": "huge finite pose: ValueError, no record",
-    "crash:setpoint-msgpack:ValueError": "after a huge pose: ValueError, no decision",
-    "crash:setpoint-json:ValueError": "after a huge pose: ValueError, no decision",
-    # Config accepted that build() cannot use, or that is not what the schema means.
-    "accepted-wrong:config-toml": "log.rotate_mib = 1e308: build() OverflowError",
-    "malformed-accepted:config-toml:non-finite": "log.rotate_mib / rotate_s = inf accepted",
+    # Fixed since (regression tests in tests/test_fuzz.py): deep TOML/JSON nesting,
+    # non-UTF-8 config, subnormal arc curvature, --admissible overflow, huge finite
+    # poses, rotate_mib = 1e308 / inf, ids with a trailing newline, state repeats.
+    # Open:
     "malformed-accepted:config-toml:port": "MAVLink connection port > 65535 accepted",
-    "malformed-accepted:config-toml:newline": "id / connection string with trailing newline",
-    "malformed-accepted:config-toml:int-range": "integer beyond int64 (queue_limit, baud)",
-    "malformed-accepted:plan-json:newline": "WaypointId with a trailing newline accepted",
-    "malformed-accepted:plan-toml:newline": "WaypointId with a trailing newline accepted",
+    "malformed-accepted:config-toml:newline": "MAVLink connection string with trailing newline",
+    "malformed-accepted:config-toml:int-range": "MAVLink baud beyond int64 accepted",
 }
 
 # ---------------------------------------------------------------------------------------
@@ -833,12 +811,12 @@ def validate_state(obj: Any) -> dict[str, Any]:
         "vehicle": a_str(m["vehicle"], "$.vehicle", 1, 64, ID_CHARS),
         "seq": an_int(m["seq"], "$.seq", 0),
         "stamp_ns": an_int(m["stamp_ns"], "$.stamp_ns", 0),
-        "east": a_float(m["east"], "$.east"),
-        "north": a_float(m["north"], "$.north"),
-        "psi": a_float(m["psi"], "$.psi"),
-        "v": a_float(m["v"], "$.v", ge=0.0),
-        "pos_err": a_float(m.get("pos_err", 0.0), "$.pos_err", ge=0.0),
-        "v_err": a_float(m.get("v_err", 0.0), "$.v_err", ge=0.0),
+        "east": a_float(m["east"], "$.east", ge=-1e7, le=1e7),
+        "north": a_float(m["north"], "$.north", ge=-1e7, le=1e7),
+        "psi": a_float(m["psi"], "$.psi", ge=-1e6, le=1e6),
+        "v": a_float(m["v"], "$.v", ge=0.0, le=1e4),
+        "pos_err": a_float(m.get("pos_err", 0.0), "$.pos_err", ge=0.0, le=1e6),
+        "v_err": a_float(m.get("v_err", 0.0), "$.v_err", ge=0.0, le=1e4),
     }
 
 
@@ -906,8 +884,8 @@ def validate_plan(obj: Any) -> dict[str, Any]:
             s = need_map(s, where, {"kind", "from", "to", "k"}, {"large"})
             k = a_float(s["k"], f"{where}.k", ge=-100.0, le=100.0)
             large = a_bool(s.get("large", False), f"{where}.large")
-            if k == 0.0:
-                raise Bad(f"{where}: arc with k = 0")
+            if abs(k) < 1e-6:
+                raise Bad(f"{where}: arc with |k| < 1e-6 (k = 0: a line)")
         a = a_str(s["from"], f"{where}.from", 1, 64, WAYPOINT_ID_CHARS)
         b = a_str(s["to"], f"{where}.to", 1, 64, WAYPOINT_ID_CHARS)
         if a == b:
@@ -1010,11 +988,11 @@ def validate_config(obj: Any) -> None:
                 a_str(log[name], f"$.log.{name}")
         if "enabled" in log:
             a_bool(log["enabled"], "$.log.enabled")
-        for name in ("rotate_mib", "rotate_s"):
+        for name, top_value in (("rotate_mib", 1e6), ("rotate_s", 1e7)):
             if name in log:
-                a_float(log[name], f"$.log.{name}", ge=0.0)
+                a_float(log[name], f"$.log.{name}", ge=0.0, le=top_value)
         if "queue_limit" in log:
-            an_int(log["queue_limit"], "$.log.queue_limit", 16)
+            an_int(log["queue_limit"], "$.log.queue_limit", 16, 10_000_000)
     if "zenoh" in top:
         z = need_map(
             top["zenoh"],
@@ -1054,6 +1032,8 @@ def validate_mavlink_config(obj: Any) -> None:
         "vehicle_component_id", "gateway_system_id", "gateway_component_id", "heading_gain",
         "command_frame", "allowed_custom_modes", "relay_extra", "state_source",
         "max_attitude_age_s", "pos_err_m", "v_err_mps", "heartbeat_period_s", "recv_timeout_s",
+        "controller_component_ids", "controller_signing_key_file", "vehicle_signing_key_file",
+        "controller_signing_link_id", "vehicle_signing_link_id",
     }  # fmt: skip
     m = need_map(obj, "$.mavlink", {"controller", "vehicle"}, optional)
     w = "$.mavlink."

@@ -46,7 +46,8 @@ def breakpoints(params: ModelParams, v: float, waypoint: RelativeWaypoint, k: fl
     """Where the truth of a condition of Go can change, clipped to [-B, A]."""
     A, B, T, eps = params.A, params.B, params.T, params.eps
     vl, vh = waypoint.vl, waypoint.vh
-    f = (1.0 + abs(k) * eps) ** 2
+    root_f = 1.0 + abs(k) * eps
+    f = root_f * root_f  # not ** 2: that raises OverflowError where * gives inf
     d = max(abs(waypoint.x), abs(waypoint.y))
     points = [-B, A, -v / T, (vh - v) / T, (vl - v) / T]
     # f (v T + a T^2/2 + ((v + a T)^2 - vh^2) / (2B)) + eps - d = 0

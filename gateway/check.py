@@ -34,6 +34,8 @@ def check_line(raw: bytes | str, *, admissible: bool = False) -> CheckReply | Ch
         line = _decoder.decode(raw)
     except (msgspec.ValidationError, msgspec.DecodeError) as error:
         return CheckError(error=str(error))
+    except RecursionError:
+        return CheckError(error="JSON is malformed: nested too deeply")
     if isinstance(line, CtrlCheck):
         verdict = check_ctrl(line.params, line.v, line.waypoint, line.k, line.a, margins=True)
         reply = CheckReply(

@@ -13,7 +13,9 @@ Rules, in the order they are applied to a setpoint (any failure rejects it):
 4. its stamp is ahead of our wall clock by > ``max_clock_skew_s`` -> ``future``
 4a. its stamp is not newer than the newest setpoint already screened (a duplicate, a
    replay or a reordered packet)                                -> ``out-of-order``
-5. no state sample, or the newest is older than ``max_state_age_s`` -> ``no-state`` / ``state-stale``
+5. no state sample, or the newest was received more than ``max_state_age_s`` ago or
+   measured (its own stamp) more than that plus the skew bound ago -> ``no-state`` /
+   ``state-stale``
 6. the waypoint it names is neither the current target nor a successor in the plan -> ``out-of-plan``
 7. the controller monitor, Feas and Go at the sensed speed, on the box of the relative
    waypoint (frame rounding and sensing error included), is not certainly true -> ``monitor``
@@ -378,7 +380,7 @@ class Engine:
         sensed = self._sensed
         if sensed is None:
             return "no-state"
-        if now.mono_ns - sensed.received.mono_ns > config.max_state_age_s * 1e9:
+        if not self._state_fresh(sensed, now):
             return "state-stale"
         if setpoint.waypoint != self._current and setpoint.waypoint not in self.plan.successors(
             self._current
@@ -386,10 +388,23 @@ class Engine:
             return "out-of-plan"
         return None
 
+    def _state_fresh(self, sensed: _Sensed, now: Clock) -> bool:
+        """The newest state is young enough to decide on: received within
+        ``max_state_age_s``, and measured (by its own stamp) within that plus the clock
+        skew bound -- a sensor repeating an old sample, or a backlog drained after a
+        stall, does not make an old state look fresh."""
+        config = self.config
+        received_age = now.mono_ns - sensed.received.mono_ns
+        measured_age = now.wall_ns - sensed.sample.stamp_ns
+        return (
+            received_age <= config.max_state_age_s * 1e9
+            and measured_age <= (config.max_state_age_s + config.max_clock_skew_s) * 1e9
+        )
+
     def _screen_state(self, sample: StateSample, now: Clock) -> str | None:
         """Why a state sample cannot be used, or None: another vehicle's, from the future
-        beyond the skew bound, or older than the newest (an older measurement never
-        replaces a newer one)."""
+        beyond the skew bound, older than the newest (an older measurement never
+        replaces a newer one) or the newest again."""
         if sample.vehicle != self.config.vehicle:
             return "vehicle"
         if sample.stamp_ns - now.wall_ns > self.config.max_clock_skew_s * 1e9:
@@ -397,6 +412,8 @@ class Engine:
         previous = self._sensed
         if previous is not None and sample.stamp_ns < previous.sample.stamp_ns:
             return "out-of-order"
+        if previous is not None and sample.stamp_ns == previous.sample.stamp_ns:
+            return "repeat"  # the same measurement again: it must not look fresh again
         return None
 
     def _relative(self, sample: StateSample, waypoint_id: str) -> RelativeBox:
@@ -479,9 +496,7 @@ class Engine:
         """The trusted fallback (MODEL.md, "Fallback"), by the configured policy."""
         params = self.params
         sensed = self._sensed
-        state_fresh = sensed is not None and (
-            now.mono_ns - sensed.received.mono_ns <= self.config.max_state_age_s * 1e9
-        )
+        state_fresh = sensed is not None and self._state_fresh(sensed, now)
         target = self._current
         if sensed is not None and relative is None:
             relative = self._relative(sensed.sample, target)

@@ -26,7 +26,7 @@ from fractions import Fraction
 from typing import TYPE_CHECKING, Any
 
 from roverguard.gateway.arith import FALSE_I, INF, NINF, TRUE_I, UNKNOWN_I
-from roverguard.gateway.expr import And, Cmp, Const, Formula, Monitor, Op, Term, Var
+from roverguard.gateway.expr import And, Cmp, Const, Formula, Monitor, Op, Term, Var, variables
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -345,17 +345,21 @@ def compile_interval(monitor: Monitor) -> CompiledMonitor:
 
 def _make_resolver(monitor: Monitor, cmps: Sequence[Cmp], counter: list[int]) -> ExactResolver:
     names = monitor.inputs
+    # Each comparison is decided exactly when the inputs *it* reads are points, even if
+    # other inputs of the monitor are boxes: its truth then holds on the whole box.
+    uses = [
+        tuple(j for j, name in enumerate(names) if name in variables(cmp.lhs) | variables(cmp.rhs))
+        for cmp in cmps
+    ]
     exact_program: list[CompiledExact] = []  # compiled on first use: rarely needed
 
     def resolve(index: int, bounds: tuple[float, ...]) -> int:
-        # Boxes stay unknown: the formula must hold at every point, which one exact
-        # evaluation cannot show. Points are decided exactly.
-        values: list[Fraction] = []
-        for j in range(len(names)):
+        for j in uses[index]:
             lo, hi = bounds[2 * j], bounds[2 * j + 1]
             if lo != hi or not math.isfinite(lo):
-                return UNKNOWN_I
-            values.append(Fraction(lo))
+                return UNKNOWN_I  # a box the comparison depends on: unknown stays
+        # Inputs the comparison does not read may be boxes: any point of them will do.
+        values = [Fraction(_any_point(bounds[2 * j], bounds[2 * j + 1])) for j in range(len(names))]
         if not exact_program:
             exact_program.append(compile_exact(monitor))
         counter[0] += 1
@@ -363,6 +367,14 @@ def _make_resolver(monitor: Monitor, cmps: Sequence[Cmp], counter: list[int]) ->
         return TRUE_I if truths[index] else FALSE_I
 
     return resolve
+
+
+def _any_point(lo: float, hi: float) -> float:
+    """A finite point of [lo, hi] (inputs the resolved comparison does not read)."""
+    for value in (lo, hi, 0.0):
+        if math.isfinite(value) and lo <= value <= hi:
+            return value
+    return 0.0
 
 
 # -- naive floats -------------------------------------------------------------------------

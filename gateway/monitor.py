@@ -13,6 +13,7 @@ only if every point of the box satisfies the formula.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -113,8 +114,10 @@ def evaluate_boxes(
     """Verdict of ``compiled`` over a box: accepted only if every point satisfies it."""
     bounds: list[float] = []
     for lo, hi in boxes:
-        if not lo <= hi:
-            raise ValueError(f"empty or non-finite box [{lo}, {hi}]")
+        if not lo <= hi or math.isnan(lo) or math.isnan(hi):
+            # A box that overflowed or is empty proves nothing: every clause failed.
+            names = compiled.clause_names
+            return Verdict(ok=False, failed=names, undecided=names)
         bounds.extend((lo, hi))
     clauses, _states = compiled.sound.function(*bounds)
     mids = tuple((lo + hi) / 2 for lo, hi in boxes)

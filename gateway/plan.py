@@ -189,6 +189,8 @@ def plan_from_bytes(
             raise _validation_error(source, error) from None
         except msgspec.DecodeError as error:
             raise PlanError(f"plan {source}: invalid JSON: {error}") from None
+        except RecursionError:
+            raise PlanError(f"plan {source}: invalid JSON: nested too deeply") from None
         return plan_from_file(plan_file, source)
     try:
         table = tomllib.loads(data.decode("utf-8"))
@@ -196,6 +198,8 @@ def plan_from_bytes(
         raise PlanError(f"plan {source}: not UTF-8: {error.reason}") from None
     except tomllib.TOMLDecodeError as error:
         raise PlanError(f"plan {source}: invalid TOML: {error}") from None
+    except RecursionError:
+        raise PlanError(f"plan {source}: invalid TOML: nested too deeply") from None
     return plan_from_dict(table, source)
 
 

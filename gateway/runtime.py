@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import msgspec
 from roverguard.adapters.base import CommandSink
-from roverguard.gateway.decision_log import DecisionLogWriter
+from roverguard.gateway.decision_log import DecisionLogError, DecisionLogWriter
 from roverguard.gateway.engine import Clock, DecisionOutcome, Engine
 from roverguard.gateway.plan import Plan
 from roverguard.schemas.messages import Setpoint, StateSample, Status
@@ -83,8 +83,10 @@ class Gateway:
         self._stop = threading.Event()
         self._watchdog: threading.Thread | None = None
         self._closed = False
+        self._log_closed = False
         self.sink_errors = 0
         self.rejected_inputs = 0
+        self.log_error: str | None = None
 
     def attach(self, sink: CommandSink) -> None:
         with self._lock:
@@ -113,8 +115,9 @@ class Gateway:
             outcome = self.engine.on_state(sample, now)
             if outcome.record.rejected is None:
                 self._latest_state = sample
-            if self.log is not None:
-                self.log.write(STATE_TOPIC, outcome.record, now.wall_ns)
+            log = self._open_log()
+            if log is not None:
+                log.write(STATE_TOPIC, outcome.record, now.wall_ns)
 
     def on_rejected_input(
         self, channel: str, error: str, *, transport: str, raw: bytes | None = None
@@ -122,7 +125,8 @@ class Gateway:
         """An input dropped before the engine (undecodable state, filtered frame): logged."""
         now = self._clock()
         self.rejected_inputs += 1
-        if self.log is not None:
+        log = self._open_log()
+        if log is not None:
             record = RejectedInputRecord(
                 received_mono_ns=now.mono_ns,
                 received_wall_ns=now.wall_ns,
@@ -131,7 +135,7 @@ class Gateway:
                 error=error,
                 raw=raw_text(raw),
             )
-            self.log.write(REJECTED_TOPIC, record, now.wall_ns)
+            log.write(REJECTED_TOPIC, record, now.wall_ns)
 
     def latest_state(self) -> StateSample | None:
         return self._latest_state
@@ -154,8 +158,9 @@ class Gateway:
 
     # -- life cycle ----------------------------------------------------------------------
     def log_plan(self, record: PlanRecord) -> None:
-        if self.log is not None:
-            self.log.write(PLAN_TOPIC, record, self._clock().wall_ns)
+        log = self._open_log()
+        if log is not None:
+            log.write(PLAN_TOPIC, record, self._clock().wall_ns)
 
     def replace_plan(self, plan: Plan, record: PlanRecord) -> None:
         """Swap in a new trusted plan (from the plan channel) and log it."""
@@ -210,10 +215,19 @@ class Gateway:
             outcome = self.engine.on_shutdown(now)
             self._emit(outcome, now)
         if self.log is not None:
-            self.log.close()
+            self._log_closed = True
+            try:
+                self.log.close()
+            except DecisionLogError as error:  # e.g. the disk filled up: say so, go on
+                self.log_error = str(error)
         return outcome
 
     # -- internals -----------------------------------------------------------------------
+    def _open_log(self) -> DecisionLogWriter | None:
+        """The log while it takes records: not after shutdown has closed it (inputs may
+        still arrive while the adapters close)."""
+        return None if self._log_closed else self.log
+
     def _emit(self, outcome: DecisionOutcome, now: Clock) -> None:
         record = outcome.record
         command = outcome.command
@@ -224,8 +238,9 @@ class Gateway:
                 sink.send_decision(record)
             except Exception:  # a broken transport must not stop the others or the log
                 self.sink_errors += 1
-        if self.log is not None:
-            self.log.write(DECISION_TOPIC, record, now.wall_ns)
+        log = self._open_log()
+        if log is not None:
+            log.write(DECISION_TOPIC, record, now.wall_ns)
 
     def _log_setpoint(
         self,
@@ -236,10 +251,11 @@ class Gateway:
         error: str | None,
         decision_seq: int,
     ) -> None:
-        if self.log is None:
+        log = self._open_log()
+        if log is None:
             return
         text = raw_text(raw)
-        self.log.write(
+        log.write(
             SETPOINT_TOPIC,
             SetpointRecord(
                 received_mono_ns=now.mono_ns,

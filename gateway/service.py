@@ -44,8 +44,14 @@ def load_config(path: Path) -> GatewayConfig:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as error:
         raise ConfigError(f"config {path}: cannot read: {error.strerror}") from None
+    except UnicodeDecodeError as error:
+        raise ConfigError(
+            f"config {path}: not UTF-8: {error.reason} at byte {error.start}"
+        ) from None
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"config {path}: not valid TOML: {error}") from None
+    except RecursionError:
+        raise ConfigError(f"config {path}: not valid TOML: nested too deeply") from None
     try:
         return msgspec.convert(data, GatewayConfig)
     except msgspec.ValidationError as error:
@@ -96,9 +102,11 @@ class Service:
         self.gateway.start_watchdog()
 
     def close(self) -> None:
-        self.gateway.shutdown()  # the fallback goes out while adapters are still up
-        for adapter in self.adapters:
-            adapter.close()
+        try:
+            self.gateway.shutdown()  # the fallback goes out while adapters are still up
+        finally:
+            for adapter in self.adapters:
+                adapter.close()
 
 
 def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
@@ -162,8 +170,13 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         )
     if config.mavlink is not None and config.mavlink.enabled:
         from roverguard.adapters.mavlink_bridge import MavlinkBridge
+        from roverguard.adapters.mavlink_mapping import MavlinkError
 
-        service.adapters.append(MavlinkBridge(config.mavlink, config.engine))
+        try:
+            bridge = MavlinkBridge(config.mavlink, config.engine, base_dir=config_path.parent)
+        except MavlinkError as error:  # e.g. a signing key file that is missing or open
+            raise ConfigError(f"config {config_path}: at `$.mavlink`: {error}") from None
+        service.adapters.append(bridge)
     return service
 
 
@@ -248,4 +261,10 @@ def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = No
             print(file=sys.stderr)
         status = service.gateway.status()
         logger.info("stopped", extra={"fields": msgspec.to_builtins(status)})
+    if service.gateway.log_error is not None:
+        print(
+            f"roverguard gateway: the decision log failed: {service.gateway.log_error}",
+            file=sys.stderr,
+        )
+        return 1
     return 0

@@ -51,14 +51,14 @@ class LogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # File name stem: <stem>-<UTC start>-<index>.mcap
     stem: str = "roverguard"
     # Rotate after this many MiB (0 = never) or seconds (0 = never).
-    rotate_mib: Annotated[float, msgspec.Meta(ge=0.0)] = 256.0
-    rotate_s: Annotated[float, msgspec.Meta(ge=0.0)] = 3600.0
+    rotate_mib: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e6)] = 256.0
+    rotate_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e7)] = 3600.0
     # A file holding the key of the hash chain (HMAC-style BLAKE2b); empty = unkeyed.
     # Keys come from files only, never from this configuration's text.
     hmac_key_file: str = ""
     # Records that may wait for the writer thread before new ones are dropped (and
     # reported in a gap record).
-    queue_limit: Annotated[int, msgspec.Meta(ge=16)] = 65536
+    queue_limit: Annotated[int, msgspec.Meta(ge=16, le=10_000_000)] = 65536
 
 
 class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -20,8 +20,13 @@ from typing import Annotated, Literal
 
 import msgspec
 
-VehicleId = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
-Nanoseconds = Annotated[int, msgspec.Meta(ge=0, description="integer nanoseconds")]
+# (?!\n): in Python's re, $ also matches before a final newline.
+VehicleId = Annotated[
+    str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+(?!\n)$")
+]
+# Bounds far beyond any rover, so that the frame transform cannot overflow.
+Position = Annotated[float, msgspec.Meta(ge=-1.0e7, le=1.0e7, description="m, local ENU")]
+Nanoseconds = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1, description="integer nanoseconds")]
 SeqNo = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
 WaypointRef = Annotated[str, msgspec.Meta(min_length=1, max_length=200)]
 
@@ -39,13 +44,16 @@ class StateSample(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     vehicle: VehicleId
     seq: SeqNo
     stamp_ns: Annotated[Nanoseconds, msgspec.Meta(description="wall-clock time of the measurement")]
-    east: Annotated[float, msgspec.Meta(description="m, local ENU")]
-    north: Annotated[float, msgspec.Meta(description="m, local ENU")]
-    psi: Annotated[float, msgspec.Meta(description="heading, rad, counter-clockwise from east")]
-    v: Annotated[float, msgspec.Meta(ge=0.0, description="forward speed, m/s")]
+    east: Position
+    north: Position
+    psi: Annotated[
+        float,
+        msgspec.Meta(ge=-1.0e6, le=1.0e6, description="heading, rad, counter-clockwise from east"),
+    ]
+    v: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e4, description="forward speed, m/s")]
     # Optional error bounds of the sensing (half-widths); 0 = exact sensing as in the paper.
-    pos_err: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
-    v_err: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    pos_err: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e6)] = 0.0
+    v_err: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e4)] = 0.0
 
     def __post_init__(self) -> None:
         _finite(self, ("east", "north", "psi", "v", "pos_err", "v_err"))

@@ -41,7 +41,8 @@ WaypointId = Annotated[
     msgspec.Meta(
         min_length=1,
         max_length=64,
-        pattern=r"^[A-Za-z0-9_.:-]+$",
+        # (?!\n): in Python's re, $ also matches before a final newline.
+        pattern=r"^[A-Za-z0-9_.:-]+(?!\n)$",
         description="waypoint name; letters, digits and _ . : - (no ~ or #, kept for "
         "generated ids)",
     ),
@@ -58,6 +59,7 @@ Curvature = Annotated[
     msgspec.Meta(ge=-100.0, le=100.0, description="signed curvature, 1/m; > 0 turns left (ccw)"),
 ]
 PlanName = Annotated[str, msgspec.Meta(min_length=1, max_length=200)]
+MIN_ARC_CURVATURE = 1.0e-6  # 1/m
 
 
 class Waypoint(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
@@ -117,6 +119,12 @@ class ArcSegment(
             raise ValueError(f"segment from {self.from_!r} to itself")
         if self.k == 0.0:
             raise ValueError('an arc needs k != 0; write kind = "line" for a straight segment')
+        if abs(self.k) < MIN_ARC_CURVATURE:
+            # Flatter arcs (radius over 1000 km) overflow the arc geometry: use a line.
+            raise ValueError(
+                f"an arc needs |k| >= {MIN_ARC_CURVATURE} 1/m (radius <= 1000 km), got {self.k!r};"
+                ' write kind = "line" for a straight segment'
+            )
 
 
 Segment = LineSegment | ArcSegment

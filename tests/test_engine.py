@@ -63,7 +63,7 @@ class Rig:
         sample = StateSample(
             vehicle="r1",
             seq=self.seq,
-            stamp_ns=self.wall,
+            stamp_ns=self.wall + self.seq,  # distinct stamps at one fake instant
             east=east,
             north=north,
             psi=psi,
@@ -309,3 +309,33 @@ def test_duplicates_replays_and_reordered_setpoints_are_rejected() -> None:
     assert rig.engine.on_setpoint(older, rig.now()).record.reasons[0] == "out-of-order"
     newer = Setpoint(vehicle="r1", seq=3, stamp_ns=rig.wall, waypoint="b", k=0.0, a=0.1)
     assert rig.engine.on_setpoint(newer, rig.now()).record.outcome == "accepted"
+
+
+def test_repeated_or_old_state_does_not_look_fresh() -> None:
+    """A sensor repeating its last sample (same stamp), or a backlog of old samples,
+    must not keep the state fresh: decisions then fall back (fault-suite finding)."""
+    rig = Rig()
+    sample = StateSample(
+        vehicle="r1", seq=1, stamp_ns=rig.wall, east=0.0, north=0.0, psi=0.0, v=2.0
+    )
+    rig.engine.on_state(sample, rig.now())
+    for _ in range(10):
+        rig.advance(20)
+        assert rig.engine.on_state(sample, rig.now()).record.rejected == "repeat"
+    assert rig.setpoint().record.reasons[0] == "state-stale"
+    # Received just now, but measured 200 ms ago (a drained backlog): stale as well.
+    old = StateSample(
+        vehicle="r1", seq=2, stamp_ns=rig.wall - 200 * MS + 1, east=0.0, north=0.0, psi=0.0, v=2.0
+    )
+    rig.engine.on_state(old, rig.now())
+    assert rig.setpoint().record.reasons[0] == "state-stale"
+
+
+def test_plant_monitor_point_clauses_are_decided_exactly_on_boxes() -> None:
+    """PM.brake reads only v, a, t and T: with those exact it is decided exactly even
+    though x and y are boxes (no false plant failures at standstill)."""
+    from roverguard.gateway.monitor import check_plant_box
+
+    boxes = {"x": (84.8, 84.80000001), "y": (-1e-9, 1e-9), "v": (0.0, 0.0), "k": (0.0, 0.0),
+             "a": (0.0, 0.0), "vl": (0.0, 0.0), "vh": (18.0, 18.0), "t": (0.015, 0.015)}  # fmt: skip
+    assert check_plant_box(PARAMS, boxes).ok

@@ -30,13 +30,7 @@ SCALE = 0.6
 MARGIN_S = 0.030
 BOUND_S = faults.BOUND_S + MARGIN_S
 
-KNOWN_BUGS = {
-    "state-repeat": (
-        "engine.on_state accepts a sample whose stamp equals the newest one and resets the "
-        "state age from its receipt time: a sensor repeating one sample keeps a stale "
-        "state 'fresh' forever (no state-stale fallback)"
-    ),
-}
+KNOWN_BUGS: dict[str, str] = {}  # fault -> reason; state-repeat was fixed in the engine
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,5 @@
 """The fuzz campaign (bench/fuzz.py) at a small N, hypothesis properties per input path,
-and one reproducer per known bug the campaign found (strict xfail: they start passing,
-and so fail here, when the bug is fixed -- then drop the entry from KNOWN_BUGS)."""
+and one regression test per bug the campaign found (each failed before its fix)."""
 
 from __future__ import annotations
 
@@ -229,45 +228,39 @@ def test_oracle_catches_an_unsound_accept() -> None:
     assert not fuzz.ctrl_holds([10.0, 0.0, 1.0, math.nan, 0.0, 0.0, 4.0, p.A, p.B, p.T, p.eps])
 
 
-# -- known bugs: reproducers (strict xfail) ---------------------------------------------------
+# -- regressions: bugs the campaign found, fixed ---------------------------------------------------
 def _write(tmp_path: Path, name: str, data: bytes) -> Path:
     path = tmp_path / name
     path.write_bytes(data)
     return path
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError, reason="known bug: config not UTF-8")
 def test_bug_config_not_utf8(tmp_path: Path) -> None:
     with pytest.raises(ConfigError):
         load_config(_write(tmp_path, "g.toml", b'plan = "\xff"\n'))
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason="known bug: deep TOML")
 def test_bug_config_deep_toml(tmp_path: Path) -> None:
     with pytest.raises(ConfigError):
         load_config(_write(tmp_path, "g.toml", b"plan = " + b"[" * 1000 + b"]" * 1000 + b"\n"))
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason="known bug: deep TOML")
 def test_bug_plan_deep_toml() -> None:
     with pytest.raises(PlanError):
         plan_from_bytes(b"name = " + b"[" * 1000 + b"]" * 1000 + b"\n", "toml")
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason="known bug: deep JSON, union")
 def test_bug_plan_deep_json_in_union() -> None:
     data = b'{"segments":[{"kind":' + b"[" * 100_000 + b"]" * 100_000 + b"}]}"
     with pytest.raises(PlanError):
         plan_from_bytes(data, "json")
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason="known bug: deep JSON, union")
 def test_bug_check_line_deep_json() -> None:
     reply = check_line(b'{"kind":' + b"[" * 100_000 + b"]" * 100_000 + b"}")
     assert isinstance(reply, CheckError)
 
 
-@pytest.mark.xfail(strict=True, raises=(ValueError, OverflowError), reason="known bug: subnormal k")
 def test_bug_plan_arc_subnormal_curvature() -> None:
     data = json.loads(json.dumps(fuzz.PLAN_DICT))
     data["segments"][2]["k"] = 5e-324
@@ -275,7 +268,6 @@ def test_bug_plan_arc_subnormal_curvature() -> None:
         plan_from_bytes(json.dumps(data).encode(), "json")
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason="known bug: rotate_mib 1e308")
 def test_bug_config_rotate_mib_huge(tmp_path: Path) -> None:
     plan = _write(tmp_path, "plan.json", json.dumps(fuzz.PLAN_DICT).encode())
     config = {**fuzz.CONFIG_DICT, "plan": str(plan)}
@@ -285,7 +277,6 @@ def test_bug_config_rotate_mib_huge(tmp_path: Path) -> None:
         build(_write(tmp_path, "g.toml", fuzz.encode_toml(config)))
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason="known bug: huge finite pose")
 def test_bug_engine_huge_finite_pose() -> None:
     engine = Engine(EngineConfig(vehicle="rover1", params=fuzz.PARAMS), fuzz.PLAN)
     now = Clock(10**12, 1_700_000_000 * 10**9)
@@ -314,7 +305,6 @@ def test_bug_engine_huge_finite_pose() -> None:
     assert outcome.command is not None and outcome.command.source == "fallback"
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: trailing newline passes the id pattern")
 def test_bug_vehicle_id_trailing_newline() -> None:
     with pytest.raises(msgspec.ValidationError):
         msgspec.json.decode(
@@ -323,7 +313,6 @@ def test_bug_vehicle_id_trailing_newline() -> None:
         )
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason="known bug: --admissible overflow")
 def test_bug_check_line_huge_curvature() -> None:
     line = (
         b'{"kind":"ctrl","params":{"A":0.1665207721583054,"B":2.0,"T":0.1,"eps":0.5},'

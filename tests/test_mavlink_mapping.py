@@ -335,11 +335,10 @@ def test_config_errors_name_the_field_and_value() -> None:
         ValueError, match=r"`vehicle` must be a pymavlink connection string.*'bogus'"
     ):
         MavlinkConfig(controller="udpin:127.0.0.1:14540", vehicle="bogus")
-    with pytest.raises(ValueError, match="signing is not implemented"):
-        MavlinkConfig(
-            controller="udpin:127.0.0.1:1",
-            vehicle="/dev/ttyACM0",
-            vehicle_signing_key_file="/etc/key",
-        )
+    # Signing keys are named by file; the files themselves are read by the bridge.
+    keyed = MavlinkConfig(
+        controller="udpin:127.0.0.1:1", vehicle="/dev/ttyACM0", vehicle_signing_key_file="/etc/key"
+    )
+    assert keyed.vehicle_signing_key_file == "/etc/key"
     config = MavlinkConfig(controller="udpin:127.0.0.1:14540", vehicle="udpout:127.0.0.1:14557")
     assert config.wp_speed == 2.0 and config.command_frame == "body_ned"
