@@ -154,8 +154,9 @@ class PlanFollower:
     """Progress along the plan (shared by all controllers) and the Setpoint plumbing.
 
     The target starts at the plan's start (where the rover stands, so it is passed at
-    once) and advances to its first successor whenever the sensed position is within
-    eps of it; at the plan's end it stays on the last waypoint.
+    once; a controller started elsewhere joins the nearest segment) and advances to its
+    first successor whenever the sensed position is within eps of it; at the plan's end
+    it stays on the last waypoint.
     """
 
     name = "follower"
@@ -174,6 +175,16 @@ class PlanFollower:
 
     def _update_target(self, sample: StateSample) -> None:
         eps = self.params.eps
+        if self._previous is None:
+            start = self.plan.waypoint(self._target)
+            if math.hypot(start.east - sample.east, start.north - sample.north) > eps:
+                # Started (or restarted) away from the plan's start: join the segment the
+                # rover is nearest to and head for its end.
+                nearest = min(
+                    self.plan.segments,
+                    key=lambda seg: distance_to_segment(seg, sample.east, sample.north),
+                )
+                self._previous, self._target = nearest.from_id, nearest.to_id
         while True:
             wp = self.plan.waypoint(self._target)
             if math.hypot(wp.east - sample.east, wp.north - sample.north) > eps:

@@ -228,3 +228,20 @@ def test_study_rows_and_renderers() -> None:
     csv_text = render_csv(rows)
     assert csv_text.splitlines()[0].startswith("world,controller,vehicle,seed,completed")
     assert len(csv_text.splitlines()) == 3
+
+
+def test_controller_started_mid_plan_joins_the_nearest_segment() -> None:
+    """A restarted controller process must not crash away from the plan's start."""
+    from roverguard.gateway.plan import load_plan
+    from roverguard.schemas.messages import StateSample
+    from roverguard.sim.controllers import make_controller
+    from roverguard.sim.runner import PAPER_PARAMS
+    from roverguard.sim.worlds import world_path
+
+    plan = load_plan(world_path("rect"))
+    controller = make_controller("PD1", plan, PAPER_PARAMS)
+    sample = StateSample(
+        vehicle="rover1", seq=1, stamp_ns=1, east=240.0, north=60.0, psi=1.5708, v=5.0
+    )
+    setpoint = controller.propose(sample, 1)
+    assert setpoint.waypoint == "e_mid"
