@@ -43,7 +43,9 @@ system id: forward speed ``command.v_target``, yaw rate ``-k v_target`` (clockwi
 MAV_FRAME_BODY_NED by default, since ArduPilot Rover reads a negative vx as reverse in
 every frame; ``command_frame = "local_ned"`` sends the velocity along the sensed heading.
 Accepted setpoints are re-encoded this way too, never forwarded as received, so what
-reaches the vehicle is exactly the checked (k, a).
+reaches the vehicle is exactly the checked (k, a). The command's ``time_boot_ms`` is the
+bridge's clock, except for a decision that answers a MAVLink setpoint: then the command
+echoes the setpoint's time_boot_ms so the vehicle side can correlate.
 """
 
 from __future__ import annotations
@@ -417,6 +419,9 @@ class MavlinkBridge:
         self._vehicle_autopilot: int | None = None
         self._attitude: tuple[float, int] | None = None  # (yaw, receipt monotonic ns)
         self._setpoint_seq = 0
+        # (the Setpoint being decided, its message's time_boot_ms) while port.on_setpoint
+        # runs: the command answering it echoes that time_boot_ms (send_command).
+        self._answering: tuple[Setpoint, int] | None = None
         self._state_seq = 0
         self._started_ns = time.monotonic_ns()
         self._next_heartbeat_ns = 0
@@ -484,8 +489,14 @@ class MavlinkBridge:
             if state is not None:
                 yaw = math.pi / 2.0 - state.psi
         sp = velocity_setpoint(command, self.config.command_frame, yaw)
+        # The command echoes the setpoint's time_boot_ms so the vehicle side can correlate.
+        answering = self._answering
+        if answering is not None and record.setpoint is answering[0]:
+            boot_ms = answering[1]
+        else:
+            boot_ms = self._boot_ms()
         msg = mavlink2.MAVLink_set_position_target_local_ned_message(
-            self._boot_ms(),
+            boot_ms,
             target,
             self.config.vehicle_component_id,
             sp.coordinate_frame,
@@ -731,7 +742,11 @@ class MavlinkBridge:
             self._malformed(str(error), msg)
             return
         self._count(self._controller_counters, "mapped")
-        port.on_setpoint(setpoint, transport=self.transport, raw=bytes(msg.get_msgbuf()))
+        self._answering = (setpoint, int(msg.time_boot_ms) % 2**32)
+        try:
+            port.on_setpoint(setpoint, transport=self.transport, raw=bytes(msg.get_msgbuf()))
+        finally:
+            self._answering = None
 
     def _map(self, msg: Any, port: GatewayPort, received_ns: int) -> Setpoint:
         name = msg.get_type()

@@ -42,9 +42,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import math
 import os
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import tempfile
@@ -52,12 +54,14 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
 import msgspec
 import numpy as np
 import zenoh
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.zenoh_bridge import keys, session_config
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 
@@ -87,6 +91,7 @@ GRACE_S = 1.0  # an answer later than this after the last send is a drop
 K_PER_SEQ = 2.0**-40
 PCTS = (50.0, 90.0, 99.0, 99.9)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+PYMAVLINK_VERSION = version("pymavlink")
 
 
 # -- processes and /proc --------------------------------------------------------------
@@ -575,6 +580,8 @@ class Report:
     max_lossless_hz: float | None
     gap_records: int | None
     exit_codes: dict[str, int | None]
+    capacity: Any = None  # MAVLink: the direct path flat out (Capacity)
+    gateway_final: dict[str, Any] | None = None  # MAVLink: the gateway's status at exit
 
 
 def count_gap_records(log_dir: Path) -> int | None:
@@ -758,6 +765,466 @@ def run_benchmark(
     return Report(runs, steps, max_ok, gaps, codes)
 
 
+# -- MAVLink (--transport mavlink) ------------------------------------------------------
+# The bench is the offboard controller and the vehicle (flight controller) at once: per
+# setup one controller socket and one vehicle socket, UDP on 127.0.0.1. A setpoint's
+# time_boot_ms is MAV_ID_BASE + its seq; the gateway's bridge echoes the setpoint's
+# time_boot_ms in the command answering it (adapters/mavlink_bridge.py), the relay and
+# direct paths carry the frame unchanged. MAV_ID_BASE (2^31 ms: 24 days) keeps the
+# bridge's own clock, on commands that answer no setpoint (watchdog), out of the way.
+MAV_ID_BASE = 2**31
+MAV_SPTL_ID = 84  # SET_POSITION_TARGET_LOCAL_NED
+MAV_SPTL_LEN = 53  # its full payload (MAVLink 2 trims trailing zero bytes)
+MAV_BODY_NED = 8
+MAV_MASK_VEL_YAW_RATE = 1511
+MAV_CTRL_SYSID, MAV_CTRL_COMPID = 245, 190
+MAV_VEHICLE_SYSID, MAV_VEHICLE_COMPID = 1, 1
+MAV_SPEED = 2.0  # m/s forward, yaw rate 0: the monitor accepts it on the first straight
+# An accepted answer carries v_target = the sensed 2 m/s (a = 0); any fallback brakes.
+MAV_ACCEPTED_VX = MAV_SPEED - 0.01
+MAV_RCVBUF = 4 << 20  # asked for the bench's vehicle sockets (the kernel caps it)
+HEARTBEAT_PERIOD_NS = 1_000_000_000
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+def udp_socket(rcvbuf: int | None = None) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    if rcvbuf:
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    sock.bind(("127.0.0.1", 0))
+    return sock
+
+
+def write_mavlink_config(directory: Path, controller_port: int, vehicle_port: int) -> Path:
+    config = directory / "gateway-mavlink.toml"
+    config.write_text(
+        f"""
+plan = "{PLAN}"
+[engine]
+vehicle = "{VEHICLE}"
+[engine.params]
+A = 3.5
+B = 1.5
+T = 0.1
+eps = 1.0
+[log]
+enabled = true
+directory = "{directory / "logs"}"
+[mavlink]
+controller = "udpin:127.0.0.1:{controller_port}"
+vehicle = "udpout:127.0.0.1:{vehicle_port}"
+"""
+    )
+    return config
+
+
+def mav_frames(data: bytes) -> Iterator[tuple[int, bytes]]:
+    """(message id, payload) of each MAVLink 1/2 frame in a datagram (no CRC check: the
+    bench reads its own loopback traffic)."""
+    off, end = 0, len(data)
+    while off + 8 <= end:
+        stx = data[off]
+        if stx == 0xFD:
+            length, incompat = data[off + 1], data[off + 2]
+            msgid = data[off + 7] | (data[off + 8] << 8) | (data[off + 9] << 16)
+            yield msgid, data[off + 10 : off + 10 + length]
+            off += 12 + length + (13 if incompat & 1 else 0)
+        elif stx == 0xFE:
+            length = data[off + 1]
+            yield data[off + 5], data[off + 6 : off + 6 + length]
+            off += 8 + length
+        else:
+            return
+
+
+class _SendTo:
+    """A file-like ``write`` for pymavlink's encoder: one datagram to ``dest``."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.dest: tuple[str, int] | None = None
+
+    def write(self, buf: bytes) -> None:
+        if self.dest is not None:
+            self.sock.sendto(buf, self.dest)
+
+
+class MavSetup:
+    """One MAVLink path: the bench's controller socket -> (gateway | relay | nothing) ->
+    the bench's vehicle socket, whose receive thread stamps every datagram."""
+
+    def __init__(
+        self,
+        name: str,
+        proc: subprocess.Popen[Any] | None,
+        *,
+        with_states: bool,
+    ) -> None:
+        self.name = name
+        self.proc = proc
+        self.ctrl_sock = udp_socket()
+        self.veh_sock = udp_socket(MAV_RCVBUF)
+        self.veh_sock.settimeout(0.2)
+        self.vehicle_port: int = self.veh_sock.getsockname()[1]
+        self.rcvbuf = self.veh_sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self.ctrl_dest: tuple[str, int] | None = None
+        self.ctrl_mav = mavlink2.MAVLink(
+            None, srcSystem=MAV_CTRL_SYSID, srcComponent=MAV_CTRL_COMPID
+        )
+        # The vehicle side's own frames (HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED) go back
+        # to whoever sent to the vehicle socket first (the gateway's udpout link).
+        self.with_states = with_states
+        self.state_out = _SendTo(self.veh_sock)
+        self.veh_mav = mavlink2.MAVLink(
+            self.state_out, srcSystem=MAV_VEHICLE_SYSID, srcComponent=MAV_VEHICLE_COMPID
+        )
+        self.peer = threading.Event()
+        self.received: list[tuple[int, bytes]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._receive, name=f"bench-{name}", daemon=True)
+        self._thread.start()
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.proc is None else self.proc.pid
+
+    def _receive(self) -> None:
+        sock, clock = self.veh_sock, time.monotonic_ns
+        while not self._stop.is_set():
+            try:
+                data, addr = sock.recvfrom(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self.received.append((clock(), data))  # not a bound append: take() swaps lists
+            if self.state_out.dest is None:
+                self.state_out.dest = addr
+                self.peer.set()
+
+    def take(self) -> list[tuple[int, bytes]]:
+        got, self.received = self.received, []
+        return got
+
+    def answers(self, got: list[tuple[int, bytes]]) -> Iterator[tuple[int, int, bool]]:
+        """(receipt ns, setpoint seq, accepted) per SET_POSITION_TARGET_LOCAL_NED whose
+        time_boot_ms names a setpoint."""
+        unpack = struct.unpack_from
+        for t, data in got:
+            for msgid, payload in mav_frames(data):
+                if msgid != MAV_SPTL_ID:
+                    continue
+                full = payload.ljust(MAV_SPTL_LEN, b"\0")
+                boot_ms, vx = unpack("<I", full, 0)[0], unpack("<f", full, 16)[0]
+                if boot_ms >= MAV_ID_BASE:
+                    yield t, boot_ms - MAV_ID_BASE, vx >= MAV_ACCEPTED_VX
+
+    def status(self) -> None:
+        return None  # no status queryable over MAVLink
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        for sock in (self.ctrl_sock, self.veh_sock):
+            sock.close()
+
+
+class MavController(Controller):
+    """The Zenoh controller's pacing, with MAVLink messages: setpoints out of the
+    controller socket, states (100 Hz) and HEARTBEAT (1 Hz) out of the vehicle socket."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._next_heartbeat: dict[str, int] = {}
+
+    def state(self, setup: Any) -> None:
+        self.state_seq += 1
+        if not setup.with_states or setup.state_out.dest is None:
+            return
+        now = time.monotonic_ns()
+        mav = setup.veh_mav
+        if now >= self._next_heartbeat.get(setup.name, 0):
+            self._next_heartbeat[setup.name] = now + HEARTBEAT_PERIOD_NS
+            # A rover (MAV_TYPE_GROUND_ROVER 10) on ArduPilot (3), armed, GUIDED (15).
+            mav.send(mavlink2.MAVLink_heartbeat_message(10, 3, 128 | 1, 15, 4, 3))
+        t = time.monotonic() - self.t0
+        east = 30.0 + (2.0 * t) % 70.0  # 2 m/s along sw_out -> s_mid, wrapped short of it
+        boot = int(t * 1000) % 2**32
+        # NED: x north, y east; heading east = yaw pi/2; ATTITUDE first (freshness).
+        mav.send(mavlink2.MAVLink_attitude_message(boot, 0.0, 0.0, math.pi / 2, 0.0, 0.0, 0.0))
+        mav.send(mavlink2.MAVLink_local_position_ned_message(boot, 0.0, east, 0.0, 0.0, 2.0, 0.0))
+
+    def setpoint(self, setup: Any) -> tuple[int, int]:
+        self.seq += 1
+        mav = setup.ctrl_mav
+        msg = mavlink2.MAVLink_set_position_target_local_ned_message(
+            MAV_ID_BASE + self.seq,
+            MAV_VEHICLE_SYSID,
+            MAV_VEHICLE_COMPID,
+            MAV_BODY_NED,
+            MAV_MASK_VEL_YAW_RATE,
+            0.0,
+            0.0,
+            0.0,
+            MAV_SPEED,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+        buf = msg.pack(mav)  # encoded before the stamp, as the Zenoh mode encodes first
+        mav.seq = (mav.seq + 1) % 256
+        sent = time.monotonic_ns()
+        setup.ctrl_sock.sendto(buf, setup.ctrl_dest)
+        return self.seq, sent
+
+
+@dataclass
+class Capacity:
+    sent: int
+    send_hz: float
+    received: int
+    pack_us: float
+    parse_hz: float
+    p50_us: float | None
+    p99_us: float | None
+
+
+def direct_capacity(ctl: MavController, setup: MavSetup, count: int) -> Capacity:
+    """The direct path flat out: ``count`` setpoints back to back (pack + sendto, no
+    pacing), received by the vehicle socket's thread; plus pymavlink's own pack and
+    parse costs in this process (what the gateway and the relay pay per frame)."""
+    setup.take()
+    first = ctl.seq + 1
+    sends = [0] * count
+    for i in range(count):
+        _, sends[i] = ctl.setpoint(setup)
+    span = (sends[-1] - sends[0]) / 1e9 if count > 1 else float("nan")
+    end = time.monotonic() + GRACE_S
+    latency: dict[int, float] = {}
+    while time.monotonic() < end and len(latency) < count:
+        time.sleep(0.02)
+        for t, seq, _ in setup.answers(setup.take()):
+            if 0 <= seq - first < count:
+                latency.setdefault(seq, (t - sends[seq - first]) / 1e3)
+    # pymavlink alone: pack and parse (MAVLink.parse_char per frame, as recv_msg does).
+    mav = mavlink2.MAVLink(None, srcSystem=MAV_CTRL_SYSID, srcComponent=MAV_CTRL_COMPID)
+    n = min(count, 5000)
+    msg = mavlink2.MAVLink_set_position_target_local_ned_message(
+        MAV_ID_BASE, 1, 1, MAV_BODY_NED, MAV_MASK_VEL_YAW_RATE, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 0
+    )
+    t0 = time.perf_counter()
+    frames = [msg.pack(mav) for _ in range(n)]
+    pack_us = (time.perf_counter() - t0) * 1e6 / n
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    t0 = time.perf_counter()
+    for frame in frames:
+        parser.parse_char(frame)
+    parse_hz = n / (time.perf_counter() - t0)
+    values = np.array(list(latency.values()))
+    return Capacity(
+        sent=count,
+        send_hz=(count - 1) / span if span > 0 else float("nan"),
+        received=len(latency),
+        pack_us=pack_us,
+        parse_hz=parse_hz,
+        p50_us=float(np.percentile(values, 50)) if values.size else None,
+        p99_us=float(np.percentile(values, 99)) if values.size else None,
+    )
+
+
+def gateway_stop_status(err_path: Path) -> dict[str, Any] | None:
+    """The gateway's final status (its ``stopped`` JSON line on stderr)."""
+    with contextlib.suppress(OSError):
+        for line in reversed(err_path.read_text(errors="replace").splitlines()):
+            with contextlib.suppress(ValueError):
+                entry = msgspec.json.decode(line)
+                if isinstance(entry, dict) and entry.get("msg") == "stopped":
+                    return entry
+    return None
+
+
+def wait_event(event: threading.Event, proc: subprocess.Popen[Any], what: str) -> None:
+    end = time.monotonic() + 30.0
+    while not event.wait(0.05):
+        if proc.poll() is not None:
+            raise RuntimeError(f"{what} exited with code {proc.returncode}")
+        if time.monotonic() > end:
+            raise RuntimeError(f"{what}: nothing received within 30 s")
+
+
+def run_mavlink_benchmark(
+    *,
+    rates: Sequence[float],
+    rounds: int,
+    duration: float,
+    min_samples: int,
+    sweep_rates: Sequence[float],
+    sweep_duration: float,
+    setups: Sequence[str] = SETUPS,
+    out: Callable[[str], None] = print,
+    keep: Path | None = None,
+    capacity_count: int = 20000,
+) -> Report:
+    """As ``run_benchmark``, over MAVLink (UDP on 127.0.0.1): the gateway process with
+    its MAVLink bridge (log on), ``bench.relay`` in MAVLink mode, or nothing."""
+    unknown = set(setups) - set(SETUPS)
+    if unknown:
+        raise ValueError(f"--transport mavlink measures {', '.join(SETUPS)} only, not {unknown}")
+    set_timer_slack()
+    sys.setswitchinterval(1e-4)  # the receive threads get the GIL promptly
+    tmp = Path(tempfile.mkdtemp(prefix="roverguard-bench-")) if keep is None else keep
+    procs: dict[str, subprocess.Popen[Any]] = {}
+    made: dict[str, MavSetup] = {}
+    runs: list[Run] = []
+    steps: list[Step] = []
+    codes: dict[str, int | None] = {}
+    gaps: int | None = None
+    capacity: Capacity | None = None
+    ctl = MavController()
+    try:
+        if "gateway" in setups or sweep_rates:
+            setup = MavSetup("gateway", None, with_states=True)
+            port = free_udp_port()
+            config = write_mavlink_config(tmp, port, setup.vehicle_port)
+            setup.ctrl_dest = ("127.0.0.1", port)
+            setup.proc = procs["gateway"] = subprocess.Popen(
+                [
+                    sys.executable,
+                    *("-m", "roverguard.gateway.cli", "gateway"),
+                    *("--config", str(config), "--quiet"),
+                ],
+                cwd=ROOT,
+                stdout=(tmp / "gateway.out").open("wb"),
+                stderr=(tmp / "gateway.err").open("wb"),
+            )
+            made["gateway"] = setup
+            wait_event(setup.peer, setup.proc, "the gateway")  # its first HEARTBEAT
+        if "relay" in setups:
+            setup = MavSetup("relay", None, with_states=False)
+            port = free_udp_port()
+            setup.ctrl_dest = ("127.0.0.1", port)
+            setup.proc = procs["relay"] = subprocess.Popen(
+                [
+                    sys.executable,
+                    *("-m", "bench.relay", "--mavlink-in", f"udpin:127.0.0.1:{port}"),
+                    *("--mavlink-out", f"udpout:127.0.0.1:{setup.vehicle_port}"),
+                ],
+                cwd=ROOT,
+                stdout=subprocess.PIPE,
+                stderr=(tmp / "relay.err").open("wb"),
+                text=True,
+            )
+            made["relay"] = setup
+            wait_ready_line(setup.proc, "bench.relay")
+        if "direct" in setups:
+            setup = MavSetup("direct", None, with_states=False)
+            setup.ctrl_dest = ("127.0.0.1", setup.vehicle_port)
+            made["direct"] = setup
+        for setup in made.values():
+            ctl.prime(setup)  # type: ignore[arg-type]
+        pids = ", ".join(f"{n} pid {p.pid}" for n, p in procs.items())
+        rcvbuf = ", ".join(f"{s.name} {s.rcvbuf // 1024} KiB" for s in made.values())
+        out(
+            f"MAVLink 2 over UDP on 127.0.0.1 (pymavlink {PYMAVLINK_VERSION}); {pids}; "
+            f"bench vehicle-socket SO_RCVBUF {rcvbuf}; files in {tmp}"
+        )
+        order = [s for s in SETUPS if s in setups]
+        if order and rates and rounds:
+            out("")
+            out(
+                "Per run: one-way latency in us (receipt at the bench's vehicle socket - "
+                "send at its controller socket, same monotonic clock, matched by "
+                "time_boot_ms); drops = setpoints with no answer; rej = answers that "
+                "brake (fallbacks); late = sends more than a period past their deadline; "
+                "cpu = the process's utime+stime over the run (relay/gateway only)."
+            )
+            out(HEADER)
+        for round_no in range(1, rounds + 1):
+            for rate in rates:
+                shift = (round_no - 1) % len(order) if order else 0
+                rotated = order[shift:] + order[:shift]
+                this_round = []
+                for name in rotated:
+                    run = run_once(
+                        ctl,
+                        made[name],  # type: ignore[arg-type]
+                        rate,
+                        max(duration, min_samples / rate),
+                        round_no,
+                    )
+                    runs.append(run)
+                    this_round.append(run)
+                    out(run_line(run))
+                r = [r for r in this_round if r.setup == "relay"]
+                for g in [g for g in this_round if g.setup in GATEWAYS]:
+                    if r and g.pcts_us and r[0].pcts_us:
+                        out(compare_line(g, r[0]))
+        if runs:
+            for line in summary(runs, rates):
+                out(line)
+            for line in targets(runs):
+                out(line)
+        if "direct" in made and capacity_count > 1:
+            capacity = direct_capacity(ctl, made["direct"], capacity_count)
+            out("")
+            out(
+                f"Direct path flat out ({capacity.sent} setpoints back to back from this "
+                f"process): sent at {capacity.send_hz:.0f} msg/s (pymavlink pack + sendto), "
+                f"received {capacity.received} (p50 {fmt(capacity.p50_us, 0)} us, p99 "
+                f"{fmt(capacity.p99_us, 0)} us); pymavlink in this process: pack "
+                f"{capacity.pack_us:.1f} us/msg, parse {capacity.parse_hz:.0f} msg/s"
+            )
+        if sweep_rates:
+            steps = sweep(ctl, made["gateway"], sweep_rates, sweep_duration, out)  # type: ignore[arg-type]
+    finally:
+        for setup in made.values():
+            setup.close()
+        for name, proc in procs.items():
+            codes[name] = stop_process(proc)
+    final = gateway_stop_status(tmp / "gateway.err") if "gateway" in procs else None
+    if "gateway" in procs:
+        with contextlib.suppress(Exception):
+            gaps = count_gap_records(tmp / "logs")
+    max_ok = None
+    for step in steps:
+        if not step.lossless:
+            break
+        max_ok = step.rate
+    out("")
+    if steps:
+        out(f"Highest swept rate without loss: {fmt(max_ok, 0)} Hz")
+    if final is not None:
+        out(
+            f"Gateway at exit: {final.get('decisions')} decisions, {final.get('accepted')} "
+            f"accepted, log records {final.get('log_records')}, log dropped "
+            f"{final.get('log_dropped')} (no status queryable over MAVLink: whole-run totals)"
+        )
+    out(
+        f"Gap records in the gateway's log: {fmt(gaps, 0)}; exit codes "
+        f"{', '.join(f'{n} {c}' for n, c in codes.items())}"
+    )
+    if keep is None:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+    report = Report(runs, steps, max_ok, gaps, codes)
+    report.capacity = capacity
+    report.gateway_final = final
+    return report
+
+
 def floats(text: str) -> list[float]:
     return [float(v) for v in text.split(",") if v.strip()]
 
@@ -807,19 +1274,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--keep", type=Path, help="keep config, logs and process output here")
     parser.add_argument("--json", type=Path, help="write every run as JSON here")
     args = parser.parse_args(argv)
-    if args.transport == "mavlink":
-        print(
-            "bench.gateway: MAVLink is pending -- adapters/mavlink_bridge.py does not exist yet",
-            file=sys.stderr,
-        )
-        return 2
     setups = [s for s in args.setups.split(",") if s]
-    unknown = set(setups) - set(ALL_SETUPS)
+    unknown = set(setups) - set(SETUPS if args.transport == "mavlink" else ALL_SETUPS)
     if unknown:
-        parser.error(f"unknown setups: {sorted(unknown)}")
+        parser.error(f"unknown setups for --transport {args.transport}: {sorted(unknown)}")
     if args.keep:
         args.keep.mkdir(parents=True, exist_ok=True)
-    report = run_benchmark(
+    bench = run_mavlink_benchmark if args.transport == "mavlink" else run_benchmark
+    report = bench(
         rates=args.rates,
         rounds=args.rounds,
         duration=args.duration,
@@ -837,6 +1299,9 @@ def main(argv: list[str] | None = None) -> int:
                     "sweep": [asdict(s) for s in report.steps],
                     "max_lossless_hz": report.max_lossless_hz,
                     "gap_records": report.gap_records,
+                    "transport": args.transport,
+                    "direct_capacity": None if report.capacity is None else asdict(report.capacity),
+                    "gateway_final": report.gateway_final,
                 }
             ).decode()
         )

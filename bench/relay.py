@@ -1,6 +1,7 @@
 """A plain relay: the gateway's transport path without the gateway (bench/gateway.py's (b)).
 
     python -m bench.relay --listen tcp/127.0.0.1:PORT [--vehicle rover1] [--prefix roverguard]
+    python -m bench.relay --mavlink-in udpin:127.0.0.1:P --mavlink-out udpout:127.0.0.1:Q
 
 Subscribes ``<prefix>/<vehicle>/setpoint``, decodes each msgpack ``Setpoint`` and
 republishes it, unchecked, as a ``Command`` (``setpoint_seq`` = the setpoint's seq) on
@@ -9,6 +10,12 @@ gateway's Zenoh bridge publishes. Same libraries (zenoh, msgspec), same process 
 (a separate process, callbacks on Zenoh's threads, one lock around the hand-off), but no
 engine, no monitor and no log. Prints ``ready`` on stdout once declared; SIGTERM or
 SIGINT stops it cleanly.
+
+MAVLink mode (``--mavlink-in`` / ``--mavlink-out``): two pymavlink connections, as the
+gateway's MAVLink bridge opens them (ardupilotmega dialect, MAVLink 2, one receive loop
+on ``recv_match(blocking=True, timeout=0.05)``); every SET_POSITION_TARGET_LOCAL_NED read
+on the in link is written to the out link unchanged (its frame bytes as received),
+nothing checked, anything else dropped. No second thread: nothing flows back.
 """
 
 from __future__ import annotations
@@ -84,8 +91,55 @@ class Relay:
                 entity.undeclare()
 
 
+class MavlinkRelay:
+    """SET_POSITION_TARGET_LOCAL_NED in on one pymavlink link, out unchanged on the other."""
+
+    def __init__(self, link_in: str, link_out: str) -> None:
+        from roverguard.adapters.mavlink_bridge import open_link
+
+        self.link_in = open_link(link_in, source_system=240, source_component=191)
+        self.link_out = open_link(link_out, source_system=240, source_component=191)
+        self.relayed = 0
+        self.dropped = 0
+
+    def run(self, stop: threading.Event) -> None:
+        link_in, link_out = self.link_in, self.link_out
+        while not stop.is_set():
+            try:
+                msg = link_in.recv_match(blocking=True, timeout=0.05)
+            except (OSError, ValueError):
+                if stop.is_set():
+                    break
+                raise
+            if msg is None:
+                continue
+            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                link_out.write(msg.get_msgbuf())
+                self.relayed += 1
+            else:
+                self.dropped += 1
+
+    def close(self) -> None:
+        for link in (self.link_in, self.link_out):
+            with contextlib.suppress(OSError):
+                link.close()
+
+
+def main_mavlink(link_in: str, link_out: str, stop: threading.Event) -> int:
+    relay = MavlinkRelay(link_in, link_out)
+    print("ready", flush=True)
+    try:
+        relay.run(stop)
+    finally:
+        relay.close()
+    print(f"relayed {relay.relayed} dropped {relay.dropped}", file=sys.stderr, flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mavlink-in", help="MAVLink mode: pymavlink connection to read")
+    parser.add_argument("--mavlink-out", help="MAVLink mode: pymavlink connection to write")
     parser.add_argument("--listen", action="append", default=[], help="endpoint to listen on")
     parser.add_argument("--connect", action="append", default=[], help="endpoint to connect to")
     parser.add_argument("--mode", default="peer", choices=["peer", "client"])
@@ -100,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if args.mavlink_in or args.mavlink_out:
+        if not (args.mavlink_in and args.mavlink_out):
+            parser.error("MAVLink mode needs both --mavlink-in and --mavlink-out")
+        return main_mavlink(args.mavlink_in, args.mavlink_out, stop)
     session = zenoh.open(session_config(mode=args.mode, connect=args.connect, listen=args.listen))
     relay = Relay(session, args.prefix, args.vehicle)
     print("ready", flush=True)

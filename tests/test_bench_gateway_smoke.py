@@ -1,6 +1,6 @@
-"""bench/gateway.py runs end to end with tiny counts: the gateway and relay processes
-start, every setup answers every setpoint, both processes stop cleanly. Correctness
-only: no timing is asserted."""
+"""bench/gateway.py runs end to end with tiny counts, over Zenoh and over MAVLink: the
+gateway and relay processes start, every setup answers every setpoint, both processes
+stop cleanly. Correctness only: no timing is asserted."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.gateway import SETUPS, run_benchmark  # noqa: E402
+from bench.gateway import SETUPS, run_benchmark, run_mavlink_benchmark  # noqa: E402
 
 pytestmark = pytest.mark.network
 
@@ -49,3 +49,40 @@ def test_bench_gateway_smoke(tmp_path: Path) -> None:
     assert list((tmp_path / "logs").glob("*.mcap"))
     for heading in ("Summary: medians over rounds", "Gateway vs relay", "Rate sweep"):
         assert heading in text
+
+
+def test_bench_gateway_smoke_mavlink(tmp_path: Path) -> None:
+    lines: list[str] = []
+    report = run_mavlink_benchmark(
+        rates=[200.0],
+        rounds=1,
+        duration=0.3,
+        min_samples=0,
+        sweep_rates=[500.0],
+        sweep_duration=0.3,
+        out=lines.append,
+        keep=tmp_path,
+        capacity_count=500,
+    )
+    text = "\n".join(lines)
+    assert sorted(r.setup for r in report.runs) == sorted(SETUPS)
+    for run in report.runs:
+        assert run.sent == 60
+        assert run.drops == 0, text
+        assert run.rejected == 0, text  # the setpoints are ones the monitor accepts
+        assert run.received == run.sent
+        assert "p50" in run.pcts_us and run.max_us >= run.pcts_us["p50"]
+    gateway = next(r for r in report.runs if r.setup == "gateway")
+    relay = next(r for r in report.runs if r.setup == "relay")
+    assert gateway.cpu_s is not None and relay.cpu_s is not None
+    assert gateway.peak_rss_mib and relay.peak_rss_mib
+    assert [s.rate for s in report.steps] == [500.0]
+    assert report.steps[0].run.sent == 150 and report.steps[0].run.drops == 0, text
+    assert report.capacity is not None and report.capacity.received == 500, text
+    assert report.exit_codes == {"gateway": 0, "relay": 0}
+    assert report.gateway_final is not None and report.gateway_final["log_dropped"] == 0
+    assert report.gap_records == 0
+    assert list((tmp_path / "logs").glob("*.mcap"))
+    for heading in ("Summary: medians over rounds", "Gateway vs relay", "Direct path flat out"):
+        assert heading in text
+    assert "Rate sweep" in text

@@ -251,6 +251,48 @@ def test_bridge_end_to_end_with_the_gateway(vehicle: MavlinkVehicle) -> None:
     assert not mavlink_threads()
 
 
+def test_command_echoes_the_setpoints_time_boot_ms(vehicle: MavlinkVehicle) -> None:
+    """The command answering a setpoint carries its time_boot_ms (the vehicle side can
+    correlate); commands from other decisions (watchdog) carry the bridge's clock."""
+    engine = Engine(EngineConfig(vehicle="r1", params=PARAMS, max_state_age_s=0.1), line_plan())
+    gateway = Gateway(engine)
+    assert vehicle.port is not None
+    bridge = MavlinkBridge(config(vehicle.port), engine.config)
+    gateway.attach(bridge)
+    bridge.start(gateway)
+    assert bridge.controller_port is not None
+    client = Client(bridge.controller_port)
+    gateway.start_watchdog()
+    marker = 3_000_000_123
+
+    def echoed() -> list[Any]:
+        return [
+            s
+            for s in vehicle.setpoints("SET_POSITION_TARGET_LOCAL_NED")
+            if s.src_system == GATEWAY_SYSID and s.fields["time_boot_ms"] == marker
+        ]
+
+    try:
+        assert wait_for(lambda: gateway.latest_state() is not None)
+        msg = velocity(1.0)
+        msg.time_boot_ms = marker
+        client.send(msg)
+        assert wait_for(lambda: bool(echoed()))
+        assert len(echoed()) == 1
+        assert echoed()[0].fields["type_mask"] == MASK_VEL_YAW_RATE
+        assert wait_for(lambda: len(vehicle.setpoints()) > 3)  # the watchdog's fallbacks
+        others = [
+            s.fields["time_boot_ms"]
+            for s in vehicle.setpoints("SET_POSITION_TARGET_LOCAL_NED")
+            if s.src_system == GATEWAY_SYSID and s.fields["time_boot_ms"] != marker
+        ]
+        assert others and all(t < 10**7 for t in others)
+    finally:
+        client.close()
+        gateway.shutdown()
+        bridge.close()
+
+
 # -- the bridge alone, with a fake gateway port -----------------------------------------
 class FakePort:
     """Records what the bridge hands the gateway; a fixed state (heading east, 1 m/s)."""
