@@ -94,6 +94,10 @@ KNOWN_BUGS: dict[str, str] = {
     # non-UTF-8 config, subnormal arc curvature, --admissible overflow, huge finite
     # poses, rotate_mib = 1e308 / inf, ids with a trailing newline, state repeats.
     # Open:
+    # tomllib: an integer literal of more than 4300 digits raises ValueError (CPython's
+    # int_max_str_digits), which neither plan_from_bytes nor load_config catches.
+    "crash:plan-toml:ValueError": "integer of > 4300 digits: ValueError, not PlanError",
+    "crash:config-toml:ValueError": "integer of > 4300 digits: ValueError, not ConfigError",
     "malformed-accepted:config-toml:port": "MAVLink connection port > 65535 accepted",
     "malformed-accepted:config-toml:newline": "MAVLink connection string with trailing newline",
     "malformed-accepted:config-toml:int-range": "MAVLink baud beyond int64 accepted",
@@ -1070,7 +1074,7 @@ def malformed_tag(reason: str) -> str:
         return "non-finite"
     if "port" in reason:
         return "port"
-    if "characters outside" in reason and "\\n" in reason:
+    if ("characters outside" in reason or "connection" in reason) and "\\n'" in reason:
         return "newline"
     if "integer" in reason and "outside" in reason:
         return "int-range"
@@ -1942,7 +1946,8 @@ class MavlinkHarness(Harness):
         if name in ("COMMAND_LONG", "COMMAND_INT"):
             if msg.command == 176:
                 return (
-                    int(msg.param1) & 1 == 1
+                    math.isfinite(msg.param1)
+                    and int(msg.param1) & 1 == 1
                     and math.isfinite(msg.param2)
                     and int(msg.param2) in self.MODES
                 )

@@ -321,3 +321,15 @@ def test_bug_check_line_huge_curvature() -> None:
     )
     reply = check_line(line, admissible=True)  # admissible.breakpoints: (1 + |k| eps) ** 2
     assert not isinstance(reply, CheckError) and not reply.ok
+
+
+@pytest.mark.xfail(strict=True, raises=ValueError, reason="open bug: > 4300-digit TOML integer")
+def test_bug_plan_toml_huge_integer_literal() -> None:
+    with pytest.raises(PlanError):
+        plan_from_bytes(b"name = " + b"1" * 5000 + b"\n", "toml")
+
+
+@pytest.mark.xfail(strict=True, raises=ValueError, reason="open bug: > 4300-digit TOML integer")
+def test_bug_config_huge_integer_literal(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError):
+        load_config(_write(tmp_path, "g.toml", b"plan = " + b"1" * 5000 + b"\n"))
