@@ -90,17 +90,10 @@ PATHS = (
 DISAGREEMENTS = ("mf-decoded:", "wf-rejected:")
 # Findings already reported (signature -> short description). Tests fail on others.
 KNOWN_BUGS: dict[str, str] = {
-    # Fixed since (regression tests in tests/test_fuzz.py): deep TOML/JSON nesting,
+    # None open. Fixed (regression tests in tests/test_fuzz.py): deep TOML/JSON nesting,
     # non-UTF-8 config, subnormal arc curvature, --admissible overflow, huge finite
-    # poses, rotate_mib = 1e308 / inf, ids with a trailing newline, state repeats.
-    # Open:
-    # tomllib: an integer literal of more than 4300 digits raises ValueError (CPython's
-    # int_max_str_digits), which neither plan_from_bytes nor load_config catches.
-    "crash:plan-toml:ValueError": "integer of > 4300 digits: ValueError, not PlanError",
-    "crash:config-toml:ValueError": "integer of > 4300 digits: ValueError, not ConfigError",
-    "malformed-accepted:config-toml:port": "MAVLink connection port > 65535 accepted",
-    "malformed-accepted:config-toml:newline": "MAVLink connection string with trailing newline",
-    "malformed-accepted:config-toml:int-range": "MAVLink baud beyond int64 accepted",
+    # poses, rotate_mib = 1e308 / inf, ids and connection strings with a trailing
+    # newline, ports > 65535, ints beyond int64, TOML ints of > 4300 digits.
 }
 
 # ---------------------------------------------------------------------------------------
@@ -1046,7 +1039,7 @@ def validate_mavlink_config(obj: Any) -> None:
     if "enabled" in m:
         a_bool(m["enabled"], w + "enabled")
     a_float(m.get("wp_speed", 2.0), w + "wp_speed", gt=0.0)
-    an_int(m.get("baud", 115200), w + "baud", 1)
+    an_int(m.get("baud", 115200), w + "baud", 1, 10_000_000)
     _int_list(m.get("controller_system_ids", []), w + "controller_system_ids", 1, 255)
     if "vehicle_system_id" in m:
         an_int(m["vehicle_system_id"], w + "vehicle_system_id", 1, 255)

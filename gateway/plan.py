@@ -196,7 +196,7 @@ def plan_from_bytes(
         table = tomllib.loads(data.decode("utf-8"))
     except UnicodeDecodeError as error:
         raise PlanError(f"plan {source}: not UTF-8: {error.reason}") from None
-    except tomllib.TOMLDecodeError as error:
+    except ValueError as error:  # TOMLDecodeError, and ints beyond Python's digit limit
         raise PlanError(f"plan {source}: invalid TOML: {error}") from None
     except RecursionError:
         raise PlanError(f"plan {source}: invalid TOML: nested too deeply") from None

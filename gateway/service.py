@@ -48,7 +48,7 @@ def load_config(path: Path) -> GatewayConfig:
         raise ConfigError(
             f"config {path}: not UTF-8: {error.reason} at byte {error.start}"
         ) from None
-    except tomllib.TOMLDecodeError as error:
+    except ValueError as error:  # TOMLDecodeError, and ints beyond Python's digit limit
         raise ConfigError(f"config {path}: not valid TOML: {error}") from None
     except RecursionError:
         raise ConfigError(f"config {path}: not valid TOML: nested too deeply") from None

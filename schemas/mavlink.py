@@ -19,7 +19,9 @@ NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
 
 # pymavlink connection strings the bridge accepts: UDP/TCP on host:port, or a serial
 # device path (its baud rate in ``baud``).
-_CONNECTION = re.compile(r"^(?:(?:udpin|udpout|udp|tcp|tcpin):[^:\s]+:\d{1,5}|/dev/\S+|COM\d+)$")
+_CONNECTION = re.compile(
+    r"(?:(?:udpin|udpout|udp|tcp|tcpin):[^:\s]+:(?P<port>\d{1,5})|/dev/\S+|COM\d+)"
+)
 # PX4's custom_mode: main mode in bits 16-23, sub mode in bits 24-31.
 PX4_OFFBOARD = 6 << 16
 PX4_HOLD = (4 << 16) | (3 << 24)  # AUTO_LOITER: a rover holds (MAVSDK's offboard stop)
@@ -38,7 +40,7 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # Speed that SET_ATTITUDE_TARGET thrust +-1 stands for (ArduPilot Rover WP_SPEED), m/s.
     wp_speed: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
     # Baud rate of a serial link (either side).
-    baud: Annotated[int, msgspec.Meta(gt=0)] = 115200
+    baud: Annotated[int, msgspec.Meta(gt=0, le=10_000_000)] = 115200
     # Controller system ids whose messages are accepted; empty = any. Others: filtered.
     controller_system_ids: list[SystemId] = msgspec.field(default_factory=list)
     # Controller component ids whose messages are accepted; empty = any. Others: filtered.
@@ -94,10 +96,18 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     def __post_init__(self) -> None:
         for name in ("controller", "vehicle"):
             value = getattr(self, name)
-            if not _CONNECTION.match(value):
+            # fullmatch: "$" would also match before a trailing newline.
+            match = _CONNECTION.fullmatch(value)
+            if (
+                match is not None
+                and match.group("port") is not None
+                and int(match.group("port")) > 65535
+            ):
+                match = None
+            if match is None:
                 raise ValueError(
                     f"mavlink: `{name}` must be a pymavlink connection string such as "
-                    f"udpin:127.0.0.1:14540 or /dev/ttyACM0, got {value!r}"
+                    f"udpin:127.0.0.1:14540 (port 0 to 65535) or /dev/ttyACM0, got {value!r}"
                 )
         for name in ("wp_speed", "pos_err_m", "v_err_mps"):
             value = getattr(self, name)

@@ -323,13 +323,20 @@ def test_bug_check_line_huge_curvature() -> None:
     assert not isinstance(reply, CheckError) and not reply.ok
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason="open bug: > 4300-digit TOML integer")
 def test_bug_plan_toml_huge_integer_literal() -> None:
     with pytest.raises(PlanError):
         plan_from_bytes(b"name = " + b"1" * 5000 + b"\n", "toml")
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason="open bug: > 4300-digit TOML integer")
 def test_bug_config_huge_integer_literal(tmp_path: Path) -> None:
     with pytest.raises(ConfigError):
         load_config(_write(tmp_path, "g.toml", b"plan = " + b"1" * 5000 + b"\n"))
+
+
+def test_mavlink_connection_port_and_newline_are_checked() -> None:
+    from roverguard.schemas.mavlink import MavlinkConfig
+
+    for bad in ("udpin:127.0.0.1:99999", "udpin:127.0.0.1:14540\n"):
+        with pytest.raises(ValueError, match="connection string"):
+            MavlinkConfig(controller=bad, vehicle="udpout:127.0.0.1:14557")
+    assert MavlinkConfig(controller="udpin:127.0.0.1:65535", vehicle="/dev/ttyACM0")
