@@ -528,10 +528,6 @@ class DecisionLogWriter:
             self._sync_channels(self._file)
             if item is not None:
                 self._write_item(item)  # type: ignore[arg-type]
-                # Hand the GIL to a waiting decision thread after every record: without
-                # this the writer keeps it for up to the switch interval (5 ms), which is
-                # what the decision path's p99 latency was made of.
-                time.sleep(0)
             if self._pending_gaps:
                 self._enqueue_gap()
             now = time.monotonic()
