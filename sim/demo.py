@@ -180,6 +180,7 @@ def run_demo(
     progress: bool = True,
 ) -> DemoResult:
     """Run the demo; every process it starts is stopped before it returns."""
+    out = out.resolve()  # the generated configs name their plan and log paths absolutely
     out.mkdir(parents=True, exist_ok=True)
     c = time_scale
     runs: list[WorldRun] = []

@@ -14,12 +14,14 @@ pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 def test_demo_smoke(tmp_path: Path) -> None:
     out = tmp_path / "demo"
+    # A relative --out, as in the Quick start (run from tmp_path).
     result = subprocess.run(
-        [sys.executable, "-m", "roverguard.gateway.cli", "demo", "--out", str(out),
+        [sys.executable, "-m", "roverguard.gateway.cli", "demo", "--out", "demo",
          "--worlds", "rect", "--budget", "8", "--quiet"],
         capture_output=True,
         text=True,
         timeout=120,
+        cwd=tmp_path,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     assert "safety violations: 0" in result.stdout
