@@ -60,7 +60,6 @@ import struct
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -332,24 +331,14 @@ class _Writer:
         self.link.write(buf if self.signer is None else reframe(buf, self.signer))
 
 
-@dataclass
 class _Counters:
-    received: int = 0
-    relayed: int = 0
-    setpoints: int = 0
-    mapped: int = 0
-    rejected: int = 0
-    blocked: int = 0
-    filtered: int = 0
-    states: int = 0
-    sent: int = 0
-    unsent: int = 0
-    unsigned: int = 0
-    bad_signature: int = 0
-    replayed: int = 0
+    """A link's running counts; the field names are LinkCounters' (schemas/mavlink.py)."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, int] = dict.fromkeys(LinkCounters.__struct_fields__, 0)
 
     def snapshot(self) -> LinkCounters:
-        return LinkCounters(**{f.name: getattr(self, f.name) for f in fields(self)})
+        return LinkCounters(**self.values)
 
 
 def _facts(msg: Any) -> MessageFacts:
@@ -806,7 +795,7 @@ class MavlinkBridge:
     # -- helpers ---------------------------------------------------------------------------
     def _count(self, counters: _Counters, name: str) -> None:
         with self._counters_lock:
-            setattr(counters, name, getattr(counters, name) + 1)
+            counters.values[name] += 1
 
     def _boot_ms(self) -> int:
         return ((time.monotonic_ns() - self._started_ns) // 1_000_000) % 2**32

@@ -1635,6 +1635,8 @@ class MavlinkHarness(Harness):
 
     path = "mavlink"
     VEHICLE_SYSID = 1
+    # Written out here on purpose, not imported from the bridge: the oracle's own list of
+    # what may pass unchecked, so a message added to the bridge's relay list is a finding.
     HARMLESS = frozenset(
         [
             "HEARTBEAT",
