@@ -8,36 +8,14 @@ import pytest
 from roverguard.gateway.engine import Clock, Engine
 from roverguard.gateway.model import steering_curvature
 from roverguard.gateway.monitor import check_ctrl
-from roverguard.gateway.plan import Plan, plan_from_dict
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
+from test_plan import branching_plan  # the plan with a branch and cycles
 
 PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 MS = 1_000_000
 WALL0 = 1_800_000_000 * 10**9
-
-
-def branching_plan() -> Plan:
-    return plan_from_dict(
-        {
-            "name": "branch",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "b", "east": 20.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "c", "east": 20.0, "north": 20.0, "vl": 0.0, "vh": 3.0},
-                {"id": "d", "east": 20.0, "north": -20.0, "vl": 0.0, "vh": 3.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "a", "to": "b"},
-                {"kind": "arc", "from": "b", "to": "c", "k": 0.1, "large": True},
-                {"kind": "arc", "from": "b", "to": "d", "k": -0.1, "large": True},
-                {"kind": "line", "from": "c", "to": "a"},
-                {"kind": "line", "from": "d", "to": "a"},
-            ],
-        }
-    )
 
 
 class Rig:
