@@ -66,3 +66,11 @@ def test_verify_and_recover_errors(tmp_path: Path) -> None:
     junk.write_bytes(b"not an mcap file")
     assert runner.invoke(app, ["verify", str(junk)]).exit_code == 2
     assert runner.invoke(app, ["recover", str(junk)]).exit_code == 2
+
+
+def test_shipped_gateway_config_validates() -> None:
+    from roverguard.gateway.service import load_config
+
+    config = load_config(Path(__file__).resolve().parent.parent / "deploy" / "gateway.toml")
+    assert config.engine.params.T == 0.1 and config.zenoh is not None
+    assert config.zenoh.multicast_scouting is False
