@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import itertools
 import math
 import os
 import socket
@@ -52,7 +53,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from importlib.metadata import version
 from pathlib import Path
@@ -573,6 +574,48 @@ def sweep(
 
 
 # -- the whole benchmark ------------------------------------------------------------
+def interleaved_rounds(
+    ctl: Controller,
+    made: Mapping[str, Setup],
+    order: Sequence[str],
+    rates: Sequence[float],
+    rounds: int,
+    duration: float,
+    min_samples: int,
+    out: Callable[[str], None],
+) -> list[Run]:
+    """Every setup at every rate, in rounds, the setups' order rotated each round so
+    that none always runs first; each gateway compared to the relay of its own round.
+    Prints the runs, then the summary and the targets; returns the runs."""
+    runs: list[Run] = []
+    for round_no in range(1, rounds + 1):
+        for rate in rates:
+            shift = (round_no - 1) % len(order) if order else 0
+            rotated = [*order[shift:], *order[:shift]]
+            this_round = []
+            for name in rotated:
+                run = run_once(ctl, made[name], rate, max(duration, min_samples / rate), round_no)
+                runs.append(run)
+                this_round.append(run)
+                out(run_line(run))
+            r = [r for r in this_round if r.setup == "relay"]
+            for g in [g for g in this_round if g.setup in GATEWAYS]:
+                if r and g.pcts_us and r[0].pcts_us:
+                    out(compare_line(g, r[0]))
+    if runs:
+        for line in summary(runs, rates):
+            out(line)
+        for line in targets(runs):
+            out(line)
+    return runs
+
+
+def highest_lossless(steps: Sequence[Step]) -> float | None:
+    """The last rate of the sweep before its first lossy step."""
+    lossless = [step.rate for step in itertools.takewhile(lambda step: step.lossless, steps)]
+    return lossless[-1] if lossless else None
+
+
 @dataclass
 class Report:
     runs: list[Run]
@@ -712,27 +755,7 @@ def run_benchmark(
                 "the run (relay/gateway only)."
             )
             out(HEADER)
-        for round_no in range(1, rounds + 1):
-            for rate in rates:
-                shift = (round_no - 1) % len(order) if order else 0
-                rotated = order[shift:] + order[:shift]
-                this_round = []
-                for name in rotated:
-                    run = run_once(
-                        ctl, made[name], rate, max(duration, min_samples / rate), round_no
-                    )
-                    runs.append(run)
-                    this_round.append(run)
-                    out(run_line(run))
-                r = [r for r in this_round if r.setup == "relay"]
-                for g in [g for g in this_round if g.setup in GATEWAYS]:
-                    if r and g.pcts_us and r[0].pcts_us:
-                        out(compare_line(g, r[0]))
-        if runs:
-            for line in summary(runs, rates):
-                out(line)
-            for line in targets(runs):
-                out(line)
+        runs = interleaved_rounds(ctl, made, order, rates, rounds, duration, min_samples, out)
         if sweep_rates:
             steps = sweep(ctl, made["gateway"], sweep_rates, sweep_duration, out)
     finally:
@@ -746,11 +769,7 @@ def run_benchmark(
     if "gateway" in procs:
         with contextlib.suppress(Exception):
             gaps = count_gap_records(tmp / "logs")
-    max_ok = None
-    for step in steps:
-        if not step.lossless:
-            break
-        max_ok = step.rate
+    max_ok = highest_lossless(steps)
     if steps:
         out("")
         out(
@@ -1151,31 +1170,16 @@ def run_mavlink_benchmark(
                 "cpu = the process's utime+stime over the run (relay/gateway only)."
             )
             out(HEADER)
-        for round_no in range(1, rounds + 1):
-            for rate in rates:
-                shift = (round_no - 1) % len(order) if order else 0
-                rotated = order[shift:] + order[:shift]
-                this_round = []
-                for name in rotated:
-                    run = run_once(
-                        ctl,
-                        made[name],  # type: ignore[arg-type]
-                        rate,
-                        max(duration, min_samples / rate),
-                        round_no,
-                    )
-                    runs.append(run)
-                    this_round.append(run)
-                    out(run_line(run))
-                r = [r for r in this_round if r.setup == "relay"]
-                for g in [g for g in this_round if g.setup in GATEWAYS]:
-                    if r and g.pcts_us and r[0].pcts_us:
-                        out(compare_line(g, r[0]))
-        if runs:
-            for line in summary(runs, rates):
-                out(line)
-            for line in targets(runs):
-                out(line)
+        runs = interleaved_rounds(
+            ctl,
+            made,  # type: ignore[arg-type]
+            order,
+            rates,
+            rounds,
+            duration,
+            min_samples,
+            out,
+        )
         if "direct" in made and capacity_count > 1:
             capacity = direct_capacity(ctl, made["direct"], capacity_count)
             out("")
@@ -1197,11 +1201,7 @@ def run_mavlink_benchmark(
     if "gateway" in procs:
         with contextlib.suppress(Exception):
             gaps = count_gap_records(tmp / "logs")
-    max_ok = None
-    for step in steps:
-        if not step.lossless:
-            break
-        max_ok = step.rate
+    max_ok = highest_lossless(steps)
     out("")
     if steps:
         out(f"Highest swept rate without loss: {fmt(max_ok, 0)} Hz")
