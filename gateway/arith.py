@@ -60,13 +60,6 @@ def up(value: float) -> float:
     return math.nextafter(value, INF)
 
 
-def exact(value: float) -> Fraction:
-    """The rational a finite float denotes, exactly (``Fraction(float)`` is exact)."""
-    if not math.isfinite(value):
-        raise ValueError(f"not a finite number: {value!r}")
-    return Fraction(value)
-
-
 def fraction_to_float_down(value: Fraction) -> float:
     """The largest float <= value (for reporting exact bounds as floats, soundly)."""
     f = float(value)  # rounds to nearest

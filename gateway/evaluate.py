@@ -2,8 +2,9 @@
 
 All of them compile the trees of :mod:`roverguard.gateway.model`; none restates a formula.
 
-- :func:`exact_term` / :func:`exact_comparison`: rationals (``fractions.Fraction``), every
-  float input converted exactly, ``abs`` and ``max`` exact. The reference.
+- :func:`compile_exact`: rationals (``fractions.Fraction``), every float input converted
+  exactly, ``abs`` and ``max`` exact. The reference (:func:`exact_term` walks the same
+  tree directly, one term at a time).
 - :func:`compile_interval`: straight-line Python generated from the tree, interval
   arithmetic on floats with every bound rounded outward, three-valued comparisons. Where
   a comparison is unknown and the inputs are points, that one comparison is decided by
@@ -83,27 +84,6 @@ def exact_term(term: Term, env: ExactEnv, memo: dict[NodeKey, Fraction] | None =
             raise AssertionError(op)
     memo[key] = value
     return value
-
-
-def exact_comparison(cmp: Cmp, env: ExactEnv, memo: dict[NodeKey, Fraction] | None = None) -> bool:
-    """The real-valued truth of one comparison."""
-    if memo is None:
-        memo = {}
-    lhs = exact_term(cmp.lhs, env, memo)
-    rhs = exact_term(cmp.rhs, env, memo)
-    return lhs <= rhs if cmp.op == "<=" else lhs < rhs
-
-
-def exact_formula(
-    formula: Formula, env: ExactEnv, memo: dict[NodeKey, Fraction] | None = None
-) -> bool:
-    if memo is None:
-        memo = {}
-    if isinstance(formula, Cmp):
-        return exact_comparison(formula, env, memo)
-    if isinstance(formula, And):
-        return all(exact_formula(part, env, memo) for part in formula.parts)
-    return any(exact_formula(part, env, memo) for part in formula.parts)
 
 
 def exact_env(values: dict[str, float]) -> ExactEnv:
