@@ -44,7 +44,10 @@ class CommandSink(Protocol):
 
     name: str
 
-    def send_command(self, command: Command, record: DecisionRecord) -> None: ...
+    def send_command(self, command: Command) -> None:
+        """The command, to the actuator side: called for every sink before any
+        ``send_decision``, so no sink's decision work delays another's command."""
+        ...
 
     def send_decision(self, record: DecisionRecord) -> None: ...
 

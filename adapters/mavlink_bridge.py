@@ -95,6 +95,7 @@ __all__ = [
     "MavlinkError",
     "Signer",
     "bound_port",
+    "encode_frame",
     "load_signing_key",
     "open_link",
     "reframe",
@@ -104,6 +105,7 @@ __all__ = [
 ]
 
 DIALECT = "ardupilotmega"
+_SPTL = mavlink2.MAVLink_set_position_target_local_ned_message
 MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -212,20 +214,44 @@ def reframe(buf: bytes | bytearray, signer: Signer | None) -> bytes:
     msg_type = mavlink2.mavlink_map.get(msgid)
     if msg_type is None:
         raise MavlinkError(f"mavlink: unknown message id {msgid}, not relayed")
+    return encode_frame(msg_type, seq, sysid, compid, payload, signer, compat=compat, trim=False)
+
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")  # stx, len, incompat, compat, seq, sys, comp, id
+
+
+def encode_frame(
+    msg_type: Any,
+    seq: int,
+    src_system: int,
+    src_component: int,
+    payload: bytes,
+    signer: Signer | None,
+    *,
+    compat: int = 0,
+    trim: bool = True,
+) -> bytes:
+    """A MAVLink 2 frame of ``msg_type`` (a pymavlink message class: its id and CRC
+    extra) around ``payload`` (wire order, e.g. packed with ``msg_type.unpacker``),
+    signed with ``signer`` if given. ``trim``: drop trailing zero bytes of the payload,
+    as MAVLink 2 senders do (pymavlink's ``_pack``); a relayed payload is kept as is."""
+    length = len(payload)
+    if trim:
+        while length > 1 and payload[length - 1] == 0:
+            length -= 1
+        payload = payload[:length]
+    msgid = msg_type.id
     flags = IFLAG_SIGNED if signer is not None else 0
-    header = bytes(
-        [
-            MAVLINK_STX_V2,
-            len(payload),
-            flags,
-            compat,
-            seq,
-            sysid,
-            compid,
-            msgid & 0xFF,
-            (msgid >> 8) & 0xFF,
-            (msgid >> 16) & 0xFF,
-        ]
+    header = _HEADER_V2.pack(
+        MAVLINK_STX_V2,
+        length,
+        flags,
+        compat,
+        seq,
+        src_system,
+        src_component,
+        msgid & 0xFFFF,
+        msgid >> 16,
     )
     frame = header + payload
     frame += struct.pack("<H", _crc(frame, msg_type.crc_extra))
@@ -408,13 +434,14 @@ class MavlinkBridge:
         self._vehicle_autopilot: int | None = None
         self._attitude: tuple[float, int] | None = None  # (yaw, receipt monotonic ns)
         self._setpoint_seq = 0
-        # (the Setpoint being decided, its message's time_boot_ms) while port.on_setpoint
-        # runs: the command answering it echoes that time_boot_ms (send_command).
-        self._answering: tuple[Setpoint, int] | None = None
+        # (seq of the Setpoint being decided, its message's time_boot_ms) while
+        # port.on_setpoint runs: the command answering it echoes that time_boot_ms.
+        self._answering: tuple[int, int] | None = None
         self._state_seq = 0
         self._started_ns = time.monotonic_ns()
         self._next_heartbeat_ns = 0
         self._gateway_mav: Any = None  # encoder for our own frames on the vehicle link
+        self._policy_cache: tuple[tuple[int | None, bool], RoutePolicy] | None = None
         self.decisions = 0
 
     # -- Adapter ---------------------------------------------------------------------------
@@ -465,7 +492,7 @@ class MavlinkBridge:
                 with contextlib.suppress(OSError):
                     link.close()
 
-    def send_command(self, command: Command, record: DecisionRecord) -> None:
+    def send_command(self, command: Command) -> None:
         """The checked command (or fallback) to the vehicle as a velocity setpoint.
         Called under the gateway's lock: reads ``latest_state`` only (lock-free)."""
         target = self._vehicle_system_id
@@ -480,30 +507,30 @@ class MavlinkBridge:
         sp = velocity_setpoint(command, self.config.command_frame, yaw)
         # The command echoes the setpoint's time_boot_ms so the vehicle side can correlate.
         answering = self._answering
-        if answering is not None and record.setpoint is answering[0]:
+        if answering is not None and command.setpoint_seq == answering[0]:
             boot_ms = answering[1]
         else:
             boot_ms = self._boot_ms()
-        msg = mavlink2.MAVLink_set_position_target_local_ned_message(
+        payload = _SPTL.unpacker.pack(
             boot_ms,
+            *(0.0, 0.0, 0.0),  # x, y, z: ignored (type mask)
+            *(sp.vx, sp.vy, 0.0),
+            *(0.0, 0.0, 0.0),  # accelerations: ignored
+            0.0,  # yaw: ignored
+            sp.yaw_rate,
+            sp.type_mask,
             target,
             self.config.vehicle_component_id,
             sp.coordinate_frame,
-            sp.type_mask,
-            0.0,
-            0.0,
-            0.0,
-            sp.vx,
-            sp.vy,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            sp.yaw_rate,
         )
+        # Our own frame, not a pymavlink message object: a third of the send's cost.
+        mav = self._gateway_mav
         with self._vehicle_lock:
-            self._gateway_mav.send(msg)
+            frame = encode_frame(
+                _SPTL, mav.seq, mav.srcSystem, mav.srcComponent, payload, self._vehicle_signer
+            )
+            mav.seq = (mav.seq + 1) % 256
+            self._vehicle.write(frame)
         self._count(self._vehicle_counters, "sent")
 
     def send_decision(self, record: DecisionRecord) -> None:
@@ -540,40 +567,53 @@ class MavlinkBridge:
         return self._vehicle_system_id
 
     # -- receive loops ---------------------------------------------------------------------
-    def _receive(self, link: Any, counters: _Counters) -> Any:
+    def _receive(self, link: Any, counters: _Counters) -> list[Any]:
+        """The messages of the link's next read (waiting up to ``recv_timeout_s``).
+
+        pymavlink's own read (``link.recv``: the datagram, and for ``udpin`` the
+        sender's address that replies go to) and parser (``link.mav.parse_buffer``:
+        CRC, signatures), without ``recv_match``: its per-message bookkeeping
+        (``post_message``: per-system message tables, loss statistics, flight-mode
+        decoding) is not used here and cost the setpoint path a fifth of its time."""
         try:
-            msg = link.recv_match(blocking=True, timeout=self.config.recv_timeout_s)
+            data = link.recv()
+            if not data:
+                link.select(self.config.recv_timeout_s)
+                data = link.recv()
+            if not data:
+                return []
+            if link.first_byte:
+                link.auto_mavlink_version(data)
+            messages = link.mav.parse_buffer(data)
         except (OSError, ValueError):  # a closed socket at shutdown, a serial hiccup
             if not self._stop.is_set():
                 self._count(counters, "filtered")
                 time.sleep(self.config.recv_timeout_s)
-            return None
-        if msg is not None:
-            self._count(counters, "received")
-        return msg
+            return []
+        if not messages:
+            return []
+        self._count(counters, "received", len(messages))
+        return list(messages)
 
     def _run_vehicle(self) -> None:
         while not self._stop.is_set():
-            msg = self._receive(self._vehicle, self._vehicle_counters)
+            messages = self._receive(self._vehicle, self._vehicle_counters)
             if time.monotonic_ns() >= self._next_heartbeat_ns:
                 self._send_heartbeat()
-            if msg is None:
-                continue
-            try:
-                self._on_vehicle_message(msg)
-            except Exception:  # one bad frame must not stop the link
-                self._count(self._vehicle_counters, "filtered")
+            for msg in messages:
+                try:
+                    self._on_vehicle_message(msg)
+                except Exception:  # one bad frame must not stop the link
+                    self._count(self._vehicle_counters, "filtered")
 
     def _run_controller(self) -> None:
         while not self._stop.is_set():
-            msg = self._receive(self._controller, self._controller_counters)
-            if msg is None:
-                continue
-            try:
-                self._on_controller_message(msg)
-            except Exception as error:  # fail closed: an unexpected error is malformed
-                self._count(self._controller_counters, "rejected")
-                self._malformed(f"internal error handling {msg.get_type()}: {error!r}", msg)
+            for msg in self._receive(self._controller, self._controller_counters):
+                try:
+                    self._on_controller_message(msg)
+                except Exception as error:  # fail closed: an unexpected error is malformed
+                    self._count(self._controller_counters, "rejected")
+                    self._malformed(f"internal error handling {msg.get_type()}: {error!r}", msg)
 
     # -- vehicle side ----------------------------------------------------------------------
     def _authenticated(
@@ -671,15 +711,23 @@ class MavlinkBridge:
 
     # -- controller side -------------------------------------------------------------------
     def _policy(self) -> RoutePolicy:
+        """The routing policy, rebuilt only when what it depends on changes (the
+        vehicle's system id and autopilot are learned from its HEARTBEAT)."""
+        key = (self._vehicle_system_id, self._vehicle_autopilot == MAV_AUTOPILOT_PX4)
+        cached = self._policy_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
         cfg = self.config
-        return RoutePolicy(
+        policy = RoutePolicy(
             controller_system_ids=frozenset(cfg.controller_system_ids),
-            vehicle_system_id=self._vehicle_system_id,
+            vehicle_system_id=key[0],
             allowed_custom_modes=frozenset(cfg.allowed_custom_modes),
             relay_extra=frozenset(cfg.relay_extra),
             controller_component_ids=frozenset(cfg.controller_component_ids),
-            px4_modes=self._vehicle_autopilot == MAV_AUTOPILOT_PX4,
+            px4_modes=key[1],
         )
+        self._policy_cache = (key, policy)
+        return policy
 
     def _reject_unauthenticated(self, error: str, msg: Any) -> None:
         """A controller frame that failed signing: a setpoint, motion message or command
@@ -731,7 +779,7 @@ class MavlinkBridge:
             self._malformed(str(error), msg)
             return
         self._count(self._controller_counters, "mapped")
-        self._answering = (setpoint, int(msg.time_boot_ms) % 2**32)
+        self._answering = (setpoint.seq, int(msg.time_boot_ms) % 2**32)
         try:
             port.on_setpoint(setpoint, transport=self.transport, raw=bytes(msg.get_msgbuf()))
         finally:
@@ -793,9 +841,9 @@ class MavlinkBridge:
             mav.send(ack)
 
     # -- helpers ---------------------------------------------------------------------------
-    def _count(self, counters: _Counters, name: str) -> None:
+    def _count(self, counters: _Counters, name: str, n: int = 1) -> None:
         with self._counters_lock:
-            counters.values[name] += 1
+            counters.values[name] += n
 
     def _boot_ms(self) -> int:
         return ((time.monotonic_ns() - self._started_ns) // 1_000_000) % 2**32

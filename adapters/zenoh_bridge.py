@@ -193,7 +193,7 @@ class ZenohBridge:
         query.reply(self.keys["status"], self.codec.encode(port.status()))
 
     # -- out ---------------------------------------------------------------------------
-    def send_command(self, command: Command, record: DecisionRecord) -> None:
+    def send_command(self, command: Command) -> None:
         if self._command_pub is None:
             return
         self._command_pub.put(self.codec.encode(command))

@@ -821,8 +821,16 @@ def udp_socket(rcvbuf: int | None = None) -> socket.socket:
     return sock
 
 
-def write_mavlink_config(directory: Path, controller_port: int, vehicle_port: int) -> Path:
-    config = directory / "gateway-mavlink.toml"
+def write_mavlink_config(
+    directory: Path,
+    controller_port: int,
+    vehicle_port: int,
+    *,
+    log: bool = True,
+    name: str = "gateway",
+) -> Path:
+    config = directory / f"{name}-mavlink.toml"
+    logs = directory / ("logs" if name == "gateway" else f"logs-{name}")
     config.write_text(
         f"""
 plan = "{PLAN}"
@@ -834,8 +842,8 @@ B = 1.5
 T = 0.1
 eps = 1.0
 [log]
-enabled = true
-directory = "{directory / "logs"}"
+enabled = {str(log).lower()}
+directory = "{logs}"
 [mavlink]
 controller = "udpin:127.0.0.1:{controller_port}"
 vehicle = "udpout:127.0.0.1:{vehicle_port}"
@@ -1098,9 +1106,9 @@ def run_mavlink_benchmark(
 ) -> Report:
     """As ``run_benchmark``, over MAVLink (UDP on 127.0.0.1): the gateway process with
     its MAVLink bridge (log on), ``bench.relay`` in MAVLink mode, or nothing."""
-    unknown = set(setups) - set(SETUPS)
+    unknown = set(setups) - set(ALL_SETUPS)
     if unknown:
-        raise ValueError(f"--transport mavlink measures {', '.join(SETUPS)} only, not {unknown}")
+        raise ValueError(f"unknown setups {sorted(unknown)}")
     set_timer_slack()
     sys.setswitchinterval(1e-4)  # the receive threads get the GIL promptly
     tmp = Path(tempfile.mkdtemp(prefix="roverguard-bench-")) if keep is None else keep
@@ -1113,23 +1121,28 @@ def run_mavlink_benchmark(
     capacity: Capacity | None = None
     ctl = MavController()
     try:
-        if "gateway" in setups or sweep_rates:
-            setup = MavSetup("gateway", None, with_states=True)
+        wanted = [g for g in GATEWAYS if g in setups or (g == "gateway" and sweep_rates)]
+        for name in wanted:
+            log_on, switch = GATEWAYS[name]
+            setup = MavSetup(name, None, with_states=True)
             port = free_udp_port()
-            config = write_mavlink_config(tmp, port, setup.vehicle_port)
+            config = str(write_mavlink_config(tmp, port, setup.vehicle_port, log=log_on, name=name))
             setup.ctrl_dest = ("127.0.0.1", port)
-            setup.proc = procs["gateway"] = subprocess.Popen(
-                [
-                    sys.executable,
-                    *("-m", "roverguard.gateway.cli", "gateway"),
-                    *("--config", str(config), "--quiet"),
-                ],
+            env = dict(os.environ)
+            if switch is None:
+                cmd = ["-m", "roverguard.gateway.cli", "gateway", "--config", config, "--quiet"]
+            else:  # the same service through the wrapper that sets the switch interval
+                cmd = ["-m", "bench.gateway", "serve", "--config", config]
+                env[SWITCH_ENV] = str(switch)
+            setup.proc = procs[name] = subprocess.Popen(
+                [sys.executable, *cmd],
                 cwd=ROOT,
-                stdout=(tmp / "gateway.out").open("wb"),
-                stderr=(tmp / "gateway.err").open("wb"),
+                env=env,
+                stdout=(tmp / f"{name}.out").open("wb"),
+                stderr=(tmp / f"{name}.err").open("wb"),
             )
-            made["gateway"] = setup
-            wait_event(setup.peer, setup.proc, "the gateway")  # its first HEARTBEAT
+            made[name] = setup
+            wait_event(setup.peer, setup.proc, f"the {name}")  # its first HEARTBEAT
         if "relay" in setups:
             setup = MavSetup("relay", None, with_states=False)
             port = free_udp_port()
@@ -1159,7 +1172,7 @@ def run_mavlink_benchmark(
             f"MAVLink 2 over UDP on 127.0.0.1 (pymavlink {PYMAVLINK_VERSION}); {pids}; "
             f"bench vehicle-socket SO_RCVBUF {rcvbuf}; files in {tmp}"
         )
-        order = [s for s in SETUPS if s in setups]
+        order = [s for s in ALL_SETUPS if s in setups]
         if order and rates and rounds:
             out("")
             out(
@@ -1275,7 +1288,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write every run as JSON here")
     args = parser.parse_args(argv)
     setups = [s for s in args.setups.split(",") if s]
-    unknown = set(setups) - set(SETUPS if args.transport == "mavlink" else ALL_SETUPS)
+    unknown = set(setups) - set(ALL_SETUPS)
     if unknown:
         parser.error(f"unknown setups for --transport {args.transport}: {sorted(unknown)}")
     if args.keep:

@@ -46,10 +46,12 @@ from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import fallback_acceleration, steering_curvature
 from roverguard.gateway.monitor import (
     Box,
+    BoxCheck,
     check_annulus_box,
     check_ctrl_box,
     check_feasible,
     check_plant_box,
+    ctrl_box_check,
 )
 from roverguard.gateway.plan import Plan
 from roverguard.schemas.config import EngineConfig
@@ -123,10 +125,29 @@ class EngineError(Exception):
     """An impossible step (a programming error in the shell, never bad input)."""
 
 
-@dataclass(frozen=True)
 class DecisionOutcome:
-    record: DecisionRecord
-    command: Command | None
+    """A decision: the command, and the record of it. The controller monitor's margins
+    (for the record only) are added when ``record`` is first read: the gateway sends the
+    command before it reads the record (gateway/runtime.py), so they are not on the
+    command's path. Everything else in the record was captured at decision time, so it
+    is the same whenever it is read."""
+
+    __slots__ = ("_pending", "_record", "command")
+
+    def __init__(
+        self, record: DecisionRecord, command: Command | None, pending: BoxCheck | None = None
+    ) -> None:
+        self._record = record
+        self.command = command
+        self._pending = pending
+
+    @property
+    def record(self) -> DecisionRecord:
+        pending = self._pending
+        if pending is not None:
+            self._pending = None
+            self._record = msgspec.structs.replace(self._record, verdict=pending.with_margins())
+        return self._record
 
 
 @dataclass(frozen=True)
@@ -303,9 +324,8 @@ class Engine:
         sensed = self._sensed
         assert sensed is not None  # _screen guarantees a fresh state
         relative = self._relative(sensed.sample, setpoint.waypoint)
-        verdict = check_ctrl_box(
-            self.params, self._ctrl_boxes(relative, setpoint.k, setpoint.a), margins=True
-        )
+        check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, setpoint.a))
+        verdict = check.verdict
         if not verdict.ok:
             return self._reject(
                 now,
@@ -313,7 +333,7 @@ class Engine:
                 reasons=("monitor",),
                 setpoint=setpoint,
                 relative=relative,
-                verdict=verdict,
+                verdict=check,
             )
         if setpoint.waypoint != self._current:
             self._named_successor = setpoint.waypoint
@@ -340,7 +360,7 @@ class Engine:
             verdict=verdict,
             command=command,
         )
-        return DecisionOutcome(record, command)
+        return DecisionOutcome(record, command, check)
 
     def on_malformed(self, error: str, now: Clock) -> DecisionOutcome:
         """A payload on the setpoint channel that did not decode: rejected, fail closed."""
@@ -468,7 +488,7 @@ class Engine:
         setpoint: Setpoint | None = None,
         setpoint_error: str | None = None,
         relative: RelativeBox | None = None,
-        verdict: Verdict | None = None,
+        verdict: BoxCheck | None = None,
     ) -> DecisionOutcome:
         if setpoint is not None:
             self.counters.rejected[reasons[0]] = self.counters.rejected.get(reasons[0], 0) + 1
@@ -483,12 +503,12 @@ class Engine:
             setpoint=setpoint,
             setpoint_error=setpoint_error,
             relative=relative,
-            verdict=verdict,
+            verdict=None if verdict is None else verdict.verdict,
             reasons=(*reasons, why),
             command=command,
             fallback_verdict=fallback_verdict,
         )
-        return DecisionOutcome(record, command)
+        return DecisionOutcome(record, command, verdict)
 
     def _fallback(
         self, now: Clock, setpoint: Setpoint | None, relative: RelativeBox | None

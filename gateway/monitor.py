@@ -13,7 +13,6 @@ only if every point of the box satisfies the formula.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -45,6 +44,8 @@ class _Compiled:
     naive: CompiledFloat
     clause_names: tuple[str, ...]
     comparison_names: tuple[str, ...]
+    inputs: tuple[str, ...]
+    all_true: tuple[int, ...]  # the clause states of an accepted verdict
 
 
 def _compile(monitor: Monitor) -> _Compiled:
@@ -54,6 +55,8 @@ def _compile(monitor: Monitor) -> _Compiled:
         naive=compile_float(monitor),
         clause_names=tuple(clause.name for clause in monitor.clauses),
         comparison_names=tuple(cmp.name for cmp in sound.comparisons),
+        inputs=tuple(monitor.inputs),
+        all_true=tuple(TRUE_I for _ in monitor.clauses),
     )
 
 
@@ -114,15 +117,42 @@ def evaluate_boxes(
     """Verdict of ``compiled`` over a box: accepted only if every point satisfies it."""
     bounds: list[float] = []
     for lo, hi in boxes:
-        if not lo <= hi or math.isnan(lo) or math.isnan(hi):
-            # A box that overflowed or is empty proves nothing: every clause failed.
+        bounds.append(lo)
+        bounds.append(hi)
+    return _evaluate_bounds(compiled, bounds, margins)
+
+
+def _evaluate_bounds(compiled: _Compiled, bounds: list[float], margins: bool) -> Verdict:
+    """``bounds`` = lo, hi of every input in order; any empty or NaN box proves nothing
+    (every clause failed)."""
+    for i in range(0, len(bounds), 2):
+        lo, hi = bounds[i], bounds[i + 1]
+        if not lo <= hi:  # also false when either is NaN
             names = compiled.clause_names
             return Verdict(ok=False, failed=names, undecided=names)
-        bounds.extend((lo, hi))
     clauses, _states = compiled.sound.function(*bounds)
-    mids = tuple((lo + hi) / 2 for lo, hi in boxes)
-    margin_values = compiled.naive.function(*mids)[2] if margins else None
+    if not margins and clauses == compiled.all_true:
+        return _ACCEPTED
+    margin_values = _margins_at_centre(compiled, bounds) if margins else None
     return _verdict(compiled, clauses, margin_values)
+
+
+def _margins_at_centre(compiled: _Compiled, bounds: list[float]) -> tuple[float, ...]:
+    mids = [(bounds[i] + bounds[i + 1]) / 2 for i in range(0, len(bounds), 2)]
+    margins: tuple[float, ...] = compiled.naive.function(*mids)[2]
+    return margins
+
+
+def with_margins(compiled: _Compiled, bounds: list[float], verdict: Verdict) -> Verdict:
+    """``verdict`` (computed without margins on ``bounds``) with every comparison's
+    margin at the box's centre: what the decision record reports. The engine adds them
+    after the command is out (gateway/engine.py, ``DecisionOutcome``)."""
+    margins = dict(
+        zip(compiled.comparison_names, _margins_at_centre(compiled, bounds), strict=True)
+    )
+    return Verdict(
+        ok=verdict.ok, failed=verdict.failed, undecided=verdict.undecided, margins=margins
+    )
 
 
 def check_ctrl(
@@ -139,7 +169,7 @@ def check_ctrl(
     x, y, vl, vh = waypoint.x, waypoint.y, waypoint.vl, waypoint.vh
     A, B, T, eps = params.A, params.B, params.T, params.eps
     clauses, _ = fn(x, x, y, y, v, v, k, k, a, a, vl, vl, vh, vh, A, A, B, B, T, T, eps, eps)
-    if not margins and clauses == _ALL_TRUE_CTRL:
+    if not margins and clauses == CTRL.all_true:
         return _ACCEPTED
     values = (x, y, v, k, a, vl, vh, A, B, T, eps)
     margin_values = CTRL.naive.function(*values)[2] if margins else None
@@ -239,32 +269,58 @@ def check_ctrl_box(
 ) -> Verdict:
     """Controller monitor over boxes: ``boxes`` maps x, y, v, k, a, vl, vh to ``(lo, hi)``;
     parameters are points. Accepted only if the formula holds on the whole box."""
-    return evaluate_boxes(CTRL, _boxes_in_order(CTRL_MONITOR, params, boxes), margins=margins)
+    return _evaluate_bounds(CTRL, box_bounds(CTRL, params, boxes), margins)
 
 
 def check_plant_box(
     params: ModelParams, boxes: Mapping[str, Box], *, margins: bool = False
 ) -> Verdict:
     """Plant monitor over boxes (x, y, v, k, a, vl, vh, t)."""
-    return evaluate_boxes(PLANT, _boxes_in_order(PLANT_MONITOR, params, boxes), margins=margins)
+    return _evaluate_bounds(PLANT, box_bounds(PLANT, params, boxes), margins)
 
 
-def _boxes_in_order(
-    monitor: Monitor, params: ModelParams, boxes: Mapping[str, Box]
-) -> tuple[Box, ...]:
-    fixed = {"A": params.A, "B": params.B, "T": params.T, "eps": params.eps}
-    ordered: list[Box] = []
-    for name in monitor.inputs:
-        if name in fixed:
-            ordered.append((fixed[name], fixed[name]))
-        elif name in boxes:
-            ordered.append(boxes[name])
+@dataclass(frozen=True, slots=True)
+class BoxCheck:
+    """A box verdict, with the comparisons' margins left for later: the engine sends its
+    command first and asks for them when it writes the record (gateway/engine.py)."""
+
+    verdict: Verdict  # without margins
+    compiled: _Compiled
+    bounds: list[float]
+
+    @property
+    def ok(self) -> bool:
+        return self.verdict.ok
+
+    def with_margins(self) -> Verdict:
+        return with_margins(self.compiled, self.bounds, self.verdict)
+
+
+def ctrl_box_check(params: ModelParams, boxes: Mapping[str, Box]) -> BoxCheck:
+    """``check_ctrl_box`` with the margins computed on demand (``BoxCheck``)."""
+    bounds = box_bounds(CTRL, params, boxes)
+    return BoxCheck(_evaluate_bounds(CTRL, bounds, False), CTRL, bounds)
+
+
+def box_bounds(compiled: _Compiled, params: ModelParams, boxes: Mapping[str, Box]) -> list[float]:
+    """lo, hi of every input of ``compiled`` in its order: parameters as points, the
+    rest from ``boxes`` (a missing one is a KeyError naming it)."""
+    bounds: list[float] = []
+    for name in compiled.inputs:
+        if name in _PARAMETERS:
+            value = getattr(params, name)
+            bounds.append(value)
+            bounds.append(value)
         else:
-            raise KeyError(f"box input {name!r} missing")
-    return tuple(ordered)
+            box = boxes.get(name)
+            if box is None:
+                raise KeyError(f"box input {name!r} missing")
+            bounds.append(box[0])
+            bounds.append(box[1])
+    return bounds
 
 
-_ALL_TRUE_CTRL = tuple(TRUE_I for _ in CTRL_MONITOR.clauses)
+_PARAMETERS = frozenset(("A", "B", "T", "eps"))
 
 
 def check_batch(compiled: _Compiled, columns: Mapping[str, npt.NDArray[np.float64]]) -> BatchResult:

@@ -229,14 +229,20 @@ class Gateway:
         return None if self._log_closed else self.log
 
     def _emit(self, outcome: DecisionOutcome, now: Clock) -> None:
-        record = outcome.record
+        # Every command goes out before the record is read (its margins are computed
+        # on first read) and before any sink's decision work.
         command = outcome.command
+        if command is not None:
+            for sink in self._sinks:
+                try:
+                    sink.send_command(command)
+                except Exception:  # a broken transport must not stop the others or the log
+                    self.sink_errors += 1
+        record = outcome.record
         for sink in self._sinks:
             try:
-                if command is not None:
-                    sink.send_command(command, record)
                 sink.send_decision(record)
-            except Exception:  # a broken transport must not stop the others or the log
+            except Exception:
                 self.sink_errors += 1
         log = self._open_log()
         if log is not None:

@@ -92,14 +92,14 @@ class WorldRun:
     # CommandSink: every decision the gateway sends also updates the decision circle.
     name = "demo-truth"
 
-    def send_command(self, command: Command, record: DecisionRecord) -> None:
-        state = record.state
-        if state is not None:
-            with self.lock:
-                self.circle = DecisionCircle(state.east, state.north, state.psi, command.k)
+    def send_command(self, command: Command) -> None:
+        return None
 
     def send_decision(self, record: DecisionRecord) -> None:
-        return None
+        state, command = record.state, record.command
+        if state is not None and command is not None:
+            with self.lock:
+                self.circle = DecisionCircle(state.east, state.north, state.psi, command.k)
 
     def on_truth(self, truth: Truth) -> None:
         with self.lock:

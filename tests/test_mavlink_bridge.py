@@ -122,7 +122,7 @@ class Recorder:
         self.commands: list[Command] = []
         self.decisions: list[DecisionRecord] = []
 
-    def send_command(self, command: Command, record: DecisionRecord) -> None:
+    def send_command(self, command: Command) -> None:
         with self.lock:
             self.commands.append(command)
 
@@ -412,7 +412,7 @@ def test_bridge_maps_blocks_and_filters(vehicle: MavlinkVehicle) -> None:
 
         # Nothing of that reached the vehicle; the gateway's command does, re-encoded.
         assert vehicle.setpoints() == []
-        bridge.send_command(command(k=0.5, a=-1.0, v_target=0.9), record())
+        bridge.send_command(command(k=0.5, a=-1.0, v_target=0.9))
         assert wait_for(lambda: len(vehicle.setpoints()) == 1)
         sent = vehicle.setpoints()[0].fields
         assert (sent["type_mask"], sent["coordinate_frame"]) == (MASK_VEL_YAW_RATE, BODY_NED)
@@ -458,19 +458,6 @@ def command(k: float, a: float, v_target: float) -> Command:
         decided_ns=0,
         valid_until_ns=0,
         valid_until_wall_ns=0,
-    )
-
-
-def record() -> DecisionRecord:
-    return DecisionRecord(
-        seq=1,
-        vehicle="r1",
-        kind="watchdog",
-        decided_mono_ns=0,
-        decided_wall_ns=0,
-        current_waypoint="b",
-        params=PARAMS,
-        outcome="rejected",
     )
 
 

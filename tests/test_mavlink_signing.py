@@ -20,6 +20,7 @@ from roverguard.adapters.mavlink_bridge import (
     MavlinkBridge,
     MavlinkError,
     Signer,
+    encode_frame,
     load_signing_key,
     reframe,
     signing_timestamp_now,
@@ -34,7 +35,6 @@ from test_mavlink_bridge import (
     FakePort,
     command,
     mavlink_threads,
-    record,
     velocity,
     wait_for,
 )
@@ -170,6 +170,30 @@ def test_reframe_keeps_header_and_payload() -> None:
     assert signer.signed == 2
 
 
+def test_encode_frame_is_pymavlinks_frame() -> None:
+    """The bridge's own command frames are byte for byte what pymavlink packs (trailing
+    zeros trimmed, CRC extra), and decode signed with the link's key."""
+    sptl = mavlink2.MAVLink_set_position_target_local_ned_message
+    for values in [
+        (123, 1, 1, 8, 1511, 0.0, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -0.25),
+        (0, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # all zero
+        (2**32 - 1, 255, 255, 1, 3559, 0.0, 0.0, 0.0, -2.0, 3.0, 0.0, 0, 0, 0, 0, 1e-9),
+    ]:
+        mav = mavlink2.MAVLink(None, srcSystem=200, srcComponent=191)
+        mav.seq = 77
+        msg = sptl(*values)
+        expected = bytes(msg.pack(mav))
+        boot, target, comp, frame, mask, *floats = values
+        payload = sptl.unpacker.pack(boot, *floats, mask, target, comp, frame)
+        assert encode_frame(sptl, 77, 200, 191, payload, None) == expected
+        signer = Signer(KEY, 3)
+        receiver = mavlink2.MAVLink(None)
+        receiver.signing.secret_key = KEY
+        decoded = receiver.decode(bytearray(encode_frame(sptl, 78, 200, 191, payload, signer)))
+        assert decoded.get_signed() and decoded.get_seq() == 78
+        assert decoded.yaw_rate == pytest.approx(floats[-1]) and decoded.type_mask == mask
+
+
 # -- the controller link -----------------------------------------------------------------
 def test_signed_accepted_unsigned_wrong_key_replay_rejected(
     tmp_path: Path, signed_vehicle: MavlinkVehicle
@@ -253,7 +277,7 @@ def test_signed_accepted_unsigned_wrong_key_replay_rejected(
         assert status.vehicle.unsigned == 0 and status.vehicle.bad_signature == 0
 
         # Gateway -> vehicle: signed with the vehicle key; the vehicle refused nothing.
-        bridge.send_command(command(k=0.0, a=0.0, v_target=0.5), record())
+        bridge.send_command(command(k=0.0, a=0.0, v_target=0.5))
         assert wait_for(lambda: len(signed_vehicle.setpoints()) == 1)
         assert signed_vehicle.setpoints()[0].signed
         assert signed_vehicle.signing_rejects == 0
@@ -299,7 +323,7 @@ def test_unsigned_vehicle_is_refused(tmp_path: Path, vehicle: MavlinkVehicle) ->
         assert client.messages("HEARTBEAT") == []
         # The vehicle (no key) reads the gateway's signed frames; it ignores signatures.
         assert wait_for(lambda: "HEARTBEAT" in vehicle.received_types)
-        bridge.send_command(command(k=0.0, a=0.0, v_target=0.5), record())
+        bridge.send_command(command(k=0.0, a=0.0, v_target=0.5))
         assert vehicle.setpoints() == []  # the vehicle's system id was never learned
         assert bridge.status().vehicle.unsent == 1
     finally:
