@@ -461,6 +461,7 @@ class Rig:
                 stdout=subprocess.DEVNULL,
                 stderr=err,
                 preexec_fn=preexec if limit is not None else None,
+                start_new_session=True,  # kill_gateway kills it with its log process
             )
         run = GatewayRun(proc, log_dir, stderr, time.monotonic_ns())
         self.gateways.append(run)
@@ -566,7 +567,10 @@ class Rig:
         run = self.gateways[-1]
         last = self.received_since(0)
         killed = time.monotonic_ns()
-        os.kill(run.proc.pid, signal.SIGKILL)
+        # The whole sidecar, as a crash or systemd's SIGKILL would: the gateway and its
+        # log process (its own process group). The gateway alone would leave the log
+        # process to finish the file (tests/test_gateway_process.py).
+        os.killpg(run.proc.pid, signal.SIGKILL)
         run.proc.wait(timeout=10)
         run.killed = True
         run.returncode = run.proc.returncode
@@ -830,7 +834,8 @@ FAULTS: tuple[Fault, ...] = (
     Fault("link-cut", "controller's Zenoh session closed 0.5 s, reopened", f_link_cut),
     Fault("disk-full", "log file size limit 96 KiB (EFBIG)", f_disk_full,
           fsize_limit=96 * 1024),
-    Fault("gateway-kill", "gateway kill -9, restarted", f_gateway_kill, restart=True),
+    Fault("gateway-kill", "gateway + log process kill -9, restarted", f_gateway_kill,
+          restart=True),
 )  # fmt: skip
 FAULTS_BY_NAME = {f.name: f for f in FAULTS}
 

@@ -34,7 +34,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any, NamedTuple
+from typing import IO, Any, NamedTuple, Protocol
 
 import msgspec
 from mcap.exceptions import McapError
@@ -66,10 +66,13 @@ from roverguard.schemas.log import (
 
 __all__ = [
     "ChainBreak",
+    "DecisionLog",
     "DecisionLogError",
     "DecisionLogWriter",
     "LogEntry",
     "RecoverReport",
+    "envelope_schema",
+    "frozen_struct_type",
     "is_torn",
     "iter_entries",
     "log_files",
@@ -139,7 +142,7 @@ def _frame(seq: int, link: bytes, record: bytes) -> bytes:
     return b'{"seq":%d,"link":"%s","record":%s}' % (seq, link.hex().encode(), record)
 
 
-def _envelope_schema(struct_type: type[msgspec.Struct]) -> bytes:
+def envelope_schema(struct_type: type[msgspec.Struct]) -> bytes:
     """JSON Schema of ``Envelope[struct_type]`` with the root inlined (no top-level
     ``$ref``), which is the shape viewers such as Foxglove expect."""
     schema: dict[str, Any] = msgspec.json.schema(_ENVELOPE[struct_type])
@@ -154,17 +157,44 @@ def _envelope_schema(struct_type: type[msgspec.Struct]) -> bytes:
     return msgspec.json.encode(root)
 
 
+class DecisionLog(Protocol):
+    """What the gateway needs of its log: ``DecisionLogWriter`` (a writer thread) or
+    ``DecisionLogProcess`` (a writer process, gateway/log_process.py)."""
+
+    def register(self, topic: str, struct_type: type[msgspec.Struct]) -> None: ...
+
+    def write(self, topic: str, record: msgspec.Struct, log_time_ns: int) -> int: ...
+
+    def counters(self) -> LogCounters: ...
+
+    def close(self, timeout_s: float = 30.0) -> LogCounters: ...
+
+    @property
+    def paths(self) -> list[Path]: ...
+
+
+def frozen_struct_type(directory: Path, topic: str, struct_type: type[msgspec.Struct]) -> None:
+    """Refuse a record type that is not a frozen msgspec.Struct: records are encoded
+    after ``write`` returns, so a mutable one could be logged in a later form."""
+    config = getattr(struct_type, "__struct_config__", None)
+    if config is None or not config.frozen:
+        raise DecisionLogError(
+            f"{directory}: topic {topic!r}: {struct_type!r} must be a frozen "
+            "msgspec.Struct (records are encoded after write() returns)"
+        )
+
+
 # --------------------------------------------------------------------------- writer
 
 
 @dataclass(frozen=True, slots=True)
 class _Topic:
-    struct_type: type[msgspec.Struct]
+    struct_type: type[msgspec.Struct] | None  # None: records arrive encoded (log process)
     schema_name: str
     schema: bytes
 
 
-_Item = tuple[int, str, msgspec.Struct, int]  # seq, topic, record, log_time_ns
+_Item = tuple[int, str, msgspec.Struct | msgspec.Raw, int]  # seq, topic, record, log_time_ns
 _STOP = object()
 
 
@@ -214,6 +244,7 @@ class DecisionLogWriter:
         compression: CompressionType = CompressionType.ZSTD,
         library: str = "roverguard",
         run_id: str | None = None,
+        started: datetime | None = None,
     ) -> None:
         directory = Path(directory)
         if not directory.is_dir():
@@ -240,7 +271,7 @@ class DecisionLogWriter:
         self._compression = compression
         self._library = library
         self.run_id = run_id or uuid.uuid4().hex
-        started = datetime.now(UTC)
+        started = started or datetime.now(UTC)
         self._started_utc = started.isoformat()
         self._stamp = started.strftime("%Y%m%dT%H%M%SZ")
 
@@ -272,25 +303,39 @@ class DecisionLogWriter:
 
     def register(self, topic: str, struct_type: type[msgspec.Struct]) -> None:
         """Declare a topic and its record type; its channel appears in every file."""
-        config = getattr(struct_type, "__struct_config__", None)
-        if config is None or not config.frozen:
-            raise DecisionLogError(
-                f"{self._directory}: topic {topic!r}: {struct_type!r} must be a frozen "
-                "msgspec.Struct (records are encoded after write() returns)"
-            )
+        frozen_struct_type(self._directory, topic, struct_type)
         known = self._topics.get(topic)
         if known is not None:
             if known.struct_type is not struct_type:
                 raise DecisionLogError(
                     f"{self._directory}: topic {topic!r} is already registered with "
-                    f"{known.struct_type.__name__}, got {struct_type.__name__}"
+                    f"{getattr(known.struct_type, '__name__', 'encoded records')}, got "
+                    f"{struct_type.__name__}"
                 )
             return
         name = f"{struct_type.__module__}.{struct_type.__qualname__}"
         self._topics = {
             **self._topics,
-            topic: _Topic(struct_type, name, _envelope_schema(struct_type)),
+            topic: _Topic(struct_type, name, envelope_schema(struct_type)),
         }
+
+    def register_encoded(self, topic: str, schema_name: str, schema: bytes) -> None:
+        """Declare a topic whose records arrive already encoded (``write_encoded``):
+        the log process gets its schemas from the gateway this way."""
+        if topic not in self._topics:
+            self._topics = {**self._topics, topic: _Topic(None, schema_name, schema)}
+
+    def write_encoded(self, seq: int, topic: str, data: bytes, log_time_ns: int) -> None:
+        """Enqueue a record that the caller encoded (msgspec.json) and numbered: the log
+        process's path, whose gateway assigns seqs, drops and gap records itself. Never
+        drops; the caller bounds what it hands over."""
+        if topic not in self._topics:
+            raise DecisionLogError(f"{self._directory}: topic {topic!r} is not registered")
+        with self._lock:
+            if self._closed:
+                raise DecisionLogError(f"{self._directory}: write on a closed log ({topic!r})")
+            self._next_seq = max(self._next_seq, seq + 1)
+            self._queue.put((seq, topic, msgspec.Raw(data), log_time_ns))
 
     def write(self, topic: str, record: msgspec.Struct, log_time_ns: int) -> int:
         """Assign ``record`` the next seq and enqueue it; return the seq.
@@ -303,7 +348,8 @@ class DecisionLogWriter:
             raise DecisionLogError(f"{self._directory}: topic {topic!r} is not registered")
         if type(record) is not spec.struct_type:
             raise DecisionLogError(
-                f"{self._directory}: topic {topic!r} expects {spec.struct_type.__name__}, "
+                f"{self._directory}: topic {topic!r} expects "
+                f"{getattr(spec.struct_type, '__name__', 'encoded records')}, "
                 f"got {type(record).__name__}"
             )
         with self._lock:
@@ -446,7 +492,7 @@ class DecisionLogWriter:
     def _write_item(self, item: _Item) -> None:
         seq, topic, record, log_time_ns = item
         opened = self._file
-        data = msgspec.json.encode(record)
+        data = msgspec.json.encode(record)  # a msgspec.Raw (write_encoded) passes as is
         link = chain_link(self._link, seq, log_time_ns, topic, data, self._key)
         message = _frame(seq, link, data)
         opened.writer.add_message(

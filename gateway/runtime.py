@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import msgspec
 from roverguard.adapters.base import CommandSink
-from roverguard.gateway.decision_log import DecisionLogError, DecisionLogWriter
+from roverguard.gateway.decision_log import DecisionLog, DecisionLogError
 from roverguard.gateway.engine import Clock, DecisionOutcome, Engine
 from roverguard.gateway.plan import Plan
 from roverguard.schemas.messages import Setpoint, StateSample, Status
@@ -57,7 +57,7 @@ def system_clock() -> Clock:
     return Clock(time.monotonic_ns(), time.time_ns())
 
 
-def register_log_topics(log: DecisionLogWriter) -> None:
+def register_log_topics(log: DecisionLog) -> None:
     for topic, struct_type in LOG_TOPICS.items():
         log.register(topic, struct_type)
 
@@ -69,7 +69,7 @@ class Gateway:
         self,
         engine: Engine,
         *,
-        log: DecisionLogWriter | None = None,
+        log: DecisionLog | None = None,
         clock: Callable[[], Clock] = system_clock,
         tick_s: float = 0.002,
     ) -> None:
@@ -223,7 +223,7 @@ class Gateway:
         return outcome
 
     # -- internals -----------------------------------------------------------------------
-    def _open_log(self) -> DecisionLogWriter | None:
+    def _open_log(self) -> DecisionLog | None:
         """The log while it takes records: not after shutdown has closed it (inputs may
         still arrive while the adapters close)."""
         return None if self._log_closed else self.log

@@ -24,8 +24,9 @@ from typing import Any
 
 import msgspec
 from roverguard.adapters.base import Adapter
-from roverguard.gateway.decision_log import DecisionLogWriter
+from roverguard.gateway.decision_log import DecisionLog, DecisionLogWriter
 from roverguard.gateway.engine import Engine, config_hash
+from roverguard.gateway.log_process import DecisionLogProcess
 from roverguard.gateway.plan import Plan, PlanError, load_plan, plan_from_bytes
 from roverguard.gateway.runtime import Gateway, register_log_topics
 from roverguard.schemas.config import GatewayConfig
@@ -92,7 +93,7 @@ class Service:
     config_path: Path
     gateway: Gateway
     adapters: list[Adapter] = field(default_factory=list)
-    log: DecisionLogWriter | None = None
+    log: DecisionLog | None = None
 
     def start(self) -> None:
         """Open the transports, connect them to the gateway, start the watchdog."""
@@ -125,14 +126,15 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         raise ConfigError(str(error)) from None
     engine = Engine(config.engine, plan)
 
-    log: DecisionLogWriter | None = None
+    log: DecisionLog | None = None
     if config.log.enabled:
         key = None
         if config.log.hmac_key_file:
             key = read_key(resolve(config_path, config.log.hmac_key_file), "log key file")
         directory = log_directory or resolve(config_path, config.log.directory)
         directory.mkdir(parents=True, exist_ok=True)
-        log = DecisionLogWriter(
+        writer = DecisionLogProcess if config.log.process else DecisionLogWriter
+        log = writer(
             directory,
             stem=config.log.stem,
             rotate_bytes=int(config.log.rotate_mib * 2**20) or None,

@@ -56,9 +56,13 @@ class LogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # A file holding the key of the hash chain (HMAC-style BLAKE2b); empty = unkeyed.
     # Keys come from files only, never from this configuration's text.
     hmac_key_file: str = ""
-    # Records that may wait for the writer thread before new ones are dropped (and
-    # reported in a gap record).
+    # Records that may wait for the writer before new ones are dropped (and reported
+    # in a gap record).
     queue_limit: Annotated[int, msgspec.Meta(ge=16, le=10_000_000)] = 65536
+    # Write the log from a separate process (true) or a thread of the gateway (false).
+    # The process keeps the hash chain, MCAP framing and compression off the GIL that
+    # the decision path needs (gateway/log_process.py).
+    process: bool = True
 
 
 class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -1,8 +1,10 @@
-"""The gateway as a process: SIGTERM shuts down cleanly; kill -9 then recover loses at
-most the last second of records."""
+"""The gateway as a process: SIGTERM shuts down cleanly; kill -9 of the gateway and its
+log process, then recover, loses at most the last second of records; kill -9 of the
+gateway alone leaves a complete log (its log process finishes the file and exits)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -21,6 +23,7 @@ pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
 def start_gateway(config: Path) -> subprocess.Popen[bytes]:
+    # A session of its own, so a test can kill the gateway and its log process together.
     return subprocess.Popen(
         [
             sys.executable,
@@ -33,7 +36,23 @@ def start_gateway(config: Path) -> subprocess.Popen[bytes]:
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
+        start_new_session=True,
     )
+
+
+def children(pid: int) -> list[int]:
+    found: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found += [int(c) for c in (task / "children").read_text().split()]
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
 
 
 def drive(client: Client, seconds: float) -> None:
@@ -88,14 +107,14 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
         )
         drive(client, 2.5)
         killed_at = time.monotonic_ns()
-        os.kill(proc.pid, signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)  # the gateway and its log process, as systemd does
         proc.wait(timeout=10)
         with client.lock:
             seen = [(t, c) for t, c in client.commands]
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
         if client is not None:
             client.close()
     torn = next((tmp_path / "logs").glob("*.mcap"))
@@ -132,3 +151,47 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
     )
     assert result.returncode == 0, result.stderr
     assert "recovered" in result.stdout
+
+
+def test_kill_9_of_the_gateway_alone_leaves_a_complete_log(tmp_path: Path) -> None:
+    port = free_port()
+    proc = start_gateway(write_config(tmp_path, port))
+    client = None
+    log_pids: list[int] = []
+    try:
+        client = Client(port)
+        assert wait_for(
+            lambda: (client.state(30.0), client.setpoint(), bool(client.commands))[2], timeout=15
+        )
+        log_pids = children(proc.pid)
+        assert len(log_pids) == 1, f"expected one log process, found {log_pids}"
+        drive(client, 1.0)
+        killed_at = time.monotonic_ns()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        with client.lock:
+            seen = [(t, c) for t, c in client.commands]
+        # The orphaned log process reads to the end of its pipe, finishes, and exits.
+        assert wait_for(lambda: not alive(log_pids[0]), timeout=20)
+    finally:
+        for pid in [*log_pids, proc.pid]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        proc.wait()
+        if client is not None:
+            client.close()
+    log = next((tmp_path / "logs").glob("*.mcap"))
+    assert not is_torn(log)
+    with log.open("rb") as stream:
+        make_reader(stream).get_summary()
+    assert verify_chain(log) is None
+    logged = {
+        e.envelope.record.seq
+        for e in open_log(log, {"/decision": DecisionRecord})
+        if e.topic == "/decision"
+    }
+    # Only the batch not yet handed to the log process (5 ms) can be missing.
+    older = [c for t, c in seen if killed_at - t > 100_000_000]
+    assert len(older) > 20
+    missing = [c.decision_seq for c in older if c.decision_seq not in logged]
+    assert not missing, f"decisions older than 0.1 s lost: {missing[:10]}"

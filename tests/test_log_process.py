@@ -1,0 +1,144 @@
+"""The decision log written by its own process (gateway/log_process.py): the same files
+as the writer thread's, drops named in gap records, a dead log process a sticky failure."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from netutil import wait_for
+from roverguard.gateway.decision_log import DecisionLogError, open_log, verify_chain
+from roverguard.gateway.log_process import FEED_INTERVAL_S, DecisionLogProcess
+from roverguard.gateway.runtime import LOG_TOPICS, REJECTED_TOPIC, register_log_topics
+from roverguard.schemas.log import GAP_TOPIC, GapRecord
+from roverguard.schemas.records import RejectedInputRecord
+
+
+def rejected(i: int) -> RejectedInputRecord:
+    return RejectedInputRecord(
+        received_mono_ns=i,
+        received_wall_ns=i,
+        transport="test",
+        channel="controller",
+        error=f"record {i}",
+        raw=None,
+    )
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def read_back(path: Path) -> tuple[list[int], list[GapRecord]]:
+    seqs: list[int] = []
+    gaps: list[GapRecord] = []
+    for entry in open_log(path, {**LOG_TOPICS, GAP_TOPIC: GapRecord}):
+        seqs.append(entry.seq)
+        if entry.topic == GAP_TOPIC:
+            gaps.append(entry.envelope.record)
+    return seqs, gaps
+
+
+def test_records_reach_a_valid_chained_file(tmp_path: Path) -> None:
+    log = DecisionLogProcess(
+        tmp_path, stem="t", metadata={"who": "test"}, attachments=[("plan.toml", b"x = 1")]
+    )
+    pid = log.pid
+    register_log_topics(log)
+    for i in range(5000):
+        assert log.write(REJECTED_TOPIC, rejected(i), time.time_ns()) == i
+    counters = log.close()
+    assert counters.written == 5000 and counters.dropped == 0 and not counters.failed
+    assert wait_for(lambda: not alive(pid), timeout=10)
+    (path,) = log.paths
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        assert {c.topic for c in reader.get_summary().channels.values()} >= set(LOG_TOPICS)
+        assert [a.name for a in reader.iter_attachments()] == ["plan.toml"]
+        assert any(m.metadata.get("who") == "test" for m in reader.iter_metadata())
+    assert verify_chain(path) is None
+    seqs, gaps = read_back(path)
+    assert seqs == list(range(5000)) and not gaps
+
+
+def test_a_bad_directory_or_record_is_a_clear_error(tmp_path: Path) -> None:
+    missing = tmp_path / "nowhere"
+    with pytest.raises(DecisionLogError, match=f"{missing}.*does not exist"):
+        DecisionLogProcess(missing, stem="t")
+    log = DecisionLogProcess(tmp_path, stem="t")
+    try:
+        register_log_topics(log)
+        with pytest.raises(DecisionLogError, match="'/nope' is not registered"):
+            log.write("/nope", rejected(0), 0)
+        with pytest.raises(DecisionLogError, match="expects RejectedInputRecord, got GapRecord"):
+            log.write(REJECTED_TOPIC, GapRecord(missing=[(0, 0)], count=1, dropped_total=1), 0)
+    finally:
+        log.close()
+
+
+def test_a_stalled_log_process_drops_into_a_gap_record(tmp_path: Path) -> None:
+    """Past queue_limit waiting records, writes are dropped and counted; the gap record
+    that follows names exactly the missing seqs: every seq is in the file or a gap."""
+    log = DecisionLogProcess(tmp_path, stem="t", queue_limit=200)
+    register_log_topics(log)
+    big = "x" * 4000  # fills the pipe quickly while the log process is stopped
+    os.kill(log.pid, signal.SIGSTOP)
+    try:
+        for i in range(2000):
+            record = RejectedInputRecord(
+                received_mono_ns=i,
+                received_wall_ns=i,
+                transport="t",
+                channel="c",
+                error=big,
+                raw=None,
+            )
+            log.write(REJECTED_TOPIC, record, time.time_ns())
+            if i % 50 == 0:
+                time.sleep(FEED_INTERVAL_S)
+        assert log.counters().dropped > 0
+    finally:
+        os.kill(log.pid, signal.SIGCONT)
+    counters = log.close()
+    (path,) = log.paths
+    seqs, gaps = read_back(path)
+    named = {s for gap in gaps for first, last in gap.missing for s in range(first, last + 1)}
+    assert counters.dropped == len(named) > 0 and counters.gaps == len(gaps)
+    assert sorted(set(seqs) | named) == list(range(max(seqs) + 1))
+    assert not set(seqs) & named
+    assert verify_chain(path) is None
+
+
+def test_a_dead_log_process_is_a_sticky_failure(tmp_path: Path) -> None:
+    log = DecisionLogProcess(tmp_path, stem="t")
+    register_log_topics(log)
+    log.write(REJECTED_TOPIC, rejected(0), time.time_ns())
+    os.kill(log.pid, signal.SIGKILL)
+    assert wait_for(lambda: bool(log.counters().failed), timeout=10)
+    assert "log process" in log.counters().failed
+    dropped = log.counters().dropped
+    log.write(REJECTED_TOPIC, rejected(1), time.time_ns())  # never blocks, never raises
+    assert log.counters().dropped == dropped + 1
+    with pytest.raises(DecisionLogError, match="decision log failed"):
+        log.close()
+
+
+def test_signals_to_the_group_do_not_stop_the_log_process(tmp_path: Path) -> None:
+    """Ctrl-C or systemd's SIGTERM reach the whole group: the log process waits for
+    the gateway to close the log, so the shutdown fallback is still logged."""
+    log = DecisionLogProcess(tmp_path, stem="t")
+    register_log_topics(log)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        os.kill(log.pid, signum)
+    time.sleep(0.2)
+    assert alive(log.pid)
+    log.write(REJECTED_TOPIC, rejected(0), time.time_ns())
+    assert log.close().written == 1
