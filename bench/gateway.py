@@ -72,15 +72,16 @@ VEHICLE = "rover1"
 PREFIX = "roverguard"
 KEYS = keys(PREFIX, VEHICLE)
 SETUPS = ("gateway", "relay", "direct")
-# Diagnostic gateway variants (--setups ...,gw-nolog,gw-swi): (log on, GIL switch interval
-# in s or None for CPython's 5 ms default; set through the ``serve`` wrapper below).
-GATEWAYS: dict[str, tuple[bool, float | None]] = {
-    "gateway": (True, None),
-    "gw-nolog": (False, None),
-    "gw-swi": (True, 2e-4),
+# Diagnostic gateway variants (--setups ...,gw-nolog,gw-5ms,gw-logthread): (log on, GIL
+# switch interval in ms or None for the config default, log written by a thread of the
+# gateway instead of the log process).
+GATEWAYS: dict[str, tuple[bool, float | None, bool]] = {
+    "gateway": (True, None, False),
+    "gw-nolog": (False, None, False),
+    "gw-5ms": (True, 5.0, False),
+    "gw-logthread": (True, None, True),
 }
-ALL_SETUPS = (*SETUPS, "gw-nolog", "gw-swi")
-SWITCH_ENV = "ROVERGUARD_BENCH_SWITCH_INTERVAL"
+ALL_SETUPS = (*SETUPS, *(g for g in GATEWAYS if g != "gateway"))
 STATE_PERIOD_NS = 10_000_000  # 100 Hz
 SPIN_NS = 80_000  # spin the last 80 us before a deadline
 WARMUP_S = 0.3
@@ -124,11 +125,21 @@ def set_timer_slack(ns: int = 1000) -> None:
         libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0)
 
 
-def write_config(directory: Path, port: int, *, log: bool = True, name: str = "gateway") -> Path:
+def variant_settings(name: str) -> tuple[str, str]:
+    """The top-level and ``[log]`` TOML lines of a gateway variant (GATEWAYS)."""
+    log_on, switch_ms, log_thread = GATEWAYS[name]
+    top = "" if switch_ms is None else f"gil_switch_interval_ms = {switch_ms}"
+    log = f"enabled = {str(log_on).lower()}\nprocess = {str(not log_thread).lower()}"
+    return top, log
+
+
+def write_config(directory: Path, port: int, *, name: str = "gateway") -> Path:
     config = directory / f"{name}.toml"
+    top, log = variant_settings(name)
     config.write_text(
         f"""
 plan = "{PLAN}"
+{top}
 [engine]
 vehicle = "{VEHICLE}"
 [engine.params]
@@ -137,13 +148,26 @@ B = 1.5
 T = 0.1
 eps = 1.0
 [log]
-enabled = {str(log).lower()}
+{log}
 directory = "{directory / "logs" if name == "gateway" else directory / ("logs-" + name)}"
 [zenoh]
 listen = ["tcp/127.0.0.1:{port}"]
 """
     )
     return config
+
+
+GATEWAY_CMD = (sys.executable, "-m", "roverguard.gateway.cli", "gateway")
+
+
+def start_gateway(directory: Path, name: str, config: Path) -> subprocess.Popen[Any]:
+    """``roverguard gateway --config CONFIG --quiet``, output kept in ``directory``."""
+    return subprocess.Popen(
+        [*GATEWAY_CMD, "--config", str(config), "--quiet"],
+        cwd=ROOT,
+        stdout=(directory / f"{name}.out").open("wb"),
+        stderr=(directory / f"{name}.err").open("wb"),
+    )
 
 
 def stop_process(proc: subprocess.Popen[Any], timeout: float = 15.0) -> int | None:
@@ -695,22 +719,8 @@ def run_benchmark(
     try:
         wanted = [g for g in GATEWAYS if g in setups or (g == "gateway" and sweep_rates)]
         for name in wanted:
-            log_on, switch = GATEWAYS[name]
             port = free_port()
-            config = str(write_config(tmp, port, log=log_on, name=name))
-            env = dict(os.environ)
-            if switch is None:
-                cmd = ["-m", "roverguard.gateway.cli", "gateway", "--config", config, "--quiet"]
-            else:  # the same service through the wrapper that sets the switch interval
-                cmd = ["-m", "bench.gateway", "serve", "--config", config]
-                env[SWITCH_ENV] = str(switch)
-            procs[name] = subprocess.Popen(
-                [sys.executable, *cmd],
-                cwd=ROOT,
-                env=env,
-                stdout=(tmp / f"{name}.out").open("wb"),
-                stderr=(tmp / f"{name}.err").open("wb"),
-            )
+            procs[name] = start_gateway(tmp, name, write_config(tmp, port, name=name))
             wait_listening(port, procs[name])
             ctrl, act = (
                 open_peer(connect=[f"tcp/127.0.0.1:{port}"]),
@@ -822,18 +832,15 @@ def udp_socket(rcvbuf: int | None = None) -> socket.socket:
 
 
 def write_mavlink_config(
-    directory: Path,
-    controller_port: int,
-    vehicle_port: int,
-    *,
-    log: bool = True,
-    name: str = "gateway",
+    directory: Path, controller_port: int, vehicle_port: int, *, name: str = "gateway"
 ) -> Path:
     config = directory / f"{name}-mavlink.toml"
     logs = directory / ("logs" if name == "gateway" else f"logs-{name}")
+    top, log = variant_settings(name)
     config.write_text(
         f"""
 plan = "{PLAN}"
+{top}
 [engine]
 vehicle = "{VEHICLE}"
 [engine.params]
@@ -842,7 +849,7 @@ B = 1.5
 T = 0.1
 eps = 1.0
 [log]
-enabled = {str(log).lower()}
+{log}
 directory = "{logs}"
 [mavlink]
 controller = "udpin:127.0.0.1:{controller_port}"
@@ -1123,24 +1130,11 @@ def run_mavlink_benchmark(
     try:
         wanted = [g for g in GATEWAYS if g in setups or (g == "gateway" and sweep_rates)]
         for name in wanted:
-            log_on, switch = GATEWAYS[name]
             setup = MavSetup(name, None, with_states=True)
             port = free_udp_port()
-            config = str(write_mavlink_config(tmp, port, setup.vehicle_port, log=log_on, name=name))
+            config = write_mavlink_config(tmp, port, setup.vehicle_port, name=name)
             setup.ctrl_dest = ("127.0.0.1", port)
-            env = dict(os.environ)
-            if switch is None:
-                cmd = ["-m", "roverguard.gateway.cli", "gateway", "--config", config, "--quiet"]
-            else:  # the same service through the wrapper that sets the switch interval
-                cmd = ["-m", "bench.gateway", "serve", "--config", config]
-                env[SWITCH_ENV] = str(switch)
-            setup.proc = procs[name] = subprocess.Popen(
-                [sys.executable, *cmd],
-                cwd=ROOT,
-                env=env,
-                stdout=(tmp / f"{name}.out").open("wb"),
-                stderr=(tmp / f"{name}.err").open("wb"),
-            )
+            setup.proc = procs[name] = start_gateway(tmp, name, config)
             made[name] = setup
             wait_event(setup.peer, setup.proc, f"the {name}")  # its first HEARTBEAT
         if "relay" in setups:
@@ -1242,25 +1236,8 @@ def floats(text: str) -> list[float]:
     return [float(v) for v in text.split(",") if v.strip()]
 
 
-def serve(argv: list[str]) -> int:
-    """``python -m bench.gateway serve --config FILE``: the gateway service as
-    ``roverguard gateway --quiet`` runs it, with the GIL switch interval taken from
-    $ROVERGUARD_BENCH_SWITCH_INTERVAL (seconds) -- a diagnostic, not a product setting."""
-    from roverguard.gateway.service import run
-
-    parser = argparse.ArgumentParser(prog="python -m bench.gateway serve")
-    parser.add_argument("--config", type=Path, required=True)
-    args = parser.parse_args(argv)
-    switch = os.environ.get(SWITCH_ENV)
-    if switch:
-        sys.setswitchinterval(float(switch))
-    return run(args.config, quiet=True)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["serve"]:
-        return serve(argv[1:])
     parser = argparse.ArgumentParser(
         prog="python -m bench.gateway", description=__doc__.splitlines()[0]
     )
@@ -1274,8 +1251,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--setups",
         default=",".join(SETUPS),
-        help=f"comma-separated, of {', '.join(ALL_SETUPS)} (gw-nolog: log off; gw-swi: "
-        "GIL switch interval 0.2 ms; both diagnostics)",
+        help=f"comma-separated, of {', '.join(ALL_SETUPS)} (diagnostics: gw-nolog: log off; "
+        "gw-5ms: CPython's default GIL switch interval; gw-logthread: the log written by a "
+        "thread of the gateway)",
     )
     parser.add_argument(
         "--sweep",

@@ -87,10 +87,11 @@ def gateway(
     The config file holds: plan (the trusted plan file); [engine] vehicle,
     max_setpoint_age_s, max_clock_skew_s, max_state_age_s, watchdog_guard_s,
     fallback_policy (brake|project); [engine.params] A, B, T, eps; [log] directory,
-    enabled, stem, rotate_mib, rotate_s, hmac_key_file, queue_limit; [zenoh] enabled, mode
-    (peer|client), connect, listen, prefix, encoding (msgpack|json), multicast_scouting;
-    [mavlink] controller, vehicle (pymavlink connection strings), wp_speed and the
-    allowlists; status_interval_s; tick_s. SIGINT/SIGTERM: fallback, flush, exit 0.
+    enabled, stem, rotate_mib, rotate_s, hmac_key_file, queue_limit, process (a log
+    process, or a thread); [zenoh] enabled, mode (peer|client), connect, listen, prefix,
+    encoding (msgpack|json), multicast_scouting; [mavlink] controller, vehicle (pymavlink
+    connection strings), wp_speed and the allowlists; status_interval_s; tick_s;
+    gil_switch_interval_ms. SIGINT/SIGTERM: fallback, flush, exit 0.
     """
     from roverguard.gateway.service import run
 

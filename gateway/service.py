@@ -226,6 +226,7 @@ def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = No
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    sys.setswitchinterval(service.config.gil_switch_interval_ms / 1000.0)
     try:
         service.start()
     except Exception as error:  # a transport that cannot open: fail closed, clearly

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from roverguard.gateway.cli import app
 from roverguard.sim.worlds import WORLD_NAMES, world_path
 from typer.testing import CliRunner
@@ -74,3 +75,15 @@ def test_shipped_gateway_config_validates() -> None:
     config = load_config(Path(__file__).resolve().parent.parent / "deploy" / "gateway.toml")
     assert config.engine.params.T == 0.1 and config.zenoh is not None
     assert config.zenoh.multicast_scouting is False
+    assert config.log.process is True and config.gil_switch_interval_ms == 0.2
+
+
+def test_gil_switch_interval_out_of_range_is_a_clear_error(tmp_path: Path) -> None:
+    from roverguard.gateway.service import ConfigError, load_config
+
+    shipped = Path(__file__).resolve().parent.parent / "deploy" / "gateway.toml"
+    text = shipped.read_text().replace("gil_switch_interval_ms = 0.2", "gil_switch_interval_ms = 0")
+    bad = tmp_path / "gateway.toml"
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match=r"gil_switch_interval_ms"):
+        load_config(bad)
