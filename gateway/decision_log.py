@@ -73,9 +73,11 @@ __all__ = [
     "RecoverReport",
     "envelope_schema",
     "frozen_struct_type",
+    "gap_record",
     "is_torn",
     "iter_entries",
     "log_files",
+    "note_dropped",
     "open_log",
     "recover",
     "verify_chain",
@@ -155,6 +157,21 @@ def envelope_schema(struct_type: type[msgspec.Struct]) -> bytes:
     if defs:
         root["$defs"] = defs
     return msgspec.json.encode(root)
+
+
+def note_dropped(gaps: list[list[int]], seq: int) -> None:
+    """Add a dropped ``seq`` to ``gaps`` (inclusive ``[first, last]`` ranges, ascending)."""
+    if gaps and gaps[-1][1] == seq - 1:
+        gaps[-1][1] = seq
+    else:
+        gaps.append([seq, seq])
+
+
+def gap_record(gaps: list[list[int]], dropped_total: int) -> GapRecord:
+    """The gap record naming every seq in ``gaps``."""
+    missing = [(first, last) for first, last in gaps]
+    count = sum(last - first + 1 for first, last in missing)
+    return GapRecord(missing=missing, count=count, dropped_total=dropped_total)
 
 
 class DecisionLog(Protocol):
@@ -365,11 +382,7 @@ class DecisionLogWriter:
 
     def _drop_locked(self, seq: int) -> None:
         self._dropped += 1
-        gaps = self._pending_gaps
-        if gaps and gaps[-1][1] == seq - 1:
-            gaps[-1][1] = seq
-        else:
-            gaps.append([seq, seq])
+        note_dropped(self._pending_gaps, seq)
 
     def counters(self) -> LogCounters:
         """A consistent-enough snapshot for a status line (read without the lock)."""
@@ -520,12 +533,11 @@ class DecisionLogWriter:
     def _take_gap_locked(self) -> tuple[int, GapRecord] | None:
         if not self._pending_gaps:
             return None
-        missing = [(first, last) for first, last in self._pending_gaps]
+        gap = gap_record(self._pending_gaps, self._dropped)
         self._pending_gaps = []
-        count = sum(last - first + 1 for first, last in missing)
         seq = self._next_seq
         self._next_seq = seq + 1
-        return seq, GapRecord(missing=missing, count=count, dropped_total=self._dropped)
+        return seq, gap
 
     def _enqueue_gap(self) -> None:
         """Gap records go through the queue (past its limit) so file order stays seq

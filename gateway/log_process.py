@@ -52,6 +52,8 @@ from roverguard.gateway.decision_log import (
     DecisionLogWriter,
     envelope_schema,
     frozen_struct_type,
+    gap_record,
+    note_dropped,
 )
 from roverguard.schemas.log import GAP_TOPIC, GapRecord, LogCounters
 
@@ -283,11 +285,7 @@ class DecisionLogProcess:
 
     def _drop_locked(self, seq: int) -> None:
         self._dropped += 1
-        gaps = self._pending_gaps
-        if gaps and gaps[-1][1] == seq - 1:
-            gaps[-1][1] = seq
-        else:
-            gaps.append([seq, seq])
+        note_dropped(self._pending_gaps, seq)
 
     def _take_batch(self) -> tuple[list[bytes], int, bool]:
         """The batch, with a gap record after it if records were dropped (it takes the
@@ -298,15 +296,10 @@ class DecisionLogProcess:
             self._in_pipe = count
             closing = self._closed
             if self._pending_gaps and not self._failed:
-                missing = [(first, last) for first, last in self._pending_gaps]
+                gap = gap_record(self._pending_gaps, self._dropped)
                 self._pending_gaps = []
                 seq = self._next_seq
                 self._next_seq = seq + 1
-                gap = GapRecord(
-                    missing=missing,
-                    count=sum(last - first + 1 for first, last in missing),
-                    dropped_total=self._dropped,
-                )
                 data = msgspec.json.encode(gap)
                 index = self._topics[GAP_TOPIC][0]
                 batch += [_FRAME.pack(_RECORD, index, len(data), seq, time.time_ns()), data]
