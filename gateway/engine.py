@@ -292,10 +292,12 @@ class Engine:
         if in_force is not None:
             relative = self._relative(sample, in_force.waypoint)
             t = (now.mono_ns - in_force.decided_mono_ns) / 1e9
-            plant = check_plant_box(
-                self.params, self._plant_boxes(relative, in_force, t), margins=True
-            )
+            boxes = self._plant_boxes(relative, in_force, t)
+            plant = check_plant_box(self.params, boxes)
             if not plant.ok:
+                # Margins say by how much, where it failed; a passing sample's would
+                # cost every state (100 Hz and more) its encoding and the GIL's time.
+                plant = check_plant_box(self.params, boxes, margins=True)
                 self.counters.plant_failures += 1
 
         advanced_to = self._advance(sample, in_force)

@@ -67,6 +67,10 @@ FEED_INTERVAL_S = 0.005
 kill -9 loss window, and costs one pipe write per period instead of one per record."""
 REPORT_INTERVAL_S = 0.2
 """How often the log process reports its counters (the status line's log figures)."""
+NICENESS = 10
+"""The log process runs at a lower CPU priority than the gateway: on a small companion
+computer its flushes (chunk finalize, zstd, fsync) must not preempt the decision path;
+its pipe and queue absorb the delay."""
 _CHILD_QUEUE_LIMIT = 65_536
 """Records the log process lets queue for its writer before it stops reading the pipe
 (the gateway's own ``queue_limit`` then decides what is dropped)."""
@@ -388,6 +392,8 @@ def main() -> int:
     """The log process: read the init message and records from stdin, write them."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    with contextlib.suppress(OSError):
+        os.nice(NICENESS)
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     out_lock = threading.Lock()
 

@@ -13,8 +13,10 @@ only if every point of the box satisfies the formula.
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -125,11 +127,9 @@ def evaluate_boxes(
 def _evaluate_bounds(compiled: _Compiled, bounds: list[float], margins: bool) -> Verdict:
     """``bounds`` = lo, hi of every input in order; any empty or NaN box proves nothing
     (every clause failed)."""
-    for i in range(0, len(bounds), 2):
-        lo, hi = bounds[i], bounds[i + 1]
-        if not lo <= hi:  # also false when either is NaN
-            names = compiled.clause_names
-            return Verdict(ok=False, failed=names, undecided=names)
+    if not all(map(operator.le, bounds[0::2], bounds[1::2])):  # lo <= hi is false for NaN
+        names = compiled.clause_names
+        return Verdict(ok=False, failed=names, undecided=names)
     clauses, _states = compiled.sound.function(*bounds)
     if not margins and clauses == compiled.all_true:
         return _ACCEPTED
@@ -279,8 +279,7 @@ def check_plant_box(
     return _evaluate_bounds(PLANT, box_bounds(PLANT, params, boxes), margins)
 
 
-@dataclass(frozen=True, slots=True)
-class BoxCheck:
+class BoxCheck(NamedTuple):  # a NamedTuple: cheaper to build than a frozen dataclass
     """A box verdict, with the comparisons' margins left for later: the engine sends its
     command first and asks for them when it writes the record (gateway/engine.py)."""
 
