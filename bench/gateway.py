@@ -1138,7 +1138,9 @@ def run_mavlink_benchmark(
             made[name] = setup
             wait_event(setup.peer, setup.proc, f"the {name}")  # its first HEARTBEAT
         if "relay" in setups:
-            setup = MavSetup("relay", None, with_states=False)
+            # The vehicle's state goes through the relay too (relayed back to the
+            # controller socket), as through the gateway: same traffic on both paths.
+            setup = MavSetup("relay", None, with_states=True)
             port = free_udp_port()
             setup.ctrl_dest = ("127.0.0.1", port)
             setup.proc = procs["relay"] = subprocess.Popen(

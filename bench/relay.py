@@ -12,10 +12,13 @@ engine, no monitor and no log. Prints ``ready`` on stdout once declared; SIGTERM
 SIGINT stops it cleanly.
 
 MAVLink mode (``--mavlink-in`` / ``--mavlink-out``): two pymavlink connections, as the
-gateway's MAVLink bridge opens them (ardupilotmega dialect, MAVLink 2, one receive loop
-on ``recv_match(blocking=True, timeout=0.05)``); every SET_POSITION_TARGET_LOCAL_NED read
-on the in link is written to the out link unchanged (its frame bytes as received),
-nothing checked, anything else dropped. No second thread: nothing flows back.
+gateway's MAVLink bridge opens them (ardupilotmega dialect, MAVLink 2), one receive
+thread each on ``recv_match(blocking=True, timeout=0.05)``: every
+SET_POSITION_TARGET_LOCAL_NED read on the in link is written to the out link unchanged
+(its frame bytes as received), nothing checked, anything else dropped; everything read
+on the out link (the vehicle's heartbeats and state) is written back to the in link, as
+the gateway relays the vehicle's traffic to its controller -- the same transport work
+in both directions, without the gateway.
 """
 
 from __future__ import annotations
@@ -101,23 +104,46 @@ class MavlinkRelay:
         self.link_out = open_link(link_out, source_system=240, source_component=191)
         self.relayed = 0
         self.dropped = 0
+        self.relayed_back = 0
+        self._in_lock = threading.Lock()  # link_in is written by the back thread
+        self._out_lock = threading.Lock()
 
     def run(self, stop: threading.Event) -> None:
+        back = threading.Thread(target=self._run_back, args=(stop,), daemon=True)
+        back.start()
+        link_in, link_out = self.link_in, self.link_out
+        try:
+            while not stop.is_set():
+                try:
+                    msg = link_in.recv_match(blocking=True, timeout=0.05)
+                except (OSError, ValueError):
+                    if stop.is_set():
+                        break
+                    raise
+                if msg is None:
+                    continue
+                if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                    with self._out_lock:
+                        link_out.write(msg.get_msgbuf())
+                    self.relayed += 1
+                else:
+                    self.dropped += 1
+        finally:
+            stop.set()
+            back.join(timeout=2.0)
+
+    def _run_back(self, stop: threading.Event) -> None:
         link_in, link_out = self.link_in, self.link_out
         while not stop.is_set():
             try:
-                msg = link_in.recv_match(blocking=True, timeout=0.05)
+                msg = link_out.recv_match(blocking=True, timeout=0.05)
             except (OSError, ValueError):
-                if stop.is_set():
-                    break
-                raise
-            if msg is None:
+                return
+            if msg is None or msg.get_type() == "BAD_DATA":
                 continue
-            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-                link_out.write(msg.get_msgbuf())
-                self.relayed += 1
-            else:
-                self.dropped += 1
+            with self._in_lock:
+                link_in.write(msg.get_msgbuf())
+            self.relayed_back += 1
 
     def close(self) -> None:
         for link in (self.link_in, self.link_out):
@@ -132,7 +158,11 @@ def main_mavlink(link_in: str, link_out: str, stop: threading.Event) -> int:
         relay.run(stop)
     finally:
         relay.close()
-    print(f"relayed {relay.relayed} dropped {relay.dropped}", file=sys.stderr, flush=True)
+    print(
+        f"relayed {relay.relayed} dropped {relay.dropped} relayed back {relay.relayed_back}",
+        file=sys.stderr,
+        flush=True,
+    )
     return 0
 
 

@@ -133,7 +133,7 @@ def test_zenoh_end_to_end(tmp_path: Path, encoding: str) -> None:
         assert wait_for(lambda: len(client.commands) >= 100, timeout=5)
         # The controller goes silent: the watchdog's fallback arrives within T + a tick.
         with client.lock:
-            last_before_silence = client.commands[-1][0]
+            last_before_silence, last_command = client.commands[-1]
         assert wait_for(
             lambda: any(
                 c.reason != "accepted" and c.source == "fallback" and t > last_before_silence
@@ -143,9 +143,11 @@ def test_zenoh_end_to_end(tmp_path: Path, encoding: str) -> None:
         )
         with client.lock:
             after = [(t, c) for t, c in client.commands if t > last_before_silence]
-        first_fallback_delay = (after[0][0] - last_before_silence) / 1e9
+        # On the gateway's own clock (decided_ns), so this test process's GIL and the
+        # loopback delivery do not count: the fallback is decided within T + a tick.
+        first_fallback_delay = (after[0][1].decided_ns - last_command.decided_ns) / 1e9
         assert after[0][1].source == "fallback"
-        assert first_fallback_delay <= 0.1 + 0.002 + 0.03  # T + tick (+ loopback margin)
+        assert first_fallback_delay <= 0.1 + 0.002 + 0.01  # T + tick (+ a wake-up margin)
     finally:
         client.close()
         service.close()
