@@ -2,9 +2,13 @@
 
 Two links (pymavlink connections): ``controller`` -- the untrusted offboard program
 (MAVSDK, MAVROS, a script) connects here as if to the vehicle -- and ``vehicle`` -- the
-flight controller (ArduPilot Rover or a PX4 rover, UDP or serial). One receive thread per
-link; ``close()`` stops and joins both. The bridge decides nothing about safety: it maps,
-routes and counts (adapters/base.py).
+flight controller (ArduPilot Rover or a PX4 rover, UDP or serial). One receive thread
+serves both links (mavlink-router's event loop): it waits on both, reads everything the
+controller has sent first, then one read from the vehicle, and again -- so a setpoint
+never waits for the vehicle's state to be processed by another thread holding the
+interpreter lock, and a flooding controller cannot starve the vehicle's state (at most
+``CONTROLLER_BURST`` controller reads per vehicle read). ``close()`` stops and joins it.
+The bridge decides nothing about safety: it maps, routes and counts (adapters/base.py).
 
 Vehicle -> controller: every valid frame is relayed unchanged. LOCAL_POSITION_NED with
 the latest ATTITUDE (or ODOMETRY) from the vehicle's autopilot component also becomes a
@@ -55,6 +59,7 @@ import hashlib
 import hmac
 import math
 import os
+import select
 import stat
 import struct
 import threading
@@ -105,6 +110,11 @@ __all__ = [
 ]
 
 DIALECT = "ardupilotmega"
+CONTROLLER_BURST = 64
+"""Controller reads per vehicle read: a flood from the controller delays the vehicle's
+state by at most this many messages (then the state goes stale and the gateway brakes)."""
+POLL_WITHOUT_FD_S = 0.001
+"""Poll period for a link without a file descriptor to wait on."""
 _SPTL = mavlink2.MAVLink_set_position_target_local_ned_message
 MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
@@ -446,7 +456,7 @@ class MavlinkBridge:
 
     # -- Adapter ---------------------------------------------------------------------------
     def start(self, port: GatewayPort) -> None:
-        """Open both links and start one receive thread each."""
+        """Open both links and start the receive thread."""
         if self._threads:
             raise MavlinkError("mavlink: bridge already started")
         self._port = port
@@ -477,10 +487,9 @@ class MavlinkBridge:
             srcComponent=cfg.gateway_component_id,
         )
         self._send_heartbeat()
-        for name, target in (("vehicle", self._run_vehicle), ("controller", self._run_controller)):
-            thread = threading.Thread(target=target, name=f"roverguard-mavlink-{name}", daemon=True)
-            self._threads.append(thread)
-            thread.start()
+        thread = threading.Thread(target=self._run, name="roverguard-mavlink", daemon=True)
+        self._threads.append(thread)
+        thread.start()
 
     def close(self) -> None:
         """Stop and join the receive threads, then close both links."""
@@ -567,8 +576,8 @@ class MavlinkBridge:
         return self._vehicle_system_id
 
     # -- receive loops ---------------------------------------------------------------------
-    def _receive(self, link: Any, counters: _Counters) -> list[Any]:
-        """The messages of the link's next read (waiting up to ``recv_timeout_s``).
+    def _read(self, link: Any, counters: _Counters) -> list[Any] | None:
+        """The messages of one read on ``link`` (None: nothing was waiting).
 
         pymavlink's own read (``link.recv``: the datagram, and for ``udpin`` the
         sender's address that replies go to) and parser (``link.mav.parse_buffer``:
@@ -578,10 +587,7 @@ class MavlinkBridge:
         try:
             data = link.recv()
             if not data:
-                link.select(self.config.recv_timeout_s)
-                data = link.recv()
-            if not data:
-                return []
+                return None
             if link.first_byte:
                 link.auto_mavlink_version(data)
             messages = link.mav.parse_buffer(data)
@@ -595,25 +601,48 @@ class MavlinkBridge:
         self._count(counters, "received", len(messages))
         return list(messages)
 
-    def _run_vehicle(self) -> None:
+    def _wait(self, timeout: float) -> None:
+        """Until either link has data (or ``timeout``); polls links without a file."""
+        fds = [fd for fd in (self._controller.fd, self._vehicle.fd) if fd is not None]
+        if len(fds) < 2:
+            time.sleep(min(timeout, POLL_WITHOUT_FD_S))
+            return
+        try:
+            select.select(fds, [], [], timeout)
+        except (OSError, ValueError):  # a link closed under us at shutdown
+            time.sleep(min(timeout, POLL_WITHOUT_FD_S))
+
+    def _run(self) -> None:
+        timeout = self.config.recv_timeout_s
+        busy = False  # the last round read something: look again before waiting
         while not self._stop.is_set():
-            messages = self._receive(self._vehicle, self._vehicle_counters)
             if time.monotonic_ns() >= self._next_heartbeat_ns:
                 self._send_heartbeat()
-            for msg in messages:
-                try:
-                    self._on_vehicle_message(msg)
-                except Exception:  # one bad frame must not stop the link
-                    self._count(self._vehicle_counters, "filtered")
+            if not busy:
+                self._wait(timeout)
+            busy = False
+            for _ in range(CONTROLLER_BURST):
+                messages = self._read(self._controller, self._controller_counters)
+                if messages is None:
+                    break
+                busy = True
+                for msg in messages:
+                    self._controller_message(msg)
+            messages = self._read(self._vehicle, self._vehicle_counters)
+            if messages is not None:
+                busy = True
+                for msg in messages:
+                    try:
+                        self._on_vehicle_message(msg)
+                    except Exception:  # one bad frame must not stop the link
+                        self._count(self._vehicle_counters, "filtered")
 
-    def _run_controller(self) -> None:
-        while not self._stop.is_set():
-            for msg in self._receive(self._controller, self._controller_counters):
-                try:
-                    self._on_controller_message(msg)
-                except Exception as error:  # fail closed: an unexpected error is malformed
-                    self._count(self._controller_counters, "rejected")
-                    self._malformed(f"internal error handling {msg.get_type()}: {error!r}", msg)
+    def _controller_message(self, msg: Any) -> None:
+        try:
+            self._on_controller_message(msg)
+        except Exception as error:  # fail closed: an unexpected error is malformed
+            self._count(self._controller_counters, "rejected")
+            self._malformed(f"internal error handling {msg.get_type()}: {error!r}", msg)
 
     # -- vehicle side ----------------------------------------------------------------------
     def _authenticated(
