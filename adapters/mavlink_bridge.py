@@ -620,14 +620,7 @@ class MavlinkBridge:
                 self._send_heartbeat()
             if not busy:
                 self._wait(timeout)
-            busy = False
-            for _ in range(CONTROLLER_BURST):
-                messages = self._read(self._controller, self._controller_counters)
-                if messages is None:
-                    break
-                busy = True
-                for msg in messages:
-                    self._controller_message(msg)
+            busy = self._controller_burst()
             messages = self._read(self._vehicle, self._vehicle_counters)
             if messages is not None:
                 busy = True
@@ -636,6 +629,19 @@ class MavlinkBridge:
                         self._on_vehicle_message(msg)
                     except Exception:  # one bad frame must not stop the link
                         self._count(self._vehicle_counters, "filtered")
+
+    def _controller_burst(self) -> bool:
+        """Read and handle what the controller has sent, at most ``CONTROLLER_BURST``
+        reads; True if anything was read. Receive thread only."""
+        busy = False
+        for _ in range(CONTROLLER_BURST):
+            messages = self._read(self._controller, self._controller_counters)
+            if messages is None:
+                break
+            busy = True
+            for msg in messages:
+                self._controller_message(msg)
+        return busy
 
     def _controller_message(self, msg: Any) -> None:
         try:
@@ -715,6 +721,10 @@ class MavlinkBridge:
 
     def _state(self, east: float, north: float, psi: float, v: float) -> None:
         assert self._port is not None
+        # A setpoint that arrived meanwhile goes first (it is checked against the state
+        # before this one, which the engine's age rules still cover): the state's work
+        # (plant monitor, record) never delays a command.
+        self._controller_burst()
         self._state_seq += 1
         sample = StateSample(
             vehicle=self._vehicle_id,

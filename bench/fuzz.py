@@ -1701,8 +1701,10 @@ class MavlinkHarness(Harness):
             bridge = self.bridge_type(self.config, PARAMS, vehicle_id=VEHICLE)
         self.to_vehicle: list[bytes] = []
         self.to_controller: list[bytes] = []
-        bridge._vehicle = SimpleNamespace(write=self.to_vehicle.append)
-        bridge._controller = SimpleNamespace(write=self.to_controller.append)
+        # Links that send into lists and have nothing waiting to be read (the campaign
+        # hands frames to the handlers itself).
+        bridge._vehicle = SimpleNamespace(write=self.to_vehicle.append, recv=lambda: b"")
+        bridge._controller = SimpleNamespace(write=self.to_controller.append, recv=lambda: b"")
         bridge._port = self.gateway
         bridge._vehicle_system_id = self.VEHICLE_SYSID
         bridge._gateway_mav = self.m.MAVLink(
