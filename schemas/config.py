@@ -85,6 +85,6 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     tick_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.05)] = 0.002
     # Python's GIL switch interval in the gateway process: how long a receive thread
     # holding a fresh setpoint may wait for the interpreter before the running thread
-    # must yield. CPython's default is 5 ms; 0.2 ms cut the MAVLink p99 at 1 kHz by a
-    # fifth on the benchmark machine (bench/gateway.py, gw-5ms against gateway).
+    # must yield. CPython's default is 5 ms; in one interleaved benchmark run 0.2 ms cut
+    # the MAVLink p99 at 1 kHz by a fifth (bench/gateway.py, gw-5ms against gateway).
     gil_switch_interval_ms: Annotated[float, msgspec.Meta(ge=0.05, le=100.0)] = 0.2
