@@ -324,9 +324,12 @@ class DecisionLogProcess:
             self._in_pipe = 0
             if closing:
                 break
-        with contextlib.suppress(OSError):
-            os.close(self._pipe)
-        self._proc.stdin = None  # closed above; Popen must not close it again
+        # Through its file object (unbuffered use: nothing to flush), so the descriptor
+        # is closed exactly once.
+        stdin = self._proc.stdin
+        if stdin is not None:
+            with contextlib.suppress(OSError):
+                stdin.close()
 
     def _fail(self, why: str, lost: int) -> None:
         with self._lock:
