@@ -125,17 +125,13 @@ def set_timer_slack(ns: int = 1000) -> None:
         libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0)
 
 
-def variant_settings(name: str) -> tuple[str, str]:
-    """The top-level and ``[log]`` TOML lines of a gateway variant (GATEWAYS)."""
+def write_gateway_config(directory: Path, name: str, transport: str, file_name: str) -> Path:
+    """A gateway config for variant ``name`` (GATEWAYS) with the ``transport`` section
+    (TOML text), logging to ``directory/logs`` (``logs-<name>`` for a variant)."""
     log_on, switch_ms, log_thread = GATEWAYS[name]
     top = "" if switch_ms is None else f"gil_switch_interval_ms = {switch_ms}"
-    log = f"enabled = {str(log_on).lower()}\nprocess = {str(not log_thread).lower()}"
-    return top, log
-
-
-def write_config(directory: Path, port: int, *, name: str = "gateway") -> Path:
-    config = directory / f"{name}.toml"
-    top, log = variant_settings(name)
+    logs = directory / ("logs" if name == "gateway" else f"logs-{name}")
+    config = directory / file_name
     config.write_text(
         f"""
 plan = "{PLAN}"
@@ -148,13 +144,18 @@ B = 1.5
 T = 0.1
 eps = 1.0
 [log]
-{log}
-directory = "{directory / "logs" if name == "gateway" else directory / ("logs-" + name)}"
-[zenoh]
-listen = ["tcp/127.0.0.1:{port}"]
+enabled = {str(log_on).lower()}
+process = {str(not log_thread).lower()}
+directory = "{logs}"
+{transport}
 """
     )
     return config
+
+
+def write_config(directory: Path, port: int, *, name: str = "gateway") -> Path:
+    zenoh = f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]'
+    return write_gateway_config(directory, name, zenoh, f"{name}.toml")
 
 
 GATEWAY_CMD = (sys.executable, "-m", "roverguard.gateway.cli", "gateway")
@@ -834,29 +835,11 @@ def udp_socket(rcvbuf: int | None = None) -> socket.socket:
 def write_mavlink_config(
     directory: Path, controller_port: int, vehicle_port: int, *, name: str = "gateway"
 ) -> Path:
-    config = directory / f"{name}-mavlink.toml"
-    logs = directory / ("logs" if name == "gateway" else f"logs-{name}")
-    top, log = variant_settings(name)
-    config.write_text(
-        f"""
-plan = "{PLAN}"
-{top}
-[engine]
-vehicle = "{VEHICLE}"
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
-[log]
-{log}
-directory = "{logs}"
-[mavlink]
-controller = "udpin:127.0.0.1:{controller_port}"
-vehicle = "udpout:127.0.0.1:{vehicle_port}"
-"""
+    mavlink = (
+        f'[mavlink]\ncontroller = "udpin:127.0.0.1:{controller_port}"\n'
+        f'vehicle = "udpout:127.0.0.1:{vehicle_port}"'
     )
-    return config
+    return write_gateway_config(directory, name, mavlink, f"{name}-mavlink.toml")
 
 
 def mav_frames(data: bytes) -> Iterator[tuple[int, bytes]]:

@@ -16,6 +16,7 @@ import pytest
 from mcap.reader import make_reader
 from netutil import free_port, wait_for
 from roverguard.gateway.decision_log import is_torn, open_log, recover, verify_chain
+from roverguard.schemas.messages import Command
 from roverguard.schemas.records import DecisionRecord
 from test_zenoh_gateway import Client, write_config
 
@@ -96,27 +97,54 @@ def test_sigterm_sends_fallback_and_closes_the_log(tmp_path: Path) -> None:
     assert verify_chain(log) is None
 
 
-def test_kill_9_then_recover(tmp_path: Path) -> None:
+def drive_then_kill(
+    tmp_path: Path, seconds: float, *, whole_group: bool
+) -> tuple[int, list[tuple[int, Command]]]:
+    """Run a gateway, drive it for ``seconds``, then SIGKILL the gateway and its log
+    process (``whole_group``, as systemd does) or the gateway alone, whose log process
+    must then finish and exit by itself. Returns the kill time and the commands seen."""
     port = free_port()
     proc = start_gateway(write_config(tmp_path, port))
     client = None
+    log_pids: list[int] = []
     try:
         client = Client(port)
         assert wait_for(
             lambda: (client.state(30.0), client.setpoint(), bool(client.commands))[2], timeout=15
         )
-        drive(client, 2.5)
+        log_pids = children(proc.pid)
+        assert len(log_pids) == 1, f"expected one log process, found {log_pids}"
+        drive(client, seconds)
         killed_at = time.monotonic_ns()
-        os.killpg(proc.pid, signal.SIGKILL)  # the gateway and its log process, as systemd does
+        if whole_group:
+            os.killpg(proc.pid, signal.SIGKILL)
+        else:
+            os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
         with client.lock:
             seen = [(t, c) for t, c in client.commands]
+        # An orphaned log process reads to the end of its pipe, finishes, and exits.
+        assert wait_for(lambda: not alive(log_pids[0]), timeout=20)
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
+        for pid in [*log_pids, proc.pid]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         proc.wait()
         if client is not None:
             client.close()
+    return killed_at, seen
+
+
+def logged_decisions(log: Path) -> set[int]:
+    return {
+        e.envelope.record.seq
+        for e in open_log(log, {"/decision": DecisionRecord})
+        if e.topic == "/decision"
+    }
+
+
+def test_kill_9_then_recover(tmp_path: Path) -> None:
+    killed_at, seen = drive_then_kill(tmp_path, 2.5, whole_group=True)
     torn = next((tmp_path / "logs").glob("*.mcap"))
     assert is_torn(torn)
     out = tmp_path / "recovered.mcap"
@@ -125,11 +153,7 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
     with out.open("rb") as stream:
         make_reader(stream).get_summary()
     assert verify_chain(out) is None
-    logged = {
-        e.envelope.record.seq
-        for e in open_log(out, {"/decision": DecisionRecord})
-        if e.topic == "/decision"
-    }
+    logged = logged_decisions(out)
     older = [c for t, c in seen if killed_at - t > 1_000_000_000]
     assert len(older) > 30
     missing = [c.decision_seq for c in older if c.decision_seq not in logged]
@@ -154,42 +178,13 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
 
 
 def test_kill_9_of_the_gateway_alone_leaves_a_complete_log(tmp_path: Path) -> None:
-    port = free_port()
-    proc = start_gateway(write_config(tmp_path, port))
-    client = None
-    log_pids: list[int] = []
-    try:
-        client = Client(port)
-        assert wait_for(
-            lambda: (client.state(30.0), client.setpoint(), bool(client.commands))[2], timeout=15
-        )
-        log_pids = children(proc.pid)
-        assert len(log_pids) == 1, f"expected one log process, found {log_pids}"
-        drive(client, 1.0)
-        killed_at = time.monotonic_ns()
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-        with client.lock:
-            seen = [(t, c) for t, c in client.commands]
-        # The orphaned log process reads to the end of its pipe, finishes, and exits.
-        assert wait_for(lambda: not alive(log_pids[0]), timeout=20)
-    finally:
-        for pid in [*log_pids, proc.pid]:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-        proc.wait()
-        if client is not None:
-            client.close()
+    killed_at, seen = drive_then_kill(tmp_path, 1.0, whole_group=False)
     log = next((tmp_path / "logs").glob("*.mcap"))
     assert not is_torn(log)
     with log.open("rb") as stream:
         make_reader(stream).get_summary()
     assert verify_chain(log) is None
-    logged = {
-        e.envelope.record.seq
-        for e in open_log(log, {"/decision": DecisionRecord})
-        if e.topic == "/decision"
-    }
+    logged = logged_decisions(log)
     # Only the batch not yet handed to the log process (5 ms) can be missing.
     older = [c for t, c in seen if killed_at - t > 100_000_000]
     assert len(older) > 20
