@@ -225,13 +225,19 @@ def test_bridge_end_to_end_with_the_gateway(vehicle: MavlinkVehicle) -> None:
         gap_ns = decisions[first_wd].decided_mono_ns - last_sp.decided_mono_ns
         assert gap_ns <= PARAMS.T * 1e9
         deadline = last_sp.decided_mono_ns + (PARAMS.T + 0.02) * 1e9
-        arrived = [
-            s
-            for s in vehicle.setpoints()
-            if decisions[first_wd].decided_mono_ns <= s.received_mono_ns
-        ]
-        assert arrived and arrived[0].received_mono_ns <= deadline
-        assert arrived[0].fields["vx"] < 1.0  # braking
+
+        def arrived() -> list[Any]:
+            return [
+                s
+                for s in vehicle.setpoints()
+                if decisions[first_wd].decided_mono_ns <= s.received_mono_ns
+            ]
+
+        # The vehicle's receive thread may not have read it yet: wait for it; its own
+        # receipt stamp is what is checked against the deadline.
+        assert wait_for(lambda: bool(arrived()), timeout=2.0)
+        assert arrived()[0].received_mono_ns <= deadline
+        assert arrived()[0].fields["vx"] < 1.0  # braking
         assert wait_for(lambda: vehicle.snapshot()[1] < 1e-3, timeout=3.0)  # stopped
 
         # Everything that reached the vehicle came from the gateway, as a 1511 velocity.
