@@ -65,6 +65,8 @@ from roverguard.schemas.records import DecisionRecord, StateRecord
 from roverguard.sim.controllers import make_controller
 from roverguard.sim.vehicles import IdealDubins
 
+from bench import GATEWAY_CMD
+
 ROOT = Path(__file__).resolve().parent.parent
 PLAN_PATH = ROOT / "sim" / "worlds" / "rect.toml"
 VEHICLE = "rover1"
@@ -75,7 +77,6 @@ BOUND_S = T_S + TICK_S
 SENSOR_PERIOD_S = 0.02
 CONTROL_PERIOD_S = 0.05
 MS = 1_000_000
-GATEWAY_CMD = (sys.executable, "-m", "roverguard.gateway.cli", "gateway")
 CONTROLLER_CMD = (sys.executable, "-m", "roverguard.sim.zenoh_nodes", "controller")
 SIGTERM_WAIT_S = 8.0
 STALL_NS = 30 * 1_000_000  # a host stall: the harness woke, or a command arrived, this late

@@ -66,6 +66,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.zenoh_bridge import keys, session_config
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 
+from bench import GATEWAY_CMD
+
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "sim" / "worlds" / "rect.toml"
 VEHICLE = "rover1"
@@ -156,9 +158,6 @@ directory = "{logs}"
 def write_config(directory: Path, port: int, *, name: str = "gateway") -> Path:
     zenoh = f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]'
     return write_gateway_config(directory, name, zenoh, f"{name}.toml")
-
-
-GATEWAY_CMD = (sys.executable, "-m", "roverguard.gateway.cli", "gateway")
 
 
 def start_gateway(directory: Path, name: str, config: Path) -> subprocess.Popen[Any]:
