@@ -80,6 +80,8 @@ __all__ = [
     "note_dropped",
     "open_log",
     "recover",
+    "refuse_other_type",
+    "refuse_record",
     "verify_chain",
 ]
 
@@ -198,6 +200,41 @@ def frozen_struct_type(directory: Path, topic: str, struct_type: type[msgspec.St
         raise DecisionLogError(
             f"{directory}: topic {topic!r}: {struct_type!r} must be a frozen "
             "msgspec.Struct (records are encoded after write() returns)"
+        )
+
+
+def _type_name(struct_type: type[msgspec.Struct] | None) -> str:
+    return "encoded records" if struct_type is None else struct_type.__name__
+
+
+def refuse_other_type(
+    directory: Path,
+    topic: str,
+    known: type[msgspec.Struct] | None,
+    struct_type: type[msgspec.Struct],
+) -> None:
+    """A topic registered again must name the same record type."""
+    if known is not struct_type:
+        raise DecisionLogError(
+            f"{directory}: topic {topic!r} is already registered with {_type_name(known)}, "
+            f"got {struct_type.__name__}"
+        )
+
+
+def refuse_record(
+    directory: Path,
+    topic: str,
+    registered: bool,
+    expected: type[msgspec.Struct] | None,
+    record: msgspec.Struct,
+) -> None:
+    """A record must go to a registered topic, as that topic's type."""
+    if not registered:
+        raise DecisionLogError(f"{directory}: topic {topic!r} is not registered")
+    if type(record) is not expected:
+        raise DecisionLogError(
+            f"{directory}: topic {topic!r} expects {_type_name(expected)}, "
+            f"got {type(record).__name__}"
         )
 
 
@@ -323,12 +360,7 @@ class DecisionLogWriter:
         frozen_struct_type(self._directory, topic, struct_type)
         known = self._topics.get(topic)
         if known is not None:
-            if known.struct_type is not struct_type:
-                raise DecisionLogError(
-                    f"{self._directory}: topic {topic!r} is already registered with "
-                    f"{getattr(known.struct_type, '__name__', 'encoded records')}, got "
-                    f"{struct_type.__name__}"
-                )
+            refuse_other_type(self._directory, topic, known.struct_type, struct_type)
             return
         name = f"{struct_type.__module__}.{struct_type.__qualname__}"
         self._topics = {
@@ -361,14 +393,8 @@ class DecisionLogWriter:
         thread failed) the record is dropped and counted; a gap record follows.
         """
         spec = self._topics.get(topic)
-        if spec is None:
-            raise DecisionLogError(f"{self._directory}: topic {topic!r} is not registered")
-        if type(record) is not spec.struct_type:
-            raise DecisionLogError(
-                f"{self._directory}: topic {topic!r} expects "
-                f"{getattr(spec.struct_type, '__name__', 'encoded records')}, "
-                f"got {type(record).__name__}"
-            )
+        expected = None if spec is None else spec.struct_type
+        refuse_record(self._directory, topic, spec is not None, expected, record)
         with self._lock:
             if self._closed:
                 raise DecisionLogError(f"{self._directory}: write on a closed log ({topic!r})")

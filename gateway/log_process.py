@@ -54,6 +54,8 @@ from roverguard.gateway.decision_log import (
     frozen_struct_type,
     gap_record,
     note_dropped,
+    refuse_other_type,
+    refuse_record,
 )
 from roverguard.schemas.log import GAP_TOPIC, GapRecord, LogCounters
 
@@ -207,11 +209,7 @@ class DecisionLogProcess:
         with self._lock:
             known = self._topics.get(topic)
             if known is not None:
-                if known[1] is not struct_type:
-                    raise DecisionLogError(
-                        f"{self._directory}: topic {topic!r} is already registered with "
-                        f"{known[1].__name__}, got {struct_type.__name__}"
-                    )
+                refuse_other_type(self._directory, topic, known[1], struct_type)
                 return
             index = len(self._topics)
             self._topics = {**self._topics, topic: (index, struct_type)}
@@ -225,13 +223,8 @@ class DecisionLogProcess:
         return the seq. Never blocks on I/O. Past ``queue_limit`` waiting records (or
         once the log failed) the record is dropped and counted; a gap record follows."""
         spec = self._topics.get(topic)
-        if spec is None:
-            raise DecisionLogError(f"{self._directory}: topic {topic!r} is not registered")
-        if type(record) is not spec[1]:
-            raise DecisionLogError(
-                f"{self._directory}: topic {topic!r} expects {spec[1].__name__}, "
-                f"got {type(record).__name__}"
-            )
+        refuse_record(self._directory, topic, spec is not None, spec and spec[1], record)
+        assert spec is not None  # refuse_record raised otherwise
         data = msgspec.json.encode(record)
         with self._lock:
             if self._closed:
