@@ -544,18 +544,27 @@ def paired(
 
 
 def targets(runs: list[Run]) -> list[str]:
+    """The issue's 1000 Hz targets on the medians of per-round figures, with the spread
+    over rounds: on this machine one round's figure says little, the median and how many
+    rounds meet a target say more."""
     pairs = paired(runs, 1000.0)
     if not pairs:
         return []
-    d50 = median([g.pcts_us["p50"] - r.pcts_us["p50"] for g, r in pairs])
-    x99 = median([g.pcts_us["p99"] / r.pcts_us["p99"] for g, r in pairs])
+    d50s = [g.pcts_us["p50"] - r.pcts_us["p50"] for g, r in pairs]
+    x99s = [g.pcts_us["p99"] / r.pcts_us["p99"] for g, r in pairs]
+    d50, x99 = statistics.median(d50s), statistics.median(x99s)
     drops = sum(g.drops for g, _ in pairs)
     ok = lambda c: "met" if c else "MISSED"  # noqa: E731
+    n = len(pairs)
+    within50 = sum(d <= 100 for d in d50s)
+    within99 = sum(x <= 1.5 for x in x99s)
     return [
         "",
         "Targets at 1000 Hz (measured, not asserted; medians of per-round figures):",
-        f"  gateway p50 - relay p50 = {d50:+.0f} us (target <= +100 us): {ok(d50 <= 100)}",
-        f"  gateway p99 / relay p99 = x{x99:.2f} (target <= x1.5): {ok(x99 <= 1.5)}",
+        f"  gateway p50 - relay p50 = {d50:+.0f} us (target <= +100 us): {ok(d50 <= 100)}"
+        f"  [rounds: {min(d50s):+.0f} to {max(d50s):+.0f} us, {within50} of {n} within]",
+        f"  gateway p99 / relay p99 = x{x99:.2f} (target <= x1.5): {ok(x99 <= 1.5)}"
+        f"  [rounds: x{min(x99s):.2f} to x{max(x99s):.2f}, {within99} of {n} within]",
         f"  gateway drops = {drops} (target 0): {ok(drops == 0)}",
     ]
 

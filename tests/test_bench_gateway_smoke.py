@@ -86,3 +86,35 @@ def test_bench_gateway_smoke_mavlink(tmp_path: Path) -> None:
     for heading in ("Summary: medians over rounds", "Gateway vs relay", "Direct path flat out"):
         assert heading in text
     assert "Rate sweep" in text
+
+
+def test_targets_report_medians_and_spread_over_rounds() -> None:
+    from bench.gateway import Run, targets
+
+    def run(setup: str, round_no: int, p50: float, p99: float, drops: int = 0) -> Run:
+        return Run(
+            setup=setup,
+            rate=1000.0,
+            round=round_no,
+            sent=100,
+            received=100 - drops,
+            drops=drops,
+            rejected=0,
+            late=0,
+            achieved_hz=1000.0,
+            pcts_us={"p50": p50, "p99": p99},
+        )
+
+    runs = [
+        run("gateway", 1, 180.0, 300.0),
+        run("relay", 1, 100.0, 250.0),  # +80, x1.20
+        run("gateway", 2, 260.0, 500.0),
+        run("relay", 2, 110.0, 250.0),  # +150, x2.00
+        run("gateway", 3, 190.0, 330.0, drops=1),
+        run("relay", 3, 100.0, 200.0),  # +90, x1.65
+    ]
+    lines = targets(runs)
+    assert "= +90 us (target <= +100 us): met  [rounds: +80 to +150 us, 2 of 3 within]" in lines[2]
+    assert "= x1.65 (target <= x1.5): MISSED  [rounds: x1.20 to x2.00, 1 of 3 within]" in lines[3]
+    assert lines[4].endswith("drops = 1 (target 0): MISSED")
+    assert targets([run("gateway", 1, 1.0, 1.0)]) == []  # no relay in the round: nothing to say
