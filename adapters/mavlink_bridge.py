@@ -566,6 +566,10 @@ class MavlinkBridge:
                 running=bool(self._threads) and not self._stop.is_set(),
             )
 
+    def report(self) -> dict[str, object]:
+        report: dict[str, object] = msgspec.to_builtins(self.status())
+        return report
+
     @property
     def controller_port(self) -> int | None:
         """The local port of the controller link (for ``udpin:127.0.0.1:0``)."""

@@ -207,6 +207,9 @@ class ZenohBridge:
             return
         publisher.put(self.codec.encode(record))
 
+    def report(self) -> dict[str, object]:
+        return dict(self.counters)
+
     def close(self) -> None:
         for entity in reversed(self._declared):
             with contextlib.suppress(Exception):  # already gone with the session

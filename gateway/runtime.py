@@ -146,6 +146,9 @@ class Gateway:
     def status(self) -> Status:
         with self._lock:
             status = self.engine.status()
+        status = msgspec.structs.replace(
+            status, sink_errors=self.sink_errors, rejected_inputs=self.rejected_inputs
+        )
         if self.log is not None:
             counters = self.log.counters()
             status = msgspec.structs.replace(

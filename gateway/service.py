@@ -24,7 +24,7 @@ from typing import Any
 
 import msgspec
 from roverguard.adapters.base import Adapter
-from roverguard.gateway.decision_log import DecisionLog, DecisionLogWriter
+from roverguard.gateway.decision_log import DecisionLog, DecisionLogError, DecisionLogWriter
 from roverguard.gateway.engine import Engine, config_hash
 from roverguard.gateway.log_process import DecisionLogProcess
 from roverguard.gateway.plan import Plan, PlanError, load_plan, plan_from_bytes
@@ -132,23 +132,31 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         if config.log.hmac_key_file:
             key = read_key(resolve(config_path, config.log.hmac_key_file), "log key file")
         directory = log_directory or resolve(config_path, config.log.directory)
-        directory.mkdir(parents=True, exist_ok=True)
         writer = DecisionLogProcess if config.log.process else DecisionLogWriter
-        log = writer(
-            directory,
-            stem=config.log.stem,
-            rotate_bytes=int(config.log.rotate_mib * 2**20) or None,
-            rotate_seconds=config.log.rotate_s or None,
-            metadata={
-                "config": json.dumps(msgspec.to_builtins(config)),
-                "config_hash": config_hash(config.engine),
-                "version": version("roverguard"),
-                "plan": str(plan_path),
-            },
-            attachments=[(plan_path.name, plan_bytes)],
-            hmac_key=key,
-            queue_limit=config.log.queue_limit,
-        )
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            log = writer(
+                directory,
+                stem=config.log.stem,
+                rotate_bytes=int(config.log.rotate_mib * 2**20) or None,
+                rotate_seconds=config.log.rotate_s or None,
+                metadata={
+                    "config": json.dumps(msgspec.to_builtins(config)),
+                    "config_hash": config_hash(config.engine),
+                    "version": version("roverguard"),
+                    "plan": str(plan_path),
+                },
+                attachments=[(plan_path.name, plan_bytes)],
+                hmac_key=key,
+                queue_limit=config.log.queue_limit,
+            )
+        except OSError as error:  # e.g. the directory is a file, or not writable
+            raise ConfigError(
+                f"config {config_path}: at `$.log.directory`: cannot use {directory}: "
+                f"{error.strerror or error}"
+            ) from None
+        except DecisionLogError as error:
+            raise ConfigError(f"config {config_path}: at `$.log`: {error}") from None
         register_log_topics(log)
     gateway = Gateway(engine, log=log, tick_s=config.tick_s)
     gateway.log_plan(plan_record(plan, plan_path, plan_bytes))
@@ -205,7 +213,17 @@ def status_line(service: Service, rate: float) -> str:
         f"plant-fail {status.plant_failures}  wp {status.current_waypoint} "
         f"({status.waypoints_reached} reached)  log {status.log_bytes / 1e6:.1f} MB"
         f"{'  DROPPED ' + str(status.log_dropped) if status.log_dropped else ''}"
+        f"{'  SEND-ERRORS ' + str(status.sink_errors) if status.sink_errors else ''}"
     )
+
+
+def status_fields(service: Service, rate: float | None = None) -> dict[str, object]:
+    """The gateway's status and each transport's counters, for the structured log."""
+    fields: dict[str, object] = msgspec.to_builtins(service.gateway.status())
+    if rate is not None:
+        fields["rate"] = round(rate, 1)
+    fields["transports"] = {adapter.name: adapter.report() for adapter in service.adapters}
+    return fields
 
 
 def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = None) -> int:
@@ -247,7 +265,8 @@ def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = No
     )
     started = time.monotonic()
     last_decisions, last_time = 0, started
-    interactive = sys.stderr.isatty() and not quiet
+    console = sys.stderr.isatty()
+    interactive = console and not quiet
     try:
         while not stop.wait(service.config.status_interval_s):
             now = time.monotonic()
@@ -256,14 +275,17 @@ def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = No
             last_decisions, last_time = status.decisions, now
             if interactive:
                 print("\r" + status_line(service, rate), end="", file=sys.stderr, flush=True)
+            elif not console:
+                # Not a console (journald, a file): the structured line, every interval,
+                # so fallbacks and dropped records show while it runs, not at exit only.
+                logger.info("status", extra={"fields": status_fields(service, rate)})
             if duration_s is not None and now - started >= duration_s:
                 break
     finally:
         service.close()
         if interactive:
             print(file=sys.stderr)
-        status = service.gateway.status()
-        logger.info("stopped", extra={"fields": msgspec.to_builtins(status)})
+        logger.info("stopped", extra={"fields": status_fields(service)})
     if service.gateway.log_error is not None:
         print(
             f"roverguard gateway: the decision log failed: {service.gateway.log_error}",

@@ -48,8 +48,9 @@ class LogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # Directory for the log files (relative paths are relative to the config file).
     directory: str = "logs"
     enabled: bool = True
-    # File name stem: <stem>-<UTC start>-<index>.mcap
-    stem: str = "roverguard"
+    # File name stem: <stem>-<UTC start>-<index>.mcap (a plain file name: letters,
+    # digits, '.', '_', '-'; no path).
+    stem: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_][A-Za-z0-9._-]{0,99}$")] = "roverguard"
     # Rotate after this many MiB (0 = never) or seconds (0 = never).
     rotate_mib: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e6)] = 256.0
     rotate_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e7)] = 3600.0
@@ -88,3 +89,13 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # must yield. CPython's default is 5 ms; in one interleaved benchmark run 0.2 ms cut
     # the MAVLink p99 at 1 kHz by a fifth (bench/gateway.py, gw-5ms against gateway).
     gil_switch_interval_ms: Annotated[float, msgspec.Meta(ge=0.05, le=100.0)] = 0.2
+
+    def __post_init__(self) -> None:
+        zenoh_on = self.zenoh is not None and self.zenoh.enabled
+        mavlink_on = self.mavlink is not None and self.mavlink.enabled
+        if not (zenoh_on or mavlink_on):
+            # A gateway with no transport guards nothing; say so rather than run idle.
+            raise ValueError(
+                "no transport: enable `[zenoh]` or `[mavlink]` (a gateway with neither "
+                "guards nothing)"
+            )

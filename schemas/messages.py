@@ -123,3 +123,7 @@ class Status(msgspec.Struct, frozen=True):
     log_records: int = 0
     log_dropped: int = 0
     log_bytes: int = 0
+    # Commands or decisions a transport failed to send (the other transports still got
+    # them), and inputs dropped before the engine (undecodable state, filtered frames).
+    sink_errors: int = 0
+    rejected_inputs: int = 0

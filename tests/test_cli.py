@@ -52,6 +52,7 @@ def test_gateway_config_errors_name_file_and_field(tmp_path: Path) -> None:
     assert f"config {config}: Expected `float` > 0.0 - at `$.engine.params.A`" in result.output
     config.write_text(
         'plan = "missing.toml"\n[engine]\nvehicle = "r1"\n[engine.params]\nA = 1\nB = 1\nT = 0.1\neps = 1\n'
+        '[mavlink]\ncontroller = "udpin:127.0.0.1:14540"\nvehicle = "udpout:127.0.0.1:14557"\n'
     )
     result = runner.invoke(app, ["gateway", "--config", str(config), "--quiet"])
     assert result.exit_code == 2 and "at `$.plan`: cannot read" in result.output

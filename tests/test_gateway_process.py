@@ -5,6 +5,7 @@ gateway alone leaves a complete log (its log process finishes the file and exits
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -68,7 +69,9 @@ def drive(client: Client, seconds: float) -> None:
 
 def test_sigterm_sends_fallback_and_closes_the_log(tmp_path: Path) -> None:
     port = free_port()
-    proc = start_gateway(write_config(tmp_path, port))
+    config = write_config(tmp_path, port)
+    config.write_text("status_interval_s = 0.2\n" + config.read_text())
+    proc = start_gateway(config)
     client = None
     try:
         client = Client(port)
@@ -77,7 +80,8 @@ def test_sigterm_sends_fallback_and_closes_the_log(tmp_path: Path) -> None:
         )
         drive(client, 0.5)
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=15) == 0
+        _, stderr = proc.communicate(timeout=15)
+        assert proc.returncode == 0
         assert wait_for(lambda: client.commands[-1][1].reason != "accepted", timeout=2)
     finally:
         if proc.poll() is None:
@@ -85,6 +89,15 @@ def test_sigterm_sends_fallback_and_closes_the_log(tmp_path: Path) -> None:
             proc.wait()
         if client is not None:
             client.close()
+    # Not a console: a structured status line every interval while it runs (journald),
+    # with the transports' own counters, and a last one at exit.
+    lines = [json.loads(line) for line in stderr.decode().splitlines()]
+    running = [line for line in lines if line["msg"] == "status"]
+    assert running and all(line["decisions"] >= 0 and "rate" in line for line in running)
+    assert running[-1]["transports"]["zenoh"]["setpoints"] > 0
+    stopped = lines[-1]
+    assert stopped["msg"] == "stopped" and stopped["sink_errors"] == 0
+    assert stopped["transports"]["zenoh"]["commands"] == stopped["decisions"]
     log = next((tmp_path / "logs").glob("*.mcap"))
     with log.open("rb") as stream:
         make_reader(stream).get_summary()  # a finished, valid MCAP
