@@ -412,6 +412,9 @@ class Injection:
     to_fallback_s: float | None = None
     note: str = ""
     stall_ms: float = 0.0  # worst host stall seen around it (harness lateness, delivery)
+    # Fault -> the gateway's decision of the first fallback (its own monotonic stamp,
+    # same clock): the gateway's timing, which a stalled harness or delivery cannot hide.
+    decided_fallback_s: float | None = None
 
 
 @dataclass
@@ -564,6 +567,17 @@ class Rig:
                 return (r.mono_ns - since_ns) / 1e9
         return None
 
+    def first_fallback_decided_after(
+        self, since_ns: int, until_ns: int | None = None
+    ) -> float | None:
+        """Fault -> the decision time of the first fallback received (before ``until_ns``)."""
+        for r in self.received_since(since_ns):
+            if until_ns is not None and r.mono_ns > until_ns:
+                return None
+            if r.command.source == "fallback":
+                return (r.command.decided_ns - since_ns) / 1e9
+        return None
+
     def kill_gateway(self) -> tuple[int, Received | None]:
         run = self.gateways[-1]
         last = self.received_since(0)
@@ -626,6 +640,7 @@ def _measure(rig: Rig, inj: Injection) -> Injection:
         # a fallback long after the fault ended (an unrelated watchdog) does not count
         until = (inj.end_ns or inj.start_ns) + round(BOUND_S * S)
         inj.to_fallback_s = rig.first_fallback_after(inj.start_ns, until)
+        inj.decided_fallback_s = rig.first_fallback_decided_after(inj.start_ns, until)
     act = rig.actuator
     assert act is not None
     lo = inj.start_ns - 50 * MS

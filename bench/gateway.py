@@ -85,6 +85,7 @@ GATEWAYS: dict[str, tuple[bool, float | None, bool]] = {
 }
 ALL_SETUPS = (*SETUPS, *(g for g in GATEWAYS if g != "gateway"))
 STATE_PERIOD_NS = 10_000_000  # 100 Hz
+STATUS_INTERVAL_S = 0.5
 SPIN_NS = 80_000  # spin the last 80 us before a deadline
 WARMUP_S = 0.3
 GRACE_S = 1.0  # an answer later than this after the last send is a drop
@@ -131,7 +132,11 @@ def write_gateway_config(directory: Path, name: str, transport: str, file_name: 
     """A gateway config for variant ``name`` (GATEWAYS) with the ``transport`` section
     (TOML text), logging to ``directory/logs`` (``logs-<name>`` for a variant)."""
     log_on, switch_ms, log_thread = GATEWAYS[name]
-    top = "" if switch_ms is None else f"gil_switch_interval_ms = {switch_ms}"
+    # A structured status line on stderr every 0.5 s: the MAVLink setups read their
+    # log counters from it (no status queryable over MAVLink).
+    top = f"status_interval_s = {STATUS_INTERVAL_S}"
+    if switch_ms is not None:
+        top += f"\ngil_switch_interval_ms = {switch_ms}"
     logs = directory / ("logs" if name == "gateway" else f"logs-{name}")
     config = directory / file_name
     config.write_text(
@@ -593,10 +598,13 @@ def sweep(
         run.setup = "gw-sweep"
         # Loss: a setpoint with no command, or a log record dropped. A setpoint answered
         # by a fallback (stale on arrival: the gateway fell behind) counts as lost too.
-        lossless = run.drops == 0 and (run.log_dropped or 0) == 0 and run.rejected == 0
+        # A log whose drop count could not be read is not known to be lossless.
+        lossless = run.drops == 0 and run.log_dropped == 0 and run.rejected == 0
         behind = run.log_lag is not None and run.log_lag > 0.5 * 3 * rate
         verdict = "lossless" if lossless else "LOSS"
-        if lossless is False and run.drops == 0 and not run.log_dropped:
+        if run.log_dropped is None:
+            verdict += " (log drops unknown: no status)"
+        elif lossless is False and run.drops == 0 and not run.log_dropped:
             verdict += " (stale-rejected: fell behind)"
         if lossless and behind:
             verdict += " (log writer behind)"
@@ -891,9 +899,11 @@ class MavSetup:
         proc: subprocess.Popen[Any] | None,
         *,
         with_states: bool,
+        err_path: Path | None = None,
     ) -> None:
         self.name = name
         self.proc = proc
+        self.err_path = err_path  # a gateway's stderr: its structured status lines
         self.ctrl_sock = udp_socket()
         self.veh_sock = udp_socket(MAV_RCVBUF)
         self.veh_sock.settimeout(0.2)
@@ -951,8 +961,19 @@ class MavSetup:
                 if boot_ms >= MAV_ID_BASE:
                     yield t, boot_ms - MAV_ID_BASE, vx >= MAV_ACCEPTED_VX
 
-    def status(self) -> None:
-        return None  # no status queryable over MAVLink
+    def status(self) -> Status | None:
+        """A gateway's first structured status line written after this call (its log
+        counters; there is no status queryable over MAVLink); None for the others."""
+        if self.err_path is None:
+            return None
+        asked = time.time()
+        end = time.monotonic() + 4 * STATUS_INTERVAL_S + 2.0
+        while time.monotonic() < end:
+            found = latest_status_line(self.err_path)
+            if found is not None and found.get("ts", 0.0) >= asked:
+                return msgspec.convert(found, Status)
+            time.sleep(STATUS_INTERVAL_S / 5)
+        return None
 
     def close(self) -> None:
         self._stop.set()
@@ -1069,15 +1090,25 @@ def direct_capacity(ctl: MavController, setup: MavSetup, count: int) -> Capacity
     )
 
 
-def gateway_stop_status(err_path: Path) -> dict[str, Any] | None:
-    """The gateway's final status (its ``stopped`` JSON line on stderr)."""
+def last_json_line(err_path: Path, msg: str) -> dict[str, Any] | None:
+    """The last JSON line on the gateway's stderr whose ``msg`` is ``msg``."""
     with contextlib.suppress(OSError):
         for line in reversed(err_path.read_text(errors="replace").splitlines()):
             with contextlib.suppress(ValueError):
                 entry = msgspec.json.decode(line)
-                if isinstance(entry, dict) and entry.get("msg") == "stopped":
+                if isinstance(entry, dict) and entry.get("msg") == msg:
                     return entry
     return None
+
+
+def gateway_stop_status(err_path: Path) -> dict[str, Any] | None:
+    """The gateway's final status (its ``stopped`` JSON line on stderr)."""
+    return last_json_line(err_path, "stopped")
+
+
+def latest_status_line(err_path: Path) -> dict[str, Any] | None:
+    """The gateway's latest periodic status (a ``status`` JSON line on stderr)."""
+    return last_json_line(err_path, "status")
 
 
 def wait_event(event: threading.Event, proc: subprocess.Popen[Any], what: str) -> None:
@@ -1121,7 +1152,7 @@ def run_mavlink_benchmark(
     try:
         wanted = [g for g in GATEWAYS if g in setups or (g == "gateway" and sweep_rates)]
         for name in wanted:
-            setup = MavSetup(name, None, with_states=True)
+            setup = MavSetup(name, None, with_states=True, err_path=tmp / f"{name}.err")
             port = free_udp_port()
             config = write_mavlink_config(tmp, port, setup.vehicle_port, name=name)
             setup.ctrl_dest = ("127.0.0.1", port)
@@ -1209,7 +1240,7 @@ def run_mavlink_benchmark(
         out(
             f"Gateway at exit: {final.get('decisions')} decisions, {final.get('accepted')} "
             f"accepted, log records {final.get('log_records')}, log dropped "
-            f"{final.get('log_dropped')} (no status queryable over MAVLink: whole-run totals)"
+            f"{final.get('log_dropped')} (whole-run totals)"
         )
     out(
         f"Gap records in the gateway's log: {fmt(gaps, 0)}; exit codes "

@@ -76,8 +76,11 @@ def test_bench_gateway_smoke_mavlink(tmp_path: Path) -> None:
     relay = next(r for r in report.runs if r.setup == "relay")
     assert gateway.cpu_s is not None and relay.cpu_s is not None
     assert gateway.peak_rss_mib and relay.peak_rss_mib
+    # The gateway's log counters per run, from its structured status lines.
+    assert gateway.log_dropped == 0 and gateway.log_lag is not None
     assert [s.rate for s in report.steps] == [500.0]
     assert report.steps[0].run.sent == 150 and report.steps[0].run.drops == 0, text
+    assert report.steps[0].run.log_dropped == 0 and report.steps[0].lossless, text
     assert report.capacity is not None and report.capacity.received == 500, text
     assert report.exit_codes == {"gateway": 0, "relay": 0}
     assert report.gateway_final is not None and report.gateway_final["log_dropped"] == 0

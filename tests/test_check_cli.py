@@ -145,10 +145,15 @@ def test_random_point_lines_agree_with_the_exact_formula() -> None:
 @given(st.binary(max_size=200) | st.text(max_size=200).map(str.encode))
 def test_garbage_is_never_ok(raw: bytes) -> None:
     reply = json.loads(msgspec.json.encode(check_line(raw)))
-    if reply["ok"]:
-        # Only a real, well-formed line can be accepted, and then the formula holds.
-        line = json.loads(raw)
-        assert line["kind"] == "ctrl"
+    try:
+        parsed = json.loads(raw)
+    except ValueError:
+        parsed = None
+    if isinstance(parsed, dict) and parsed.get("kind") in ("ctrl", "plant"):
+        return  # a check line after all (never seen in practice): other tests judge it
+    # Anything else is malformed: never ok, and the reply says why.
+    assert reply["ok"] is False
+    assert isinstance(reply.get("error"), str) and reply["error"]
 
 
 @settings(max_examples=300, deadline=None)

@@ -73,15 +73,29 @@ def test_no_unsafe_command(results: dict[str, faults.FaultResult], name: str) ->
 def test_fallback_within_T_and_recovery(results: dict[str, faults.FaultResult], name: str) -> None:
     result = results[name]
     assert not result.error, result.error
+    unmeasured: list[str] = []
     for inj in result.injections:
-        if inj.expects_fallback and not inj.stall_ms:
-            assert inj.to_fallback_s is not None, f"no fallback after the fault ({inj.note})"
+        if not inj.expects_fallback:
+            continue
+        assert inj.to_fallback_s is not None, f"no fallback after the fault ({inj.note})"
+        if not inj.stall_ms:
             assert inj.to_fallback_s <= BOUND_S, (
                 f"fallback {inj.to_fallback_s * 1000:.0f} ms after the fault "
                 f"> T + tick + {MARGIN_S * 1000:.0f} ms ({inj.note})"
             )
+        elif inj.decided_fallback_s is None or inj.decided_fallback_s > BOUND_S:
+            # The host stalled (the harness woke late, or a command arrived late): the
+            # receipt time says nothing about the gateway, and here neither does its own
+            # decision stamp. Not a measurement: said, not passed.
+            unmeasured.append(
+                f"{inj.note}: host stall {inj.stall_ms:.0f} ms, fallback received "
+                f"{inj.to_fallback_s * 1000:.0f} ms after the fault"
+            )
+        # else: stalled delivery, but the gateway decided the fallback in time.
     expected = "after restart" if faults.FAULTS_BY_NAME[name].restart else "yes"
     assert result.recovered == expected
+    if unmeasured:
+        pytest.skip("not measurable under a host stall: " + "; ".join(unmeasured))
 
 
 def test_disk_full_keeps_deciding_and_reports(results: dict[str, faults.FaultResult]) -> None:
