@@ -1998,15 +1998,6 @@ def make_harness(path: str, rng: random.Random) -> Harness:
     raise ValueError(f"unknown path {path!r}; known: {', '.join(PATHS)}")
 
 
-def mavlink_available() -> bool:
-    try:
-        import roverguard.adapters.mavlink_bridge
-        import roverguard.adapters.mavlink_mapping  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 # ---------------------------------------------------------------------------------------
 # The campaign.
 def feed(harness: Harness, data: bytes, stats: Stats) -> None:
@@ -2129,9 +2120,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--chunk", type=int, default=10_000, help="inputs per work unit")
     args = parser.parse_args(argv)
-    paths = args.paths or [p for p in PATHS if p != "mavlink" or mavlink_available()]
-    if "mavlink" not in paths and not mavlink_available():
-        print("mavlink: pending (adapters/mavlink_bridge.py not importable)")
+    paths = args.paths or list(PATHS)
     for path in paths:
         if path not in PATHS:
             parser.error(f"unknown path {path!r}")

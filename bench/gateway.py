@@ -31,10 +31,13 @@ answer within the grace time), rejections (fallback answers), the process's CPU 
 (utime+stime of /proc/<pid>/stat, over the run and its grace) and peak RSS (VmHWM).
 Then the gateway's difference and ratio to the relay per round, and medians over rounds.
 Finally a rate sweep through the gateway alone, for the highest rate without loss
-(no missing command, no log record dropped, per the status queryable).
+(no missing command, no log record dropped, per the status queryable or, over MAVLink,
+the gateway's structured status lines).
 
-MAVLink is not measured yet: the MAVLink bridge (adapters/mavlink_bridge.py) does not
-exist at the time of writing; ``--transport mavlink`` says so.
+``--transport mavlink``: the same over MAVLink 2 on UDP 127.0.0.1 (``run_mavlink_benchmark``):
+SET_POSITION_TARGET_LOCAL_NED setpoints from this process's controller socket, the
+gateway's MAVLink bridge or ``bench.relay`` in MAVLink mode between, the answers taken at
+this process's vehicle socket, matched by time_boot_ms.
 """
 
 from __future__ import annotations

@@ -4,11 +4,13 @@
 
 The gateway (its own process, Zenoh router on a free 127.0.0.1 port, logging on), the
 simulated vehicle and a PD1 controller (each its own process) run for ``--minutes``.
-This process samples the gateway's RSS and open file count every ``--sample`` seconds. Decision latency = the decision's time minus the
-setpoint's own stamp (both on this host's wall clock), read from the gateway's log.
+This process samples the RSS and open file count of the gateway and of its log process
+(which holds the MCAP writer and the log files) every ``--sample`` seconds. Decision
+latency = the decision's time minus the setpoint's own stamp (both on this host's wall
+clock), read from the gateway's log.
 
-Prints one row per minute: RSS, open files, decisions, latency p50/p90/p99/max; then the
-first and last minute side by side (differences and ratios). A flat RSS and file count
+Prints one row per minute: RSS and open files of both processes, decisions, latency
+p50/p90/p99/max; then the first and last minute side by side (differences and ratios). A flat RSS and file count
 and stable percentiles are the pass criteria; they are printed, not asserted.
 """
 
@@ -47,6 +49,13 @@ def rss_kib(pid: int) -> int:
 
 def open_files(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def children(pid: int) -> list[int]:
+    found: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found += [int(c) for c in (task / "children").read_text().split()]
+    return found
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -110,13 +119,20 @@ listen = ["tcp/127.0.0.1:{port}"]
     )
     started = time.monotonic()
     started_wall = time.time_ns()
-    samples: list[tuple[float, int, int]] = []
+    samples: list[tuple[float, int, int, int, int]] = []
     try:
+        (log_pid,) = children(gateway.pid)  # the decision log process ([log] process)
         end = started + args.minutes * 60
         while time.monotonic() < end:
             time.sleep(args.sample)
             samples.append(
-                (time.monotonic() - started, rss_kib(gateway.pid), open_files(gateway.pid))
+                (
+                    time.monotonic() - started,
+                    rss_kib(gateway.pid),
+                    open_files(gateway.pid),
+                    rss_kib(log_pid),
+                    open_files(log_pid),
+                )
             )
             if gateway.poll() is not None:
                 raise SystemExit("the gateway exited during the soak")
@@ -144,18 +160,21 @@ listen = ["tcp/127.0.0.1:{port}"]
     minutes = max(1, int(args.minutes + 0.999))
     print(f"soak: {args.minutes:g} min, world {args.world}, 50 Hz setpoints, logging on ({work})")
     print(
-        f"{'minute':>6} {'RSS MiB':>8} {'files':>6} {'decisions':>9} {'p50 us':>8} {'p90 us':>8} {'p99 us':>8} {'max us':>9}"
+        f"{'minute':>6} {'RSS MiB':>8} {'files':>6} {'log RSS':>8} {'files':>6} "
+        f"{'decisions':>9} {'p50 us':>8} {'p90 us':>8} {'p99 us':>8} {'max us':>9}"
     )
     rows = []
     for minute in range(minutes):
         lat = [lt for t, lt in latencies if minute * 60 <= t < (minute + 1) * 60]
-        mem = [(r, f) for t, r, f in samples if minute * 60 <= t < (minute + 1) * 60]
+        mem = [sample[1:] for sample in samples if minute * 60 <= sample[0] < (minute + 1) * 60]
         if not lat or not mem:
             continue
         row = (
             minute + 1,
-            statistics.median(r for r, _ in mem) / 1024,
-            max(f for _, f in mem),
+            statistics.median(m[0] for m in mem) / 1024,
+            max(m[1] for m in mem),
+            statistics.median(m[2] for m in mem) / 1024,
+            max(m[3] for m in mem),
             len(lat),
             percentile(lat, 0.5),
             percentile(lat, 0.9),
@@ -164,13 +183,16 @@ listen = ["tcp/127.0.0.1:{port}"]
         )
         rows.append(row)
         print(
-            f"{row[0]:6d} {row[1]:8.1f} {row[2]:6d} {row[3]:9d} {row[4]:8.0f} {row[5]:8.0f} {row[6]:8.0f} {row[7]:9.0f}"
+            f"{row[0]:6d} {row[1]:8.1f} {row[2]:6d} {row[3]:8.1f} {row[4]:6d} {row[5]:9d} "
+            f"{row[6]:8.0f} {row[7]:8.0f} {row[8]:8.0f} {row[9]:9.0f}"
         )
     if len(rows) >= 2:
         first, last = rows[0], rows[-1]
         print(
-            f"first vs last minute: RSS {last[1] - first[1]:+.1f} MiB, files {last[2] - first[2]:+d}, "
-            f"p50 {last[4] / first[4]:.2f}x, p90 {last[5] / first[5]:.2f}x, p99 {last[6] / first[6]:.2f}x"
+            f"first vs last minute: gateway RSS {last[1] - first[1]:+.1f} MiB, files "
+            f"{last[2] - first[2]:+d}; log process RSS {last[3] - first[3]:+.1f} MiB, files "
+            f"{last[4] - first[4]:+d}; p50 {last[6] / first[6]:.2f}x, p90 "
+            f"{last[7] / first[7]:.2f}x, p99 {last[8] / first[8]:.2f}x"
         )
 
 

@@ -29,7 +29,7 @@ from roverguard.schemas.messages import Setpoint, StateSample  # noqa: E402
 
 from bench import fuzz  # noqa: E402
 
-PATHS = [p for p in fuzz.PATHS if p != "mavlink" or fuzz.mavlink_available()]
+PATHS = fuzz.PATHS
 SMALL_N = 2000
 PROPERTY = settings(
     derandomize=True,
@@ -181,14 +181,12 @@ def test_property(path: str) -> None:
     _property(path)()
 
 
-@pytest.mark.skipif(not fuzz.mavlink_available(), reason="MAVLink bridge pending")
 @PROPERTY
 @given(frame=st.binary(max_size=120), side=st.sampled_from([b"C", b"V"]))
 def test_property_mavlink_raw(frame: bytes, side: bytes) -> None:
     _feed("mavlink", side + frame)
 
 
-@pytest.mark.skipif(not fuzz.mavlink_available(), reason="MAVLink bridge pending")
 @PROPERTY
 @given(
     mask=st.integers(0, 65535),
