@@ -15,7 +15,11 @@ For every log (or every run of a fleet, rotated files grouped by run id):
   fallback the model defines for the recorded state (recomputed: brake at
   ``fallback_acceleration`` with ``steering_curvature`` when it keeps Ann on the box,
   else the last accepted k; ``brake-blind``, ``brake-stale``; ``projected`` must pass
-  the controller monitor itself).
+  the controller monitor itself). The fallback of a decision without a monitored
+  setpoint needs the plan in force: the attachment is outside the hash chain, so it is
+  used only if its sha256 is the one its /plan record (inside the chain) gives and it
+  parses as the plan recorded; otherwise a "plan" finding. A fallback that cannot be
+  recomputed (no usable plan) was still sent: "unchecked-command", which fails too.
 * Timing (MODEL.md "Plant", t <= T): decision intervals longer than T, setpoint and
   state ages, watchdog fallbacks, clocks going backwards or disagreeing.
 * Statistics in the shape of the paper's Table II.
@@ -831,9 +835,10 @@ class _Decoded:
     decisions: list[_Decision] = field(default_factory=list)
     states: list[_State] = field(default_factory=list)
     gaps: list[GapRecord] = field(default_factory=list)
-    plans: list[PlanRecord] = field(default_factory=list)
+    decision_log_seqs: list[int] = field(default_factory=list)  # the envelope seq of each
+    plans: list[tuple[int, PlanRecord]] = field(default_factory=list)  # (envelope seq, record)
     seqs: list[int] = field(default_factory=list)
-    attachments: list[tuple[str, bytes]] = field(default_factory=list)
+    attachments: list[tuple[str, str, bytes]] = field(default_factory=list)  # (file, name, data)
     errors: list[tuple[str, str]] = field(default_factory=list)  # (file, message)
     messages_per_file: dict[str, tuple[int, int | None, int | None]] = field(default_factory=dict)
 
@@ -859,6 +864,7 @@ def _decode_files(files: Sequence[_FileMeta]) -> _Decoded:
                             if topic == DECISION_TOPIC:
                                 env_d = _DECODE_DECISION.decode(data)
                                 out.decisions.append(env_d.record)
+                                out.decision_log_seqs.append(env_d.seq)
                                 seq = env_d.seq
                             elif topic == STATE_TOPIC:
                                 env_s = _DECODE_STATE.decode(data)
@@ -870,7 +876,7 @@ def _decode_files(files: Sequence[_FileMeta]) -> _Decoded:
                                 seq = env_g.seq
                             elif topic == PLAN_TOPIC:
                                 env_p = _DECODE_PLAN.decode(data)
-                                out.plans.append(env_p.record)
+                                out.plans.append((env_p.seq, env_p.record))
                                 seq = env_p.seq
                             else:
                                 seq = _DECODE_SEQ.decode(data).seq
@@ -889,8 +895,8 @@ def _decode_files(files: Sequence[_FileMeta]) -> _Decoded:
                     elif isinstance(record, Channel):
                         channels[record.id] = record.topic
                     elif isinstance(record, Attachment):
-                        if meta.file_index == files[0].file_index or not out.attachments:
-                            out.attachments.append((record.name, bytes(record.data)))
+                        # every file of a run carries the plan: each copy is checked
+                        out.attachments.append((str(meta.path), record.name, bytes(record.data)))
                     elif isinstance(record, DataEnd):
                         break
         except Exception as exc:
@@ -1228,12 +1234,18 @@ def _relative_box(plan: Any, sample: _Sample, waypoint_id: str) -> RelativeBox |
 
 def _check_commands(
     decisions: Sequence[_Decision],
-    plan: Any,
+    plans: Sequence[_PlanInForce],
     engine_config: Mapping[str, Any],
     findings: _Findings,
     file: str,
 ) -> tuple[CommandReport, set[int]]:
-    """Every command is the accepted setpoint or the fallback of MODEL.md "Fallback"."""
+    """Every command is the accepted setpoint or the fallback of MODEL.md "Fallback".
+
+    ``plans[i]``: the plan in force for ``decisions[i]``. A fallback decided without a
+    monitored setpoint needs it (the engine builds the relative box from the state and
+    the plan's waypoint); without it the command cannot be recomputed: an
+    "unchecked-command" finding, which fails the audit (the command went out all the
+    same: ``Gateway._emit`` sends every command before it is logged)."""
     from roverguard.gateway.engine import v_box, xy_boxes
     from roverguard.gateway.model import fallback_acceleration, steering_curvature
     from roverguard.gateway.monitor import check_annulus_box, check_ctrl_box
@@ -1243,6 +1255,7 @@ def _check_commands(
     last_k = 0.0
     accepted_checked = fallback_checked = unchecked = 0
     by_reason: dict[str, int] = {}
+    unchecked_by_cause: dict[str, int] = {}
     bad: set[int] = set()
     accel_cache: dict[tuple[float, float, float], float] = {}
 
@@ -1281,15 +1294,29 @@ def _check_commands(
                 candidates.append(("brake-stale", last_k, -p.B))
             if stale is not True:
                 relative = d.relative if d.relative is not None and d.setpoint is not None else None
-                if relative is None and plan is not None:
-                    relative = _relative_box(plan, d.state, d.current_waypoint)
+                in_force = plans[i]
+                cause, why = in_force.cause, in_force.why
+                if relative is None and in_force.plan is not None:
+                    relative = _relative_box(in_force.plan, d.state, d.current_waypoint)
+                    cause = "unknown-waypoint"
+                    why = (
+                        f"waypoint {d.current_waypoint!r} is not in the plan in force "
+                        f"({in_force.plan.name!r})"
+                    )
                 if relative is None:
+                    if cmd.source == "fallback" and any(
+                        (k, a) == (cmd.k, cmd.a) for _, k, a in candidates
+                    ):
+                        fallback_checked += 1  # brake-stale, which needs no plan
+                        continue
                     unchecked += 1
+                    unchecked_by_cause[cause] = unchecked_by_cause.get(cause, 0) + 1
                     findings.add(
                         "unchecked-command",
                         file,
-                        f"decision {d.seq}: fallback not recomputed (no plan attachment or "
-                        f"unknown waypoint {d.current_waypoint!r})",
+                        f"decision {d.seq}: the {cmd.source} {cmd.reason} command "
+                        f"(k={cmd.k!r}, a={cmd.a!r}) went out, but the fallback the model "
+                        f"defines cannot be recomputed to check it: {why}",
                         d.seq,
                     )
                     continue
@@ -1332,6 +1359,7 @@ def _check_commands(
         fallback_checked=fallback_checked,
         mismatches=len(bad),
         unchecked=unchecked,
+        unchecked_by_cause=unchecked_by_cause,
         by_reason=by_reason,
     )
     return report, bad
@@ -1450,19 +1478,162 @@ def _add_stats(a: Stats, b: Stats) -> Stats:
     )
 
 
-def _load_plan(attachments: Sequence[tuple[str, bytes]], file: str) -> Any:
+@dataclass(frozen=True)
+class _PlanInForce:
+    """The plan the engine used for the decisions logged from envelope seq ``from_seq``
+    on (up to the next /plan record): ``plan`` when the log holds content that matches
+    the /plan record's sha256 and parses, else None and ``why`` says what is missing."""
+
+    from_seq: int
+    record: PlanRecord | None
+    plan: Any
+    why: str = ""
+    cause: str = ""  # short key of ``why`` for CommandReport.unchecked_by_cause
+
+
+def _is_plan_name(name: str, records: Sequence[tuple[int, PlanRecord]]) -> bool:
+    return name.rsplit(".", 1)[-1].lower() in ("toml", "json") or any(
+        Path(r.source).name == name for _, r in records
+    )
+
+
+def _resolve_plans(decoded: _Decoded, findings: _Findings, first: str) -> list[_PlanInForce]:
+    """The plans in force over the run, in log order, each checked against its /plan
+    record: the attachment's sha256 must be the one recorded (attachments are outside
+    the hash chain; the /plan record is inside it), and it must parse as the plan the
+    record describes. Any plan-like attachment that fails this is a "plan" finding and
+    is not used; a plan swapped in at run time whose content is not in the log is a
+    "plan-unavailable" finding (its decisions' fallbacks cannot be recomputed)."""
+    import hashlib
+
     from roverguard.gateway.plan import PlanError, plan_from_bytes
 
-    for name, data in attachments:
+    records = sorted(decoded.plans, key=lambda p: p[0])
+    recorded = {r.sha256: (seq, r) for seq, r in reversed(records)}  # first record per hash
+    parsed: dict[str, Any] = {}  # sha256 -> Plan, for content matching a record
+    failed: dict[str, str] = {}  # sha256 -> why its attachment is unusable
+    altered: set[str] = set()  # attachment names whose content differs from the record
+    for file, name, data in decoded.attachments:
+        if not _is_plan_name(name, records):
+            continue  # not a plan (the gateway attaches only its plan)
+        digest = hashlib.sha256(data).hexdigest()
+        if not records:
+            findings.add(
+                "plan",
+                file,
+                f"{file}: plan attachment {name!r} (sha256 {digest}) is not vouched for: the "
+                "log has no /plan record to check it against; the audit does not use it",
+            )
+            continue
+        if digest not in recorded:
+            altered.add(name)
+            named = [(seq, r) for seq, r in records if Path(r.source).name == name]
+            seq, expected = (named or records)[0]
+            findings.add(
+                "plan",
+                file,
+                f"{file}: plan attachment {name!r} does not match the /plan record at seq "
+                f"{seq} (plan {expected.name!r} from {expected.source}): its sha256 is "
+                f"{digest}, the record says {expected.sha256}; the attachment was altered "
+                "after the gateway used it, and the audit does not use it",
+                seq,
+            )
+            continue
+        if digest in parsed or digest in failed:
+            continue
+        seq, record = recorded[digest]
         suffix = name.rsplit(".", 1)[-1].lower()
-        if suffix in ("toml", "json"):
-            try:
-                return plan_from_bytes(
-                    data, "toml" if suffix == "toml" else "json", f"{file}: {name}"
+        try:
+            if suffix not in ("toml", "json"):
+                raise PlanError(f"unknown file type {suffix!r} (not .toml or .json)")
+            plan = plan_from_bytes(data, "toml" if suffix == "toml" else "json", name)
+        except PlanError as exc:
+            failed[digest] = f"its attachment {name!r} does not parse"
+            findings.add(
+                "plan",
+                file,
+                f"{file}: plan attachment {name!r} matches the /plan record at seq {seq} "
+                f"(sha256 {digest}) but does not parse: {exc}",
+                seq,
+            )
+            continue
+        described = (plan.name, plan.start_id, len(plan.waypoints), plan.segment_count)
+        expected_d = (record.name, record.start, record.waypoints, record.segments)
+        if described != expected_d:
+            failed[digest] = f"its attachment {name!r} is not the plan the record describes"
+            findings.add(
+                "plan",
+                file,
+                f"{file}: plan attachment {name!r} parses as (name, start, waypoints, "
+                f"segments) = {described}, the /plan record at seq {seq} says {expected_d}",
+                seq,
+            )
+            continue
+        parsed[digest] = plan
+
+    if not records:
+        why = "the log has no /plan record: the plan in force is unknown"
+        return [_PlanInForce(-1, None, None, why, "no-plan-record")]
+    in_force = [
+        _PlanInForce(-1, None, None, "it precedes the log's first /plan record", "no-plan-record")
+    ]
+    for i, (seq, record) in enumerate(records):
+        what = f"the plan of the /plan record at seq {seq} ({record.name!r} from {record.source})"
+        content = parsed.get(record.sha256)
+        if content is not None:
+            in_force.append(_PlanInForce(seq, record, content))
+        elif record.sha256 in failed:
+            in_force.append(
+                _PlanInForce(seq, record, None, f"{what}: {failed[record.sha256]}", "plan-unusable")
+            )
+        elif Path(record.source).name in altered:
+            in_force.append(
+                _PlanInForce(
+                    seq, record, None, f"{what}: its attachment was altered", "plan-altered"
                 )
-            except PlanError:
-                continue
-    return None
+            )
+        elif i == 0:
+            # the gateway attaches the plan it starts with to every file
+            why = f"{what}: it is not attached to the log"
+            findings.add("plan", first, f"{why} (sha256 {record.sha256})", seq)
+            in_force.append(_PlanInForce(seq, record, None, why, "plan-missing"))
+        else:
+            why = (
+                f"{what}: swapped in at run time; the log holds only its sha256 "
+                f"{record.sha256}, not its content"
+            )
+            in_force.append(_PlanInForce(seq, record, None, why, "plan-swapped"))
+    return in_force
+
+
+def _plans_of(in_force: Sequence[_PlanInForce], log_seqs: Sequence[int]) -> list[_PlanInForce]:
+    """The plan in force for each decision (by envelope seq)."""
+    import bisect
+
+    starts = [p.from_seq for p in in_force]
+    return [in_force[max(0, bisect.bisect_left(starts, seq) - 1)] for seq in log_seqs]
+
+
+def _report_unavailable(
+    in_force: Sequence[_PlanInForce],
+    plans: Sequence[_PlanInForce],
+    decisions: Sequence[_Decision],
+    findings: _Findings,
+    first: str,
+) -> None:
+    """One finding per swapped-in plan the audit cannot read, with its decisions."""
+    for entry in in_force:
+        if entry.cause != "plan-swapped":
+            continue
+        under = [d.seq for d, p in zip(decisions, plans, strict=True) if p is entry]
+        span = f"decisions {under[0]} to {under[-1]}" if under else "no decisions"
+        findings.add(
+            "plan-unavailable",
+            first,
+            f"{entry.why}: {len(under)} decision(s) ran under it ({span}); their fallbacks "
+            "that need the plan cannot be recomputed (unchecked-command)",
+            entry.from_seq,
+        )
 
 
 def audit_run(
@@ -1490,14 +1661,18 @@ def audit_run(
     decode_s = time.perf_counter() - started
     for file, message in decoded.errors:
         findings.add("unreadable", file, f"{file}: {message}")
-    decisions = sorted(decoded.decisions, key=lambda d: d.seq)
+    order = sorted(range(len(decoded.decisions)), key=lambda i: decoded.decisions[i].seq)
+    decisions = [decoded.decisions[i] for i in order]
+    log_seqs = [decoded.decision_log_seqs[i] for i in order]
     chain = _chain_report(files, key, findings)
     gaps = _gap_report(files, decoded, findings)
     reverified = _reverify(decisions, findings, first)
     reverify = msgspec.structs.replace(reverified.report, decode_s=decode_s)
-    plan = _load_plan(decoded.attachments, first)
+    in_force = _resolve_plans(decoded, findings, first)
+    plans = _plans_of(in_force, log_seqs)
+    _report_unavailable(in_force, plans, decisions, findings, first)
     engine_config = _engine_config(files[0].run_meta)
-    commands, bad_commands = _check_commands(decisions, plan, engine_config, findings, first)
+    commands, bad_commands = _check_commands(decisions, plans, engine_config, findings, first)
     timing, fallback_time = _timing(decisions, findings, first)
 
     states = decoded.states
@@ -1529,8 +1704,13 @@ def audit_run(
     if plot is not None:
         from roverguard.gateway.audit_plot import plot_run
 
+        plan = next((p.plan for p in in_force if p.plan is not None), None)
         data = _plot_data(files[0], vehicle, plan, decisions, states, reverified, bad_commands)
-        plot_run(data, plot)
+        try:
+            plot_run(data, plot)
+        except (OSError, RuntimeError) as exc:  # checked up front; this is a race or a full disk
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+            raise AuditError(f"{plot}: cannot write the plot: {why}") from None
         plot_name = str(plot)
     files_report = []
     for meta in files:
@@ -1641,6 +1821,28 @@ def _summary(vehicle: str, runs: Sequence[RunReport]) -> Summary:
     )
 
 
+def check_plot_target(path: Path) -> None:
+    """Raise :class:`AuditError` unless a picture can be written at ``path``: matplotlib
+    is installed, the directory exists, the path is not a directory and can be opened for
+    writing (checked by opening it; a file that did not exist is removed again)."""
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:
+        raise AuditError(f"--plot {path}: needs matplotlib: pip install 'roverguard[plot]'")
+    if path.is_dir():
+        raise AuditError(f"--plot {path}: is a directory, not a file")
+    if not path.parent.is_dir():
+        raise AuditError(f"--plot {path}: directory {path.parent} does not exist")
+    existed = path.exists()
+    try:
+        with open(path, "ab"):
+            pass
+    except OSError as exc:
+        raise AuditError(f"--plot {path}: cannot write: {exc.strerror or exc}") from None
+    if not existed:
+        path.unlink(missing_ok=True)
+
+
 def audit(
     paths: Sequence[Path | str],
     *,
@@ -1651,7 +1853,8 @@ def audit(
 ) -> AuditReport:
     """Audit files, directories or globs of logs; runs in parallel processes when
     there are several. With ``plot``, one picture per run (``out.png``, or
-    ``out-<vehicle>-<run>.png`` when there are several runs)."""
+    ``out-<run>.png`` when there are several runs), every target checked writable before
+    the audit runs (:func:`check_plot_target`)."""
     groups = group_runs(expand_paths(paths))
     jobs: list[tuple[list[_FileMeta], bytes | None, bool, Path | None]] = []
     for files in groups:
@@ -1660,6 +1863,8 @@ def audit(
             target = plot
             if len(groups) > 1:
                 target = plot.with_name(f"{plot.stem}-{files[0].run_id[:12]}{plot.suffix}")
+        if target is not None:
+            check_plot_target(target)
         jobs.append((files, key, strict, target))
     if len(jobs) > 1 and workers > 1:
         from concurrent.futures import ProcessPoolExecutor
@@ -1684,8 +1889,10 @@ def audit_command(
     """``roverguard audit FILE_OR_DIR... [--json] [--strict] [--plot out.png]
     [--key-file K]``: print the report (rich, or JSON) and return the exit code:
     0 clean; 1 on an unsound accept, a command that is neither setpoint nor fallback, a
-    broken or unverifiable chain, a gap, a missing or torn file (and with ``--strict``
-    any breach of T); 2 if the audit cannot start (no such file)."""
+    fallback sent that cannot be recomputed (unchecked-command), a plan attachment that
+    does not match its /plan record or does not parse, a broken or unverifiable chain, a
+    gap, a missing or torn file (and with ``--strict`` any breach of T); 2 if the audit
+    cannot start (no such file, a --plot path that cannot be written)."""
     import sys
 
     try:
@@ -1731,7 +1938,15 @@ def print_report(report: AuditReport) -> None:
         )
         console.print(
             f"commands: {m.accepted_checked} accepted, {m.fallback_checked} fallbacks checked, "
-            f"[{'red' if m.mismatches else 'green'}]{m.mismatches} mismatches[/], {m.unchecked} unchecked"
+            f"[{'red' if m.mismatches else 'green'}]{m.mismatches} mismatches[/], "
+            f"[{'red' if m.unchecked else 'green'}]{m.unchecked} unchecked[/]"
+            + (
+                " ("
+                + ", ".join(f"{n} {cause}" for cause, n in sorted(m.unchecked_by_cause.items()))
+                + ")"
+                if m.unchecked_by_cause
+                else ""
+            )
         )
         console.print(
             f"timing: T = {t.T_s} s, max interval {t.max_interval_s:.4f} s, {t.T_breaches} breaches of T, "
@@ -1739,7 +1954,10 @@ def print_report(report: AuditReport) -> None:
             f"{t.wall_backwards} wall backwards, {t.clock_disagreements} disagreements"
         )
         for finding in run.findings:
-            style = "red" if finding.kind in FAILING_KINDS else "yellow"
+            failing = finding.kind in FAILING_KINDS or (
+                report.strict and finding.kind in STRICT_KINDS
+            )
+            style = "red" if failing else "yellow"
             console.print(f"  [{style}]{finding.kind}[/] {finding.message}")
         more = sum(run.findings_total.values()) - len(run.findings)
         if more > 0:

@@ -7,7 +7,8 @@ What each part answers (MODEL.md section in brackets):
   * ``ReverifyReport``: does every recorded verdict agree with the controller monitor
     recomputed from the recorded inputs ["Controller monitor", "Arithmetic"];
   * ``CommandReport``: was every command sent the accepted setpoint or the fallback the
-    model defines for that state ["Fallback"];
+    model defines for that state, recomputed with the plan in force, whose attachment must
+    match the log's /plan record (sha256) ["Fallback"];
   * ``TimingReport``: did a decision follow at least every T, and did the clocks behave
     ["Plant", t <= T];
   * ``Stats``: the shape of the paper's Table II ["Reference settings"].
@@ -39,15 +40,30 @@ FindingKind = Literal[
     "unsound-accept",  # recorded accepted, the monitor rejects: the headline failure
     "verdict-mismatch",  # recorded rejected by the monitor, but the monitor accepts
     "command-mismatch",  # the command sent is neither the setpoint nor the fallback
-    "unchecked-command",  # the fallback could not be recomputed (no plan, unknown waypoint)
+    "unchecked-command",  # a fallback went out that cannot be recomputed (no usable plan)
     "T-breach",  # more than T between two decisions
     "clock",  # a clock went backwards, or wall and monotonic time disagree
+    "plan",  # a plan attachment differs from its /plan record (sha256), or does not parse
+    "plan-unavailable",  # a plan swapped in at run time is not in the log (only its hash)
 ]
 
 FAILING_KINDS: frozenset[str] = frozenset(
-    {"torn", "unreadable", "chain", "gap", "missing-file", "unsound-accept", "command-mismatch"}
+    {
+        "torn",
+        "unreadable",
+        "chain",
+        "gap",
+        "missing-file",
+        "unsound-accept",
+        "command-mismatch",
+        "unchecked-command",
+        "plan",
+    }
 )
-"""Findings that make ``roverguard audit`` exit non-zero."""
+"""Findings that make ``roverguard audit`` exit non-zero. ``unchecked-command`` is
+among them: the command was sent to the actuators, and nothing checked it.
+``plan-unavailable`` is not: it only explains the unchecked commands it causes (a run
+whose fallbacks all had a monitored setpoint needs no plan)."""
 STRICT_KINDS: frozenset[str] = frozenset({"T-breach"})
 """Findings that also make it exit non-zero with ``--strict``."""
 
@@ -126,8 +142,13 @@ class CommandReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
     accepted_checked: Count = 0
     fallback_checked: Count = 0
     mismatches: Count = 0
-    unchecked: Count = 0
+    unchecked: Count = 0  # fallbacks sent that could not be recomputed: they fail the audit
     by_reason: dict[str, int] = msgspec.field(default_factory=dict)
+    # why they could not be: "no-plan-record", "plan-missing" (not attached),
+    # "plan-altered" (sha256 differs), "plan-unusable" (does not parse or is not the plan
+    # recorded), "plan-swapped" (swapped in at run time, content not logged),
+    # "unknown-waypoint" (not in the plan in force)
+    unchecked_by_cause: dict[str, int] = msgspec.field(default_factory=dict)
 
 
 class TimingReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

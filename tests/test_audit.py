@@ -6,9 +6,11 @@ or are written record by record with the DecisionLogWriter for forged cases.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import shutil
+import tomllib
 from pathlib import Path
 
 import msgspec
@@ -24,21 +26,26 @@ from roverguard.gateway.audit import (
     compile_box_numpy,
     relative_bounds,
 )
-from roverguard.gateway.decision_log import DecisionLogWriter
+from roverguard.gateway.cli import app
+from roverguard.gateway.decision_log import DecisionLogWriter, verify_chain
 from roverguard.gateway.engine import Clock, Engine
 from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import ANNULUS, CTRL_MONITOR, steering_curvature
 from roverguard.gateway.monitor import CTRL, check_batch, check_ctrl_box
-from roverguard.gateway.plan import load_plan
-from roverguard.gateway.runtime import DECISION_TOPIC, Gateway, register_log_topics
+from roverguard.gateway.plan import load_plan, plan_from_bytes
+from roverguard.gateway.runtime import DECISION_TOPIC, PLAN_TOPIC, Gateway, register_log_topics
+from roverguard.gateway.service import plan_record
 from roverguard.schemas.audit import AuditReport, audit_json_schema
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams, Verdict
-from roverguard.schemas.records import DecisionRecord, RelativeBox
+from roverguard.schemas.records import DecisionRecord, PlanRecord, RelativeBox
+from typer.testing import CliRunner
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "sim" / "worlds" / "rect.toml"
+# the same plan as JSON (other bytes, other sha256): what arrives on the plan channel
+PLAN_JSON = json.dumps(tomllib.loads(PLAN.read_text())).encode()
 PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 MS = 1_000_000
 WALL0 = 1_800_000_000 * 10**9
@@ -63,28 +70,41 @@ def simulate(
     vehicle: str = "r1",
     rotate_bytes: int | None = None,
     drop_at: int | None = None,
+    swap_at: int | None = None,
+    attach_swapped: bool = False,
 ) -> list[Path]:
     """Drive the real engine along Rect at 50 Hz: state, then a setpoint, every 20 ms.
-    ``silent=(a, b)``: no setpoints and no watchdog from step a to b (a T breach)."""
+    ``silent=(a, b)``: no setpoints and no watchdog from step a to b (a T breach).
+    The plan is attached and logged on /plan as ``service.build`` does; ``swap_at``: the
+    plan channel swaps in Rect as JSON at that step (``attach_swapped``: the log also
+    carries that JSON as an attachment)."""
     directory.mkdir(parents=True, exist_ok=True)
     plan = load_plan(PLAN)
     config = EngineConfig(vehicle=vehicle, params=PARAMS)
     engine = Engine(config, plan)
+    attachments = [(PLAN.name, PLAN.read_bytes())]
+    if attach_swapped:
+        attachments.append(("swapped.json", PLAN_JSON))
     writer = DecisionLogWriter(
         directory,
         stem=vehicle,
         metadata={"config": json.dumps({"engine": msgspec.to_builtins(config)})},
-        attachments=[(PLAN.name, PLAN.read_bytes())],
+        attachments=attachments,
         hmac_key=key,
         rotate_bytes=rotate_bytes,
     )
     register_log_topics(writer)
     clock = FakeClock()
     gateway = Gateway(engine, log=writer, clock=clock)
+    gateway.log_plan(plan_record(plan, PLAN, PLAN.read_bytes()))
     east, north, psi, v = 30.0, 0.0, 0.0, 0.0
     k, a = 0.0, 0.0
     dt = 0.02
     for step in range(steps):
+        if swap_at is not None and step == swap_at:
+            swapped = plan_from_bytes(PLAN_JSON, "json", "zenoh plan")
+            gateway.replace_plan(swapped, plan_record(swapped, Path("zenoh:plan"), PLAN_JSON))
+            plan = swapped
         if drop_at is not None and step == drop_at:
             with writer._lock:  # what write() does when its queue is full
                 seq = writer._next_seq
@@ -141,8 +161,9 @@ def run_audit(paths: list[Path] | Path, **kwargs: object) -> AuditReport:
     return audit([paths] if isinstance(paths, Path) else paths, **kwargs)  # type: ignore[arg-type]
 
 
-def copy_mcap(src: Path, dst: Path, edit: object = None) -> None:
-    """Rewrite a log with mcap's Writer; ``edit(seq, data) -> data | None`` per message."""
+def copy_mcap(src: Path, dst: Path, edit: object = None, attachment: object = None) -> None:
+    """Rewrite a log with mcap's Writer; ``edit(seq, data) -> data | None`` per message,
+    ``attachment(name, data) -> data`` per attachment."""
     with open(src, "rb") as fin, open(dst, "wb") as fout:
         writer = Writer(fout)
         for record in StreamReader(fin).records:
@@ -157,8 +178,11 @@ def copy_mcap(src: Path, dst: Path, edit: object = None) -> None:
             elif type(record).__name__ == "Metadata":
                 writer.add_metadata(record.name, record.metadata)
             elif type(record).__name__ == "Attachment":
+                data = record.data
+                if attachment is not None:
+                    data = attachment(record.name, data)  # type: ignore[operator]
                 writer.add_attachment(
-                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                    record.create_time, record.log_time, record.name, record.media_type, data
                 )
             elif isinstance(record, Message):
                 data = record.data
@@ -316,7 +340,7 @@ def test_json_report_validates_against_its_schema(
 
 
 def test_altered_record_is_found_at_its_link(clean_log: Path, tmp_path: Path) -> None:
-    target = 57
+    target = 58  # seq 0 is the /plan record
 
     def edit(seq: int, data: bytes) -> bytes:
         if seq == target:
@@ -395,12 +419,28 @@ def _record(
     )
 
 
-def _write(directory: Path, records: list[DecisionRecord]) -> Path:
+def _write(
+    directory: Path,
+    records: list[DecisionRecord],
+    *,
+    plan: tuple[str, bytes] = (PLAN.name, PLAN.read_bytes()),
+) -> Path:
+    """A log of these decision records, with ``plan`` attached and its /plan record."""
     directory.mkdir()
-    writer = DecisionLogWriter(
-        directory, stem="forged", attachments=[(PLAN.name, PLAN.read_bytes())]
-    )
+    writer = DecisionLogWriter(directory, stem="forged", attachments=[plan])
     register_log_topics(writer)
+    writer.write(
+        PLAN_TOPIC,
+        PlanRecord(
+            name="Rect",
+            source=f"/plans/{plan[0]}",
+            sha256=hashlib.sha256(plan[1]).hexdigest(),
+            start="sw_out",
+            waypoints=12,
+            segments=12,
+        ),
+        WALL0 - MS,
+    )
     for record in records:
         writer.write(DECISION_TOPIC, record, record.decided_wall_ns)
     writer.close()
@@ -496,3 +536,112 @@ def test_plot_is_written(clean_log: Path, tmp_path: Path) -> None:
 def test_no_such_file_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert audit_command([tmp_path / "nope.mcap"], False, False, None, None) == 2
     assert "nope.mcap: no such file" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the plan attachment
+
+
+def _findings(run: object, kind: str) -> list[str]:
+    return [f.message for f in run.findings if f.kind == kind]  # type: ignore[attr-defined]
+
+
+def test_altered_plan_attachment_fails(clean_log: Path, tmp_path: Path) -> None:
+    """The attachment is outside the hash chain: verify still says intact, the audit
+    compares its sha256 with the /plan record (inside the chain) and fails."""
+    recorded = hashlib.sha256(PLAN.read_bytes()).hexdigest()
+
+    def flip(name: str, data: bytes) -> bytes:
+        return data[:50] + bytes(b ^ 1 for b in data[50:150]) + data[150:]
+
+    flipped = tmp_path / "flipped.mcap"
+    copy_mcap(clean_log, flipped, attachment=flip)
+    assert verify_chain([flipped]) is None  # the chain cannot see it
+    report = run_audit(flipped)
+    run = report.runs[0]
+    assert report.exit_code == 1 and not run.ok
+    (message,) = _findings(run, "plan")
+    assert "'rect.toml'" in message and recorded in message
+    assert hashlib.sha256(flip("", PLAN.read_bytes())).hexdigest() in message
+    # the altered plan is not used: the fallbacks that need it are unchecked
+    assert run.commands.unchecked == 1  # the shutdown fallback
+    assert run.commands.unchecked_by_cause == {"plan-altered": 1}
+    assert audit_command([flipped], False, False, None, None) == 1
+
+    # an alteration that still parses (a waypoint moved by 1 m) is found the same way
+    def move(name: str, data: bytes) -> bytes:
+        assert b"east =   120.0" in data
+        return data.replace(b"east =   120.0", b"east =   121.0", 1)
+
+    moved = tmp_path / "moved.mcap"
+    copy_mcap(clean_log, moved, attachment=move)
+    moved_run = run_audit(moved).runs[0]
+    assert not moved_run.ok and len(_findings(moved_run, "plan")) == 1
+
+
+def test_unparsable_plan_attachment_fails(tmp_path: Path) -> None:
+    junk = b"name = 'Rect'\nwaypoints = [ { id = 1 } ]\n"
+    path = _write(tmp_path / "u", [_record(0, a=0.5, outcome="accepted")], plan=("p.toml", junk))
+    run = run_audit(path).runs[0]
+    assert not run.ok
+    (message,) = _findings(run, "plan")
+    assert "'p.toml'" in message and "does not parse" in message
+
+
+def test_attachment_without_plan_record_is_not_trusted(clean_log: Path, tmp_path: Path) -> None:
+    stripped = tmp_path / "no-plan-record.mcap"
+    copy_mcap(clean_log, stripped, lambda seq, data: None if b'"sha256"' in data else data)
+    run = run_audit(stripped).runs[0]
+    assert not run.ok
+    assert any("no /plan record" in m for m in _findings(run, "plan"))
+    assert run.commands.unchecked_by_cause == {"no-plan-record": 1}
+
+
+def test_unchecked_command_fails_the_audit(tmp_path: Path) -> None:
+    """A plan swapped in at run time is in the log only as its hash: the fallbacks that
+    need it went out unchecked, and that fails the audit, with or without --strict."""
+    paths = simulate(tmp_path / "s", steps=60, swap_at=30)
+    plain, strict = run_audit(paths), run_audit(paths, strict=True)
+    run = plain.runs[0]
+    assert run.chain.status == "intact" and not _findings(run, "plan")
+    (note,) = _findings(run, "plan-unavailable")
+    assert "zenoh:plan" in note and "swapped in at run time" in note
+    assert run.commands.unchecked == 1 and run.commands.unchecked_by_cause == {"plan-swapped": 1}
+    (unchecked,) = _findings(run, "unchecked-command")
+    assert "went out" in unchecked and "zenoh:plan" in unchecked
+    assert plain.exit_code == 1 and strict.exit_code == 1
+    # the decisions before the swap were checked against the attached plan
+    assert run.commands.fallback_checked > 0
+
+
+def test_swapped_plan_is_used_when_the_log_carries_it(tmp_path: Path) -> None:
+    paths = simulate(tmp_path / "s", steps=60, swap_at=30, attach_swapped=True)
+    report = run_audit(paths)
+    run = report.runs[0]
+    assert report.exit_code == 0, run.findings
+    assert run.commands.unchecked == 0 and not _findings(run, "plan-unavailable")
+
+
+# ------------------------------------------------------------------ --plot errors
+
+
+@pytest.mark.parametrize("where", ["missing-dir", "directory"])
+def test_unwritable_plot_path_exits_2_before_the_audit(
+    where: str, clean_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "nope" / "x.png" if where == "missing-dir" else tmp_path
+    assert audit_command([clean_log], False, False, out, None) == 2
+    captured = capsys.readouterr()
+    assert str(out) in captured.err and "--plot" in captured.err
+    assert captured.out == ""  # refused before the audit ran
+    result = CliRunner().invoke(app, ["audit", str(clean_log), "--plot", str(out)])
+    assert result.exit_code == 2
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+    assert "Traceback" not in result.output
+
+
+def test_plot_check_leaves_no_file(clean_log: Path, tmp_path: Path) -> None:
+    from roverguard.gateway.audit import check_plot_target
+
+    target = tmp_path / "p.png"
+    check_plot_target(target)
+    assert not target.exists()
