@@ -1580,6 +1580,12 @@ def _resolve_plans(decoded: _Decoded, findings: _Findings, first: str) -> list[_
     for i, (seq, record) in enumerate(records):
         what = f"the plan of the /plan record at seq {seq} ({record.name!r} from {record.source})"
         content = parsed.get(record.sha256)
+        if content is None and record.content is not None:
+            content = _plan_from_record(record, seq, findings, first)
+            if content is None:
+                why = f"{what}: its recorded content is not the plan the record describes"
+                in_force.append(_PlanInForce(seq, record, None, why, "plan-unusable"))
+                continue
         if content is not None:
             in_force.append(_PlanInForce(seq, record, content))
         elif record.sha256 in failed:
@@ -1604,6 +1610,37 @@ def _resolve_plans(decoded: _Decoded, findings: _Findings, first: str) -> list[_
             )
             in_force.append(_PlanInForce(seq, record, None, why, "plan-swapped"))
     return in_force
+
+
+def _plan_from_record(record: PlanRecord, seq: int, findings: _Findings, first: str) -> Any:
+    """The plan a /plan record carries (one swapped in at run time), if its content is
+    the plan the record describes (sha256, name, counts); else a "plan" finding, None."""
+    import hashlib
+
+    from roverguard.gateway.plan import PlanError, plan_from_bytes
+
+    assert record.content is not None
+    data = record.content.encode("utf-8")
+    digest = hashlib.sha256(data).hexdigest()
+    where = f"the /plan record at seq {seq} ({record.name!r} from {record.source})"
+    if digest != record.sha256:
+        findings.add(
+            "plan", first, f"{where}: its content has sha256 {digest}, it says {record.sha256}", seq
+        )
+        return None
+    try:
+        plan = plan_from_bytes(data, "json", record.source)
+    except PlanError as exc:
+        findings.add("plan", first, f"{where}: its content does not parse: {exc}", seq)
+        return None
+    described = (plan.name, plan.start_id, len(plan.waypoints), plan.segment_count)
+    expected = (record.name, record.start, record.waypoints, record.segments)
+    if described != expected:
+        findings.add(
+            "plan", first, f"{where}: its content parses as {described}, it says {expected}", seq
+        )
+        return None
+    return plan
 
 
 def _plans_of(in_force: Sequence[_PlanInForce], log_seqs: Sequence[int]) -> list[_PlanInForce]:

@@ -166,10 +166,11 @@ class Gateway:
             log.write(PLAN_TOPIC, record, self._clock().wall_ns)
 
     def replace_plan(self, plan: Plan, record: PlanRecord) -> None:
-        """Swap in a new trusted plan (from the plan channel) and log it."""
+        """Swap in a new trusted plan (from the plan channel) and log it: under the lock,
+        so no decision made under the new plan precedes its /plan record in the log."""
         with self._lock:
             self.engine.replace_plan(plan)
-        self.log_plan(record)
+            self.log_plan(record)
 
     def tick(self) -> DecisionOutcome | None:
         """Run the watchdog once (the watchdog thread calls this every tick)."""

@@ -74,7 +74,9 @@ def read_key(path: Path, what: str) -> bytes:
     return key
 
 
-def plan_record(plan: Plan, source: Path, data: bytes) -> PlanRecord:
+def plan_record(plan: Plan, source: Path, data: bytes, *, with_content: bool = False) -> PlanRecord:
+    """The /plan record; ``with_content`` for a plan that is not attached to the log (one
+    swapped in at run time: JSON, so UTF-8 text)."""
     return PlanRecord(
         name=plan.name,
         source=str(source),
@@ -82,6 +84,7 @@ def plan_record(plan: Plan, source: Path, data: bytes) -> PlanRecord:
         start=plan.start_id,
         waypoints=len(plan.waypoints),
         segments=plan.segment_count,
+        content=data.decode("utf-8") if with_content else None,
     )
 
 
@@ -170,7 +173,8 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
                 new_plan = plan_from_bytes(data, "json", source="zenoh plan")
             except PlanError as error:
                 return str(error)
-            gateway.replace_plan(new_plan, plan_record(new_plan, Path("zenoh:plan"), data))
+            record = plan_record(new_plan, Path("zenoh:plan"), data, with_content=True)
+            gateway.replace_plan(new_plan, record)
             return None
 
         service.adapters.append(

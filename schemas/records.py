@@ -93,7 +93,9 @@ class SetpointRecord(msgspec.Struct, frozen=True, kw_only=True):
 
 
 class PlanRecord(msgspec.Struct, frozen=True, kw_only=True):
-    """The trusted plan in force (its file is also attached to the log)."""
+    """The trusted plan in force. The plan the gateway starts with is attached to the log
+    file; a plan swapped in at run time (Zenoh ``plan``) is carried here, in ``content``
+    (its JSON text), so the audit can recompute the fallbacks decided under it."""
 
     name: str
     source: str
@@ -101,6 +103,7 @@ class PlanRecord(msgspec.Struct, frozen=True, kw_only=True):
     start: str
     waypoints: int
     segments: int
+    content: str | None = None
 
 
 class RejectedInputRecord(msgspec.Struct, frozen=True, kw_only=True):

@@ -72,6 +72,7 @@ def simulate(
     drop_at: int | None = None,
     swap_at: int | None = None,
     attach_swapped: bool = False,
+    swap_content: bool = False,
 ) -> list[Path]:
     """Drive the real engine along Rect at 50 Hz: state, then a setpoint, every 20 ms.
     ``silent=(a, b)``: no setpoints and no watchdog from step a to b (a T breach).
@@ -103,7 +104,8 @@ def simulate(
     for step in range(steps):
         if swap_at is not None and step == swap_at:
             swapped = plan_from_bytes(PLAN_JSON, "json", "zenoh plan")
-            gateway.replace_plan(swapped, plan_record(swapped, Path("zenoh:plan"), PLAN_JSON))
+            record = plan_record(swapped, Path("zenoh:plan"), PLAN_JSON, with_content=swap_content)
+            gateway.replace_plan(swapped, record)
             plan = swapped
         if drop_at is not None and step == drop_at:
             with writer._lock:  # what write() does when its queue is full
@@ -619,6 +621,17 @@ def test_swapped_plan_is_used_when_the_log_carries_it(tmp_path: Path) -> None:
     run = report.runs[0]
     assert report.exit_code == 0, run.findings
     assert run.commands.unchecked == 0 and not _findings(run, "plan-unavailable")
+
+
+def test_swapped_plan_is_used_when_its_record_carries_it(tmp_path: Path) -> None:
+    """As the gateway logs a plan swapped in over Zenoh: its /plan record carries the
+    plan's JSON (inside the hash chain), and the fallbacks under it are recomputed."""
+    paths = simulate(tmp_path / "s", steps=60, swap_at=30, swap_content=True)
+    report = run_audit(paths)
+    run = report.runs[0]
+    assert report.exit_code == 0, run.findings
+    assert run.commands.unchecked == 0 and not _findings(run, "plan-unavailable")
+    assert not _findings(run, "plan")
 
 
 # ------------------------------------------------------------------ --plot errors
