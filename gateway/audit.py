@@ -1232,6 +1232,56 @@ def _relative_box(plan: Any, sample: _Sample, waypoint_id: str) -> RelativeBox |
         return None
 
 
+def _check_accepted_inputs(
+    d: _Decision, waypoint: str, in_force: _PlanInForce, findings: _Findings, file: str
+) -> None:
+    """An accepted setpoint's monitor inputs are the engine's own for the recorded state:
+    the waypoint it names is the current one or a successor in the plan in force, and the
+    recorded relative box is the one ``relative_box`` builds from the state (bit for bit:
+    the same code on the same floats). Re-verifying the verdict on the recorded box alone
+    would trust the gateway's frame transform; this does not. Without the plan (see the
+    "plan" findings) there is nothing to recompute against."""
+    plan = in_force.plan
+    if plan is None:
+        return
+    allowed = (d.current_waypoint, *_successors(plan, d.current_waypoint))
+    if waypoint not in allowed:
+        findings.add(
+            "input-mismatch",
+            file,
+            f"decision {d.seq}: accepted a setpoint for waypoint {waypoint!r}, which is "
+            f"neither the current one {d.current_waypoint!r} nor a successor in plan "
+            f"{plan.name!r}",
+            d.seq,
+        )
+        return
+    if d.state is None or d.relative is None:
+        findings.add(
+            "input-mismatch",
+            file,
+            f"decision {d.seq}: accepted without a recorded state and relative box",
+            d.seq,
+        )
+        return
+    expected = _relative_box(plan, d.state, waypoint)
+    if expected != d.relative:
+        findings.add(
+            "input-mismatch",
+            file,
+            f"decision {d.seq}: the monitor was run on the relative box {d.relative}, but "
+            f"the recorded state and waypoint {waypoint!r} give {expected}",
+            d.seq,
+        )
+
+
+def _successors(plan: Any, waypoint_id: str) -> tuple[str, ...]:
+    try:
+        successors: tuple[str, ...] = plan.successors(waypoint_id)
+    except KeyError:
+        return ()
+    return successors
+
+
 def _check_commands(
     decisions: Sequence[_Decision],
     plans: Sequence[_PlanInForce],
@@ -1280,6 +1330,7 @@ def _check_commands(
                 )
             if s is not None:
                 last_k = s.k
+                _check_accepted_inputs(d, s.waypoint, plans[i], findings, file)
             continue
         by_reason[cmd.reason] = by_reason.get(cmd.reason, 0) + 1
         p = d.params

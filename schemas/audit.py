@@ -40,6 +40,7 @@ FindingKind = Literal[
     "unsound-accept",  # recorded accepted, the monitor rejects: the headline failure
     "verdict-mismatch",  # recorded rejected by the monitor, but the monitor accepts
     "command-mismatch",  # the command sent is neither the setpoint nor the fallback
+    "input-mismatch",  # an accept's waypoint or relative box is not the recorded state's
     "unchecked-command",  # a fallback went out that cannot be recomputed (no usable plan)
     "T-breach",  # more than T between two decisions
     "clock",  # a clock went backwards, or wall and monotonic time disagree
@@ -56,6 +57,7 @@ FAILING_KINDS: frozenset[str] = frozenset(
         "missing-file",
         "unsound-accept",
         "command-mismatch",
+        "input-mismatch",
         "unchecked-command",
         "plan",
     }

@@ -634,6 +634,28 @@ def test_swapped_plan_is_used_when_its_record_carries_it(tmp_path: Path) -> None
     assert not _findings(run, "plan")
 
 
+def test_an_accept_on_a_box_that_is_not_the_states_fails(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A gateway whose frame transform is off by 0.4 m still logs consistent records
+    (chain intact, every verdict true on the box it used): the audit recomputes the box
+    from the recorded state and the plan, and fails the run."""
+    from roverguard.gateway import engine as engine_module
+
+    def shifted(self: Engine, sample: StateSample, waypoint_id: str) -> RelativeBox:
+        box = engine_module.relative_box(self.plan, sample, waypoint_id)
+        return msgspec.structs.replace(box, x=box.x + 0.4)
+
+    monkeypatch.setattr(Engine, "_relative", shifted)
+    paths = simulate(tmp_path / "s", steps=40)
+    report = run_audit(paths)
+    run = report.runs[0]
+    assert run.chain.status == "intact" and not _findings(run, "unsound-accept")
+    mismatches = _findings(run, "input-mismatch")
+    assert mismatches and "the recorded state and waypoint" in mismatches[0]
+    assert report.exit_code == 1
+
+
 # ------------------------------------------------------------------ --plot errors
 
 
