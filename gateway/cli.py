@@ -2,17 +2,93 @@
 
 from __future__ import annotations
 
+import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
+from typer.core import TyperCommand
+
+if TYPE_CHECKING:
+    from msgspec.inspect import StructType
+    from msgspec.inspect import Type as SchemaType
 
 app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     help="roverguard: a formally verified safety gateway for Dubins-type ground robots.",
 )
+
+
+def _usage_error(command: str, message: str) -> NoReturn:
+    """Bad input: ``roverguard <command>: <message>`` on stderr, exit status 2."""
+    typer.echo(f"roverguard {command}: {message}", err=True)
+    raise typer.Exit(2) from None
+
+
+def _choice(command: str, option: str, value: str, known: Sequence[str], what: str) -> str:
+    """``value`` as one of ``known`` (case-insensitive), in its canonical spelling."""
+    canonical = {name.lower(): name for name in known}.get(value.strip().lower())
+    if canonical is None:
+        _usage_error(
+            command, f"{option}: unknown {what} {value!r}; choose one of {', '.join(known)}"
+        )
+    return canonical
+
+
+def _choices(
+    command: str, option: str, value: str, known: Sequence[str], what: str
+) -> tuple[str, ...]:
+    """A comma-separated list of names from ``known``, each at most once."""
+    names: list[str] = []
+    for item in (item.strip() for item in value.split(",")):
+        if not item:
+            continue
+        name = _choice(command, option, item, known, what)
+        if name in names:
+            _usage_error(command, f"{option}: {what} {item!r} is given twice in {value!r}")
+        names.append(name)
+    if not names:
+        _usage_error(command, f"{option}: give at least one {what} of {', '.join(known)}")
+    return tuple(names)
+
+
+def _seed_list(command: str, option: str, value: str) -> tuple[int, ...]:
+    """A comma-separated list of integer seeds, each at most once."""
+    seeds: list[int] = []
+    for item in (item.strip() for item in value.split(",")):
+        if not item:
+            continue
+        try:
+            seed = int(item)
+        except ValueError:
+            _usage_error(
+                command, f"{option}: {item!r} is not an integer (give e.g. {option} 1,2,3)"
+            )
+        if seed in seeds:
+            _usage_error(command, f"{option}: seed {item!r} is given twice in {value!r}")
+        seeds.append(seed)
+    if not seeds:
+        _usage_error(command, f"{option}: give at least one integer seed (e.g. {option} 1,2,3)")
+    return tuple(seeds)
+
+
+def _positive(command: str, option: str, value: float) -> float:
+    if not (math.isfinite(value) and value > 0.0):
+        _usage_error(command, f"{option}: must be a finite number > 0, got {value!r}")
+    return value
+
+
+def _output_file(command: str, option: str, path: Path | None) -> None:
+    """A file the command will write at its end: refuse it now rather than after the run."""
+    if path is None:
+        return
+    if path.is_dir():
+        _usage_error(command, f"{option} {path}: is a directory, not a file")
+    if not path.parent.is_dir():
+        _usage_error(command, f"{option} {path}: directory {path.parent} does not exist")
 
 
 def _show_version(value: bool) -> None:
@@ -72,7 +148,178 @@ def check(
     raise typer.Exit(1 if stats.malformed else 0)
 
 
-@app.command()
+class _GatewayCommand(TyperCommand):
+    """``roverguard gateway``, whose help ends with every field of the config file,
+    generated from the config schema (roverguard.schemas.config and the Structs it
+    holds) when the help is shown: it cannot drift from the schema, and the other
+    commands do not pay for importing the schema at start-up."""
+
+    _fields_added = False
+
+    def format_help(self, ctx: Any, formatter: Any) -> None:
+        if not self._fields_added:
+            rich = self.rich_markup_mode == "rich"
+            self.help = _config_help(self.help or "", rich=rich)
+            self._fields_added = True
+        super().format_help(ctx, formatter)
+
+
+def _config_help(intro: str, *, rich: bool) -> str:
+    """``intro`` followed by every field of the gateway config: its TOML table, name,
+    default (or "required"), type, bounds and ``msgspec.Meta`` description, and the
+    comment above it in the schema's source. ``rich``: escape Rich markup (the table
+    names look like tags); else mark each block as pre-wrapped for click."""
+    import inspect
+
+    import msgspec.inspect as schema
+    from roverguard.schemas.config import GatewayConfig
+
+    info = schema.type_info(GatewayConfig)
+    assert isinstance(info, schema.StructType)
+    doc = " ".join(inspect.cleandoc(GatewayConfig.__doc__ or "").split()).replace("``", "")
+    blocks = [f"Config file (TOML): {doc}"]
+    blocks += _struct_help(info, "", "")
+    if rich:
+        from rich.markup import escape
+
+        blocks = [escape(block) for block in blocks]
+    else:
+        blocks = [f"\b\n{block}" for block in blocks]
+    return "\n\n".join([inspect.cleandoc(intro), *blocks])
+
+
+def _struct_help(info: SchemaType, table: str, heading: str) -> list[str]:
+    """One block for ``table``'s own fields, then one per nested table, depth first."""
+    import inspect
+
+    import msgspec
+    import msgspec.inspect as schema
+
+    assert isinstance(info, schema.StructType)
+    comments = _field_comments(info.cls)
+    lines = [heading] if heading else ["Top-level fields:"]
+    nested: list[str] = []
+    for field in info.fields:
+        struct, optional = _struct_of(field.type)
+        if struct is not None:
+            name = f"{table}.{field.name}" if table else field.name
+            if field.required:
+                presence = "required"
+            elif optional:
+                presence = "optional: leave the table out to go without it"
+            else:
+                presence = "optional: every field has a default"
+            summary = inspect.cleandoc(struct.cls.__doc__ or "").split("\n\n")[0]
+            summary = " ".join(summary.split()).replace("``", "")
+            nested += _struct_help(struct, name, f"[{name}] ({presence}): {summary}")
+            continue
+        kind, description = _type_help(field.type)
+        if description:
+            kind = f"{kind}; {description}"
+        if field.required:
+            entry = f"{field.name} (required; {kind})"
+        elif field.default_factory is not msgspec.NODEFAULT:
+            entry = f"{field.name} = {_toml_value(field.default_factory())} ({kind})"
+        else:
+            entry = f"{field.name} = {_toml_value(field.default)} ({kind})"
+        text = comments.get(field.name)
+        lines.append(f"  {entry}" + (f": {text}" if text else ""))
+    return ["\n".join(lines), *nested]
+
+
+def _struct_of(info: SchemaType) -> tuple[StructType | None, bool]:
+    """The StructType in ``info`` (bare, or in a union with None), and whether None is
+    allowed; (None, False) for other types."""
+    import msgspec.inspect as schema
+
+    if isinstance(info, schema.Metadata):
+        return _struct_of(info.type)
+    if isinstance(info, schema.StructType):
+        return info, False
+    if isinstance(info, schema.UnionType):
+        structs = [t for t in info.types if isinstance(t, schema.StructType)]
+        if len(structs) == 1:
+            return structs[0], any(isinstance(t, schema.NoneType) for t in info.types)
+    return None, False
+
+
+def _type_help(info: SchemaType) -> tuple[str, str]:
+    """A short name of the type with its bounds, and its Meta description (or "")."""
+    import msgspec.inspect as schema
+
+    if isinstance(info, schema.Metadata):
+        kind, _ = _type_help(info.type)
+        return kind, str((info.extra_json_schema or {}).get("description", ""))
+    if isinstance(info, schema.FloatType | schema.IntType):
+        bounds = [
+            f"{sign} {bound}"
+            for sign, bound in ((">", info.gt), (">=", info.ge), ("<", info.lt), ("<=", info.le))
+            if bound is not None
+        ]
+        return ", ".join(["float" if isinstance(info, schema.FloatType) else "int", *bounds]), ""
+    if isinstance(info, schema.StrType):
+        if info.min_length is not None and info.max_length is not None:
+            return f"string of {info.min_length} to {info.max_length} characters", ""
+        return "string", ""
+    if isinstance(info, schema.BoolType):
+        return "true or false", ""
+    if isinstance(info, schema.LiteralType):
+        values = [_toml_value(v) for v in info.values]
+        if len(values) <= 2:
+            return " or ".join(values), ""
+        return f"one of {', '.join(values)}", ""
+    if isinstance(info, schema.ListType):
+        item, description = _type_help(info.item_type)
+        return f"list of {item}", description
+    if isinstance(info, schema.UnionType):
+        kinds = [_type_help(t) for t in info.types if not isinstance(t, schema.NoneType)]
+        optional = len(kinds) < len(info.types)
+        kind = " or ".join(k for k, _ in kinds) + (", or left out" if optional else "")
+        return kind, next((d for _, d in kinds if d), "")
+    return type(info).__name__.removesuffix("Type").lower(), ""
+
+
+def _toml_value(value: object) -> str:
+    """A default as it would be written in the TOML file."""
+    import json
+
+    if value is None:
+        return "unset"
+    if isinstance(value, bool | str):
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def _field_comments(cls: type) -> dict[str, str]:
+    """The comment lines right above each field of a Struct's source, joined (none if
+    the source is not available)."""
+    import ast
+    import inspect
+    import textwrap
+
+    try:
+        lines, _ = inspect.getsourcelines(cls)
+        tree = ast.parse(textwrap.dedent("".join(lines)))
+    except (OSError, TypeError, SyntaxError):
+        return {}
+    comments: dict[str, str] = {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    for node in body:
+        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            continue
+        text: list[str] = []
+        row = node.lineno - 2  # the line above, 0-based
+        while row >= 0 and lines[row].lstrip().startswith("#"):
+            text.insert(0, lines[row].strip().lstrip("#").strip())
+            row -= 1
+        if text:
+            comments[node.target.id] = " ".join(text).replace("``", "")
+    return comments
+
+
+@app.command(cls=_GatewayCommand)
 def gateway(
     config: Annotated[
         Path, typer.Option("--config", "-c", help="gateway TOML file (see deploy/gateway.toml)")
@@ -84,14 +331,8 @@ def gateway(
 ) -> None:
     """Run the gateway: check every setpoint, enforce T, send the fallback, log to MCAP.
 
-    The config file holds: plan (the trusted plan file); [engine] vehicle,
-    max_setpoint_age_s, max_clock_skew_s, max_state_age_s, watchdog_guard_s,
-    fallback_policy (brake|project); [engine.params] A, B, T, eps; [log] directory,
-    enabled, stem, rotate_mib, rotate_s, hmac_key_file, queue_limit, process (a log
-    process, or a thread); [zenoh] enabled, mode (peer|client), connect, listen, prefix,
-    encoding (msgpack|json), multicast_scouting; [mavlink] controller, vehicle (pymavlink
-    connection strings), wp_speed and the allowlists; status_interval_s; tick_s;
-    gil_switch_interval_ms. SIGINT/SIGTERM: fallback, flush, exit 0.
+    SIGINT/SIGTERM: fallback, flush, exit 0. A config error names the file and the
+    field, exit status 2. The config file's fields follow (from its schema).
     """
     from roverguard.gateway.service import run
 
@@ -126,8 +367,12 @@ def verify(
 ) -> None:
     """Check a decision log's hash chain: exit 1 at the first broken link."""
     from roverguard.gateway.decision_log import DecisionLogError, verify_chain
+    from roverguard.gateway.service import ConfigError, read_key
 
-    key = key_file.read_bytes().strip() if key_file is not None else None
+    try:
+        key = read_key(key_file, "key file") if key_file is not None else None
+    except ConfigError as error:
+        _usage_error("verify", str(error))
     try:
         broken = verify_chain(paths if len(paths) > 1 else paths[0], hmac_key=key)
     except DecisionLogError as error:
@@ -150,8 +395,13 @@ def audit(
     key_file: Annotated[Path | None, typer.Option("--key-file", help="hash-chain key file")] = None,
 ) -> None:
     """Re-verify every decision of a log without trusting the gateway that wrote it:
-    integrity (MCAP, gaps, hash chain), unsound accepts, fallbacks, T, Table II figures.
-    Exit 1 on an unsound accept, a broken chain or a gap (and on T with --strict)."""
+    integrity (MCAP, gaps, hash chain), the plan, unsound accepts, each accept's inputs,
+    fallbacks, T, Table II figures. Exit 1 on an unsound accept, an accept whose waypoint
+    or relative box is not the recorded state's, a command that is neither the setpoint
+    nor the model's fallback, a fallback that cannot be re-checked, a plan attachment
+    that does not match its /plan record, a broken chain, a gap, or a missing or torn
+    file (and on a breach of T with --strict); 2 for invalid input (no such file, a bad
+    key file, an unwritable --plot path)."""
     from roverguard.gateway.audit import audit_command
     from roverguard.gateway.service import ConfigError, read_key
 
@@ -174,7 +424,11 @@ def demo(
         typer.Option("--time-scale", help="run the worlds this many times faster (model-exact)"),
     ] = 2.0,
     controller: Annotated[
-        str, typer.Option("--controller", help="BB, PD1, PD2, PD3, liveness")
+        str,
+        typer.Option(
+            "--controller",
+            help="BB, PD1, PD2, PD3, liveness, or the reckless overspeed, random",
+        ),
     ] = "PD3",
     vehicle: Annotated[str, typer.Option("--vehicle", help="ideal or bicycle")] = "ideal",
     worlds: Annotated[str, typer.Option("--worlds", help="comma-separated: rect,turns,clover")] = (
@@ -184,18 +438,46 @@ def demo(
 ) -> None:
     """Gateway + simulated vehicles + PD controllers over Zenoh on 127.0.0.1, all three
     worlds at once; then the audit summary and a PNG of the trajectories. Exit 0 only if
-    there was no safety violation."""
+    there was no safety violation and every vehicle and controller ran until the end (a
+    process that dies early fails the demo: its stderr is shown, exit status 1)."""
+    from roverguard.gateway.plan import PlanError
+    from roverguard.gateway.service import ConfigError
+    from roverguard.sim.controllers import CONTROLLER_NAMES
+    from roverguard.sim.vehicles import VEHICLE_KINDS
+    from roverguard.sim.worlds import WORLD_NAMES
+
+    world_names = _choices("demo", "--worlds", worlds, WORLD_NAMES, "world")
+    controller = _choice("demo", "--controller", controller, CONTROLLER_NAMES, "controller")
+    vehicle = _choice("demo", "--vehicle", vehicle, VEHICLE_KINDS, "vehicle")
+    _positive("demo", "--time-scale", time_scale)
+    _positive("demo", "--budget", budget)
+    if out.exists() and not out.is_dir():
+        _usage_error("demo", f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        _usage_error("demo", f"--out {out}: cannot create the directory: {error.strerror}")
+
     from roverguard.sim.demo import run_demo
 
-    result = run_demo(
-        out,
-        worlds=tuple(w.strip() for w in worlds.split(",") if w.strip()),
-        controller=controller,
-        vehicle_kind=vehicle,
-        time_scale=time_scale,
-        budget_s=budget,
-        progress=not quiet,
-    )
+    try:
+        result = run_demo(
+            out,
+            worlds=world_names,
+            controller=controller,
+            vehicle_kind=vehicle,
+            time_scale=time_scale,
+            budget_s=budget,
+            progress=not quiet,
+        )
+    except (ConfigError, PlanError) as error:
+        # The options above are valid one by one; the gateway config the demo generates
+        # from them can still be out of range (e.g. an extreme --time-scale).
+        _usage_error(
+            "demo",
+            f"the options give an unusable gateway config or plan "
+            f"(--time-scale {time_scale:g}, --out {out}): {error}",
+        )
     typer.echo(result.summary)
     for line in _audit_lines(out / "logs"):
         typer.echo(line)
@@ -203,7 +485,9 @@ def demo(
         typer.echo(f"picture: {result.picture}")
     else:
         typer.echo("picture: skipped (install the plot extra: pip install 'roverguard[plot]')")
-    raise typer.Exit(1 if result.violations else 0)
+    for failure in result.failures:
+        typer.echo(f"roverguard demo: FAILED: {failure}", err=True)
+    raise typer.Exit(1 if result.violations or result.failures else 0)
 
 
 def _audit_lines(logs: Path) -> list[str]:
@@ -238,6 +522,7 @@ def plan_check(
         tangent_breaks,
     )
 
+    _model_params("plan check", {"A": A, "B": B, "T": T, "eps": eps})
     try:
         plan = load_plan(file)
     except PlanError as error:
@@ -267,29 +552,66 @@ def plan_check(
     raise typer.Exit(1 if findings else 0)
 
 
+def _model_params(command: str, values: dict[str, float]) -> None:
+    """Validate A, B, T, eps as ``ModelParams``; an error names the option (``--A`` ...)."""
+    import re
+
+    import msgspec
+    from roverguard.schemas.model import ModelParams
+
+    try:
+        msgspec.convert(values, ModelParams)
+    except (msgspec.ValidationError, ValueError) as error:
+        message = str(error)
+        at = re.search(r" - at `\$\.(\w+)`$", message)
+        name = at.group(1) if at else next((n for n in values if f"`{n}`" in message), None)
+        if at is not None:
+            message = message[: at.start()]
+        option = f"--{name} {values[name]!r}" if name in values else "A, B, T, eps"
+        _usage_error(command, f"{option}: {message}")
+
+
 sim_app = typer.Typer(no_args_is_help=True, help="Simulation: the paper's study in-process.")
 app.add_typer(sim_app, name="sim")
 
 
 @sim_app.command("study")
 def sim_study(
-    worlds: Annotated[str, typer.Option(help="comma-separated worlds")] = "rect,turns,clover",
+    worlds: Annotated[
+        str, typer.Option(help="comma-separated worlds: rect, turns, clover")
+    ] = "rect,turns,clover",
     controllers: Annotated[
-        str, typer.Option(help="comma-separated controllers")
+        str,
+        typer.Option(
+            help="comma-separated controllers: BB, PD1, PD2, PD3, liveness, overspeed, random"
+        ),
     ] = "BB,PD1,PD2,PD3,liveness",
-    seeds: Annotated[str, typer.Option(help="comma-separated seeds")] = "1,2,3",
+    seeds: Annotated[str, typer.Option(help="comma-separated integer seeds")] = "1,2,3",
     vehicle: Annotated[str, typer.Option(help="bicycle or ideal")] = "bicycle",
     csv: Annotated[Path | None, typer.Option(help="write the table as CSV here")] = None,
     markdown: Annotated[Path | None, typer.Option(help="write the table as Markdown here")] = None,
 ) -> None:
     """Every world x controller x seed, in-process: the paper's Table II, measured."""
+    from roverguard.sim.controllers import CONTROLLER_NAMES
+    from roverguard.sim.vehicles import VEHICLE_KINDS
+    from roverguard.sim.worlds import WORLD_NAMES
+
+    world_names = _choices("sim study", "--worlds", worlds, WORLD_NAMES, "world")
+    controller_names = _choices(
+        "sim study", "--controllers", controllers, CONTROLLER_NAMES, "controller"
+    )
+    seed_list = _seed_list("sim study", "--seeds", seeds)
+    vehicle = _choice("sim study", "--vehicle", vehicle, VEHICLE_KINDS, "vehicle")
+    _output_file("sim study", "--csv", csv)
+    _output_file("sim study", "--markdown", markdown)
+
     from roverguard.sim.study import study_main
 
     typer.echo(
         study_main(
-            tuple(worlds.split(",")),
-            tuple(controllers.split(",")),
-            tuple(int(s) for s in seeds.split(",")),
+            world_names,
+            controller_names,
+            seed_list,
             vehicle,
             processes=2,
             csv_path=csv,

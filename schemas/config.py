@@ -51,8 +51,9 @@ class LogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # File name stem: <stem>-<UTC start>-<index>.mcap (a plain file name: letters,
     # digits, '.', '_', '-'; no path).
     stem: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_][A-Za-z0-9._-]{0,99}$")] = "roverguard"
-    # Rotate after this many MiB (0 = never) or seconds (0 = never).
+    # Start a new file after this many MiB (0 = never).
     rotate_mib: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e6)] = 256.0
+    # Start a new file after this many seconds (0 = never).
     rotate_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e7)] = 3600.0
     # A file holding the key of the hash chain (HMAC-style BLAKE2b); empty = unkeyed.
     # Keys come from files only, never from this configuration's text.

@@ -14,6 +14,7 @@ import msgspec
 
 SystemId = Annotated[int, msgspec.Meta(ge=1, le=255, description="MAVLink system id")]
 ComponentId = Annotated[int, msgspec.Meta(ge=0, le=255, description="MAVLink component id")]
+SigningLinkId = Annotated[int, msgspec.Meta(ge=0, le=255, description="MAVLink 2 signing link id")]
 PositiveSeconds = Annotated[float, msgspec.Meta(gt=0.0, le=60.0, description="seconds")]
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
 
@@ -71,8 +72,9 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     state_source: Literal["local_position_ned", "odometry"] = "local_position_ned"
     # LOCAL_POSITION_NED is paired with an ATTITUDE at most this old.
     max_attitude_age_s: PositiveSeconds = 0.1
-    # Sensing error bounds written into each StateSample (half-widths, m and m/s).
+    # Position sensing error bound written into each StateSample (half-width, m).
     pos_err_m: NonNegative = 0.0
+    # Speed sensing error bound written into each StateSample (half-width, m/s).
     v_err_mps: NonNegative = 0.0
     # The gateway's HEARTBEAT period on the vehicle link, s.
     heartbeat_period_s: PositiveSeconds = 1.0
@@ -88,10 +90,13 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # frames are dropped and counted (setpoints and motion messages reported to the
     # gateway as malformed, others as rejected inputs).
     controller_signing_key_file: str | None = None
+    # The vehicle link's key file, as controller_signing_key_file above.
     vehicle_signing_key_file: str | None = None
-    # The link ids the gateway signs with (MAVLink signing's link_id, 0-255).
-    controller_signing_link_id: ComponentId = 0
-    vehicle_signing_link_id: ComponentId = 1
+    # The link id the gateway signs with on the controller link (MAVLink signing's
+    # link_id, 0-255).
+    controller_signing_link_id: SigningLinkId = 0
+    # The link id the gateway signs with on the vehicle link.
+    vehicle_signing_link_id: SigningLinkId = 1
 
     def __post_init__(self) -> None:
         for name in ("controller", "vehicle"):

@@ -32,10 +32,11 @@ class ZenohConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # One line ``user:password``: this session's identity for the router's ACL; with
     # mode "router", the accepted identities, one ``user:password`` line each.
     usrpwd_file: str = ""
-    # TLS: the CA that signs the router's (and peers') certificates, and this
-    # session's own certificate and private key (mutual TLS when both are given).
+    # TLS: the CA that signs the router's (and peers') certificates.
     tls_root_ca_file: str = ""
+    # This session's own certificate (mutual TLS when given with tls_key_file).
     tls_cert_file: str = ""
+    # This session's private key (mutual TLS when given with tls_cert_file).
     tls_key_file: str = ""
     # Check that the certificate of the endpoint we connect to names its host.
     tls_verify_name: bool = True

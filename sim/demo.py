@@ -17,6 +17,12 @@ drives full laps in-process).
 Safety violations (exit status 1 if any): entering a goal ball faster than vh, or
 leaving the annulus of the decision in force. Arriving slower than vl is reported apart:
 it is what braking (the fallback) does, and no hazard.
+
+A vehicle or controller process that ends before the demo stops it is a failure of the
+demo (``DemoResult.failures``, exit status 1): the demo stops at once and reports the
+process's exit status and the tail of its stderr. Each process's stderr goes to a file
+(``<out>/processes/<world>-<role>.stderr``), never to a pipe nobody reads, so a chatty
+process cannot block on a full pipe and its last words are kept.
 """
 
 from __future__ import annotations
@@ -44,6 +50,9 @@ from roverguard.sim.worlds import world_path
 from roverguard.sim.zenoh_nodes import Truth, truth_key
 
 DEMO_WORLDS = ("rect", "turns", "clover")
+# How much of a failed process's stderr the demo reports.
+STDERR_TAIL_LINES = 12
+STDERR_TAIL_BYTES = 4096
 
 
 def free_port() -> int:
@@ -70,6 +79,48 @@ def scaled_plan_file(world: str, time_scale: float, out: Path) -> Path:
 
 
 @dataclass
+class Child:
+    """A process of one world (its vehicle or controller), its stderr in a file."""
+
+    role: str
+    process: subprocess.Popen[bytes]
+    stderr_path: Path
+    # Its exit status if it ended before the demo stopped it (a failure), else None.
+    early_exit: int | None = None
+
+    def failure(self, world: str) -> str | None:
+        """What went wrong, with the tail of its stderr; None if it ran until stopped."""
+        if self.early_exit is None:
+            return None
+        code = self.early_exit
+        how = f"was killed by signal {-code}" if code < 0 else f"exited with status {code}"
+        tail = stderr_tail(self.stderr_path)
+        said = f"; its stderr ({self.stderr_path}) ends:\n{tail}" if tail else "; no stderr"
+        return f"{world} {self.role} {how} before the demo stopped it{said}"
+
+
+def stderr_tail(path: Path) -> str:
+    """The last lines of a process's stderr file, indented (empty if none or unreadable)."""
+    try:
+        with path.open("rb") as handle:
+            size = handle.seek(0, 2)
+            handle.seek(max(0, size - STDERR_TAIL_BYTES))
+            data = handle.read()
+    except OSError:
+        return ""
+    lines = data.decode("utf-8", "replace").rstrip().splitlines()[-STDERR_TAIL_LINES:]
+    return "\n".join(f"    {line}" for line in lines)
+
+
+def spawn(args: list[str], role: str, stderr_path: Path) -> Child:
+    """Start a process with its stdout discarded and its stderr written to a file."""
+    stderr_path.parent.mkdir(parents=True, exist_ok=True)
+    with stderr_path.open("wb") as stderr:  # the child keeps its own descriptor
+        process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=stderr)
+    return Child(role=role, process=process, stderr_path=stderr_path)
+
+
+@dataclass
 class WorldRun:
     """One world of the demo: its gateway, processes and ground-truth checks."""
 
@@ -78,7 +129,7 @@ class WorldRun:
     plan: Plan
     service: Service
     port: int
-    processes: list[subprocess.Popen[bytes]] = field(default_factory=list)
+    processes: list[Child] = field(default_factory=list)
     result: RunResult | None = None
     tracker: TruthTracker | None = None
     circle: DecisionCircle | None = None
@@ -167,6 +218,8 @@ class DemoResult:
     picture: Path | None
     summary: str
     violations: int
+    # One message per process that ended before the demo stopped it (see ``Child``).
+    failures: list[str] = field(default_factory=list)
 
 
 def run_demo(
@@ -217,27 +270,21 @@ def run_demo(
                 "--T", str(PAPER_PARAMS.T / c), "--eps", str(PAPER_PARAMS.eps),
             ]  # fmt: skip
             node = [sys.executable, "-m", "roverguard.sim.zenoh_nodes"]
+            stderr_dir = out / "processes"
             run.processes.append(
-                subprocess.Popen(
-                    [
-                        *node,
-                        "vehicle",
-                        *common,
-                        "--kind",
-                        vehicle_kind,
-                        "--sensor-period",
-                        str(0.02 / c),
-                    ],
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.PIPE,
+                spawn(
+                    [*node, "vehicle", *common, "--kind", vehicle_kind,
+                     "--sensor-period", str(0.02 / c)],
+                    "vehicle",
+                    stderr_dir / f"{world}-vehicle.stderr",
                 )
-            )
+            )  # fmt: skip
             run.processes.append(
-                subprocess.Popen(
+                spawn(
                     [*node, "controller", *common, "--controller", controller,
                      "--control-period", str(0.05 / c)],
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.PIPE,
+                    "controller",
+                    stderr_dir / f"{world}-controller.stderr",
                 )
             )  # fmt: skip
         started = time.monotonic_ns()
@@ -246,22 +293,36 @@ def run_demo(
         _watch(runs, budget_s, progress)
     finally:
         for run in runs:
-            for process in run.processes:
-                if process.poll() is None:
-                    process.terminate()
-            for process in run.processes:
+            for child in run.processes:
+                child.early_exit = child.process.poll()
+                if child.early_exit is None:
+                    child.process.terminate()
+            for child in run.processes:
                 try:
-                    process.wait(timeout=5)
+                    child.process.wait(timeout=5)
                 except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait()
+                    child.process.kill()
+                    child.process.wait()
             run.service.close()
         for session in sessions:
             session.close()  # type: ignore[no-untyped-call]
     picture = _picture(runs, out / "demo.png")
     summary, violations = _summary(runs, c)
-    (out / "summary.txt").write_text(summary)
-    return DemoResult(runs=runs, out=out, picture=picture, summary=summary, violations=violations)
+    failures = [
+        message
+        for run in runs
+        for child in run.processes
+        if (message := child.failure(run.world)) is not None
+    ]
+    (out / "summary.txt").write_text("\n".join([summary, *failures]) + "\n")
+    return DemoResult(
+        runs=runs,
+        out=out,
+        picture=picture,
+        summary=summary,
+        violations=violations,
+        failures=failures,
+    )
 
 
 def _watch(runs: list[WorldRun], budget_s: float, progress: bool) -> None:
@@ -291,6 +352,8 @@ def _watch(runs: list[WorldRun], budget_s: float, progress: bool) -> None:
                 )
             if all(run.finished_ns is not None for run in runs):
                 break
+            if any(child.process.poll() is not None for run in runs for child in run.processes):
+                break  # a vehicle or controller died: the demo has failed (run_demo reports it)
             time.sleep(0.2)
 
 
@@ -315,6 +378,14 @@ def _summary(runs: list[WorldRun], time_scale: float) -> tuple[str, int]:
             f"{result.annulus_violations:7d} {run.underspeed:8d}"
         )
     lines.append(f"safety violations: {violations}")
+    failed = [
+        f"{run.world} {child.role}"
+        for run in runs
+        for child in run.processes
+        if child.early_exit is not None
+    ]
+    if failed:
+        lines.append(f"processes that ended early (demo FAILED): {', '.join(failed)}")
     return "\n".join(lines), violations
 
 
@@ -343,6 +414,7 @@ def _picture(runs: list[WorldRun], path: Path) -> Path | None:
                     Wedge(band.centre, band.outer_radius, lo, hi,
                           width=band.outer_radius - band.inner_radius, color="0.8")
                 )  # fmt: skip
+        plotted = False
         for source, colour in (
             ("accepted", "tab:green"),
             ("fallback", "tab:red"),
@@ -352,11 +424,12 @@ def _picture(runs: list[WorldRun], path: Path) -> Path | None:
             if points:
                 east, north = zip(*points, strict=True)
                 axis.scatter(east, north, s=1, color=colour, label=source, zorder=3)
+                plotted = True
         wps = list(run.plan.waypoints.values())
         axis.scatter([w.east for w in wps], [w.north for w in wps], s=8, color="k", marker="x")
         axis.set_title(f"{run.world}: trajectory over the annuli")
         axis.set_aspect("equal")
-        if run.trajectory:
+        if plotted:
             axis.legend(loc="upper right", markerscale=6)
     figure.tight_layout()
     figure.savefig(path, dpi=90)
