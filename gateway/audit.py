@@ -1232,14 +1232,43 @@ def _relative_box(plan: Any, sample: _Sample, waypoint_id: str) -> RelativeBox |
         return None
 
 
-def _check_accepted_inputs(
-    d: _Decision, waypoint: str, in_force: _PlanInForce, findings: _Findings, file: str
+def _decision_box(
+    plan: Any, d: _Decision, waypoint_id: str, history: Sequence[tuple[int, float]]
+) -> RelativeBox | None:
+    """The box the engine checks a decision on: the state's relative box, aged for the
+    motion since it was measured (gateway/engine.py ``aged_box``; ``history``: the
+    (decided_mono_ns, |k|) of the decisions before this one)."""
+    from roverguard.gateway.engine import aged_box, curvature_bound, state_age_ns
+    from roverguard.schemas.model import ModelParams
+
+    if d.state is None or d.state_received_mono_ns is None:
+        return None
+    base = _relative_box(plan, d.state, waypoint_id)
+    if base is None:
+        return None
+    age_ns = state_age_ns(
+        d.decided_mono_ns, d.decided_wall_ns, d.state_received_mono_ns, d.state.stamp_ns
+    )
+    kappa = curvature_bound(history, d.decided_mono_ns - age_ns, d.params.eps)
+    p = d.params
+    params = ModelParams(A=p.A, B=p.B, T=p.T, eps=p.eps)
+    return aged_box(base, params, age_ns / 1e9, kappa)
+
+
+def _check_setpoint_inputs(
+    d: _Decision,
+    waypoint: str,
+    in_force: _PlanInForce,
+    history: Sequence[tuple[int, float]],
+    findings: _Findings,
+    file: str,
 ) -> None:
-    """An accepted setpoint's monitor inputs are the engine's own for the recorded state:
+    """A checked setpoint's monitor inputs are the engine's own for the recorded state:
     the waypoint it names is the current one or a successor in the plan in force, and the
-    recorded relative box is the one ``relative_box`` builds from the state (bit for bit:
-    the same code on the same floats). Re-verifying the verdict on the recorded box alone
-    would trust the gateway's frame transform; this does not. Without the plan (see the
+    recorded relative box is the one the engine builds from the state, aged for the time
+    since its measurement at the curvatures in force since (bit for bit: the same code on
+    the same floats). Re-verifying the verdict on the recorded box alone would trust the
+    gateway's frame transform and its age bound; this does not. Without the plan (see the
     "plan" findings) there is nothing to recompute against."""
     plan = in_force.plan
     if plan is None:
@@ -1249,7 +1278,7 @@ def _check_accepted_inputs(
         findings.add(
             "input-mismatch",
             file,
-            f"decision {d.seq}: accepted a setpoint for waypoint {waypoint!r}, which is "
+            f"decision {d.seq}: checked a setpoint for waypoint {waypoint!r}, which is "
             f"neither the current one {d.current_waypoint!r} nor a successor in plan "
             f"{plan.name!r}",
             d.seq,
@@ -1259,17 +1288,17 @@ def _check_accepted_inputs(
         findings.add(
             "input-mismatch",
             file,
-            f"decision {d.seq}: accepted without a recorded state and relative box",
+            f"decision {d.seq}: checked without a recorded state and relative box",
             d.seq,
         )
         return
-    expected = _relative_box(plan, d.state, waypoint)
+    expected = _decision_box(plan, d, waypoint, history)
     if expected != d.relative:
         findings.add(
             "input-mismatch",
             file,
             f"decision {d.seq}: the monitor was run on the relative box {d.relative}, but "
-            f"the recorded state and waypoint {waypoint!r} give {expected}",
+            f"the recorded state, its age and waypoint {waypoint!r} give {expected}",
             d.seq,
         )
 
@@ -1313,11 +1342,18 @@ def _check_commands(
         bad.add(i)
         findings.add("command-mismatch", file, f"decision {d.seq}: {why}", d.seq)
 
+    history: list[tuple[int, float]] = []  # (decided_mono_ns, |k|) of the decisions so far
     for i, d in enumerate(decisions):
+        if i > 0:
+            previous = decisions[i - 1].command
+            if previous is not None:
+                history.append((decisions[i - 1].decided_mono_ns, abs(previous.k)))
         cmd = d.command
         if cmd is None:
             mismatch(i, d, "no command was recorded for this decision")
             continue
+        if d.setpoint is not None and d.relative is not None:
+            _check_setpoint_inputs(d, d.setpoint.waypoint, plans[i], history, findings, file)
         if d.outcome == "accepted":
             accepted_checked += 1
             s = d.setpoint
@@ -1330,7 +1366,13 @@ def _check_commands(
                 )
             if s is not None:
                 last_k = s.k
-                _check_accepted_inputs(d, s.waypoint, plans[i], findings, file)
+                if d.relative is None:
+                    findings.add(
+                        "input-mismatch",
+                        file,
+                        f"decision {d.seq}: accepted without a recorded relative box",
+                        d.seq,
+                    )
             continue
         by_reason[cmd.reason] = by_reason.get(cmd.reason, 0) + 1
         p = d.params
@@ -1348,7 +1390,7 @@ def _check_commands(
                 in_force = plans[i]
                 cause, why = in_force.cause, in_force.why
                 if relative is None and in_force.plan is not None:
-                    relative = _relative_box(in_force.plan, d.state, d.current_waypoint)
+                    relative = _decision_box(in_force.plan, d, d.current_waypoint, history)
                     cause = "unknown-waypoint"
                     why = (
                         f"waypoint {d.current_waypoint!r} is not in the plan in force "

@@ -37,11 +37,14 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, Protocol
 
 import msgspec
 from roverguard.gateway.admissible import project
+from roverguard.gateway.arith import up
 from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import fallback_acceleration, steering_curvature
 from roverguard.gateway.monitor import (
@@ -56,7 +59,7 @@ from roverguard.gateway.monitor import (
 from roverguard.gateway.plan import Plan
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
-from roverguard.schemas.model import RelativeWaypoint, Verdict
+from roverguard.schemas.model import ModelParams, RelativeWaypoint, Verdict
 from roverguard.schemas.records import DecisionKind, DecisionRecord, RelativeBox, StateRecord
 
 # Relative error bound of the frame transform (two subtractions, one rotation with
@@ -94,6 +97,52 @@ def relative_box(plan: Plan, sample: SensedPose, waypoint_id: str) -> RelativeBo
     spread = abs(wp.east - sample.east) + abs(wp.north - sample.north)
     dxy = spread * FRAME_REL_ERROR + FRAME_ABS_ERROR + sample.pos_err
     return RelativeBox(x=x, y=y, vl=wp.vl, vh=wp.vh, v=sample.v, dxy=dxy, dv=sample.v_err)
+
+
+def aged_box(relative: RelativeBox, params: ModelParams, age_s: float, kappa: float) -> RelativeBox:
+    """``relative`` (measured ``age_s`` ago) widened to hold the state now (MODEL.md,
+    Plant: the robot drives at most S = v_hi age + A age^2/2 along arcs of curvature at
+    most ``kappa``): the waypoint moves by at most S (the robot's displacement) plus
+    r kappa S (the heading's turn, r = its distance), and the speed by at most max(A, B)
+    age. Every step rounds up, so the box holds the real-valued bound."""
+    if age_s <= 0.0:
+        return msgspec.structs.replace(relative, age_s=0.0, kappa=kappa)
+    v_high = up(relative.v + relative.dv)
+    driven = up(up(v_high * age_s) + up(up(0.5 * params.A * age_s) * age_s))
+    distance = up(up(abs(relative.x) + abs(relative.y)) + up(2.0 * relative.dxy))
+    moved = up(driven + up(up(distance * kappa) * driven))
+    return msgspec.structs.replace(
+        relative,
+        dxy=up(relative.dxy + moved),
+        dv=up(relative.dv + up(max(params.A, params.B) * age_s)),
+        age_s=age_s,
+        kappa=kappa,
+    )
+
+
+def state_age_ns(
+    decided_mono_ns: int, decided_wall_ns: int, received_mono_ns: int, stamp_ns: int
+) -> int:
+    """How old a state is at a decision: since its receipt, or since its measurement by
+    its own stamp (the trusted sensing's clock), whichever is longer."""
+    return max(0, decided_mono_ns - received_mono_ns, decided_wall_ns - stamp_ns)
+
+
+def curvature_bound(history: Sequence[tuple[int, float]], since_ns: int, eps: float) -> float:
+    """The largest |k| in force at any time from ``since_ns`` on: the decision in force
+    then and every later one (``history``: (decided_mono_ns, |k|), in time order). With
+    no decision in force then, 1/eps: the largest curvature Ann admits."""
+    bound = 0.0
+    in_force_then = False
+    for decided_ns, magnitude in reversed(history):
+        if magnitude > bound:
+            bound = magnitude
+        if decided_ns <= since_ns:
+            in_force_then = True
+            break
+    if not in_force_then:
+        bound = max(bound, 1.0 / eps)
+    return bound
 
 
 def xy_boxes(relative: RelativeBox) -> tuple[Box, Box]:
@@ -215,6 +264,13 @@ class Engine:
         self._state_seq = 0
         self._command_seq = 0
         self._state: EngineState = "waiting"
+        # (decided_mono_ns, |k|) of recent decisions: the curvatures the robot may have
+        # driven since a state was measured (curvature_bound). Kept for as long as a state
+        # can be fresh, plus the decision in force before that.
+        self._k_history: deque[tuple[int, float]] = deque()
+        self._k_horizon_ns = round(
+            (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
+        )
         self.counters = Counters()
         self._T_ns = round(self.params.T * 1e9)
         self._watchdog_ns = round((self.params.T - config.watchdog_guard_s) * 1e9)
@@ -325,7 +381,7 @@ class Engine:
             return self._reject(now, kind="setpoint", reasons=(reason,), setpoint=setpoint)
         sensed = self._sensed
         assert sensed is not None  # _screen guarantees a fresh state
-        relative = self._relative(sensed.sample, setpoint.waypoint)
+        relative = self._decision_relative(sensed, setpoint.waypoint, now)
         check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, setpoint.a))
         verdict = check.verdict
         if not verdict.ok:
@@ -441,6 +497,14 @@ class Engine:
     def _relative(self, sample: StateSample, waypoint_id: str) -> RelativeBox:
         return relative_box(self.plan, sample, waypoint_id)
 
+    def _decision_relative(self, sensed: _Sensed, waypoint_id: str, now: Clock) -> RelativeBox:
+        """The relative box a decision at ``now`` is checked on: the sample's, widened for
+        the motion since it was measured (aged_box)."""
+        sample = sensed.sample
+        age_ns = state_age_ns(now.mono_ns, now.wall_ns, sensed.received.mono_ns, sample.stamp_ns)
+        kappa = curvature_bound(self._k_history, now.mono_ns - age_ns, self.params.eps)
+        return aged_box(self._relative(sample, waypoint_id), self.params, age_ns / 1e9, kappa)
+
     def _ctrl_boxes(self, relative: RelativeBox, k: float, a: float) -> dict[str, Box]:
         x_box, y_box = xy_boxes(relative)
         return {
@@ -459,15 +523,21 @@ class Engine:
         return boxes
 
     def _advance(self, sample: StateSample, in_force: _InForce | None) -> str | None:
-        """Plan progress: the target is reached when within eps (MODEL.md, goal ball)."""
+        """Plan progress: the target is reached when the robot is certainly within eps
+        of it (MODEL.md, goal ball): for every position the sensing error allows, with
+        the distance rounded up -- advancing early would drop the target's speed limit
+        before the robot is in its ball."""
         eps = self.params.eps
+        eps_squared = math.nextafter(eps * eps, -math.inf)
+        err = sample.pos_err
         targets = [self._current]
         if in_force is not None and in_force.waypoint != self._current:
             targets.append(in_force.waypoint)  # a successor the controller already heads for
         for target in targets:
             wp = self.plan.waypoint(target)
-            de, dn = wp.east - sample.east, wp.north - sample.north
-            if de * de + dn * dn <= eps * eps:
+            de = up(up(abs(wp.east - sample.east)) + err)
+            dn = up(up(abs(wp.north - sample.north)) + err)
+            if up(up(de * de) + up(dn * dn)) <= eps_squared:
                 successors = self.plan.successors(target)
                 if not successors:
                     return None
@@ -520,16 +590,22 @@ class Engine:
         sensed = self._sensed
         state_fresh = sensed is not None and self._state_fresh(sensed, now)
         target = self._current
+        # Only a setpoint that passed the screening rules and failed the monitor (it
+        # comes with the box it was checked on) may be projected: a stale, replayed,
+        # out-of-plan or another vehicle's setpoint must not steer the fallback.
+        monitored = setpoint is not None and relative is not None
         if sensed is not None and relative is None:
-            relative = self._relative(sensed.sample, target)
+            relative = self._decision_relative(sensed, target, now)
         elif relative is not None and setpoint is not None:
             target = setpoint.waypoint
 
         if (
             self.config.fallback_policy == "project"
+            and monitored
             and setpoint is not None
             and relative is not None
             and state_fresh
+            and self._state != "stopped"
         ):
             projected = self._projected(relative, setpoint)
             if projected is not None:
@@ -610,6 +686,11 @@ class Engine:
         self._command_seq += 1
         self._seq += 1
         self._last_decision_mono = now.mono_ns
+        history = self._k_history
+        history.append((now.mono_ns, abs(k)))
+        horizon = now.mono_ns - self._k_horizon_ns
+        while len(history) > 1 and history[1][0] <= horizon:
+            history.popleft()  # the next one was already in force at the horizon
         self._in_force = _InForce(self._seq, waypoint, k, a, now.mono_ns)
         self.counters.decisions += 1
         return Command(

@@ -23,7 +23,10 @@ class RelativeBox(msgspec.Struct, frozen=True):
     """The waypoint in the robot frame (MODEL.md) with the half-widths of its box.
 
     The box covers the rounding of the frame transform and the sensing error bounds:
-    the monitor accepts only if the formula holds on the whole box.
+    the monitor accepts only if the formula holds on the whole box. For a decision it
+    also covers how far the robot may have moved since the state was measured
+    (``age_s``, at curvatures up to ``kappa``; gateway/engine.py ``aged_box``): the
+    monitor is evaluated at the current state (MODEL.md), and the sample is older.
     """
 
     x: float
@@ -33,6 +36,8 @@ class RelativeBox(msgspec.Struct, frozen=True):
     v: float
     dxy: float = 0.0
     dv: float = 0.0
+    age_s: float = 0.0
+    kappa: float = 0.0
 
 
 class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):

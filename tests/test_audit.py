@@ -27,7 +27,7 @@ from roverguard.gateway.audit import (
     relative_bounds,
 )
 from roverguard.gateway.cli import app
-from roverguard.gateway.decision_log import DecisionLogWriter, verify_chain
+from roverguard.gateway.decision_log import DecisionLogWriter, open_log, verify_chain
 from roverguard.gateway.engine import Clock, Engine
 from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import ANNULUS, CTRL_MONITOR, steering_curvature
@@ -73,6 +73,7 @@ def simulate(
     swap_at: int | None = None,
     attach_swapped: bool = False,
     swap_content: bool = False,
+    setpoint_delay_ms: int = 0,
 ) -> list[Path]:
     """Drive the real engine along Rect at 50 Hz: state, then a setpoint, every 20 ms.
     ``silent=(a, b)``: no setpoints and no watchdog from step a to b (a T breach).
@@ -125,6 +126,7 @@ def simulate(
             transport="test",
         )
         quiet = silent is not None and silent[0] <= step < silent[1]
+        clock.ns += setpoint_delay_ms * MS  # the setpoint is checked on an older state
         if not quiet:
             wp = plan.waypoint(engine.current_waypoint)
             x, y = relative_waypoint(east, north, psi, wp.east, wp.north)
@@ -154,7 +156,7 @@ def simulate(
             north += (math.cos(psi) - math.cos(psi + th)) / k
         psi += th
         v = max(0.0, v + a * dt)
-        clock.ns += 20 * MS
+        clock.ns += (20 - setpoint_delay_ms) * MS
     gateway.shutdown()
     return writer.paths
 
@@ -652,8 +654,38 @@ def test_an_accept_on_a_box_that_is_not_the_states_fails(
     run = report.runs[0]
     assert run.chain.status == "intact" and not _findings(run, "unsound-accept")
     mismatches = _findings(run, "input-mismatch")
-    assert mismatches and "the recorded state and waypoint" in mismatches[0]
+    assert mismatches and "the recorded state, its age and waypoint" in mismatches[0]
     assert report.exit_code == 1
+
+
+def test_the_audit_recomputes_the_state_age_widening(tmp_path: Path) -> None:
+    """Setpoints checked 7 ms after their state: the engine widens each box for the
+    motion since (aged_box); the audit recomputes that from the recorded stamps and the
+    decisions' curvatures, bit for bit, for accepts and fallbacks alike."""
+    paths = simulate(tmp_path / "s", steps=120, setpoint_delay_ms=7)
+    report = run_audit(paths)
+    run = report.runs[0]
+    assert report.exit_code == 0, run.findings
+    decisions = [
+        e.envelope.record
+        for e in open_log(paths[0], {"/decision": DecisionRecord})
+        if e.topic == "/decision"
+    ]
+    aged = [d.relative for d in decisions if d.relative is not None and d.relative.age_s > 0]
+    assert aged and all(r.age_s == 0.007 for r in aged)
+
+
+def test_an_accept_on_a_box_not_widened_for_the_state_age_fails(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def unaged(self: Engine, sensed: object, waypoint_id: str, now: Clock) -> RelativeBox:
+        return self._relative(sensed.sample, waypoint_id)  # type: ignore[attr-defined]
+
+    monkeypatch.setattr(Engine, "_decision_relative", unaged)
+    paths = simulate(tmp_path / "s", steps=60, setpoint_delay_ms=7)
+    run = run_audit(paths).runs[0]
+    mismatches = _findings(run, "input-mismatch")
+    assert mismatches and "age_s=0.007" in mismatches[0]
 
 
 # ------------------------------------------------------------------ --plot errors

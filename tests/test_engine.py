@@ -32,6 +32,13 @@ class Rig:
     def now(self) -> Clock:
         return Clock(self.mono, self.wall)
 
+    def engine_age_s(self) -> float:
+        """The age of the engine's newest state now (as the engine computes it)."""
+        sensed = self.engine._sensed
+        assert sensed is not None
+        age_ns = max(self.mono - sensed.received.mono_ns, self.wall - sensed.sample.stamp_ns, 0)
+        return age_ns / 1e9
+
     def advance(self, ms: float) -> None:
         self.mono += round(ms * MS)
         self.wall += round(ms * MS)
@@ -317,3 +324,44 @@ def test_plant_monitor_point_clauses_are_decided_exactly_on_boxes() -> None:
     boxes = {"x": (84.8, 84.80000001), "y": (-1e-9, 1e-9), "v": (0.0, 0.0), "k": (0.0, 0.0),
              "a": (0.0, 0.0), "vl": (0.0, 0.0), "vh": (18.0, 18.0), "t": (0.015, 0.015)}  # fmt: skip
     assert check_plant_box(PARAMS, boxes).ok
+
+
+@pytest.mark.parametrize(
+    "case", ["other vehicle", "stale", "out-of-order", "out-of-plan", "after shutdown"]
+)
+def test_project_policy_never_projects_a_screened_out_setpoint(case: str) -> None:
+    """Only a setpoint that passed the screening rules and failed the monitor may be
+    projected; any other is answered by braking (found in review: a replayed setpoint's
+    a was commanded, and after shutdown the engine kept sending accelerations)."""
+    rig = Rig(fallback_policy="project")
+    rig.state(0.0, 0.0, v=2.0)
+    if case == "other vehicle":
+        out = rig.setpoint(k=0.0, a=0.7, vehicle="r2")
+    elif case == "stale":
+        out = rig.setpoint(k=0.0, a=0.7, stamp_offset_ms=-500)
+    elif case == "out-of-order":
+        assert rig.setpoint(k=0.0, a=0.3, stamp_offset_ms=1).record.outcome == "accepted"
+        rig.state(0.0, 0.0, v=2.0)
+        out = rig.setpoint(k=0.0, a=0.9, stamp_offset_ms=-1)
+    elif case == "out-of-plan":
+        out = rig.setpoint(k=0.0, a=0.7, waypoint="c")
+    else:
+        rig.engine.on_shutdown(rig.now())
+        out = rig.setpoint(k=0.0, a=0.7)
+    assert out.record.outcome == "rejected"
+    assert out.command is not None and out.command.source == "fallback"
+    assert out.command.reason != "projected" and out.command.a < 0.0
+
+
+def test_plan_advances_only_when_certainly_inside_the_goal_ball() -> None:
+    """Within eps for every position the sensing error allows (found in review: the
+    float test advanced at exact distances just beyond eps, and ignored pos_err)."""
+    rig = Rig()
+    assert rig.engine.current_waypoint == "b"  # at (20, 0); eps = 1
+    assert rig.state(19.1, 0.0, pos_err=0.2).advanced is False  # 0.9 + 0.2 > 1
+    assert rig.engine.current_waypoint == "b"
+    # Rounded to nearest this is inside; exactly, 1.8e-17 m^2 outside.
+    de, dn = -0.878031170352322, 0.4786034516065797
+    assert de * de + dn * dn <= 1.0
+    assert rig.state(20.0 + de, dn).advanced is False
+    assert rig.state(19.1, 0.0).advanced is True  # 0.9 with exact sensing: inside
