@@ -18,18 +18,21 @@ Rules, in the order they are applied to a setpoint (any failure rejects it):
    ``state-stale``
 6. the waypoint it names is neither the current target nor a successor in the plan -> ``out-of-plan``
 7. the controller monitor, Feas and Go at the sensed speed, on the box of the relative
-   waypoint (frame rounding and sensing error included), is not certainly true -> ``monitor``
+   waypoint (frame rounding and sensing error included, and widened for the motion the
+   plant allows since the state was measured: ``aged_box``), is not certainly true
+   -> ``monitor``
 8. else: accepted, forwarded unchanged.
 
 A rejected setpoint is replaced by the fallback (policy ``brake``: MODEL.md "Fallback",
 a = max(-B, -v/T), steering k* = 2y/(x^2+y^2) toward the waypoint when k* keeps Ann on
-the whole box, else the last accepted k; policy ``project``: the admissible a nearest
-the proposal, with the proposed k, if Feas holds for it and the full monitor then
-accepts -- else ``brake``). Every command is valid for T from its decision.
+the whole box, else the last accepted k; policy ``project``, for a setpoint that passed
+rules 1-6 and failed only the monitor: the admissible a nearest the proposal, with the
+proposed k, if Feas holds for it and the full monitor then accepts -- else ``brake``).
+Every command is valid for T from its decision.
 
 State samples run the plant monitor against the decision in force and advance the plan
-when the target is within eps (at a branch: the successor the controller named last,
-else the first). The watchdog (tick) issues a fallback when no decision was made for
+when the target is certainly within eps (sensing error and rounding included; at a
+branch: the successor the controller named last, else the first). The watchdog (tick) issues a fallback when no decision was made for
 T minus ``watchdog_guard_s``: the model assumes a decision at least every T.
 """
 
