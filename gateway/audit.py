@@ -1331,6 +1331,7 @@ def _check_commands(
     from roverguard.schemas.model import ModelParams
 
     max_state_age = engine_config.get("max_state_age_s")
+    max_skew = engine_config.get("max_clock_skew_s")
     last_k = 0.0
     accepted_checked = fallback_checked = unchecked = 0
     by_reason: dict[str, int] = {}
@@ -1381,8 +1382,17 @@ def _check_commands(
             candidates.append(("brake-blind", 0.0, -p.B))
         else:
             stale: bool | None = None
-            if isinstance(max_state_age, int | float) and d.state_received_mono_ns is not None:
-                stale = d.decided_mono_ns - d.state_received_mono_ns > max_state_age * 1e9
+            if (
+                isinstance(max_state_age, int | float)
+                and isinstance(max_skew, int | float)
+                and d.state_received_mono_ns is not None
+            ):
+                # The engine's rule (Engine._state_fresh): received too long ago, or
+                # measured (by its own stamp) longer ago than that plus the skew bound.
+                stale = (
+                    d.decided_mono_ns - d.state_received_mono_ns > max_state_age * 1e9
+                    or d.decided_wall_ns - d.state.stamp_ns > (max_state_age + max_skew) * 1e9
+                )
             if stale is not False:
                 candidates.append(("brake-stale", last_k, -p.B))
             if stale is not True:

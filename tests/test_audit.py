@@ -74,6 +74,8 @@ def simulate(
     attach_swapped: bool = False,
     swap_content: bool = False,
     setpoint_delay_ms: int = 0,
+    state_stamp_lag_ms: int = 0,
+    north0: float = 0.0,
 ) -> list[Path]:
     """Drive the real engine along Rect at 50 Hz: state, then a setpoint, every 20 ms.
     ``silent=(a, b)``: no setpoints and no watchdog from step a to b (a T breach).
@@ -99,7 +101,7 @@ def simulate(
     clock = FakeClock()
     gateway = Gateway(engine, log=writer, clock=clock)
     gateway.log_plan(plan_record(plan, PLAN, PLAN.read_bytes()))
-    east, north, psi, v = 30.0, 0.0, 0.0, 0.0
+    east, north, psi, v = 30.0, north0, 0.0, 0.0
     k, a = 0.0, 0.0
     dt = 0.02
     for step in range(steps):
@@ -117,7 +119,7 @@ def simulate(
             StateSample(
                 vehicle=vehicle,
                 seq=step,
-                stamp_ns=clock().wall_ns,
+                stamp_ns=clock().wall_ns - state_stamp_lag_ms * MS,
                 east=east,
                 north=north,
                 psi=psi,
@@ -686,6 +688,20 @@ def test_an_accept_on_a_box_not_widened_for_the_state_age_fails(
     run = run_audit(paths).runs[0]
     mismatches = _findings(run, "input-mismatch")
     assert mismatches and "age_s=0.007" in mismatches[0]
+
+
+def test_states_measured_too_long_ago_brake_stale_and_the_audit_agrees(tmp_path: Path) -> None:
+    """Each state arrives at once but was measured 75 ms before (its own stamp), beyond
+    max_state_age + the skew bound (70 ms): the engine brakes at B ("brake-stale"), and
+    the audit must judge staleness by the same rule, not by the receipt time alone."""
+    # 0.4 m off the path: steering toward the waypoint (brake-steer) would differ from
+    # brake-stale's held k = 0, so a wrong staleness rule shows as a mismatch.
+    paths = simulate(tmp_path / "s", steps=40, state_stamp_lag_ms=75, north0=0.4)
+    report = run_audit(paths)
+    run = report.runs[0]
+    assert report.exit_code == 0, run.findings
+    assert run.commands.by_reason.get("brake-stale", 0) >= 30
+    assert run.commands.mismatches == 0
 
 
 # ------------------------------------------------------------------ --plot errors
