@@ -42,10 +42,10 @@ which), must be on ``allowed_custom_modes`` (default: Rover HOLD and GUIDED, PX4
 and HOLD -- what MAVSDK's offboard start / stop ask for).
 
 Gateway -> vehicle: ``send_command`` turns every command (accepted or fallback) into
-SET_POSITION_TARGET_LOCAL_NED, velocity + yaw rate (mask 1511), target = the vehicle's
-system id: forward speed ``command.v_target``, yaw rate ``-k v_target`` (clockwise). In
-MAV_FRAME_BODY_NED by default, since ArduPilot Rover reads a negative vx as reverse in
-every frame; ``command_frame = "local_ned"`` sends the velocity along the sensed heading.
+SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_BODY_NED, velocity (vz = 0) + yaw rate (mask
+1479), target = the vehicle's system id: forward speed ``min(command.v_target,
+wp_speed)``, yaw rate ``-k`` times that speed (clockwise); adapters/mavlink_mapping.py
+says why.
 Accepted setpoints are re-encoded this way too, never forwarded as received, so what
 reaches the vehicle is exactly the checked (k, a). The command's ``time_boot_ms`` is the
 bridge's clock, except for a decision that answers a MAVLink setpoint: then the command
@@ -442,6 +442,7 @@ class MavlinkBridge:
         self._vehicle_counters = _Counters()
         self._vehicle_system_id: int | None = config.vehicle_system_id
         self._vehicle_autopilot: int | None = None
+        self._vehicle_custom_mode: int | None = None
         self._attitude: tuple[float, int] | None = None  # (yaw, receipt monotonic ns)
         self._setpoint_seq = 0
         # (seq of the Setpoint being decided, its message's time_boot_ms) while
@@ -451,7 +452,9 @@ class MavlinkBridge:
         self._started_ns = time.monotonic_ns()
         self._next_heartbeat_ns = 0
         self._gateway_mav: Any = None  # encoder for our own frames on the vehicle link
-        self._policy_cache: tuple[tuple[int | None, bool], RoutePolicy] | None = None
+        self._policy_cache: tuple[tuple[int | None, bool, bool, int | None], RoutePolicy] | None = (
+            None
+        )
         self.decisions = 0
 
     # -- Adapter ---------------------------------------------------------------------------
@@ -508,12 +511,7 @@ class MavlinkBridge:
         if target is None or self._gateway_mav is None:
             self._count(self._vehicle_counters, "unsent")
             return
-        yaw: float | None = None
-        if self.config.command_frame == "local_ned" and self._port is not None:
-            state = self._port.latest_state()
-            if state is not None:
-                yaw = math.pi / 2.0 - state.psi
-        sp = velocity_setpoint(command, self.config.command_frame, yaw)
+        sp = velocity_setpoint(command, self.config.wp_speed)
         # The command echoes the setpoint's time_boot_ms so the vehicle side can correlate.
         answering = self._answering
         if answering is not None and command.setpoint_seq == answering[0]:
@@ -523,7 +521,7 @@ class MavlinkBridge:
         payload = _SPTL.unpacker.pack(
             boot_ms,
             *(0.0, 0.0, 0.0),  # x, y, z: ignored (type mask)
-            *(sp.vx, sp.vy, 0.0),
+            *(sp.vx, sp.vy, 0.0),  # vz = 0, used (PX4 drops a partly ignored velocity)
             *(0.0, 0.0, 0.0),  # accelerations: ignored
             0.0,  # yaw: ignored
             sp.yaw_rate,
@@ -699,6 +697,7 @@ class MavlinkBridge:
             return
         if name == "HEARTBEAT":
             self._vehicle_autopilot = int(msg.autopilot)
+            self._vehicle_custom_mode = int(msg.custom_mode)
         elif name == "ATTITUDE":
             self._attitude = (float(msg.yaw), time.monotonic_ns())
         elif name == "LOCAL_POSITION_NED" and self.config.state_source == "local_position_ned":
@@ -756,7 +755,12 @@ class MavlinkBridge:
     def _policy(self) -> RoutePolicy:
         """The routing policy, rebuilt only when what it depends on changes (the
         vehicle's system id and autopilot are learned from its HEARTBEAT)."""
-        key = (self._vehicle_system_id, self._vehicle_autopilot == MAV_AUTOPILOT_PX4)
+        key = (
+            self._vehicle_system_id,
+            self._vehicle_autopilot == MAV_AUTOPILOT_PX4,
+            self._vehicle_autopilot is not None,
+            self._vehicle_custom_mode,
+        )
         cached = self._policy_cache
         if cached is not None and cached[0] == key:
             return cached[1]
@@ -768,6 +772,8 @@ class MavlinkBridge:
             relay_extra=frozenset(cfg.relay_extra),
             controller_component_ids=frozenset(cfg.controller_component_ids),
             px4_modes=key[1],
+            autopilot_known=key[2],
+            vehicle_custom_mode=key[3],
         )
         self._policy_cache = (key, policy)
         return policy

@@ -48,15 +48,20 @@ vz is ignored (a ground vehicle has no vertical control), as ArduPilot does.
 
 Commands (gateway -> vehicle)
 -----------------------------
-Every command (accepted or fallback) goes out as SET_POSITION_TARGET_LOCAL_NED with type
-mask 1511 (velocity + yaw rate), speed ``command.v_target`` = max(0, v + a T) forward and
-yaw rate ``r = -k v_target`` (clockwise-positive). By default in MAV_FRAME_BODY_NED
-(vx = v_target, vy = 0): ArduPilot Rover takes the speed's sign from vx in every frame,
-so "along the heading" in LOCAL_NED would read as reverse whenever the heading points
-south of east-west; BODY_NED is heading-independent on ArduPilot and PX4. LOCAL_NED
-(vx, vy = v_target (cos yaw, sin yaw)) is selectable. Mapping that message back gives
-exactly the checked (k, a) whenever a was not clamped: what reaches the vehicle is what
-was checked, so accepted setpoints are always re-encoded, never forwarded as received.
+Every command (accepted or fallback) goes out as SET_POSITION_TARGET_LOCAL_NED in
+MAV_FRAME_BODY_NED with type mask 1479 (velocity with vz = 0, and yaw rate): speed
+``min(command.v_target, wp_speed)`` forward (v_target = max(0, v + a T)) and yaw rate
+``r = -k speed`` (clockwise-positive), so the curvature driven is the checked k. Why
+these choices: ArduPilot Rover caps the speed at its WP_SPEED but keeps the yaw rate
+(a faster command would be driven at a tighter curvature), and takes the direction of
+travel from the sign of vx in every frame (a velocity "along the heading" in LOCAL_NED
+reads as reverse when heading south); PX4 drops a BODY_NED velocity if any of the vx /
+vy / vz ignore bits is set (1511 sets vz's), so vz is sent, as 0, as MAVSDK does. Mapping
+that message back gives exactly the checked (k, a) whenever a was not clamped and the
+speed not capped: what reaches the vehicle is what was checked, so accepted setpoints are
+always re-encoded, never forwarded as received. PX4's differential-rover offboard
+velocity mode steers by the velocity's bearing and does not read the yaw rate: on PX4 the
+checked curvature is not what the vehicle drives (see the README).
 
 State (vehicle -> gateway)
 --------------------------
@@ -108,7 +113,8 @@ PT_POSITION = PT_X | PT_Y | PT_Z
 PT_ACCELERATION = PT_AX | PT_AY | PT_AZ
 MASK_VELOCITY = 3559  # ArduPilot Rover "Use Velocity"
 MASK_VELOCITY_YAW = 2535  # "Use Vel+Yaw"
-MASK_VELOCITY_YAW_RATE = 1511  # "Use Vel+Yaw Rate": what the gateway sends
+MASK_VELOCITY_YAW_RATE = 1511  # "Use Vel+Yaw Rate" (vz ignored)
+MASK_COMMAND = MASK_VELOCITY_YAW_RATE & ~PT_VZ  # 1479: what the gateway sends (vz = 0)
 
 # ATTITUDE_TARGET_TYPEMASK
 AT_ROLL_RATE, AT_PITCH_RATE, AT_YAW_RATE = 1, 2, 4
@@ -320,25 +326,13 @@ def map_attitude_target(
     )
 
 
-def velocity_setpoint(command: Command, frame: str, yaw: float | None) -> VelocitySetpoint:
-    """The SET_POSITION_TARGET_LOCAL_NED (mask 1511) that carries ``command``: forward
-    speed v_target, yaw rate -k v_target (clockwise-positive). ``frame`` "body_ned" needs
-    no heading; "local_ned" needs the sensed NED heading ``yaw`` (None: stop)."""
-    speed = command.v_target
+def velocity_setpoint(command: Command, wp_speed: float) -> VelocitySetpoint:
+    """The SET_POSITION_TARGET_LOCAL_NED (BODY_NED, mask 1479) that carries ``command``:
+    forward speed min(v_target, wp_speed), yaw rate -k times that speed (clockwise-
+    positive): the checked curvature at the speed the vehicle will drive."""
+    speed = min(command.v_target, wp_speed)
     rate_cw = yaw_rate_ccw_to_ned(yaw_rate_from_curvature(command.k, speed))
-    if frame == "body_ned":
-        return VelocitySetpoint(MAV_FRAME_BODY_NED, MASK_VELOCITY_YAW_RATE, speed, 0.0, rate_cw)
-    if frame == "local_ned":
-        if yaw is None:
-            return VelocitySetpoint(MAV_FRAME_LOCAL_NED, MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0)
-        return VelocitySetpoint(
-            MAV_FRAME_LOCAL_NED,
-            MASK_VELOCITY_YAW_RATE,
-            speed * math.cos(yaw),
-            speed * math.sin(yaw),
-            rate_cw,
-        )
-    raise MavlinkError(f"command_frame must be body_ned or local_ned, got {frame!r}")
+    return VelocitySetpoint(MAV_FRAME_BODY_NED, MASK_COMMAND, speed, 0.0, rate_cw)
 
 
 # -- state --------------------------------------------------------------------------
@@ -414,8 +408,14 @@ class RoutePolicy(NamedTuple):
     relay_extra: Collection[str] = ()
     controller_component_ids: Collection[int] = ()  # empty: any
     # The vehicle is PX4: DO_SET_MODE's param2 / param3 are its main / sub mode (custom
-    # mode = main << 16 | sub << 24); else (ArduPilot, unknown) param2 is the custom mode.
+    # mode = main << 16 | sub << 24); else (ArduPilot) param2 is the custom mode.
     px4_modes: bool = False
+    # Whether the vehicle's HEARTBEAT has said which autopilot it is: until then a mode
+    # change cannot be read (PX4 and ArduPilot number their modes differently).
+    autopilot_known: bool = True
+    # The custom mode the vehicle's latest HEARTBEAT reports (None: not heard yet):
+    # arming is relayed only in an allowed mode.
+    vehicle_custom_mode: int | None = None
 
 
 SETPOINT_MESSAGES = frozenset(
@@ -483,12 +483,10 @@ RELAY_MESSAGES = frozenset(
         "HEARTBEAT",
         "PING",
         "TIMESYNC",
-        "SYSTEM_TIME",
         "PARAM_REQUEST_READ",
         "PARAM_REQUEST_LIST",
         "PARAM_EXT_REQUEST_READ",
         "PARAM_EXT_REQUEST_LIST",
-        "REQUEST_DATA_STREAM",
         "MISSION_REQUEST_LIST",
         "MISSION_REQUEST",
         "MISSION_REQUEST_INT",
@@ -507,6 +505,10 @@ RELAY_MESSAGES = frozenset(
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_FLIGHTTERMINATION = 185
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+# The messages the gateway's state is made of (and the vehicle's liveness): a controller
+# that slowed or stopped them would leave the gateway braking on a stale state.
+STATE_STREAM_IDS = frozenset({0, 30, 32, 331})  # HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED, ODOMETRY
 # COMMAND_LONG / COMMAND_INT commands known not to move the vehicle. Every other command
 # is blocked: NAV_* (waypoint, RTL, loiter), DO_REPOSITION, DO_SET_SERVO / REPEAT_SERVO,
 # DO_SET_ACTUATOR, DO_SET_RELAY / REPEAT_RELAY, DO_MOTOR_TEST, DO_CHANGE_SPEED (changes
@@ -515,12 +517,12 @@ MAV_CMD_COMPONENT_ARM_DISARM = 400
 # DO_SET_HOME, DO_FENCE_ENABLE, DO_GUIDED_LIMITS, PREFLIGHT_* and anything unknown.
 ALLOWED_COMMANDS = frozenset(
     {
-        MAV_CMD_COMPONENT_ARM_DISARM,  # arming alone does not move a vehicle in GUIDED
+        MAV_CMD_COMPONENT_ARM_DISARM,  # arming only in an allowed mode (checked below)
         MAV_CMD_DO_SET_MODE,  # only to an allowed custom mode (checked below)
-        MAV_CMD_DO_FLIGHTTERMINATION,  # stops the vehicle
+        MAV_CMD_DO_FLIGHTTERMINATION,  # only to terminate (checked below)
         410,  # GET_HOME_POSITION
         510,  # GET_MESSAGE_INTERVAL
-        511,  # SET_MESSAGE_INTERVAL
+        MAV_CMD_SET_MESSAGE_INTERVAL,  # not for the state streams (checked below)
         512,  # REQUEST_MESSAGE
         519,  # REQUEST_PROTOCOL_VERSION
         520,  # REQUEST_AUTOPILOT_CAPABILITIES
@@ -578,7 +580,9 @@ def route_controller_message(facts: MessageFacts, policy: RoutePolicy) -> Route:
     # (4) setpoints: to the gateway.
     if name in SETPOINT_MESSAGES:
         return Route(Verdict.SETPOINT, name)
-    # (5) mode changes only to an allowed mode.
+    # (5) mode changes only to an allowed mode, once the autopilot is known.
+    if name == "SET_MODE" and not policy.autopilot_known:
+        return Route(Verdict.BLOCK, "SET_MODE before the vehicle's HEARTBEAT names its autopilot")
     if name == "SET_MODE":
         if facts.custom_mode is not None and facts.custom_mode in policy.allowed_custom_modes:
             return Route(Verdict.RELAY, f"SET_MODE to allowed mode {facts.custom_mode}")
@@ -589,11 +593,30 @@ def route_controller_message(facts: MessageFacts, policy: RoutePolicy) -> Route:
     # (7) commands: an allowlist, and mode changes only to allowed modes.
     if name in ("COMMAND_LONG", "COMMAND_INT"):
         command = facts.command
+        p = facts.params
+        if command == MAV_CMD_DO_SET_MODE and not policy.autopilot_known:
+            return Route(
+                Verdict.BLOCK,
+                f"{name} DO_SET_MODE before the vehicle's HEARTBEAT names its autopilot",
+            )
+        if command == MAV_CMD_COMPONENT_ARM_DISARM and not (p and p[0] == 0.0):
+            # Arming (any param1 but 0): a vehicle armed in AUTO or RTL drives off by itself.
+            mode = policy.vehicle_custom_mode
+            if mode is None or mode not in policy.allowed_custom_modes:
+                return Route(Verdict.BLOCK, f"{name} arming while the vehicle is in mode {mode}")
+            return Route(Verdict.RELAY, f"{name} arming in allowed mode {mode}")
+        if command == MAV_CMD_DO_FLIGHTTERMINATION and not (p and p[0] > 0.5):
+            return Route(
+                Verdict.BLOCK, f"{name} DO_FLIGHTTERMINATION {p[:1]} would lift a termination"
+            )
+        if command == MAV_CMD_SET_MESSAGE_INTERVAL and (
+            not p or not math.isfinite(p[0]) or int(p[0]) in STATE_STREAM_IDS
+        ):
+            return Route(Verdict.FILTER, f"{name} SET_MESSAGE_INTERVAL {p[:2]} of a state stream")
         if command == MAV_CMD_DO_SET_MODE:
             mode = set_mode_custom_mode(facts.params, policy.px4_modes)
             if mode is not None and mode in policy.allowed_custom_modes:
                 return Route(Verdict.RELAY, f"DO_SET_MODE to allowed mode {mode}")
-            p = facts.params
             return Route(Verdict.BLOCK, f"{name} DO_SET_MODE {p[:3]} to a mode not allowed")
         if command in ALLOWED_COMMANDS:
             return Route(Verdict.RELAY, f"{name} {command}")

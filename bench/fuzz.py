@@ -1047,7 +1047,7 @@ def validate_mavlink_config(obj: Any) -> None:
     an_int(m.get("gateway_system_id", 240), w + "gateway_system_id", 1, 255)
     an_int(m.get("gateway_component_id", 191), w + "gateway_component_id", 0, 255)
     a_float(m.get("heading_gain", 2.0), w + "heading_gain", gt=0.0, le=100.0)
-    one_of(m.get("command_frame", "body_ned"), w + "command_frame", ("body_ned", "local_ned"))
+    one_of(m.get("command_frame", "body_ned"), w + "command_frame", ("body_ned",))
     _int_list(m.get("allowed_custom_modes", []), w + "allowed_custom_modes", 0, 2**32 - 1)
     _str_list(m.get("relay_extra", []), w + "relay_extra")
     one_of(
@@ -1926,10 +1926,13 @@ class MavlinkHarness(Harness):
         out = [self.parser.decode(bytearray(b)) for b in sent]
         cmds = [o for o in out if o.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
         c = rec.command
+        # What ArduPilot Rover drives: the speed capped at WP_SPEED, the checked k at it.
+        speed = min(c.v_target, self.config.wp_speed)
         if (
             len(cmds) != 1
-            or abs(cmds[0].vx - c.v_target) > 1e-6 * (1 + c.v_target)
-            or abs(cmds[0].yaw_rate + c.k * c.v_target) > 1e-6 * (1 + abs(c.k * c.v_target))
+            or (cmds[0].coordinate_frame, cmds[0].type_mask) != (8, 1479)
+            or abs(cmds[0].vx - speed) > 1e-6 * (1 + speed)
+            or abs(cmds[0].yaw_rate + c.k * speed) > 1e-6 * (1 + abs(c.k * speed))
         ):
             stats.other += 1
             stats.finding("accepted-wrong", f"sent {cmds} for {c}", data)

@@ -58,10 +58,10 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # the target heading, psi_dot = heading_gain * heading error (ArduPilot's steering
     # angle P gain), 1/s.
     heading_gain: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 2.0
-    # Frame of the velocity setpoints the gateway sends: body_ned (vx = forward speed;
-    # correct on ArduPilot and PX4 whatever the heading) or local_ned (velocity along the
-    # heading in NED; ArduPilot reads a negative vx as reverse, see the bridge docstring).
-    command_frame: Literal["body_ned", "local_ned"] = "body_ned"
+    # Frame of the velocity setpoints the gateway sends: body_ned only (vx = forward
+    # speed). local_ned is not offered: ArduPilot Rover reads a negative vx as reverse
+    # (heading south), and PX4 steers by the velocity's bearing (adapters/mavlink_mapping.py).
+    command_frame: Literal["body_ned"] = "body_ned"
     # Custom modes a controller may switch to (SET_MODE, MAV_CMD_DO_SET_MODE).
     allowed_custom_modes: list[int] = msgspec.field(
         default_factory=lambda: list(DEFAULT_ALLOWED_MODES)

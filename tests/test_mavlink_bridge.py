@@ -33,7 +33,7 @@ PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 CLIENT_SYSID = 245
 GATEWAY_SYSID = 240
 BODY_NED = 8
-MASK_VEL_YAW_RATE = 1511
+MASK_VEL_YAW_RATE = 1479  # what the gateway sends (vz used, as 0)
 MASK_POSITION = 3580
 
 
@@ -240,7 +240,7 @@ def test_bridge_end_to_end_with_the_gateway(vehicle: MavlinkVehicle) -> None:
         assert arrived()[0].fields["vx"] < 1.0  # braking
         assert wait_for(lambda: vehicle.snapshot()[1] < 1e-3, timeout=3.0)  # stopped
 
-        # Everything that reached the vehicle came from the gateway, as a 1511 velocity.
+        # Everything that reached the vehicle came from the gateway, as a 1479 velocity.
         for s in vehicle.setpoints():
             assert s.name == "SET_POSITION_TARGET_LOCAL_NED"
             assert s.src_system == GATEWAY_SYSID and s.fields["type_mask"] == MASK_VEL_YAW_RATE

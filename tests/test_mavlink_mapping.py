@@ -8,6 +8,7 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import msgspec
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_mapping import (
@@ -232,24 +233,25 @@ def command(k: float, a: float, v_target: float) -> Command:
 
 
 def test_command_goes_out_as_body_velocity_with_clockwise_yaw_rate() -> None:
-    sp = velocity_setpoint(command(0.25, 0.5, 2.0), "body_ned", None)
-    assert sp.coordinate_frame == MAV_FRAME_BODY_NED and sp.type_mask == 1511
+    sp = velocity_setpoint(command(0.25, 0.5, 2.0), wp_speed=3.0)
+    # 1479: vz used (sent as 0): PX4 drops a BODY_NED velocity with any of vx/vy/vz ignored
+    assert sp.coordinate_frame == MAV_FRAME_BODY_NED and sp.type_mask == 1479
     assert (sp.vx, sp.vy) == (2.0, 0.0)
     assert sp.yaw_rate == -0.5  # left turn, ccw 0.5 rad/s = MAVLink -0.5
 
 
-def test_command_in_local_ned_points_along_the_heading() -> None:
-    sp = velocity_setpoint(command(0.0, 0.0, 2.0), "local_ned", SOUTH)
-    assert sp.vx == pytest.approx(-2.0) and sp.vy == pytest.approx(0.0, abs=1e-12)
-    assert velocity_setpoint(command(0.1, 0.0, 2.0), "local_ned", None)[2:] == (0.0, 0.0, 0.0)
+def test_command_speed_is_capped_at_wp_speed_with_the_checked_curvature() -> None:
+    """ArduPilot Rover caps the speed at WP_SPEED but keeps the yaw rate: the gateway
+    sends the capped speed and the yaw rate for the checked k at that speed."""
+    sp = velocity_setpoint(command(0.25, 0.5, 2.95), wp_speed=2.0)
+    assert sp.vx == 2.0 and sp.yaw_rate == -0.5  # k = 0.5 / 2.0 = 0.25
 
 
-@pytest.mark.parametrize("frame", ["body_ned", "local_ned"])
 @pytest.mark.parametrize(("k", "a", "v"), [(0.3, 1.0, 1.0), (-0.2, -1.5, 2.0), (0.0, 0.0, 0.5)])
-def test_command_round_trips_through_the_mapping(frame: str, k: float, a: float, v: float) -> None:
-    yaw = 2.5  # heading south-east of south: LOCAL_NED vx < 0
+def test_command_round_trips_through_the_mapping(k: float, a: float, v: float) -> None:
+    yaw = 2.5  # heading south-east of south
     v_target = v + a * PARAMS.T
-    sp = velocity_setpoint(command(k, a, v_target), frame, yaw)
+    sp = velocity_setpoint(command(k, a, v_target), wp_speed=10.0)
     back = local(
         target(sp.type_mask, sp.vx, sp.vy, frame=sp.coordinate_frame, yaw_rate=sp.yaw_rate),
         yaw=yaw,
@@ -257,6 +259,15 @@ def test_command_round_trips_through_the_mapping(frame: str, k: float, a: float,
     )
     assert back.k == pytest.approx(k, abs=1e-12)
     assert back.a == pytest.approx(a, abs=1e-9)
+
+
+def test_local_ned_command_frame_is_refused() -> None:
+    with pytest.raises(msgspec.ValidationError, match=r"command_frame"):
+        msgspec.convert(
+            {"controller": "udpin:127.0.0.1:1", "vehicle": "udpout:127.0.0.1:2",
+             "command_frame": "local_ned"},
+            MavlinkConfig,
+        )  # fmt: skip
 
 
 # -- state in ------------------------------------------------------------------------------
@@ -282,7 +293,10 @@ def test_state_from_odometry() -> None:
 
 # -- routing -------------------------------------------------------------------------------
 POLICY = RoutePolicy(
-    controller_system_ids=(), vehicle_system_id=1, allowed_custom_modes=(4, 15, 6 << 16)
+    controller_system_ids=(),
+    vehicle_system_id=1,
+    allowed_custom_modes=(4, 15, 6 << 16),
+    vehicle_custom_mode=15,  # the vehicle's HEARTBEAT says GUIDED
 )
 
 
@@ -319,6 +333,60 @@ POLICY = RoutePolicy(
 )
 def test_routing_verdicts(facts: MessageFacts, verdict: Verdict) -> None:
     assert route_controller_message(facts, POLICY).verdict is verdict
+
+
+@pytest.mark.parametrize(
+    ("facts", "policy_changes", "verdict"),
+    [
+        # Arming in AUTO starts the mission (Rover mode_auto): only in an allowed mode.
+        (
+            MessageFacts("COMMAND_LONG", 245, 1, 400, (1.0, 0.0)),
+            {"vehicle_custom_mode": 10},
+            Verdict.BLOCK,
+        ),
+        (
+            MessageFacts("COMMAND_LONG", 245, 1, 400, (1.0, 21196.0)),
+            {"vehicle_custom_mode": 10},
+            Verdict.BLOCK,
+        ),
+        (
+            MessageFacts("COMMAND_LONG", 245, 1, 400, (1.0, 0.0)),
+            {"vehicle_custom_mode": None},
+            Verdict.BLOCK,
+        ),
+        (
+            MessageFacts("COMMAND_LONG", 245, 1, 400, (0.0, 0.0)),
+            {"vehicle_custom_mode": 10},
+            Verdict.RELAY,
+        ),
+        # A mode change before the HEARTBEAT says ArduPilot or PX4: (1, 4, 4) is HOLD on
+        # ArduPilot but AUTO.MISSION on PX4.
+        (
+            MessageFacts("COMMAND_LONG", 245, 1, 176, (1.0, 4.0, 4.0)),
+            {"autopilot_known": False},
+            Verdict.BLOCK,
+        ),
+        (
+            MessageFacts("SET_MODE", 245, 1, custom_mode=4),
+            {"autopilot_known": False},
+            Verdict.BLOCK,
+        ),
+        # Flight termination: to terminate only, never to lift one.
+        (MessageFacts("COMMAND_LONG", 245, 1, 185, (1.0,)), {}, Verdict.RELAY),
+        (MessageFacts("COMMAND_LONG", 245, 1, 185, (0.0,)), {}, Verdict.BLOCK),
+        # The state streams' rates are not the controller's to change; the clock neither.
+        (MessageFacts("COMMAND_LONG", 245, 1, 511, (32.0, -1.0)), {}, Verdict.FILTER),
+        (MessageFacts("COMMAND_LONG", 245, 1, 511, (30.0, 1e6)), {}, Verdict.FILTER),
+        (MessageFacts("COMMAND_LONG", 245, 1, 511, (74.0, 1e5)), {}, Verdict.RELAY),  # VFR_HUD
+        (MessageFacts("REQUEST_DATA_STREAM", 245, 1), {}, Verdict.FILTER),
+        (MessageFacts("SYSTEM_TIME", 245), {}, Verdict.FILTER),
+    ],
+)
+def test_routing_found_in_review(
+    facts: MessageFacts, policy_changes: dict[str, object], verdict: Verdict
+) -> None:
+    policy = POLICY._replace(**policy_changes)  # type: ignore[arg-type]
+    assert route_controller_message(facts, policy).verdict is verdict
 
 
 def test_routing_allowlist_of_controllers_and_relay_extra() -> None:
