@@ -10,6 +10,10 @@
 | ``status``   | queryable | ``Status``                       |
 
 Payloads are msgspec Structs from ``schemas/``, msgpack by default, JSON selectable.
+Inputs larger than ``MAX_MESSAGE_BYTES`` (setpoint, state) or ``MAX_PLAN_BYTES`` (plan)
+are refused unread: a malformed setpoint (the gateway brakes) or a rejected input, logged
+with the payload's first ``OVERSIZED_LOG_BYTES``. Commands are sent with congestion
+control DROP: a stalled subscriber never stalls a decision.
 Multicast scouting and gossip are off unless configured on: peers are found only at
 the configured endpoints.
 """
@@ -28,6 +32,13 @@ from roverguard.adapters.base import GatewayPort
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.records import DecisionRecord
 from roverguard.schemas.zenoh import ZenohConfig
+
+MAX_MESSAGE_BYTES = 16 * 1024
+"""Largest setpoint or state payload accepted (a JSON one is a few hundred bytes)."""
+MAX_PLAN_BYTES = 4 * 1024 * 1024
+"""Largest plan payload accepted (the paper's plans have up to about 80 segments)."""
+OVERSIZED_LOG_BYTES = 256
+"""How much of a refused oversized payload the log keeps."""
 
 Encoding = Literal["msgpack", "json"]
 
@@ -120,7 +131,14 @@ class ZenohBridge:
         self._command_pub: Any = None
         self._decision_pub: Any = None
         self._lock = threading.Lock()
-        self.counters = {"setpoints": 0, "states": 0, "malformed": 0, "commands": 0, "plans": 0}
+        self.counters = {
+            "setpoints": 0,
+            "states": 0,
+            "malformed": 0,
+            "oversized": 0,
+            "commands": 0,
+            "plans": 0,
+        }
 
     def start(self, port: GatewayPort) -> None:
         self._port = port
@@ -131,7 +149,11 @@ class ZenohBridge:
             self.keys["command"],
             express=True,
             priority=zenoh.Priority.REAL_TIME,
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            # DROP, not BLOCK: a stalled subscriber must not stall the gateway, which
+            # sends under its decision lock (found in review: a SIGSTOPped subscriber
+            # held every decision and the watchdog for 5 s). A dropped command expires
+            # at its valid_until and the actuator side brakes.
+            congestion_control=zenoh.CongestionControl.DROP,
         )
         self._decision_pub = session.declare_publisher(
             self.keys["decision"], priority=zenoh.Priority.DATA
@@ -146,12 +168,28 @@ class ZenohBridge:
         ]
 
     # -- in ----------------------------------------------------------------------------
+    def _oversized(self, sample: zenoh.Sample, limit: int) -> tuple[str, bytes] | None:
+        """(error, the payload's head for the log) when the untrusted payload is larger
+        than ``limit``: it is refused before it is copied or decoded (a 100 MB setpoint
+        held the decision lock for longer than T, found in review)."""
+        size = len(sample.payload)
+        if size <= limit:
+            return None
+        self.counters["oversized"] += 1
+        head = sample.payload.to_bytes()[:OVERSIZED_LOG_BYTES]
+        return f"at {sample.key_expr}: payload of {size} bytes exceeds {limit}", head
+
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         port = self._port
         if port is None:
             return
-        raw = sample.payload.to_bytes()
         self.counters["setpoints"] += 1
+        oversized = self._oversized(sample, MAX_MESSAGE_BYTES)
+        if oversized is not None:
+            self.counters["malformed"] += 1
+            port.on_malformed_setpoint(oversized[0], transport=self.name, raw=oversized[1])
+            return
+        raw = sample.payload.to_bytes()
         try:
             setpoint = self.codec.decode(raw, Setpoint)
         except (msgspec.ValidationError, msgspec.DecodeError) as error:
@@ -166,8 +204,13 @@ class ZenohBridge:
         port = self._port
         if port is None:
             return
-        raw = sample.payload.to_bytes()
         self.counters["states"] += 1
+        oversized = self._oversized(sample, MAX_MESSAGE_BYTES)
+        if oversized is not None:
+            self.counters["malformed"] += 1
+            port.on_rejected_input("state", oversized[0], transport=self.name, raw=oversized[1])
+            return
+        raw = sample.payload.to_bytes()
         try:
             state = self.codec.decode(raw, StateSample)
         except (msgspec.ValidationError, msgspec.DecodeError) as error:
@@ -180,8 +223,13 @@ class ZenohBridge:
 
     def _on_plan_sample(self, sample: zenoh.Sample) -> None:
         port = self._port
-        raw = sample.payload.to_bytes()
         self.counters["plans"] += 1
+        oversized = self._oversized(sample, MAX_PLAN_BYTES)
+        if oversized is not None:
+            if port is not None:
+                port.on_rejected_input("plan", oversized[0], transport=self.name, raw=oversized[1])
+            return
+        raw = sample.payload.to_bytes()
         error = "no plan handler" if self._on_plan is None else self._on_plan(raw)
         if error is not None and port is not None:
             port.on_rejected_input("plan", error, transport=self.name, raw=raw)

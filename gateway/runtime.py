@@ -86,6 +86,9 @@ class Gateway:
         self._log_closed = False
         self.sink_errors = 0
         self.rejected_inputs = 0
+        # Inputs that arrived after shutdown (the adapters close after it): not decided,
+        # so no command goes out that the log would not hold.
+        self.after_shutdown = 0
         self.log_error: str | None = None
 
     def attach(self, sink: CommandSink) -> None:
@@ -96,6 +99,9 @@ class Gateway:
     def on_setpoint(self, setpoint: Setpoint, *, transport: str, raw: bytes | None = None) -> None:
         now = self._clock()
         with self._lock:
+            if self._closed:
+                self.after_shutdown += 1
+                return
             outcome = self.engine.on_setpoint(setpoint, now)
             self._emit(outcome, now)
             self._log_setpoint(now, transport, raw, setpoint, None, outcome.record.seq)
@@ -105,6 +111,9 @@ class Gateway:
     ) -> None:
         now = self._clock()
         with self._lock:
+            if self._closed:
+                self.after_shutdown += 1
+                return
             outcome = self.engine.on_malformed(f"{transport}: {error}", now)
             self._emit(outcome, now)
             self._log_setpoint(now, transport, raw, None, error, outcome.record.seq)
@@ -112,6 +121,9 @@ class Gateway:
     def on_state(self, sample: StateSample, *, transport: str) -> None:
         now = self._clock()
         with self._lock:
+            if self._closed:
+                self.after_shutdown += 1
+                return
             outcome = self.engine.on_state(sample, now)
             if outcome.record.rejected is None:
                 self._latest_state = sample
@@ -124,18 +136,19 @@ class Gateway:
     ) -> None:
         """An input dropped before the engine (undecodable state, filtered frame): logged."""
         now = self._clock()
-        self.rejected_inputs += 1
-        log = self._open_log()
-        if log is not None:
-            record = RejectedInputRecord(
-                received_mono_ns=now.mono_ns,
-                received_wall_ns=now.wall_ns,
-                transport=transport,
-                channel=channel,
-                error=error,
-                raw=raw_text(raw),
-            )
-            log.write(REJECTED_TOPIC, record, now.wall_ns)
+        record = RejectedInputRecord(
+            received_mono_ns=now.mono_ns,
+            received_wall_ns=now.wall_ns,
+            transport=transport,
+            channel=channel,
+            error=error,
+            raw=raw_text(raw),
+        )
+        with self._lock:  # shutdown closes the log under this lock: no write after it
+            self.rejected_inputs += 1
+            log = self._open_log()
+            if log is not None:
+                log.write(REJECTED_TOPIC, record, now.wall_ns)
 
     def latest_state(self) -> StateSample | None:
         return self._latest_state
@@ -147,12 +160,18 @@ class Gateway:
         with self._lock:
             status = self.engine.status()
         status = msgspec.structs.replace(
-            status, sink_errors=self.sink_errors, rejected_inputs=self.rejected_inputs
+            status,
+            sink_errors=self.sink_errors,
+            rejected_inputs=self.rejected_inputs,
+            after_shutdown=self.after_shutdown,
         )
         if self.log is not None:
             counters = self.log.counters()
             status = msgspec.structs.replace(
                 status,
+                # A gateway whose decisions are no longer recorded is not healthy (it
+                # still decides: the commands stay checked, and the drops are counted).
+                healthy=status.healthy and not counters.failed,
                 log_records=counters.written,
                 log_dropped=counters.dropped,
                 log_bytes=counters.bytes,
@@ -208,9 +227,10 @@ class Gateway:
 
     def shutdown(self) -> DecisionOutcome | None:
         """Stop accepting, send the fallback, stop the watchdog, flush and close the log."""
-        if self._closed:
-            return None
-        self._closed = True
+        with self._lock:
+            if self._closed:
+                return None
+            self._closed = True  # from here inputs are counted, not decided (after_shutdown)
         self._stop.set()
         if self._watchdog is not None:
             self._watchdog.join(timeout=2.0)
@@ -218,8 +238,8 @@ class Gateway:
         with self._lock:
             outcome = self.engine.on_shutdown(now)
             self._emit(outcome, now)
-        if self.log is not None:
             self._log_closed = True
+        if self.log is not None:
             try:
                 self.log.close()
             except DecisionLogError as error:  # e.g. the disk filled up: say so, go on

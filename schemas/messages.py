@@ -127,3 +127,5 @@ class Status(msgspec.Struct, frozen=True):
     # them), and inputs dropped before the engine (undecodable state, filtered frames).
     sink_errors: int = 0
     rejected_inputs: int = 0
+    # Inputs that arrived after shutdown began: not decided, nothing sent for them.
+    after_shutdown: int = 0

@@ -210,3 +210,45 @@ def test_status_queryable(tmp_path: Path) -> None:
     finally:
         client.close()
         service.close()
+
+
+def test_oversized_payloads_are_refused_unread(tmp_path: Path) -> None:
+    """A setpoint or state far larger than any real one is refused before it is copied
+    or decoded (a 100 MB setpoint held the decision lock for longer than T, found in
+    review): the setpoint as malformed (the gateway brakes), the state as a rejected
+    input, each logged with the payload's head; then the gateway carries on."""
+    from roverguard.adapters.zenoh_bridge import MAX_MESSAGE_BYTES, OVERSIZED_LOG_BYTES
+    from roverguard.schemas.records import RejectedInputRecord
+
+    port = free_port()
+    service = build(write_config(tmp_path, port))
+    service.start()
+    client = Client(port)
+    big = b"{" + b" " * (MAX_MESSAGE_BYTES + 10) + b"}"
+    try:
+        assert wait_for(lambda: (client.state(30.0), service.gateway.latest_state() is not None)[1])
+        client.setpoint_pub.put(big)
+        client.state_pub.put(big)
+        assert wait_for(lambda: any(c.source == "fallback" for _, c in list(client.commands)))
+        client.state(30.5)
+        client.setpoint(a=0.2)
+        assert wait_for(lambda: any(c.source == "accepted" for _, c in list(client.commands)))
+    finally:
+        client.close()
+        service.close()
+    records = list(
+        open_log(
+            next((tmp_path / "logs").glob("*.mcap")),
+            {"/decision": DecisionRecord, "/rejected": RejectedInputRecord},
+        )
+    )
+    malformed = [
+        e.envelope.record
+        for e in records
+        if e.topic == "/decision" and e.envelope.record.kind == "malformed"
+    ]
+    (decision,) = malformed
+    assert f"exceeds {MAX_MESSAGE_BYTES}" in (decision.setpoint_error or "")
+    (rejected,) = [e.envelope.record for e in records if e.topic == "/rejected"]
+    assert rejected.channel == "state" and "exceeds" in rejected.error
+    assert rejected.raw is not None and len(rejected.raw) == OVERSIZED_LOG_BYTES
