@@ -358,6 +358,10 @@ def recover(
         f"recovered {report.records} records (seq {report.first_seq}..{report.last_seq}) "
         f"from {file} into {target}"
     )
+    if report.stopped_by:
+        # A torn file ends this way; a damaged one (a bad chunk mid-file) too, and then
+        # the records after the damage are not in the output: say where reading stopped.
+        typer.echo(f"roverguard recover: reading {file} stopped at: {report.stopped_by}", err=True)
 
 
 @app.command()

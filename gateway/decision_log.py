@@ -736,6 +736,20 @@ def is_torn(path: Path | str) -> bool:
     return False
 
 
+def _scan_whole(path: Path) -> _Scan:
+    """``_scan`` of a complete file (one with its summary), where reading may not stop
+    early: a tear is the only excuse for that, so here it is damage (a flipped byte mid-
+    file hid every later record from verify and the audit, found in review)."""
+    scan = _scan(path)
+    if scan.stopped_by:
+        messages = sum(isinstance(r, Message) for r in scan.records)
+        raise DecisionLogError(
+            f"{path}: the file is damaged: reading stopped after {messages} messages "
+            f"({scan.stopped_by}); `{_RECOVER_CMD} {path}` keeps the records before it"
+        )
+    return scan
+
+
 def _require_whole(path: Path) -> None:
     if is_torn(path):
         raise DecisionLogError(
@@ -777,7 +791,7 @@ def open_log(
         decoders[topic] = msgspec.json.Decoder(_ENVELOPE[struct_type])
     fallback: msgspec.json.Decoder[Any] = msgspec.json.Decoder(Envelope[Any])
     channels: dict[int, str] = {}
-    for record in _scan(path).records:
+    for record in _scan_whole(path).records:
         if isinstance(record, Channel):
             channels[record.id] = record.topic
         elif isinstance(record, Message):
@@ -827,7 +841,18 @@ def verify_chain(
     last_topic, last_file, last_position = "", "", -1
     for path in paths:
         _require_whole(path)
-        records = _scan(path).records
+        scan = _scan(path)
+        records = scan.records
+        if scan.stopped_by:
+            messages = sum(isinstance(r, Message) for r in records)
+            return ChainBreak(
+                last_seq + 1,
+                "",
+                str(path),
+                messages,
+                f"the file is damaged: reading stopped after {messages} messages "
+                f"({scan.stopped_by})",
+            )
         meta = _log_meta(path, records)
         start = bytes.fromhex(meta[META_PREVIOUS_LINK])
         if meta[META_FILE_INDEX] == "0":

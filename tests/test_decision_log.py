@@ -19,7 +19,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import DataEnd, Header, Message
 from mcap.stream_reader import StreamReader
-from mcap.writer import Writer
+from mcap.writer import CompressionType, Writer
 from roverguard.gateway.decision_log import (
     DecisionLogError,
     DecisionLogWriter,
@@ -414,3 +414,35 @@ def test_kill_9_loses_at_most_the_last_second(tmp_path: Path) -> None:
     window = killed_at - min(lost) if lost else 0.0
     print(f"kill -9 loss window: {window * 1e3:.0f} ms ({len(lost)} records)")
     assert window < 1.0
+
+
+def test_a_damaged_chunk_mid_file_is_found_not_hidden(tmp_path: Path) -> None:
+    """One flipped byte inside the third chunk of a complete file (found in review: verify
+    said "chain intact" after 15 of 400 records, open_log yielded those 15, recover said
+    nothing): verify names the damage, open_log refuses the file, recover says where it
+    stopped."""
+    import struct
+
+    writer = make_writer(tmp_path, chunk_bytes=2048, compression=CompressionType.NONE)
+    for n in range(400):
+        writer.write("/tick", Tick(n), 1_000 + n)
+    writer.close()
+    (path,) = writer.paths
+    data = bytearray(path.read_bytes())
+    position, chunks = 8, []
+    while data[position] != 0x0F:  # to DataEnd, one record at a time (opcode, length)
+        (length,) = struct.unpack_from("<Q", data, position + 1)
+        if data[position] == 0x06:
+            chunks.append((position, position + 9 + length))
+        position += 9 + length
+    start, end = chunks[2]
+    data[(start + end) // 2] ^= 0x55
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+
+    broken = verify_chain(damaged)
+    assert broken is not None and "the file is damaged" in broken.reason
+    with pytest.raises(DecisionLogError, match="the file is damaged"):
+        list(open_log(damaged))
+    report = recover(damaged, tmp_path / "out.mcap")
+    assert report.stopped_by and report.records < 400
