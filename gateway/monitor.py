@@ -14,6 +14,7 @@ only if every point of the box satisfies the formula.
 from __future__ import annotations
 
 import operator
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -78,11 +79,7 @@ def exact_fallback_count() -> int:
 def _verdict(
     compiled: _Compiled, clauses: tuple[int, ...], margins_of: tuple[float, ...] | None
 ) -> Verdict:
-    margins = (
-        None
-        if margins_of is None
-        else dict(zip(compiled.comparison_names, margins_of, strict=True))
-    )
+    margins = None if margins_of is None else _margin_dict(compiled, margins_of)
     if margins is None and all(state == TRUE_I for state in clauses):
         return _ACCEPTED
     failed = tuple(
@@ -137,6 +134,18 @@ def _evaluate_bounds(compiled: _Compiled, bounds: list[float], margins: bool) ->
     return _verdict(compiled, clauses, margin_values)
 
 
+def _margin_dict(compiled: _Compiled, values: tuple[float, ...]) -> dict[str, float]:
+    """Margins by comparison name, as JSON can carry them: an infinite margin (extreme
+    but finite inputs) as the largest float of its sign, a NaN one left out (JSON has no
+    NaN: msgspec would write null, which the record's float type cannot read back)."""
+    margins: dict[str, float] = {}
+    for name, value in zip(compiled.comparison_names, values, strict=True):
+        if value != value:
+            continue
+        margins[name] = max(-sys.float_info.max, min(sys.float_info.max, value))
+    return margins
+
+
 def _margins_at_centre(compiled: _Compiled, bounds: list[float]) -> tuple[float, ...]:
     mids = [(bounds[i] + bounds[i + 1]) / 2 for i in range(0, len(bounds), 2)]
     margins: tuple[float, ...] = compiled.naive.function(*mids)[2]
@@ -147,9 +156,7 @@ def with_margins(compiled: _Compiled, bounds: list[float], verdict: Verdict) -> 
     """``verdict`` (computed without margins on ``bounds``) with every comparison's
     margin at the box's centre: what the decision record reports. The engine adds them
     after the command is out (gateway/engine.py, ``DecisionOutcome``)."""
-    margins = dict(
-        zip(compiled.comparison_names, _margins_at_centre(compiled, bounds), strict=True)
-    )
+    margins = _margin_dict(compiled, _margins_at_centre(compiled, bounds))
     return Verdict(
         ok=verdict.ok, failed=verdict.failed, undecided=verdict.undecided, margins=margins
     )

@@ -279,3 +279,19 @@ def test_margins_sign_matches_comparisons() -> None:
     assert verdict.margins is not None
     assert verdict.margins["Go.upper.v<=vh"] == pytest.approx(-3.0)
     assert verdict.margins["Go.upper.dist"] < 0 < verdict.margins["Go.lower.dist"]
+
+
+@pytest.mark.parametrize(("k", "a"), [(1e308, 0.0), (0.0, 1e308), (-1e308, -1e308), (1e200, 1e200)])
+def test_margins_of_extreme_inputs_survive_json(k: float, a: float) -> None:
+    """Finite but extreme inputs make some margins infinite or NaN; JSON has neither
+    (msgspec writes null, which a float field cannot read back: found in review, a log
+    that open_log refused). They are clamped to the largest float, or left out."""
+    import msgspec
+    from roverguard.gateway.monitor import check_ctrl
+    from roverguard.schemas.model import Verdict
+
+    params = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
+    waypoint = RelativeWaypoint(x=10.0, y=0.5, vl=0.0, vh=5.0)
+    verdict = check_ctrl(params, 2.0, waypoint, k, a, margins=True)
+    assert verdict.margins and all(math.isfinite(m) for m in verdict.margins.values())
+    assert msgspec.json.decode(msgspec.json.encode(verdict), type=Verdict) == verdict
