@@ -275,7 +275,7 @@ class DecisionLogWriter:
     Structs (``register`` refuses others): encoding happens later on the writer thread,
     so a record mutated after ``write`` would be logged in its mutated form.
 
-    Files: ``<stem>-<run start, UTC, %Y%m%dT%H%M%SZ>-<index:04d>.mcap`` in ``directory``;
+    Files: ``<stem>-<run start, UTC, %Y%m%dT%H%M%S + milliseconds + Z>-<index:04d>.mcap`` in ``directory``;
     one per run unless ``rotate_bytes`` (approximate, compressed) or ``rotate_seconds``
     is set. Every file carries the ``META_LOG`` and ``META_RUN`` metadata and every
     attachment, so any one file is self-describing for an audit.
@@ -327,7 +327,9 @@ class DecisionLogWriter:
         self.run_id = run_id or uuid.uuid4().hex
         started = started or datetime.now(UTC)
         self._started_utc = started.isoformat()
-        self._stamp = started.strftime("%Y%m%dT%H%M%SZ")
+        # To the millisecond: a gateway restarted within the same second (systemd's
+        # Restart=) must not find its new run's file name taken (found in review).
+        self._stamp = started.strftime("%Y%m%dT%H%M%S") + f"{started.microsecond // 1000:03d}Z"
 
         self._topics: dict[str, _Topic] = {}
         self._lock = threading.Lock()
@@ -821,16 +823,40 @@ def verify_chain(
 
     Returns the first break (seq, topic, file, position, reason) or None if every link
     holds, every file continues the previous one, and every hole in the numbering is
-    declared by a gap record. A lone file with index > 0 is checked from the link its
-    metadata names; file 0 from the run's genesis link.
+    declared by a gap record. A lone file with index > 0 is checked from the link and the
+    seq its metadata names; file 0 from the run's genesis link. A directory may hold
+    several runs (a restart starts a new one): each is checked on its own, in order.
     """
     if isinstance(path_or_records, str | Path):
         single = Path(path_or_records)
-        paths = log_files(single) if single.is_dir() else [single]
+        if single.is_dir():
+            runs = _runs_of(log_files(single))
+            if not runs:
+                raise DecisionLogError(f"{single}: no log files to verify")
+            for run in runs:
+                broken = _verify_run(run, hmac_key)
+                if broken is not None:
+                    return broken
+            return None
+        paths = [single]
     else:
         paths = [Path(p) for p in path_or_records]
     if not paths:
         raise DecisionLogError(f"{path_or_records}: no log files to verify")
+    return _verify_run(paths, hmac_key)
+
+
+def _runs_of(paths: Sequence[Path]) -> list[list[Path]]:
+    """Files grouped by run id, runs in the order of their first file."""
+    runs: dict[str, list[Path]] = {}
+    for path in paths:
+        _require_whole(path)
+        meta = _log_meta(path, _scan(path).records)
+        runs.setdefault(meta[META_RUN_ID], []).append(path)
+    return list(runs.values())
+
+
+def _verify_run(paths: Sequence[Path], hmac_key: bytes | None) -> ChainBreak | None:
     key = _check_key(hmac_key)
 
     link: bytes | None = None
@@ -870,6 +896,8 @@ def verify_chain(
                 f"file does not continue {previous_name!r} (previous_file "
                 f"{meta[META_PREVIOUS_FILE]!r}, previous_link mismatch: {start != link})",
             )
+        if link is None and meta[META_FILE_INDEX] != "0":
+            last_seq = int(meta[META_NEXT_SEQ]) - 1  # a lone later file: from where it starts
         link = start
         channels: dict[int, str] = {}
         position = -1

@@ -446,3 +446,25 @@ def test_a_damaged_chunk_mid_file_is_found_not_hidden(tmp_path: Path) -> None:
         list(open_log(damaged))
     report = recover(damaged, tmp_path / "out.mcap")
     assert report.stopped_by and report.records < 400
+
+
+def test_verify_a_lone_later_file_and_a_directory_of_two_runs(tmp_path: Path) -> None:
+    """Found in review: a lone rotated file (index > 0) failed with "seqs 0..N missing",
+    and a directory holding two runs (a restart) with "file 0 follows another file"."""
+    first = make_writer(tmp_path, rotate_bytes=4096, chunk_bytes=1024)
+    for n in range(600):
+        first.write("/tick", Tick(n), 1_000 + n)
+    first.close()
+    assert len(first.paths) >= 2
+    assert verify_chain(first.paths[1]) is None  # checked from its own metadata
+    second = make_writer(tmp_path)  # a restart: a new run in the same directory
+    for n in range(10):
+        second.write("/tick", Tick(n), 2_000 + n)
+    second.close()
+    assert verify_chain(tmp_path) is None
+    # Each run is still checked whole: a file missing from the middle of the first run
+    # breaks it.
+    if len(first.paths) >= 3:
+        first.paths[1].unlink()
+        broken = verify_chain(tmp_path)
+        assert broken is not None and "does not continue" in broken.reason
