@@ -341,7 +341,23 @@ class DecisionLogProcess:
                 if report.counters.failed and not self._failed:
                     self._fail(report.counters.failed, 0)
         if not self._closed:
-            self._fail(f"log process exited with code {self._proc.wait()}", 0)
+            code = self._proc.wait()
+            # Records already handed over (in the pipe, or queued in the dead process)
+            # and not in its last report are lost too, and must be counted (found in
+            # review: 3,000 missing seqs counted nowhere). Its last report may be up to
+            # REPORT_INTERVAL_S old, so some counted here may be on disk after all: the
+            # count errs on the side of "maybe lost", never of "written".
+            with self._lock:
+                theirs = self._report.counters
+                lost = (
+                    self._next_seq
+                    - theirs.written
+                    - theirs.dropped
+                    - self._dropped
+                    - self._queued  # still in the batch: the feeder counts those
+                    - self._in_pipe  # being written now: the failed write counts those
+                )
+            self._fail(f"log process exited with code {code}", max(0, lost))
 
     def _read_report(self, timeout_s: float) -> _Report | None:
         ready, _, _ = select.select([self._reports], [], [], timeout_s)
