@@ -142,3 +142,23 @@ def test_signals_to_the_group_do_not_stop_the_log_process(tmp_path: Path) -> Non
     assert alive(log.pid)
     log.write(REJECTED_TOPIC, rejected(0), time.time_ns())
     assert log.close().written == 1
+
+
+def test_records_in_flight_when_the_log_process_dies_are_counted(tmp_path: Path) -> None:
+    """kill -9 of the log process while records stream in (found in review: the records
+    in the pipe and in its queue were neither written nor counted as dropped)."""
+    log = DecisionLogProcess(tmp_path, stem="t")
+    register_log_topics(log)
+    issued = 0
+    for i in range(20000):
+        log.write(REJECTED_TOPIC, rejected(i), time.time_ns())
+        issued += 1
+        if i % 200 == 0:
+            time.sleep(0.001)
+        if i == 15000:
+            os.kill(log.pid, signal.SIGKILL)
+    assert wait_for(lambda: bool(log.counters().failed), timeout=10)
+    with pytest.raises(DecisionLogError, match="decision log failed"):
+        log.close()
+    counters = log.counters()
+    assert counters.written + counters.dropped >= issued  # every record accounted for
