@@ -1105,11 +1105,24 @@ class FakeClock:
         return Clock(self.mono_ns, self.wall_ns)
 
 
+class FakePayload:
+    """What the Zenoh bridge reads of a zenoh.ZBytes: its length and its bytes."""
+
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
 class FakeSample:
     """What the Zenoh bridge reads of a zenoh.Sample."""
 
     def __init__(self, data: bytes, key: str) -> None:
-        self.payload = SimpleNamespace(to_bytes=lambda: data)
+        self.payload = FakePayload(data)
         self.key_expr = key
 
 
