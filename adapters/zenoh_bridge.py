@@ -39,6 +39,10 @@ MAX_PLAN_BYTES = 4 * 1024 * 1024
 """Largest plan payload accepted (the paper's plans have up to about 80 segments)."""
 OVERSIZED_LOG_BYTES = 256
 """How much of a refused oversized payload the log keeps."""
+COMMAND_WAIT_BEFORE_DROP_US = 10_000
+"""Longest a command put waits for room before it is dropped (a tenth of the paper's T)."""
+REAL_TIME_QUEUE_BATCHES = 16
+"""Depth of the REAL_TIME transmit queue (Zenoh's default is 2)."""
 
 Encoding = Literal["msgpack", "json"]
 
@@ -67,7 +71,18 @@ def open_session(config: ZenohConfig, *, base_dir: str | Path | None = None) -> 
     # Imported here: zenoh_security builds on session_config from this module.
     from roverguard.adapters.zenoh_security import build_config
 
-    return zenoh.open(build_config(config, base_dir=base_dir))
+    conf = build_config(config, base_dir=base_dir)
+    # Commands are sent with congestion control DROP (see ZenohBridge.start): a put
+    # waits at most COMMAND_WAIT_BEFORE_DROP_US for room in the REAL_TIME queue, then
+    # drops (the command expires at its valid_until and the actuator brakes). Zenoh's
+    # defaults (2 batches, 1 ms) dropped commands whenever this busy host delayed the
+    # transmit task by a millisecond; a deeper queue and 10 ms bound the stall instead.
+    conf.insert_json5(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        str(COMMAND_WAIT_BEFORE_DROP_US),
+    )
+    conf.insert_json5("transport/link/tx/queue/size/real_time", str(REAL_TIME_QUEUE_BATCHES))
+    return zenoh.open(conf)
 
 
 class Codec:
