@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn, TypeVar
 
 import typer
 from typer.core import TyperCommand
@@ -20,6 +20,9 @@ app = typer.Typer(
     add_completion=False,
     help="roverguard: a formally verified safety gateway for Dubins-type ground robots.",
 )
+
+
+T = TypeVar("T")
 
 
 def _usage_error(command: str, message: str) -> NoReturn:
@@ -38,41 +41,62 @@ def _choice(command: str, option: str, value: str, known: Sequence[str], what: s
     return canonical
 
 
+def _comma_list(
+    command: str,
+    option: str,
+    value: str,
+    parse: Callable[[str], T],
+    twice: Callable[[str], str],
+    none_given: str,
+) -> tuple[T, ...]:
+    """A comma-separated list, each item parsed by ``parse`` and given at most once;
+    ``twice(item)`` names a repeated item, ``none_given`` says what an empty list lacks."""
+    items: list[T] = []
+    for raw in (item.strip() for item in value.split(",")):
+        if not raw:
+            continue
+        item = parse(raw)
+        if item in items:
+            _usage_error(command, f"{option}: {twice(raw)} is given twice in {value!r}")
+        items.append(item)
+    if not items:
+        _usage_error(command, f"{option}: give at least one {none_given}")
+    return tuple(items)
+
+
 def _choices(
     command: str, option: str, value: str, known: Sequence[str], what: str
 ) -> tuple[str, ...]:
     """A comma-separated list of names from ``known``, each at most once."""
-    names: list[str] = []
-    for item in (item.strip() for item in value.split(",")):
-        if not item:
-            continue
-        name = _choice(command, option, item, known, what)
-        if name in names:
-            _usage_error(command, f"{option}: {what} {item!r} is given twice in {value!r}")
-        names.append(name)
-    if not names:
-        _usage_error(command, f"{option}: give at least one {what} of {', '.join(known)}")
-    return tuple(names)
+    return _comma_list(
+        command,
+        option,
+        value,
+        lambda item: _choice(command, option, item, known, what),
+        lambda item: f"{what} {item!r}",
+        f"{what} of {', '.join(known)}",
+    )
 
 
 def _seed_list(command: str, option: str, value: str) -> tuple[int, ...]:
     """A comma-separated list of integer seeds, each at most once."""
-    seeds: list[int] = []
-    for item in (item.strip() for item in value.split(",")):
-        if not item:
-            continue
+
+    def seed(item: str) -> int:
         try:
-            seed = int(item)
+            return int(item)
         except ValueError:
             _usage_error(
                 command, f"{option}: {item!r} is not an integer (give e.g. {option} 1,2,3)"
             )
-        if seed in seeds:
-            _usage_error(command, f"{option}: seed {item!r} is given twice in {value!r}")
-        seeds.append(seed)
-    if not seeds:
-        _usage_error(command, f"{option}: give at least one integer seed (e.g. {option} 1,2,3)")
-    return tuple(seeds)
+
+    return _comma_list(
+        command,
+        option,
+        value,
+        seed,
+        lambda item: f"seed {item!r}",
+        f"integer seed (e.g. {option} 1,2,3)",
+    )
 
 
 def _positive(command: str, option: str, value: float) -> float:
