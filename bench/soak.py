@@ -30,6 +30,8 @@ from roverguard.gateway.decision_log import log_files, open_log
 from roverguard.schemas.records import DecisionRecord
 from roverguard.sim.worlds import world_path
 
+from bench import children
+
 
 def free_port() -> int:
     import socket
@@ -49,13 +51,6 @@ def rss_kib(pid: int) -> int:
 
 def open_files(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/fd"))
-
-
-def children(pid: int) -> list[int]:
-    found: list[int] = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        found += [int(c) for c in (task / "children").read_text().split()]
-    return found
 
 
 def percentile(values: list[float], q: float) -> float:

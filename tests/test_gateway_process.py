@@ -21,6 +21,12 @@ from roverguard.schemas.messages import Command
 from roverguard.schemas.records import DecisionRecord
 from test_zenoh_gateway import Client, write_config
 
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench import alive, children  # noqa: E402
+
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
@@ -40,21 +46,6 @@ def start_gateway(config: Path) -> subprocess.Popen[bytes]:
         stderr=subprocess.PIPE,
         start_new_session=True,
     )
-
-
-def children(pid: int) -> list[int]:
-    found: list[int] = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        found += [int(c) for c in (task / "children").read_text().split()]
-    return found
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def drive(client: Client, seconds: float) -> None:

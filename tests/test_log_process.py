@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -17,6 +18,12 @@ from roverguard.gateway.runtime import LOG_TOPICS, REJECTED_TOPIC, register_log_
 from roverguard.schemas.log import GAP_TOPIC, GapRecord
 from roverguard.schemas.records import RejectedInputRecord
 
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench import alive  # noqa: E402
+
 
 def rejected(i: int) -> RejectedInputRecord:
     return RejectedInputRecord(
@@ -27,14 +34,6 @@ def rejected(i: int) -> RejectedInputRecord:
         error=f"record {i}",
         raw=None,
     )
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def read_back(path: Path) -> tuple[list[int], list[GapRecord]]:
