@@ -851,7 +851,11 @@ def _runs_of(paths: Sequence[Path]) -> list[list[Path]]:
     runs: dict[str, list[Path]] = {}
     for path in paths:
         _require_whole(path)
-        meta = _log_meta(path, _scan(path).records)
+        # The metadata alone, through the summary's index (the file is whole): the
+        # records are read once, by _verify_run.
+        with path.open("rb") as stream:
+            metadata = list(make_reader(stream).iter_metadata())
+        meta = _log_meta(path, metadata)
         runs.setdefault(meta[META_RUN_ID], []).append(path)
     return list(runs.values())
 
