@@ -192,10 +192,14 @@ class Signer:
         return block + hashlib.sha256(self.key + frame + block).digest()[:6]
 
 
+_CRC_EXTRA_BYTES = tuple(bytes((extra,)) for extra in range(256))
+_CRC = struct.Struct("<H")
+
+
 def _crc(header_and_payload: bytes, crc_extra: int) -> int:
-    crc = mavlink2.x25crc(header_and_payload[1:])
-    crc.accumulate(bytes([crc_extra]))
-    return int(crc.crc)
+    """MAVLink's checksum: the frame after the start byte, then the CRC extra byte, in
+    one call (pymavlink's ``x25crc``, accelerated by fastcrc)."""
+    return int(mavlink2.x25crc(header_and_payload[1:] + _CRC_EXTRA_BYTES[crc_extra]).crc)
 
 
 def reframe(buf: bytes | bytearray, signer: Signer | None) -> bytes:
@@ -264,7 +268,7 @@ def encode_frame(
         msgid >> 16,
     )
     frame = header + payload
-    frame += struct.pack("<H", _crc(frame, msg_type.crc_extra))
+    frame += _CRC.pack(_crc(frame, msg_type.crc_extra))
     if signer is not None:
         frame += signer.signature(frame)
     return frame
@@ -377,9 +381,8 @@ class _Counters:
         return LinkCounters(**self.values)
 
 
-def _facts(msg: Any) -> MessageFacts:
-    """What routing needs of a pymavlink message."""
-    name = str(msg.get_type())
+def _facts(msg: Any, name: str) -> MessageFacts:
+    """What routing needs of a pymavlink message (``name``: its ``get_type()``)."""
     target = getattr(msg, "target_system", None)
     command = getattr(msg, "command", None) if name in ("COMMAND_LONG", "COMMAND_INT") else None
     params: tuple[float, ...] = ()
@@ -797,11 +800,12 @@ class MavlinkBridge:
             self._count(counters, "filtered")
             self._rejected_input("controller", "filtered: undecodable", msg)
             return
-        if not self._authenticated(
-            msg, self._controller_key, counters, self._reject_unauthenticated
+        key = self._controller_key
+        if key is not None and not self._authenticated(
+            msg, key, counters, self._reject_unauthenticated
         ):
             return
-        route = route_controller_message(_facts(msg), self._policy())
+        route = route_controller_message(_facts(msg, name), self._policy())
         if route.verdict is Verdict.RELAY:
             with self._vehicle_lock:
                 self._vehicle.write(reframe(msg.get_msgbuf(), self._vehicle_signer))
@@ -815,24 +819,26 @@ class MavlinkBridge:
             if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
                 self._deny(msg)
         else:
-            self._count(counters, "setpoints")
             self._on_setpoint(msg, received_ns)
 
     def _on_setpoint(self, msg: Any, received_ns: int) -> None:
+        """A setpoint to the gateway; counted (``setpoints``, and ``mapped`` or
+        ``rejected``) after its decision, off the command's path."""
         port = self._port
         assert port is not None
+        counters = self._controller_counters
         try:
             setpoint = self._map(msg, port, received_ns)
         except MavlinkError as error:
-            self._count(self._controller_counters, "rejected")
+            self._count_each(counters, "setpoints", "rejected")
             self._malformed(str(error), msg)
             return
-        self._count(self._controller_counters, "mapped")
         self._answering = (setpoint.seq, int(msg.time_boot_ms) % 2**32)
         try:
             port.on_setpoint(setpoint, transport=self.transport, raw=bytes(msg.get_msgbuf()))
         finally:
             self._answering = None
+            self._count_each(counters, "setpoints", "mapped")
 
     def _map(self, msg: Any, port: GatewayPort, received_ns: int) -> Setpoint:
         name = msg.get_type()
@@ -893,6 +899,12 @@ class MavlinkBridge:
     def _count(self, counters: _Counters, name: str, n: int = 1) -> None:
         with self._counters_lock:
             counters.values[name] += n
+
+    def _count_each(self, counters: _Counters, *names: str) -> None:
+        with self._counters_lock:
+            values = counters.values
+            for name in names:
+                values[name] += 1
 
     def _boot_ms(self) -> int:
         return ((time.monotonic_ns() - self._started_ns) // 1_000_000) % 2**32

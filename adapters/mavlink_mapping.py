@@ -263,11 +263,13 @@ def map_position_target_local_ned(
     # (5) the frame decides how (vx, vy) meets the heading.
     frame = int(msg.coordinate_frame)
     vx, vy = float(msg.vx), float(msg.vy)
-    _finite(where, vx=vx, vy=vy)
+    if not (math.isfinite(vx) and math.isfinite(vy)):  # the message (and its error) only
+        _finite(where, vx=vx, vy=vy)
     forward, right = body_velocity(frame, vx, vy, sensed.yaw)
     if rate_used:
         yaw_rate = float(msg.yaw_rate)
-        _finite(where, yaw_rate=yaw_rate)
+        if not math.isfinite(yaw_rate):
+            _finite(where, yaw_rate=yaw_rate)
         return intent("velocity+yaw_rate", forward, yaw_rate_ned_to_ccw(yaw_rate), sensed, params)
     if yaw_used:
         target = float(msg.yaw)
