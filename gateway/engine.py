@@ -41,7 +41,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, Protocol
 
@@ -181,25 +181,40 @@ class DecisionOutcome:
     """A decision: the command, and the record of it. The controller monitor's margins
     (for the record only) are added when ``record`` is first read: the gateway sends the
     command before it reads the record (gateway/runtime.py), so they are not on the
-    command's path. Everything else in the record was captured at decision time, so it
-    is the same whenever it is read."""
+    command's path. An accepted setpoint's record is built then too (``build``, from
+    values captured at decision time), so it is the same whenever it is read."""
 
-    __slots__ = ("_pending", "_record", "command")
+    __slots__ = ("_build", "_pending", "_record", "command")
 
     def __init__(
-        self, record: DecisionRecord, command: Command | None, pending: BoxCheck | None = None
+        self,
+        record: DecisionRecord | None,
+        command: Command | None,
+        pending: BoxCheck | None = None,
+        build: Callable[[Verdict], DecisionRecord] | None = None,
     ) -> None:
+        assert (record is None) == (build is not None and pending is not None)
         self._record = record
         self.command = command
         self._pending = pending
+        self._build = build
 
     @property
     def record(self) -> DecisionRecord:
+        record = self._record
+        if record is not None and self._pending is None:
+            return record
         pending = self._pending
-        if pending is not None:
-            self._pending = None
-            self._record = msgspec.structs.replace(self._record, verdict=pending.with_margins())
-        return self._record
+        assert pending is not None
+        verdict = pending.with_margins()
+        build = self._build
+        if build is not None:
+            record = build(verdict)
+        else:
+            assert record is not None
+            record = msgspec.structs.replace(record, verdict=verdict)
+        self._record, self._pending, self._build = record, None, None
+        return record
 
 
 @dataclass(frozen=True)
@@ -274,6 +289,14 @@ class Engine:
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
         )
+        # The screening thresholds in ns, as floats (the comparisons are unchanged).
+        self._max_setpoint_age_ns = config.max_setpoint_age_s * 1e9
+        self._max_skew_ns = config.max_clock_skew_s * 1e9
+        self._max_state_age_ns = config.max_state_age_s * 1e9
+        self._max_measured_age_ns = (config.max_state_age_s + config.max_clock_skew_s) * 1e9
+        # The last relative box (sample, waypoint, plan -> box): at 1000 Hz about ten
+        # setpoints are checked on each 100 Hz sample, each with its own aged_box.
+        self._relative_memo: tuple[StateSample, str, Plan, RelativeBox] | None = None
         self.counters = Counters()
         self._T_ns = round(self.params.T * 1e9)
         self._watchdog_ns = round((self.params.T - config.watchdog_guard_s) * 1e9)
@@ -412,16 +435,23 @@ class Engine:
         self.counters.accepted += 1
         if self._state == "fallback":
             self._state = "running"
-        record = self._record(
-            now,
-            kind="setpoint",
-            outcome="accepted",
-            setpoint=setpoint,
-            relative=relative,
-            verdict=verdict,
-            command=command,
-        )
-        return DecisionOutcome(record, command, check)
+        # The record is built after the command is out (DecisionOutcome), from what the
+        # engine holds now.
+        seq, sensed_now, current = self._seq, self._sensed, self._current
+
+        def build(with_margins: Verdict) -> DecisionRecord:
+            return self._record(
+                now,
+                kind="setpoint",
+                outcome="accepted",
+                setpoint=setpoint,
+                relative=relative,
+                verdict=with_margins,
+                command=command,
+                at=(seq, sensed_now, current),
+            )
+
+        return DecisionOutcome(None, command, check, build)
 
     def on_malformed(self, error: str, now: Clock) -> DecisionOutcome:
         """A payload on the setpoint channel that did not decode: rejected, fail closed."""
@@ -451,9 +481,9 @@ class Engine:
         if setpoint.vehicle != config.vehicle:
             return "vehicle"
         age_ns = now.wall_ns - setpoint.stamp_ns
-        if age_ns > config.max_setpoint_age_s * 1e9:
+        if age_ns > self._max_setpoint_age_ns:
             return "stale"
-        if -age_ns > config.max_clock_skew_s * 1e9:
+        if -age_ns > self._max_skew_ns:
             return "future"
         if self._newest_setpoint_ns is not None and setpoint.stamp_ns <= self._newest_setpoint_ns:
             return "out-of-order"
@@ -474,13 +504,9 @@ class Engine:
         ``max_state_age_s``, and measured (by its own stamp) within that plus the clock
         skew bound -- a sensor repeating an old sample, or a backlog drained after a
         stall, does not make an old state look fresh."""
-        config = self.config
         received_age = now.mono_ns - sensed.received.mono_ns
         measured_age = now.wall_ns - sensed.sample.stamp_ns
-        return (
-            received_age <= config.max_state_age_s * 1e9
-            and measured_age <= (config.max_state_age_s + config.max_clock_skew_s) * 1e9
-        )
+        return received_age <= self._max_state_age_ns and measured_age <= self._max_measured_age_ns
 
     def _screen_state(self, sample: StateSample, now: Clock) -> str | None:
         """Why a state sample cannot be used, or None: another vehicle's, from the future
@@ -498,7 +524,15 @@ class Engine:
         return None
 
     def _relative(self, sample: StateSample, waypoint_id: str) -> RelativeBox:
-        return relative_box(self.plan, sample, waypoint_id)
+        """``relative_box`` (a pure function of its arguments: samples are frozen),
+        remembered for the last sample and waypoint."""
+        memo = self._relative_memo
+        plan = self.plan
+        if memo is not None and memo[0] is sample and memo[1] == waypoint_id and memo[2] is plan:
+            return memo[3]
+        box = relative_box(plan, sample, waypoint_id)
+        self._relative_memo = (sample, waypoint_id, plan, box)
+        return box
 
     def _decision_relative(self, sensed: _Sensed, waypoint_id: str, now: Clock) -> RelativeBox:
         """The relative box a decision at ``now`` is checked on: the sample's, widened for
@@ -725,10 +759,13 @@ class Engine:
         reasons: tuple[str, ...] = (),
         command: Command | None = None,
         fallback_verdict: Verdict | None = None,
+        at: tuple[int, _Sensed | None, str] | None = None,
     ) -> DecisionRecord:
-        sensed = self._sensed
+        """The record of the decision just made; ``at``: the engine's (seq, sensed,
+        current waypoint) when it was made, for a record built later."""
+        seq, sensed, current = (self._seq, self._sensed, self._current) if at is None else at
         return DecisionRecord(
-            seq=self._seq,
+            seq=seq,
             vehicle=self.config.vehicle,
             kind=kind,
             decided_mono_ns=now.mono_ns,
@@ -739,7 +776,7 @@ class Engine:
             setpoint_error=setpoint_error,
             state=None if sensed is None else sensed.sample,
             state_received_mono_ns=None if sensed is None else sensed.received.mono_ns,
-            current_waypoint=self._current,
+            current_waypoint=current,
             waypoint=None if setpoint is None else setpoint.waypoint,
             params=self.params,
             relative=relative,
