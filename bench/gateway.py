@@ -85,7 +85,12 @@ GATEWAYS: dict[str, tuple[bool, float | None, bool]] = {
     "gw-nolog": (False, None, False),
     "gw-5ms": (True, 5.0, False),
     "gw-logthread": (True, None, True),
+    "gw-alt": (True, None, False),  # the gateway from another source tree (--alt-tree)
 }
+ALT_TREE: Path | None = None
+"""``--alt-tree``: a directory holding another ``roverguard`` package (e.g. ``git archive
+REV --prefix=roverguard/ | tar -x -C DIR``), run as setup gw-alt: an old and a new
+version measured side by side, in the same rounds."""
 ALL_SETUPS = (*SETUPS, *(g for g in GATEWAYS if g != "gateway"))
 STATE_PERIOD_NS = 10_000_000  # 100 Hz
 STATUS_INTERVAL_S = 0.5
@@ -170,9 +175,15 @@ def write_config(directory: Path, port: int, *, name: str = "gateway") -> Path:
 
 def start_gateway(directory: Path, name: str, config: Path) -> subprocess.Popen[Any]:
     """``roverguard gateway --config CONFIG --quiet``, output kept in ``directory``."""
+    env = dict(os.environ)
+    if name == "gw-alt":
+        if ALT_TREE is None:
+            raise ValueError("setup gw-alt needs --alt-tree")
+        env["PYTHONPATH"] = str(ALT_TREE)  # ahead of the installed package
     return subprocess.Popen(
         [*GATEWAY_CMD, "--config", str(config), "--quiet"],
         cwd=ROOT,
+        env=env,
         stdout=(directory / f"{name}.out").open("wb"),
         stderr=(directory / f"{name}.err").open("wb"),
     )
@@ -1280,7 +1291,13 @@ def main(argv: list[str] | None = None) -> int:
         default=",".join(SETUPS),
         help=f"comma-separated, of {', '.join(ALL_SETUPS)} (diagnostics: gw-nolog: log off; "
         "gw-5ms: CPython's default GIL switch interval; gw-logthread: the log written by a "
-        "thread of the gateway)",
+        "thread of the gateway; gw-alt: the gateway of --alt-tree)",
+    )
+    parser.add_argument(
+        "--alt-tree",
+        type=Path,
+        help="a directory with another roverguard package, for setup gw-alt (e.g. "
+        "git archive REV --prefix=roverguard/ | tar -x -C DIR)",
     )
     parser.add_argument(
         "--sweep",
@@ -1296,6 +1313,11 @@ def main(argv: list[str] | None = None) -> int:
     unknown = set(setups) - set(ALL_SETUPS)
     if unknown:
         parser.error(f"unknown setups for --transport {args.transport}: {sorted(unknown)}")
+    if "gw-alt" in setups:
+        if args.alt_tree is None or not (args.alt_tree / "roverguard" / "gateway").is_dir():
+            parser.error("setup gw-alt needs --alt-tree DIR holding DIR/roverguard/gateway/")
+        global ALT_TREE
+        ALT_TREE = args.alt_tree.resolve()
     if args.keep:
         args.keep.mkdir(parents=True, exist_ok=True)
     bench = run_mavlink_benchmark if args.transport == "mavlink" else run_benchmark
