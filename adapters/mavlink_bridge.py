@@ -806,20 +806,22 @@ class MavlinkBridge:
         ):
             return
         route = route_controller_message(_facts(msg, name), self._policy())
-        if route.verdict is Verdict.RELAY:
+        verdict = route.verdict
+        if verdict is Verdict.SETPOINT:
+            self._on_setpoint(msg, received_ns)
+        elif verdict is Verdict.RELAY:
             with self._vehicle_lock:
                 self._vehicle.write(reframe(msg.get_msgbuf(), self._vehicle_signer))
             self._count(counters, "relayed")
-        elif route.verdict is Verdict.FILTER:
+        elif verdict is Verdict.FILTER:
             self._count(counters, "filtered")
             self._rejected_input("controller", f"filtered: {route.reason}", msg)
-        elif route.verdict is Verdict.BLOCK:
+        else:
+            assert verdict is Verdict.BLOCK
             self._count(counters, "blocked")
             self._malformed(f"blocked: {route.reason}", msg)
             if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
                 self._deny(msg)
-        else:
-            self._on_setpoint(msg, received_ns)
 
     def _on_setpoint(self, msg: Any, received_ns: int) -> None:
         """A setpoint to the gateway; counted (``setpoints``, and ``mapped`` or

@@ -73,7 +73,8 @@ class Setpoint(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     a: Annotated[float, msgspec.Meta(description="acceleration, m/s^2")]
 
     def __post_init__(self) -> None:
-        _finite(self, ("k", "a"))
+        if not (math.isfinite(self.k) and math.isfinite(self.a)):  # the error names which
+            _finite(self, ("k", "a"))
 
 
 CommandSource = Literal["accepted", "fallback"]
