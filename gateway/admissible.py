@@ -16,6 +16,7 @@ So every value returned, the ends and :func:`project`'s answer, passes the monit
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 from roverguard.gateway.monitor import check_go
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
@@ -144,4 +145,32 @@ def project(
             best = candidate
     if best is not None and not _passes(params, v, waypoint, k, best):
         return None
+    return best
+
+
+def intersect(first: Sequence[Interval], second: Sequence[Interval]) -> tuple[Interval, ...]:
+    """What two sorted unions of disjoint closed intervals have in common (the
+    accelerations admitted at two speeds: the ends of each come from one of them)."""
+    common: list[Interval] = []
+    i = j = 0
+    while i < len(first) and j < len(second):
+        lo = max(first[i][0], second[j][0])
+        hi = min(first[i][1], second[j][1])
+        if lo <= hi:
+            common.append((lo, hi))
+        if first[i][1] < second[j][1]:
+            i += 1
+        else:
+            j += 1
+    return tuple(common)
+
+
+def nearest_in(intervals: Sequence[Interval], a: float) -> tuple[float, Interval] | None:
+    """The value of ``intervals`` nearest ``a`` (``a`` clamped into each), with the
+    interval it lies in; None if there is none."""
+    best: tuple[float, Interval] | None = None
+    for lo, hi in intervals:
+        candidate = min(max(a, lo), hi) if math.isfinite(a) else lo
+        if best is None or abs(candidate - a) < abs(best[0] - a):
+            best = (candidate, (lo, hi))
     return best

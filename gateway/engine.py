@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, Protocol
 
 import msgspec
-from roverguard.gateway.admissible import project
+from roverguard.gateway.admissible import admissible_accelerations, intersect, nearest_in
 from roverguard.gateway.arith import up
 from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import fallback_acceleration, steering_curvature
@@ -72,6 +72,9 @@ FRAME_REL_ERROR = 2.0**-48
 FRAME_ABS_ERROR = 2.2250738585072014e-308
 # Policy "project" aims this far (relative) inside the boundary; see _projected.
 PROJECTION_MARGIN = 1e-9
+PROJECTION_TRIES = 8
+"""Box checks a projected acceleration gets, each halfway closer to the middle of the
+admitted interval, before the policy brakes instead."""
 
 
 class SensedPose(Protocol):
@@ -678,17 +681,20 @@ class Engine:
         return command, None, why
 
     def _projected(self, relative: RelativeBox, setpoint: Setpoint) -> tuple[float, Verdict] | None:
-        """Policy project: nearest admissible a with the proposed k, re-checked in full."""
-        if relative.dxy > 1e-6 or relative.dv > 0:
-            # project() works on points; with real sensing error fall back to braking.
+        """Policy project (MODEL.md, Go): the admissible a nearest the proposal, with the
+        proposed k, on the whole box the setpoint was checked on (sensing error and the
+        state's age included). Go depends on the position only through d = |(x, y)|inf,
+        so the admitted accelerations are found at the box's nearest corner, at its
+        lowest and its highest speed (gateway/admissible.py); the nearest a both admit
+        is then checked on the whole box by the sound monitor, and moved toward the
+        middle of its interval while the box check is inconclusive. None: brake."""
+        k = setpoint.k
+        centre = RelativeWaypoint(x=relative.x, y=relative.y, vl=relative.vl, vh=relative.vh)
+        if not check_feasible(self.params, centre, k).ok:
             return None
-        waypoint = RelativeWaypoint(x=relative.x, y=relative.y, vl=relative.vl, vh=relative.vh)
-        if not check_feasible(self.params, waypoint, setpoint.k).ok:
-            return None
-        # Go depends on the position only through d = |(x, y)|inf: project at the box's
-        # nearest corner, pulled in by a further 1e-9 relative, so that the answer holds
-        # on the whole box with a margin that the interval filter can certify (an answer
-        # exactly on the boundary would be "unknown" on a box, hence rejected).
+        # The nearest corner, pulled in by a further 1e-9 relative, so that an answer
+        # exactly on the boundary there still holds on the box with a margin that the
+        # interval filter can certify.
         nearest = RelativeWaypoint(
             x=_toward_zero(
                 relative.x, relative.dxy + PROJECTION_MARGIN * max(1.0, abs(relative.x))
@@ -699,15 +705,23 @@ class Engine:
             vl=relative.vl,
             vh=relative.vh,
         )
-        a = project(self.params, relative.v, nearest, setpoint.k, setpoint.a)
-        if a is None:
+        v_low, v_high = v_box(relative)
+        admitted = admissible_accelerations(self.params, v_low, nearest, k)
+        if v_high != v_low:
+            admitted = intersect(
+                admitted, admissible_accelerations(self.params, v_high, nearest, k)
+            )
+        found = nearest_in(admitted, setpoint.a)
+        if found is None:
             return None
-        verdict = check_ctrl_box(
-            self.params, self._ctrl_boxes(relative, setpoint.k, a), margins=True
-        )
-        if not verdict.ok:
-            return None
-        return a, verdict
+        a, (lo, hi) = found
+        middle = lo + (hi - lo) / 2.0
+        for _ in range(PROJECTION_TRIES):
+            verdict = check_ctrl_box(self.params, self._ctrl_boxes(relative, k, a), margins=True)
+            if verdict.ok:
+                return a, verdict
+            a += (middle - a) / 2.0
+        return None
 
     def _command(
         self,

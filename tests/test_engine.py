@@ -5,9 +5,10 @@ from __future__ import annotations
 import math
 
 import pytest
+from roverguard.gateway.admissible import intersect, nearest_in
 from roverguard.gateway.engine import Clock, Engine
 from roverguard.gateway.model import steering_curvature
-from roverguard.gateway.monitor import check_ctrl
+from roverguard.gateway.monitor import check_ctrl, check_ctrl_box
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
@@ -365,3 +366,34 @@ def test_plan_advances_only_when_certainly_inside_the_goal_ball() -> None:
     assert de * de + dn * dn <= 1.0
     assert rig.state(20.0 + de, dn).advanced is False
     assert rig.state(19.1, 0.0).advanced is True  # 0.9 with exact sensing: inside
+
+
+def test_project_policy_projects_on_the_whole_box_with_sensing_error_and_age() -> None:
+    """With real sensing error and a state some ms old, project still finds an
+    admissible a (it had braked whenever the box was more than a point), and that a
+    passes the sound monitor on the very box the decision record holds."""
+    rig = Rig(fallback_policy="project")
+    rig.state(18.0, 0.0, v=4.9, pos_err=0.05, v_err=0.02)
+    rig.advance(8.0)
+    out = rig.setpoint(k=0.0, a=3.5)
+    assert out.record.reasons == ("monitor", "projected")
+    cmd, relative = out.command, out.record.relative
+    assert cmd is not None and cmd.reason == "projected" and cmd.k == 0.0
+    assert relative is not None and relative.age_s > 0.0 and relative.dxy > 0.05
+    assert -PARAMS.B <= cmd.a < 3.5
+    boxes = rig.engine._ctrl_boxes(relative, cmd.k, cmd.a)
+    assert check_ctrl_box(PARAMS, boxes).ok
+    # and it is the nearest such a to within a few percent of the admitted range: a bit
+    # more is rejected on the box
+    more = rig.engine._ctrl_boxes(relative, cmd.k, cmd.a + 0.05 * (PARAMS.A + PARAMS.B))
+    assert not check_ctrl_box(PARAMS, more).ok
+
+
+def test_intersect_and_nearest_in() -> None:
+    assert intersect([(-1.0, 0.0), (1.0, 2.0)], [(-0.5, 1.5)]) == ((-0.5, 0.0), (1.0, 1.5))
+    assert intersect([(-1.0, 0.0)], [(0.5, 1.0)]) == ()
+    assert intersect([(0.0, 1.0)], [(1.0, 2.0)]) == ((1.0, 1.0),)
+    assert nearest_in([(-1.0, 0.0), (1.0, 2.0)], 0.8) == (1.0, (1.0, 2.0))
+    assert nearest_in([(-1.0, 0.0), (1.0, 2.0)], 0.2) == (0.0, (-1.0, 0.0))
+    assert nearest_in([(-1.0, 0.0)], -0.5) == (-0.5, (-1.0, 0.0))
+    assert nearest_in([], 0.0) is None
