@@ -230,9 +230,19 @@ def test_oversized_payloads_are_refused_unread(tmp_path: Path) -> None:
         client.setpoint_pub.put(big)
         client.state_pub.put(big)
         assert wait_for(lambda: any(c.source == "fallback" for _, c in list(client.commands)))
-        client.state(30.5)
-        client.setpoint(a=0.2)
-        assert wait_for(lambda: any(c.source == "accepted" for _, c in list(client.commands)))
+
+        def carries_on() -> bool:
+            # A fresh state, then a setpoint: accepted once a state measured after the
+            # fallback is used (on an older one, nothing is known of the curvature the
+            # robot drove before the gateway's first decision: kappa = 1/eps, and the
+            # monitor may reject it).
+            client.state(30.5)
+            time.sleep(0.02)
+            client.setpoint(a=0.2)
+            time.sleep(0.05)
+            return any(c.source == "accepted" for _, c in list(client.commands))
+
+        assert wait_for(carries_on)
     finally:
         client.close()
         service.close()
