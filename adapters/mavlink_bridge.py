@@ -820,7 +820,7 @@ class MavlinkBridge:
             assert verdict is Verdict.BLOCK
             self._count(counters, "blocked")
             self._malformed(f"blocked: {route.reason}", msg)
-            if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
+            if name in ("COMMAND_LONG", "COMMAND_INT"):
                 self._deny(msg)
 
     def _on_setpoint(self, msg: Any, received_ns: int) -> None:
@@ -834,6 +834,10 @@ class MavlinkBridge:
         except MavlinkError as error:
             self._count_each(counters, "setpoints", "rejected")
             self._malformed(str(error), msg)
+            return
+        except Exception as error:  # fail closed, and counted as a setpoint like the rest
+            self._count_each(counters, "setpoints", "rejected")
+            self._malformed(f"internal error mapping {msg.get_type()}: {error!r}", msg)
             return
         self._answering = (setpoint.seq, int(msg.time_boot_ms) % 2**32)
         try:

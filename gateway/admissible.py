@@ -26,6 +26,27 @@ Interval = tuple[float, float]
 _NUDGE_STEPS = 64
 
 
+class BudgetExhausted(Exception):
+    """A search used up its ``Budget`` of monitor evaluations."""
+
+
+class Budget:
+    """How many monitor evaluations a search may make. The gateway projects under its
+    decision lock, and a controller can pick setpoints whose search runs long (found in
+    review: up to 260 evaluations, 22 ms): past the budget the search stops
+    (``BudgetExhausted``) and the caller brakes."""
+
+    __slots__ = ("left",)
+
+    def __init__(self, evaluations: int) -> None:
+        self.left = evaluations
+
+    def spend(self) -> None:
+        if self.left <= 0:
+            raise BudgetExhausted
+        self.left -= 1
+
+
 def _quadratic_roots(c2: float, c1: float, c0: float) -> list[float]:
     """Real roots of c2 a^2 + c1 a + c0, computed the numerically stable way."""
     if c2 == 0.0:
@@ -67,17 +88,31 @@ def breakpoints(params: ModelParams, v: float, waypoint: RelativeWaypoint, k: fl
     return inside
 
 
-def _passes(params: ModelParams, v: float, waypoint: RelativeWaypoint, k: float, a: float) -> bool:
+def _passes(
+    params: ModelParams,
+    v: float,
+    waypoint: RelativeWaypoint,
+    k: float,
+    a: float,
+    budget: Budget | None = None,
+) -> bool:
+    if budget is not None:
+        budget.spend()
     return check_go(params, v, waypoint, k, a).ok
 
 
 def admissible_accelerations(
-    params: ModelParams, v: float, waypoint: RelativeWaypoint, k: float
+    params: ModelParams,
+    v: float,
+    waypoint: RelativeWaypoint,
+    k: float,
+    budget: Budget | None = None,
 ) -> tuple[Interval, ...]:
     """The union of closed intervals of a in [-B, A] that pass Go, sorted, disjoint.
 
     Every end of every interval passes the monitor. The ends are within a few ulps of
     the real boundaries (inward): the set is never larger than the real one at its ends.
+    With a ``budget``, ``BudgetExhausted`` once it is spent.
     """
     points = breakpoints(params, v, waypoint, k)
     # Candidate pieces: each breakpoint, and the open gap to the next one.
@@ -89,7 +124,7 @@ def admissible_accelerations(
     pieces: list[tuple[float, float, float]] = []  # (lo, hi, a sample known to pass)
     for lo, hi in samples:
         mid = lo if lo == hi else lo + (hi - lo) / 2.0
-        if not _passes(params, v, waypoint, k, mid):
+        if not _passes(params, v, waypoint, k, mid, budget):
             continue
         if pieces and pieces[-1][1] >= lo:
             pieces[-1] = (pieces[-1][0], max(pieces[-1][1], hi), pieces[-1][2])
@@ -97,20 +132,27 @@ def admissible_accelerations(
             pieces.append((lo, hi, mid))
     result: list[Interval] = []
     for lo, hi, inner in pieces:
-        low = _nudge(params, v, waypoint, k, lo, toward=inner)
-        high = _nudge(params, v, waypoint, k, hi, toward=inner)
+        low = _nudge(params, v, waypoint, k, lo, toward=inner, budget=budget)
+        high = _nudge(params, v, waypoint, k, hi, toward=inner, budget=budget)
         if low is not None and high is not None and low <= high:
             result.append((low, high))
     return tuple(result)
 
 
 def _nudge(
-    params: ModelParams, v: float, waypoint: RelativeWaypoint, k: float, a: float, *, toward: float
+    params: ModelParams,
+    v: float,
+    waypoint: RelativeWaypoint,
+    k: float,
+    a: float,
+    *,
+    toward: float,
+    budget: Budget | None = None,
 ) -> float | None:
     """Move ``a`` toward ``toward`` (a value known to pass) until the monitor accepts it:
     first a float at a time (the usual case is an end off by an ulp), then by bisection."""
     for _ in range(_NUDGE_STEPS):
-        if _passes(params, v, waypoint, k, a):
+        if _passes(params, v, waypoint, k, a, budget):
             return a
         if a == toward:
             return None
@@ -120,11 +162,11 @@ def _nudge(
         mid = bad + (good - bad) / 2.0
         if mid in (good, bad):
             break
-        if _passes(params, v, waypoint, k, mid):
+        if _passes(params, v, waypoint, k, mid, budget):
             good = mid
         else:
             bad = mid
-    return good if _passes(params, v, waypoint, k, good) else None
+    return good if _passes(params, v, waypoint, k, good, budget) else None
 
 
 def project(

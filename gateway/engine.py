@@ -46,7 +46,13 @@ from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, Protocol
 
 import msgspec
-from roverguard.gateway.admissible import admissible_accelerations, intersect, nearest_in
+from roverguard.gateway.admissible import (
+    Budget,
+    BudgetExhausted,
+    admissible_accelerations,
+    intersect,
+    nearest_in,
+)
 from roverguard.gateway.arith import up
 from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import fallback_acceleration, steering_curvature
@@ -73,6 +79,10 @@ FRAME_ABS_ERROR = 2.2250738585072014e-308
 # Policy "project" aims this far (relative) inside the boundary; see _projected.
 PROJECTION_MARGIN = 1e-9
 PROJECTION_TRIES = 8
+PROJECTION_EVALUATIONS = 160
+"""Monitor evaluations the search for a projected acceleration may make (both speeds
+together; gateway/admissible.py, Budget) before the policy brakes instead: it decides
+under the gateway's lock, and the box it checks is aged only to the decision's start."""
 """Box checks a projected acceleration gets, each halfway closer to the middle of the
 admitted interval, before the policy brakes instead."""
 
@@ -196,7 +206,8 @@ class DecisionOutcome:
         pending: BoxCheck | None = None,
         build: Callable[[Verdict], DecisionRecord] | None = None,
     ) -> None:
-        assert (record is None) == (build is not None and pending is not None)
+        if (record is None) != (build is not None and pending is not None):
+            raise ValueError("a decision outcome needs its record, or a builder and its check")
         self._record = record
         self.command = command
         self._pending = pending
@@ -517,7 +528,7 @@ class Engine:
         replaces a newer one) or the newest again."""
         if sample.vehicle != self.config.vehicle:
             return "vehicle"
-        if sample.stamp_ns - now.wall_ns > self.config.max_clock_skew_s * 1e9:
+        if sample.stamp_ns - now.wall_ns > self._max_skew_ns:
             return "future"
         previous = self._sensed
         if previous is not None and sample.stamp_ns < previous.sample.stamp_ns:
@@ -706,11 +717,15 @@ class Engine:
             vh=relative.vh,
         )
         v_low, v_high = v_box(relative)
-        admitted = admissible_accelerations(self.params, v_low, nearest, k)
-        if v_high != v_low:
-            admitted = intersect(
-                admitted, admissible_accelerations(self.params, v_high, nearest, k)
-            )
+        budget = Budget(PROJECTION_EVALUATIONS)
+        try:
+            admitted = admissible_accelerations(self.params, v_low, nearest, k, budget)
+            if v_high != v_low:
+                admitted = intersect(
+                    admitted, admissible_accelerations(self.params, v_high, nearest, k, budget)
+                )
+        except BudgetExhausted:
+            return None
         found = nearest_in(admitted, setpoint.a)
         if found is None:
             return None

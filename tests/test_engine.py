@@ -397,3 +397,38 @@ def test_intersect_and_nearest_in() -> None:
     assert nearest_in([(-1.0, 0.0), (1.0, 2.0)], 0.2) == (0.0, (-1.0, 0.0))
     assert nearest_in([(-1.0, 0.0)], -0.5) == (-0.5, (-1.0, 0.0))
     assert nearest_in([], 0.0) is None
+
+
+def test_projection_search_is_bounded_and_brakes_when_spent(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The projection runs under the decision lock: its search makes at most
+    PROJECTION_EVALUATIONS monitor evaluations (found in review: a controller could pick
+    setpoints whose search took 260 evaluations, 22 ms), and a spent budget brakes."""
+    import roverguard.gateway.admissible as admissible
+    from roverguard.gateway.engine import PROJECTION_EVALUATIONS
+    from roverguard.schemas.records import RelativeBox
+
+    calls = [0]
+    passes = admissible._passes
+
+    def counted(*args: object) -> bool:
+        calls[0] += 1
+        return passes(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(admissible, "_passes", counted)
+    engine = Rig(fallback_policy="project").engine
+    # The reviewer's hill-climbed worst case (x, y, vl, vh, v, dxy, dv; k, a).
+    relative = RelativeBox(x=30.5, y=-0.233, vl=1.138, vh=10.457, v=13.87, dxy=0.0505, dv=0.0257)
+    setpoint = Setpoint(vehicle="r1", seq=1, stamp_ns=1, waypoint="b", k=-0.0005, a=2.9)
+    assert engine._projected(relative, setpoint) is None  # the budget ran out: brake
+    assert PROJECTION_EVALUATIONS <= calls[0] <= PROJECTION_EVALUATIONS + 1
+
+    # An ordinary projection fits in the budget and still projects.
+    calls[0] = 0
+    rig = Rig(fallback_policy="project")
+    rig.state(18.0, 0.0, v=4.9, pos_err=0.05, v_err=0.02)
+    rig.advance(8.0)
+    out = rig.setpoint(k=0.0, a=3.5)
+    assert out.command is not None and out.command.reason == "projected"
+    assert calls[0] <= PROJECTION_EVALUATIONS
