@@ -943,7 +943,7 @@ class PlotData:
 def _chain_report(
     files: Sequence[_FileMeta], key: bytes | None, findings: _Findings
 ) -> ChainReport:
-    from roverguard.gateway.decision_log import DecisionLogError, verify_chain
+    from roverguard.gateway.decision_log import DecisionLogError, verify_runs
 
     keyed = any(meta.chain == CHAIN_KEYED for meta in files)
     first = str(files[0].path)
@@ -959,14 +959,19 @@ def _chain_report(
         findings.add("chain", first, reason)
         return ChainReport(status="unverified", keyed=keyed, key_given=False, reason=reason)
     try:
-        broken = verify_chain([meta.path for meta in files], hmac_key=key)
+        broken, ends = verify_runs([meta.path for meta in files], hmac_key=key)
     except DecisionLogError as exc:
         findings.add("chain", first, str(exc))
         return ChainReport(
             status="unverified", keyed=keyed, key_given=key is not None, reason=str(exc)
         )
     if broken is None:
-        return ChainReport(status="intact", keyed=keyed, key_given=key is not None)
+        return ChainReport(
+            status="intact",
+            keyed=keyed,
+            key_given=key is not None,
+            closed=all(end.closed for end in ends),
+        )
     following, consistent, breaks = _after_break(files, broken.file, broken.position, key)
     message = (
         f"{broken}; {following} records follow, {consistent} of them chain onto their "
@@ -2047,6 +2052,13 @@ def audit_command(
     return report.exit_code
 
 
+_CLOSED_TEXT: dict[bool | None, str] = {
+    True: ", closed",
+    False: ", not closed (the gateway crashed or was killed, or the log was cut short)",
+    None: "",
+}
+
+
 def print_report(report: AuditReport) -> None:
     """The human report (rich): one block per run, then per vehicle and the total."""
     from rich.console import Console
@@ -2059,6 +2071,7 @@ def print_report(report: AuditReport) -> None:
         c, g, r, m, t = run.chain, run.gaps, run.reverify, run.commands, run.timing
         console.print(
             f"chain: {c.status}{' (keyed)' if c.keyed else ''}"
+            + _CLOSED_TEXT[c.closed]
             + (
                 f" - first break at seq {c.break_seq} in {c.break_file}: {c.reason}"
                 if c.status == "broken"

@@ -392,9 +392,17 @@ def recover(
 def verify(
     paths: Annotated[list[Path], typer.Argument(help="log files or a directory of them")],
     key_file: Annotated[Path | None, typer.Option("--key-file", help="hash-chain key file")] = None,
+    require_closed: Annotated[
+        bool,
+        typer.Option(
+            "--require-closed", help="also exit 1 if a run has no end record (not closed)"
+        ),
+    ] = False,
 ) -> None:
-    """Check a decision log's hash chain: exit 1 at the first broken link."""
-    from roverguard.gateway.decision_log import DecisionLogError, verify_chain
+    """Check a decision log's hash chain: exit 1 at the first broken link. Then say how
+    each run ends: closed (its end record is last) or not (the gateway crashed or was
+    killed, or the log was cut short: the chain alone cannot tell those apart)."""
+    from roverguard.gateway.decision_log import DecisionLogError, verify_runs
     from roverguard.gateway.service import ConfigError, read_key
 
     try:
@@ -402,7 +410,7 @@ def verify(
     except ConfigError as error:
         _usage_error("verify", str(error))
     try:
-        broken = verify_chain(paths if len(paths) > 1 else paths[0], hmac_key=key)
+        broken, ends = verify_runs(paths if len(paths) > 1 else paths[0], hmac_key=key)
     except DecisionLogError as error:
         typer.echo(f"roverguard verify: {error}", err=True)
         raise typer.Exit(2) from None
@@ -410,6 +418,10 @@ def verify(
         typer.echo(f"broken chain: {broken}")
         raise typer.Exit(1)
     typer.echo("chain intact")
+    for end in ends:
+        typer.echo(str(end))
+    if require_closed and not all(end.closed for end in ends):
+        raise typer.Exit(1)
 
 
 @app.command()

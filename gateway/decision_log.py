@@ -46,6 +46,7 @@ from roverguard.schemas.log import (
     CHAIN_KEYED,
     CHAIN_PERSON_PREFIX,
     CHAIN_UNKEYED,
+    END_TOPIC,
     GAP_TOPIC,
     LOG_FORMAT,
     META_CHAIN,
@@ -62,6 +63,7 @@ from roverguard.schemas.log import (
     Envelope,
     GapRecord,
     LogCounters,
+    RunEndRecord,
 )
 
 __all__ = [
@@ -71,6 +73,7 @@ __all__ = [
     "DecisionLogWriter",
     "LogEntry",
     "RecoverReport",
+    "RunEnd",
     "envelope_schema",
     "frozen_struct_type",
     "gap_record",
@@ -83,6 +86,7 @@ __all__ = [
     "refuse_other_type",
     "refuse_record",
     "verify_chain",
+    "verify_runs",
 ]
 
 DEFAULT_QUEUE_LIMIT = 65_536
@@ -350,6 +354,8 @@ class DecisionLogWriter:
         self._last_seq = -1
 
         self.register(GAP_TOPIC, GapRecord)
+        self.register(END_TOPIC, RunEndRecord)
+        self._end_seq: int | None = None  # set by close(end=True): the end record's seq
         # The first file opens on the caller's thread so a bad directory fails here.
         self._file = self._open_file(0, previous_file="")
         self._thread = threading.Thread(target=self._run, name="decision-log", daemon=True)
@@ -429,8 +435,13 @@ class DecisionLogWriter:
         """Files of this run so far, in chain order."""
         return list(self._paths)
 
-    def close(self, timeout_s: float = 30.0) -> LogCounters:
-        """Drain the queue, write any pending gap record, finish and fsync the file.
+    def close(
+        self, timeout_s: float = 30.0, *, end: bool = True, end_seq: int | None = None
+    ) -> LogCounters:
+        """Drain the queue, write any pending gap record and (``end``) the run's end
+        record, finish and fsync the file. ``end_seq``: the end record's seq when the
+        caller numbers records (the log process: its gateway's next seq); ``end=False``
+        when the run did not close (the log process after its gateway died).
 
         Raises ``DecisionLogError`` if the writer thread failed, so a broken log is
         never mistaken for a complete one.
@@ -438,6 +449,8 @@ class DecisionLogWriter:
         with self._lock:
             if not self._closed:
                 self._closed = True
+                if end:
+                    self._end_seq = self._next_seq if end_seq is None else end_seq
                 self._queue.put(_STOP)
         self._thread.join(timeout_s)
         if self._thread.is_alive():
@@ -530,7 +543,7 @@ class DecisionLogWriter:
             os.fsync(opened.stream.fileno())
         self._bytes = self._bytes_closed + opened.flushed_size
 
-    def _write_item(self, item: _Item) -> None:
+    def _write_item(self, item: _Item, *, counted: bool = True) -> None:
         seq, topic, record, log_time_ns = item
         opened = self._file
         data = msgspec.json.encode(record)  # a msgspec.Raw (write_encoded) passes as is
@@ -545,7 +558,7 @@ class DecisionLogWriter:
         )
         self._link = link
         self._last_seq = seq
-        self._written += 1
+        self._written += counted  # the end record is the log's own: not counted
         opened.pending += len(message)
         if (
             self._rotate_bytes is not None
@@ -635,6 +648,11 @@ class DecisionLogWriter:
         if gap is not None:
             self._gaps += 1
             self._write_item((gap[0], GAP_TOPIC, gap[1], time.time_ns()))
+        end_seq = self._end_seq
+        if end_seq is not None:
+            end_seq = max(end_seq, self._last_seq + 1)
+            ended = RunEndRecord(records=self._written, closed_utc=datetime.now(UTC).isoformat())
+            self._write_item((end_seq, END_TOPIC, ended, time.time_ns()), counted=False)
         self._close_file(self._file)
 
 
@@ -664,6 +682,23 @@ class ChainBreak:
         return (
             f"{self.file}: chain broken at seq {self.seq} ({self.topic!r}, message "
             f"{self.position}): {self.reason}"
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class RunEnd:
+    """How a verified run's chain ends (``verify_runs``)."""
+
+    run_id: str
+    last_seq: int
+    closed: bool  # its last record is the run's end record (RunEndRecord)
+
+    def __str__(self) -> str:
+        if self.closed:
+            return f"run {self.run_id}: closed cleanly (end record at seq {self.last_seq})"
+        return (
+            f"run {self.run_id}: not closed: no end record after seq {self.last_seq} (the "
+            "gateway crashed or was killed, or the log was cut short)"
         )
 
 
@@ -827,6 +862,17 @@ def verify_chain(
     seq its metadata names; file 0 from the run's genesis link. A directory may hold
     several runs (a restart starts a new one): each is checked on its own, in order.
     """
+    return verify_runs(path_or_records, hmac_key)[0]
+
+
+def verify_runs(
+    path_or_records: Path | str | Sequence[Path | str],
+    hmac_key: bytes | None = None,
+) -> tuple[ChainBreak | None, list[RunEnd]]:
+    """``verify_chain``, and how each run that verified ends: closed (its last record
+    is the end record) or not (crashed, killed, or cut short: a chain verifies up to
+    wherever it stops, so only the end record tells a whole run from a truncated one)."""
+    ends: list[RunEnd] = []
     if isinstance(path_or_records, str | Path):
         single = Path(path_or_records)
         if single.is_dir():
@@ -834,16 +880,16 @@ def verify_chain(
             if not runs:
                 raise DecisionLogError(f"{single}: no log files to verify")
             for run in runs:
-                broken = _verify_run(run, hmac_key)
+                broken = _verify_run(run, hmac_key, ends)
                 if broken is not None:
-                    return broken
-            return None
+                    return broken, ends
+            return None, ends
         paths = [single]
     else:
         paths = [Path(p) for p in path_or_records]
     if not paths:
         raise DecisionLogError(f"{path_or_records}: no log files to verify")
-    return _verify_run(paths, hmac_key)
+    return _verify_run(paths, hmac_key, ends), ends
 
 
 def _runs_of(paths: Sequence[Path]) -> list[list[Path]]:
@@ -860,8 +906,11 @@ def _runs_of(paths: Sequence[Path]) -> list[list[Path]]:
     return list(runs.values())
 
 
-def _verify_run(paths: Sequence[Path], hmac_key: bytes | None) -> ChainBreak | None:
+def _verify_run(
+    paths: Sequence[Path], hmac_key: bytes | None, ends: list[RunEnd]
+) -> ChainBreak | None:
     key = _check_key(hmac_key)
+    run_id = ""
 
     link: bytes | None = None
     previous_name = ""
@@ -884,6 +933,7 @@ def _verify_run(paths: Sequence[Path], hmac_key: bytes | None) -> ChainBreak | N
                 f"({scan.stopped_by})",
             )
         meta = _log_meta(path, records)
+        run_id = meta[META_RUN_ID]
         start = bytes.fromhex(meta[META_PREVIOUS_LINK])
         if meta[META_FILE_INDEX] == "0":
             if link is not None:
@@ -919,6 +969,10 @@ def _verify_run(paths: Sequence[Path], hmac_key: bytes | None) -> ChainBreak | N
             except msgspec.DecodeError as exc:
                 return ChainBreak(-1, topic, *where, f"envelope does not decode: {exc}")
             seq, raw = envelope.seq, bytes(envelope.record)
+            if last_topic == END_TOPIC:
+                return ChainBreak(
+                    seq, topic, *where, "a record after the run's end record (appended later)"
+                )
             if seq <= last_seq:
                 return ChainBreak(seq, topic, *where, f"seq {seq} does not follow {last_seq}")
             stored = bytes.fromhex(envelope.link)
@@ -948,6 +1002,7 @@ def _verify_run(paths: Sequence[Path], hmac_key: bytes | None) -> ChainBreak | N
             f"seqs {undeclared[0][0]}..{undeclared[0][1]} are missing and no gap record "
             "declares them",
         )
+    ends.append(RunEnd(run_id, last_seq, last_topic == END_TOPIC))
     return None
 
 

@@ -62,7 +62,7 @@ from roverguard.schemas.log import GAP_TOPIC, GapRecord, LogCounters
 __all__ = ["DecisionLogProcess", "main"]
 
 _FRAME = struct.Struct("<BHIQq")  # kind, topic index, payload length, seq, log_time_ns
-_RECORD, _REGISTER = 0, 1
+_RECORD, _REGISTER, _CLOSE = 0, 1, 2  # _CLOSE: the run closed; its seq is the end record's
 _LENGTH = struct.Struct("<I")
 FEED_INTERVAL_S = 0.005
 """How often the feeder hands a batch to the log process: adds at most this to the
@@ -301,6 +301,11 @@ class DecisionLogProcess:
                 index = self._topics[GAP_TOPIC][0]
                 batch += [_FRAME.pack(_RECORD, index, len(data), seq, time.time_ns()), data]
                 self._gaps += 1
+            if closing and not self._failed:
+                # The run closed (not died): the log process ends it with the end record.
+                seq = self._next_seq
+                self._next_seq = seq + 1
+                batch.append(_FRAME.pack(_CLOSE, 0, 0, seq, time.time_ns()))
         return batch, count, closing
 
     def _feed(self) -> None:
@@ -459,12 +464,16 @@ def main() -> int:
     reporter.start()
     topics: list[str] = []
     code = 0
+    end_seq: int | None = None  # the gateway closed the run (not died): its end record
     try:
         while True:
             header = _read_exact(stdin, _FRAME.size)
             if header is None:
                 break  # the gateway closed the log, or died
             kind, index, length, seq, log_time_ns = _FRAME.unpack(header)
+            if kind == _CLOSE:
+                end_seq = seq
+                break
             payload = _read_exact(stdin, length)
             if payload is None:
                 break  # torn mid-record: the gateway died while writing
@@ -481,7 +490,7 @@ def main() -> int:
         code = 1
     done.set()
     try:
-        writer.close()
+        writer.close(end=end_seq is not None, end_seq=end_seq)
     except DecisionLogError:
         code = 1
     report(writer)

@@ -51,6 +51,10 @@ CHAIN_PERSON_PREFIX = b"roverguard/decision-log/1\x00"
 GAP_TOPIC = "/roverguard/log/gap"
 """Reserved topic of ``GapRecord``; the writer registers it itself."""
 
+END_TOPIC = "/roverguard/log/end"
+"""Reserved topic of ``RunEndRecord``, the last record of a run that closed; the writer
+registers it itself."""
+
 # Metadata record written first on every file: where the file sits in its run's chain.
 META_LOG = "roverguard.log"
 META_FORMAT = "format"
@@ -75,6 +79,17 @@ class Envelope(msgspec.Struct, Generic[T], frozen=True, forbid_unknown_fields=Tr
     seq: Seq
     link: LinkHex
     record: T
+
+
+class RunEndRecord(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The run closed: written last, on ``END_TOPIC``, and chained like every record.
+    A run without it crashed, was killed, or had its log cut short (a truncated chain
+    still verifies up to where it stops); a record after it was appended later."""
+
+    records: Annotated[int, msgspec.Meta(ge=0)]
+    """Records in the run before this one (every topic, gap records included)."""
+    closed_utc: str
+    """When the writer closed, ISO 8601 UTC."""
 
 
 class GapRecord(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

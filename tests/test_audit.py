@@ -319,7 +319,7 @@ def test_clean_log_passes(clean_log: Path, capsys: pytest.CaptureFixture[str]) -
     report = run_audit(clean_log)
     (run,) = report.runs
     assert report.exit_code == 0 and run.ok, run.findings
-    assert run.chain.status == "intact"
+    assert run.chain.status == "intact" and run.chain.closed is True
     assert run.reverify.checked > 200 and run.reverify.unsound_accepts == 0
     assert run.reverify.boxes == run.reverify.checked  # the engine always checks boxes
     assert run.commands.mismatches == 0 and run.commands.unchecked == 0
@@ -502,6 +502,20 @@ def test_gap_is_reported(tmp_path: Path) -> None:
     copy_mcap(paths[0], cut, lambda seq, data: None if seq == 20 else data)
     cut_run = run_audit(cut).runs[0]
     assert cut_run.gaps.undeclared == [(20, 20)] and cut_run.chain.status == "broken"
+
+
+def test_a_log_cut_at_its_end_is_reported_not_closed(clean_log: Path, tmp_path: Path) -> None:
+    """Without its end record a run's chain still verifies (a truncation leaves no hole):
+    the audit says the run was not closed, which a crash or kill -9 also leaves."""
+    from roverguard.gateway.decision_log import open_log
+    from roverguard.schemas.log import END_TOPIC
+
+    entries = list(open_log(clean_log))
+    assert entries[-1].topic == END_TOPIC
+    cut = tmp_path / "cut.mcap"
+    copy_mcap(clean_log, cut, lambda seq, data: None if seq == entries[-1].seq else data)
+    run = run_audit(cut).runs[0]
+    assert run.chain.status == "intact" and run.chain.closed is False
 
 
 def test_T_breach_fails_only_with_strict(tmp_path: Path) -> None:

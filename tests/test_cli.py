@@ -88,3 +88,21 @@ def test_gil_switch_interval_out_of_range_is_a_clear_error(tmp_path: Path) -> No
     bad.write_text(text)
     with pytest.raises(ConfigError, match=r"gil_switch_interval_ms"):
         load_config(bad)
+
+
+def test_verify_says_whether_each_run_closed(tmp_path: Path) -> None:
+    from test_decision_log import Tick, copy_mcap, make_writer
+
+    writer = make_writer(tmp_path)
+    for n in range(5):
+        writer.write("/tick", Tick(n=n), n)
+    writer.close()
+    (path,) = writer.paths
+    result = runner.invoke(app, ["verify", str(path), "--require-closed"])
+    assert result.exit_code == 0 and "chain intact" in result.output
+    assert "closed cleanly (end record at seq 5)" in result.output
+    cut = tmp_path / "cut.mcap"
+    copy_mcap(path, cut, drop_seq=5)
+    result = runner.invoke(app, ["verify", str(cut)])
+    assert result.exit_code == 0 and "not closed: no end record after seq 4" in result.output
+    assert runner.invoke(app, ["verify", str(cut), "--require-closed"]).exit_code == 1

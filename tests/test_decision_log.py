@@ -23,12 +23,15 @@ from mcap.writer import CompressionType, Writer
 from roverguard.gateway.decision_log import (
     DecisionLogError,
     DecisionLogWriter,
+    RunEnd,
+    chain_link,
     is_torn,
     open_log,
     recover,
     verify_chain,
+    verify_runs,
 )
-from roverguard.schemas.log import GAP_TOPIC, META_LOG, GapRecord
+from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, META_LOG, GapRecord
 
 
 class Verdict(msgspec.Struct, frozen=True):
@@ -54,17 +57,30 @@ def make_writer(tmp_path: Path, **kwargs: object) -> DecisionLogWriter:
     return writer
 
 
-def messages(path: Path) -> list[tuple[str, dict[str, object], int]]:
-    """(topic, decoded envelope, log_time) through mcap's own make_reader."""
+def messages(path: Path, *, end: bool = False) -> list[tuple[str, dict[str, object], int]]:
+    """(topic, decoded envelope, log_time) through mcap's own make_reader; without the
+    run's end record (which, if there, must be last) unless ``end``."""
     with open(path, "rb") as f:
-        return [
+        got = [
             (channel.topic, json.loads(message.data), message.log_time)
             for _, channel, message in make_reader(f).iter_messages(log_time_order=False)
         ]
+    ends = [i for i, (topic, _, _) in enumerate(got) if topic == END_TOPIC]
+    assert ends in ([], [len(got) - 1])
+    return got if end else got[: len(got) - len(ends)]
 
 
-def copy_mcap(src: Path, dst: Path, alter_seq: int | None = None, drop_seq: int | None = None):
-    """Rewrite a log with mcap's Writer, optionally altering or dropping one message."""
+def copy_mcap(
+    src: Path,
+    dst: Path,
+    alter_seq: int | None = None,
+    drop_seq: int | None = None,
+    append_tick: bool = False,
+):
+    """Rewrite a log with mcap's Writer, optionally altering or dropping one message, or
+    appending a /tick record correctly chained after the last one (an unkeyed chain)."""
+    last: tuple[int, bytes, int] | None = None  # seq, link, log_time of the last message
+    tick_channel: int | None = None
     with open(src, "rb") as fin, open(dst, "wb") as fout:
         writer = Writer(fout)
         for record in StreamReader(fin).records:
@@ -75,7 +91,11 @@ def copy_mcap(src: Path, dst: Path, alter_seq: int | None = None, drop_seq: int 
             elif type(record).__name__ == "Schema":
                 writer.register_schema(record.name, record.encoding, record.data)
             elif type(record).__name__ == "Channel":
-                writer.register_channel(record.topic, record.message_encoding, record.schema_id)
+                channel_id = writer.register_channel(
+                    record.topic, record.message_encoding, record.schema_id
+                )
+                if record.topic == "/tick":
+                    tick_channel = channel_id
             elif type(record).__name__ == "Metadata":
                 writer.add_metadata(record.name, record.metadata)
             elif isinstance(record, Message):
@@ -87,6 +107,14 @@ def copy_mcap(src: Path, dst: Path, alter_seq: int | None = None, drop_seq: int 
                     data = data.replace(b'"v":', b'"v":1', 1)  # v=0.5 becomes v=10.5
                     assert data != record.data
                 writer.add_message(record.channel_id, record.log_time, data, record.publish_time)
+                envelope = json.loads(data)
+                last = (envelope["seq"], bytes.fromhex(envelope["link"]), record.log_time)
+        if append_tick:
+            assert last is not None and tick_channel is not None
+            seq, time_ns, raw = last[0] + 1, last[2] + 1, b'{"n":99}'
+            link = chain_link(last[1], seq, time_ns, "/tick", raw, b"")
+            frame = b'{"seq":%d,"link":"%s","record":%s}' % (seq, link.hex().encode(), raw)
+            writer.add_message(tick_channel, time_ns, frame, time_ns)
         writer.finish()
 
 
@@ -118,7 +146,9 @@ def test_round_trip_through_make_reader(tmp_path: Path) -> None:
     topic, seq, log_time, envelope = decoded[3]
     assert (topic, seq, log_time) == ("/verdict", 3, 1003)
     assert envelope.record == Verdict(v=1.5, w=-0.1, clause="3")
-    assert decoded[-1].envelope.record == {"n": 7}
+    assert decoded[-2].envelope.record == {"n": 7}
+    assert decoded[-1].topic == END_TOPIC and decoded[-1].seq == 51  # the run closed
+    assert decoded[-1].envelope.record["records"] == 51
     assert verify_chain(path) is None
 
 
@@ -130,7 +160,7 @@ def test_channels_are_json_with_valid_json_schemas(tmp_path: Path) -> None:
         summary = make_reader(f).get_summary()
     assert summary is not None
     by_topic = {c.topic: c for c in summary.channels.values()}
-    assert set(by_topic) == {"/verdict", "/tick", GAP_TOPIC}
+    assert set(by_topic) == {"/verdict", "/tick", GAP_TOPIC, END_TOPIC}
     for channel in by_topic.values():
         assert channel.message_encoding == "json"
         schema = summary.schemas[channel.schema_id]
@@ -190,9 +220,9 @@ def test_overflow_writes_gap_record_with_exact_missing_seqs(tmp_path: Path) -> N
     release = threading.Event()
     original = writer._write_item
 
-    def paused(item):  # type: ignore[no-untyped-def]
+    def paused(item, **options):  # type: ignore[no-untyped-def]
         release.wait(10)
-        original(item)
+        original(item, **options)
 
     writer._write_item = paused  # type: ignore[method-assign]
     assert writer.write("/tick", Tick(n=0), 0) == 0
@@ -468,3 +498,31 @@ def test_verify_a_lone_later_file_and_a_directory_of_two_runs(tmp_path: Path) ->
         first.paths[1].unlink()
         broken = verify_chain(tmp_path)
         assert broken is not None and "does not continue" in broken.reason
+
+
+def test_a_closed_run_ends_with_its_end_record_and_a_cut_one_does_not(tmp_path: Path) -> None:
+    """The chain verifies up to wherever a log stops, so a log cut short looked whole
+    (found in review). A run that closed ends with a chained end record; without it
+    verify_runs says the run was not closed, and a record after it is a break."""
+    writer = make_writer(tmp_path)
+    for n in range(20):
+        writer.write("/tick", Tick(n=n), n)
+    writer.close()
+    (path,) = writer.paths
+    assert verify_runs(path) == (None, [RunEnd(writer.run_id, 20, closed=True)])
+
+    cut = tmp_path / "cut" / "cut.mcap"
+    cut.parent.mkdir()
+    copy_mcap(path, cut, drop_seq=20)  # the end record, as a truncation would lose it
+    broken, ends = verify_runs(cut)
+    assert broken is None and ends == [RunEnd(writer.run_id, 19, closed=False)]
+    assert "not closed" in str(ends[0])
+
+    appended = tmp_path / "appended" / "appended.mcap"
+    appended.parent.mkdir()
+    copy_mcap(path, appended, append_tick=True)
+    broken, ends = verify_runs(appended)
+    assert broken is not None and broken.seq == 21 and "after the run's end" in broken.reason
+    # appended to the cut copy instead (no end record), the same record is just the next
+    copy_mcap(cut, appended, append_tick=True)
+    assert verify_runs(appended)[0] is None

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 from netutil import free_port, wait_for
-from roverguard.gateway.decision_log import is_torn, open_log, recover, verify_chain
+from roverguard.gateway.decision_log import is_torn, open_log, recover, verify_chain, verify_runs
 from roverguard.schemas.messages import Command
 from roverguard.schemas.records import DecisionRecord
 from test_zenoh_gateway import Client, write_config
@@ -99,6 +99,8 @@ def test_sigterm_sends_fallback_and_closes_the_log(tmp_path: Path) -> None:
     ]
     assert decisions[-1].kind == "shutdown"
     assert verify_chain(log) is None
+    (end,) = verify_runs(log)[1]
+    assert end.closed  # SIGTERM closes the run: its end record is last
 
 
 def drive_then_kill(
@@ -157,6 +159,7 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
     with out.open("rb") as stream:
         make_reader(stream).get_summary()
     assert verify_chain(out) is None
+    assert [end.closed for end in verify_runs(out)[1]] == [False]  # killed: not closed
     logged = logged_decisions(out)
     older = [c for t, c in seen if killed_at - t > 1_000_000_000]
     assert len(older) > 30
@@ -188,6 +191,8 @@ def test_kill_9_of_the_gateway_alone_leaves_a_complete_log(tmp_path: Path) -> No
     with log.open("rb") as stream:
         make_reader(stream).get_summary()
     assert verify_chain(log) is None
+    # The orphaned log process finished its file, but the gateway never closed the run.
+    assert [end.closed for end in verify_runs(log)[1]] == [False]
     logged = logged_decisions(log)
     # Only the batch not yet handed to the log process (5 ms) can be missing.
     older = [c for t, c in seen if killed_at - t > 100_000_000]

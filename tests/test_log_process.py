@@ -15,7 +15,7 @@ from netutil import wait_for
 from roverguard.gateway.decision_log import DecisionLogError, open_log, verify_chain
 from roverguard.gateway.log_process import FEED_INTERVAL_S, DecisionLogProcess
 from roverguard.gateway.runtime import LOG_TOPICS, REJECTED_TOPIC, register_log_topics
-from roverguard.schemas.log import GAP_TOPIC, GapRecord
+from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, GapRecord
 from roverguard.schemas.records import RejectedInputRecord
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -40,6 +40,8 @@ def read_back(path: Path) -> tuple[list[int], list[GapRecord]]:
     seqs: list[int] = []
     gaps: list[GapRecord] = []
     for entry in open_log(path, {**LOG_TOPICS, GAP_TOPIC: GapRecord}):
+        if entry.topic == END_TOPIC:
+            continue  # the run's end record (tests of it read it themselves)
         seqs.append(entry.seq)
         if entry.topic == GAP_TOPIC:
             gaps.append(entry.envelope.record)
