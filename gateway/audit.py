@@ -2054,7 +2054,7 @@ def audit_command(
 
 _CLOSED_TEXT: dict[bool | None, str] = {
     True: ", closed",
-    False: ", not closed (the gateway crashed or was killed, or the log was cut short)",
+    False: ", not closed (the gateway crashed or was killed, or the log was cut at either end)",
     None: "",
 }
 

@@ -543,7 +543,10 @@ class DecisionLogWriter:
             os.fsync(opened.stream.fileno())
         self._bytes = self._bytes_closed + opened.flushed_size
 
-    def _write_item(self, item: _Item, *, counted: bool = True) -> None:
+    def _write_item(self, item: _Item, *, counted: bool = True, final: bool = False) -> None:
+        """One record into the current file; ``final``: the close's last records (the
+        final gap and end records), after which no file may be rotated in (it would be
+        an empty last file)."""
         seq, topic, record, log_time_ns = item
         opened = self._file
         data = msgspec.json.encode(record)  # a msgspec.Raw (write_encoded) passes as is
@@ -561,7 +564,8 @@ class DecisionLogWriter:
         self._written += counted  # the end record is the log's own: not counted
         opened.pending += len(message)
         if (
-            self._rotate_bytes is not None
+            not final
+            and self._rotate_bytes is not None
             and opened.flushed_size + opened.pending * opened.ratio >= self._rotate_bytes
         ):
             self._rotate()
@@ -647,12 +651,12 @@ class DecisionLogWriter:
             gap = self._take_gap_locked()
         if gap is not None:
             self._gaps += 1
-            self._write_item((gap[0], GAP_TOPIC, gap[1], time.time_ns()))
+            self._write_item((gap[0], GAP_TOPIC, gap[1], time.time_ns()), final=True)
         end_seq = self._end_seq
         if end_seq is not None:
             end_seq = max(end_seq, self._last_seq + 1)
             ended = RunEndRecord(records=self._written, closed_utc=datetime.now(UTC).isoformat())
-            self._write_item((end_seq, END_TOPIC, ended, time.time_ns()), counted=False)
+            self._write_item((end_seq, END_TOPIC, ended, time.time_ns()), counted=False, final=True)
         self._close_file(self._file)
 
 
@@ -691,11 +695,19 @@ class RunEnd:
 
     run_id: str
     last_seq: int
-    closed: bool  # its last record is the run's end record (RunEndRecord)
+    # Its last record is the run's end record, and the run is all there: it starts at
+    # file 0 and holds as many records as the end record counts.
+    closed: bool
+    start_missing: bool = False  # an end record, but files or records before are gone
 
     def __str__(self) -> str:
         if self.closed:
             return f"run {self.run_id}: closed cleanly (end record at seq {self.last_seq})"
+        if self.start_missing:
+            return (
+                f"run {self.run_id}: not whole: it ends with its end record (seq "
+                f"{self.last_seq}), but files or records before the first one here are missing"
+            )
         return (
             f"run {self.run_id}: not closed: no end record after seq {self.last_seq} (the "
             "gateway crashed or was killed, or the log was cut short)"
@@ -911,12 +923,16 @@ def _verify_run(
 ) -> ChainBreak | None:
     key = _check_key(hmac_key)
     run_id = ""
+    from_file_0 = False
+    verified = 0  # records whose links held, before any end record
+    end_counts: int | None = None  # RunEndRecord.records, once its link held
 
     link: bytes | None = None
     previous_name = ""
     last_seq = -1
     undeclared: list[tuple[int, int]] = []  # holes not yet explained by a gap record
     gap_decoder = msgspec.json.Decoder(GapRecord)
+    end_decoder = msgspec.json.Decoder(RunEndRecord)
     last_topic, last_file, last_position = "", "", -1
     for path in paths:
         _require_whole(path)
@@ -950,6 +966,8 @@ def _verify_run(
                 f"file does not continue {previous_name!r} (previous_file "
                 f"{meta[META_PREVIOUS_FILE]!r}, previous_link mismatch: {start != link})",
             )
+        if link is None:
+            from_file_0 = meta[META_FILE_INDEX] == "0"
         if link is None and meta[META_FILE_INDEX] != "0":
             last_seq = int(meta[META_NEXT_SEQ]) - 1  # a lone later file: from where it starts
         link = start
@@ -985,6 +1003,13 @@ def _verify_run(
                 )
             if seq > last_seq + 1:
                 undeclared.append((last_seq + 1, seq - 1))
+            if topic == END_TOPIC:
+                try:
+                    end_counts = end_decoder.decode(raw).records
+                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                    return ChainBreak(seq, topic, *where, f"end record does not decode: {exc}")
+            else:
+                verified += 1
             if topic == GAP_TOPIC:
                 gap = gap_decoder.decode(raw)
                 declared = set(gap.missing)
@@ -1002,7 +1027,9 @@ def _verify_run(
             f"seqs {undeclared[0][0]}..{undeclared[0][1]} are missing and no gap record "
             "declares them",
         )
-    ends.append(RunEnd(run_id, last_seq, last_topic == END_TOPIC))
+    ended = last_topic == END_TOPIC
+    whole = from_file_0 and end_counts == verified
+    ends.append(RunEnd(run_id, last_seq, ended and whole, start_missing=ended and not whole))
     return None
 
 

@@ -110,9 +110,9 @@ class ChainReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_on
     following_consistent: Count = 0
     following_breaks: list[int] = msgspec.field(default_factory=list)
     closed: bool | None = None
-    """The run's end record is its last record (it closed); False: the gateway crashed
-    or was killed, or the log was cut short (the chain cannot tell which); None: the
-    chain was not verified."""
+    """The run's end record is its last record and the run is whole (it closed); False:
+    the gateway crashed or was killed, or the log was cut at either end (the chain cannot
+    tell which); None: the chain was not verified."""
 
 
 class GapReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

@@ -526,3 +526,36 @@ def test_a_closed_run_ends_with_its_end_record_and_a_cut_one_does_not(tmp_path: 
     # appended to the cut copy instead (no end record), the same record is just the next
     copy_mcap(cut, appended, append_tick=True)
     assert verify_runs(appended)[0] is None
+
+
+def test_a_rotated_run_missing_its_first_files_is_not_whole(tmp_path: Path) -> None:
+    """A lone later file verifies from the link its metadata stores, so files cut from
+    the front of a run went unnoticed (found in review, keyed chain included): the end
+    record counts the run's records, and a run that does not start at file 0 or holds
+    fewer is not reported closed."""
+    key = b"k" * 32
+    writer = make_writer(tmp_path, rotate_bytes=4096, hmac_key=key)
+    for n in range(200):
+        writer.write("/tick", Tick(n=n), n)
+    writer.close()
+    assert len(writer.paths) >= 3
+    assert verify_runs(tmp_path, hmac_key=key)[1][0].closed
+    for path in writer.paths[:2]:
+        path.unlink()
+    broken, (end,) = verify_runs(tmp_path, hmac_key=key)
+    assert broken is None and not end.closed and end.start_missing
+    assert "not whole" in str(end)
+
+
+def test_closing_never_rotates_in_an_empty_last_file(tmp_path: Path) -> None:
+    """The final gap and end records do not trigger a size rotation (found in review:
+    an empty last file, which verified alone as "not closed")."""
+    for count in range(1, 90, 3):
+        directory = tmp_path / f"c{count}"
+        directory.mkdir()
+        writer = make_writer(directory, rotate_bytes=4096, flush_interval_s=100.0)
+        for n in range(count):
+            writer.write("/tick", Tick(n=n), n)
+        writer.close()
+        last = list(open_log(writer.paths[-1]))
+        assert last and last[-1].topic == END_TOPIC, (count, len(writer.paths))
