@@ -5,15 +5,23 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
 
+import msgspec
 import pytest
 from mcap.reader import make_reader
 from netutil import wait_for
-from roverguard.gateway.decision_log import DecisionLogError, open_log, verify_chain
-from roverguard.gateway.log_process import FEED_INTERVAL_S, DecisionLogProcess
+from roverguard.gateway.decision_log import (
+    DecisionLogError,
+    envelope_schema,
+    open_log,
+    verify_chain,
+    verify_runs,
+)
+from roverguard.gateway.log_process import _CLOSE, _FRAME, FEED_INTERVAL_S, DecisionLogProcess
 from roverguard.gateway.runtime import LOG_TOPICS, REJECTED_TOPIC, register_log_topics
 from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, GapRecord
 from roverguard.schemas.records import RejectedInputRecord
@@ -23,6 +31,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bench import alive  # noqa: E402
+
+# The close frame a gateway sends last (gateway/log_process.py): the end record takes seq 3.
+_CLOSE_FRAME = _FRAME.pack(_CLOSE, 0, 0, 3, 0)
 
 
 def rejected(i: int) -> RejectedInputRecord:
@@ -163,3 +174,66 @@ def test_records_in_flight_when_the_log_process_dies_are_counted(tmp_path: Path)
         log.close()
     counters = log.counters()
     assert counters.written + counters.dropped >= issued  # every record accounted for
+
+
+@pytest.mark.parametrize(
+    ("tail", "closed"),
+    [
+        (b"", False),  # EOF: the gateway died
+        (_CLOSE_FRAME[:10], False),  # died while writing its close frame
+        (_CLOSE_FRAME, True),  # the gateway closed the run
+    ],
+    ids=["eof", "torn-close", "close"],
+)
+def test_the_log_process_ends_the_run_only_when_its_gateway_closed_it(
+    tmp_path: Path, tail: bytes, closed: bool
+) -> None:
+    """Driven through its pipe as the gateway drives it: three records, then the tail.
+    Only a whole close frame gives the run its end record; end of input without one
+    (the gateway was killed) leaves a complete file that is not closed."""
+    from datetime import UTC, datetime
+
+    from roverguard.gateway import log_process
+
+    init = log_process._Init(
+        directory=str(tmp_path),
+        stem="run",
+        rotate_bytes=None,
+        rotate_seconds=None,
+        metadata={},
+        attachments=[],
+        hmac_key=None,
+        flush_interval_s=0.2,
+        fsync_interval_s=1.0,
+        chunk_bytes=1 << 20,
+        compression="ZSTD",
+        library="test",
+        run_id="r1",
+        started_utc=datetime.now(UTC).isoformat(),
+    )
+    data = msgspec.msgpack.encode(init)
+    stream = log_process._LENGTH.pack(len(data)) + data
+    schema = msgspec.msgpack.encode(
+        (REJECTED_TOPIC, "Rejected", envelope_schema(RejectedInputRecord))
+    )
+    stream += log_process._FRAME.pack(log_process._REGISTER, 0, len(schema), 0, 0) + schema
+    for i in range(3):
+        record = msgspec.json.encode(rejected(i))
+        stream += log_process._FRAME.pack(log_process._RECORD, 0, len(record), i, i) + record
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "roverguard.gateway.log_process"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+    )
+    try:
+        assert proc.stdin is not None
+        proc.stdin.write(stream + tail)
+        proc.stdin.close()
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    broken, (end,) = verify_runs(tmp_path)
+    assert broken is None and end.closed is closed
+    assert end.last_seq == (3 if closed else 2)
