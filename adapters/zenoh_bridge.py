@@ -183,15 +183,17 @@ class ZenohBridge:
         ]
 
     # -- in ----------------------------------------------------------------------------
-    def _oversized(self, sample: zenoh.Sample, limit: int) -> tuple[str, bytes] | None:
+    def _oversized(
+        self, sample: zenoh.Sample, payload: zenoh.ZBytes, limit: int
+    ) -> tuple[str, bytes] | None:
         """(error, the payload's head for the log) when the untrusted payload is larger
         than ``limit``: it is refused before it is copied or decoded (a 100 MB setpoint
         held the decision lock for longer than T, found in review)."""
-        size = len(sample.payload)
+        size = len(payload)
         if size <= limit:
             return None
         self.counters["oversized"] += 1
-        head = sample.payload.to_bytes()[:OVERSIZED_LOG_BYTES]
+        head = payload.to_bytes()[:OVERSIZED_LOG_BYTES]
         return f"at {sample.key_expr}: payload of {size} bytes exceeds {limit}", head
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
@@ -199,12 +201,13 @@ class ZenohBridge:
         if port is None:
             return
         self.counters["setpoints"] += 1
-        oversized = self._oversized(sample, MAX_MESSAGE_BYTES)
+        payload = sample.payload  # each read of the attribute makes a new object
+        oversized = self._oversized(sample, payload, MAX_MESSAGE_BYTES)
         if oversized is not None:
             self.counters["malformed"] += 1
             port.on_malformed_setpoint(oversized[0], transport=self.name, raw=oversized[1])
             return
-        raw = sample.payload.to_bytes()
+        raw = payload.to_bytes()
         try:
             setpoint = self.codec.decode(raw, Setpoint)
         except (msgspec.ValidationError, msgspec.DecodeError) as error:
@@ -220,12 +223,13 @@ class ZenohBridge:
         if port is None:
             return
         self.counters["states"] += 1
-        oversized = self._oversized(sample, MAX_MESSAGE_BYTES)
+        payload = sample.payload
+        oversized = self._oversized(sample, payload, MAX_MESSAGE_BYTES)
         if oversized is not None:
             self.counters["malformed"] += 1
             port.on_rejected_input("state", oversized[0], transport=self.name, raw=oversized[1])
             return
-        raw = sample.payload.to_bytes()
+        raw = payload.to_bytes()
         try:
             state = self.codec.decode(raw, StateSample)
         except (msgspec.ValidationError, msgspec.DecodeError) as error:
@@ -239,12 +243,13 @@ class ZenohBridge:
     def _on_plan_sample(self, sample: zenoh.Sample) -> None:
         port = self._port
         self.counters["plans"] += 1
-        oversized = self._oversized(sample, MAX_PLAN_BYTES)
+        payload = sample.payload
+        oversized = self._oversized(sample, payload, MAX_PLAN_BYTES)
         if oversized is not None:
             if port is not None:
                 port.on_rejected_input("plan", oversized[0], transport=self.name, raw=oversized[1])
             return
-        raw = sample.payload.to_bytes()
+        raw = payload.to_bytes()
         error = "no plan handler" if self._on_plan is None else self._on_plan(raw)
         if error is not None and port is not None:
             port.on_rejected_input("plan", error, transport=self.name, raw=raw)
