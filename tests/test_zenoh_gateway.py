@@ -9,7 +9,7 @@ from pathlib import Path
 import msgspec
 import pytest
 from netutil import client_session, free_port, wait_for
-from roverguard.gateway.decision_log import open_log
+from roverguard.gateway.decision_log import LogEntry, open_log
 from roverguard.gateway.service import build
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.records import DecisionRecord, SetpointRecord
@@ -102,6 +102,11 @@ class Client:
         self.session.close()
 
 
+def logged(tmp_path: Path, types: dict[str, type[msgspec.Struct]]) -> list[LogEntry]:
+    """The records of the (one) log file a test's gateway wrote under ``tmp_path``."""
+    return list(open_log(next((tmp_path / "logs").glob("*.mcap")), types))
+
+
 @pytest.mark.parametrize("encoding", ["msgpack", "json"])
 def test_zenoh_end_to_end(tmp_path: Path, encoding: str) -> None:
     port = free_port()
@@ -152,12 +157,7 @@ def test_zenoh_end_to_end(tmp_path: Path, encoding: str) -> None:
         client.close()
         service.close()
 
-    records = list(
-        open_log(
-            next((tmp_path / "logs").glob("*.mcap")),
-            {"/decision": DecisionRecord, "/setpoint": SetpointRecord},
-        )
-    )
+    records = logged(tmp_path, {"/decision": DecisionRecord, "/setpoint": SetpointRecord})
     decisions = [e.envelope.record for e in records if e.topic == "/decision"]
     setpoint_records = [e.envelope.record for e in records if e.topic == "/setpoint"]
     by_kind = [d for d in decisions if d.kind in ("setpoint", "malformed")]
@@ -246,12 +246,7 @@ def test_oversized_payloads_are_refused_unread(tmp_path: Path) -> None:
     finally:
         client.close()
         service.close()
-    records = list(
-        open_log(
-            next((tmp_path / "logs").glob("*.mcap")),
-            {"/decision": DecisionRecord, "/rejected": RejectedInputRecord},
-        )
-    )
+    records = logged(tmp_path, {"/decision": DecisionRecord, "/rejected": RejectedInputRecord})
     malformed = [
         e.envelope.record
         for e in records
