@@ -79,12 +79,12 @@ FRAME_ABS_ERROR = 2.2250738585072014e-308
 # Policy "project" aims this far (relative) inside the boundary; see _projected.
 PROJECTION_MARGIN = 1e-9
 PROJECTION_TRIES = 8
+"""Box checks a projected acceleration gets, each halfway closer to the middle of the
+admitted interval, before the policy brakes instead."""
 PROJECTION_EVALUATIONS = 160
 """Monitor evaluations the search for a projected acceleration may make (both speeds
 together; gateway/admissible.py, Budget) before the policy brakes instead: it decides
 under the gateway's lock, and the box it checks is aged only to the decision's start."""
-"""Box checks a projected acceleration gets, each halfway closer to the middle of the
-admitted interval, before the policy brakes instead."""
 
 
 class SensedPose(Protocol):
