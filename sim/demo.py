@@ -271,22 +271,18 @@ def run_demo(
             ]  # fmt: skip
             node = [sys.executable, "-m", "roverguard.sim.zenoh_nodes"]
             stderr_dir = out / "processes"
-            run.processes.append(
-                spawn(
-                    [*node, "vehicle", *common, "--kind", vehicle_kind,
-                     "--sensor-period", str(0.02 / c)],
-                    "vehicle",
-                    stderr_dir / f"{world}-vehicle.stderr",
+            roles = (
+                ("vehicle", ["--kind", vehicle_kind, "--sensor-period", str(0.02 / c)]),
+                ("controller", ["--controller", controller, "--control-period", str(0.05 / c)]),
+            )
+            for role, options in roles:
+                run.processes.append(
+                    spawn(
+                        [*node, role, *common, *options],
+                        role,
+                        stderr_dir / f"{world}-{role}.stderr",
+                    )
                 )
-            )  # fmt: skip
-            run.processes.append(
-                spawn(
-                    [*node, "controller", *common, "--controller", controller,
-                     "--control-period", str(0.05 / c)],
-                    "controller",
-                    stderr_dir / f"{world}-controller.stderr",
-                )
-            )  # fmt: skip
         started = time.monotonic_ns()
         for run in runs:
             run.started_ns = started
