@@ -16,6 +16,7 @@ from roverguard.schemas.zenoh import ZenohConfig
 
 Seconds = Annotated[float, msgspec.Meta(ge=0.0, le=3600.0, description="seconds")]
 FallbackPolicy = Literal["brake", "project"]
+PlantFailurePolicy = Literal["fallback", "widen", "count"]
 
 
 class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -34,6 +35,20 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # What replaces a rejected setpoint: "brake" (MODEL.md Fallback) or "project"
     # (the admissible acceleration nearest the proposal, re-checked; else brake).
     fallback_policy: FallbackPolicy = "brake"
+    # The longest time from the check of a decision to its execution by the actuators
+    # (the send, the link, the actuator's own cycle): the state is aged to the decision
+    # plus this, so what is checked is the state at actuation.
+    actuation_bound_s: Seconds = 0.005
+    # The actuator's own cap on the commanded speed (ArduPilot's WP_SPEED; 0 = none):
+    # a setpoint whose speed would pass it is checked, sent and logged as the vehicle
+    # executes it (its acceleration reduced to reach the cap at T); a plan with a
+    # waypoint whose vl is above the cap is refused.
+    speed_cap_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e4)] = 0.0
+    # What a plant-monitor failure (the sensed motion left the model) does: "fallback"
+    # (the decision in force is replaced by the fallback at once, and the next
+    # decision is checked on the conservative box), "widen" (only the conservative
+    # box), "count" (only counted, as the paper's simulation did).
+    on_plant_failure: PlantFailurePolicy = "fallback"
 
     def __post_init__(self) -> None:
         if self.watchdog_guard_s >= self.params.T:

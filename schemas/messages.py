@@ -54,6 +54,10 @@ class StateSample(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # Optional error bounds of the sensing (half-widths); 0 = exact sensing as in the paper.
     pos_err: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e6)] = 0.0
     v_err: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e4)] = 0.0
+    # How far ``stamp_ns`` may be from the true measurement time on the gateway's wall
+    # clock beyond the configured skew bound (e.g. a TIMESYNC round trip's half); the
+    # engine adds it to the state's worst-case age.
+    stamp_err_ns: Annotated[int, msgspec.Meta(ge=0, le=10**12)] = 0
 
     def __post_init__(self) -> None:
         _finite(self, ("east", "north", "psi", "v", "pos_err", "v_err"))
@@ -104,6 +108,12 @@ class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     valid_until_wall_ns: Nanoseconds
     # The controller's seq of the setpoint this decision answers (None: watchdog etc.).
     setpoint_seq: int | None = None
+    # The speed profile the command stands for (the execution contract): from
+    # ``v_basis`` at ``decided_ns``, the speed changes at ``a`` and stops at 0:
+    # v(t) = max(0, v_basis + a (t - decided_ns)). ``v_target`` is v(decided + T). A
+    # speed-target actuator is sent v(t) again every cycle, so a fallback's target falls
+    # at the braking rate instead of holding.
+    v_basis: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
 
 
 class Status(msgspec.Struct, frozen=True):
