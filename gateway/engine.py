@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from fractions import Fraction
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -65,7 +66,8 @@ from roverguard.gateway.monitor import (
     check_plant_box,
     ctrl_box_check,
 )
-from roverguard.gateway.plan import Plan
+from roverguard.gateway.plan import Plan, Waypoint
+from roverguard.gateway.predict import Enclosure, Piece, advance_all, widen
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams, RelativeWaypoint, Verdict
@@ -78,6 +80,9 @@ FRAME_REL_ERROR = 2.0**-48
 FRAME_ABS_ERROR = 2.2250738585072014e-308
 # Policy "project" aims this far (relative) inside the boundary; see _projected.
 PROJECTION_MARGIN = 1e-9
+SPLIT_DEPTH = 3
+"""When the predicted box is inconclusive, the uncertain actuation time is halved up to
+this many times (at most 2^3 boxes, 15 checks in all) before the setpoint is rejected."""
 PROJECTION_TRIES = 8
 """Box checks a projected acceleration gets, each halfway closer to the middle of the
 admitted interval, before the policy brakes instead."""
@@ -137,11 +142,20 @@ def aged_box(relative: RelativeBox, params: ModelParams, age_s: float, kappa: fl
 
 
 def state_age_ns(
-    decided_mono_ns: int, decided_wall_ns: int, received_mono_ns: int, stamp_ns: int
+    decided_mono_ns: int,
+    decided_wall_ns: int,
+    received_mono_ns: int,
+    stamp_ns: int,
+    skew_ns: int = 0,
+    stamp_err_ns: int = 0,
+    actuation_ns: int = 0,
 ) -> int:
-    """How old a state is at a decision: since its receipt, or since its measurement by
-    its own stamp (the trusted sensing's clock), whichever is longer."""
-    return max(0, decided_mono_ns - received_mono_ns, decided_wall_ns - stamp_ns)
+    """How old a state is when a decision on it is executed (its worst case): since its
+    receipt, or since its measurement by its own stamp (the trusted sensing's clock,
+    which may run ahead of ours by up to the skew bound, plus the stamp's own error),
+    whichever is longer; then the check-to-actuation bound on top."""
+    measured = decided_wall_ns - stamp_ns + skew_ns + stamp_err_ns
+    return max(0, decided_mono_ns - received_mono_ns, measured) + actuation_ns
 
 
 def curvature_bound(history: Sequence[tuple[int, float]], since_ns: int, eps: float) -> float:
@@ -235,6 +249,8 @@ class DecisionOutcome:
 class StateOutcome:
     record: StateRecord
     advanced: bool
+    # The fallback a plant-monitor failure issued at once (on_plant_failure = "fallback").
+    decision: DecisionOutcome | None = None
 
 
 @dataclass
@@ -246,12 +262,17 @@ class _InForce:
     k: float
     a: float
     decided_mono_ns: int
+    v_basis: float = 0.0
+    accepted: bool = False  # a checked setpoint (the model's ctrl), not a fallback
 
 
 @dataclass
 class _Sensed:
     sample: StateSample
     received: Clock
+    # The plant monitor rejected this sample against the decision in force: the model
+    # no longer explains the motion, so decisions on it use the conservative box.
+    departed: bool = False
 
 
 @dataclass
@@ -282,6 +303,7 @@ class Engine:
         self.config = config
         self.plan = plan
         self.params = config.params
+        _check_plan_against_cap(plan, config.speed_cap_mps)
         successors = plan.successors(plan.start_id)
         if not successors:
             raise EngineError(f"plan {plan.name!r}: the start waypoint has no successor")
@@ -300,6 +322,9 @@ class Engine:
         # driven since a state was measured (curvature_bound). Kept for as long as a state
         # can be fresh, plus the decision in force before that.
         self._k_history: deque[tuple[int, float]] = deque()
+        # The decisions themselves over the same horizon: which one was in force when a
+        # state was measured (the plant monitor), and the speed they allow (_speed_high).
+        self._decisions: deque[_InForce] = deque()
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
         )
@@ -308,6 +333,9 @@ class Engine:
         self._max_skew_ns = config.max_clock_skew_s * 1e9
         self._max_state_age_ns = config.max_state_age_s * 1e9
         self._max_measured_age_ns = (config.max_state_age_s + config.max_clock_skew_s) * 1e9
+        self._skew_ns = round(config.max_clock_skew_s * 1e9)
+        self._actuation_ns = round(config.actuation_bound_s * 1e9)
+        self._speed_cap = config.speed_cap_mps
         # The last relative box (sample, waypoint, plan -> box): at 1000 Hz about ten
         # setpoints are checked on each 100 Hz sample, each with its own aged_box.
         self._relative_memo: tuple[StateSample, str, Plan, RelativeBox] | None = None
@@ -353,6 +381,7 @@ class Engine:
         """A new trusted plan: progress restarts at its start's first successor. The
         decision in force names a waypoint of the old plan, so the plant monitor waits
         for the next decision."""
+        _check_plan_against_cap(plan, self.config.speed_cap_mps)
         successors = plan.successors(plan.start_id)
         if not successors:
             raise EngineError(f"plan {plan.name!r}: the start waypoint has no successor")
@@ -377,6 +406,7 @@ class Engine:
                 current_waypoint=self._current,
             )
             return StateOutcome(record, advanced=False)
+        previous = self._sensed
         self._sensed = _Sensed(sample, now)
         if self._state == "waiting":
             self._state = "running"
@@ -384,10 +414,14 @@ class Engine:
         plant: Verdict | None = None
         relative: RelativeBox | None = None
         t: float | None = None
-        in_force = self._in_force
+        # The plant monitor runs at the sample's measurement time (its stamp, mapped to
+        # our monotonic clock), against the decision in force then, not at its receipt.
+        measured_mono = now.mono_ns - max(0, now.wall_ns - sample.stamp_ns)
+        in_force = self._in_force_at(measured_mono)
+        decision: DecisionOutcome | None = None
         if in_force is not None:
             relative = self._relative(sample, in_force.waypoint)
-            t = (now.mono_ns - in_force.decided_mono_ns) / 1e9
+            t = (measured_mono - in_force.decided_mono_ns) / 1e9
             boxes = self._plant_boxes(relative, in_force, t)
             plant = check_plant_box(self.params, boxes)
             if not plant.ok:
@@ -395,8 +429,15 @@ class Engine:
                 # cost every state (100 Hz and more) its encoding and the GIL's time.
                 plant = check_plant_box(self.params, boxes, margins=True)
                 self.counters.plant_failures += 1
+                # Only a checked decision's failure means the motion left the model: the
+                # fallback is trusted, not Go-checked (it need not keep Ann).
+                reaction = self.config.on_plant_failure if in_force.accepted else "count"
+                if reaction != "count":
+                    self._sensed.departed = True
+                if reaction == "fallback" and self._state != "stopped":
+                    decision = self._reject(now, kind="plant", reasons=("plant",))
 
-        advanced_to = self._advance(sample, in_force)
+        advanced_to = self._advance(sample, previous, now)
         record = StateRecord(
             seq=self._state_seq,
             vehicle=self.config.vehicle,
@@ -412,7 +453,14 @@ class Engine:
             current_waypoint=self._current,
             advanced_to=advanced_to,
         )
-        return StateOutcome(record, advanced=advanced_to is not None)
+        return StateOutcome(record, advanced=advanced_to is not None, decision=decision)
+
+    def _in_force_at(self, mono_ns: int) -> _InForce | None:
+        """The decision in force at ``mono_ns``: the newest made by then."""
+        for decision in reversed(self._decisions):
+            if decision.decided_mono_ns <= mono_ns:
+                return decision
+        return None
 
     def on_setpoint(self, setpoint: Setpoint, now: Clock) -> DecisionOutcome:
         """A proposed decision: accept it unchanged, or replace it by the fallback."""
@@ -421,8 +469,17 @@ class Engine:
             return self._reject(now, kind="setpoint", reasons=(reason,), setpoint=setpoint)
         sensed = self._sensed
         assert sensed is not None  # _screen guarantees a fresh state
-        relative = self._decision_relative(sensed, setpoint.waypoint, now)
-        check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, setpoint.a))
+        # Always the plan's current waypoint: naming a successor is only a hint for the
+        # branch to take once the current goal ball is certainly reached (_advance).
+        target = self._current
+        relative = self._decision_relative(sensed, target, now)
+        a, capped = self._as_executed(relative, setpoint.a)
+        check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
+        parts: tuple[RelativeBox, ...] = ()
+        if not check.ok and relative.rule == "predicted":
+            split = self._split_check(sensed, target, now, setpoint.k, a)
+            if split is not None:
+                parts, check = tuple(split[0]), split[1]
         verdict = check.verdict
         if not verdict.ok:
             return self._reject(
@@ -438,10 +495,10 @@ class Engine:
         command = self._command(
             now,
             "accepted",
-            "accepted",
-            setpoint.waypoint,
+            "accepted-capped" if capped else "accepted",
+            target,
             setpoint.k,
-            setpoint.a,
+            a,
             relative.v,
             setpoint,
         )
@@ -460,6 +517,7 @@ class Engine:
                 outcome="accepted",
                 setpoint=setpoint,
                 relative=relative,
+                relative_parts=parts,
                 verdict=with_margins,
                 command=command,
                 at=(seq, sensed_now, current),
@@ -549,12 +607,227 @@ class Engine:
         return box
 
     def _decision_relative(self, sensed: _Sensed, waypoint_id: str, now: Clock) -> RelativeBox:
-        """The relative box a decision at ``now`` is checked on: the sample's, widened for
-        the motion since it was measured (aged_box)."""
+        """The relative box a decision at ``now`` is checked on: the sample's, carried to
+        the decision's actuation along the decisions in force (``_predicted``), or,
+        where that is not available, widened for any motion the plant allows since the
+        measurement (``aged_box``)."""
         sample = sensed.sample
-        age_ns = state_age_ns(now.mono_ns, now.wall_ns, sensed.received.mono_ns, sample.stamp_ns)
+        base = self._relative(sample, waypoint_id)
+        predicted = self._predicted(sensed, base, now)
+        if predicted is not None:
+            return predicted[0]
+        age_ns = state_age_ns(
+            now.mono_ns,
+            now.wall_ns,
+            sensed.received.mono_ns,
+            sample.stamp_ns,
+            self._skew_ns,
+            sample.stamp_err_ns,
+            self._actuation_ns,
+        )
         kappa = curvature_bound(self._k_history, now.mono_ns - age_ns, self.params.eps)
-        return aged_box(self._relative(sample, waypoint_id), self.params, age_ns / 1e9, kappa)
+        return aged_box(base, self.params, age_ns / 1e9, kappa)
+
+    def _split_check(
+        self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float
+    ) -> tuple[list[RelativeBox], BoxCheck] | None:
+        """The monitor on the predicted box split by the actuation time (2, 4, 8 parts):
+        the parts and one part's check when every part passes, else None."""
+        base = self._relative(sensed.sample, waypoint_id)
+        for depth in range(1, SPLIT_DEPTH + 1):
+            parts = self._predicted(sensed, base, now, 2**depth)
+            if parts is None:
+                return None
+            first: BoxCheck | None = None
+            for part in parts:
+                check = ctrl_box_check(self.params, self._ctrl_boxes(part, k, a))
+                if not check.ok:
+                    break
+                first = first or check
+            else:
+                assert first is not None
+                return parts, first
+        return None
+
+    def _as_executed(self, relative: RelativeBox, a: float) -> tuple[float, bool]:
+        """The acceleration an actuator with a speed cap executes for ``a`` (MODEL.md,
+        Plant: constant a over the cycle): the command's profile from the sensed speed
+        may not pass the cap, so a is reduced to reach it at T (rounded down, so the
+        profile stays at or below the cap). (a, whether it was reduced)."""
+        cap = self._speed_cap
+        T = self.params.T
+        if cap <= 0.0 or relative.v + a * T <= cap:
+            return a, False
+        reduced = (cap - relative.v) / T
+        while relative.v + reduced * T > cap:
+            reduced = math.nextafter(reduced, -math.inf)
+        return min(a, reduced), True
+
+    # -- prediction along the decisions in force (gateway/predict.py) -------------------
+    def _ages(self, sensed: _Sensed, now: Clock) -> tuple[int, int]:
+        """(youngest, oldest) age the sample can have now, ns: measured before its
+        receipt, and at its stamp within the skew bound and the stamp's own error."""
+        sample = sensed.sample
+        received_age = now.mono_ns - sensed.received.mono_ns
+        stamp_age = now.wall_ns - sample.stamp_ns
+        slack = self._skew_ns + sample.stamp_err_ns
+        return max(0, received_age, stamp_age - slack), max(0, received_age, stamp_age + slack)
+
+    def _hull(self, t0: float, t1: float) -> tuple[float, float, float, float] | None:
+        """(k_lo, k_hi, a_lo, a_hi) of the decisions possibly in force at some time in
+        [t0, t1] (mono ns): a decision takes effect up to the actuation bound after it
+        is made. None when the history does not reach back to a decision certainly in
+        force at t0, or one of them may have expired (its valid_until passed: the
+        actuator then brakes on its own, which is not a decision)."""
+        act = self._actuation_ns
+        decisions = self._decisions
+        k_lo = a_lo = math.inf
+        k_hi = a_hi = -math.inf
+        later: _InForce | None = None
+        covered = False
+        for decision in reversed(decisions):
+            if decision.decided_mono_ns > t1:
+                later = decision
+                continue
+            if later is not None and later.decided_mono_ns + act <= t0:
+                covered = True
+                break  # ``later`` was certainly in force from t0 on
+            expiry = decision.decided_mono_ns + self._T_ns
+            until = t1 if later is None else min(t1, later.decided_mono_ns + act)
+            if until > expiry:
+                return None
+            k_lo, k_hi = min(k_lo, decision.k), max(k_hi, decision.k)
+            a_lo, a_hi = min(a_lo, decision.a), max(a_hi, decision.a)
+            if decision.decided_mono_ns + act <= t0:
+                covered = True
+                break
+            later = decision
+        if not covered:
+            return None
+        return k_lo, k_hi, a_lo, a_hi
+
+    def _pieces(self, t0: float, t1: float) -> list[Piece] | None:
+        """The plant's stretch over [t0, t1] (mono ns), of known duration: one piece
+        between consecutive switch times (a decision, its actuation bound later)."""
+        act = self._actuation_ns
+        points = [t0, t1]
+        for decision in reversed(self._decisions):
+            for point in (decision.decided_mono_ns, decision.decided_mono_ns + act):
+                if t0 < point < t1:
+                    points.append(point)
+            if decision.decided_mono_ns + act <= t0:
+                break
+        points.sort()
+        pieces: list[Piece] = []
+        for begin, end in zip(points, points[1:], strict=False):
+            if end <= begin:
+                continue
+            hull = self._hull(begin, end)
+            if hull is None:
+                return None
+            tau = (end - begin) / 1e9
+            pieces.append(Piece(tau, tau, *hull))
+        return pieces
+
+    def _optional_piece(self, t0: float, t1: float) -> Piece | None:
+        """A stretch over [t0, t1] that may last anywhere from 0 to all of it."""
+        hull = self._hull(t0, t1)
+        if hull is None:
+            return None
+        return Piece(0.0, (t1 - t0) / 1e9, *hull)
+
+    def _predicted(
+        self, sensed: _Sensed, base: RelativeBox, now: Clock, split: tuple[int, int] = (1, 1)
+    ) -> list[RelativeBox] | None:
+        """The boxes holding the state at actuation, predicted along the decisions in
+        force (gateway/predict.py). Two times are uncertain: the measurement (within
+        [now - oldest, now - youngest] age) and the actuation (within [now, now +
+        bound]); ``split`` cuts each into that many parts, one box per pair. None when
+        the prediction is not available (no decision certainly in force at the
+        measurement, an expired one since, or the sample departed from the model)."""
+        if sensed.departed and self.config.on_plant_failure != "count":
+            return None
+        youngest, oldest = self._ages(sensed, now)
+        measured_lo = now.mono_ns - oldest
+        measured_hi = now.mono_ns - youngest
+        act = self._actuation_ns
+        n_measured, n_actuated = split
+        v_low, v_high = v_box(base)
+        start = Enclosure(base.x, base.y, base.dxy, v_low, v_high)
+        kappa = 0.0
+        at_decision: list[Enclosure] = []
+        for i in range(n_measured):
+            lo = measured_lo + (measured_hi - measured_lo) * i // n_measured
+            hi = measured_lo + (measured_hi - measured_lo) * (i + 1) // n_measured
+            pieces = [] if hi <= lo else [self._optional_piece(lo, hi)]
+            exact = self._pieces(hi, now.mono_ns)
+            if exact is None or None in pieces:
+                return None
+            pieces.extend(exact)
+            kappa = max(kappa, *(max(abs(p.k_lo), abs(p.k_hi)) for p in pieces if p is not None))
+            at_decision.append(advance_all(start, [p for p in pieces if p is not None]))
+        horizon_s = (oldest + act) / 1e9
+        config = self.config
+        drift = up(config.model_deviation_mps * horizon_s)
+        speed_drift = up(config.model_deviation_mps2 * horizon_s)
+        boxes: list[RelativeBox] = []
+        for j in range(n_actuated):
+            lo = now.mono_ns + act * j // n_actuated
+            hi = now.mono_ns + act * (j + 1) // n_actuated
+            tail = self._pieces(now.mono_ns, lo) if lo > now.mono_ns else []
+            if tail is None:
+                return None
+            if hi > lo:
+                optional = self._optional_piece(lo, hi)
+                if optional is None:
+                    return None
+                tail.append(optional)
+            for enclosure in at_decision:
+                part = widen(advance_all(enclosure, tail), drift, speed_drift)
+                boxes.append(
+                    RelativeBox(
+                        x=part.x,
+                        y=part.y,
+                        vl=base.vl,
+                        vh=base.vh,
+                        v=0.5 * part.v_lo + 0.5 * part.v_hi,
+                        dxy=part.r,
+                        dv=up(0.5 * part.v_hi - 0.5 * part.v_lo) if part.v_hi > part.v_lo else 0.0,
+                        age_s=horizon_s,
+                        kappa=kappa,
+                        rule="predicted",
+                    )
+                )
+        return boxes
+
+    def _split_check(
+        self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float
+    ) -> tuple[list[RelativeBox], BoxCheck] | None:
+        """The monitor on the predicted box split by the uncertain times: each round
+        doubles the parts of the one whose parts are longer, up to 2^SPLIT_DEPTH boxes.
+        The parts and one part's check when every part passes, else None."""
+        base = self._relative(sensed.sample, waypoint_id)
+        youngest, oldest = self._ages(sensed, now)
+        measured_span, actuated_span = oldest - youngest, self._actuation_ns
+        n_measured = n_actuated = 1
+        for _ in range(SPLIT_DEPTH):
+            if measured_span / n_measured >= actuated_span / n_actuated:
+                n_measured *= 2
+            else:
+                n_actuated *= 2
+            parts = self._predicted(sensed, base, now, (n_measured, n_actuated))
+            if parts is None:
+                return None
+            first: BoxCheck | None = None
+            for part in parts:
+                check = ctrl_box_check(self.params, self._ctrl_boxes(part, k, a))
+                if not check.ok:
+                    break
+                first = first or check
+            else:
+                assert first is not None
+                return parts, first
+        return None
 
     def _ctrl_boxes(self, relative: RelativeBox, k: float, a: float) -> dict[str, Box]:
         x_box, y_box = xy_boxes(relative)
@@ -569,26 +842,38 @@ class Engine:
         }
 
     def _plant_boxes(self, relative: RelativeBox, in_force: _InForce, t: float) -> dict[str, Box]:
-        boxes = self._ctrl_boxes(relative, in_force.k, in_force.a)
+        """PM's inputs. A braking decision whose speed profile reached 0 stops there (the
+        plant's domain v >= 0: the actuators never reverse), so a rover braked to a
+        standstill is checked with the acceleration it executes, not one that would
+        take it below 0 (which failed PM.brake on every sample while parked)."""
+        a = in_force.a
+        tau = self.params.T - t
+        v_low = v_box(relative)[0]
+        if a < 0.0 and tau > 0.0 and v_low + a * tau < 0.0:
+            a = 0.0 if v_low == 0.0 else max(a, math.nextafter(-v_low / tau, 0.0))
+            while a < 0.0 and v_low + a * tau < 0.0:
+                a = math.nextafter(a, 0.0)
+        boxes = self._ctrl_boxes(relative, in_force.k, a)
         boxes["t"] = (t, t)
         return boxes
 
-    def _advance(self, sample: StateSample, in_force: _InForce | None) -> str | None:
+    def _advance(self, sample: StateSample, previous: _Sensed | None, now: Clock) -> str | None:
         """Plan progress: the target is reached when the robot is certainly within eps
         of it (MODEL.md, goal ball): for every position the sensing error allows, with
         the distance rounded up -- advancing early would drop the target's speed limit
-        before the robot is in its ball."""
+        before the robot is in its ball -- or when the path since the previous sample
+        certainly passed through the ball (``_passed_through``)."""
         eps = self.params.eps
         eps_squared = math.nextafter(eps * eps, -math.inf)
         err = sample.pos_err
-        targets = [self._current]
-        if in_force is not None and in_force.waypoint != self._current:
-            targets.append(in_force.waypoint)  # a successor the controller already heads for
-        for target in targets:
+        for target in (self._current,):
             wp = self.plan.waypoint(target)
             de = up(up(abs(wp.east - sample.east)) + err)
             dn = up(up(abs(wp.north - sample.north)) + err)
-            if up(up(de * de) + up(dn * dn)) <= eps_squared:
+            inside = up(up(de * de) + up(dn * dn)) <= eps_squared
+            if inside or (
+                previous is not None and self._passed_through(wp, previous, sample, now)
+            ):
                 successors = self.plan.successors(target)
                 if not successors:
                     return None
@@ -600,6 +885,52 @@ class Engine:
                 self.counters.waypoints_reached += 1
                 return chosen
         return None
+
+    def _passed_through(
+        self, wp: Waypoint, previous: _Sensed, sample: StateSample, now: Clock
+    ) -> bool:
+        """The path between two consecutive samples certainly came within eps of the
+        waypoint: a fast rover can cross the goal ball between two samples. The path is
+        a curve of length at most L (from the first sample's upper speed at A over the
+        time between the stamps) and curvature at most kappa (the largest in force
+        since); every point of the chord then lies within kappa L^2 / 2 of the path
+        (the path's projection onto the chord covers it, and a curve whose heading
+        turns at most kappa per metre strays from its chord by at most that). So the
+        path came within d + err + kappa L^2 / 2 of the waypoint, d its distance to the
+        chord between the sensed positions and err the larger sensing error; checked in
+        exact rational arithmetic."""
+        before = previous.sample
+        dt_ns = sample.stamp_ns - before.stamp_ns + before.stamp_err_ns + sample.stamp_err_ns
+        if dt_ns <= 0:
+            return False
+        dt = Fraction(dt_ns, 10**9)
+        eps = self.params.eps
+        length = (Fraction(before.v) + Fraction(before.v_err)) * dt + Fraction(
+            self.params.A
+        ) * dt * dt / 2
+        # Far from the ball on both sides: nothing to check (the common case).
+        near = float(length) + eps
+        if (
+            math.hypot(wp.east - before.east, wp.north - before.north) > near
+            and math.hypot(wp.east - sample.east, wp.north - sample.north) > near
+        ):
+            return False
+        since = now.mono_ns - self._ages(previous, now)[1]
+        kappa = Fraction(curvature_bound(self._k_history, since, eps))
+        margin = (
+            Fraction(eps)
+            - max(Fraction(before.pos_err), Fraction(sample.pos_err))
+            - kappa * length * length / 2
+        )
+        if margin < 0:
+            return False
+        x0, y0 = Fraction(before.east), Fraction(before.north)
+        ex, ey = Fraction(sample.east) - x0, Fraction(sample.north) - y0
+        wx, wy = Fraction(wp.east) - x0, Fraction(wp.north) - y0
+        chord2 = ex * ex + ey * ey
+        t = Fraction(0) if chord2 == 0 else min(Fraction(1), max(Fraction(0), (wx * ex + wy * ey) / chord2))
+        dx, dy = wx - t * ex, wy - t * ey
+        return dx * dx + dy * dy <= margin * margin
 
     # -- decisions -------------------------------------------------------------------
     def _reject(
@@ -647,8 +978,6 @@ class Engine:
         monitored = setpoint is not None and relative is not None
         if sensed is not None and relative is None:
             relative = self._decision_relative(sensed, target, now)
-        elif relative is not None and setpoint is not None:
-            target = setpoint.waypoint
 
         if (
             self.config.fallback_policy == "project"
@@ -674,10 +1003,13 @@ class Engine:
             return command, None, "brake-blind"
         if not state_fresh:
             # The speed may have grown since the last sample: brake at the full rate B
-            # (the actuators never reverse) and hold the last accepted curvature.
+            # (the actuators never reverse) from the highest speed the rover may have
+            # now, and hold the last accepted curvature. Re-issued every cycle, the
+            # profile falls at B to 0 (a speed-target actuator does not hold a target).
             k = self._last_accepted_k
+            v_high = self._speed_high(sensed, now)
             command = self._command(
-                now, "fallback", "brake-stale", target, k, -params.B, relative.v, setpoint
+                now, "fallback", "brake-stale", target, k, -params.B, v_high, setpoint
             )
             return command, None, "brake-stale"
         v_high = relative.v + relative.dv  # brake for the fastest speed the box allows
@@ -688,8 +1020,54 @@ class Engine:
             k, why = k_star, "brake-steer"
         else:
             k, why = self._last_accepted_k, "brake-hold"
-        command = self._command(now, "fallback", why, target, k, a, relative.v, setpoint)
+        command = self._command(now, "fallback", why, target, k, a, v_high, setpoint)
         return command, None, why
+
+    def _speed_high(self, sensed: _Sensed, now: Clock) -> float:
+        """The highest speed the rover may have at the actuation of a decision made now
+        (MODEL.md, Plant: v' = a of the decision in force, v >= 0): from the sample's
+        upper speed, each decision in force since its measurement at its own a; over the
+        actuation bound after a decision either it or the one before may be in force,
+        so the larger a counts. Before the first decision, any a up to A."""
+        sample = sensed.sample
+        age_ns = state_age_ns(
+            now.mono_ns,
+            now.wall_ns,
+            sensed.received.mono_ns,
+            sample.stamp_ns,
+            self._skew_ns,
+            sample.stamp_err_ns,
+            self._actuation_ns,
+        )
+        end = now.mono_ns + self._actuation_ns
+        start = end - age_ns
+        decisions = list(self._decisions)
+        act = self._actuation_ns
+        # Breakpoints: where the set of decisions possibly in force changes.
+        points = {start, end}
+        for decision in decisions:
+            for point in (decision.decided_mono_ns, decision.decided_mono_ns + act):
+                if start < point < end:
+                    points.add(point)
+        A = self.params.A
+        v = up(sample.v + sample.v_err)
+        ordered = sorted(points)
+        for t0, t1 in zip(ordered, ordered[1:], strict=False):
+            mid = t0 + (t1 - t0) / 2.0
+            a_high: float | None = None
+            known = False
+            for i, decision in enumerate(decisions):
+                if decision.decided_mono_ns > mid:
+                    break
+                later = decisions[i + 1].decided_mono_ns if i + 1 < len(decisions) else None
+                if later is None or later + act > mid:  # may still be in force at mid
+                    a_high = decision.a if a_high is None else max(a_high, decision.a)
+                known = True
+            if not known or (decisions and decisions[0].decided_mono_ns + act > mid):
+                a_high = A  # no decision certainly in force: the plant's largest
+            assert a_high is not None
+            v = max(0.0, up(v + up(a_high * ((t1 - t0) / 1e9))))
+        return v
 
     def _projected(self, relative: RelativeBox, setpoint: Setpoint) -> tuple[float, Verdict] | None:
         """Policy project (MODEL.md, Go): the admissible a nearest the proposal, with the
@@ -757,7 +1135,14 @@ class Engine:
         horizon = now.mono_ns - self._k_horizon_ns
         while len(history) > 1 and history[1][0] <= horizon:
             history.popleft()  # the next one was already in force at the horizon
-        self._in_force = _InForce(self._seq, waypoint, k, a, now.mono_ns)
+        in_force = _InForce(
+            self._seq, waypoint, k, a, now.mono_ns, max(0.0, v), source == "accepted"
+        )
+        self._in_force = in_force
+        decisions = self._decisions
+        decisions.append(in_force)
+        while len(decisions) > 1 and decisions[1].decided_mono_ns <= horizon:
+            decisions.popleft()
         self.counters.decisions += 1
         return Command(
             vehicle=self.config.vehicle,
@@ -769,6 +1154,7 @@ class Engine:
             k=k,
             a=a,
             v_target=max(0.0, v + a * self.params.T),
+            v_basis=max(0.0, v),
             decided_ns=now.mono_ns,
             valid_until_ns=now.mono_ns + self._T_ns,
             valid_until_wall_ns=now.wall_ns + self._T_ns,
@@ -784,6 +1170,7 @@ class Engine:
         setpoint: Setpoint | None = None,
         setpoint_error: str | None = None,
         relative: RelativeBox | None = None,
+        relative_parts: tuple[RelativeBox, ...] = (),
         verdict: Verdict | None = None,
         reasons: tuple[str, ...] = (),
         command: Command | None = None,
@@ -809,12 +1196,26 @@ class Engine:
             waypoint=None if setpoint is None else setpoint.waypoint,
             params=self.params,
             relative=relative,
+            relative_parts=relative_parts,
             verdict=verdict,
             outcome=outcome,
             reasons=reasons,
             command=command,
             fallback_verdict=fallback_verdict,
         )
+
+
+def _check_plan_against_cap(plan: Plan, cap: float) -> None:
+    """A plan the capped actuator cannot drive: a waypoint's lower speed limit above the
+    actuator's speed cap can never be met on arrival."""
+    if cap <= 0.0:
+        return
+    for wp in plan.waypoints.values():
+        if wp.vl > cap:
+            raise EngineError(
+                f"plan {plan.name!r}: waypoint {wp.id!r} needs vl = {wp.vl} m/s, above the"
+                f" actuator's speed cap speed_cap_mps = {cap} m/s"
+            )
 
 
 def _toward_zero(value: float, by: float) -> float:

@@ -130,6 +130,8 @@ class Gateway:
             log = self._open_log()
             if log is not None:
                 log.write(STATE_TOPIC, outcome.record, now.wall_ns)
+            if outcome.decision is not None:  # a plant-monitor failure's fallback
+                self._emit(outcome.decision, now)
 
     def on_rejected_input(
         self, channel: str, error: str, *, transport: str, raw: bytes | None = None

@@ -49,8 +49,21 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # decision is checked on the conservative box), "widen" (only the conservative
     # box), "count" (only counted, as the paper's simulation did).
     on_plant_failure: PlantFailurePolicy = "fallback"
+    # Motion beyond the model that the prediction along the decisions in force allows
+    # for (gateway/predict.py): the position may drift this many m per second of
+    # prediction, the speed this many m/s per second. The plant monitor watches the
+    # model itself; this covers the small lag and slip it would not flag.
+    model_deviation_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3)] = 0.5
+    model_deviation_mps2: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3)] = 1.0
 
     def __post_init__(self) -> None:
+        if self.actuation_bound_s > self.watchdog_guard_s:
+            # A decision may take effect this late, and the next one the guard earlier
+            # than T: the time between two executed decisions stays within T.
+            raise ValueError(
+                f"`actuation_bound_s` ({self.actuation_bound_s}) must not exceed"
+                f" `watchdog_guard_s` ({self.watchdog_guard_s})"
+            )
         if self.watchdog_guard_s >= self.params.T:
             raise ValueError(
                 f"`watchdog_guard_s` ({self.watchdog_guard_s}) must be less than T ({self.params.T})"

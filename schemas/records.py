@@ -15,7 +15,8 @@ import msgspec
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams, Verdict
 
-DecisionKind = Literal["setpoint", "watchdog", "malformed", "shutdown"]
+# "plant": the fallback a plant-monitor failure issued at once (on_plant_failure).
+DecisionKind = Literal["setpoint", "watchdog", "malformed", "shutdown", "plant"]
 Outcome = Literal["accepted", "rejected"]
 
 
@@ -38,6 +39,10 @@ class RelativeBox(msgspec.Struct, frozen=True):
     dv: float = 0.0
     age_s: float = 0.0
     kappa: float = 0.0
+    # How the box was aged: "aged" (any motion the plant allows, MODEL.md Plant with
+    # any k up to kappa and any a in [-B, A]) or "predicted" (along the decisions in
+    # force since the measurement, gateway/predict.py).
+    rule: str = "aged"
 
 
 class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):
@@ -59,6 +64,9 @@ class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):
     waypoint: str | None = None
     params: ModelParams
     relative: RelativeBox | None = None
+    # When the whole box was inconclusive: the boxes, each for a part of the uncertain
+    # actuation time, on which the monitor was checked (all must pass to accept).
+    relative_parts: tuple[RelativeBox, ...] = ()
     verdict: Verdict | None = None
     outcome: Outcome
     reasons: tuple[str, ...] = ()

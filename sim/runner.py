@@ -380,6 +380,8 @@ def run(
                     result.plant_failures += 1
             if on_state is not None:
                 on_state(state.record)
+            if state.decision is not None:  # a plant-monitor failure's fallback
+                apply(state.decision.command, state.decision.record)
             controller.observe(latest)
             next_sensor += sensor_ns
 
@@ -428,7 +430,14 @@ def run_world(
     (``"ideal"`` or ``"bicycle"``), with the paper's parameters by default."""
     plan = load_plan(world_path(world))
     vehicle_id = "rover1"
-    config = EngineConfig(vehicle=vehicle_id, params=params, fallback_policy=fallback_policy)
+    # One simulated clock stamps the states and the setpoints: the skew bound is that
+    # of a shared clock (1 ms, conservative), not the default for separate hosts.
+    config = EngineConfig(
+        vehicle=vehicle_id,
+        params=params,
+        fallback_policy=fallback_policy,
+        max_clock_skew_s=0.001,
+    )
     return run(
         plan,
         make_controller(controller, plan, params, seed=seed, vehicle_id=vehicle_id),
