@@ -39,11 +39,12 @@ T minus ``watchdog_guard_s``: the model assumes a decision at least every T.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
-from fractions import Fraction
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import Literal, NamedTuple, Protocol
 
 import msgspec
@@ -66,11 +67,12 @@ from roverguard.gateway.monitor import (
     check_plant_box,
     ctrl_box_check,
 )
-from roverguard.gateway.plan import Plan, Waypoint
+from roverguard.gateway.plan import Plan
 from roverguard.gateway.predict import Enclosure, Piece, advance_all, widen
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams, RelativeWaypoint, Verdict
+from roverguard.schemas.plan import Waypoint
 from roverguard.schemas.records import DecisionKind, DecisionRecord, RelativeBox, StateRecord
 
 # Relative error bound of the frame transform (two subtractions, one rotation with
@@ -264,6 +266,8 @@ class _InForce:
     decided_mono_ns: int
     v_basis: float = 0.0
     accepted: bool = False  # a checked setpoint (the model's ctrl), not a fallback
+    # The highest speed the rover may have had when it took effect (inf: unknown).
+    v_high: float = math.inf
 
 
 @dataclass
@@ -501,6 +505,7 @@ class Engine:
             a,
             relative.v,
             setpoint,
+            up(relative.v + relative.dv),
         )
         self._last_accepted_k = setpoint.k
         self.counters.accepted += 1
@@ -628,27 +633,6 @@ class Engine:
         kappa = curvature_bound(self._k_history, now.mono_ns - age_ns, self.params.eps)
         return aged_box(base, self.params, age_ns / 1e9, kappa)
 
-    def _split_check(
-        self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float
-    ) -> tuple[list[RelativeBox], BoxCheck] | None:
-        """The monitor on the predicted box split by the actuation time (2, 4, 8 parts):
-        the parts and one part's check when every part passes, else None."""
-        base = self._relative(sensed.sample, waypoint_id)
-        for depth in range(1, SPLIT_DEPTH + 1):
-            parts = self._predicted(sensed, base, now, 2**depth)
-            if parts is None:
-                return None
-            first: BoxCheck | None = None
-            for part in parts:
-                check = ctrl_box_check(self.params, self._ctrl_boxes(part, k, a))
-                if not check.ok:
-                    break
-                first = first or check
-            else:
-                assert first is not None
-                return parts, first
-        return None
-
     def _as_executed(self, relative: RelativeBox, a: float) -> tuple[float, bool]:
         """The acceleration an actuator with a speed cap executes for ``a`` (MODEL.md,
         Plant: constant a over the cycle): the command's profile from the sensed speed
@@ -719,7 +703,7 @@ class Engine:
                 break
         points.sort()
         pieces: list[Piece] = []
-        for begin, end in zip(points, points[1:], strict=False):
+        for begin, end in itertools.pairwise(points):
             if end <= begin:
                 continue
             hull = self._hull(begin, end)
@@ -871,9 +855,7 @@ class Engine:
             de = up(up(abs(wp.east - sample.east)) + err)
             dn = up(up(abs(wp.north - sample.north)) + err)
             inside = up(up(de * de) + up(dn * dn)) <= eps_squared
-            if inside or (
-                previous is not None and self._passed_through(wp, previous, sample, now)
-            ):
+            if inside or (previous is not None and self._passed_through(wp, previous, sample, now)):
                 successors = self.plan.successors(target)
                 if not successors:
                     return None
@@ -928,7 +910,11 @@ class Engine:
         ex, ey = Fraction(sample.east) - x0, Fraction(sample.north) - y0
         wx, wy = Fraction(wp.east) - x0, Fraction(wp.north) - y0
         chord2 = ex * ex + ey * ey
-        t = Fraction(0) if chord2 == 0 else min(Fraction(1), max(Fraction(0), (wx * ex + wy * ey) / chord2))
+        t = (
+            Fraction(0)
+            if chord2 == 0
+            else min(Fraction(1), max(Fraction(0), (wx * ex + wy * ey) / chord2))
+        )
         dx, dy = wx - t * ex, wy - t * ey
         return dx * dx + dy * dy <= margin * margin
 
@@ -991,7 +977,15 @@ class Engine:
             if projected is not None:
                 a, verdict = projected
                 command = self._command(
-                    now, "fallback", "projected", target, setpoint.k, a, relative.v, setpoint
+                    now,
+                    "fallback",
+                    "projected",
+                    target,
+                    setpoint.k,
+                    a,
+                    relative.v,
+                    setpoint,
+                    up(relative.v + relative.dv),
                 )
                 return command, verdict, "projected"
 
@@ -1009,7 +1003,7 @@ class Engine:
             k = self._last_accepted_k
             v_high = self._speed_high(sensed, now)
             command = self._command(
-                now, "fallback", "brake-stale", target, k, -params.B, v_high, setpoint
+                now, "fallback", "brake-stale", target, k, -params.B, v_high, setpoint, v_high
             )
             return command, None, "brake-stale"
         v_high = relative.v + relative.dv  # brake for the fastest speed the box allows
@@ -1020,54 +1014,31 @@ class Engine:
             k, why = k_star, "brake-steer"
         else:
             k, why = self._last_accepted_k, "brake-hold"
-        command = self._command(now, "fallback", why, target, k, a, v_high, setpoint)
+        command = self._command(now, "fallback", why, target, k, a, v_high, setpoint, v_high)
         return command, None, why
 
     def _speed_high(self, sensed: _Sensed, now: Clock) -> float:
         """The highest speed the rover may have at the actuation of a decision made now
-        (MODEL.md, Plant: v' = a of the decision in force, v >= 0): from the sample's
-        upper speed, each decision in force since its measurement at its own a; over the
-        actuation bound after a decision either it or the one before may be in force,
-        so the larger a counts. Before the first decision, any a up to A."""
-        sample = sensed.sample
-        age_ns = state_age_ns(
-            now.mono_ns,
-            now.wall_ns,
-            sensed.received.mono_ns,
-            sample.stamp_ns,
-            self._skew_ns,
-            sample.stamp_err_ns,
-            self._actuation_ns,
-        )
-        end = now.mono_ns + self._actuation_ns
-        start = end - age_ns
-        decisions = list(self._decisions)
-        act = self._actuation_ns
-        # Breakpoints: where the set of decisions possibly in force changes.
-        points = {start, end}
-        for decision in decisions:
-            for point in (decision.decided_mono_ns, decision.decided_mono_ns + act):
-                if start < point < end:
-                    points.add(point)
-        A = self.params.A
-        v = up(sample.v + sample.v_err)
-        ordered = sorted(points)
-        for t0, t1 in zip(ordered, ordered[1:], strict=False):
-            mid = t0 + (t1 - t0) / 2.0
-            a_high: float | None = None
-            known = False
-            for i, decision in enumerate(decisions):
-                if decision.decided_mono_ns > mid:
-                    break
-                later = decisions[i + 1].decided_mono_ns if i + 1 < len(decisions) else None
-                if later is None or later + act > mid:  # may still be in force at mid
-                    a_high = decision.a if a_high is None else max(a_high, decision.a)
-                known = True
-            if not known or (decisions and decisions[0].decided_mono_ns + act > mid):
-                a_high = A  # no decision certainly in force: the plant's largest
-            assert a_high is not None
-            v = max(0.0, up(v + up(a_high * ((t1 - t0) / 1e9))))
-        return v
+        (MODEL.md, Plant: v' = a of the decision in force, v >= 0): the predicted
+        box's (``_predicted``), else the sample's upper speed grown at A for its age."""
+        base = self._relative(sensed.sample, self._current)
+        predicted = self._predicted(sensed, base, now)
+        if predicted is not None:
+            bound = up(predicted[0].v + predicted[0].dv)
+        else:
+            sample = sensed.sample
+            age_s = (self._ages(sensed, now)[1] + self._actuation_ns) / 1e9
+            bound = up(up(sample.v + sample.v_err) + up(self.params.A * age_s))
+        # Carried from the decision in force: its own bound at its actuation, changed
+        # at its a since (it is still in force until this decision's actuation; past
+        # its valid_until the actuator brakes on its own, which does not speed it up).
+        # Without it, a state that stays away would make the bound grow at A forever.
+        last = self._in_force
+        if last is not None and last.v_high < math.inf:
+            elapsed = min(now.mono_ns - last.decided_mono_ns, self._T_ns) / 1e9
+            change = last.a * elapsed
+            bound = min(bound, max(0.0, up(last.v_high + up(change))))
+        return bound
 
     def _projected(self, relative: RelativeBox, setpoint: Setpoint) -> tuple[float, Verdict] | None:
         """Policy project (MODEL.md, Go): the admissible a nearest the proposal, with the
@@ -1126,6 +1097,7 @@ class Engine:
         a: float,
         v: float,
         setpoint: Setpoint | None = None,
+        v_high: float = math.inf,
     ) -> Command:
         self._command_seq += 1
         self._seq += 1
@@ -1136,7 +1108,7 @@ class Engine:
         while len(history) > 1 and history[1][0] <= horizon:
             history.popleft()  # the next one was already in force at the horizon
         in_force = _InForce(
-            self._seq, waypoint, k, a, now.mono_ns, max(0.0, v), source == "accepted"
+            self._seq, waypoint, k, a, now.mono_ns, max(0.0, v), source == "accepted", v_high
         )
         self._in_force = in_force
         decisions = self._decisions

@@ -130,9 +130,7 @@ def advance(box: Enclosure, piece: Piece) -> Enclosure:
     # Along the nominal arc the waypoint turns about the circle's centre (0, 1/k_n) in
     # the robot frame at the constant rate |(k_n x, k_n y - 1)| per metre driven.
     flow = up(up(math.hypot(k_n * box.x, k_n * box.y - 1.0)) * (1.0 + 2.0**-40) + 2.0**-1000)
-    deviation = up(
-        up(up(ds * flow) + up(up(dk * s_hi) * rho)) + up(up(0.5 * dk) * up(s_hi * s_hi))
-    )
+    deviation = up(up(up(ds * flow) + up(up(dk * s_hi) * rho)) + up(up(0.5 * dk) * up(s_hi * s_hi)))
     turn = up(up(abs(cos_th) + abs(sin_th)) + up(2.0 * heading))
     rounding = up(
         up(up(abs(box.x) + abs(box.y)) + up(abs(px) + abs(py))) * TRANSFORM_REL_ERROR

@@ -90,6 +90,9 @@ class Gateway:
         # so no command goes out that the log would not hold.
         self.after_shutdown = 0
         self.log_error: str | None = None
+        self.send_max_ns = 0
+        self.send_overruns = 0
+        self._actuation_bound_ns = round(engine.config.actuation_bound_s * 1e9)
 
     def attach(self, sink: CommandSink) -> None:
         with self._lock:
@@ -97,8 +100,10 @@ class Gateway:
 
     # -- GatewayPort -------------------------------------------------------------------
     def on_setpoint(self, setpoint: Setpoint, *, transport: str, raw: bytes | None = None) -> None:
-        now = self._clock()
         with self._lock:
+            # The clock is read inside the lock: a decision that waited for it (behind
+            # another's send) is aged to when it is made, not to when it arrived.
+            now = self._clock()
             if self._closed:
                 self.after_shutdown += 1
                 return
@@ -109,8 +114,8 @@ class Gateway:
     def on_malformed_setpoint(
         self, error: str, *, transport: str, raw: bytes | None = None
     ) -> None:
-        now = self._clock()
         with self._lock:
+            now = self._clock()
             if self._closed:
                 self.after_shutdown += 1
                 return
@@ -119,8 +124,8 @@ class Gateway:
             self._log_setpoint(now, transport, raw, None, error, outcome.record.seq)
 
     def on_state(self, sample: StateSample, *, transport: str) -> None:
-        now = self._clock()
         with self._lock:
+            now = self._clock()
             if self._closed:
                 self.after_shutdown += 1
                 return
@@ -166,6 +171,8 @@ class Gateway:
             sink_errors=self.sink_errors,
             rejected_inputs=self.rejected_inputs,
             after_shutdown=self.after_shutdown,
+            send_max_us=self.send_max_ns / 1e3,
+            send_overruns=self.send_overruns,
         )
         if self.log is not None:
             counters = self.log.counters()
@@ -195,8 +202,8 @@ class Gateway:
 
     def tick(self) -> DecisionOutcome | None:
         """Run the watchdog once (the watchdog thread calls this every tick)."""
-        now = self._clock()
         with self._lock:
+            now = self._clock()
             outcome = self.engine.on_tick(now)
             if outcome is not None:
                 self._emit(outcome, now)
@@ -236,8 +243,8 @@ class Gateway:
         self._stop.set()
         if self._watchdog is not None:
             self._watchdog.join(timeout=2.0)
-        now = self._clock()
         with self._lock:
+            now = self._clock()
             outcome = self.engine.on_shutdown(now)
             self._emit(outcome, now)
             self._log_closed = True
@@ -264,6 +271,12 @@ class Gateway:
                     sink.send_command(command)
                 except Exception:  # a broken transport must not stop the others or the log
                     self.sink_errors += 1
+            # The check-to-send time, against the bound the decision's box was aged by.
+            sent_ns = self._clock().mono_ns - now.mono_ns
+            if sent_ns > self.send_max_ns:
+                self.send_max_ns = sent_ns
+            if sent_ns > self._actuation_bound_ns:
+                self.send_overruns += 1
         record = outcome.record
         for sink in self._sinks:
             try:

@@ -140,3 +140,8 @@ class Status(msgspec.Struct, frozen=True):
     rejected_inputs: int = 0
     # Inputs that arrived after shutdown began: not decided, nothing sent for them.
     after_shutdown: int = 0
+    # Check-to-send time (the clock read for a decision to the return of the last
+    # transport's send), measured on every command: the longest, and how many took
+    # longer than the engine's actuation_bound_s (the box was aged by that bound).
+    send_max_us: float = 0.0
+    send_overruns: int = 0

@@ -23,6 +23,9 @@ class Rig:
     """An engine with a fake clock, and helpers to feed it."""
 
     def __init__(self, **config: object) -> None:
+        # One fake clock stamps everything: a shared clock's skew bound (1 ms) and a
+        # short actuation bound, unless a test sets its own.
+        config = {"max_clock_skew_s": 0.001, "actuation_bound_s": 0.001, **config}
         self.config = EngineConfig(vehicle="r1", params=PARAMS, **config)  # type: ignore[arg-type]
         self.plan = branching_plan()
         self.engine = Engine(self.config, self.plan)
@@ -37,8 +40,13 @@ class Rig:
         """The age of the engine's newest state now (as the engine computes it)."""
         sensed = self.engine._sensed
         assert sensed is not None
-        age_ns = max(self.mono - sensed.received.mono_ns, self.wall - sensed.sample.stamp_ns, 0)
-        return age_ns / 1e9
+        # Measured before its receipt, at its stamp up to the skew bound (and the
+        # stamp's own error); then the actuation bound (engine rule 7).
+        skew_ns = round(self.config.max_clock_skew_s * 1e9) + sensed.sample.stamp_err_ns
+        age_ns = max(
+            self.mono - sensed.received.mono_ns, self.wall - sensed.sample.stamp_ns + skew_ns, 0
+        )
+        return (age_ns + round(self.config.actuation_bound_s * 1e9)) / 1e9
 
     def advance(self, ms: float) -> None:
         self.mono += round(ms * MS)
@@ -96,8 +104,8 @@ def test_fresh_setpoint_is_forwarded_unchanged() -> None:
     ("offset_ms", "reason"), [(-51, "stale"), (-49, None), (21, "future"), (19, None)]
 )
 def test_setpoint_age_and_skew(offset_ms: float, reason: str | None) -> None:
-    rig = Rig()
-    rig.state(0.0, 0.0)
+    rig = Rig(max_clock_skew_s=0.02)
+    rig.state(0.0, 0.0, v=0.0)  # at rest: the aged box of the first decision stays small
     out = rig.setpoint(stamp_offset_ms=offset_ms)
     if reason is None:
         assert out.record.outcome == "accepted"
@@ -341,9 +349,9 @@ def test_project_policy_never_projects_a_screened_out_setpoint(case: str) -> Non
     elif case == "stale":
         out = rig.setpoint(k=0.0, a=0.7, stamp_offset_ms=-500)
     elif case == "out-of-order":
-        assert rig.setpoint(k=0.0, a=0.3, stamp_offset_ms=1).record.outcome == "accepted"
+        assert rig.setpoint(k=0.0, a=0.3, stamp_offset_ms=0.5).record.outcome == "accepted"
         rig.state(0.0, 0.0, v=2.0)
-        out = rig.setpoint(k=0.0, a=0.9, stamp_offset_ms=-1)
+        out = rig.setpoint(k=0.0, a=0.9, stamp_offset_ms=-0.5)
     elif case == "out-of-plan":
         out = rig.setpoint(k=0.0, a=0.7, waypoint="c")
     else:

@@ -162,7 +162,9 @@ def test_pd1_completes_every_world_safely(world: str, vehicle: str) -> None:
     assert result.goal_violations == 0
     assert result.annulus_violations == 0
     assert result.safety_violations == 0
-    assert result.ctrl_failure_rate < 0.01
+    # The paper's Table II: controller-monitor failures at most 3.6 % of cycles. (On the
+    # bicycle, which is not the verified plant, plant-monitor failures issue fallbacks.)
+    assert result.ctrl_failure_rate < (0.01 if vehicle == "ideal" else 0.036)
     if world != "clover":
         # On short segments PD1 also stays within eps of the plan's own path.
         assert result.path_excursions == 0, result.max_path_deviation_m

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 import hypothesis.strategies as st
+import pytest
 from hypothesis import given, settings
 from roverguard.gateway.engine import aged_box, curvature_bound, state_age_ns
 from roverguard.schemas.model import ModelParams
@@ -91,7 +92,8 @@ def test_one_sample_does_not_accept_what_the_current_state_rejects() -> None:
     """One sample at 4.9 m/s, 2.362 m before a waypoint with vh = 5 (found in review):
     a = A is admissible at the sample, but not once the robot has driven on with it; the
     same sample must not make every later a = A look fine."""
-    rig = Rig()  # plan a (0, 0) -> b (20, 0), vh(b) = 5
+    # (Almost) no skew or actuation slack: the first decision is checked on the sample.
+    rig = Rig(max_clock_skew_s=1e-6, actuation_bound_s=0.0)  # plan a (0, 0) -> b (20, 0), vh(b) = 5
     rig.state(20.0 - 2.362, 0.0, v=4.9)
     outcomes = []
     for step_ms in (0, 10, 10, 10, 10, 9):
@@ -104,14 +106,30 @@ def test_one_sample_does_not_accept_what_the_current_state_rejects() -> None:
     assert outcomes[1:] == ["rejected"] * 5
 
 
-def test_the_box_grows_with_the_state_age() -> None:
+def test_the_box_follows_the_decision_in_force() -> None:
+    """A decision on a sample 20 ms old is checked where the decision in force (k = 0,
+    a = 0.5, accepted on the fresh sample) has taken the robot: 20 to 21 ms further
+    on (the actuation bound is 1 ms), not on a box grown by everything the plant
+    allows (gateway/predict.py)."""
     rig = Rig()
     rig.state(0.0, 0.0, v=2.0)
-    fresh = rig.setpoint(k=0.0, a=0.5).record.relative
+    assert rig.setpoint(k=0.0, a=0.5).record.outcome == "accepted"
+    rig.advance(5)  # a fresh sample, measured with that decision in force
+    rig.state(2.0 * 0.005 + 0.25 * 0.005**2, 0.0, v=2.0025)
+    first = rig.setpoint(k=0.0, a=0.5)
+    assert first.record.outcome == "accepted"
+    fresh = first.record.relative
+    assert fresh is not None and fresh.rule == "predicted"
     rig.advance(20)
     older = rig.setpoint(k=0.0, a=0.5).record.relative
     assert fresh is not None and older is not None
-    assert fresh.age_s == 0.0 and older.age_s == 0.020
-    assert older.dxy >= fresh.dxy + 2.0 * 0.020  # at least the 4 cm driven at 2 m/s
-    assert older.dv >= 3.5 * 0.020
+    assert older.rule == "predicted" and older.age_s == pytest.approx(rig.engine_age_s())
     assert older.kappa == 0.0  # the decision in force since: k = 0
+    # The true state, for every time the model allows: on the line, 2 t + t^2/4 on.
+    for elapsed in (0.020, 0.0205, 0.021):
+        driven = 2.0025 * elapsed + 0.25 * elapsed * elapsed
+        assert abs(older.x - (fresh.x - driven)) <= older.dxy
+        assert abs(older.v - (2.0025 + 0.5 * elapsed)) <= older.dv + 1e-12
+    # Not the 4 cm driven: the motion is predicted; what remains is mostly the model
+    # deviation allowance (0.5 m/s over the 22 ms horizon) and the 1 ms actuation bound.
+    assert older.dxy < 0.02
