@@ -10,10 +10,23 @@ interpreter lock, and a flooding controller cannot starve the vehicle's state (a
 ``CONTROLLER_BURST`` controller reads per vehicle read). ``close()`` stops and joins it.
 The bridge decides nothing about safety: it maps, routes and counts (adapters/base.py).
 
-Vehicle -> controller: every valid frame is relayed unchanged. LOCAL_POSITION_NED with
-the latest ATTITUDE (or ODOMETRY) from the vehicle's autopilot component also becomes a
-StateSample for ``port.on_state`` (mapping in adapters/mavlink_mapping.py). The vehicle's
-system id is configured or learned from its first autopilot HEARTBEAT.
+Vehicle -> controller: every valid frame is relayed unchanged (but the answers to the
+bridge's own TIMESYNC requests). The vehicle's system id is configured or learned from
+its first autopilot HEARTBEAT.
+
+Vehicle time (issue 12, B.5; MODEL.md "Plant monitor": t is the time since the decision
+at which the state was measured): a state is stamped with the time the vehicle measured
+it, not with its receipt. The bridge sends TIMESYNC requests (at once when the vehicle
+is known, then every ``timesync_period_s``) and maps the vehicle's clock to its own from
+the round trips (``VehicleClock`` in adapters/mavlink_mapping.py): the error bound is
+half the round trip plus tc1's resolution, growing by ``clock_drift_ppm``. Until the
+vehicle has answered, no state is passed on (counted ``untimed``; the status says so).
+LOCAL_POSITION_NED is paired with the ATTITUDE of the same ``time_boot_ms`` (or the
+nearest within ``max_attitude_age_s``, the gap added to the error: ``AttitudePairer``);
+ODOMETRY carries its own ``time_usec``. The StateSample's ``stamp_ns`` is that time on
+the wall clock, ``stamp_err_ns`` its error bound (StateSample; the engine adds it to the
+state's age). A stamp later than its receipt by more than the bound proves the mapping
+wrong (a vehicle reboot): the state is rejected and the estimate dropped.
 
 Controller -> vehicle: ``route_controller_message`` (adapters/mavlink_mapping.py) gives
 each message one verdict:
@@ -41,15 +54,29 @@ Mode changes: SET_MODE's custom_mode, and MAV_CMD_DO_SET_MODE's param2 on ArduPi
 which), must be on ``allowed_custom_modes`` (default: Rover HOLD and GUIDED, PX4 OFFBOARD
 and HOLD -- what MAVSDK's offboard start / stop ask for).
 
-Gateway -> vehicle: ``send_command`` turns every command (accepted or fallback) into
-SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_BODY_NED, velocity (vz = 0) + yaw rate (mask
-1479), target = the vehicle's system id: forward speed ``min(command.v_target,
-wp_speed)``, yaw rate ``-k`` times that speed (clockwise); adapters/mavlink_mapping.py
-says why.
-Accepted setpoints are re-encoded this way too, never forwarded as received, so what
-reaches the vehicle is exactly the checked (k, a). The command's ``time_boot_ms`` is the
-bridge's clock, except for a decision that answers a MAVLink setpoint: then the command
-echoes the setpoint's time_boot_ms so the vehicle side can correlate.
+Gateway -> vehicle: the command in force (issue 12, A.1 / A.2 / A.4; the execution
+contract of schemas/messages.py Command). ``send_command`` makes a command (accepted or
+fallback) the one in force and sends it at once; the bridge then re-sends it at each
+vehicle state it reads (LOCAL_POSITION_NED / ODOMETRY) and, when states are late, from
+its receive loop at least every T/2, as the speed-target actuator (ArduPilot GUIDED)
+must execute it at that moment: SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_BODY_NED,
+velocity (vz = 0) + yaw rate (mask 1479), target = the vehicle's system id, forward
+speed = the profile v(t) = max(0, v_basis + a (t - decided_ns)) at t = now +
+``command_lead_s`` (never above ``wp_speed``), yaw rate = -k v_sensed (clockwise; the
+speed just read), so the curvature driven is the checked k whatever the speed, a
+fallback's target falls at its braking rate instead of holding, and near v = 0 the
+turn rate is near 0 (``actuation_setpoint`` says how far the lead lets the target
+err). Once the command in force has expired (``valid_until_ns``) with no new one, the
+bridge commands a stop (speed 0, yaw rate 0) every cycle until a new command arrives,
+counted (``expired_stops``), with the status saying so: ArduPilot would hold a guided
+target for 3 s. Accepted setpoints are re-encoded this way too, never forwarded as
+received. A command's first frame echoes the time_boot_ms of the setpoint it answers
+(so the vehicle side can correlate); every other frame carries the bridge's clock.
+
+Speed cap (issue 12, A.3): the bridge caps at ``wp_speed`` (ArduPilot's WP_SPEED), so
+the engine must check commands with the same cap: ``check_speed_cap`` says why not;
+the bridge refuses to be built when the engine has a cap that differs, and reports
+``speed_cap_checked = False`` when the engine has none.
 """
 
 from __future__ import annotations
@@ -66,7 +93,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink reads it at import and at set_dialect
 
@@ -77,17 +104,23 @@ from roverguard.adapters.base import GatewayPort
 from roverguard.adapters.mavlink_mapping import (
     MOTION_MESSAGES,
     SETPOINT_MESSAGES,
+    STOP_SETPOINT,
+    AttitudePairer,
     MavlinkError,
     MessageFacts,
+    Pairing,
+    PositionReading,
     RoutePolicy,
     Sensed,
+    VehicleClock,
+    VelocitySetpoint,
     Verdict,
+    actuation_setpoint,
     map_attitude_target,
     map_position_target_local_ned,
     route_controller_message,
     state_from_local_position,
     state_from_odometry,
-    velocity_setpoint,
 )
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import LinkCounters, MavlinkConfig, MavlinkStatus
@@ -100,6 +133,7 @@ __all__ = [
     "MavlinkError",
     "Signer",
     "bound_port",
+    "check_speed_cap",
     "encode_frame",
     "load_signing_key",
     "open_link",
@@ -122,6 +156,28 @@ MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_STATE_ACTIVE = 4
 MAV_RESULT_DENIED = 2
 MAV_AUTOPILOT_PX4 = 12
+BOOT_MS_RESOLUTION_NS = 1_000_000  # time_boot_ms: whole ms (truncated)
+TIME_USEC_RESOLUTION_NS = 1_000  # ODOMETRY time_usec: whole us
+MAX_STAMP_ERR_NS = 10**12  # StateSample.stamp_err_ns's bound
+
+
+def check_speed_cap(engine_cap: float, wp_speed: float) -> str | None:
+    """Why the bridge's speed cap and the engine's disagree (None: they agree).
+
+    The bridge never sends a speed above ``wp_speed`` (and ArduPilot Rover clamps its
+    guided speed to its WP_SPEED, which ``wp_speed`` must equal): a command whose
+    profile passes it is executed slower than it was checked -- a different (k, a),
+    and a waypoint's vl may be missed. The engine checks and sends commands as an
+    actuator with a cap of ``speed_cap_mps`` executes them; the two must be the same
+    number (issue 12, A.3). ``engine_cap`` 0 means the engine assumes no cap."""
+    if engine_cap == wp_speed:
+        return None
+    engine = "no cap (0)" if engine_cap == 0.0 else f"{engine_cap} m/s"
+    return (
+        f"mavlink: `wp_speed` ({wp_speed} m/s) caps every speed the bridge sends, but "
+        f"the engine checks commands with `engine.speed_cap_mps` = {engine}: set "
+        f"`engine.speed_cap_mps = {wp_speed}` (and the vehicle's WP_SPEED to the same)"
+    )
 
 # -- MAVLink 2 signing -------------------------------------------------------------------
 MAVLINK_STX_V1 = 0xFE
@@ -446,13 +502,33 @@ class MavlinkBridge:
         self._vehicle_system_id: int | None = config.vehicle_system_id
         self._vehicle_autopilot: int | None = None
         self._vehicle_custom_mode: int | None = None
-        self._attitude: tuple[float, int] | None = None  # (yaw, receipt monotonic ns)
+        # Vehicle time: TIMESYNC mapping, position/attitude pairing by time_boot_ms.
+        self._clock = VehicleClock(drift_ppm=config.clock_drift_ppm)
+        self._pairer = AttitudePairer(round(config.max_attitude_age_s * 1000))
+        self._next_timesync_ns = 0
+        # The command in force (the last one given to send_command), re-sent as the
+        # actuator must execute it now; the actuation lock orders every write of it.
+        self._actuation_lock = threading.Lock()
+        self._in_force: Command | None = None
+        self._expired = False
+        self._last_actuation_ns = 0
+        self._v_sensed: float | None = None  # the speed last read from the vehicle
+        self._period_s = engine.params.T
+        self._resend_ns = max(1, round(engine.params.T * 1e9) // 2)
+        self._lead_ns = round(config.command_lead_s * 1e9)
+        self._speed_cap_error = check_speed_cap(engine.speed_cap_mps, config.wp_speed)
+        if engine.speed_cap_mps > 0.0 and self._speed_cap_error is not None:
+            raise MavlinkError(self._speed_cap_error)
         self._setpoint_seq = 0
         # (seq of the Setpoint being decided, its message's time_boot_ms) while
         # port.on_setpoint runs: the command answering it echoes that time_boot_ms.
         self._answering: tuple[int, int] | None = None
         self._state_seq = 0
-        self._started_ns = time.monotonic_ns()
+        # The clocks (monotonic: commands, TIMESYNC, validity; wall: state stamps), as
+        # attributes so that tests can drive the bridge on a fake clock.
+        self._mono: Callable[[], int] = time.monotonic_ns
+        self._wall: Callable[[], int] = time.time_ns
+        self._started_ns = self._mono()
         self._next_heartbeat_ns = 0
         self._gateway_mav: Any = None  # encoder for our own frames on the vehicle link
         self._policy_cache: tuple[tuple[int | None, bool, bool, int | None], RoutePolicy] | None = (
@@ -508,19 +584,63 @@ class MavlinkBridge:
                     link.close()
 
     def send_command(self, command: Command) -> None:
-        """The checked command (or fallback) to the vehicle as a velocity setpoint.
-        Called under the gateway's lock: reads ``latest_state`` only (lock-free)."""
-        target = self._vehicle_system_id
-        if target is None or self._gateway_mav is None:
-            self._count(self._vehicle_counters, "unsent")
-            return
-        sp = velocity_setpoint(command, self.config.wp_speed)
-        # The command echoes the setpoint's time_boot_ms so the vehicle side can correlate.
-        answering = self._answering
-        if answering is not None and command.setpoint_seq == answering[0]:
-            boot_ms = answering[1]
-        else:
-            boot_ms = self._boot_ms()
+        """The checked command (or fallback) to the vehicle as a velocity setpoint, and
+        from now on the command in force, re-sent at each state read and at least every
+        T/2 as its profile then (``_actuate``). Called under the gateway's lock."""
+        with self._actuation_lock:
+            self._in_force = command
+            self._expired = False
+            target = self._vehicle_system_id
+            if target is None or self._gateway_mav is None:
+                self._count(self._vehicle_counters, "unsent")
+                return
+            now = self._mono()
+            if now >= command.valid_until_ns:  # arrived expired: the stop, as _actuate
+                self._expired = True
+                sp = STOP_SETPOINT
+            else:
+                sp = self._setpoint_now(command, now)
+            # The command echoes the setpoint's time_boot_ms so the vehicle side can correlate.
+            answering = self._answering
+            if answering is not None and command.setpoint_seq == answering[0]:
+                boot_ms = answering[1]
+            else:
+                boot_ms = self._boot_ms()
+            self._write_setpoint(sp, boot_ms, target)
+            self._last_actuation_ns = now
+        self._count(self._vehicle_counters, "sent")
+
+    def _setpoint_now(self, command: Command, now: int) -> VelocitySetpoint:
+        return actuation_setpoint(
+            command,
+            now,
+            lead_ns=self._lead_ns,
+            period_s=self._period_s,
+            v_sensed=self._v_sensed,
+            wp_speed=self.config.wp_speed,
+        )
+
+    def _actuate(self) -> None:
+        """Re-send the command in force as the actuator must execute it now: its
+        profile v(now + lead) and yaw rate -k v_sensed while it is valid; once it has
+        expired with no new one, a stop (speed 0, yaw rate 0), counted, every cycle
+        until a new command arrives (issue 12, A.1 / A.2 / A.4). Receive thread."""
+        with self._actuation_lock:
+            command = self._in_force
+            target = self._vehicle_system_id
+            if command is None or target is None or self._gateway_mav is None:
+                return
+            now = self._mono()
+            if now < command.valid_until_ns:
+                sp, counter = self._setpoint_now(command, now), "resent"
+            else:
+                self._expired = True
+                sp, counter = STOP_SETPOINT, "expired_stops"
+            self._write_setpoint(sp, self._boot_ms(), target)
+            self._last_actuation_ns = now
+        self._count(self._vehicle_counters, counter)
+
+    def _write_setpoint(self, sp: VelocitySetpoint, boot_ms: int, target: int) -> None:
         payload = _SPTL.unpacker.pack(
             boot_ms,
             *(0.0, 0.0, 0.0),  # x, y, z: ignored (type mask)
@@ -541,7 +661,6 @@ class MavlinkBridge:
             )
             mav.seq = (mav.seq + 1) % 256
             self._vehicle.write(frame)
-        self._count(self._vehicle_counters, "sent")
 
     def send_decision(self, record: DecisionRecord) -> None:
         """Decisions are not sent over MAVLink (the decision log has them); counted."""
@@ -558,6 +677,24 @@ class MavlinkBridge:
 
     # -- status ----------------------------------------------------------------------------
     def status(self) -> MavlinkStatus:
+        now = self._mono()
+        estimate = self._clock.estimate
+        error = None if estimate is None else self._clock.error_ns(estimate, now)
+        command_state: Literal["none", "in_force", "expired"] = "none"
+        if self._in_force is not None:
+            expired = self._expired or now >= self._in_force.valid_until_ns
+            command_state = "expired" if expired else "in_force"
+        notes: list[str] = []
+        if estimate is None:
+            notes.append(
+                "no TIMESYNC answer from the vehicle yet: its states are not passed on"
+            )
+        if command_state == "expired":
+            notes.append(
+                "the command in force expired with no new one: the bridge commands a stop"
+            )
+        if self._speed_cap_error is not None:
+            notes.append(self._speed_cap_error)
         with self._counters_lock:
             return MavlinkStatus(
                 controller=self._controller_counters.snapshot(),
@@ -565,6 +702,11 @@ class MavlinkBridge:
                 vehicle_system_id=self._vehicle_system_id,
                 vehicle_autopilot=self._vehicle_autopilot,
                 running=bool(self._threads) and not self._stop.is_set(),
+                command=command_state,
+                clock_offset_ns=None if estimate is None else estimate.offset_ns,
+                clock_error_ns=error,
+                speed_cap_checked=self._speed_cap_error is None,
+                notes=notes,
             )
 
     def report(self) -> dict[str, object]:
@@ -618,13 +760,12 @@ class MavlinkBridge:
             time.sleep(min(timeout, POLL_WITHOUT_FD_S))
 
     def _run(self) -> None:
-        timeout = self.config.recv_timeout_s
+        timeout_ns = round(self.config.recv_timeout_s * 1e9)
         busy = False  # the last round read something: look again before waiting
         while not self._stop.is_set():
-            if time.monotonic_ns() >= self._next_heartbeat_ns:
-                self._send_heartbeat()
+            wake = self._timers(timeout_ns)
             if not busy:
-                self._wait(timeout)
+                self._wait(max(0, wake - self._mono()) / 1e9)
             busy = self._controller_burst()
             messages = self._read(self._vehicle, self._vehicle_counters)
             if messages is not None:
@@ -634,6 +775,24 @@ class MavlinkBridge:
                         self._on_vehicle_message(msg)
                     except Exception:  # one bad frame must not stop the link
                         self._count(self._vehicle_counters, "filtered")
+
+    def _timers(self, timeout_ns: int) -> int:
+        """What is due now: the HEARTBEAT, a TIMESYNC request, and -- when no state
+        came to re-send it -- the command in force, at least every T/2. Returns when
+        the next is due (at most ``timeout_ns`` from now). Receive thread."""
+        now = self._mono()
+        if now >= self._next_heartbeat_ns:
+            self._send_heartbeat()
+        if now >= self._next_timesync_ns:
+            self._send_timesync(now)
+        wake = min(self._next_heartbeat_ns, self._next_timesync_ns, now + timeout_ns)
+        if self._in_force is not None:
+            resend_at = self._last_actuation_ns + self._resend_ns
+            if now >= resend_at:
+                self._actuate()
+                resend_at = self._last_actuation_ns + self._resend_ns
+            wake = min(wake, resend_at)
+        return wake
 
     def _controller_burst(self) -> bool:
         """Read and handle what the controller has sent, at most ``CONTROLLER_BURST``
@@ -686,68 +845,192 @@ class MavlinkBridge:
         ):
             self._count(self._vehicle_counters, "filtered")
             return
+        src = int(msg.get_srcSystem())
+        from_autopilot = (
+            src == self._vehicle_system_id
+            and msg.get_srcComponent() == self.config.vehicle_component_id
+        )
+        if name == "TIMESYNC" and msg.tc1 != 0 and self._clock.is_ours(int(msg.ts1)):
+            # The answer to our own request: used here, not relayed (the controller
+            # did not ask). Only the autopilot's answer sets the vehicle's clock.
+            if from_autopilot and self._clock.answer(
+                int(msg.tc1), int(msg.ts1), self._mono()
+            ):
+                self._count(self._vehicle_counters, "timesync_answers")
+            return
         with self._controller_lock:
             self._controller.write(reframe(msg.get_msgbuf(), self._controller_signer))
         self._count(self._vehicle_counters, "relayed")
-        src = int(msg.get_srcSystem())
         if name == "HEARTBEAT" and self._vehicle_system_id is None:
             is_autopilot = msg.autopilot != MAV_AUTOPILOT_INVALID and msg.type != MAV_TYPE_GCS
             if is_autopilot and msg.get_srcComponent() == self.config.vehicle_component_id:
                 self._vehicle_system_id = src
-        if src != self._vehicle_system_id:
-            return
-        if msg.get_srcComponent() != self.config.vehicle_component_id:
+                self._next_timesync_ns = 0  # ask for its clock at once
+                from_autopilot = True
+        if not from_autopilot:
             return
         if name == "HEARTBEAT":
             self._vehicle_autopilot = int(msg.autopilot)
             self._vehicle_custom_mode = int(msg.custom_mode)
         elif name == "ATTITUDE":
-            self._attitude = (float(msg.yaw), time.monotonic_ns())
+            if self.config.state_source == "local_position_ned":
+                for pairing in self._pairer.on_attitude(int(msg.time_boot_ms), float(msg.yaw)):
+                    self._position_state(pairing, msg)
         elif name == "LOCAL_POSITION_NED" and self.config.state_source == "local_position_ned":
-            attitude = self._attitude
-            max_age_ns = self.config.max_attitude_age_s * 1e9
-            if attitude is None or time.monotonic_ns() - attitude[1] > max_age_ns:
-                self._rejected_input("state", "LOCAL_POSITION_NED without a fresh ATTITUDE", msg)
-                return
-            try:
-                pose, v = state_from_local_position(msg.x, msg.y, msg.vx, msg.vy, attitude[0])
-            except MavlinkError as error:
-                self._rejected_input("state", str(error), msg)
-                return
-            self._state(pose.east, pose.north, pose.psi, v)
+            vn, ve = float(msg.vx), float(msg.vy)
+            if math.isfinite(vn) and math.isfinite(ve):
+                # The speed just read (ground speed: no heading needed) for the yaw rate.
+                self._v_sensed = math.hypot(vn, ve)
+                self._actuate()
+            reading = PositionReading(
+                int(msg.time_boot_ms), float(msg.x), float(msg.y), vn, ve
+            )
+            for pairing in self._pairer.on_position(reading):
+                self._position_state(pairing, msg)
         elif name == "ODOMETRY" and self.config.state_source == "odometry":
-            try:
-                pose, v = state_from_odometry(
-                    msg.frame_id, msg.child_frame_id, msg.x, msg.y, msg.q, msg.vx, msg.vy
-                )
-            except MavlinkError as error:
-                self._rejected_input("state", str(error), msg)
-                return
-            self._state(pose.east, pose.north, pose.psi, v)
+            self._odometry_state(msg)
 
-    def _state(self, east: float, north: float, psi: float, v: float) -> None:
+    def _position_state(self, pairing: Pairing, msg: Any) -> None:
+        """A paired LOCAL_POSITION_NED + ATTITUDE as a state, stamped with the vehicle's
+        time_boot_ms on the gateway's clock (``_state``); the pairing gap widens it."""
+        position = pairing.position
+        if pairing.yaw is None:
+            self._count(self._vehicle_counters, "unpaired")
+            self._rejected_input(
+                "state",
+                f"LOCAL_POSITION_NED at time_boot_ms {position.boot_ms}: no ATTITUDE within "
+                f"{self._pairer.tolerance_ms} ms of it",
+                msg,
+            )
+            return
+        now = self._mono()
+        vehicle_ns = self._clock.boot_ms_to_vehicle_ns(position.boot_ms, now)
+        if vehicle_ns is None:
+            self._count(self._vehicle_counters, "untimed")
+            return
+        try:
+            pose, v = state_from_local_position(
+                position.north, position.east, position.vn, position.ve, pairing.yaw
+            )
+        except MavlinkError as error:
+            self._rejected_input("state", str(error), msg)
+            return
+        self._state(
+            pose.east,
+            pose.north,
+            pose.psi,
+            v,
+            vehicle_ns=vehicle_ns,
+            resolution_ns=BOOT_MS_RESOLUTION_NS,
+            extra_err_ns=pairing.gap_ms * 1_000_000,
+            msg=msg,
+        )
+
+    def _odometry_state(self, msg: Any) -> None:
+        try:
+            pose, v = state_from_odometry(
+                msg.frame_id, msg.child_frame_id, msg.x, msg.y, msg.q, msg.vx, msg.vy
+            )
+        except MavlinkError as error:
+            self._rejected_input("state", str(error), msg)
+            return
+        self._v_sensed = v
+        self._actuate()
+        if self._clock.estimate is None:
+            self._count(self._vehicle_counters, "untimed")
+            return
+        # time_usec: the estimator's sample time, us since the vehicle's boot (PX4).
+        self._state(
+            pose.east,
+            pose.north,
+            pose.psi,
+            v,
+            vehicle_ns=int(msg.time_usec) * 1_000,
+            resolution_ns=TIME_USEC_RESOLUTION_NS,
+            extra_err_ns=0,
+            msg=msg,
+        )
+
+    def _state(
+        self,
+        east: float,
+        north: float,
+        psi: float,
+        v: float,
+        *,
+        vehicle_ns: int,
+        resolution_ns: int,
+        extra_err_ns: int,
+        msg: Any,
+    ) -> None:
+        """A state measured at ``vehicle_ns`` (the vehicle's clock), to the gateway.
+
+        Its stamp is that time on the gateway's wall clock (TIMESYNC), and its
+        ``stamp_err_ns`` how far the true measurement time may be from the stamp: the
+        mapping's error (half the round trip, tc1's resolution, drift since), half the
+        stamp field's resolution (a truncated ms or us: the time lies in the unit
+        after it; the stamp takes its middle), half the configured stamp lag (the
+        stamp is moved back by the other half) and ``extra_err_ns`` (the pairing gap)."""
         assert self._port is not None
+        now = self._mono()
+        mapped = self._clock.to_mono(vehicle_ns, now)
+        if mapped is None:
+            self._count(self._vehicle_counters, "untimed")
+            return
+        mono, error = mapped
+        lag_ns = round(self.config.vehicle_stamp_lag_s * 1e9)
+        stamp_mono = mono + resolution_ns // 2 - lag_ns // 2
+        error += (resolution_ns + 1) // 2 + (lag_ns + 1) // 2 + extra_err_ns
+        if stamp_mono - error > now:
+            # Measured after it was received, beyond every error bound: the mapping is
+            # wrong (the vehicle rebooted, its clock jumped). Forget it; the next
+            # TIMESYNC answer sets a new one.
+            self._count(self._vehicle_counters, "bad_stamp")
+            self._clock.reset()
+            self._next_timesync_ns = 0
+            self._rejected_input(
+                "state",
+                f"{msg.get_type()} stamped {(stamp_mono - now) / 1e6:.1f} ms in the future "
+                "by the TIMESYNC estimate (vehicle clock jumped?): estimate dropped",
+                msg,
+            )
+            return
         # A setpoint that arrived meanwhile goes first (it is checked against the state
         # before this one, which the engine's age rules still cover): the state's work
         # (plant monitor, record) never delays a command.
         self._controller_burst()
         self._state_seq += 1
+        wall_minus_mono = self._wall() - self._mono()
         sample = StateSample(
             vehicle=self._vehicle_id,
             seq=self._state_seq,
-            stamp_ns=time.time_ns(),
+            stamp_ns=max(0, stamp_mono + wall_minus_mono),
             east=east,
             north=north,
             psi=psi,
             v=v,
             pos_err=self.config.pos_err_m,
             v_err=self.config.v_err_mps,
+            stamp_err_ns=min(MAX_STAMP_ERR_NS, max(0, error)),
         )
         self._count(self._vehicle_counters, "states")
         self._port.on_state(sample, transport=self.transport)
 
+    def _send_timesync(self, now: int) -> None:
+        """A TIMESYNC request to the vehicle (tc1 = 0, ts1 = our clock); the answer
+        maps its clock to ours (``VehicleClock``)."""
+        cfg = self.config
+        period = cfg.timesync_period_s if self._clock.estimate else cfg.timesync_initial_period_s
+        self._next_timesync_ns = now + round(period * 1e9)
+        if self._gateway_mav is None or self._vehicle_system_id is None:
+            return
+        msg = mavlink2.MAVLink_timesync_message(0, self._clock.request(now))
+        with self._vehicle_lock:
+            self._gateway_mav.send(msg)
+        self._count(self._vehicle_counters, "timesync_sent")
+
     def _send_heartbeat(self) -> None:
-        self._next_heartbeat_ns = time.monotonic_ns() + round(self.config.heartbeat_period_s * 1e9)
+        self._next_heartbeat_ns = self._mono() + round(self.config.heartbeat_period_s * 1e9)
         msg = mavlink2.MAVLink_heartbeat_message(
             MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3
         )
@@ -913,4 +1196,4 @@ class MavlinkBridge:
                 values[name] += 1
 
     def _boot_ms(self) -> int:
-        return ((time.monotonic_ns() - self._started_ns) // 1_000_000) % 2**32
+        return ((self._mono() - self._started_ns) // 1_000_000) % 2**32

@@ -49,10 +49,11 @@ vz is ignored (a ground vehicle has no vertical control), as ArduPilot does.
 Commands (gateway -> vehicle)
 -----------------------------
 Every command (accepted or fallback) goes out as SET_POSITION_TARGET_LOCAL_NED in
-MAV_FRAME_BODY_NED with type mask 1479 (velocity with vz = 0, and yaw rate): speed
-``min(command.v_target, wp_speed)`` forward (v_target = max(0, v + a T)) and yaw rate
-``r = -k speed`` (clockwise-positive), so the curvature driven is the checked k. Why
-these choices: ArduPilot Rover caps the speed at its WP_SPEED but keeps the yaw rate
+MAV_FRAME_BODY_NED with type mask 1479 (velocity with vz = 0, and yaw rate), re-sent
+while it is in force (``actuation_setpoint``): speed = the command's profile
+v(t) = max(0, v_basis + a (t - decided)) a short lead ahead, at most ``wp_speed``, and
+yaw rate ``r = -k v_sensed`` (clockwise-positive, v_sensed the speed just read), so the
+curvature driven is the checked k at whatever speed the vehicle has. Why these choices: ArduPilot Rover caps the speed at its WP_SPEED but keeps the yaw rate
 (a faster command would be driven at a tighter curvature), and takes the direction of
 travel from the sign of vx in every frame (a velocity "along the heading" in LOCAL_NED
 reads as reverse when heading south); PX4 drops a BODY_NED velocity if any of the vx /
@@ -74,6 +75,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from collections.abc import Collection, Sequence
 from typing import NamedTuple, Protocol
 
@@ -329,12 +331,280 @@ def map_attitude_target(
 
 
 def velocity_setpoint(command: Command, wp_speed: float) -> VelocitySetpoint:
-    """The SET_POSITION_TARGET_LOCAL_NED (BODY_NED, mask 1479) that carries ``command``:
-    forward speed min(v_target, wp_speed), yaw rate -k times that speed (clockwise-
-    positive): the checked curvature at the speed the vehicle will drive."""
+    """The SET_POSITION_TARGET_LOCAL_NED (BODY_NED, mask 1479) of ``command`` at the end
+    of its cycle: forward speed min(v_target, wp_speed), yaw rate -k times that speed.
+    What the bridge sends is ``actuation_setpoint`` (the profile now, the yaw rate at
+    the sensed speed); this one is the command's end point, for reference."""
     speed = min(command.v_target, wp_speed)
     rate_cw = yaw_rate_ccw_to_ned(yaw_rate_from_curvature(command.k, speed))
     return VelocitySetpoint(MAV_FRAME_BODY_NED, MASK_COMMAND, speed, 0.0, rate_cw)
+
+
+# -- the command in force, as the actuator executes it now ----------------------------
+STOP_SETPOINT = VelocitySetpoint(MAV_FRAME_BODY_NED, MASK_COMMAND, 0.0, 0.0, 0.0)
+"""What the bridge sends once the command in force has expired: speed 0, yaw rate 0."""
+PROFILE_TOLERANCE = 1e-9
+"""Relative slack when telling a command that carries its profile from one that does
+not (v_target = max(0, v_basis + a T) up to rounding)."""
+
+
+def profile_basis(command: Command, period_s: float) -> float:
+    """The speed the command's profile starts from at ``decided_ns`` (the execution
+    contract, Command.v_basis). A command whose ``v_target`` lies above its profile's
+    end, max(0, v_basis + a T), comes from an engine that predates the contract
+    (v_basis left at 0): its profile is the one through v_target at decided + T,
+    v_target - a T, which is the sample speed that engine started from."""
+    end = max(0.0, command.v_basis + command.a * period_s)
+    if command.v_target > end + PROFILE_TOLERANCE * max(1.0, command.v_target):
+        return max(0.0, command.v_target - command.a * period_s)
+    return command.v_basis
+
+
+def profile_speed(command: Command, t_ns: int, period_s: float) -> float:
+    """The command's speed profile at monotonic time ``t_ns``: v(t) = max(0, v_basis +
+    a (t - decided_ns)) (Command's execution contract; MODEL.md "Plant": v' = a,
+    v >= 0). Before ``decided_ns`` it is v_basis."""
+    elapsed = max(0, t_ns - command.decided_ns) / 1e9
+    return max(0.0, profile_basis(command, period_s) + command.a * elapsed)
+
+
+def actuation_setpoint(
+    command: Command,
+    now_ns: int,
+    *,
+    lead_ns: int,
+    period_s: float,
+    v_sensed: float | None,
+    wp_speed: float,
+) -> VelocitySetpoint:
+    """The velocity setpoint that makes a speed-target actuator (ArduPilot GUIDED)
+    execute ``command`` from ``now_ns`` on: forward speed = the profile v(now + lead),
+    never above ``wp_speed``; yaw rate -k v_sensed (clockwise-positive), so that the
+    curvature driven is k at whatever speed the vehicle has (MODEL.md "Plant": yaw rate
+    = k v; near v = 0 the turn rate is near 0, no turning in place). ``v_sensed`` is
+    the speed just read from the vehicle; None (nothing read yet): the profile speed.
+
+    The lead: the setpoint holds until the next one (the next state read, at most T/2
+    later), while the profile keeps changing at a; sending v(now + lead) with lead =
+    half that gap centres the error: the speed target differs from v(t) by at most
+    |a| max(lead, gap - lead), which is |a| gap / 2 (3.5 m/s^2 x 10 ms = 3.5 cm/s at
+    50 Hz states, about 3.5 mm of distance over a 0.1 s cycle)."""
+    speed = min(profile_speed(command, now_ns + lead_ns, period_s), wp_speed)
+    turn_speed = speed if v_sensed is None else max(0.0, v_sensed)
+    rate_cw = yaw_rate_ccw_to_ned(yaw_rate_from_curvature(command.k, turn_speed))
+    if rate_cw == 0.0:
+        rate_cw = 0.0  # never -0.0 on the wire
+    return VelocitySetpoint(MAV_FRAME_BODY_NED, MASK_COMMAND, speed, 0.0, rate_cw)
+
+
+# -- vehicle time -------------------------------------------------------------------
+BOOT_MS_WRAP = 2**32
+"""time_boot_ms is a uint32 of milliseconds: it wraps after 49.7 days."""
+
+
+def boot_ms_difference(later: int, earlier: int) -> int:
+    """``later - earlier`` in ms for two time_boot_ms values, across the uint32 wrap
+    (the signed difference of smallest magnitude)."""
+    return (later - earlier + BOOT_MS_WRAP // 2) % BOOT_MS_WRAP - BOOT_MS_WRAP // 2
+
+
+class ClockEstimate(NamedTuple):
+    """The vehicle's clock on the gateway's monotonic clock, from one TIMESYNC round
+    trip: vehicle_ns = gateway_mono_ns + offset_ns, within +-half_width_ns at
+    ``measured_mono_ns`` (growing by the drift bound after it)."""
+
+    offset_ns: int
+    half_width_ns: int
+    measured_mono_ns: int
+    round_trip_ns: int
+
+
+class VehicleClock:
+    """Maps the vehicle's time (time_boot_ms, time_usec; ns since its boot) to the
+    gateway's monotonic clock with TIMESYNC (MAVLink common.xml TIMESYNC: a request
+    has tc1 = 0 and ts1 = the sender's time; the answer echoes ts1 and puts the
+    answerer's time in tc1; ArduPilot's tc1 is its boot time in us x 1000 when the
+    request arrived, PX4's likewise). Pure: every time is passed in.
+
+    The vehicle read its clock somewhere between our send (t0) and our receipt (t1):
+    offset = tc1 - (t0 + t1) / 2, with an error of at most (t1 - t0) / 2 plus tc1's
+    resolution. The kept estimate is the one whose error bound is smallest now, its
+    bound growing by ``drift_ppm`` of the time since it was measured (the two crystals
+    drift apart). An answer inconsistent with the kept estimate beyond both bounds means
+    the vehicle's clock jumped (a reboot): the new answer replaces it."""
+
+    def __init__(
+        self,
+        *,
+        tc1_resolution_ns: int = 1_000,
+        drift_ppm: float = 200.0,
+        request_timeout_ns: int = 1_000_000_000,
+        max_outstanding: int = 16,
+    ) -> None:
+        self.tc1_resolution_ns = tc1_resolution_ns
+        self.drift_ppm = drift_ppm
+        self.request_timeout_ns = request_timeout_ns
+        self.max_outstanding = max_outstanding
+        self.estimate: ClockEstimate | None = None
+        self.answers = 0
+        self.jumps = 0
+        self._outstanding: dict[int, int] = {}  # ts1 -> our send time (mono ns)
+
+    def request(self, now_mono_ns: int) -> int:
+        """The ts1 of a new request sent at ``now_mono_ns`` (unique, remembered)."""
+        ts1 = now_mono_ns
+        while ts1 in self._outstanding or ts1 <= 0:
+            ts1 += 1
+        stale = [k for k, t0 in self._outstanding.items() if now_mono_ns - t0 > self.request_timeout_ns]
+        for key in stale:
+            del self._outstanding[key]
+        while len(self._outstanding) >= self.max_outstanding:
+            del self._outstanding[min(self._outstanding)]
+        self._outstanding[ts1] = now_mono_ns
+        return ts1
+
+    def is_ours(self, ts1: int) -> bool:
+        """Whether ``ts1`` answers one of our outstanding requests."""
+        return ts1 in self._outstanding
+
+    def error_ns(self, estimate: ClockEstimate, now_mono_ns: int) -> int:
+        """The estimate's error bound at ``now_mono_ns`` (its half width plus drift)."""
+        since = max(0, now_mono_ns - estimate.measured_mono_ns)
+        return estimate.half_width_ns + math.ceil(since * self.drift_ppm * 1e-6)
+
+    def answer(self, tc1: int, ts1: int, now_mono_ns: int) -> bool:
+        """An answer (tc1 != 0) received at ``now_mono_ns``; False if not ours."""
+        t0 = self._outstanding.pop(ts1, None)
+        if t0 is None or tc1 <= 0 or now_mono_ns < t0:
+            return False
+        self.answers += 1
+        round_trip = now_mono_ns - t0
+        new = ClockEstimate(
+            offset_ns=tc1 - (t0 + round_trip // 2),
+            half_width_ns=(round_trip + 1) // 2 + self.tc1_resolution_ns,
+            measured_mono_ns=now_mono_ns,
+            round_trip_ns=round_trip,
+        )
+        kept = self.estimate
+        if kept is None:
+            self.estimate = new
+            return True
+        kept_error = self.error_ns(kept, now_mono_ns)
+        if abs(new.offset_ns - kept.offset_ns) > kept_error + new.half_width_ns:
+            self.jumps += 1  # the clocks cannot both be right: the vehicle's jumped
+            self.estimate = new
+        elif new.half_width_ns <= kept_error:
+            self.estimate = new
+        return True
+
+    def reset(self) -> None:
+        """Forget the estimate (a stamp proved it wrong); the next answer sets it."""
+        self.estimate = None
+
+    def to_mono(self, vehicle_ns: int, now_mono_ns: int) -> tuple[int, int] | None:
+        """(gateway monotonic ns, error bound ns) of the vehicle time ``vehicle_ns``, or
+        None without an estimate."""
+        estimate = self.estimate
+        if estimate is None:
+            return None
+        return (vehicle_ns - estimate.offset_ns, self.error_ns(estimate, now_mono_ns))
+
+    def vehicle_now_ns(self, now_mono_ns: int) -> int | None:
+        """The vehicle's clock now, by the estimate (None without one)."""
+        estimate = self.estimate
+        return None if estimate is None else now_mono_ns + estimate.offset_ns
+
+    def boot_ms_to_vehicle_ns(self, boot_ms: int, now_mono_ns: int) -> int | None:
+        """A time_boot_ms as vehicle ns, unwrapped to the value nearest the vehicle's
+        clock now (so the uint32 wrap does not matter); None without an estimate."""
+        vehicle_now = self.vehicle_now_ns(now_mono_ns)
+        if vehicle_now is None:
+            return None
+        now_ms = vehicle_now // 1_000_000
+        unwrapped = now_ms + boot_ms_difference(boot_ms % BOOT_MS_WRAP, now_ms % BOOT_MS_WRAP)
+        return unwrapped * 1_000_000
+
+
+# -- pairing LOCAL_POSITION_NED with ATTITUDE by their time ---------------------------
+class PositionReading(NamedTuple):
+    """A LOCAL_POSITION_NED as read: its time_boot_ms, NED position and velocity."""
+
+    boot_ms: int
+    north: float
+    east: float
+    vn: float
+    ve: float
+
+
+class Pairing(NamedTuple):
+    """A position with the heading paired to it (``yaw`` None: no ATTITUDE within the
+    tolerance, the position is dropped) and the time between them (ms, >= 0)."""
+
+    position: PositionReading
+    yaw: float | None
+    gap_ms: int
+
+
+class AttitudePairer:
+    """Pairs each LOCAL_POSITION_NED with the ATTITUDE of the same time_boot_ms
+    (ArduPilot stamps both with their send time; sent in the same loop they are equal),
+    else with the nearest one within ``tolerance_ms`` (the gap is then added to the
+    state's stamp uncertainty). Either may arrive first: a position waits until its
+    ATTITUDE arrives or a later one shows none of its time will come (ATTITUDEs come in
+    time order). At most one position waits; a newer position settles it first."""
+
+    def __init__(self, tolerance_ms: int, keep: int = 16) -> None:
+        self.tolerance_ms = tolerance_ms
+        self._attitudes: deque[tuple[int, float]] = deque(maxlen=keep)
+        self._pending: PositionReading | None = None
+
+    def _nearest(self, position: PositionReading) -> Pairing:
+        best: tuple[int, float] | None = None
+        for boot_ms, yaw in self._attitudes:
+            gap = abs(boot_ms_difference(boot_ms, position.boot_ms))
+            if gap <= self.tolerance_ms and (best is None or gap < best[0]):
+                best = (gap, yaw)
+        if best is None:
+            return Pairing(position, None, 0)
+        return Pairing(position, best[1], best[0])
+
+    def _exact(self, position: PositionReading) -> float | None:
+        for boot_ms, yaw in reversed(self._attitudes):
+            if boot_ms == position.boot_ms:
+                return yaw
+        return None
+
+    def _later_attitude(self, position: PositionReading) -> bool:
+        return any(boot_ms_difference(b, position.boot_ms) > 0 for b, _ in self._attitudes)
+
+    def on_attitude(self, boot_ms: int, yaw: float) -> list[Pairing]:
+        """An ATTITUDE; the pairing it completes, if any."""
+        self._attitudes.append((boot_ms, yaw))
+        pending = self._pending
+        if pending is None:
+            return []
+        if boot_ms == pending.boot_ms:
+            self._pending = None
+            return [Pairing(pending, yaw, 0)]
+        if boot_ms_difference(boot_ms, pending.boot_ms) > 0:
+            self._pending = None
+            return [self._nearest(pending)]
+        return []
+
+    def on_position(self, position: PositionReading) -> list[Pairing]:
+        """A LOCAL_POSITION_NED; the pairings settled by it (the one waiting, then it)."""
+        out: list[Pairing] = []
+        if self._pending is not None:
+            out.append(self._nearest(self._pending))
+            self._pending = None
+        yaw = self._exact(position)
+        if yaw is not None:
+            out.append(Pairing(position, yaw, 0))
+        elif self._later_attitude(position):
+            out.append(self._nearest(position))
+        else:
+            self._pending = position
+        return out
 
 
 # -- state --------------------------------------------------------------------------

@@ -70,7 +70,9 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     relay_extra: list[str] = msgspec.field(default_factory=list)
     # Where the state comes from: LOCAL_POSITION_NED + ATTITUDE, or ODOMETRY.
     state_source: Literal["local_position_ned", "odometry"] = "local_position_ned"
-    # LOCAL_POSITION_NED is paired with an ATTITUDE at most this old.
+    # LOCAL_POSITION_NED is paired with the ATTITUDE of the same time_boot_ms (the
+    # vehicle's clock), else with the nearest one at most this far from it in vehicle
+    # time; the gap is added to the state's stamp uncertainty (stamp_err_ns).
     max_attitude_age_s: PositiveSeconds = 0.1
     # Position sensing error bound written into each StateSample (half-width, m).
     pos_err_m: NonNegative = 0.0
@@ -90,6 +92,25 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # frames are dropped and counted (setpoints and motion messages reported to the
     # gateway as malformed, others as rejected inputs).
     controller_signing_key_file: str | None = None
+    # Vehicle time: the bridge sends TIMESYNC requests this often (and every
+    # timesync_initial_period_s until the vehicle first answers; no state is passed to
+    # the gateway before that), s.
+    timesync_period_s: PositiveSeconds = 1.0
+    timesync_initial_period_s: PositiveSeconds = 0.1
+    # How far the vehicle's clock may drift from the gateway host's, in parts per
+    # million (both crystals): the TIMESYNC error bound grows by this after each answer.
+    clock_drift_ppm: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 200.0
+    # How long before its stamp the vehicle may have measured a state (ArduPilot stamps
+    # LOCAL_POSITION_NED / ATTITUDE with their send time, up to one main loop,
+    # 1/SCHED_LOOP_RATE, after the estimate; PX4's ODOMETRY time_usec is the
+    # estimator's sample time: 0). The stamp is moved back by half of it and the other
+    # half added to stamp_err_ns, s.
+    vehicle_stamp_lag_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    # The command in force is re-sent at every state read (and at least every T/2) as
+    # its speed profile evaluated this far ahead: between re-sends gap apart, the speed
+    # target errs from the profile by at most |a| max(lead, gap - lead); half the
+    # vehicle's state period (50 Hz: 0.01 s) makes that |a| gap / 2, s.
+    command_lead_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.01
     # The vehicle link's key file, as controller_signing_key_file above.
     vehicle_signing_key_file: str | None = None
     # The link id the gateway signs with on the controller link (MAVLink signing's
@@ -149,6 +170,17 @@ class LinkCounters(msgspec.Struct, frozen=True):
     unsigned: int = 0
     bad_signature: int = 0
     replayed: int = 0
+    # Vehicle link: the command in force re-sent (its profile now), the stop the bridge
+    # sent because the command in force had expired, TIMESYNC requests sent and answers
+    # used, states not passed on for want of a TIMESYNC estimate, positions with no
+    # ATTITUDE within the pairing tolerance, stamps inconsistent with the estimate.
+    resent: int = 0
+    expired_stops: int = 0
+    timesync_sent: int = 0
+    timesync_answers: int = 0
+    untimed: int = 0
+    unpaired: int = 0
+    bad_stamp: int = 0
 
 
 class MavlinkStatus(msgspec.Struct, frozen=True):
@@ -159,3 +191,17 @@ class MavlinkStatus(msgspec.Struct, frozen=True):
     vehicle_system_id: int | None
     vehicle_autopilot: int | None
     running: bool
+    # The command the bridge executes: "none" (nothing decided yet), "in_force" (re-sent
+    # as its profile), "expired" (its validity passed with no new one: the bridge
+    # commands a stop every cycle until a new command arrives).
+    command: Literal["none", "in_force", "expired"] = "none"
+    # The vehicle clock on the gateway's: None until the vehicle answers TIMESYNC (no
+    # state is passed on until then); the offset (vehicle - gateway monotonic) and its
+    # error bound now, ns.
+    clock_offset_ns: int | None = None
+    clock_error_ns: int | None = None
+    # Whether the engine checks commands against the speed cap the bridge applies
+    # (EngineConfig.speed_cap_mps == wp_speed); False: the bridge caps unchecked.
+    speed_cap_checked: bool = True
+    # What is wrong, in words (empty: nothing).
+    notes: list[str] = msgspec.field(default_factory=list)

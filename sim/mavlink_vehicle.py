@@ -1,24 +1,44 @@
-"""A test vehicle that speaks MAVLink like a rover's flight controller.
+"""A test vehicle that speaks MAVLink like a rover's flight controller and drives as
+ArduPilot Rover's GUIDED mode executes a speed + turn-rate target.
 
-It sends HEARTBEAT at 1 Hz (MAV_TYPE_GROUND_ROVER; autopilot ArduPilot or PX4, in GUIDED
+Protocol: HEARTBEAT at 1 Hz (MAV_TYPE_GROUND_ROVER; autopilot ArduPilot or PX4, in GUIDED
 or OFFBOARD unless started in another ``mode``), SYS_STATUS and EXTENDED_SYS_STATE at
-1 Hz, LOCAL_POSITION_NED and ATTITUDE at 50 Hz, and answers as an autopilot does enough
-for MAVSDK and MAVProxy: COMMAND_ACK for every COMMAND_LONG / COMMAND_INT (arm/disarm,
+1 Hz, ATTITUDE and LOCAL_POSITION_NED at SCHED_LOOP_RATE (50 Hz), both stamped with the
+vehicle's own ``time_boot_ms`` of the loop that measured them (optionally sent
+``telemetry_delay_s`` later: a late link). It answers as an autopilot does enough for
+MAVSDK and MAVProxy: COMMAND_ACK for every COMMAND_LONG / COMMAND_INT (arm/disarm,
 DO_SET_MODE -- PX4's main / sub mode in param2 / param3, ArduPilot's mode in param2 --,
 REQUEST_MESSAGE, SET_MESSAGE_INTERVAL, REQUEST_AUTOPILOT_CAPABILITIES accepted, others
 UNSUPPORTED), AUTOPILOT_VERSION and HOME_POSITION on request, SET_MODE, PARAM_VALUE for
-PARAM_REQUEST_LIST / _READ (a few parameters), PING and TIMESYNC. It drives only in its
-offboard mode (PX4 OFFBOARD, ArduPilot GUIDED; elsewhere it brakes) and accepts
-SET_POSITION_TARGET_LOCAL_NED velocity (+ yaw rate / yaw)
-setpoints, read by the same mapping as the gateway's (adapters/mavlink_mapping.py): a
-setpoint (v_cmd, psi_dot) becomes curvature k = psi_dot / v_cmd and acceleration
-a = clamp((v_cmd - v) / T, -B, A), held until the speed reaches v_cmd. The vehicle moves
-by the model's closed form (``roverguard.gateway.plan.pose_along``): an ideal Dubins car.
-A setpoint is used for ``timeout_s`` (default T, as the model assumes; ArduPilot uses
-3 s); after that the vehicle brakes at B, keeping its curvature, to a stop.
+PARAM_REQUEST_LIST / _READ, PING, and TIMESYNC as ArduPilot's
+``GCS_MAVLINK::handle_timesync`` does: a request (tc1 = 0) is answered with tc1 = its
+boot time in microseconds x 1000 at the request's receipt and ts1 echoed; answers
+(tc1 != 0) are not answered.
 
-Every setpoint-like message it receives (whatever its type) is recorded in
-``received_setpoints`` for tests to assert what reached the actuator side.
+Execution (ArduPilot Rover 4.x, GCS_MAVLink_Rover.cpp / mode_guided.cpp /
+AR_AttitudeControl.cpp; ``RoverParams`` holds the parameters by ArduPilot's names and
+defaults). It drives only armed and in its offboard mode (GUIDED; PX4 OFFBOARD); else it
+stops. SET_POSITION_TARGET_LOCAL_NED with a velocity sets the guided target: speed
+|(vx, vy)| (negative forward component: 0 here, the emulator does not reverse) clamped
+to WP_SPEED, and the yaw rate as sent (velocity + yaw rate, "TurnRateAndSpeed"), or a
+turn rate toward the velocity's bearing / the yaw target, ``heading_gain`` x the heading
+error (ATC_STR_ANG_P). Each loop (1/SCHED_LOOP_RATE):
+
+- speed: the desired speed moves toward the target by at most ATC_ACCEL_MAX x dt (or
+  ATC_DECEL_MAX x dt when slowing, if set), from the previous desired speed; the vehicle
+  follows the desired speed exactly (an ideal speed PID);
+- turn rate: the target is slewed by ATC_STR_ACC_MAX x dt from the previous desired turn
+  rate, capped at ATC_STR_RAT_MAX, then at the lateral-acceleration limit
+  max(ATC_TURN_MAX_G g / max(|v|, 1 m/s), 1 deg/s), and applied at once (an ideal rate
+  PID) -- whatever the speed: at v = 0 a skid-steer turns in place;
+- the last target is held GUID_TIMEOUT (3 s, ArduPilot's hard-coded guided timeout;
+  PX4: COM_OF_LOSS_T, 1 s) after it arrived; then it stops (stop_vehicle: speed to 0 at
+  the deceleration limit, steering 0).
+
+Between loops the pose is integrated with the speed ramping linearly and the turn rate
+constant (1 ms midpoint steps). ``snapshot()`` is the true state, ``trace`` its history
+(monotonic ns, pose, speed, yaw rate ccw) for tests; ``received_setpoints`` every
+setpoint-like message that reached it (whatever its type).
 
 With ``signing_key`` it signs what it sends (pymavlink's ``setup_signing``) and drops
 every incoming frame that is not signed with that key (counted in ``signing_rejects``).
@@ -34,20 +54,27 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import msgspec
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_bridge import bound_port, open_link
 from roverguard.adapters.mavlink_mapping import (
+    BODY_FRAMES,
+    PT_ACCELERATION,
+    PT_POSITION,
+    PT_VX,
+    PT_VY,
+    PT_YAW,
+    PT_YAW_RATE,
     MavlinkError,
-    Sensed,
-    map_position_target_local_ned,
+    body_velocity,
 )
-from roverguard.gateway.frames import Pose, enu_to_ned_pose
-from roverguard.gateway.plan import pose_along
+from roverguard.gateway.frames import Pose, enu_to_ned_pose, wrap_pi
 from roverguard.schemas.model import ModelParams
 
 MAV_TYPE_GROUND_ROVER = 10
@@ -77,8 +104,11 @@ ARDUPILOT_ROVER_GUIDED = 15
 ARDUPILOT_ROVER_HOLD = 4
 PX4_OFFBOARD = 6 << 16
 PX4_HOLD = (4 << 16) | (3 << 24)  # AUTO_LOITER
-# A few parameters, so a parameter request gets an answer (values are the model's).
-PARAMETERS = ("WP_SPEED", "ATC_ACCEL_MAX", "ATC_DECEL_MAX", "SYSID_THISMAV")
+GRAVITY_MSS = 9.80665  # ArduPilot's GRAVITY_MSS
+STEER_SPEED_MIN = 1.0  # AR_ATTCONTROL_STEER_SPEED_MIN, m/s
+PX4_OFFBOARD_LOSS_S = 1.0  # COM_OF_LOSS_T's default
+INTEGRATION_STEP_S = 0.001
+TRACE_LENGTH = 20_000  # 400 s at 50 Hz
 
 SETPOINT_TYPES = frozenset(
     {
@@ -90,6 +120,39 @@ SETPOINT_TYPES = frozenset(
         "SET_ACTUATOR_CONTROL_TARGET",
     }
 )
+
+NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
+Positive = Annotated[float, msgspec.Meta(gt=0.0)]
+
+
+class RoverParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """ArduPilot Rover's parameters that shape how a guided target is executed, by
+    their names, with ArduPilot's defaults (AR_AttitudeControl.cpp, Parameters.cpp)."""
+
+    WP_SPEED: Positive = 2.0  # m/s: the guided speed is clamped to it
+    ATC_ACCEL_MAX: NonNegative = 1.0  # m/s^2 (0: no limit)
+    ATC_DECEL_MAX: NonNegative = 0.0  # m/s^2 (0: ATC_ACCEL_MAX)
+    ATC_STR_RAT_MAX: NonNegative = 120.0  # deg/s (0: no limit)
+    ATC_STR_ACC_MAX: NonNegative = 120.0  # deg/s^2 (0: no limit)
+    ATC_TURN_MAX_G: NonNegative = 0.6  # g: lateral acceleration limit
+    ATC_STR_ANG_P: Positive = 2.0  # 1/s: heading error to turn rate
+    GUID_TIMEOUT: Positive = 3.0  # s: a guided target is held this long (PR #34085)
+    SCHED_LOOP_RATE: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 50  # Hz
+    SYSID_THISMAV: Annotated[int, msgspec.Meta(ge=1, le=255)] = 1
+
+    def decel_max(self) -> float:
+        return self.ATC_DECEL_MAX if self.ATC_DECEL_MAX > 0.0 else self.ATC_ACCEL_MAX
+
+
+PARAMETERS = tuple(RoverParams.__struct_fields__)
+
+
+def rover_params_for(params: ModelParams, **overrides: Any) -> RoverParams:
+    """A rover whose acceleration limits are the model's A and B (the vehicle the model
+    describes), ArduPilot's defaults otherwise."""
+    fields: dict[str, Any] = {"ATC_ACCEL_MAX": params.A, "ATC_DECEL_MAX": params.B}
+    fields.update(overrides)
+    return RoverParams(**fields)
 
 
 @dataclass(frozen=True)
@@ -113,6 +176,7 @@ class MavlinkVehicle:
         connection: str = "udpin:127.0.0.1:0",
         *,
         params: ModelParams | None = None,
+        rover: RoverParams | None = None,
         autopilot: Literal["ardupilot", "px4"] = "ardupilot",
         system_id: int = 1,
         component_id: int = 1,
@@ -120,20 +184,38 @@ class MavlinkVehicle:
         v: float = 0.0,
         armed: bool = False,
         timeout_s: float | None = None,
-        rate_hz: float = 50.0,
+        rate_hz: float | None = None,
         heartbeat_hz: float = 1.0,
-        heading_gain: float = 2.0,
+        heading_gain: float | None = None,
         mode: int | None = None,
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
+        telemetry_delay_s: float = 0.0,
     ) -> None:
+        """``rover``: the vehicle's parameters (default: ArduPilot's, with the model's
+        A and B as ATC_ACCEL_MAX / ATC_DECEL_MAX). ``timeout_s`` overrides GUID_TIMEOUT
+        (PX4: 1 s), ``rate_hz`` SCHED_LOOP_RATE, ``heading_gain`` ATC_STR_ANG_P.
+        ``telemetry_delay_s``: each ATTITUDE / LOCAL_POSITION_NED leaves that long
+        after the loop that measured (and stamped) it."""
         self.params = params or ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
+        rover = rover or rover_params_for(self.params)
+        overrides: dict[str, Any] = {"SYSID_THISMAV": system_id}
+        if timeout_s is not None:
+            overrides["GUID_TIMEOUT"] = timeout_s
+        elif autopilot == "px4":
+            overrides["GUID_TIMEOUT"] = PX4_OFFBOARD_LOSS_S
+        if rate_hz is not None:
+            overrides["SCHED_LOOP_RATE"] = round(rate_hz)
+        if heading_gain is not None:
+            overrides["ATC_STR_ANG_P"] = heading_gain
+        self.rover = msgspec.structs.replace(rover, **overrides)
         self.autopilot = autopilot
-        self.timeout_s = self.params.T if timeout_s is None else timeout_s
-        self.rate_hz = rate_hz
+        self.timeout_s = self.rover.GUID_TIMEOUT
+        self.rate_hz = float(self.rover.SCHED_LOOP_RATE)
         self.heartbeat_hz = heartbeat_hz
-        self.heading_gain = heading_gain
+        self.heading_gain = self.rover.ATC_STR_ANG_P
         self.system_id = system_id
+        self.telemetry_delay_ns = round(telemetry_delay_s * 1e9)
         self.link = open_link(connection, source_system=system_id, source_component=component_id)
         self.port = bound_port(self.link)
         self.offboard_mode = ARDUPILOT_ROVER_GUIDED if autopilot == "ardupilot" else PX4_OFFBOARD
@@ -148,13 +230,21 @@ class MavlinkVehicle:
             )
         self.pose = start or Pose(0.0, 0.0, 0.0)
         self.v = v
+        self.yaw_rate_ccw = 0.0  # the turn rate being driven, rad/s, ccw
         self.armed = armed
         self.received_setpoints: list[ReceivedSetpoint] = []
         self.received_types: list[str] = []
-        self._k = 0.0
-        self._a = 0.0
-        self._v_goal = v
-        self._command_until_ns: int | None = None
+        self.trace: deque[tuple[int, Pose, float, float]] = deque(maxlen=TRACE_LENGTH)
+        self.timesync_answers = 0
+        # The guided target: (speed m/s, turn rate rad/s clockwise) or a heading
+        # target (speed, NED yaw); its arrival (monotonic ns).
+        self._target_speed = 0.0
+        self._target_rate_cw = 0.0
+        self._target_heading: float | None = None
+        self._target_ns: int | None = None
+        self._desired_speed = v
+        self._desired_rate_cw = 0.0
+        self._outbox: deque[tuple[int, Any]] = deque()  # (send at mono ns, message)
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
@@ -186,12 +276,16 @@ class MavlinkVehicle:
                 next_heartbeat += heartbeat_ns
             if now >= next_tick:
                 with self._lock:
-                    self._advance(now)
+                    self._loop(now)
                 self._telemetry(now)
                 next_tick += period_ns
                 if next_tick < now:
                     next_tick = now + period_ns
-            wait = max(0.0, (min(next_tick, next_heartbeat) - time.monotonic_ns()) / 1e9)
+            self._flush_outbox(time.monotonic_ns())
+            wake = min(next_tick, next_heartbeat)
+            if self._outbox:
+                wake = min(wake, self._outbox[0][0])
+            wait = max(0.0, (wake - time.monotonic_ns()) / 1e9)
             try:
                 msg = self.link.recv_match(blocking=True, timeout=max(wait, 0.001))
             except (OSError, ValueError):
@@ -213,55 +307,126 @@ class MavlinkVehicle:
             return [s for s in self.received_setpoints if name is None or s.name == name]
 
     def snapshot(self) -> tuple[Pose, float]:
+        """The true pose and speed (as of the last control loop)."""
         with self._lock:
             return (self.pose, self.v)
 
-    # -- physics ---------------------------------------------------------------------------
-    def _advance(self, now: int) -> None:
-        """Integrate the closed form from the last update to ``now`` (piecewise constant
-        k and a; the speed stops at its goal or at zero; brakes after the timeout)."""
-        t, end = self._last_ns / 1e9, now / 1e9
+    def history(self) -> list[tuple[int, Pose, float, float]]:
+        """The true state at each control loop: (monotonic ns, pose, speed, yaw rate ccw)."""
+        with self._lock:
+            return list(self.trace)
+
+    def boot_ns(self, mono_ns: int) -> int:
+        """The vehicle's clock (ns since its boot) at the host's monotonic ``mono_ns``."""
+        return mono_ns - self._t0
+
+    # -- execution -------------------------------------------------------------------------
+    def _guided_active(self, now: int) -> bool:
+        if not self.armed or self.mode != self.offboard_mode or self._target_ns is None:
+            return False
+        return now - self._target_ns <= round(self.rover.GUID_TIMEOUT * 1e9)
+
+    def _loop(self, now: int) -> None:
+        """One control loop at ``now`` (the module docstring): this loop's desired speed
+        and turn rate from the time since the last loop, and the drive over that time
+        toward them (so the speed changes at most at the limits over any interval).
+        Under the lock."""
+        dt = min(0.1, max(0.0, (now - self._last_ns) / 1e9))
         self._last_ns = now
         if not self.armed:
-            self.v = 0.0
+            self.v = self._desired_speed = 0.0
+            self.yaw_rate_ccw = self._desired_rate_cw = 0.0
+            self.trace.append((now, self.pose, self.v, self.yaw_rate_ccw))
             return
-        if self.mode != self.offboard_mode and self._command_until_ns is not None:
-            self._command_until_ns = None  # left offboard: hold (brake to a stop)
-            self._a, self._v_goal = -self.params.B, 0.0
-        while t < end:
-            until = None if self._command_until_ns is None else self._command_until_ns / 1e9
-            if until is not None and t >= until:  # stale command: brake, keep k
-                self._command_until_ns, until = None, None
-                self._a, self._v_goal = -self.params.B, 0.0
-            step = (end if until is None else min(end, until)) - t
-            if step <= 0.0:
-                break
-            a, reached = self._a, False
-            if a != 0.0:
-                reach = (self._v_goal - self.v) / a
-                if reach <= 0.0:
-                    a = self._a = 0.0
-                elif reach <= step:
-                    step, reached = reach, True
-            s = self.v * step + a * step * step / 2.0
-            self.pose = pose_along(self.pose, self._k, max(0.0, s))
-            self.v = max(0.0, self.v + a * step)
-            if reached:
-                self.v, self._a = self._v_goal, 0.0
-            t += step
+        if self._guided_active(now):
+            target_speed = self._target_speed
+            if self._target_heading is not None:
+                ned = enu_to_ned_pose(self.pose.east, self.pose.north, self.pose.psi)
+                error = wrap_pi(self._target_heading - ned.yaw)
+                target_rate = self.rover.ATC_STR_ANG_P * error
+            else:
+                target_rate = self._target_rate_cw
+            self._desired_speed = self._speed_toward(target_speed, dt)
+            self._desired_rate_cw = self._turn_rate_toward(target_rate, dt)
+        else:
+            # stop_vehicle(): the speed to 0 at the deceleration limit, steering 0.
+            self._target_ns = None
+            self._desired_speed = self._speed_toward(0.0, dt)
+            self._desired_rate_cw = 0.0
+        self._integrate(dt)
+        self.trace.append((now, self.pose, self.v, self.yaw_rate_ccw))
+
+    def _speed_toward(self, target: float, dt: float) -> float:
+        """AR_AttitudeControl::get_desired_speed_accel_limited: from the previous desired
+        speed, at most ATC_ACCEL_MAX dt (ATC_DECEL_MAX dt when slowing)."""
+        previous = self._desired_speed
+        rover = self.rover
+        limit = rover.decel_max() if abs(target) < abs(previous) else rover.ATC_ACCEL_MAX
+        if limit <= 0.0:
+            return target
+        return min(previous + limit * dt, max(previous - limit * dt, target))
+
+    def _turn_rate_toward(self, target_cw: float, dt: float) -> float:
+        """AR_AttitudeControl::get_steering_out_rate's desired turn rate: slewed by
+        ATC_STR_ACC_MAX, capped at ATC_STR_RAT_MAX and by the lateral-g limit."""
+        rover = self.rover
+        rate = target_cw
+        if rover.ATC_STR_ACC_MAX > 0.0:
+            change = math.radians(rover.ATC_STR_ACC_MAX) * dt
+            previous = self._desired_rate_cw
+            rate = min(previous + change, max(previous - change, rate))
+        if rover.ATC_STR_RAT_MAX > 0.0:
+            cap = math.radians(rover.ATC_STR_RAT_MAX)
+            rate = min(cap, max(-cap, rate))
+        lateral = rover.ATC_TURN_MAX_G * GRAVITY_MSS / max(abs(self.v), STEER_SPEED_MIN)
+        cap = max(lateral, math.radians(1.0))
+        return min(cap, max(-cap, rate))
+
+    def _integrate(self, dt: float) -> None:
+        """Drive ``dt`` seconds: the speed ramps linearly to this loop's desired speed
+        (the ideal speed controller), the turn rate is the desired one (ideal rate
+        controller); midpoint steps of 1 ms."""
+        if dt <= 0.0:
+            return
+        v0, v1 = self.v, max(0.0, self._desired_speed)
+        rate = -self._desired_rate_cw
+        steps = max(1, math.ceil(dt / INTEGRATION_STEP_S))
+        h = dt / steps
+        east, north, psi = self.pose
+        for i in range(steps):
+            v_mid = v0 + (v1 - v0) * (i + 0.5) / steps
+            psi_mid = psi + rate * h / 2.0
+            east += v_mid * math.cos(psi_mid) * h
+            north += v_mid * math.sin(psi_mid) * h
+            psi += rate * h
+        self.pose = Pose(east, north, wrap_pi(psi))
+        self.v = v1
+        self.yaw_rate_ccw = rate
 
     def _telemetry(self, now: int) -> None:
         with self._lock:
-            pose, v, k = self.pose, self.v, self._k
+            pose, v, rate = self.pose, self.v, self.yaw_rate_ccw
         ned = enu_to_ned_pose(pose.east, pose.north, pose.psi)
-        boot_ms = ((now - self._t0) // 1_000_000) % 2**32
+        boot_ms = (self.boot_ns(now) // 1_000_000) % 2**32
         vn, ve = v * math.cos(ned.yaw), v * math.sin(ned.yaw)
-        self._send(
-            mavlink2.MAVLink_local_position_ned_message(
-                boot_ms, ned.north, ned.east, 0.0, vn, ve, 0.0
+        send_at = now + self.telemetry_delay_ns
+        # ATTITUDE first, then the position of the same loop (equal time_boot_ms).
+        self._outbox.append(
+            (send_at, mavlink2.MAVLink_attitude_message(boot_ms, 0.0, 0.0, ned.yaw, 0.0, 0.0, -rate))
+        )
+        self._outbox.append(
+            (
+                send_at,
+                mavlink2.MAVLink_local_position_ned_message(
+                    boot_ms, ned.north, ned.east, 0.0, vn, ve, 0.0
+                ),
             )
         )
-        self._send(mavlink2.MAVLink_attitude_message(boot_ms, 0.0, 0.0, ned.yaw, 0.0, 0.0, -k * v))
+        self._flush_outbox(time.monotonic_ns())
+
+    def _flush_outbox(self, now: int) -> None:
+        while self._outbox and self._outbox[0][0] <= now:
+            self._send(self._outbox.popleft()[1])
 
     def _send(self, msg: Any) -> None:
         with self._send_lock:
@@ -326,12 +491,7 @@ class MavlinkVehicle:
 
     def _param_value(self, index: int) -> None:
         name = PARAMETERS[index]
-        value = {
-            "WP_SPEED": 2.0,
-            "ATC_ACCEL_MAX": self.params.A,
-            "ATC_DECEL_MAX": self.params.B,
-            "SYSID_THISMAV": float(self.system_id),
-        }[name]
+        value = float(getattr(self.rover, name))
         self._send(
             mavlink2.MAVLink_param_value_message(
                 name.encode(), value, MAV_PARAM_TYPE_REAL32, len(PARAMETERS), index
@@ -340,7 +500,6 @@ class MavlinkVehicle:
 
     def _set_mode(self, custom_mode: int) -> None:
         with self._lock:
-            self._advance(time.monotonic_ns())
             self.mode = custom_mode
         self._heartbeat()  # the new mode at once (MAVSDK watches the heartbeat)
 
@@ -383,7 +542,7 @@ class MavlinkVehicle:
             return
         self._ack(msg, MAV_RESULT_UNSUPPORTED)
 
-    def _service(self, msg: Any, name: str) -> bool:
+    def _service(self, msg: Any, name: str, received_ns: int) -> bool:
         """Answer the protocol messages a ground station or SDK sends; True if handled."""
         if name in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(msg)
@@ -406,8 +565,12 @@ class MavlinkVehicle:
                     )
                 )
         elif name == "TIMESYNC":
+            # GCS_MAVLINK::handle_timesync: answer a request (tc1 = 0) with our boot time
+            # at its receipt, in us x 1000 (ArduPilot's resolution), and its ts1.
             if msg.tc1 == 0:
-                self._send(mavlink2.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
+                received_us = self.boot_ns(received_ns) // 1_000
+                self._send(mavlink2.MAVLink_timesync_message(received_us * 1_000, msg.ts1))
+                self.timesync_answers += 1
         else:
             return False
         return True
@@ -421,27 +584,14 @@ class MavlinkVehicle:
             self.received_types.append(name)
         if first:  # listening on udpin: announce ourselves as soon as we have a peer
             self._heartbeat()
-        if name == "BAD_DATA" or self._service(msg, name):
+        if name == "BAD_DATA" or self._service(msg, name, now):
             return
         if name not in SETPOINT_TYPES:
             return
-        used = False
         with self._lock:
-            self._advance(now)
+            used = False
             if name == "SET_POSITION_TARGET_LOCAL_NED" and self.mode == self.offboard_mode:
-                ned = enu_to_ned_pose(self.pose.east, self.pose.north, self.pose.psi)
-                try:
-                    intent = map_position_target_local_ned(
-                        msg, Sensed(ned.yaw, self.v), self.params, self.heading_gain
-                    )
-                except MavlinkError:
-                    intent = None  # the vehicle ignores what it cannot follow
-                if intent is not None:
-                    used = True
-                    self._k = intent.k
-                    self._a = intent.a
-                    self._v_goal = intent.v_cmd
-                    self._command_until_ns = now + round(self.timeout_s * 1e9)
+                used = self._guided_target(msg, now)
             self.received_setpoints.append(
                 ReceivedSetpoint(
                     now,
@@ -454,6 +604,41 @@ class MavlinkVehicle:
                 )
             )
 
+    def _guided_target(self, msg: Any, now: int) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED as Rover's GCS handler reads it (the velocity
+        cases; position and acceleration targets are ignored here): True if it set the
+        guided target. Under the lock."""
+        mask = int(msg.type_mask)
+        if mask & PT_POSITION != PT_POSITION or mask & PT_ACCELERATION != PT_ACCELERATION:
+            return False
+        if mask & (PT_VX | PT_VY):
+            return False  # no (whole) velocity
+        yaw_used, rate_used = not mask & PT_YAW, not mask & PT_YAW_RATE
+        if yaw_used and rate_used:
+            return False  # ArduPilot ignores the message
+        frame = int(msg.coordinate_frame)
+        values = (float(msg.vx), float(msg.vy), float(msg.yaw), float(msg.yaw_rate))
+        if not all(math.isfinite(x) for x in values):
+            return False
+        ned = enu_to_ned_pose(self.pose.east, self.pose.north, self.pose.psi)
+        try:
+            forward, right = body_velocity(frame, values[0], values[1], ned.yaw)
+        except MavlinkError:
+            return False
+        speed = math.hypot(forward, right) if forward >= 0.0 else 0.0  # no reverse here
+        self._target_speed = min(speed, self.rover.WP_SPEED)
+        if rate_used:
+            self._target_rate_cw, self._target_heading = values[3], None
+        elif yaw_used:
+            offset = ned.yaw if frame in BODY_FRAMES else 0.0
+            self._target_heading = wrap_pi(values[2] + offset)
+        elif speed > 0.0:
+            self._target_heading = wrap_pi(ned.yaw + math.atan2(right, forward))
+        else:
+            self._target_rate_cw, self._target_heading = 0.0, None
+        self._target_ns = now
+        return True
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="An emulated MAVLink rover flight controller.")
@@ -461,7 +646,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     parser.add_argument("--armed", action="store_true", help="start armed")
-    parser.add_argument("--timeout", type=float, default=None, help="setpoint timeout, s")
+    parser.add_argument(
+        "--timeout", type=float, default=None, help="guided timeout (GUID_TIMEOUT), s"
+    )
     args = parser.parse_args(argv)
     vehicle = MavlinkVehicle(
         f"udpin:{args.host}:{args.port}",

@@ -4,6 +4,7 @@ socket a test opens is closed by the test."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -234,11 +235,17 @@ def test_bridge_end_to_end_with_the_gateway(vehicle: MavlinkVehicle) -> None:
             ]
 
         # The vehicle's receive thread may not have read it yet: wait for it; its own
-        # receipt stamp is what is checked against the deadline.
+        # receipt stamp is what is checked against the deadline. (A re-send of the
+        # accepted command written just before the watchdog's decision may arrive
+        # after it: the braking one is among those that arrived by the deadline.)
         assert wait_for(lambda: bool(arrived()), timeout=2.0)
-        assert arrived()[0].received_mono_ns <= deadline
-        assert arrived()[0].fields["vx"] < 1.0  # braking
+        assert any(s.fields["vx"] < 1.0 for s in arrived() if s.received_mono_ns <= deadline)
         assert wait_for(lambda: vehicle.snapshot()[1] < 1e-3, timeout=3.0)  # stopped
+        # The braking was re-sent as its profile: the speed targets the vehicle got fell
+        # from about 1 m/s to 0, in many steps (not one value held, issue 12 A.1).
+        braking = [s.fields["vx"] for s in arrived()]
+        assert braking[-1] == 0.0
+        assert len({round(v, 3) for v in braking if 0.0 < v < 0.95}) >= 5, braking
 
         # Everything that reached the vehicle came from the gateway, as a 1479 velocity.
         for s in vehicle.setpoints():
@@ -416,14 +423,18 @@ def test_bridge_maps_blocks_and_filters(vehicle: MavlinkVehicle) -> None:
         status = bridge.status().controller
         assert (status.blocked, status.rejected, status.mapped) == (4, 3, 2)
 
-        # Nothing of that reached the vehicle; the gateway's command does, re-encoded.
+        # Nothing of that reached the vehicle; the gateway's command does, re-encoded:
+        # speed = its profile now (0.9 m/s falling at 1 m/s^2: the lead of 10 ms takes
+        # 1 cm/s off), yaw rate = -k v_sensed = 0: the vehicle is at rest (no turning in
+        # place).
         assert vehicle.setpoints() == []
-        bridge.send_command(command(k=0.5, a=-1.0, v_target=0.9))
-        assert wait_for(lambda: len(vehicle.setpoints()) == 1)
+        now = time.monotonic_ns()
+        bridge.send_command(command(k=0.5, a=-1.0, v_target=0.8, v_basis=0.9, decided_ns=now))
+        assert wait_for(lambda: len(vehicle.setpoints()) >= 1)
         sent = vehicle.setpoints()[0].fields
         assert (sent["type_mask"], sent["coordinate_frame"]) == (MASK_VEL_YAW_RATE, BODY_NED)
         assert sent["target_system"] == 1
-        assert sent["vx"] == pytest.approx(0.9) and sent["yaw_rate"] == pytest.approx(-0.45)
+        assert 0.85 < sent["vx"] <= 0.89 + 1e-6 and sent["yaw_rate"] == 0.0
     finally:
         intruder.close()
         client.close()
@@ -431,26 +442,42 @@ def test_bridge_maps_blocks_and_filters(vehicle: MavlinkVehicle) -> None:
     assert not mavlink_threads()
 
 
-def test_vehicle_brakes_when_setpoints_stop(vehicle: MavlinkVehicle) -> None:
-    """The emulator uses a setpoint for T only, then brakes at B (the model's cycle)."""
-    assert vehicle.port is not None
-    link = open_link(f"udpout:127.0.0.1:{vehicle.port}", source_system=GATEWAY_SYSID)
+def test_vehicle_holds_a_guided_target_then_stops() -> None:
+    """The emulator holds the last guided target GUID_TIMEOUT (ArduPilot: 3 s; here
+    0.5 s), not T: nothing but the gateway stops it sooner. Then it stops at
+    ATC_DECEL_MAX (B)."""
+    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, timeout_s=0.5).start()
+    assert sim.port is not None
+    link = open_link(f"udpout:127.0.0.1:{sim.port}", source_system=GATEWAY_SYSID)
     try:
         link.mav.send(mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
-        assert wait_for(lambda: vehicle.armed)
+        assert wait_for(lambda: sim.armed)
         for _ in range(60):  # 1.2 s at 50 Hz toward 2 m/s
             link.mav.send(velocity(2.0, yaw_rate=-0.2))
             time.sleep(0.02)
-        pose, v = vehicle.snapshot()
+        last_sent = time.monotonic_ns()
+        pose, v = sim.snapshot()
         assert v == pytest.approx(2.0, abs=0.05)
         assert pose.psi > 0.1  # yaw rate -0.2 cw is a left turn
-        time.sleep(PARAMS.T + 2.0 / PARAMS.B + 0.1)
-        assert vehicle.snapshot()[1] == 0.0
+        time.sleep(0.3)  # well past T, within GUID_TIMEOUT: still driving the target
+        held = [(t, s) for t, _, s, _ in sim.history() if last_sent + 0.05e9 < t < last_sent + 0.3e9]
+        assert held and all(s == pytest.approx(2.0, abs=0.05) for _, s in held)
+        assert wait_for(lambda: sim.snapshot()[1] == 0.0, timeout=0.5 + 2.0 / PARAMS.B + 2.0)
+        # It stopped no sooner than the timeout and at no more than ATC_DECEL_MAX.
+        trace = sim.history()
+        slowing = [(t, s) for t, _, s, _ in trace if t > last_sent and s < 1.95]
+        assert slowing and slowing[0][0] >= last_sent + 0.5e9
+        speeds = [(t, s) for t, _, s, _ in trace if t > last_sent]
+        for (t0, s0), (t1, s1) in itertools.pairwise(speeds):
+            assert s0 - s1 <= PARAMS.B * (t1 - t0) / 1e9 + 1e-9
     finally:
         link.close()
+        sim.close()
 
 
-def command(k: float, a: float, v_target: float) -> Command:
+def command(
+    k: float, a: float, v_target: float, *, v_basis: float = 0.0, decided_ns: int = 0
+) -> Command:
     return Command(
         vehicle="r1",
         seq=1,
@@ -461,9 +488,10 @@ def command(k: float, a: float, v_target: float) -> Command:
         k=k,
         a=a,
         v_target=v_target,
-        decided_ns=0,
-        valid_until_ns=0,
+        decided_ns=decided_ns,
+        valid_until_ns=decided_ns + round(PARAMS.T * 1e9) if decided_ns else 0,
         valid_until_wall_ns=0,
+        v_basis=v_basis,
     )
 
 
