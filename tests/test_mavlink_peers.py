@@ -31,9 +31,11 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_bridge import MavlinkBridge
+from roverguard.adapters.mavlink_mapping import profile_speed
 from roverguard.gateway.audit import audit
 from roverguard.gateway.decision_log import open_log
 from roverguard.gateway.service import Service, build
+from roverguard.schemas.messages import Command
 from roverguard.schemas.records import DecisionRecord
 from roverguard.sim.mavlink_vehicle import PX4_HOLD, MavlinkVehicle
 from test_mavlink_bridge import CLIENT_SYSID, PARAMS, Client, velocity, wait_for
@@ -76,6 +78,7 @@ vehicle = "rover1"
 max_setpoint_age_s = 0.2
 max_clock_skew_s = 0.05
 max_state_age_s = 0.2
+speed_cap_mps = 2.0
 [engine.params]
 A = {PARAMS.A}
 B = {PARAMS.B}
@@ -132,10 +135,47 @@ def check_log(tmp_path: Path, vehicle: MavlinkVehicle) -> list[DecisionRecord]:
     assert decisions[-1].kind == "shutdown"
     received = vehicle.setpoints()
     assert received
+    commands = [(d.decided_mono_ns, d.command) for d in decisions if d.command is not None]
+    history = vehicle.history()
     for s in received:
         assert s.name == "SET_POSITION_TARGET_LOCAL_NED" and s.src_system == GATEWAY_SYSID
-        assert abs(s.fields["yaw_rate"]) <= s.fields["vx"] / PARAMS.eps + 1e-6, s
+        assert executes_a_command(s, commands, history), s
     return decisions
+
+
+WINDOW_NS = 300_000_000  # how long before its receipt a frame may have been sent
+LEAD_NS = 10_000_000  # MavlinkConfig.command_lead_s's default
+WP_SPEED = 2.0
+
+
+def executes_a_command(
+    s: Any, commands: list[tuple[int, Command]], history: list[tuple[int, Any, float, float]]
+) -> bool:
+    """Whether the setpoint ``s`` the vehicle got is a command in force as executed: the
+    stop after one expired (speed 0, yaw rate 0), or its profile's speed at the send
+    time plus the lead (capped at WP_SPEED) with the yaw rate -k v, v the vehicle's
+    true speed shortly before (the bridge's last reading): direction and magnitude of
+    the turn against what the gateway decided, not only |yaw rate|."""
+    t = s.received_mono_ns
+    vx, rate = s.fields["vx"], s.fields["yaw_rate"]
+    speeds = [v for when, _, v, _ in history if t - WINDOW_NS <= when <= t]
+    if not speeds:
+        return False
+    v_low, v_high = min(speeds), max(speeds)
+    candidates = [c for decided, c in commands if t - WINDOW_NS <= decided <= t]
+    if vx == 0.0 and rate == 0.0:
+        return True  # a stop: the expired command's, or a profile at 0 with no speed
+    for c in candidates:
+        low = min(profile_speed(c, c.decided_ns + LEAD_NS, PARAMS.T), WP_SPEED)
+        high = min(profile_speed(c, t + LEAD_NS, PARAMS.T), WP_SPEED)
+        low, high = min(low, high), max(low, high)
+        if not low - 1e-5 <= vx <= high + 1e-5:
+            continue
+        # MAVLink yaw rates are clockwise: k > 0 (left) is a negative rate.
+        expected = sorted((-c.k * v_low, -c.k * v_high))
+        if expected[0] - 1e-5 <= rate <= expected[1] + 1e-5:
+            return True
+    return False
 
 
 # -- MAVSDK as the untrusted controller -------------------------------------------------
@@ -148,9 +188,7 @@ def mavsdk_v4() -> None:
 
 @pytest.fixture
 def px4_vehicle() -> Iterator[MavlinkVehicle]:
-    sim = MavlinkVehicle(
-        "udpin:127.0.0.1:0", params=PARAMS, autopilot="px4", mode=PX4_HOLD, timeout_s=0.3
-    ).start()
+    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, autopilot="px4", mode=PX4_HOLD).start()
     try:
         yield sim
     finally:
@@ -220,9 +258,9 @@ def mavproxy_command() -> list[str]:
 
 def test_mavproxy_router_between_gateway_and_vehicle(tmp_path: Path) -> None:
     mavproxy = mavproxy_command()
-    sim = MavlinkVehicle(
-        "udpin:127.0.0.1:0", params=PARAMS, signing_key=VEHICLE_KEY, timeout_s=0.3
-    ).start()
+    # The emulator holds a guided target 3 s, as ArduPilot: the stop below is the
+    # gateway's (the watchdog's braking re-sent as its profile, the bridge's own stop).
+    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, signing_key=VEHICLE_KEY).start()
     assert sim.port is not None
     router_port = free_udp_port()
     for name, key in (("controller.key", KEY), ("vehicle.key", VEHICLE_KEY)):
