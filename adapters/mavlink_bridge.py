@@ -179,6 +179,7 @@ def check_speed_cap(engine_cap: float, wp_speed: float) -> str | None:
         f"`engine.speed_cap_mps = {wp_speed}` (and the vehicle's WP_SPEED to the same)"
     )
 
+
 # -- MAVLink 2 signing -------------------------------------------------------------------
 MAVLINK_STX_V1 = 0xFE
 MAVLINK_STX_V2 = 0xFD
@@ -686,13 +687,9 @@ class MavlinkBridge:
             command_state = "expired" if expired else "in_force"
         notes: list[str] = []
         if estimate is None:
-            notes.append(
-                "no TIMESYNC answer from the vehicle yet: its states are not passed on"
-            )
+            notes.append("no TIMESYNC answer from the vehicle yet: its states are not passed on")
         if command_state == "expired":
-            notes.append(
-                "the command in force expired with no new one: the bridge commands a stop"
-            )
+            notes.append("the command in force expired with no new one: the bridge commands a stop")
         if self._speed_cap_error is not None:
             notes.append(self._speed_cap_error)
         with self._counters_lock:
@@ -853,9 +850,7 @@ class MavlinkBridge:
         if name == "TIMESYNC" and msg.tc1 != 0 and self._clock.is_ours(int(msg.ts1)):
             # The answer to our own request: used here, not relayed (the controller
             # did not ask). Only the autopilot's answer sets the vehicle's clock.
-            if from_autopilot and self._clock.answer(
-                int(msg.tc1), int(msg.ts1), self._mono()
-            ):
+            if from_autopilot and self._clock.answer(int(msg.tc1), int(msg.ts1), self._mono()):
                 self._count(self._vehicle_counters, "timesync_answers")
             return
         with self._controller_lock:
@@ -882,9 +877,7 @@ class MavlinkBridge:
                 # The speed just read (ground speed: no heading needed) for the yaw rate.
                 self._v_sensed = math.hypot(vn, ve)
                 self._actuate()
-            reading = PositionReading(
-                int(msg.time_boot_ms), float(msg.x), float(msg.y), vn, ve
-            )
+            reading = PositionReading(int(msg.time_boot_ms), float(msg.x), float(msg.y), vn, ve)
             for pairing in self._pairer.on_position(reading):
                 self._position_state(pairing, msg)
         elif name == "ODOMETRY" and self.config.state_source == "odometry":

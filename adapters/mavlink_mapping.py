@@ -455,7 +455,9 @@ class VehicleClock:
         ts1 = now_mono_ns
         while ts1 in self._outstanding or ts1 <= 0:
             ts1 += 1
-        stale = [k for k, t0 in self._outstanding.items() if now_mono_ns - t0 > self.request_timeout_ns]
+        stale = [
+            k for k, t0 in self._outstanding.items() if now_mono_ns - t0 > self.request_timeout_ns
+        ]
         for key in stale:
             del self._outstanding[key]
         while len(self._outstanding) >= self.max_outstanding:

@@ -412,7 +412,10 @@ class MavlinkVehicle:
         send_at = now + self.telemetry_delay_ns
         # ATTITUDE first, then the position of the same loop (equal time_boot_ms).
         self._outbox.append(
-            (send_at, mavlink2.MAVLink_attitude_message(boot_ms, 0.0, 0.0, ned.yaw, 0.0, 0.0, -rate))
+            (
+                send_at,
+                mavlink2.MAVLink_attitude_message(boot_ms, 0.0, 0.0, ned.yaw, 0.0, 0.0, -rate),
+            )
         )
         self._outbox.append(
             (

@@ -460,7 +460,9 @@ def test_vehicle_holds_a_guided_target_then_stops() -> None:
         assert v == pytest.approx(2.0, abs=0.05)
         assert pose.psi > 0.1  # yaw rate -0.2 cw is a left turn
         time.sleep(0.3)  # well past T, within GUID_TIMEOUT: still driving the target
-        held = [(t, s) for t, _, s, _ in sim.history() if last_sent + 0.05e9 < t < last_sent + 0.3e9]
+        held = [
+            (t, s) for t, _, s, _ in sim.history() if last_sent + 0.05e9 < t < last_sent + 0.3e9
+        ]
         assert held and all(s == pytest.approx(2.0, abs=0.05) for _, s in held)
         assert wait_for(lambda: sim.snapshot()[1] == 0.0, timeout=0.5 + 2.0 / PARAMS.B + 2.0)
         # It stopped no sooner than the timeout and at no more than ATC_DECEL_MAX.
