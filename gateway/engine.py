@@ -995,18 +995,21 @@ class Engine:
                 now, "fallback", "brake-blind", target, 0.0, -params.B, 0.0, setpoint
             )
             return command, None, "brake-blind"
+        # A brake's speed profile starts from the lowest speed the rover may have, so a
+        # speed-target actuator is never sent a target above its speed while braking
+        # (from the highest, the first brake frame asked 1.012 m/s of a rover at 1.000
+        # m/s: it would have sped up); re-sent every cycle, the profile falls at B.
         if not state_fresh:
             # The speed may have grown since the last sample: brake at the full rate B
-            # (the actuators never reverse) from the highest speed the rover may have
-            # now, and hold the last accepted curvature. Re-issued every cycle, the
-            # profile falls at B to 0 (a speed-target actuator does not hold a target).
+            # (the actuators never reverse) and hold the last accepted curvature.
             k = self._last_accepted_k
-            v_high = self._speed_high(sensed, now)
+            v_low, v_high = self._speed_bounds(sensed, now)
             command = self._command(
-                now, "fallback", "brake-stale", target, k, -params.B, v_high, setpoint, v_high
+                now, "fallback", "brake-stale", target, k, -params.B, v_low, setpoint, v_high
             )
             return command, None, "brake-stale"
-        v_high = relative.v + relative.dv  # brake for the fastest speed the box allows
+        v_high = up(relative.v + relative.dv)  # brake for the fastest speed the box allows
+        v_low = v_box(relative)[0]
         a = fallback_acceleration(v_high, params.B, params.T)
         k_star = steering_curvature(relative.x, relative.y)
         x_box, y_box = xy_boxes(relative)
@@ -1014,20 +1017,23 @@ class Engine:
             k, why = k_star, "brake-steer"
         else:
             k, why = self._last_accepted_k, "brake-hold"
-        command = self._command(now, "fallback", why, target, k, a, v_high, setpoint, v_high)
+        command = self._command(now, "fallback", why, target, k, a, v_low, setpoint, v_high)
         return command, None, why
 
-    def _speed_high(self, sensed: _Sensed, now: Clock) -> float:
-        """The highest speed the rover may have at the actuation of a decision made now
-        (MODEL.md, Plant: v' = a of the decision in force, v >= 0): the predicted
-        box's (``_predicted``), else the sample's upper speed grown at A for its age."""
+    def _speed_bounds(self, sensed: _Sensed, now: Clock) -> tuple[float, float]:
+        """The lowest and highest speed the rover may have at the actuation of a
+        decision made now (MODEL.md, Plant: v' = a of the decision in force, v >= 0):
+        the predicted box's (``_predicted``), else 0 and the sample's upper speed grown
+        at A for its age."""
         base = self._relative(sensed.sample, self._current)
         predicted = self._predicted(sensed, base, now)
         if predicted is not None:
+            low = v_box(predicted[0])[0]
             bound = up(predicted[0].v + predicted[0].dv)
         else:
             sample = sensed.sample
             age_s = (self._ages(sensed, now)[1] + self._actuation_ns) / 1e9
+            low = 0.0
             bound = up(up(sample.v + sample.v_err) + up(self.params.A * age_s))
         # Carried from the decision in force: its own bound at its actuation, changed
         # at its a since (it is still in force until this decision's actuation; past
@@ -1038,7 +1044,7 @@ class Engine:
             elapsed = min(now.mono_ns - last.decided_mono_ns, self._T_ns) / 1e9
             change = last.a * elapsed
             bound = min(bound, max(0.0, up(last.v_high + up(change))))
-        return bound
+        return min(low, bound), bound
 
     def _projected(self, relative: RelativeBox, setpoint: Setpoint) -> tuple[float, Verdict] | None:
         """Policy project (MODEL.md, Go): the admissible a nearest the proposal, with the

@@ -25,7 +25,7 @@ from typing import Any
 import msgspec
 from roverguard.adapters.base import Adapter
 from roverguard.gateway.decision_log import DecisionLog, DecisionLogError, DecisionLogWriter
-from roverguard.gateway.engine import Engine, config_hash
+from roverguard.gateway.engine import Engine, EngineError, config_hash
 from roverguard.gateway.log_process import DecisionLogProcess
 from roverguard.gateway.plan import Plan, PlanError, load_plan, plan_from_bytes
 from roverguard.gateway.runtime import Gateway, register_log_topics
@@ -113,6 +113,26 @@ class Service:
                 adapter.close()
 
 
+def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfig:
+    """The engine checks commands as the actuator executes them: over MAVLink the
+    autopilot caps the speed at ``wp_speed`` (ArduPilot's WP_SPEED), so the engine's
+    ``speed_cap_mps`` is that cap -- taken from ``[mavlink] wp_speed`` when the engine
+    sets none, refused when the two differ."""
+    mavlink = config.mavlink
+    if mavlink is None or not mavlink.enabled:
+        return config
+    cap = config.engine.speed_cap_mps
+    if cap == 0.0:
+        engine = msgspec.structs.replace(config.engine, speed_cap_mps=mavlink.wp_speed)
+        return msgspec.structs.replace(config, engine=engine)
+    from roverguard.adapters.mavlink_bridge import check_speed_cap
+
+    error = check_speed_cap(cap, mavlink.wp_speed)
+    if error is not None:
+        raise ConfigError(f"config {config_path}: at `$.mavlink.wp_speed`: {error}")
+    return config
+
+
 def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
     """Everything up to running: validated config, plan, log, engine, adapters."""
     config = load_config(config_path)
@@ -127,7 +147,11 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         plan = load_plan(plan_path)
     except PlanError as error:
         raise ConfigError(str(error)) from None
-    engine = Engine(config.engine, plan)
+    config = _with_actuator_cap(config, config_path)
+    try:
+        engine = Engine(config.engine, plan)
+    except EngineError as error:  # e.g. a waypoint's vl above the actuator's speed cap
+        raise ConfigError(f"config {config_path}: {error}") from None
 
     log: DecisionLog | None = None
     if config.log.enabled:
@@ -174,7 +198,10 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
             except PlanError as error:
                 return str(error)
             record = plan_record(new_plan, Path("zenoh:plan"), data, with_content=True)
-            gateway.replace_plan(new_plan, record)
+            try:
+                gateway.replace_plan(new_plan, record)
+            except EngineError as error:  # a plan the engine cannot guard: the old one stays
+                return str(error)
             return None
 
         service.adapters.append(
