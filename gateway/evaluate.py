@@ -224,6 +224,10 @@ def _interval_term(prog: _Program, term: Term) -> tuple[str, str]:
         op = term.op
         if op == "+":
             prog.lines.append(f"{l} = _dn({al} + {bl}, NINF); {h} = _nx({ah} + {bh}, INF)")
+            # Adding an exact zero is exact: no step outward (a rover at rest under
+            # a = 0 has w = v + 0 tau = v, certainly >= 0 on a speed box from 0).
+            prog.lines.append(f"if {bl} == 0.0 and {bh} == 0.0: {l} = {al}; {h} = {ah}")
+            prog.lines.append(f"elif {al} == 0.0 and {ah} == 0.0: {l} = {bl}; {h} = {bh}")
         elif op == "-":
             prog.lines.append(f"{l} = _dn({al} - {bh}, NINF); {h} = _nx({ah} - {bl}, INF)")
         elif op == "*":
@@ -235,6 +239,11 @@ def _interval_term(prog: _Program, term: Term) -> tuple[str, str]:
                 )
             else:
                 prog.lines.append(_MUL.format(**fmt))
+            # A factor that is exactly zero makes the real product exactly zero.
+            prog.lines.append(
+                f"if ({al} == 0.0 and {ah} == 0.0) or ({bl} == 0.0 and {bh} == 0.0):"
+                f" {l} = 0.0; {h} = 0.0"
+            )
         elif op == "/":
             const = _positive_const(term.args[1])
             if const is not None:
