@@ -9,7 +9,9 @@ Why it looks like this:
   * Tamper evidence is a BLAKE2b-256 hash chain (keyed when ``hmac_key`` is given) over
     the exact record bytes, one chain per run across topics and rotated files; the
     formula and wire framing are in ``roverguard.schemas.log``. ``verify_chain`` returns
-    the first broken link.
+    the first broken link. MCAP metadata and attachments sit outside the chain, so the
+    run's first record (seq 0, ``RunStartRecord``) holds their hashes: verification
+    checks every file's run metadata (the config) and attachments (the plan) against it.
   * Crash safety: chunks are finalized and the file flushed every ``flush_interval_s``
     (0.2 s), so after ``kill -9`` only the records of the last unfinished chunk are lost
     (the page cache holds what was flushed); ``fsync`` every ``fsync_interval_s`` (1 s)
@@ -60,10 +62,13 @@ from roverguard.schemas.log import (
     META_RUN,
     META_RUN_ID,
     META_STARTED_UTC,
+    START_TOPIC,
+    AttachmentDigest,
     Envelope,
     GapRecord,
     LogCounters,
     RunEndRecord,
+    RunStartRecord,
 )
 
 __all__ = [
@@ -85,6 +90,7 @@ __all__ = [
     "recover",
     "refuse_other_type",
     "refuse_record",
+    "run_start_record",
     "verify_chain",
     "verify_runs",
 ]
@@ -163,6 +169,48 @@ def envelope_schema(struct_type: type[msgspec.Struct]) -> bytes:
     if defs:
         root["$defs"] = defs
     return msgspec.json.encode(root)
+
+
+def run_start_record(
+    metadata: dict[str, str], attachments: Sequence[tuple[str, bytes]], started_utc: str
+) -> RunStartRecord:
+    """The start record of a run with this ``META_RUN`` metadata and these attachments."""
+    return RunStartRecord(
+        run_metadata_sha256={
+            key: hashlib.sha256(value.encode("utf-8")).hexdigest()
+            for key, value in sorted(metadata.items())
+        },
+        attachments=[
+            AttachmentDigest(name=name, sha256=hashlib.sha256(data).hexdigest(), size=len(data))
+            for name, data in attachments
+        ],
+        started_utc=started_utc,
+    )
+
+
+def metadata_mismatch(
+    start: RunStartRecord, metadata: dict[str, str], attachments: Sequence[tuple[str, bytes]]
+) -> str:
+    """Why a file's ``META_RUN`` metadata and attachments are not the ones the run's start
+    record chains ("" if they are)."""
+    found = run_start_record(metadata, attachments, start.started_utc)
+    problems: list[str] = []
+    expected = start.run_metadata_sha256
+    for key in sorted(set(expected) | set(found.run_metadata_sha256)):
+        if key not in found.run_metadata_sha256:
+            problems.append(f"run metadata {key!r} was removed")
+        elif key not in expected:
+            problems.append(f"run metadata {key!r} was added")
+        elif expected[key] != found.run_metadata_sha256[key]:
+            problems.append(
+                f"run metadata {key!r} has sha256 {found.run_metadata_sha256[key]}, the start "
+                f"record chains {expected[key]}"
+            )
+    want = [(a.name, a.sha256) for a in start.attachments]
+    got = [(a.name, a.sha256) for a in found.attachments]
+    if sorted(want) != sorted(got):
+        problems.append(f"attachments (name, sha256) are {got}, the start record chains {want}")
+    return "; ".join(problems)
 
 
 def note_dropped(gaps: list[list[int]], seq: int) -> None:
@@ -355,9 +403,14 @@ class DecisionLogWriter:
 
         self.register(GAP_TOPIC, GapRecord)
         self.register(END_TOPIC, RunEndRecord)
+        self.register(START_TOPIC, RunStartRecord)
         self._end_seq: int | None = None  # set by close(end=True): the end record's seq
         # The first file opens on the caller's thread so a bad directory fails here.
         self._file = self._open_file(0, previous_file="")
+        # Seq 0: the metadata and attachments (outside the chain) chained by their hashes.
+        start = run_start_record(self._metadata, self._attachments, self._started_utc)
+        self._next_seq = 1
+        self._queue.put((0, START_TOPIC, start, time.time_ns()))
         self._thread = threading.Thread(target=self._run, name="decision-log", daemon=True)
         self._thread.start()
 
@@ -699,18 +752,26 @@ class RunEnd:
     # file 0 and holds as many records as the end record counts.
     closed: bool
     start_missing: bool = False  # an end record, but files or records before are gone
+    # Its start record (seq 0) was verified, and every file's metadata and attachments
+    # are the ones it chains. False: a log from before start records existed, or a run
+    # verified from a later file (the start record is in file 0).
+    metadata_chained: bool = False
 
     def __str__(self) -> str:
+        chained = "" if self.metadata_chained else "; metadata not chained"
         if self.closed:
-            return f"run {self.run_id}: closed cleanly (end record at seq {self.last_seq})"
+            return (
+                f"run {self.run_id}: closed cleanly (end record at seq {self.last_seq})" + chained
+            )
         if self.start_missing:
             return (
                 f"run {self.run_id}: not whole: it ends with its end record (seq "
                 f"{self.last_seq}), but files or records before the first one here are missing"
+                + chained
             )
         return (
             f"run {self.run_id}: not closed: no end record after seq {self.last_seq} (the "
-            "gateway crashed or was killed, or the log was cut short)"
+            "gateway crashed or was killed, or the log was cut short)" + chained
         )
 
 
@@ -933,6 +994,8 @@ def _verify_run(
     undeclared: list[tuple[int, int]] = []  # holes not yet explained by a gap record
     gap_decoder = msgspec.json.Decoder(GapRecord)
     end_decoder = msgspec.json.Decoder(RunEndRecord)
+    start_decoder = msgspec.json.Decoder(RunStartRecord)
+    run_start: RunStartRecord | None = None  # the run's start record, once its link held
     last_topic, last_file, last_position = "", "", -1
     for path in paths:
         _require_whole(path)
@@ -1010,12 +1073,33 @@ def _verify_run(
                     return ChainBreak(seq, topic, *where, f"end record does not decode: {exc}")
             else:
                 verified += 1
+            if topic == START_TOPIC:
+                if seq != 0 or run_start is not None:
+                    return ChainBreak(
+                        seq, topic, *where, "a start record that is not the run's first record"
+                    )
+                try:
+                    run_start = start_decoder.decode(raw)
+                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                    return ChainBreak(seq, topic, *where, f"start record does not decode: {exc}")
             if topic == GAP_TOPIC:
                 gap = gap_decoder.decode(raw)
                 declared = set(gap.missing)
                 undeclared = [hole for hole in undeclared if not _covered(hole, declared)]
             link, last_seq = computed, seq
             last_topic, last_file, last_position = topic, str(path), position
+        if run_start is not None:
+            # Metadata and attachments are outside the chain: each file's must be the ones
+            # the start record chains.
+            why = metadata_mismatch(run_start, *_run_metadata(records))
+            if why:
+                return ChainBreak(
+                    0,
+                    START_TOPIC,
+                    str(path),
+                    0,
+                    f"metadata not as chained by the run's start: {why}",
+                )
         previous_name = meta[META_FILE_NAME]
     if undeclared:
         first = undeclared[0][0]
@@ -1029,8 +1113,30 @@ def _verify_run(
         )
     ended = last_topic == END_TOPIC
     whole = from_file_0 and end_counts == verified
-    ends.append(RunEnd(run_id, last_seq, ended and whole, start_missing=ended and not whole))
+    ends.append(
+        RunEnd(
+            run_id,
+            last_seq,
+            ended and whole,
+            start_missing=ended and not whole,
+            metadata_chained=run_start is not None,
+        )
+    )
     return None
+
+
+def _run_metadata(
+    records: Sequence[Schema | Channel | Message | Metadata | Attachment],
+) -> tuple[dict[str, str], list[tuple[str, bytes]]]:
+    """A file's ``META_RUN`` metadata and its attachments (name, bytes), in file order."""
+    metadata: dict[str, str] = {}
+    attachments: list[tuple[str, bytes]] = []
+    for record in records:
+        if isinstance(record, Metadata) and record.name == META_RUN:
+            metadata = dict(record.metadata)
+        elif isinstance(record, Attachment):
+            attachments.append((record.name, bytes(record.data)))
+    return metadata, attachments
 
 
 def _covered(hole: tuple[int, int], declared: set[tuple[int, int]]) -> bool:

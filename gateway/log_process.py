@@ -179,7 +179,7 @@ class DecisionLogProcess:
         self._batch: list[bytes] = []
         self._queued = 0  # records in the batch, under _lock
         self._in_pipe = 0  # records in the batch the feeder is writing
-        self._next_seq = 0
+        self._next_seq = 1  # seq 0: the run's start record, which the log process writes
         self._pending_gaps: list[list[int]] = []  # inclusive [first, last], under _lock
         self._dropped = 0
         self._gaps = 0

@@ -16,7 +16,10 @@ Chain (one per run, across topics and rotated files, in the order written)::
                                  || u32le(len(topic)) || topic || record bytes)
 
 ``key`` is empty for an unkeyed chain. ``log_time_ns`` is covered so a reordering of
-MCAP log times is caught too.
+MCAP log times is caught too. Seq 0 is the run's ``RunStartRecord`` (``START_TOPIC``):
+the hashes of the MCAP metadata and attachments, which are outside the chain, so they
+are chained through it (logs written before it existed start with the caller's first
+record: their metadata is "not chained").
 
 Schema evolution (old logs must still decode):
   * a key or field is only ever added, never renamed, retyped or removed;
@@ -51,6 +54,10 @@ CHAIN_PERSON_PREFIX = b"roverguard/decision-log/1\x00"
 GAP_TOPIC = "/roverguard/log/gap"
 """Reserved topic of ``GapRecord``; the writer registers it itself."""
 
+START_TOPIC = "/roverguard/log/start"
+"""Reserved topic of ``RunStartRecord``, the first record of a run (seq 0); the writer
+registers and writes it itself."""
+
 END_TOPIC = "/roverguard/log/end"
 """Reserved topic of ``RunEndRecord``, the last record of a run that closed; the writer
 registers it itself."""
@@ -79,6 +86,31 @@ class Envelope(msgspec.Struct, Generic[T], frozen=True, forbid_unknown_fields=Tr
     seq: Seq
     link: LinkHex
     record: T
+
+
+class AttachmentDigest(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """One MCAP attachment of the run, by name and the sha256 of its bytes."""
+
+    name: str
+    sha256: str
+    size: Annotated[int, msgspec.Meta(ge=0)]
+
+
+class RunStartRecord(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The run's metadata and attachments, chained: written first (seq 0) on
+    ``START_TOPIC``. MCAP metadata records and attachments are outside the hash chain;
+    this record holds their hashes inside it, so a config rewritten in a log (a deleted
+    ``max_state_age_s``, another ``eps`` or policy) or a swapped plan attachment fails
+    verification. Every file of the run must carry exactly this metadata (``META_RUN``)
+    and these attachments. A run without it was written before it existed: its metadata
+    is not chained."""
+
+    run_metadata_sha256: dict[str, str]
+    """sha256 (hex) of the UTF-8 bytes of every ``META_RUN`` value, by key."""
+    attachments: list[AttachmentDigest]
+    """Every attachment every file carries, in the order written."""
+    started_utc: str
+    """When the run started, ISO 8601 UTC (``META_STARTED_UTC``)."""
 
 
 class RunEndRecord(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

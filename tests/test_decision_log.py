@@ -31,7 +31,7 @@ from roverguard.gateway.decision_log import (
     verify_chain,
     verify_runs,
 )
-from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, META_LOG, GapRecord
+from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, META_LOG, START_TOPIC, GapRecord
 
 
 class Verdict(msgspec.Struct, frozen=True):
@@ -57,9 +57,12 @@ def make_writer(tmp_path: Path, **kwargs: object) -> DecisionLogWriter:
     return writer
 
 
-def messages(path: Path, *, end: bool = False) -> list[tuple[str, dict[str, object], int]]:
+def messages(
+    path: Path, *, end: bool = False, start: bool = False
+) -> list[tuple[str, dict[str, object], int]]:
     """(topic, decoded envelope, log_time) through mcap's own make_reader; without the
-    run's end record (which, if there, must be last) unless ``end``."""
+    run's end record (which, if there, must be last) unless ``end``, and without its start
+    record (seq 0, which, if there, must be first) unless ``start``."""
     with open(path, "rb") as f:
         got = [
             (channel.topic, json.loads(message.data), message.log_time)
@@ -67,7 +70,10 @@ def messages(path: Path, *, end: bool = False) -> list[tuple[str, dict[str, obje
         ]
     ends = [i for i, (topic, _, _) in enumerate(got) if topic == END_TOPIC]
     assert ends in ([], [len(got) - 1])
-    return got if end else got[: len(got) - len(ends)]
+    starts = [i for i, (topic, _, _) in enumerate(got) if topic == START_TOPIC]
+    assert starts in ([], [0])
+    got = got if end else got[: len(got) - len(ends)]
+    return got if start else got[len(starts) :]
 
 
 def copy_mcap(
@@ -98,6 +104,10 @@ def copy_mcap(
                     tick_channel = channel_id
             elif type(record).__name__ == "Metadata":
                 writer.add_metadata(record.name, record.metadata)
+            elif type(record).__name__ == "Attachment":
+                writer.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                )
             elif isinstance(record, Message):
                 seq = json.loads(record.data)["seq"]
                 data = record.data
@@ -126,12 +136,12 @@ def test_round_trip_through_make_reader(tmp_path: Path) -> None:
     ]
     seqs.append(writer.write("/tick", Tick(n=7), 2000))
     counters = writer.close()
-    assert seqs == list(range(51))
-    assert counters.written == 51 and counters.dropped == 0 and counters.files == 1
+    assert seqs == list(range(1, 52))  # seq 0 is the run's start record
+    assert counters.written == 52 and counters.dropped == 0 and counters.files == 1
     (path,) = writer.paths
     assert path.name.startswith("run-") and path.name.endswith("-0000.mcap")
     got = messages(path)
-    assert [env["seq"] for _, env, _ in got] == list(range(51))
+    assert [env["seq"] for _, env, _ in got] == list(range(1, 52))
     assert got[3][0] == "/verdict" and got[3][1]["record"] == {"v": 1.5, "w": -0.1, "clause": "3"}
     assert got[3][2] == 1003
     assert got[-1][0] == "/tick" and got[-1][1]["record"] == {"n": 7}
@@ -143,13 +153,14 @@ def test_round_trip_through_make_reader(tmp_path: Path) -> None:
     assert meta[META_LOG]["file_index"] == "0" and meta[META_LOG]["previous_file"] == ""
     assert attachments == [("plan.toml", b"[plan]\nx = 1\n")]
     decoded = list(open_log(path, {"/verdict": Verdict}))
-    topic, seq, log_time, envelope = decoded[3]
-    assert (topic, seq, log_time) == ("/verdict", 3, 1003)
+    assert decoded[0].topic == START_TOPIC and decoded[0].seq == 0
+    topic, seq, log_time, envelope = decoded[4]
+    assert (topic, seq, log_time) == ("/verdict", 4, 1003)
     assert envelope.record == Verdict(v=1.5, w=-0.1, clause="3")
     assert decoded[-2].envelope.record == {"n": 7}
-    assert decoded[-1].topic == END_TOPIC and decoded[-1].seq == 51  # the run closed
-    assert decoded[-1].envelope.record["records"] == 51
-    assert verify_chain(path) is None
+    assert decoded[-1].topic == END_TOPIC and decoded[-1].seq == 52  # the run closed
+    assert decoded[-1].envelope.record["records"] == 52
+    assert verify_runs(path) == (None, [RunEnd(writer.run_id, 52, True, metadata_chained=True)])
 
 
 def test_channels_are_json_with_valid_json_schemas(tmp_path: Path) -> None:
@@ -160,7 +171,7 @@ def test_channels_are_json_with_valid_json_schemas(tmp_path: Path) -> None:
         summary = make_reader(f).get_summary()
     assert summary is not None
     by_topic = {c.topic: c for c in summary.channels.values()}
-    assert set(by_topic) == {"/verdict", "/tick", GAP_TOPIC, END_TOPIC}
+    assert set(by_topic) == {"/verdict", "/tick", GAP_TOPIC, END_TOPIC, START_TOPIC}
     for channel in by_topic.values():
         assert channel.message_encoding == "json"
         schema = summary.schemas[channel.schema_id]
@@ -211,12 +222,15 @@ def test_sequence_numbers_contiguous_across_threads(tmp_path: Path) -> None:
         thread.join()
     writer.close()
     seqs = [env["seq"] for _, env, _ in messages(writer.paths[0])]
-    assert seqs == list(range(2000))  # file order is seq order
+    assert seqs == list(range(1, 2001))  # file order is seq order
     assert verify_chain(writer.paths[0]) is None
 
 
 def test_overflow_writes_gap_record_with_exact_missing_seqs(tmp_path: Path) -> None:
     writer = make_writer(tmp_path, queue_limit=5)
+    deadline = time.monotonic() + 5
+    while writer.counters().written < 1 and time.monotonic() < deadline:
+        time.sleep(0.001)  # the start record (seq 0) is written before the pause
     release = threading.Event()
     original = writer._write_item
 
@@ -225,12 +239,11 @@ def test_overflow_writes_gap_record_with_exact_missing_seqs(tmp_path: Path) -> N
         original(item, **options)
 
     writer._write_item = paused  # type: ignore[method-assign]
-    assert writer.write("/tick", Tick(n=0), 0) == 0
-    deadline = time.monotonic() + 5
+    assert writer.write("/tick", Tick(n=0), 0) == 1  # seq 0 is the start record
     while writer.counters().queued and time.monotonic() < deadline:
-        time.sleep(0.001)  # writer thread holds seq 0, paused
+        time.sleep(0.001)  # writer thread holds seq 1, paused
     for n in range(1, 9):
-        writer.write("/tick", Tick(n=n), n)  # 1..5 fit, 6..8 are dropped
+        writer.write("/tick", Tick(n=n), n)  # seqs 2..6 fit, 7..9 are dropped
     assert writer.counters().dropped == 3
     release.set()
     while writer.counters().queued and time.monotonic() < deadline:
@@ -243,11 +256,12 @@ def test_overflow_writes_gap_record_with_exact_missing_seqs(tmp_path: Path) -> N
     gaps = [
         msgspec.convert(env["record"], GapRecord) for topic, env, _ in got if topic == GAP_TOPIC
     ]
-    assert gaps == [GapRecord(missing=[(6, 8)], count=3, dropped_total=3)]
-    assert gaps[0].seqs() == [6, 7, 8]
+    assert gaps == [GapRecord(missing=[(7, 9)], count=3, dropped_total=3)]
+    assert gaps[0].seqs() == [7, 8, 9]
     seqs = [env["seq"] for _, env, _ in got]
     assert seqs == sorted(seqs)
-    assert sorted([*seqs, 6, 7, 8]) == list(range(13))  # 12 writes + the gap's own seq
+    # the start record, 12 writes and the gap's own seq
+    assert sorted([0, *seqs, 7, 8, 9]) == list(range(14))
     assert verify_chain(writer.paths[0]) is None  # the hole is declared
 
 
@@ -263,7 +277,7 @@ def test_gap_pending_at_close_is_written(tmp_path: Path) -> None:
         if topic == GAP_TOPIC:
             declared |= set(msgspec.convert(env["record"], GapRecord).seqs())
     assert counters.dropped == len(declared) > 0
-    assert written | declared == set(range(2000))
+    assert written | declared == set(range(1, 2001))
     assert not written & declared
     assert verify_chain(writer.paths[0]) is None
 
@@ -277,7 +291,7 @@ def test_size_rotation_chains_end_to_end(tmp_path: Path) -> None:
     assert len(paths) >= 3 and counters.files == len(paths)
     assert [p.name[-10:] for p in paths] == [f"-{i:04d}.mcap" for i in range(len(paths))]
     seqs = [env["seq"] for p in paths for _, env, _ in messages(p)]
-    assert seqs == list(range(3000))
+    assert seqs == list(range(1, 3001))
     for previous, path in itertools.pairwise(paths):
         with open(path, "rb") as f:
             reader = make_reader(f)
@@ -311,7 +325,7 @@ def test_altered_record_breaks_chain_at_that_seq(tmp_path: Path) -> None:
     writer.close()
     tampered = tmp_path / "tampered.mcap"
     copy_mcap(writer.paths[0], tampered, alter_seq=42)
-    assert messages(tampered)[42][1]["record"]["v"] == 10.5
+    assert messages(tampered, start=True)[42][1]["record"]["v"] == 10.5
     broken = verify_chain(tampered)
     assert broken is not None
     assert (broken.seq, broken.topic, broken.position) == (42, "/verdict", 42)
@@ -346,7 +360,7 @@ def test_keyed_chain_needs_the_right_key(tmp_path: Path) -> None:
     for wrong in (b"x" * 32, None):
         broken = verify_chain(path, hmac_key=wrong)
         assert broken is not None and broken.file == str(path)
-        assert (broken.seq, broken.topic, broken.position) == (0, "/tick", 0)
+        assert (broken.seq, broken.topic, broken.position) == (0, START_TOPIC, 0)
     with pytest.raises(DecisionLogError, match="1-64 bytes"):
         verify_chain(path, hmac_key=b"")
 
@@ -434,7 +448,7 @@ def test_kill_9_loses_at_most_the_last_second(tmp_path: Path) -> None:
     with open(torn, "rb") as f, pytest.raises(McapError):
         list(make_reader(f).iter_messages())
     report = recover(torn, tmp_path / "recovered.mcap")
-    seqs = [env["seq"] for _, env, _ in messages(report.output)]
+    seqs = [env["seq"] for _, env, _ in messages(report.output, start=True)]
     assert seqs == list(range(len(seqs)))
     must_have = [seq for seq, t in enqueued if t < killed_at - 1.0]
     assert must_have and set(must_have) <= set(seqs)
@@ -509,20 +523,24 @@ def test_a_closed_run_ends_with_its_end_record_and_a_cut_one_does_not(tmp_path: 
         writer.write("/tick", Tick(n=n), n)
     writer.close()
     (path,) = writer.paths
-    assert verify_runs(path) == (None, [RunEnd(writer.run_id, 20, closed=True)])
+    assert verify_runs(path) == (
+        None,
+        [RunEnd(writer.run_id, 21, closed=True, metadata_chained=True)],
+    )
 
     cut = tmp_path / "cut" / "cut.mcap"
     cut.parent.mkdir()
-    copy_mcap(path, cut, drop_seq=20)  # the end record, as a truncation would lose it
+    copy_mcap(path, cut, drop_seq=21)  # the end record, as a truncation would lose it
     broken, ends = verify_runs(cut)
-    assert broken is None and ends == [RunEnd(writer.run_id, 19, closed=False)]
+    assert broken is None
+    assert ends == [RunEnd(writer.run_id, 20, closed=False, metadata_chained=True)]
     assert "not closed" in str(ends[0])
 
     appended = tmp_path / "appended" / "appended.mcap"
     appended.parent.mkdir()
     copy_mcap(path, appended, append_tick=True)
     broken, ends = verify_runs(appended)
-    assert broken is not None and broken.seq == 21 and "after the run's end" in broken.reason
+    assert broken is not None and broken.seq == 22 and "after the run's end" in broken.reason
     # appended to the cut copy instead (no end record), the same record is just the next
     copy_mcap(cut, appended, append_tick=True)
     assert verify_runs(appended)[0] is None
@@ -559,3 +577,149 @@ def test_closing_never_rotates_in_an_empty_last_file(tmp_path: Path) -> None:
         writer.close()
         last = list(open_log(writer.paths[-1]))
         assert last and last[-1].topic == END_TOPIC, (count, len(writer.paths))
+
+
+# ------------------------------------------------------------------ the start record
+
+
+def _rewrite_metadata(src: Path, dst: Path, edit: object, attachment: object = None) -> None:
+    """A copy of ``src`` with its run metadata passed through ``edit(dict) -> dict`` and
+    its attachments through ``attachment(name, data) -> data`` (messages unchanged)."""
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        writer = Writer(fout)
+        for record in StreamReader(fin).records:
+            kind = type(record).__name__
+            if isinstance(record, Header):
+                writer.start(record.profile, record.library)
+            elif isinstance(record, DataEnd):
+                break
+            elif kind == "Schema":
+                writer.register_schema(record.name, record.encoding, record.data)
+            elif kind == "Channel":
+                writer.register_channel(record.topic, record.message_encoding, record.schema_id)
+            elif kind == "Metadata":
+                metadata = dict(record.metadata)
+                if record.name == "roverguard.run":
+                    metadata = edit(metadata)  # type: ignore[operator]
+                writer.add_metadata(record.name, metadata)
+            elif kind == "Attachment":
+                data = record.data
+                if attachment is not None:
+                    data = attachment(record.name, data)  # type: ignore[operator]
+                writer.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, data
+                )
+            elif isinstance(record, Message):
+                writer.add_message(
+                    record.channel_id, record.log_time, record.data, record.publish_time
+                )
+        writer.finish()
+
+
+CONFIG = {
+    "plan": "rect.toml",
+    "engine": {
+        "vehicle": "r1",
+        "params": {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0},
+        "max_state_age_s": 0.05,
+        "fallback_policy": "brake",
+    },
+}
+
+
+@pytest.mark.parametrize(
+    "change",
+    ["delete max_state_age_s", "change eps", "change the policy", "add a key", "drop the config"],
+)
+def test_rewriting_the_config_fails_verification(tmp_path: Path, change: str) -> None:
+    """The run metadata (the gateway's config) is outside the chain; the start record
+    holds its hashes inside it, so any rewrite of it is a broken chain."""
+    writer = make_writer(tmp_path, metadata={"config": json.dumps(CONFIG), "version": "1"})
+    for i in range(10):
+        writer.write("/tick", Tick(n=i), i)
+    writer.close()
+    (path,) = writer.paths
+    assert verify_runs(path) == (None, [RunEnd(writer.run_id, 11, True, metadata_chained=True)])
+
+    def edit(metadata: dict[str, str]) -> dict[str, str]:
+        config = json.loads(metadata["config"])
+        if change == "delete max_state_age_s":
+            del config["engine"]["max_state_age_s"]
+        elif change == "change eps":
+            config["engine"]["params"]["eps"] = 0.5
+        elif change == "change the policy":
+            config["engine"]["fallback_policy"] = "project"
+        elif change == "add a key":
+            return {**metadata, "note": "harmless?"}
+        else:
+            return {"version": metadata["version"]}
+        return {**metadata, "config": json.dumps(config)}
+
+    rewritten = tmp_path / "rewritten" / "r.mcap"
+    rewritten.parent.mkdir()
+    _rewrite_metadata(path, rewritten, edit)
+    broken = verify_chain(rewritten)
+    assert broken is not None and broken.topic == START_TOPIC and broken.seq == 0
+    assert "metadata not as chained" in broken.reason
+    assert ("'note' was added" if change == "add a key" else "'config'") in broken.reason
+    # an unchanged copy verifies: the break is the rewrite, not the copying
+    same = tmp_path / "same" / "s.mcap"
+    same.parent.mkdir()
+    _rewrite_metadata(path, same, lambda metadata: metadata)
+    assert verify_chain(same) is None
+
+
+def test_a_swapped_attachment_fails_verification(tmp_path: Path) -> None:
+    writer = make_writer(tmp_path, rotate_bytes=4096)
+    for i in range(300):
+        writer.write("/tick", Tick(n=i), i)
+    writer.close()
+    assert len(writer.paths) >= 2
+    assert verify_chain(writer.paths) is None
+    # the plan swapped in a later file only: each file is checked against the start record
+    later = tmp_path / "swapped" / writer.paths[1].name
+    later.parent.mkdir()
+    _rewrite_metadata(writer.paths[1], later, lambda m: m, lambda name, data: b"x = 2\n")
+    broken = verify_chain([writer.paths[0], later, *writer.paths[2:]])
+    assert broken is not None and broken.file == str(later)
+    assert "attachments" in broken.reason
+
+
+def test_a_log_without_a_start_record_reads_as_metadata_not_chained(tmp_path: Path) -> None:
+    """A log written before start records existed: its chain starts with the caller's
+    first record at seq 0. It still verifies and reads; its metadata is not chained."""
+    from roverguard.gateway.decision_log import genesis_link
+
+    path = tmp_path / "old.mcap"
+    run_id = "old-run"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start("", "old roverguard")
+        writer.add_metadata(
+            META_LOG,
+            {
+                "format": "roverguard-decision-log/1",
+                "run_id": run_id,
+                "file_index": "0",
+                "file_name": path.name,
+                "previous_file": "",
+                "previous_link": genesis_link(run_id).hex(),
+                "chain": "blake2b-256",
+                "next_seq": "0",
+                "run_started_utc": "2025-01-01T00:00:00+00:00",
+            },
+        )
+        writer.add_metadata("roverguard.run", {"config": json.dumps(CONFIG)})
+        schema = writer.register_schema("Tick", "jsonschema", b"{}")
+        channel = writer.register_channel("/tick", "json", schema)
+        link = genesis_link(run_id)
+        for seq in range(5):
+            raw = b'{"n":%d}' % seq
+            link = chain_link(link, seq, seq, "/tick", raw, b"")
+            frame = b'{"seq":%d,"link":"%s","record":%s}' % (seq, link.hex().encode(), raw)
+            writer.add_message(channel, seq, frame, seq)
+        writer.finish()
+    broken, (end,) = verify_runs(path)
+    assert broken is None and not end.metadata_chained and not end.closed
+    assert "metadata not chained" in str(end)
+    assert [e.seq for e in open_log(path)] == list(range(5))

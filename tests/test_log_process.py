@@ -23,7 +23,7 @@ from roverguard.gateway.decision_log import (
 )
 from roverguard.gateway.log_process import _CLOSE, _FRAME, FEED_INTERVAL_S, DecisionLogProcess
 from roverguard.gateway.runtime import LOG_TOPICS, REJECTED_TOPIC, register_log_topics
-from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, GapRecord
+from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, START_TOPIC, GapRecord
 from roverguard.schemas.records import RejectedInputRecord
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -33,7 +33,7 @@ if str(ROOT) not in sys.path:
 from bench import alive  # noqa: E402
 
 # The close frame a gateway sends last (gateway/log_process.py): the end record takes seq 3.
-_CLOSE_FRAME = _FRAME.pack(_CLOSE, 0, 0, 3, 0)
+_CLOSE_FRAME = _FRAME.pack(_CLOSE, 0, 0, 4, 0)
 
 
 def rejected(i: int) -> RejectedInputRecord:
@@ -51,8 +51,8 @@ def read_back(path: Path) -> tuple[list[int], list[GapRecord]]:
     seqs: list[int] = []
     gaps: list[GapRecord] = []
     for entry in open_log(path, {**LOG_TOPICS, GAP_TOPIC: GapRecord}):
-        if entry.topic == END_TOPIC:
-            continue  # the run's end record (tests of it read it themselves)
+        if entry.topic in (END_TOPIC, START_TOPIC):
+            continue  # the run's end and start records (tests of them read them themselves)
         seqs.append(entry.seq)
         if entry.topic == GAP_TOPIC:
             gaps.append(entry.envelope.record)
@@ -66,9 +66,10 @@ def test_records_reach_a_valid_chained_file(tmp_path: Path) -> None:
     pid = log.pid
     register_log_topics(log)
     for i in range(5000):
-        assert log.write(REJECTED_TOPIC, rejected(i), time.time_ns()) == i
+        assert log.write(REJECTED_TOPIC, rejected(i), time.time_ns()) == i + 1
     counters = log.close()
-    assert counters.written == 5000 and counters.dropped == 0 and not counters.failed
+    # and the run's start record (seq 0), which the log process writes
+    assert counters.written == 5001 and counters.dropped == 0 and not counters.failed
     assert wait_for(lambda: not alive(pid), timeout=10)
     (path,) = log.paths
     with path.open("rb") as stream:
@@ -78,7 +79,8 @@ def test_records_reach_a_valid_chained_file(tmp_path: Path) -> None:
         assert any(m.metadata.get("who") == "test" for m in reader.iter_metadata())
     assert verify_chain(path) is None
     seqs, gaps = read_back(path)
-    assert seqs == list(range(5000)) and not gaps
+    assert seqs == list(range(1, 5001)) and not gaps
+    assert verify_runs(path)[1][0].metadata_chained  # the metadata and plan are chained
 
 
 def test_a_bad_directory_or_record_is_a_clear_error(tmp_path: Path) -> None:
@@ -124,7 +126,7 @@ def test_a_stalled_log_process_drops_into_a_gap_record(tmp_path: Path) -> None:
     seqs, gaps = read_back(path)
     named = {s for gap in gaps for first, last in gap.missing for s in range(first, last + 1)}
     assert counters.dropped == len(named) > 0 and counters.gaps == len(gaps)
-    assert sorted(set(seqs) | named) == list(range(max(seqs) + 1))
+    assert sorted(set(seqs) | named) == list(range(1, max(seqs) + 1))
     assert not set(seqs) & named
     assert verify_chain(path) is None
 
@@ -153,7 +155,7 @@ def test_signals_to_the_group_do_not_stop_the_log_process(tmp_path: Path) -> Non
     time.sleep(0.2)
     assert alive(log.pid)
     log.write(REJECTED_TOPIC, rejected(0), time.time_ns())
-    assert log.close().written == 1
+    assert log.close().written == 2  # with the run's start record
 
 
 def test_records_in_flight_when_the_log_process_dies_are_counted(tmp_path: Path) -> None:
@@ -219,7 +221,8 @@ def test_the_log_process_ends_the_run_only_when_its_gateway_closed_it(
     stream += log_process._FRAME.pack(log_process._REGISTER, 0, len(schema), 0, 0) + schema
     for i in range(3):
         record = msgspec.json.encode(rejected(i))
-        stream += log_process._FRAME.pack(log_process._RECORD, 0, len(record), i, i) + record
+        seq = i + 1  # seq 0: the start record, which the log process writes itself
+        stream += log_process._FRAME.pack(log_process._RECORD, 0, len(record), seq, i) + record
     proc = subprocess.Popen(
         [sys.executable, "-m", "roverguard.gateway.log_process"],
         stdin=subprocess.PIPE,
@@ -236,4 +239,4 @@ def test_the_log_process_ends_the_run_only_when_its_gateway_closed_it(
             proc.wait()
     broken, (end,) = verify_runs(tmp_path)
     assert broken is None and end.closed is closed
-    assert end.last_seq == (3 if closed else 2)
+    assert end.last_seq == (4 if closed else 3) and end.metadata_chained
