@@ -1,35 +1,43 @@
-"""``roverguard audit``: re-verify a decision log after the fact (MODEL.md throughout).
+"""``roverguard audit``: re-verify a decision log after the fact, independently of the
+code that wrote it (MODEL.md throughout).
+
+The audit imports nothing from the engine, the runtime or the model's transcription
+(``engine``, ``runtime``, ``model``, ``monitor``, ``evaluate``, ``admissible``): an auditor
+must not share the audited code's mistakes. What it uses is its own: the controller
+monitor KeYmaera X derived (ModelPlex, ``audit_kyx``), its own sound evaluators
+(``audit_interval``), its own box reconstruction (``audit_box``), plan-progress replay
+(``audit_progress``) and fallback derivation (``audit_commands``); from the rest of the
+package only the schemas, the plan parser and the log reader.
 
 For every log (or every run of a fleet, rotated files grouped by run id):
 
 * Integrity: every file a whole MCAP file (a torn one is named with the
   ``roverguard recover FILE`` command); holes in the sequence numbers and the gap
-  records declaring them; the hash chain (``verify_chain``, keyed when a key is given),
-  with the first broken link and what follows it.
-* Re-verification (MODEL.md "Controller monitor", "Arithmetic"): every decision the
-  engine ran the monitor on is recomputed from its recorded inputs (``relative``,
-  ``setpoint.k/.a``, ``params``). A decision recorded as accepted that recomputes as
-  rejected is an *unsound accept*. Rows whose box has dxy or dv > 0 are checked as boxes,
-  as the engine did; point rows get the verdict of the real-valued formula.
-* Commands (MODEL.md "Fallback"): the command sent is the accepted setpoint, or the
-  fallback the model defines for the recorded state (recomputed: brake at
-  ``fallback_acceleration`` with ``steering_curvature`` when it keeps Ann on the box,
-  else the last accepted k; ``brake-blind``, ``brake-stale``; ``projected`` must pass
-  the controller monitor itself). The fallback of a decision without a monitored
-  setpoint needs the plan in force: the attachment is outside the hash chain, so it is
-  used only if its sha256 is the one its /plan record (inside the chain) gives and it
-  parses as the plan recorded; otherwise a "plan" finding. A fallback that cannot be
+  records declaring them; the hash chain (``verify_runs``, keyed when a key is given),
+  with the first broken link and what follows it; whether the run's metadata (its
+  config) and attachments (its plan) are chained by its start record ("metadata not
+  chained" for logs from before start records).
+* Config: the engine's rules the audit applies (ages, skew bound, actuation bound,
+  policy, speed cap) are the run's config; every decision's params must be its params.
+* Plan progress (MODEL.md "Plans"): replayed from the logged states; every state where
+  the engine's recorded progress departs from the replay is a "progress" finding, and
+  each decision is judged against the replayed current waypoint.
+* Re-verification (MODEL.md "Controller monitor", "Arithmetic"): every accepted command
+  (as sent, after any speed cap) and every projected fallback must pass ModelPlex's
+  controller monitor on the box the logged inputs imply toward the replayed current
+  waypoint (``audit_box.implied_box``: frame transform and sensing error, aged for the
+  clock-skew bound, stamp error and actuation bound, widened for the motion the plant
+  allows); failing is an *unsound accept*, undecided is "undecided", not a pass. A
+  logged box narrower than the implied one is an "input-mismatch" (the engine
+  under-widened). Decisions the monitor rejected are recomputed on their logged box.
+* Commands (MODEL.md "Fallback", the execution contract): every field an actuator
+  reads (k, a, v_basis, v_target, decided_ns, valid_until_ns, valid_until_wall_ns,
+  waypoint) is the accepted setpoint's (or its capped form) or the fallback the model
+  prescribes at that time, recomputed (``audit_commands``). A fallback that cannot be
   recomputed (no usable plan) was still sent: "unchecked-command", which fails too.
 * Timing (MODEL.md "Plant", t <= T): decision intervals longer than T, setpoint and
   state ages, watchdog fallbacks, clocks going backwards or disagreeing.
 * Statistics in the shape of the paper's Table II.
-
-Speed: re-verification runs a numpy interval evaluator generated here from the same
-expression trees as every other evaluator (:func:`compile_box_numpy`): parameters folded
-to constants per parameter set, sign-aware products, points kept as points, in-place
-outward rounding, cache-sized chunks. It is a filter: rows it leaves undecided go to the
-exact evaluator (points) or the engine's scalar box evaluator (boxes), the robust
-predicates pattern of :mod:`roverguard.gateway.evaluate`.
 """
 
 from __future__ import annotations
@@ -37,7 +45,7 @@ from __future__ import annotations
 import glob as _glob
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -46,9 +54,24 @@ from typing import Any, Generic, TypeVar
 import msgspec
 import numpy as np
 import numpy.typing as npt
-from roverguard.gateway.arith import down, fraction_to_float_down, fraction_to_float_up, up
-from roverguard.gateway.evaluate import NodeKey, compile_exact, node_key
-from roverguard.gateway.expr import Cmp, Const, Formula, Monitor, Op, Or, Term, Var
+from roverguard.gateway.audit_box import (
+    ImpliedBox,
+    contains,
+    curvature_in_force,
+    implied_box,
+    measurement_ns,
+    seconds_to_ns,
+)
+from roverguard.gateway.audit_commands import (
+    capped,
+    close,
+    fallback_acceleration,
+    profile_end,
+    steering_curvature,
+)
+from roverguard.gateway.audit_interval import RowVerdicts, check_rows, compile_rows
+from roverguard.gateway.audit_kyx import ctrl_monitor
+from roverguard.gateway.audit_progress import EventKind, replay
 from roverguard.schemas.audit import (
     FAILING_KINDS,
     STRICT_KINDS,
@@ -65,6 +88,7 @@ from roverguard.schemas.audit import (
     Summary,
     TimingReport,
 )
+from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.log import (
     CHAIN_KEYED,
     GAP_TOPIC,
@@ -77,489 +101,28 @@ from roverguard.schemas.log import (
 )
 from roverguard.schemas.records import PlanRecord, RelativeBox
 
+__all__ = [
+    "AuditError",
+    "PlotData",
+    "RowVerdicts",
+    "audit",
+    "audit_command",
+    "audit_run",
+    "check_ctrl_rows",
+    "check_plot_target",
+    "compile_rows",
+    "expand_paths",
+    "group_runs",
+    "print_report",
+    "relative_bounds",
+    "summary_lines",
+]
+
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
-CHUNK_ROWS = 16_384
-"""Rows per evaluation chunk: the temporaries of one chunk stay in the CPU cache."""
-
-
-# =========================================================================== fast filter
-#
-# Codegen for one monitor, one set of constant inputs (the parameters) and a given split
-# of the array inputs into points (lo == hi, one array) and boxes (lo and hi arrays).
-# Every array operation rounds its result one ulp outward (np.nextafter, in place), as
-# gateway/arith.py explains for scalars; constant subterms are folded at generation time
-# to the tightest float interval around their exact rational value. NaN (0 * inf,
-# inf - inf from overflowing bounds) propagates through np.minimum/np.maximum to the
-# comparisons, where it passes neither the "certainly true" nor the "certainly false"
-# test: such rows are undecided and go to the exact or box evaluator.
-
-
-@dataclass(frozen=True)
-class _Interval:
-    """A folded constant: the float interval [lo, hi] around an exact value."""
-
-    lo: float
-    hi: float
-    exact: Fraction | None  # set when the constant is known exactly
-
-    @property
-    def point(self) -> bool:
-        return self.exact is not None
-
-
-@dataclass(frozen=True)
-class _Arr:
-    """An array-valued subterm: variable names of its bounds (equal for a point)."""
-
-    lo: str
-    hi: str
-    nonneg: bool = False  # lo >= 0 by construction (squares, absolute values)
-
-    @property
-    def point(self) -> bool:
-        return self.lo == self.hi
-
-
-_Val = _Interval | _Arr
-
-
-def _const_of(value: Fraction) -> _Interval:
-    f = float(value)
-    if Fraction(f) == value:
-        return _Interval(f, f, value)
-    return _Interval(fraction_to_float_down(value), fraction_to_float_up(value), None)
-
-
-def _fold(op: str, args: list[_Interval]) -> _Interval:
-    """A constant operation on constant intervals, outward rounded (exact when the
-    operands are exact and the result is a float)."""
-    if all(a.exact is not None for a in args):
-        xs = [a.exact for a in args]
-        assert all(x is not None for x in xs)
-        ex: list[Fraction] = [x for x in xs if x is not None]
-        if op == "/" and ex[1] == 0:
-            return _Interval(-math.inf, math.inf, None)
-        value = {
-            "+": lambda: ex[0] + ex[1],
-            "-": lambda: ex[0] - ex[1],
-            "*": lambda: ex[0] * ex[1],
-            "/": lambda: ex[0] / ex[1],
-            "neg": lambda: -ex[0],
-            "sq": lambda: ex[0] * ex[0],
-            "abs": lambda: abs(ex[0]),
-            "max": lambda: max(ex[0], ex[1]),
-        }[op]()
-        return _const_of(value)
-    # Inexact constants: interval arithmetic on the bounds, one ulp outward.
-    a = args[0]
-    b = args[1] if len(args) > 1 else a
-    dn, nx = down, up
-    if op == "+":
-        return _Interval(dn(a.lo + b.lo), nx(a.hi + b.hi), None)
-    if op == "-":
-        return _Interval(dn(a.lo - b.hi), nx(a.hi - b.lo), None)
-    if op == "neg":
-        return _Interval(-a.hi, -a.lo, None)
-    if op == "abs":
-        lo = max(a.lo, -a.hi, 0.0)
-        return _Interval(lo, max(-a.lo, a.hi), None)
-    if op == "max":
-        return _Interval(max(a.lo, b.lo), max(a.hi, b.hi), None)
-    if op == "sq":
-        m = max(a.lo, -a.hi, 0.0)
-        return _Interval(max(0.0, dn(m * m)), nx(max(-a.lo, a.hi) ** 2), None)
-    if op == "/":
-        if b.lo <= 0.0 <= b.hi:
-            return _Interval(-math.inf, math.inf, None)
-        quotients = [a.lo / b.lo, a.lo / b.hi, a.hi / b.lo, a.hi / b.hi]
-    else:
-        quotients = [a.lo * b.lo, a.lo * b.hi, a.hi * b.lo, a.hi * b.hi]
-    if any(math.isnan(q) for q in quotients):
-        return _Interval(-math.inf, math.inf, None)
-    return _Interval(dn(min(quotients)), nx(max(quotients)), None)
-
-
-@dataclass
-class _Gen:
-    points: frozenset[str]
-    constants: Mapping[str, float]
-    lines: list[str] = field(default_factory=list)
-    memo: dict[NodeKey, _Val] = field(default_factory=dict)
-    counter: int = 0
-
-    def fresh(self) -> str:
-        self.counter += 1
-        return f"n{self.counter}"
-
-    def emit(self, line: str) -> None:
-        self.lines.append(line)
-
-    def lit(self, value: float) -> str:
-        if math.isinf(value):
-            return "INF" if value > 0 else "NINF"
-        return repr(value)
-
-    # -- rounding of a freshly computed temporary, in place --------------------------
-    def down(self, name: str) -> None:
-        self.emit(f"nextafter({name}, NINF, out={name})")
-
-    def up(self, name: str) -> None:
-        self.emit(f"nextafter({name}, INF, out={name})")
-
-    def rounded_point(self, expr: str, nonneg: bool = False) -> _Arr:
-        """[dn(p), nx(p)] around one rounded-to-nearest result p."""
-        name = self.fresh()
-        self.emit(f"{name}h = {expr}")
-        self.emit(f"{name}l = nextafter({name}h, NINF)")
-        self.up(f"{name}h")
-        if nonneg:
-            self.emit(f"maximum({name}l, 0.0, out={name}l)")
-        return _Arr(f"{name}l", f"{name}h", nonneg)
-
-    def bounds(self, lo_expr: str, hi_expr: str, nonneg: bool = False) -> _Arr:
-        """[dn(lo), nx(hi)] for freshly computed (temporary) bound expressions."""
-        name = self.fresh()
-        self.emit(f"{name}l = {lo_expr}")
-        self.emit(f"{name}h = {hi_expr}")
-        self.down(f"{name}l")
-        self.up(f"{name}h")
-        if nonneg:
-            self.emit(f"maximum({name}l, 0.0, out={name}l)")
-        return _Arr(f"{name}l", f"{name}h", nonneg)
-
-    def exact_bounds(self, lo_expr: str, hi_expr: str, nonneg: bool = False) -> _Arr:
-        """Bounds computed without rounding (negation, abs, max): no widening needed."""
-        name = self.fresh()
-        if lo_expr == hi_expr:
-            self.emit(f"{name} = {lo_expr}")
-            return _Arr(name, name, nonneg)
-        self.emit(f"{name}l = {lo_expr}")
-        self.emit(f"{name}h = {hi_expr}")
-        return _Arr(f"{name}l", f"{name}h", nonneg)
-
-    # -- terms -----------------------------------------------------------------------
-    def term(self, t: Term) -> _Val:
-        key = node_key(t)
-        found = self.memo.get(key)
-        if found is not None:
-            return found
-        value = self._term(t)
-        self.memo[key] = value
-        return value
-
-    def _term(self, t: Term) -> _Val:
-        if isinstance(t, Var):
-            if t.name in self.constants:
-                return _const_of(Fraction(self.constants[t.name]))
-            if t.name in self.points:
-                return _Arr(f"{t.name}_", f"{t.name}_")
-            return _Arr(f"{t.name}_l", f"{t.name}_h")
-        if isinstance(t, Const):
-            return _const_of(t.value)
-        assert isinstance(t, Op)
-        args = [self.term(arg) for arg in t.args]
-        if all(isinstance(a, _Interval) for a in args):
-            return _fold(t.op, [a for a in args if isinstance(a, _Interval)])
-        op = t.op
-        if op == "neg":
-            a = args[0]
-            assert isinstance(a, _Arr)
-            return self.exact_bounds(f"-{a.hi}", f"-{a.lo}")
-        if op == "abs":
-            return self._abs(args[0])
-        if op == "sq":
-            return self._sq(args[0])
-        if op == "max":
-            return self._max(args[0], args[1])
-        if op == "+":
-            return self._add(args[0], args[1])
-        if op == "-":
-            return self._sub(args[0], args[1])
-        if op == "*":
-            return self._mul(args[0], args[1])
-        if op == "/":
-            return self._div(args[0], args[1])
-        raise AssertionError(op)  # pragma: no cover - OpName is a closed Literal
-
-    def _bnd(self, v: _Val) -> tuple[str, str]:
-        if isinstance(v, _Interval):
-            return self.lit(v.lo), self.lit(v.hi)
-        return v.lo, v.hi
-
-    def _nonneg(self, v: _Val) -> bool:
-        return v.lo >= 0.0 if isinstance(v, _Interval) else v.nonneg
-
-    def _is_point(self, v: _Val) -> bool:
-        return v.point
-
-    def _add(self, a: _Val, b: _Val) -> _Arr:
-        nonneg = self._nonneg(a) and self._nonneg(b)
-        if a.point and b.point:
-            return self.rounded_point(f"{self._bnd(a)[0]} + {self._bnd(b)[0]}", nonneg)
-        (al, ah), (bl, bh) = self._bnd(a), self._bnd(b)
-        return self.bounds(f"{al} + {bl}", f"{ah} + {bh}", nonneg)
-
-    def _sub(self, a: _Val, b: _Val) -> _Arr:
-        if a.point and b.point:
-            return self.rounded_point(f"{self._bnd(a)[0]} - {self._bnd(b)[0]}")
-        (al, ah), (bl, bh) = self._bnd(a), self._bnd(b)
-        return self.bounds(f"{al} - {bh}", f"{ah} - {bl}")
-
-    def _abs(self, a: _Val) -> _Arr:
-        assert isinstance(a, _Arr)
-        if a.nonneg:
-            return a
-        if a.point:
-            return self.exact_bounds(f"absolute({a.lo})", f"absolute({a.lo})", nonneg=True)
-        return self.exact_bounds(
-            f"maximum(maximum({a.lo}, -{a.hi}), 0.0)",
-            f"maximum(-{a.lo}, {a.hi})",
-            nonneg=True,
-        )
-
-    def _sq(self, a: _Val) -> _Arr:
-        assert isinstance(a, _Arr)
-        if a.point:
-            return self.rounded_point(f"{a.lo} * {a.lo}", nonneg=True)
-        if a.nonneg:
-            return self.bounds(f"{a.lo} * {a.lo}", f"{a.hi} * {a.hi}", nonneg=True)
-        m = self.exact_bounds(
-            f"maximum(maximum({a.lo}, -{a.hi}), 0.0)", f"maximum(-{a.lo}, {a.hi})"
-        )
-        return self.bounds(f"{m.lo} * {m.lo}", f"{m.hi} * {m.hi}", nonneg=True)
-
-    def _max(self, a: _Val, b: _Val) -> _Arr:
-        (al, ah), (bl, bh) = self._bnd(a), self._bnd(b)
-        nonneg = self._nonneg(a) or self._nonneg(b)
-        if a.point and b.point:
-            return self.exact_bounds(f"maximum({al}, {bl})", f"maximum({al}, {bl})", nonneg)
-        return self.exact_bounds(f"maximum({al}, {bl})", f"maximum({ah}, {bh})", nonneg)
-
-    def _mul(self, a: _Val, b: _Val) -> _Val:
-        if isinstance(b, _Interval) and not isinstance(a, _Interval):
-            a, b = b, a  # constant first
-        if isinstance(a, _Interval):
-            assert isinstance(b, _Arr)
-            if a.exact == 0:
-                return _const_of(Fraction(0))  # 0 times any real (bounds are finite reals)
-            if a.exact == 1:
-                return b  # exact: no rounding
-            if a.point:
-                c = self.lit(a.lo)
-                if b.point:
-                    return self.rounded_point(f"{c} * {b.lo}", b.nonneg and a.lo > 0)
-                if a.lo > 0:
-                    return self.bounds(f"{b.lo} * {c}", f"{b.hi} * {c}", b.nonneg)
-                return self.bounds(f"{b.hi} * {c}", f"{b.lo} * {c}")
-        if a.point and b.point:
-            (al, _), (bl, _) = self._bnd(a), self._bnd(b)
-            return self.rounded_point(f"{al} * {bl}", self._nonneg(a) and self._nonneg(b))
-        if not a.point and b.point:
-            a, b = b, a  # point first
-        (al, ah), (bl, bh) = self._bnd(a), self._bnd(b)
-        if a.point:
-            first, second = self.fresh(), self.fresh()
-            self.emit(f"{first} = {al} * {bl}")
-            self.emit(f"{second} = {al} * {bh}")
-            return self.bounds(f"minimum({first}, {second})", f"maximum({first}, {second})")
-        if self._nonneg(a) and self._nonneg(b):
-            return self.bounds(f"{al} * {bl}", f"{ah} * {bh}", nonneg=True)
-        if self._nonneg(b):
-            a, b = b, a
-            (al, ah), (bl, bh) = self._bnd(a), self._bnd(b)
-        if self._nonneg(a):
-            # a >= 0: the product is increasing in b, so its extremes are at bl and bh.
-            return self.bounds(
-                f"minimum({al} * {bl}, {ah} * {bl})", f"maximum({al} * {bh}, {ah} * {bh})"
-            )
-        p = [self.fresh() for _ in range(4)]
-        for name, expr in zip(
-            p, (f"{al} * {bl}", f"{al} * {bh}", f"{ah} * {bl}", f"{ah} * {bh}"), strict=True
-        ):
-            self.emit(f"{name} = {expr}")
-        return self.bounds(
-            f"minimum(minimum({p[0]}, {p[1]}), minimum({p[2]}, {p[3]}))",
-            f"maximum(maximum({p[0]}, {p[1]}), maximum({p[2]}, {p[3]}))",
-        )
-
-    def _div(self, a: _Val, b: _Val) -> _Val:
-        if isinstance(b, _Interval):
-            assert isinstance(a, _Arr)
-            if b.lo <= 0.0 <= b.hi:
-                return _Interval(-math.inf, math.inf, None)
-            if b.point:
-                c = self.lit(b.lo)
-                if a.point:
-                    return self.rounded_point(f"{a.lo} / {c}", a.nonneg and b.lo > 0)
-                if b.lo > 0:
-                    return self.bounds(f"{a.lo} / {c}", f"{a.hi} / {c}", a.nonneg)
-                return self.bounds(f"{a.hi} / {c}", f"{a.lo} / {c}")
-        # General quotient; a divisor interval containing 0 gives (-inf, inf).
-        (al, ah), (bl, bh) = self._bnd(a), self._bnd(b)
-        p = [self.fresh() for _ in range(4)]
-        for name, expr in zip(
-            p, (f"{al} / {bl}", f"{al} / {bh}", f"{ah} / {bl}", f"{ah} / {bh}"), strict=True
-        ):
-            self.emit(f"{name} = {expr}")
-        straddles = self.fresh()
-        self.emit(f"{straddles} = ({bl} <= 0.0) & ({bh} >= 0.0)")
-        out = self.bounds(
-            f"minimum(minimum({p[0]}, {p[1]}), minimum({p[2]}, {p[3]}))",
-            f"maximum(maximum({p[0]}, {p[1]}), maximum({p[2]}, {p[3]}))",
-        )
-        self.emit(f"{out.lo} = where({straddles}, NINF, {out.lo})")
-        self.emit(f"{out.hi} = where({straddles}, INF, {out.hi})")
-        return out
-
-    # -- comparisons and clauses -------------------------------------------------------
-    def comparison(self, cmp: Cmp) -> tuple[str, str]:
-        """Names of (certainly true, certainly false) for one comparison."""
-        lhs, rhs = self.term(cmp.lhs), self.term(cmp.rhs)
-        if isinstance(lhs, _Interval) and isinstance(rhs, _Interval):
-            if cmp.op == "<=":
-                t, f = lhs.hi <= rhs.lo, lhs.lo > rhs.hi
-            else:
-                t, f = lhs.hi < rhs.lo, lhs.lo >= rhs.hi
-            return repr(bool(t)), repr(bool(f))
-        (ll, lh), (rl, rh) = self._bnd(lhs), self._bnd(rhs)
-        name = self.fresh()
-        if cmp.op == "<=":
-            self.emit(f"{name}t = {lh} <= {rl}")
-            self.emit(f"{name}f = {ll} > {rh}")
-        else:
-            self.emit(f"{name}t = {lh} < {rl}")
-            self.emit(f"{name}f = {ll} >= {rh}")
-        return f"{name}t", f"{name}f"
-
-    def formula(self, formula: Formula) -> tuple[str, str]:
-        """Kleene logic on (certainly true, certainly false) pairs."""
-        if isinstance(formula, Cmp):
-            return self.comparison(formula)
-        parts = [self.formula(part) for part in formula.parts]
-        all_t, any_f = " & ".join(p[0] for p in parts), " | ".join(p[1] for p in parts)
-        any_t, all_f = " | ".join(p[0] for p in parts), " & ".join(p[1] for p in parts)
-        ts, fs = (any_t, all_f) if isinstance(formula, Or) else (all_t, any_f)
-        name = self.fresh()
-        self.emit(f"{name}t = {ts}")
-        self.emit(f"{name}f = {fs}")
-        return f"{name}t", f"{name}f"
-
-
-@dataclass(frozen=True)
-class CompiledBoxNumpy:
-    """A monitor compiled for arrays of boxes, with constant inputs folded.
-
-    ``function(lo, hi)``: ``lo[name]`` (and ``hi[name]`` for box inputs) are float64
-    arrays of one length; it returns ``(certainly_true, certainly_false)``, bool arrays
-    of shape (n_clauses, n). A row is decided when every clause is one or the other.
-    ``source`` is the generated code of one chunk, for review.
-    """
-
-    monitor: Monitor
-    points: frozenset[str]
-    constants: tuple[tuple[str, float], ...]
-    function: Callable[
-        [Mapping[str, FloatArray], Mapping[str, FloatArray]], tuple[BoolArray, BoolArray]
-    ]
-    source: str
-
-
-def compile_box_numpy(
-    monitor: Monitor, constants: Mapping[str, float], points: Sequence[str] = ()
-) -> CompiledBoxNumpy:
-    """Generate the vectorised interval filter of ``monitor`` (see the section comment).
-
-    ``constants`` fixes inputs to one value for every row (the parameters A, B, T, eps);
-    ``points`` names array inputs given as points (one array; k, a, vl, vh in the log).
-    """
-    for name, value in constants.items():
-        if not math.isfinite(value):
-            raise ValueError(f"constant input {name} is not finite: {value!r}")
-    gen = _Gen(points=frozenset(points), constants=dict(constants))
-    arrays = [name for name in monitor.inputs if name not in constants]
-    for name in arrays:
-        if name in gen.points:
-            gen.emit(f"{name}_ = lo[{name!r}]")
-        else:
-            gen.emit(f"{name}_l = lo[{name!r}]")
-            gen.emit(f"{name}_h = hi[{name!r}]")
-    for i, clause in enumerate(monitor.clauses):
-        t, f = gen.formula(clause.formula)
-        gen.emit(f"out_t[{i}] = {t}")
-        gen.emit(f"out_f[{i}] = {f}")
-    source = "\n".join(["def chunk(lo, hi, out_t, out_f):", *("    " + line for line in gen.lines)])
-    namespace: dict[str, Any] = {
-        "nextafter": np.nextafter,
-        "maximum": np.maximum,
-        "minimum": np.minimum,
-        "absolute": np.absolute,
-        "where": np.where,
-        "INF": math.inf,
-        "NINF": -math.inf,
-    }
-    exec(compile(source, f"<box-numpy {monitor.name}>", "exec"), namespace)
-    chunk = namespace["chunk"]
-    n_clauses = len(monitor.clauses)
-
-    def evaluate(
-        lo: Mapping[str, FloatArray], hi: Mapping[str, FloatArray]
-    ) -> tuple[BoolArray, BoolArray]:
-        n = len(lo[arrays[0]]) if arrays else 0
-        out_t = np.empty((n_clauses, n), dtype=bool)
-        out_f = np.empty((n_clauses, n), dtype=bool)
-        finite = np.ones(n, dtype=bool)
-        for name in arrays:
-            finite &= np.isfinite(lo[name])
-            if name not in gen.points:
-                finite &= np.isfinite(hi[name]) & (lo[name] <= hi[name])
-        with np.errstate(all="ignore"):
-            for start in range(0, n, CHUNK_ROWS):
-                stop = min(n, start + CHUNK_ROWS)
-                lo_c = {name: lo[name][start:stop] for name in arrays}
-                hi_c = {name: hi[name][start:stop] for name in arrays if name not in gen.points}
-                chunk(lo_c, hi_c, out_t[:, start:stop], out_f[:, start:stop])
-        if not finite.all():
-            # Not a finite box: no certain answer; the exact evaluator refuses it too.
-            out_t[:, ~finite] = False
-            out_f[:, ~finite] = False
-        return out_t, out_f
-
-    return CompiledBoxNumpy(monitor, gen.points, tuple(sorted(constants.items())), evaluate, source)
-
 
 # =========================================================================== sound verdicts
-
-
-@dataclass(frozen=True)
-class RowVerdicts:
-    """``clause_ok[i, j]``: clause i of the monitor holds at row j (on its whole box).
-    ``exact_rows``: point rows decided by the exact evaluator; ``box_rows``: box rows
-    decided by the engine's scalar box evaluator (unknown there counts as failed)."""
-
-    clause_names: tuple[str, ...]
-    clause_ok: BoolArray
-    exact_rows: int
-    box_rows: int
-
-    @property
-    def ok(self) -> BoolArray:
-        result: BoolArray = np.all(self.clause_ok, axis=0)
-        return result
-
-
-_BOX_CACHE: dict[tuple[str, tuple[tuple[str, float], ...], frozenset[str]], CompiledBoxNumpy] = {}
-
-
-def _box_program(
-    monitor: Monitor, constants: Mapping[str, float], points: Sequence[str]
-) -> CompiledBoxNumpy:
-    key = (monitor.name, tuple(sorted(constants.items())), frozenset(points))
-    found = _BOX_CACHE.get(key)
-    if found is None:
-        found = _BOX_CACHE[key] = compile_box_numpy(monitor, constants, points)
-    return found
 
 
 def check_ctrl_rows(
@@ -567,62 +130,20 @@ def check_ctrl_rows(
     lo: Mapping[str, FloatArray],
     hi: Mapping[str, FloatArray],
 ) -> RowVerdicts:
-    """The controller monitor (MODEL.md) on many rows with one parameter set.
-
-    ``lo``/``hi`` give x, y, v as boxes; k, a, vl, vh are points (``lo`` only). Rows
-    where ``lo == hi`` for x, y and v are points and get the real-valued verdict (exact
-    evaluator where the filter is undecided); other rows are accepted only if the
-    formula holds on the whole box (the engine's scalar box evaluator where undecided).
-    """
-    from roverguard.gateway.model import CTRL_MONITOR
-    from roverguard.gateway.monitor import check_ctrl_box
-    from roverguard.schemas.model import ModelParams
-
-    program = _box_program(CTRL_MONITOR, params, ("k", "a", "vl", "vh"))
-    certain_t, certain_f = program.function(lo, hi)
-    clause_ok = certain_t
-    undecided = np.flatnonzero(~np.all(certain_t | certain_f, axis=0))
-    names = tuple(clause.name for clause in CTRL_MONITOR.clauses)
-    exact_rows = box_rows = 0
-    if len(undecided):
-        exact = _exact_ctrl()
-        model = ModelParams(**params)
-        for row in undecided:
-            values = {name: float(lo[name][row]) for name in ("x", "y", "v", "k", "a", "vl", "vh")}
-            highs = {name: float(hi[name][row]) for name in ("x", "y", "v")}
-            if not all(math.isfinite(v) for v in (*values.values(), *highs.values())):
-                clause_ok[:, row] = False
-                continue
-            if all(highs[name] == values[name] for name in highs):
-                exact_rows += 1
-                ordered = [values[n] if n in values else params[n] for n in CTRL_MONITOR.inputs]
-                truths, _ = exact(ordered)
-                clause_ok[:, row] = truths
-            else:
-                box_rows += 1
-                boxes = {name: (values[name], highs.get(name, values[name])) for name in values}
-                verdict = check_ctrl_box(model, boxes)
-                clause_ok[:, row] = [name not in verdict.failed for name in names]
-    return RowVerdicts(names, clause_ok, exact_rows, box_rows)
-
-
-_EXACT: list[Any] = []
-
-
-def _exact_ctrl() -> Any:
-    if not _EXACT:
-        from roverguard.gateway.model import CTRL_MONITOR
-
-        _EXACT.append(compile_exact(CTRL_MONITOR))
-    return _EXACT[0]
+    """The controller monitor KeYmaera X derived (ModelPlex, audit_kyx) on many rows of
+    one parameter set: x, y, v boxes from ``lo``/``hi``, k, a, vl, vh points (``lo``).
+    A row passes only if the formula holds on its whole box: the vectorised interval
+    filter first, exact rational interval arithmetic with bisection for what it leaves
+    undecided (audit_interval); what neither decides is ``undecided``, not a pass."""
+    return check_rows(ctrl_monitor(), params, lo, hi)
 
 
 def relative_bounds(
     x: FloatArray, y: FloatArray, v: FloatArray, dxy: FloatArray, dv: FloatArray
 ) -> tuple[dict[str, FloatArray], dict[str, FloatArray]]:
-    """The boxes the engine checks, built the same way as ``roverguard.gateway.engine.xy_boxes``/``v_box``:
-    x, y widened by dxy and v by dv, each bound one ulp outward; v's lower bound at least
-    0; rows with dxy == 0 (dv == 0) keep x, y (v) as points."""
+    """The boxes of relative waypoints given as centre and half-widths: x, y widened by
+    dxy and v by dv, each bound one ulp outward; v's lower bound at least 0; rows with
+    dxy == 0 (dv == 0) keep x, y (v) as points."""
     with np.errstate(all="ignore"):
         x_lo = np.where(dxy == 0.0, x, np.nextafter(x - dxy, -np.inf))
         x_hi = np.where(dxy == 0.0, x, np.nextafter(x + dxy, np.inf))
@@ -685,6 +206,7 @@ class _Sample(msgspec.Struct, frozen=True):
     v: float
     pos_err: float = 0.0
     v_err: float = 0.0
+    stamp_err_ns: int = 0
 
 
 class _Command(msgspec.Struct, frozen=True):
@@ -693,6 +215,11 @@ class _Command(msgspec.Struct, frozen=True):
     waypoint: str
     k: float
     a: float
+    v_target: float = 0.0
+    decided_ns: int | None = None
+    valid_until_ns: int | None = None
+    valid_until_wall_ns: int | None = None
+    v_basis: float | None = None  # None: a log from before the execution contract
 
 
 class _Verdict(msgspec.Struct, frozen=True):
@@ -719,6 +246,7 @@ class _Decision(msgspec.Struct, frozen=True):
 
 
 class _State(msgspec.Struct, frozen=True):
+    seq: int
     received_mono_ns: int
     sample: _Sample
     relative: RelativeBox | None = None
@@ -836,6 +364,7 @@ class _Decoded:
     states: list[_State] = field(default_factory=list)
     gaps: list[GapRecord] = field(default_factory=list)
     decision_log_seqs: list[int] = field(default_factory=list)  # the envelope seq of each
+    state_log_seqs: list[int] = field(default_factory=list)  # the envelope seq of each
     plans: list[tuple[int, PlanRecord]] = field(default_factory=list)  # (envelope seq, record)
     seqs: list[int] = field(default_factory=list)
     attachments: list[tuple[str, str, bytes]] = field(default_factory=list)  # (file, name, data)
@@ -869,6 +398,7 @@ def _decode_files(files: Sequence[_FileMeta]) -> _Decoded:
                             elif topic == STATE_TOPIC:
                                 env_s = _DECODE_STATE.decode(data)
                                 out.states.append(env_s.record)
+                                out.state_log_seqs.append(env_s.seq)
                                 seq = env_s.seq
                             elif topic == GAP_TOPIC:
                                 env_g = _DECODE_GAP.decode(data)
@@ -966,11 +496,21 @@ def _chain_report(
             status="unverified", keyed=keyed, key_given=key is not None, reason=str(exc)
         )
     if broken is None:
+        chained = all(end.metadata_chained for end in ends)
+        if not chained:
+            findings.add(
+                "metadata-unchained",
+                first,
+                "metadata not chained: the run has no start record holding the hashes of its "
+                "metadata and attachments (a log from before start records), so its config "
+                "and plan attachment are unverified (the /plan records still vouch for the plan)",
+            )
         return ChainReport(
             status="intact",
             keyed=keyed,
             key_given=key is not None,
             closed=all(end.closed for end in ends),
+            metadata_chained=chained,
         )
     following, consistent, breaks = _after_break(files, broken.file, broken.position, key)
     message = (
@@ -1091,6 +631,118 @@ def _gap_report(files: Sequence[_FileMeta], decoded: _Decoded, findings: _Findin
     )
 
 
+def _run_config(
+    run_meta: Mapping[str, str], findings: _Findings, first: str
+) -> EngineConfig | None:
+    """The engine section of the config the service records in META_RUN (chained by the
+    run's start record when the log has one), as the engine read it: absent keys take
+    their defaults, as the engine's loader gives them."""
+    import json
+
+    text = run_meta.get("config", "")
+    if not text:
+        findings.add(
+            "config",
+            first,
+            "the log's run metadata holds no config: the audit "
+            "cannot know the engine's rules (ages, skew, policy, speed cap)",
+        )
+        return None
+    try:
+        config = json.loads(text)
+        engine = config.get("engine") if isinstance(config, dict) else None
+        return msgspec.convert(engine, EngineConfig)
+    except (ValueError, msgspec.ValidationError, TypeError) as exc:
+        findings.add(
+            "config", first, f"the log's config does not decode as an engine config: {exc}"
+        )
+        return None
+
+
+@dataclass
+class _Context:
+    """What the audit derives for one decision from the log, independently of the
+    engine's record: the replayed current waypoint, the box the logged inputs imply
+    toward it, whether the state was stale, and the last accepted curvature before it."""
+
+    current: str | None = None
+    box: ImpliedBox | None = None
+    stale: bool | None = None
+    last_k: float = 0.0
+    waypoint_known: bool = False
+
+
+def _contexts(
+    decisions: Sequence[_Decision],
+    plans: Sequence[_PlanInForce],
+    currents: Sequence[str | None],
+    config: EngineConfig | None,
+) -> list[_Context]:
+    """One context per decision (see :class:`_Context`), in decision order."""
+    skew_ns = seconds_to_ns(config.max_clock_skew_s) if config else 0
+    actuation_ns = seconds_to_ns(config.actuation_bound_s) if config else 0
+    times: list[int] = []
+    curvatures: list[float] = []
+    last_k = 0.0
+    out: list[_Context] = []
+    for i, d in enumerate(decisions):
+        ctx = _Context(current=currents[i], last_k=last_k)
+        sample = d.state
+        if sample is not None and d.state_received_mono_ns is not None:
+            if config is not None:
+                # The engine's staleness rule (Engine._state_fresh).
+                ctx.stale = (
+                    d.decided_mono_ns - d.state_received_mono_ns > config.max_state_age_s * 1e9
+                    or d.decided_wall_ns - sample.stamp_ns
+                    > (config.max_state_age_s + config.max_clock_skew_s) * 1e9
+                )
+            plan = plans[i].plan
+            if plan is not None and ctx.current is not None:
+                try:
+                    wp = plan.waypoint(ctx.current)
+                except KeyError:
+                    wp = None
+                if wp is not None:
+                    ctx.waypoint_known = True
+                    since = measurement_ns(
+                        stamp_ns=sample.stamp_ns,
+                        stamp_err_ns=sample.stamp_err_ns,
+                        received_mono_ns=d.state_received_mono_ns,
+                        decided_mono_ns=d.decided_mono_ns,
+                        decided_wall_ns=d.decided_wall_ns,
+                        max_clock_skew_ns=skew_ns,
+                    )
+                    kappa = curvature_in_force(times, curvatures, since, len(times), d.params.eps)
+                    ctx.box = implied_box(
+                        wp_east=wp.east,
+                        wp_north=wp.north,
+                        east=sample.east,
+                        north=sample.north,
+                        psi=sample.psi,
+                        v=sample.v,
+                        pos_err=sample.pos_err,
+                        v_err=sample.v_err,
+                        stamp_ns=sample.stamp_ns,
+                        stamp_err_ns=sample.stamp_err_ns,
+                        received_mono_ns=d.state_received_mono_ns,
+                        decided_mono_ns=d.decided_mono_ns,
+                        decided_wall_ns=d.decided_wall_ns,
+                        A=d.params.A,
+                        B=d.params.B,
+                        max_clock_skew_ns=skew_ns,
+                        actuation_bound_ns=actuation_ns,
+                        kappa=kappa,
+                    )
+        out.append(ctx)
+        cmd = d.command
+        if cmd is not None:
+            times.append(d.decided_mono_ns)
+            curvatures.append(abs(cmd.k))
+            if d.outcome == "accepted":
+                last_k = cmd.k
+    return out
+
+
 @dataclass
 class _Reverified:
     report: ReverifyReport
@@ -1098,24 +750,57 @@ class _Reverified:
     ok: BoolArray  # recomputed verdict per monitored row
     unsound: set[int]  # decision indices
     clause_failures: dict[str, int]
+    projected_ok: dict[int, bool]  # decision index -> its projected command passed
 
 
-def _reverify(decisions: Sequence[_Decision], findings: _Findings, file: str) -> _Reverified:
-    """Recompute the controller monitor for every decision the engine checked."""
-    from roverguard.gateway.model import CTRL_MONITOR
-    from roverguard.gateway.monitor import check_ctrl_box
-    from roverguard.schemas.model import ModelParams
+def _reverify(
+    decisions: Sequence[_Decision],
+    contexts: Sequence[_Context],
+    plans: Sequence[_PlanInForce],
+    findings: _Findings,
+    file: str,
+) -> _Reverified:
+    """Recompute the controller monitor (ModelPlex's, audit_kyx) for every decision the
+    engine ran it on, and for every projected fallback.
 
+    Accepted decisions and projected fallbacks must pass on the box the logged inputs
+    imply (audit_box) toward the replayed current waypoint, for the command as sent
+    (k and a after any speed cap): failing is an unsound accept (a bad command for a
+    projection), undecided is reported as such. The logged box must hold the implied
+    one (else the engine under-widened: input-mismatch). Rejected decisions are
+    recomputed on their logged box (for Table II and "rejected-but-admissible")."""
     started = time.perf_counter()
-    monitored: list[int] = []
+    monitor = ctrl_monitor()
+    names = monitor.names
+    must: list[int] = []  # decision indices whose command must pass
+    info: list[int] = []  # monitor-rejected decisions (recomputed on their logged box)
     unverifiable: list[int] = []
+    unsound: set[int] = set()
+    narrow = rebuilt = 0
     for i, d in enumerate(decisions):
         checked = d.relative is not None and d.setpoint is not None
+        ctx = contexts[i]
+        if ctx.box is not None and d.relative is not None:
+            r = d.relative
+            cut = contains((r.x, r.y, r.v, r.dxy, r.dv), ctx.box)
+            if cut:
+                narrow += 1
+                findings.add(
+                    "input-mismatch",
+                    file,
+                    f"decision {d.seq}: the logged relative box {r} is narrower ({cut}) than "
+                    f"the box its logged state, clocks and config imply toward waypoint "
+                    f"{ctx.current!r} (centre x={ctx.box.x!r}, y={ctx.box.y!r}, v={ctx.box.v!r}, "
+                    f"dxy={ctx.box.dxy!r}, dv={ctx.box.dv!r}, age {ctx.box.age_ns} ns, "
+                    f"kappa {ctx.box.kappa!r}): the engine under-widened",
+                    d.seq,
+                )
         if d.outcome == "accepted":
-            (monitored if checked else unverifiable).append(i)
+            (must if checked else unverifiable).append(i)
+        elif d.command is not None and d.command.reason == "projected" and checked:
+            must.append(i)
         elif checked and d.verdict is not None:
-            monitored.append(i)
-    unsound: set[int] = set()
+            info.append(i)
     for i in unverifiable:
         d = decisions[i]
         unsound.add(i)
@@ -1126,78 +811,115 @@ def _reverify(decisions: Sequence[_Decision], findings: _Findings, file: str) ->
             "needs (relative box and setpoint): it cannot have been checked",
             d.seq,
         )
+    monitored = must + info
     n = len(monitored)
     ok = np.zeros(n, dtype=bool)
-    names = tuple(clause.name for clause in CTRL_MONITOR.clauses)
+    is_must = np.zeros(n, dtype=bool)
+    is_must[: len(must)] = True
     clause_failures = dict.fromkeys(names, 0)
-    exact_rows = box_rows = points = mismatches = 0
+    exact_rows = points = mismatches = undecided_total = 0
+    projected_ok: dict[int, bool] = {}
     by_params: dict[_Params, list[int]] = {}
     for j, i in enumerate(monitored):
         by_params.setdefault(decisions[i].params, []).append(j)
     for params, rows in by_params.items():
-        sel = [decisions[monitored[j]] for j in rows]
-        rel = [d.relative for d in sel]
-        sp = [d.setpoint for d in sel]
+        boxes: list[ImpliedBox] = []
+        vl: list[float] = []
+        vh: list[float] = []
+        k: list[float] = []
+        a: list[float] = []
+        for j in rows:
+            i = monitored[j]
+            d, ctx = decisions[i], contexts[i]
+            relative, s, cmd = d.relative, d.setpoint, d.command
+            assert relative is not None and s is not None
+            box = ctx.box if is_must[j] else None
+            limits = _limits(plans[i], ctx.current) if box is not None else None
+            if box is None:
+                box = _logged_box(relative)  # no plan to rebuild it from, or a rejection
+            else:
+                rebuilt += 1
+            boxes.append(box)
+            vl.append(relative.vl if limits is None else limits[0])
+            vh.append(relative.vh if limits is None else limits[1])
+            sent = cmd if cmd is not None and is_must[j] else None
+            k.append(s.k if sent is None else sent.k)
+            a.append(s.a if sent is None else sent.a)
+        x_lo = [b.x_lo for b in boxes]
+        x_hi = [b.x_hi for b in boxes]
+        y_lo = [b.y_lo for b in boxes]
+        y_hi = [b.y_hi for b in boxes]
+        v_lo = [b.v_lo for b in boxes]
+        v_hi = [b.v_hi for b in boxes]
 
         def col(values: list[float]) -> FloatArray:
             return np.fromiter(values, dtype=np.float64, count=len(values))
 
-        x = col([r.x for r in rel if r is not None])
-        y = col([r.y for r in rel if r is not None])
-        v = col([r.v for r in rel if r is not None])
-        dxy = col([r.dxy for r in rel if r is not None])
-        dv = col([r.dv for r in rel if r is not None])
-        lo, hi = relative_bounds(x, y, v, dxy, dv)
-        lo["vl"] = col([r.vl for r in rel if r is not None])
-        lo["vh"] = col([r.vh for r in rel if r is not None])
-        lo["k"] = col([s.k for s in sp if s is not None])
-        lo["a"] = col([s.a for s in sp if s is not None])
+        lo = {
+            "x": col(x_lo),
+            "y": col(y_lo),
+            "v": col(v_lo),
+            "k": col(k),
+            "a": col(a),
+            "vl": col(vl),
+            "vh": col(vh),
+        }
+        hi = {"x": col(x_hi), "y": col(y_hi), "v": col(v_hi)}
         constants = {"A": params.A, "B": params.B, "T": params.T, "eps": params.eps}
-        result = check_ctrl_rows(constants, lo, hi)
+        result = check_rows(monitor, constants, lo, hi)
         exact_rows += result.exact_rows
-        box_rows += result.box_rows
-        points += int(np.count_nonzero((dxy == 0.0) & (dv == 0.0)))
+        points += int(np.count_nonzero((lo["x"] == hi["x"]) & (lo["v"] == hi["v"])))
         row_ok = result.ok
         ok[rows] = row_ok
+        any_fails = np.any(result.fails, axis=0)
         for c, name in enumerate(names):
-            clause_failures[name] += int(np.count_nonzero(~result.clause_ok[c]))
-        recorded = np.fromiter((d.outcome == "accepted" for d in sel), dtype=bool, count=len(sel))
-        model = ModelParams(A=params.A, B=params.B, T=params.T, eps=params.eps)
-        for j in map(int, np.flatnonzero(recorded & ~row_ok)):
-            d = sel[j]
-            failed = [name for c, name in enumerate(names) if not result.clause_ok[c, j]]
-            unsound.add(monitored[rows[j]])
+            clause_failures[name] += int(np.count_nonzero(~result.holds[c]))
+        for local, j in enumerate(rows):
+            i = monitored[j]
+            d = decisions[i]
+            if not is_must[j]:
+                if row_ok[local]:
+                    mismatches += 1
+                    findings.add(
+                        "verdict-mismatch",
+                        file,
+                        f"decision {d.seq}: recorded as rejected by the monitor, but its recorded "
+                        f"inputs pass it (recorded failed: {d.verdict.failed if d.verdict else ()})",
+                        d.seq,
+                    )
+                continue
+            projected = d.outcome != "accepted"
+            if projected:
+                projected_ok[i] = bool(row_ok[local])
+                continue  # judged with the commands
+            if row_ok[local]:
+                continue
+            if not any_fails[local]:
+                undecided_total += 1
+                open_ = [
+                    name
+                    for c, name in enumerate(names)
+                    if not result.holds[c, local] and not result.fails[c, local]
+                ]
+                findings.add(
+                    "undecided",
+                    file,
+                    f"decision {d.seq}: accepted, and the audit's sound evaluation of the "
+                    f"controller monitor can neither show that it holds on the box the logged "
+                    f"inputs imply nor that it fails (undecided: {', '.join(open_)})",
+                    d.seq,
+                )
+                continue
+            failed = [name for c, name in enumerate(names) if result.fails[c, local]]
+            unsound.add(i)
+            cmd = d.command
             findings.add(
                 "unsound-accept",
                 file,
-                f"decision {d.seq}: recorded as accepted, but the controller monitor rejects "
-                f"its recorded inputs (failed: {', '.join(failed)}; k={d.setpoint.k if d.setpoint else None}, "
-                f"a={d.setpoint.a if d.setpoint else None}, relative={d.relative})",
-                d.seq,
-            )
-        for j in map(int, np.flatnonzero(~recorded & row_ok)):
-            d = sel[j]
-            r, s = d.relative, d.setpoint
-            assert r is not None and s is not None
-            if r.dxy > 0.0 or r.dv > 0.0:
-                # Our filter may be tighter than the engine's: confirm with its evaluator.
-                boxes = {
-                    "x": (float(lo["x"][j]), float(hi["x"][j])),
-                    "y": (float(lo["y"][j]), float(hi["y"][j])),
-                    "v": (float(lo["v"][j]), float(hi["v"][j])),
-                    "k": (s.k, s.k),
-                    "a": (s.a, s.a),
-                    "vl": (r.vl, r.vl),
-                    "vh": (r.vh, r.vh),
-                }
-                if not check_ctrl_box(model, boxes).ok:
-                    continue
-            mismatches += 1
-            findings.add(
-                "verdict-mismatch",
-                file,
-                f"decision {d.seq}: recorded as rejected by the monitor, but its recorded "
-                f"inputs pass it (recorded failed: {d.verdict.failed if d.verdict else ()})",
+                f"decision {d.seq}: recorded as accepted, but the controller monitor "
+                f"(KeYmaera X's) rejects the command as sent (k={cmd.k if cmd else None}, "
+                f"a={cmd.a if cmd else None}) on the box its logged inputs imply "
+                f"(failed: {', '.join(failed)}; logged relative={d.relative})",
                 d.seq,
             )
     report = ReverifyReport(
@@ -1205,263 +927,321 @@ def _reverify(decisions: Sequence[_Decision], findings: _Findings, file: str) ->
         points=points,
         boxes=n - points,
         exact_rows=exact_rows,
-        box_rows_rechecked=box_rows,
+        box_rows_rechecked=0,
         unsound_accepts=len(unsound),
         unverifiable_accepts=len(unverifiable),
         rejected_but_admissible=mismatches,
         verify_s=time.perf_counter() - started,
+        undecided=undecided_total,
+        rebuilt=rebuilt,
+        narrow_boxes=narrow,
+        monitor_sha256=monitor.sha256,
     )
-    return _Reverified(report, monitored, ok, unsound, clause_failures)
+    return _Reverified(report, monitored, ok, unsound, clause_failures, projected_ok)
 
 
-def _engine_config(run_meta: Mapping[str, str]) -> dict[str, Any]:
-    """The engine section of the config the service records in META_RUN, if any."""
-    import json
-
+def _limits(in_force: _PlanInForce, waypoint: str | None) -> tuple[float, float] | None:
+    """[vl, vh] of a waypoint of the plan in force (None if unknown)."""
+    if in_force.plan is None or waypoint is None:
+        return None
     try:
-        config = json.loads(run_meta.get("config", ""))
-    except ValueError:
-        return {}
-    engine = config.get("engine") if isinstance(config, dict) else None
-    return engine if isinstance(engine, dict) else {}
-
-
-def _relative_box(plan: Any, sample: _Sample, waypoint_id: str) -> RelativeBox | None:
-    """The relative box the engine builds for a fallback without a monitored setpoint:
-    the engine's own ``relative_box`` (frame transform plus its error bound)."""
-    from roverguard.gateway.engine import relative_box
-
-    try:
-        return relative_box(plan, sample, waypoint_id)
+        wp = in_force.plan.waypoint(waypoint)
     except KeyError:
         return None
-
-
-def _decision_box(
-    plan: Any, d: _Decision, waypoint_id: str, history: Sequence[tuple[int, float]]
-) -> RelativeBox | None:
-    """The box the engine checks a decision on: the state's relative box, aged for the
-    motion since it was measured (gateway/engine.py ``aged_box``; ``history``: the
-    (decided_mono_ns, |k|) of the decisions before this one)."""
-    from roverguard.gateway.engine import aged_box, curvature_bound, state_age_ns
-    from roverguard.schemas.model import ModelParams
-
-    if d.state is None or d.state_received_mono_ns is None:
-        return None
-    base = _relative_box(plan, d.state, waypoint_id)
-    if base is None:
-        return None
-    age_ns = state_age_ns(
-        d.decided_mono_ns, d.decided_wall_ns, d.state_received_mono_ns, d.state.stamp_ns
-    )
-    kappa = curvature_bound(history, d.decided_mono_ns - age_ns, d.params.eps)
-    p = d.params
-    params = ModelParams(A=p.A, B=p.B, T=p.T, eps=p.eps)
-    return aged_box(base, params, age_ns / 1e9, kappa)
-
-
-def _check_setpoint_inputs(
-    d: _Decision,
-    waypoint: str,
-    in_force: _PlanInForce,
-    history: Sequence[tuple[int, float]],
-    findings: _Findings,
-    file: str,
-) -> None:
-    """A checked setpoint's monitor inputs are the engine's own for the recorded state:
-    the waypoint it names is the current one or a successor in the plan in force, and the
-    recorded relative box is the one the engine builds from the state, aged for the time
-    since its measurement at the curvatures in force since (bit for bit: the same code on
-    the same floats). Re-verifying the verdict on the recorded box alone would trust the
-    gateway's frame transform and its age bound; this does not. Without the plan (see the
-    "plan" findings) there is nothing to recompute against."""
-    plan = in_force.plan
-    if plan is None:
-        return
-    allowed = (d.current_waypoint, *_successors(plan, d.current_waypoint))
-    if waypoint not in allowed:
-        findings.add(
-            "input-mismatch",
-            file,
-            f"decision {d.seq}: checked a setpoint for waypoint {waypoint!r}, which is "
-            f"neither the current one {d.current_waypoint!r} nor a successor in plan "
-            f"{plan.name!r}",
-            d.seq,
-        )
-        return
-    if d.state is None or d.relative is None:
-        findings.add(
-            "input-mismatch",
-            file,
-            f"decision {d.seq}: checked without a recorded state and relative box",
-            d.seq,
-        )
-        return
-    expected = _decision_box(plan, d, waypoint, history)
-    if expected != d.relative:
-        findings.add(
-            "input-mismatch",
-            file,
-            f"decision {d.seq}: the monitor was run on the relative box {d.relative}, but "
-            f"the recorded state, its age and waypoint {waypoint!r} give {expected}",
-            d.seq,
-        )
-
-
-def _successors(plan: Any, waypoint_id: str) -> tuple[str, ...]:
-    try:
-        successors: tuple[str, ...] = plan.successors(waypoint_id)
-    except KeyError:
-        return ()
-    return successors
+    return (wp.vl, wp.vh)
 
 
 def _check_commands(
     decisions: Sequence[_Decision],
+    contexts: Sequence[_Context],
     plans: Sequence[_PlanInForce],
-    engine_config: Mapping[str, Any],
+    config: EngineConfig | None,
+    projected_ok: Mapping[int, bool],
     findings: _Findings,
     file: str,
 ) -> tuple[CommandReport, set[int]]:
-    """Every command is the accepted setpoint or the fallback of MODEL.md "Fallback".
-
-    ``plans[i]``: the plan in force for ``decisions[i]``. A fallback decided without a
-    monitored setpoint needs it (the engine builds the relative box from the state and
-    the plan's waypoint); without it the command cannot be recomputed: an
-    "unchecked-command" finding, which fails the audit (the command went out all the
-    same: ``Gateway._emit`` sends every command before it is logged)."""
-    from roverguard.gateway.engine import v_box, xy_boxes
-    from roverguard.gateway.model import fallback_acceleration, steering_curvature
-    from roverguard.gateway.monitor import check_annulus_box, check_ctrl_box
-    from roverguard.schemas.model import ModelParams
-
-    max_state_age = engine_config.get("max_state_age_s")
-    max_skew = engine_config.get("max_clock_skew_s")
-    last_k = 0.0
+    """Every field an actuator reads (audit_commands' rules) against the accepted
+    setpoint or the fallback the model prescribes at that time, each derived by the
+    audit from the logged inputs. A fallback whose box cannot be rebuilt (no usable
+    plan) went out all the same: "unchecked-command", which fails too."""
+    cap = config.speed_cap_mps if config is not None else 0.0
+    policy = config.fallback_policy if config is not None else None
+    commands = [d.command for d in decisions if d.command is not None]
+    # The engine fills v_basis (the execution contract) unless it predates it.
+    contract = any(c.v_basis is not None and c.v_basis > 0.0 for c in commands)
+    if not contract and commands:
+        findings.add(
+            "contract",
+            file,
+            "every command has v_basis = 0: the engine that wrote this log predates the "
+            "execution contract (a speed profile from v_basis); v_target is checked against "
+            "the box's speeds instead",
+        )
     accepted_checked = fallback_checked = unchecked = 0
     by_reason: dict[str, int] = {}
+    by_field: dict[str, int] = {}
     unchecked_by_cause: dict[str, int] = {}
     bad: set[int] = set()
-    accel_cache: dict[tuple[float, float, float], float] = {}
+    steer_rows: list[tuple[int, _Params, ImpliedBox, float]] = []
 
-    def mismatch(i: int, d: _Decision, why: str) -> None:
+    def mismatch(i: int, d: _Decision, field_name: str, why: str) -> None:
         bad.add(i)
-        findings.add("command-mismatch", file, f"decision {d.seq}: {why}", d.seq)
+        by_field[field_name] = by_field.get(field_name, 0) + 1
+        findings.add("command-mismatch", file, f"decision {d.seq}: {field_name}: {why}", d.seq)
 
-    history: list[tuple[int, float]] = []  # (decided_mono_ns, |k|) of the decisions so far
     for i, d in enumerate(decisions):
-        if i > 0:
-            previous = decisions[i - 1].command
-            if previous is not None:
-                history.append((decisions[i - 1].decided_mono_ns, abs(previous.k)))
-        cmd = d.command
+        cmd, ctx, p = d.command, contexts[i], d.params
         if cmd is None:
-            mismatch(i, d, "no command was recorded for this decision")
+            mismatch(i, d, "command", "no command was recorded for this decision")
             continue
-        if d.setpoint is not None and d.relative is not None:
-            _check_setpoint_inputs(d, d.setpoint.waypoint, plans[i], history, findings, file)
-        if d.outcome == "accepted":
-            accepted_checked += 1
-            s = d.setpoint
-            if s is None or cmd.source != "accepted" or (cmd.k, cmd.a) != (s.k, s.a):
-                mismatch(
-                    i,
-                    d,
-                    f"accepted setpoint k={s.k if s else None}, a={s.a if s else None} but the "
-                    f"command sent was {cmd.source} k={cmd.k}, a={cmd.a}",
-                )
-            if s is not None:
-                last_k = s.k
-                if d.relative is None:
-                    findings.add(
-                        "input-mismatch",
-                        file,
-                        f"decision {d.seq}: accepted without a recorded relative box",
-                        d.seq,
-                    )
-            continue
-        by_reason[cmd.reason] = by_reason.get(cmd.reason, 0) + 1
-        p = d.params
-        candidates: list[tuple[str, float, float]] = []
-        if d.state is None:
-            candidates.append(("brake-blind", 0.0, -p.B))
-        else:
-            stale: bool | None = None
-            if (
-                isinstance(max_state_age, int | float)
-                and isinstance(max_skew, int | float)
-                and d.state_received_mono_ns is not None
-            ):
-                # The engine's rule (Engine._state_fresh): received too long ago, or
-                # measured (by its own stamp) longer ago than that plus the skew bound.
-                stale = (
-                    d.decided_mono_ns - d.state_received_mono_ns > max_state_age * 1e9
-                    or d.decided_wall_ns - d.state.stamp_ns > (max_state_age + max_skew) * 1e9
-                )
-            if stale is not False:
-                candidates.append(("brake-stale", last_k, -p.B))
-            if stale is not True:
-                relative = d.relative if d.relative is not None and d.setpoint is not None else None
-                in_force = plans[i]
-                cause, why = in_force.cause, in_force.why
-                if relative is None and in_force.plan is not None:
-                    relative = _decision_box(in_force.plan, d, d.current_waypoint, history)
-                    cause = "unknown-waypoint"
-                    why = (
-                        f"waypoint {d.current_waypoint!r} is not in the plan in force "
-                        f"({in_force.plan.name!r})"
-                    )
-                if relative is None:
-                    if cmd.source == "fallback" and any(
-                        (k, a) == (cmd.k, cmd.a) for _, k, a in candidates
-                    ):
-                        fallback_checked += 1  # brake-stale, which needs no plan
-                        continue
-                    unchecked += 1
-                    unchecked_by_cause[cause] = unchecked_by_cause.get(cause, 0) + 1
-                    findings.add(
-                        "unchecked-command",
-                        file,
-                        f"decision {d.seq}: the {cmd.source} {cmd.reason} command "
-                        f"(k={cmd.k!r}, a={cmd.a!r}) went out, but the fallback the model "
-                        f"defines cannot be recomputed to check it: {why}",
-                        d.seq,
-                    )
-                    continue
-                v_high = relative.v + relative.dv
-                cache_key = (v_high, p.B, p.T)
-                a = accel_cache.get(cache_key)
-                if a is None:
-                    a = accel_cache[cache_key] = fallback_acceleration(v_high, p.B, p.T)
-                k_star = steering_curvature(relative.x, relative.y)
-                x_box, y_box = xy_boxes(relative)
-                if relative.x > 0 and check_annulus_box(p.eps, x_box, y_box, k_star).ok:
-                    candidates.append(("brake-steer", k_star, a))
-                else:
-                    candidates.append(("brake-hold", last_k, a))
-                s = d.setpoint
-                if cmd.reason == "projected" and s is not None and cmd.k == s.k:
-                    model = ModelParams(A=p.A, B=p.B, T=p.T, eps=p.eps)
-                    boxes = {
-                        "x": x_box,
-                        "y": y_box,
-                        "v": v_box(relative),
-                        "k": (cmd.k, cmd.k),
-                        "a": (cmd.a, cmd.a),
-                        "vl": (relative.vl, relative.vl),
-                        "vh": (relative.vh, relative.vh),
-                    }
-                    if check_ctrl_box(model, boxes).ok:
-                        candidates.append(("projected", cmd.k, cmd.a))
-        fallback_checked += 1
-        if cmd.source != "fallback" or not any((k, a) == (cmd.k, cmd.a) for _, k, a in candidates):
-            expected = "; ".join(f"{name} k={k!r}, a={a!r}" for name, k, a in candidates)
+        t_ns = round(Fraction(p.T) * 1_000_000_000)
+        # -- every command: its clock, validity and waypoint
+        if cmd.decided_ns is not None and cmd.decided_ns != d.decided_mono_ns:
+            mismatch(
+                i, d, "decided_ns", f"{cmd.decided_ns}, the decision was at {d.decided_mono_ns}"
+            )
+        if cmd.valid_until_ns is not None and not (
+            d.decided_mono_ns < cmd.valid_until_ns <= d.decided_mono_ns + t_ns
+        ):
             mismatch(
                 i,
                 d,
-                f"rejected, and the command sent ({cmd.source} {cmd.reason} k={cmd.k!r}, "
-                f"a={cmd.a!r}) is not the fallback the model defines ({expected})",
+                "valid_until_ns",
+                f"{cmd.valid_until_ns} is not within T = {t_ns} ns after the decision "
+                f"({d.decided_mono_ns}): the actuator would use it past the next decision due",
             )
+        if cmd.valid_until_wall_ns is not None and not (
+            d.decided_wall_ns < cmd.valid_until_wall_ns <= d.decided_wall_ns + t_ns
+        ):
+            mismatch(
+                i,
+                d,
+                "valid_until_wall_ns",
+                f"{cmd.valid_until_wall_ns} is not within T = {t_ns} ns after the decision "
+                f"({d.decided_wall_ns})",
+            )
+        if ctx.current is not None and cmd.waypoint != ctx.current:
+            findings.add(
+                "progress",
+                file,
+                f"decision {d.seq}: the command heads for waypoint {cmd.waypoint!r}, but the "
+                f"plan's current waypoint (replayed from the logged states) is {ctx.current!r}",
+                d.seq,
+            )
+            bad.add(i)
+            by_field["waypoint"] = by_field.get("waypoint", 0) + 1
+        logged = d.relative if d.setpoint is not None else None
+        box = ctx.box
+        if box is None and logged is not None:
+            # No plan to rebuild it from: the box the engine checked, as logged.
+            box = _logged_box(logged)
+        v_basis = cmd.v_basis if cmd.v_basis is not None else 0.0
+        # -- v_target: the profile's end
+        if contract and not close(cmd.v_target, profile_end(v_basis, cmd.a, p.T)):
+            mismatch(
+                i,
+                d,
+                "v_target",
+                f"{cmd.v_target!r}, but the profile from v_basis {v_basis!r} at a {cmd.a!r} "
+                f"ends at {profile_end(v_basis, cmd.a, p.T)!r} after T",
+            )
+        elif not contract:
+            speeds = box if box is not None else None
+            if speeds is not None and not (
+                profile_end(speeds.v_lo, cmd.a, p.T) - 1e-9
+                <= cmd.v_target
+                <= profile_end(speeds.v_hi, cmd.a, p.T) + 1e-9
+            ):
+                mismatch(
+                    i,
+                    d,
+                    "v_target",
+                    f"{cmd.v_target!r} is not max(0, v + a T) for any speed v in "
+                    f"[{speeds.v_lo!r}, {speeds.v_hi!r}] the logged inputs allow",
+                )
+
+        if d.outcome == "accepted":
+            accepted_checked += 1
+            s = d.setpoint
+            if s is None or cmd.source != "accepted":
+                mismatch(i, d, "source", f"accepted, but the command sent was {cmd.source}")
+                continue
+            if cmd.k != s.k:
+                mismatch(i, d, "k", f"{cmd.k!r}, the accepted setpoint's k is {s.k!r}")
+            if cmd.a != s.a and not (
+                capped(s.a, v_basis, cap, p.T)
+                and -p.B <= cmd.a < s.a
+                and close(v_basis + cmd.a * p.T, cap, 64)
+            ):
+                mismatch(
+                    i,
+                    d,
+                    "a",
+                    f"{cmd.a!r}, the accepted setpoint's a is {s.a!r}"
+                    + (f" (speed cap {cap} m/s)" if cap > 0.0 else ""),
+                )
+            if (
+                contract
+                and box is not None
+                and not (
+                    box.v_lo - 1e-12 * (1 + box.v_lo)
+                    <= v_basis
+                    <= box.v_hi + 1e-12 * (1 + box.v_hi)
+                )
+            ):
+                mismatch(
+                    i,
+                    d,
+                    "v_basis",
+                    f"{v_basis!r} is not a speed of the box the monitor accepted "
+                    f"([{box.v_lo!r}, {box.v_hi!r}])",
+                )
+            continue
+
+        by_reason[cmd.reason] = by_reason.get(cmd.reason, 0) + 1
+        fallback_checked += 1
+        if cmd.source != "fallback":
+            mismatch(i, d, "source", f"rejected, but the command sent was {cmd.source}")
+            continue
+        reason = cmd.reason
+        if d.state is None:
+            if (reason, cmd.k, cmd.a) != ("brake-blind", 0.0, -p.B) or v_basis != 0.0:
+                mismatch(
+                    i,
+                    d,
+                    "fallback",
+                    f"no state: the fallback is brake-blind k=0, a={-p.B!r}, v_basis=0; sent "
+                    f"{reason} k={cmd.k!r}, a={cmd.a!r}, v_basis={v_basis!r}",
+                )
+            continue
+        if box is None:
+            in_force = plans[i]
+            cause = in_force.cause or "unknown-waypoint"
+            why = in_force.why or f"waypoint {ctx.current!r} is not in the plan in force"
+            if reason == "brake-stale" and cmd.a == -p.B and cmd.k == ctx.last_k:
+                continue  # needs no plan: a = -B with the last accepted k
+            unchecked += 1
+            unchecked_by_cause[cause] = unchecked_by_cause.get(cause, 0) + 1
+            findings.add(
+                "unchecked-command",
+                file,
+                f"decision {d.seq}: the {cmd.source} {reason} command (k={cmd.k!r}, "
+                f"a={cmd.a!r}) went out, but the fallback the model defines cannot be "
+                f"recomputed to check it: {why}",
+                d.seq,
+            )
+            continue
+        # The highest speed the rover may have: the implied box's, or the logged box's
+        # when the engine checked a wider one.
+        v_top = box.v_hi
+        if logged is not None:
+            v_top = max(v_top, math.nextafter(logged.v + logged.dv, math.inf))
+        tol = 1e-12 * (1.0 + box.v_hi)
+        if contract and not (box.v_hi - tol <= v_basis <= v_top + tol):
+            mismatch(
+                i,
+                d,
+                "v_basis",
+                f"{v_basis!r}: a fallback's profile starts at the highest speed the rover "
+                f"may have, {box.v_hi!r} by the logged inputs"
+                + (f" ({v_top!r} by the box the engine checked)" if v_top != box.v_hi else ""),
+            )
+        basis = (
+            v_basis
+            if contract
+            else (logged.v + logged.dv if logged is not None else box.v + box.dv)
+        )
+        if reason == "brake-stale" or ctx.stale is True:
+            if reason != "brake-stale" or ctx.stale is False:
+                mismatch(
+                    i,
+                    d,
+                    "fallback",
+                    f"{reason}, but the state was {'stale' if ctx.stale else 'fresh'} by the "
+                    "engine's rule (received or measured longer ago than max_state_age_s)",
+                )
+            elif cmd.a != -p.B or cmd.k != ctx.last_k:
+                mismatch(
+                    i,
+                    d,
+                    "fallback",
+                    f"brake-stale is a = {-p.B!r} with the last accepted k {ctx.last_k!r}; "
+                    f"sent k={cmd.k!r}, a={cmd.a!r}",
+                )
+            continue
+        if reason == "projected":
+            s = d.setpoint
+            if policy != "project":
+                mismatch(i, d, "fallback", f"projected, but the chained policy is {policy!r}")
+            elif s is None or cmd.k != s.k:
+                mismatch(i, d, "k", "a projection keeps the setpoint's k")
+            elif not projected_ok.get(i, False):
+                mismatch(
+                    i,
+                    d,
+                    "a",
+                    f"projected a={cmd.a!r} does not pass the controller monitor on the box "
+                    "the logged inputs imply",
+                )
+            continue
+        expected_a = fallback_acceleration(basis, p.B, p.T)
+        # Within a few ulps: the engine's highest speed is the same real bound, rounded
+        # in its own order (the age in seconds, the sum v + dv).
+        if not (-p.B <= cmd.a <= 0.0 and close(cmd.a, expected_a)):
+            mismatch(
+                i,
+                d,
+                "a",
+                f"{reason} a={cmd.a!r}, the model's fallback for the highest speed "
+                f"{basis!r} is max(-B, -v/T) = {expected_a!r}",
+            )
+        if reason == "brake-hold":
+            if cmd.k != ctx.last_k:
+                mismatch(
+                    i, d, "k", f"brake-hold k={cmd.k!r}, the last accepted k is {ctx.last_k!r}"
+                )
+        elif reason == "brake-steer":
+            k_stars = {steering_curvature(box.x, box.y)}
+            if logged is not None:
+                k_stars.add(steering_curvature(logged.x, logged.y))
+            if cmd.k not in k_stars or box.x <= 0.0:
+                mismatch(
+                    i,
+                    d,
+                    "k",
+                    f"brake-steer k={cmd.k!r} is not the arc through the waypoint "
+                    f"k* = 2y/(x^2+y^2) = {sorted(k_stars)} (x = {box.x!r})",
+                )
+            else:
+                steer_rows.append((i, p, box, cmd.k))
+        else:
+            mismatch(i, d, "fallback", f"unknown fallback reason {reason!r}")
+    # Steering must keep Ann on the whole box (MODEL.md "Fallback"), by the audit's own
+    # monitor: all such rows at once.
+    groups: dict[_Params, list[tuple[int, ImpliedBox, float]]] = {}
+    for i, p, box, k in steer_rows:
+        groups.setdefault(p, []).append((i, box, k))
+    for p, items in groups.items():
+        lo = {
+            "x": np.array([b.x_lo for _, b, _ in items]),
+            "y": np.array([b.y_lo for _, b, _ in items]),
+            "k": np.array([k for _, _, k in items]),
+        }
+        hi = {
+            "x": np.array([b.x_hi for _, b, _ in items]),
+            "y": np.array([b.y_hi for _, b, _ in items]),
+        }
+        constants = {"A": p.A, "B": p.B, "T": p.T, "eps": p.eps}
+        result = check_rows(ctrl_monitor(), constants, lo, hi, clauses=("Ann",))
+        for (i, _, k), holds in zip(items, result.ok, strict=True):
+            if not holds:
+                mismatch(
+                    i,
+                    decisions[i],
+                    "k",
+                    f"brake-steer k={k!r} does not keep Ann on the box the logged inputs "
+                    "imply: the fallback must hold the last accepted k instead",
+                )
     report = CommandReport(
         accepted_checked=accepted_checked,
         fallback_checked=fallback_checked,
@@ -1469,8 +1249,48 @@ def _check_commands(
         unchecked=unchecked,
         unchecked_by_cause=unchecked_by_cause,
         by_reason=by_reason,
+        by_field=by_field,
     )
     return report, bad
+
+
+def _logged_box(r: RelativeBox) -> ImpliedBox:
+    """A logged relative box in the shape of an implied one (bounds one ulp outward)."""
+    return ImpliedBox(
+        x=r.x,
+        y=r.y,
+        v=r.v,
+        dxy=r.dxy,
+        dv=r.dv,
+        x_lo=math.nextafter(r.x - r.dxy, -math.inf),
+        x_hi=math.nextafter(r.x + r.dxy, math.inf),
+        y_lo=math.nextafter(r.y - r.dxy, -math.inf),
+        y_hi=math.nextafter(r.y + r.dxy, math.inf),
+        v_lo=max(0.0, math.nextafter(r.v - r.dv, -math.inf)) if r.dv > 0.0 else r.v,
+        v_hi=math.nextafter(r.v + r.dv, math.inf) if r.dv > 0.0 else r.v,
+        age_ns=round(r.age_s * 1e9),
+        kappa=r.kappa,
+    )
+
+
+def _check_params(
+    decisions: Sequence[_Decision], config: EngineConfig | None, findings: _Findings, file: str
+) -> None:
+    """Every decision was made with the config's parameters (A, B, T, eps)."""
+    if config is None:
+        return
+    expected = _Params(
+        A=config.params.A, B=config.params.B, T=config.params.T, eps=config.params.eps
+    )
+    for d in decisions:
+        if d.params != expected:
+            findings.add(
+                "config",
+                file,
+                f"decision {d.seq}: decided with params {d.params}, the run's config says "
+                f"{expected}",
+                d.seq,
+            )
 
 
 def _timing(
@@ -1781,6 +1601,25 @@ def _report_unavailable(
         )
 
 
+def _replay_progress(
+    decoded: _Decoded,
+    decisions: Sequence[_Decision],
+    log_seqs: Sequence[int],
+    in_force: Sequence[_PlanInForce],
+) -> Any:
+    """Plan progress replayed over the run's records in log (envelope seq) order."""
+    events: list[tuple[int, EventKind, Any]] = [
+        (entry.from_seq, "plan", entry.plan) for entry in in_force if entry.from_seq >= 0
+    ]
+    events.extend(
+        (seq, "state", s) for seq, s in zip(decoded.state_log_seqs, decoded.states, strict=True)
+    )
+    events.extend((seq, "decision", d) for seq, d in zip(log_seqs, decisions, strict=True))
+    events.sort(key=lambda event: (event[0], event[1] != "plan"))
+    ordered: list[tuple[EventKind, Any]] = [(kind, value) for _, kind, value in events]
+    return replay(ordered, lambda d: d.params.eps)
+
+
 def audit_run(
     files: Sequence[_FileMeta],
     key: bytes | None = None,
@@ -1811,13 +1650,20 @@ def audit_run(
     log_seqs = [decoded.decision_log_seqs[i] for i in order]
     chain = _chain_report(files, key, findings)
     gaps = _gap_report(files, decoded, findings)
-    reverified = _reverify(decisions, findings, first)
-    reverify = msgspec.structs.replace(reverified.report, decode_s=decode_s)
+    config = _run_config(files[0].run_meta, findings, first)
+    _check_params(decisions, config, findings, first)
     in_force = _resolve_plans(decoded, findings, first)
     plans = _plans_of(in_force, log_seqs)
     _report_unavailable(in_force, plans, decisions, findings, first)
-    engine_config = _engine_config(files[0].run_meta)
-    commands, bad_commands = _check_commands(decisions, plans, engine_config, findings, first)
+    progress = _replay_progress(decoded, decisions, log_seqs, in_force)
+    for departure in progress.departures:
+        findings.add("progress", first, departure.message)
+    contexts = _contexts(decisions, plans, progress.current, config)
+    reverified = _reverify(decisions, contexts, plans, findings, first)
+    reverify = msgspec.structs.replace(reverified.report, decode_s=decode_s)
+    commands, bad_commands = _check_commands(
+        decisions, contexts, plans, config, reverified.projected_ok, findings, first
+    )
     timing, fallback_time = _timing(decisions, findings, first)
 
     states = decoded.states
@@ -1838,11 +1684,7 @@ def audit_run(
             clause_failures={k: v for k, v in reverified.clause_failures.items() if v},
         )
     )
-    vehicle = (
-        decisions[0].vehicle
-        if decisions
-        else str(_engine_config(files[0].run_meta).get("vehicle", "?"))
-    )
+    vehicle = decisions[0].vehicle if decisions else (config.vehicle if config else "?")
     failing = set(FAILING_KINDS) | (set(STRICT_KINDS) if strict else set())
     ok = not any(kind in failing for kind in findings.totals)
     plot_name: str | None = None
@@ -1882,6 +1724,7 @@ def audit_run(
         commands=commands,
         timing=timing,
         stats=stats,
+        progress_departures=len(progress.departures),
         findings=findings.items,
         findings_total=findings.totals,
         plot=plot_name,

@@ -46,6 +46,11 @@ FindingKind = Literal[
     "clock",  # a clock went backwards, or wall and monotonic time disagree
     "plan",  # a plan attachment differs from its /plan record (sha256), or does not parse
     "plan-unavailable",  # a plan swapped in at run time is not in the log (only its hash)
+    "undecided",  # the audit's sound evaluator could not decide an accepted command
+    "progress",  # plan progress departs from the replay of the logged states
+    "config",  # a record's params are not the (chained) config's, or the config is unusable
+    "metadata-unchained",  # the log has no start record: its metadata is not chained
+    "contract",  # the log predates the execution contract (commands without v_basis)
 ]
 
 FAILING_KINDS: frozenset[str] = frozenset(
@@ -60,13 +65,16 @@ FAILING_KINDS: frozenset[str] = frozenset(
         "input-mismatch",
         "unchecked-command",
         "plan",
+        "undecided",
+        "progress",
+        "config",
     }
 )
 """Findings that make ``roverguard audit`` exit non-zero. ``unchecked-command`` is
 among them: the command was sent to the actuators, and nothing checked it.
 ``plan-unavailable`` is not: it only explains the unchecked commands it causes (a run
 whose fallbacks all had a monitored setpoint needs no plan)."""
-STRICT_KINDS: frozenset[str] = frozenset({"T-breach"})
+STRICT_KINDS: frozenset[str] = frozenset({"T-breach", "metadata-unchained"})
 """Findings that also make it exit non-zero with ``--strict``."""
 
 
@@ -113,6 +121,10 @@ class ChainReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_on
     """The run's end record is its last record and the run is whole (it closed); False:
     the gateway crashed or was killed, or the log was cut at either end (the chain cannot
     tell which); None: the chain was not verified."""
+    metadata_chained: bool | None = None
+    """The run's start record holds the hashes of its metadata (the config) and
+    attachments (the plan), and every file matches them; False: a log from before start
+    records (its config and plan are unverified); None: the chain was not verified."""
 
 
 class GapReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
@@ -140,6 +152,10 @@ class ReverifyReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw
     rejected_but_admissible: Count = 0
     decode_s: float = 0.0
     verify_s: float = 0.0
+    undecided: Count = 0  # accepted commands the sound evaluator could not decide
+    rebuilt: Count = 0  # rows checked on the box the audit rebuilt from the logged inputs
+    narrow_boxes: Count = 0  # logged boxes narrower than the logged inputs imply
+    monitor_sha256: str = ""  # of the ModelPlex controller monitor the audit evaluates
 
 
 class CommandReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
@@ -150,6 +166,8 @@ class CommandReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
     mismatches: Count = 0
     unchecked: Count = 0  # fallbacks sent that could not be recomputed: they fail the audit
     by_reason: dict[str, int] = msgspec.field(default_factory=dict)
+    # fields found wrong, by field name (k, a, v_basis, v_target, valid_until, waypoint...)
+    by_field: dict[str, int] = msgspec.field(default_factory=dict)
     # why they could not be: "no-plan-record", "plan-missing" (not attached),
     # "plan-altered" (sha256 differs), "plan-unusable" (does not parse or is not the plan
     # recorded), "plan-swapped" (swapped in at run time, content not logged),
@@ -207,6 +225,7 @@ class RunReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only
     commands: CommandReport
     timing: TimingReport
     stats: Stats
+    progress_departures: Count = 0  # states where the engine's progress is not the replay's
     findings: list[Finding] = msgspec.field(default_factory=list)
     findings_total: dict[str, int] = msgspec.field(default_factory=dict)
     plot: str | None = None

@@ -23,14 +23,14 @@ from roverguard.gateway.audit import (
     audit,
     audit_command,
     check_ctrl_rows,
-    compile_box_numpy,
+    compile_rows,
     relative_bounds,
 )
 from roverguard.gateway.cli import app
 from roverguard.gateway.decision_log import DecisionLogWriter, open_log, verify_chain
 from roverguard.gateway.engine import Clock, Engine
 from roverguard.gateway.frames import relative_waypoint
-from roverguard.gateway.model import ANNULUS, CTRL_MONITOR, steering_curvature
+from roverguard.gateway.model import CTRL_MONITOR, steering_curvature
 from roverguard.gateway.monitor import CTRL, check_batch, check_ctrl_box
 from roverguard.gateway.plan import load_plan, plan_from_bytes
 from roverguard.gateway.runtime import DECISION_TOPIC, PLAN_TOPIC, Gateway, register_log_topics
@@ -48,6 +48,10 @@ PLAN = ROOT / "sim" / "worlds" / "rect.toml"
 PLAN_JSON = json.dumps(tomllib.loads(PLAN.read_text())).encode()
 PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 MS = 1_000_000
+# No clock-skew bound and no actuation bound: the state age is the same by the engine
+# contract's rule (which adds both) and by the rule before it, so these logs audit clean
+# with the engine on either side of that change. Tests of the bounds set them.
+CONTRACT_NEUTRAL = {"max_clock_skew_s": 0.0, "actuation_bound_s": 0.0}
 WALL0 = 1_800_000_000 * 10**9
 MONO0 = 5_000 * MS
 
@@ -84,7 +88,7 @@ def simulate(
     carries that JSON as an attachment)."""
     directory.mkdir(parents=True, exist_ok=True)
     plan = load_plan(PLAN)
-    config = EngineConfig(vehicle=vehicle, params=PARAMS)
+    config = EngineConfig(vehicle=vehicle, params=PARAMS, **CONTRACT_NEUTRAL)  # type: ignore[arg-type]
     engine = Engine(config, plan)
     attachments = [(PLAN.name, PLAN.read_bytes())]
     if attach_swapped:
@@ -228,7 +232,11 @@ def _random_boxes(
     return lo, hi
 
 
-def test_fast_filter_equals_check_batch_on_points() -> None:
+def test_modelplex_monitor_agrees_with_the_engines_on_points() -> None:
+    """Two independent sources of the controller monitor, clause by clause: the audit's
+    (KeYmaera X's ModelPlex output, its own parser and evaluators) and the engine's
+    (model.py's transcription of MODEL.md), on random points and on points exactly on
+    Go.range, Go.brake, Ann's curvature bound and the limits."""
     rng = np.random.default_rng(3)
     n = 20_000
     cols = {
@@ -240,71 +248,110 @@ def test_fast_filter_equals_check_batch_on_points() -> None:
         "vl": rng.uniform(0.0, 8.0, n),
         "vh": rng.uniform(0.0, 20.0, n),
     }
-    # boundary cases: exactly on Go.range, Go.brake, Ann.curvature and the limits
+    on_annulus = rng.random(n) < 0.5
+    cols["y"] = np.where(
+        on_annulus, cols["k"] * cols["x"] ** 2 / 2 + rng.uniform(-1, 1, n), cols["y"]
+    )
     cols["a"][:500] = -1.5
     cols["a"][500:1000] = -cols["v"][500:1000] / 0.1
     cols["k"][1000:1500] = 1.0
     cols["vh"][1500:2000] = cols["vl"][1500:2000] + 0.35
     cols["v"][2000:2500] = cols["vh"][2000:2500]
+    cols["vl"][2500:3000] = 0.0
     params = {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}
     reference = check_batch(
         CTRL, {**cols, **{name: np.full(n, value) for name, value in params.items()}}
     )
     got = check_ctrl_rows(params, cols, cols)
-    assert np.array_equal(got.clause_ok, reference.clause_ok)
-    assert got.box_rows == 0
+    names = [clause.name for clause in CTRL_MONITOR.clauses]
+    assert np.array_equal(got.ok, np.all(reference.clause_ok, axis=0))
+    # ModelPlex writes d = |(x, y)|inf as "|y| or x" (MODEL.md): with x <= 0 (which
+    # x>0 rejects anyway) its Go.upper and Go.lower may differ from max(|x|, |y|)'s.
+    ahead = cols["x"] > 0
+    for name in got.clause_names:
+        mine = got.holds[got.clause_names.index(name)][ahead]
+        theirs = reference.clause_ok[names.index(name)][ahead]
+        assert np.array_equal(mine, theirs), (name, np.flatnonzero(mine != theirs)[:5])
+    assert not got.undecided.any()  # points always decide (exactly, where needed)
+    assert got.ok.sum() > 500 and (~got.ok).sum() > 1000
 
 
 @pytest.mark.parametrize(
     "params", [(3.5, 1.5, 0.1, 1.0), (1.0, 3.0, 0.05, 0.3), (0.1, 0.1, 1 / 3, 2.5)]
 )
-def test_fast_filter_equals_the_engine_box_evaluator(params: tuple[float, ...]) -> None:
+def test_audit_box_verdicts_never_contradict_the_engines(params: tuple[float, ...]) -> None:
+    """On boxes both evaluators are sound, so they never contradict each other: a box
+    the engine certifies is never one the audit shows to fail somewhere, and a box the
+    audit certifies has no point the engine's exact evaluator rejects."""
     A, B, T, eps = params
     lo, hi = _random_boxes(3000, seed=int(A * 10), width=0.5)
     got = check_ctrl_rows({"A": A, "B": B, "T": T, "eps": eps}, lo, hi)
     model = ModelParams(A=A, B=B, T=T, eps=eps)
-    names = [clause.name for clause in CTRL_MONITOR.clauses]
+    fails = np.any(got.fails, axis=0)
+    certified = 0
     for row in range(3000):
         boxes = {
             name: (float(lo[name][row]), float(hi.get(name, lo[name])[row]))
             for name in ("x", "y", "v")
         }
         boxes.update({name: (float(lo[name][row]),) * 2 for name in ("k", "a", "vl", "vh")})
-        verdict = check_ctrl_box(model, boxes)
-        assert list(got.clause_ok[:, row]) == [name not in verdict.failed for name in names], row
+        engine_ok = check_ctrl_box(model, boxes).ok
+        assert not (engine_ok and fails[row]), row
+        certified += engine_ok
+        if got.ok[row]:
+            corner = {name: boxes[name][row % 2] for name in boxes}
+            assert check_ctrl_box(model, {n: (c, c) for n, c in corner.items()}).ok, row
+    assert certified > 10 and got.ok.sum() >= certified * 0.95
 
 
-def test_fast_filter_is_sound_and_counts_undecided() -> None:
-    """Certainly-true rows hold at the box corners in exact arithmetic; undecided point
-    rows go to the exact evaluator."""
-    from roverguard.gateway.evaluate import compile_exact
+def test_fast_filter_is_sound_against_an_independent_exact_reading() -> None:
+    """Certainly-true rows hold, certainly-false rows fail, at the box corners, by the
+    ModelPlex formula evaluated exactly by the test suite's own parser (tests/kyx.py)."""
+    from fractions import Fraction
 
+    from kyx import compile_formula, parse
+    from roverguard.gateway.audit_kyx import KYX_FILE, ctrl_monitor
+
+    formula, order = compile_formula(parse(KYX_FILE.read_text()))
+    params = {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}
     lo, hi = _random_boxes(2000, seed=9, width=1e-9)
-    program = compile_box_numpy(
-        CTRL_MONITOR, {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}, ("k", "a", "vl", "vh")
-    )
+    monitor = ctrl_monitor()
+    program = compile_rows(monitor.clauses, params)
     certain_t, certain_f = program.function(lo, hi)
     assert not (certain_t & certain_f).any()
-    exact = compile_exact(CTRL_MONITOR)
-    for row in range(0, 2000, 7):
-        for corner in ("lo", "hi"):
-            pick = lo if corner == "lo" else hi
-            values = [
-                float(pick[n][row])
-                if n in ("x", "y", "v")
-                else float(lo[n][row])
-                if n in lo
-                else {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}[n]
-                for n in CTRL_MONITOR.inputs
-            ]
-            truths, _ = exact(values)
-            for c, truth in enumerate(truths):
-                if certain_t[c, row]:
-                    assert truth
-                if certain_f[c, row]:
-                    assert not truth
-    # the annulus monitor compiles from the same trees
-    ann = compile_box_numpy(ANNULUS, {"eps": 1.0}, ("k",))
+    ten, hundred = Fraction(10), Fraction(100)
+
+    def exact(x: float, y: float, v: float, row: int) -> bool:
+        env = {
+            "xgpost": ten * Fraction(y),
+            "ygpost": ten * Fraction(x),
+            "kpost": hundred * Fraction(float(lo["k"][row])),
+            "apost": ten * Fraction(float(lo["a"][row])),
+            "vlpost": ten * Fraction(float(lo["vl"][row])),
+            "vhpost": ten * Fraction(float(lo["vh"][row])),
+            "v": ten * Fraction(v),
+            "vpost": ten * Fraction(v),
+            "tpost": Fraction(0),
+            "A": ten * Fraction(params["A"]),
+            "B": ten * Fraction(params["B"]),
+            "T": ten * Fraction(params["T"]),
+            "eps": Fraction(params["eps"]),
+        }
+        return bool(formula(*(env[name] for name in order)))
+
+    decided_true = decided_false = 0
+    for row in range(0, 2000, 3):
+        for pick in (lo, hi):
+            truth = exact(float(pick["x"][row]), float(pick["y"][row]), float(pick["v"][row]), row)
+            if certain_t[:, row].all():
+                assert truth, row
+                decided_true += 1
+            if certain_f[:, row].any():
+                assert not truth, row
+                decided_false += 1
+    assert decided_true > 50 and decided_false > 50
+    # the annulus clause compiles alone (the fallback's steering check)
+    ann = compile_rows([("Ann", monitor.clause("Ann"))], {"eps": 1.0})
     t, f = ann.function(
         {"x": np.array([10.0]), "y": np.array([0.0]), "k": np.array([0.0])},
         {"x": np.array([10.0]), "y": np.array([0.0])},
@@ -346,7 +393,7 @@ def test_json_report_validates_against_its_schema(
 
 
 def test_altered_record_is_found_at_its_link(clean_log: Path, tmp_path: Path) -> None:
-    target = 58  # seq 0 is the /plan record
+    target = 59  # seq 0 is the run's start record, seq 1 the /plan record
 
     def edit(seq: int, data: bytes) -> bytes:
         if seq == target:
@@ -391,16 +438,17 @@ def _record(
     relative = RelativeBox(x=90.0, y=0.0, vl=8.0, vh=18.0, v=5.0, dxy=1e-12)
     mono = MONO0 + seq * 20 * MS
     source = "accepted" if outcome == "accepted" else "fallback"
+    sent_a = a if command_a is None else command_a
     command = Command(
         vehicle="r1",
         seq=seq + 1,
         decision_seq=seq + 1,
         source=source,
-        reason=source,
+        reason=source if outcome == "accepted" else "brake-steer",
         waypoint="s_mid",
         k=k,
-        a=a if command_a is None else command_a,
-        v_target=5.0,
+        a=sent_a,
+        v_target=max(0.0, 5.0 + sent_a * 0.1),
         decided_ns=mono,
         valid_until_ns=mono + 100 * MS,
         valid_until_wall_ns=WALL0 + seq * 20 * MS + 100 * MS,
@@ -575,7 +623,9 @@ def test_altered_plan_attachment_fails(clean_log: Path, tmp_path: Path) -> None:
 
     flipped = tmp_path / "flipped.mcap"
     copy_mcap(clean_log, flipped, attachment=flip)
-    assert verify_chain([flipped]) is None  # the chain cannot see it
+    # the start record chains the attachment's sha256: verification fails too
+    broken = verify_chain([flipped])
+    assert broken is not None and "attachments" in broken.reason
     report = run_audit(flipped)
     run = report.runs[0]
     assert report.exit_code == 1 and not run.ok
@@ -670,7 +720,7 @@ def test_an_accept_on_a_box_that_is_not_the_states_fails(
     run = report.runs[0]
     assert run.chain.status == "intact" and not _findings(run, "unsound-accept")
     mismatches = _findings(run, "input-mismatch")
-    assert mismatches and "the recorded state, its age and waypoint" in mismatches[0]
+    assert mismatches and "narrower (x)" in mismatches[0] and "under-widened" in mismatches[0]
     assert report.exit_code == 1
 
 
@@ -701,7 +751,8 @@ def test_an_accept_on_a_box_not_widened_for_the_state_age_fails(
     paths = simulate(tmp_path / "s", steps=60, setpoint_delay_ms=7)
     run = run_audit(paths).runs[0]
     mismatches = _findings(run, "input-mismatch")
-    assert mismatches and "age_s=0.007" in mismatches[0]
+    assert mismatches and all("age 7000000 ns" in m for m in mismatches)
+    assert run.reverify.narrow_boxes > 50
 
 
 def test_states_measured_too_long_ago_brake_stale_and_the_audit_agrees(tmp_path: Path) -> None:

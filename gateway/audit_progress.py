@@ -1,0 +1,149 @@
+"""Plan progress replayed from the logged states, without trusting the engine's record.
+
+MODEL.md "Plans" and the engine contract: decisions are monitored against the plan's
+current waypoint. The engine records which waypoint that was; the audit does not take
+its word: it replays progress from the logged ``/state`` records (those the engine used,
+``rejected`` unset) in log order with the rule of :func:`reached`, and reports every
+state at which the engine's recorded progress departs from it. The replayed current
+waypoint of each decision is what the audit checks the decision's box and command
+against.
+
+Rule: the current waypoint is reached when the sensed position is certainly within eps
+of it: for every position the sensing error ``pos_err`` allows (a square of half-width
+pos_err around the sensed one), the distance is at most eps, in exact arithmetic. Then
+the current waypoint becomes its successor: at a branch, the one the controller named
+last (in an accepted setpoint, since the last advance) if it is a successor, else the
+first. A waypoint without successors stays current. A new plan (a /plan record after the
+first) restarts at its start's first successor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from fractions import Fraction
+from typing import Any, Literal
+
+BAND = 1e-9
+"""Within this relative distance of the ball's boundary an engine that rounds its check
+of the distance up may not yet advance where the exact distance already allows it: both
+are sound (advancing late keeps the reached waypoint's limits longer), so there the
+audit follows the engine's record."""
+
+
+def reached(
+    wp_east: float, wp_north: float, east: float, north: float, pos_err: float, eps: float
+) -> bool | None:
+    """True: the position is certainly within eps of the waypoint (exact arithmetic),
+    and not in the rounding band (the engine must advance); False: not certainly within
+    eps (it must not); None: certainly within eps by less than ``BAND`` (it may)."""
+    de = abs(wp_east - east) + pos_err
+    dn = abs(wp_north - north) + pos_err
+    d2 = de * de + dn * dn  # rounded: decides only far from the boundary
+    e2 = eps * eps
+    if d2 > e2 * (1.0 + 4 * BAND):
+        return False
+    exact_de = abs(Fraction(wp_east) - Fraction(east)) + Fraction(pos_err)
+    exact_dn = abs(Fraction(wp_north) - Fraction(north)) + Fraction(pos_err)
+    exact = exact_de * exact_de + exact_dn * exact_dn
+    limit = Fraction(eps) * Fraction(eps)
+    if exact > limit:
+        return False
+    return True if exact <= limit * (1 - Fraction(BAND)) else None
+
+
+EventKind = Literal["plan", "state", "decision"]
+
+
+@dataclass(frozen=True)
+class Departure:
+    """A state at which the engine's recorded progress is not the replayed one."""
+
+    seq: int
+    message: str
+
+
+@dataclass
+class Replay:
+    """``current[i]``: the replayed current waypoint at decision i (None: no usable plan
+    in force); ``departures``: states where the engine's record departs from it."""
+
+    current: list[str | None] = field(default_factory=list)
+    departures: list[Departure] = field(default_factory=list)
+    advances: int = 0
+
+
+def replay(
+    events: Sequence[tuple[EventKind, Any]],
+    eps_of: Callable[[Any], float],
+) -> Replay:
+    """Replay progress over ``events`` in log order: ("plan", plan or None) for each
+    /plan record (None: its content is not usable), ("state", state record) and
+    ("decision", decision record); ``eps_of(decision)`` the eps it was decided with (the
+    states use the last one, else 1 m is never assumed: no decision yet means no eps, and
+    the first plan's states are replayed with the eps of the first decision after)."""
+    out = Replay()
+    plan: Any = None
+    current: str | None = None
+    named: str | None = None
+    eps: float | None = None
+    # eps comes with the decisions; states before the first decision wait for it.
+    first_eps = next((eps_of(value) for kind, value in events if kind == "decision"), None)
+    eps = first_eps
+    for kind, value in events:
+        if kind == "plan":
+            plan = value
+            named = None
+            current = None
+            if plan is not None:
+                successors = plan.successors(plan.start_id)
+                current = successors[0] if successors else None
+        elif kind == "decision":
+            eps = eps_of(value)
+            out.current.append(current)
+            setpoint = value.setpoint
+            if (
+                current is not None
+                and value.outcome == "accepted"
+                and setpoint is not None
+                and setpoint.waypoint != current
+            ):
+                named = setpoint.waypoint
+        elif kind == "state":
+            if value.rejected is not None or plan is None or current is None or eps is None:
+                continue
+            sample = value.sample
+            try:
+                wp = plan.waypoint(current)
+            except KeyError:
+                continue
+            verdict = reached(wp.east, wp.north, sample.east, sample.north, sample.pos_err, eps)
+            recorded = value.advanced_to
+            successors = plan.successors(current)
+            if verdict is None:
+                verdict = recorded is not None
+            if verdict and successors:
+                chosen = named if named in successors else successors[0]
+                if recorded != chosen:
+                    out.departures.append(
+                        Departure(
+                            value.seq,
+                            f"state {value.seq}: the sensed position is certainly within eps "
+                            f"of the current waypoint {current!r}, so {chosen!r} is current "
+                            f"next, but the engine recorded "
+                            + ("no advance" if recorded is None else f"an advance to {recorded!r}"),
+                        )
+                    )
+                current, named = chosen, None
+                out.advances += 1
+            elif recorded is not None:
+                out.departures.append(
+                    Departure(
+                        value.seq,
+                        f"state {value.seq}: the engine advanced to {recorded!r}, but the "
+                        f"sensed position (east {sample.east}, north {sample.north}, error "
+                        f"{sample.pos_err}) is not certainly within eps = {eps} of the "
+                        f"current waypoint {current!r}",
+                    )
+                )
+    return out
