@@ -80,6 +80,9 @@ def simulate(
     setpoint_delay_ms: int = 0,
     state_stamp_lag_ms: int = 0,
     north0: float = 0.0,
+    accel: float | None = None,
+    config_options: dict[str, object] | None = None,
+    metadata_engine: dict[str, object] | None = None,
 ) -> list[Path]:
     """Drive the real engine along Rect at 50 Hz: state, then a setpoint, every 20 ms.
     ``silent=(a, b)``: no setpoints and no watchdog from step a to b (a T breach).
@@ -88,7 +91,8 @@ def simulate(
     carries that JSON as an attachment)."""
     directory.mkdir(parents=True, exist_ok=True)
     plan = load_plan(PLAN)
-    config = EngineConfig(vehicle=vehicle, params=PARAMS, **CONTRACT_NEUTRAL)  # type: ignore[arg-type]
+    options = {**CONTRACT_NEUTRAL, **(config_options or {})}
+    config = EngineConfig(vehicle=vehicle, params=PARAMS, **options)  # type: ignore[arg-type]
     engine = Engine(config, plan)
     attachments = [(PLAN.name, PLAN.read_bytes())]
     if attach_swapped:
@@ -96,7 +100,7 @@ def simulate(
     writer = DecisionLogWriter(
         directory,
         stem=vehicle,
-        metadata={"config": json.dumps({"engine": msgspec.to_builtins(config)})},
+        metadata={"config": json.dumps({"engine": metadata_engine or msgspec.to_builtins(config)})},
         attachments=attachments,
         hmac_key=key,
         rotate_bytes=rotate_bytes,
@@ -138,7 +142,9 @@ def simulate(
             x, y = relative_waypoint(east, north, psi, wp.east, wp.north)
             target = (wp.vl + wp.vh) / 2
             proposal_a = 1.5 if v < target - 0.5 else (-1.0 if v > target + 0.5 else 0.0)
-            if step % 37 == 5:
+            if accel is not None:
+                proposal_a = accel
+            elif step % 37 == 5:
                 proposal_a = 9.0  # outside -B <= a <= A: the monitor must reject it
             gateway.on_setpoint(
                 Setpoint(

@@ -1,0 +1,331 @@
+"""The audit is independent of what it audits: it catches an engine made to misbehave.
+
+Each test alters the engine (monkeypatch: its monitor, its plan progress, its box, a
+command field), drives it with the real gateway and decision log (tests/test_audit.py
+``simulate``), and checks that the audit, which shares no code with the engine, the
+runtime or model.py, flags the run; the same scenario with the engine unaltered audits
+clean, so each test can fail for the right reason only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import msgspec
+import pytest
+from roverguard.gateway import engine as engine_module
+from roverguard.gateway import monitor as monitor_module
+from roverguard.gateway.engine import Engine
+from roverguard.gateway.expr import And, Cmp, Formula, Or
+from roverguard.gateway.model import CTRL_MONITOR
+from roverguard.schemas.audit import RunReport
+from roverguard.schemas.messages import Command
+from test_audit import copy_mcap, run_audit, simulate
+
+
+def _kinds(run: RunReport) -> dict[str, int]:
+    return dict(run.findings_total)
+
+
+def _messages(run: RunReport, kind: str) -> list[str]:
+    return [f.message for f in run.findings if f.kind == kind]
+
+
+def test_the_audit_imports_nothing_of_the_engine_runtime_or_model(tmp_path: Path) -> None:
+    """A whole audit run in a fresh interpreter loads none of the audited modules."""
+    (log,) = simulate(tmp_path / "log", steps=40)
+    code = (
+        "import sys\n"
+        "from roverguard.gateway.audit import audit\n"
+        f"report = audit([{str(log)!r}])\n"
+        "audited = ('engine', 'runtime', 'model', 'monitor', 'evaluate', 'admissible', 'arith',"
+        " 'expr')\n"
+        "loaded = sorted(m for m in sys.modules if m.rsplit('.', 1)[-1] in audited"
+        " and m.startswith('roverguard.gateway'))\n"
+        "print(report.exit_code, loaded)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True
+    )
+    assert out.stdout.split(" ", 1) == ["0", "[]\n"], out.stdout + out.stderr
+
+
+# ------------------------------------------------------------------ an unsound monitor
+
+
+def _flip(formula: Formula, name: str) -> Formula:
+    """The formula with comparison ``name`` turned around (lhs <= rhs -> rhs <= lhs)."""
+    if isinstance(formula, Cmp):
+        if formula.name == name:
+            return Cmp(formula.name, formula.op, formula.rhs, formula.lhs)
+        return formula
+    parts = tuple(_flip(part, name) for part in formula.parts)
+    return And(parts) if isinstance(formula, And) else Or(parts)
+
+
+def _engine_with_flipped(monkeypatch: pytest.MonkeyPatch, comparison: str) -> None:
+    """The engine's controller monitor with one Go.upper comparison flipped."""
+    clauses = tuple(
+        dataclasses.replace(clause, formula=_flip(clause.formula, comparison))
+        if clause.name == "Go.upper"
+        else clause
+        for clause in CTRL_MONITOR.clauses
+    )
+    altered = monitor_module._compile(dataclasses.replace(CTRL_MONITOR, clauses=clauses))
+
+    def ctrl_box_check(params: object, boxes: object) -> monitor_module.BoxCheck:
+        bounds = monitor_module.box_bounds(altered, params, boxes)  # type: ignore[arg-type]
+        return monitor_module.BoxCheck(
+            monitor_module._evaluate_bounds(altered, bounds, False), altered, bounds
+        )
+
+    monkeypatch.setattr(engine_module, "ctrl_box_check", ctrl_box_check)
+
+
+def test_an_engine_whose_go_upper_is_flipped_is_caught(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A controller that always asks for full throttle (a = A) toward Rect's first
+    waypoint (vh 18 m/s): with one Go.upper comparison flipped, the engine accepts
+    decisions the real formula rejects; the chain is intact and every record is
+    consistent with itself, and the audit finds them (its monitor is KeYmaera X's)."""
+    honest = run_audit(simulate(tmp_path / "honest", steps=500, accel=3.5)).runs[0]
+    assert honest.ok, honest.findings
+    assert honest.stats.ctrl_failures > 0  # the honest engine did reject some
+
+    # f (...) + eps <= d flipped: the stopping distance is "enough" when it is not
+    _engine_with_flipped(monkeypatch, "Go.upper.dist")
+    run = run_audit(simulate(tmp_path / "flipped", steps=500, accel=3.5)).runs[0]
+    assert run.chain.status == "intact"
+    assert run.reverify.unsound_accepts > 0, run.findings_total
+    assert "Go.upper" in _messages(run, "unsound-accept")[0]
+    assert not run.ok
+
+
+# ------------------------------------------------------------------ plan progress
+
+
+def test_an_engine_that_reaches_a_far_waypoint_is_caught(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``_advance`` altered to "reach" the current waypoint while the rover is 80 m and
+    more away from it: the engine then monitors the next one, records consistent boxes
+    for it, and the audit (replaying progress from the logged states) flags the
+    departure and every decision toward a waypoint that was not current."""
+    original = Engine._advance
+
+    def far_reach(self: Engine, sample: object, in_force: object) -> str | None:
+        if self.counters.states == 20 and self.counters.waypoints_reached == 0:
+            successors = self.plan.successors(self._current)
+            self._current = successors[0]
+            self.counters.waypoints_reached += 1
+            return self._current
+        return original(self, sample, in_force)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Engine, "_advance", far_reach)
+    run = run_audit(simulate(tmp_path / "far", steps=60)).runs[0]
+    assert run.chain.status == "intact"
+    assert run.progress_departures >= 1
+    (departure, *_) = [m for m in _messages(run, "progress") if m.startswith("state")]
+    assert "not certainly within eps" in departure
+    heading = [m for m in _messages(run, "progress") if m.startswith("decision")]
+    assert len(heading) >= 10 and "replayed from the logged states" in heading[0]
+    assert not run.ok
+
+
+# ------------------------------------------------------------------ the box
+
+
+def test_an_engine_that_leaves_the_skew_bound_out_of_the_age_is_caught(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The age rule before the engine contract (issue 12, B.6 and B.7): a state aged by
+    its receipt and its stamp only, without the skew bound, the stamp error and the
+    actuation bound, gives a box too narrow. The audit rebuilds the box from the logged
+    inputs by the contract's rule and flags every narrower one (an engine that
+    under-widened), not only a verdict to re-check on the logged box."""
+
+    def old_rule(self: Engine, sensed: object, waypoint_id: str, now: object) -> object:
+        sample = sensed.sample  # type: ignore[attr-defined]
+        age_ns = max(
+            0,
+            now.mono_ns - sensed.received.mono_ns,  # type: ignore[attr-defined]
+            now.wall_ns - sample.stamp_ns,  # type: ignore[attr-defined]
+        )
+        kappa = engine_module.curvature_bound(
+            self._k_history,
+            now.mono_ns - age_ns,
+            self.params.eps,  # type: ignore[attr-defined]
+        )
+        relative = self._relative(sample, waypoint_id)
+        return engine_module.aged_box(relative, self.params, age_ns / 1e9, kappa)
+
+    options = {"max_clock_skew_s": 0.02, "actuation_bound_s": 0.005}
+    monkeypatch.setattr(Engine, "_decision_relative", old_rule)
+    run = run_audit(simulate(tmp_path / "skew", steps=60, config_options=options)).runs[0]
+    assert run.reverify.narrow_boxes > 50
+    assert all("under-widened" in m for m in _messages(run, "input-mismatch"))
+    assert not run.ok
+
+
+# ------------------------------------------------------------------ every command field
+
+
+def _tampered(
+    monkeypatch: pytest.MonkeyPatch, field: str, change: Callable[[Command], object]
+) -> None:
+    """Every 7th command the engine makes has ``field`` changed (before it is sent and
+    logged: the log is consistent, the command is not the model's)."""
+    original = Engine._command
+    made = [0]
+
+    def command(self: Engine, *args: object, **kwargs: object) -> Command:
+        sent = original(self, *args, **kwargs)  # type: ignore[arg-type]
+        made[0] += 1
+        if made[0] % 7 == 3:
+            return msgspec.structs.replace(sent, **{field: change(sent)})
+        return sent
+
+    monkeypatch.setattr(Engine, "_command", command)
+
+
+FIELD_CHANGES: dict[str, Callable[[Command], object]] = {
+    "k": lambda c: c.k + 0.01,
+    "a": lambda c: c.a + 0.2 if c.a < 3.0 else c.a - 0.2,
+    "v_target": lambda c: c.v_target + 0.5,
+    "valid_until_ns": lambda c: c.decided_ns + 30 * (c.valid_until_ns - c.decided_ns),
+    "valid_until_wall_ns": lambda c: c.valid_until_wall_ns + 10**9,
+    "decided_ns": lambda c: c.decided_ns - 10**6,
+    "waypoint": lambda c: "sw_out" if c.waypoint != "sw_out" else "s_mid",
+}
+
+
+@pytest.mark.parametrize("field", sorted(FIELD_CHANGES))
+def test_each_command_field_an_actuator_reads_is_audited(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, field: str
+) -> None:
+    _tampered(monkeypatch, field, FIELD_CHANGES[field])
+    run = run_audit(simulate(tmp_path / field, steps=80)).runs[0]
+    assert run.chain.status == "intact"
+    assert run.commands.by_field.get(field, 0) >= 5, (run.commands, run.findings_total)
+    assert not run.ok
+
+
+def test_v_basis_is_audited_once_the_engine_fills_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The execution contract's v_basis: an accepted command's profile starts at a speed
+    of the box the monitor accepted; a fallback's at the highest speed the rover may
+    have. An engine that fills it correctly audits clean; one that is off by 0.5 m/s in
+    every 7th command is caught."""
+    original = Engine._command
+
+    def with_basis(
+        self: Engine, now: object, source: str, reason: str, *rest: object, **kwargs: object
+    ) -> Command:
+        sent = original(self, now, source, reason, *rest, **kwargs)  # type: ignore[arg-type]
+        if sent.v_basis > 0.0:
+            return sent  # the engine fills it itself
+        sensed = self._sensed
+        if sensed is None:
+            return sent
+        relative = self._decision_relative(sensed, self._current, now)  # type: ignore[arg-type]
+        basis = relative.v if source == "accepted" else relative.v + relative.dv
+        if reason == "brake-steer" or reason == "brake-hold":
+            a = engine_module.fallback_acceleration(basis, self.params.B, self.params.T)
+            return msgspec.structs.replace(
+                sent, v_basis=basis, a=a, v_target=max(0.0, basis + a * self.params.T)
+            )
+        return msgspec.structs.replace(
+            sent, v_basis=basis, v_target=max(0.0, basis + sent.a * self.params.T)
+        )
+
+    monkeypatch.setattr(Engine, "_command", with_basis)
+    clean = run_audit(simulate(tmp_path / "clean", steps=80)).runs[0]
+    assert "contract" not in clean.findings_total and clean.ok, clean.findings
+
+    made = [0]
+
+    def off(self: Engine, *args: object, **kwargs: object) -> Command:
+        sent = with_basis(self, *args, **kwargs)  # type: ignore[arg-type]
+        made[0] += 1
+        if made[0] % 7 == 3:
+            return msgspec.structs.replace(sent, v_basis=sent.v_basis + 0.5)
+        return sent
+
+    monkeypatch.setattr(Engine, "_command", off)
+    run = run_audit(simulate(tmp_path / "off", steps=80)).runs[0]
+    assert run.commands.by_field.get("v_basis", 0) >= 5, run.commands
+    assert not run.ok
+
+
+# ------------------------------------------------------------------ the chained config
+
+
+def test_params_not_the_chained_configs_are_flagged(tmp_path: Path) -> None:
+    """The config the gateway logged says eps = 0.5, the engine decided with eps = 1:
+    every decision's params are checked against the (chained) config."""
+    from test_audit import PARAMS
+
+    engine = {
+        "vehicle": "r1",
+        "params": {**msgspec.to_builtins(PARAMS), "eps": 0.5},
+        "max_clock_skew_s": 0.0,
+        "actuation_bound_s": 0.0,
+    }
+    run = run_audit(simulate(tmp_path / "p", steps=30, metadata_engine=engine)).runs[0]
+    assert run.chain.metadata_chained is True
+    messages = _messages(run, "config")
+    assert messages and "eps=0.5" in messages[0]
+    assert not run.ok
+
+
+def test_a_rewritten_config_fails_the_audit(tmp_path: Path) -> None:
+    """Deleting max_state_age_s from the logged config: the chain breaks at the start
+    record (the config is chained), so the audit fails."""
+    from mcap.records import DataEnd, Header, Message
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    (log,) = simulate(tmp_path / "c", steps=30)
+    out = tmp_path / "rewritten.mcap"
+    with open(log, "rb") as fin, open(out, "wb") as fout:
+        writer = Writer(fout)
+        for record in StreamReader(fin).records:
+            kind = type(record).__name__
+            if isinstance(record, Header):
+                writer.start(record.profile, record.library)
+            elif isinstance(record, DataEnd):
+                break
+            elif kind == "Schema":
+                writer.register_schema(record.name, record.encoding, record.data)
+            elif kind == "Channel":
+                writer.register_channel(record.topic, record.message_encoding, record.schema_id)
+            elif kind == "Metadata":
+                metadata = dict(record.metadata)
+                if "config" in metadata:
+                    config = json.loads(metadata["config"])
+                    del config["engine"]["max_state_age_s"]
+                    metadata["config"] = json.dumps(config)
+                writer.add_metadata(record.name, metadata)
+            elif kind == "Attachment":
+                writer.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                )
+            elif isinstance(record, Message):
+                writer.add_message(
+                    record.channel_id, record.log_time, record.data, record.publish_time
+                )
+        writer.finish()
+    run = run_audit(out).runs[0]
+    assert run.chain.status == "broken" and "metadata not as chained" in (run.chain.reason or "")
+    assert not run.ok
+    # an untouched copy audits clean: the break is the rewrite
+    same = tmp_path / "same.mcap"
+    copy_mcap(log, same)
+    assert run_audit(same).runs[0].ok
