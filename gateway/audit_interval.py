@@ -228,6 +228,8 @@ class _Gen:
         if kind == "num":
             value: Fraction = t[1]
             return _const_of(value)
+        if kind == "*":
+            return self._product(t)
         args = [self.term(arg) for arg in t[1:]]
         if all(isinstance(a, _Interval) for a in args):
             return _fold(kind, [a for a in args if isinstance(a, _Interval)])
@@ -253,6 +255,51 @@ class _Gen:
         if op == "/":
             return self._div(args[0], args[1])
         raise AssertionError(op)  # pragma: no cover - the trees of audit_kyx only
+
+    def _product(self, t: Node) -> _Val:
+        """A product, re-associated exactly: its constant factors (numbers and the
+        parameters) multiplied first, in exact rationals where they are exact, then the
+        array factors (equal ones as squares), then one multiplication by the constant.
+        The real value is the same; there are fewer roundings (tighter) and fewer array
+        operations (faster): the .kyx monitor scales almost every term by 10 or 100."""
+        if t[1] == t[2]:
+            base = self.term(t[1])
+            return _fold("*", [base, base]) if isinstance(base, _Interval) else self._sq(base)
+        factors: list[Node] = []
+
+        def flatten(node: Node) -> None:
+            if node[0] == "*" and node[1] != node[2]:
+                flatten(node[1])
+                flatten(node[2])
+            else:
+                factors.append(node)
+
+        flatten(t)
+        constant = _const_of(Fraction(1))
+        arrays: list[Node] = []
+        for factor in factors:
+            value = self.term(factor)
+            if isinstance(value, _Interval):
+                constant = _fold("*", [constant, value])
+            else:
+                arrays.append(factor)
+        if not arrays:
+            return constant
+        values: list[_Val] = []
+        remaining = list(arrays)
+        while remaining:
+            node = remaining.pop(0)
+            if node in remaining:  # x * ... * x: a square, not a product of two boxes
+                remaining.remove(node)
+                values.append(self._sq(self.term(node)))
+            else:
+                values.append(self.term(node))
+        result = values[0]
+        for value in values[1:]:
+            result = self._mul(result, value)
+        if constant.exact == 1:
+            return result
+        return self._mul(constant, result)
 
     def _bnd(self, v: _Val) -> tuple[str, str]:
         if isinstance(v, _Interval):
@@ -631,12 +678,14 @@ def decide_box(
 @dataclass(frozen=True)
 class RowVerdicts:
     """Per clause and row: ``holds`` (on the whole box), ``fails`` (somewhere in it);
-    neither: undecided. ``exact_rows``: rows the filter left to the exact evaluator."""
+    neither: undecided. ``exact_rows``: rows the filter left to the exact evaluator,
+    ``box_rows`` those of them that are boxes (not points)."""
 
     clause_names: tuple[str, ...]
     holds: BoolArray
     fails: BoolArray
     exact_rows: int
+    box_rows: int = 0
 
     @property
     def ok(self) -> BoolArray:
@@ -676,6 +725,7 @@ def check_rows(
     undecided = ~(holds | fails)
     rows = np.flatnonzero(np.any(undecided, axis=0))
     exact_params = {name: (Fraction(value), Fraction(value)) for name, value in params.items()}
+    box_rows = 0
     for row in map(int, rows):
         env: dict[str, Range] = dict(exact_params)
         usable = True
@@ -688,10 +738,11 @@ def check_rows(
                 usable = False
                 break
             env[name] = (Fraction(low), Fraction(high))
+        box_rows += any(env[name][0] != env[name][1] for name in BOX_INPUTS if name in env)
         for c, (_, formula) in enumerate(chosen):
             if not undecided[c, row]:
                 continue
             truth = decide_box(formula, env) if usable else None
             holds[c, row] = truth is True
             fails[c, row] = truth is False
-    return RowVerdicts(tuple(name for name, _ in chosen), holds, fails, len(rows))
+    return RowVerdicts(tuple(name for name, _ in chosen), holds, fails, len(rows), box_rows)
