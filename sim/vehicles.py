@@ -1,6 +1,6 @@
 """Vehicle models for the simulator: transport-free, deterministic given a seed.
 
-Two plants, one interface (``Vehicle``):
+Four plants, one interface (``Vehicle``):
 
 - ``IdealDubins``: the model's own plant (MODEL.md "Plant"), advanced by its closed form
   (``roverguard.gateway.plan.pose_along``) to any instant, with exact sensing. Under it
@@ -9,11 +9,17 @@ Two plants, one interface (``Vehicle``):
   AirSim played in the paper): first-order steering and throttle lag, residual
   understeer and a speed-dependent side slip, actuator and sensor noise, integrated at a
   fixed physics rate (200 Hz by default) independent of the control period.
+- ``GroundTruthVehicle``: the actuators of ``roverguard.sim.ground_truth``, which
+  execute commands as real actuators do rather than as the model assumes: kind
+  ``"contract"`` (the Zenoh command contract: the speed profile from ``v_basis`` at
+  ``a``, yaw rate k v, its own brake after ``valid_until_ns``) and ``"ardupilot"``
+  (ArduPilot Rover GUIDED: a speed target and a yaw rate, ramped and slewed at its
+  limits, the last target held for 3 s).
 
 Time is the gateway host's monotonic clock in integer nanoseconds (the base of
 ``Command.valid_until_ns``); a vehicle starts at ``start_ns`` and only moves forward.
 
-The actuator side (both plants) obeys MODEL.md "Fallback" on its own: a command is used
+The actuator side of the first two plants obeys MODEL.md "Fallback" on its own: a command is used
 until its ``valid_until_ns``; after that, with no newer command, the actuators brake at
 the model's B without reversing and hold the last steering (``expired`` in the truth).
 Before the first command the vehicle stands still.
@@ -33,6 +39,13 @@ from roverguard.gateway.frames import Pose, wrap_pi
 from roverguard.gateway.plan import pose_along
 from roverguard.schemas.messages import Command, StateSample
 from roverguard.schemas.model import ModelParams
+from roverguard.sim.ground_truth import (
+    ArduRoverParams,
+    ContractActuator,
+    ContractSettings,
+    SpeedTargetActuator,
+    speed_target_of,
+)
 
 Actuation = Literal["idle", "accepted", "fallback", "expired"]
 """What drives the actuators now: nothing yet, an accepted decision, the gateway's
@@ -342,8 +355,98 @@ class KinematicBicycle:
         )
 
 
-VehicleKind = Literal["ideal", "bicycle"]
-VEHICLE_KINDS: tuple[VehicleKind, ...] = ("ideal", "bicycle")
+GroundTruthKind = Literal["contract", "ardupilot"]
+
+
+def tuned_ardupilot(params: ModelParams) -> ArduRoverParams:
+    """ArduPilot's defaults, except what a rover tuned for the model needs: no speed
+    cap below the plans' limits (WP_SPEED 100 m/s) and its speed ramps at the model's A
+    and B (ATC_ACCEL_MAX, ATC_DECEL_MAX); ArduPilot's default 1 m/s^2 would make the
+    fallback brake slower than the B the monitor assumes."""
+    return ArduRoverParams(WP_SPEED=100.0, ATC_ACCEL_MAX=params.A, ATC_DECEL_MAX=params.B)
+
+
+class GroundTruthVehicle:
+    """A ``Vehicle`` whose actuators are ``roverguard.sim.ground_truth``'s, with exact
+    sensing.
+
+    ``"contract"``: ``ContractActuator`` receives each command as it is. ``"ardupilot"``:
+    ``SpeedTargetActuator`` receives what today's MAVLink mapping sends for it
+    (``speed_target_of``: speed v_target, yaw rate k times it) and holds it 3 s; it
+    does not stop at ``valid_until_ns``. ``truth().actuation`` says what was last
+    received (``"expired"`` after its ``valid_until_ns``), ``k`` the curvature driven
+    (yaw rate / v; the command's k at rest).
+    """
+
+    def __init__(
+        self,
+        kind: GroundTruthKind,
+        start: Pose,
+        params: ModelParams,
+        *,
+        start_ns: int = 0,
+        vehicle_id: str = "rover1",
+        contract: ContractSettings | None = None,
+        ardupilot: ArduRoverParams | None = None,
+    ) -> None:
+        self.vehicle_id = vehicle_id
+        self.kind = kind
+        self._command: Command | None = None
+        self._contract: ContractActuator | None = None
+        self._ardupilot: SpeedTargetActuator | None = None
+        if kind == "contract":
+            self._contract = ContractActuator(start, params, start_ns=start_ns, settings=contract)
+        elif kind == "ardupilot":
+            self.ardupilot_params = ardupilot or tuned_ardupilot(params)
+            self._ardupilot = SpeedTargetActuator(
+                start, params=self.ardupilot_params, start_ns=start_ns
+            )
+        else:
+            raise ValueError(f"unknown ground-truth actuator {kind!r}")
+
+    @property
+    def time_ns(self) -> int:
+        actuator = self._contract or self._ardupilot
+        assert actuator is not None
+        return actuator.time_ns
+
+    def apply(self, command: Command) -> None:
+        self._command = command
+        if self._contract is not None:
+            self._contract.receive(command)
+        elif self._ardupilot is not None:
+            self._ardupilot.receive(speed_target_of(command, self.ardupilot_params))
+
+    def advance_to(self, time_ns: int) -> None:
+        actuator = self._contract or self._ardupilot
+        assert actuator is not None
+        actuator.advance_to(time_ns)
+
+    def _truth_sample(self) -> tuple[float, float, float, float, float, float]:
+        actuator = self._contract or self._ardupilot
+        assert actuator is not None
+        truth = actuator.truth()
+        return truth.east, truth.north, truth.psi, truth.v, truth.yaw_rate, truth.accel
+
+    def sense(self, seq: int, stamp_wall_ns: int) -> StateSample:
+        east, north, psi, v, _, _ = self._truth_sample()
+        return _sample(self.vehicle_id, seq, stamp_wall_ns, east, north, psi, v)
+
+    def truth(self) -> TruthState:
+        east, north, psi, v, yaw_rate, accel = self._truth_sample()
+        command = self._command
+        actuation: Actuation
+        if command is None:
+            actuation, k = "idle", 0.0
+        else:
+            expired = self.time_ns >= command.valid_until_ns
+            actuation = "expired" if expired else command.source
+            k = yaw_rate / v if v > 0.0 else command.k
+        return TruthState(self.time_ns, east, north, psi, v, k, accel, actuation)
+
+
+VehicleKind = Literal["ideal", "bicycle", "contract", "ardupilot"]
+VEHICLE_KINDS: tuple[VehicleKind, ...] = ("ideal", "bicycle", "contract", "ardupilot")
 
 
 def make_vehicle(
@@ -355,13 +458,26 @@ def make_vehicle(
     start_ns: int = 0,
     vehicle_id: str = "rover1",
     bicycle: BicycleParams | None = None,
+    contract: ContractSettings | None = None,
+    ardupilot: ArduRoverParams | None = None,
 ) -> Vehicle:
-    """A vehicle by name: ``"ideal"`` (``IdealDubins``, ignores the seed) or
-    ``"bicycle"`` (``KinematicBicycle``)."""
+    """A vehicle by name: ``"ideal"`` (``IdealDubins``, ignores the seed),
+    ``"bicycle"`` (``KinematicBicycle``), ``"contract"`` or ``"ardupilot"``
+    (``GroundTruthVehicle``; ``ardupilot`` defaults to ``tuned_ardupilot``)."""
     if kind == "ideal":
         return IdealDubins(start, params, start_ns=start_ns, vehicle_id=vehicle_id)
     if kind == "bicycle":
         return KinematicBicycle(
             start, params, seed=seed, bicycle=bicycle, start_ns=start_ns, vehicle_id=vehicle_id
+        )
+    if kind in ("contract", "ardupilot"):
+        return GroundTruthVehicle(
+            "contract" if kind == "contract" else "ardupilot",
+            start,
+            params,
+            start_ns=start_ns,
+            vehicle_id=vehicle_id,
+            contract=contract,
+            ardupilot=ardupilot,
         )
     raise ValueError(f"unknown vehicle {kind!r}; known vehicles: {', '.join(VEHICLE_KINDS)}")
