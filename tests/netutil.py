@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import time
+import tomllib
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 from roverguard.adapters.zenoh_bridge import session_config
@@ -29,3 +32,19 @@ def wait_for(predicate: Callable[[], bool], timeout: float = 5.0, interval: floa
             return True
         time.sleep(interval)
     return predicate()
+
+
+def process_env(directory: Path) -> dict[str, str]:
+    """The environment for a roverguard subprocess when roverguard is imported from a
+    source tree, not installed: the gateway records ``importlib.metadata.version`` in
+    its log, so a minimal dist-info (name and version from pyproject.toml) is written
+    under ``directory`` and put on PYTHONPATH after the existing entries."""
+    project = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())
+    name, version = project["project"]["name"], project["project"]["version"]
+    info = directory / "dist-meta" / f"{name}-{version}.dist-info"
+    info.mkdir(parents=True, exist_ok=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n")
+    env = dict(os.environ)
+    path = env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (path, str(info.parent)) if p)
+    return env
