@@ -90,7 +90,8 @@ def _in_gap(args: argparse.Namespace, first_command_ns: int | None, now_ns: int)
     first command)."""
     if args.sensing_gap is None or first_command_ns is None:
         return False
-    start_s, duration_s = args.sensing_gap
+    start_s: float = args.sensing_gap[0]
+    duration_s: float = args.sensing_gap[1]
     since_s = (now_ns - first_command_ns) / 1e9
     return start_s <= since_s < start_s + duration_s
 
