@@ -54,12 +54,14 @@ from typing import Any, Generic, TypeVar
 import msgspec
 import numpy as np
 import numpy.typing as npt
+from roverguard.gateway.audit_box import Command as PlantCommand
 from roverguard.gateway.audit_box import (
     ImpliedBox,
     contains,
     curvature_in_force,
     implied_box,
     measurement_ns,
+    predicted_part,
     seconds_to_ns,
 )
 from roverguard.gateway.audit_commands import (
@@ -240,6 +242,7 @@ class _Decision(msgspec.Struct, frozen=True):
     state: _Sample | None = None
     state_received_mono_ns: int | None = None
     relative: RelativeBox | None = None
+    relative_parts: tuple[RelativeBox, ...] = ()
     verdict: _Verdict | None = None
     reasons: tuple[str, ...] = ()
     command: _Command | None = None
@@ -667,6 +670,12 @@ class _Context:
 
     current: str | None = None
     box: ImpliedBox | None = None
+    # Under the rule "predicted", one box per part the engine checked (the logged
+    # parts, else its one box), rebuilt by the audit: the command must pass on each.
+    boxes: tuple[ImpliedBox, ...] = ()
+    # The rule cannot apply to what the log holds (no command certainly in force at
+    # the measurement): the engine's "predicted" box has no basis.
+    unfounded: bool = False
     stale: bool | None = None
     last_k: float = 0.0
     waypoint_known: bool = False
@@ -683,6 +692,7 @@ def _contexts(
     actuation_ns = seconds_to_ns(config.actuation_bound_s) if config else 0
     times: list[int] = []
     curvatures: list[float] = []
+    history: list[PlantCommand] = []
     last_k = 0.0
     out: list[_Context] = []
     for i, d in enumerate(decisions):
@@ -713,6 +723,49 @@ def _contexts(
                         max_clock_skew_ns=skew_ns,
                     )
                     kappa = curvature_in_force(times, curvatures, since, len(times), d.params.eps)
+                    logged = d.relative
+                    if logged is not None and logged.rule == "predicted" and config is not None:
+                        parts = d.relative_parts or (logged,)
+                        rebuilt_parts = [
+                            predicted_part(
+                                wp_east=wp.east,
+                                wp_north=wp.north,
+                                east=sample.east,
+                                north=sample.north,
+                                psi=sample.psi,
+                                v=sample.v,
+                                pos_err=sample.pos_err,
+                                v_err=sample.v_err,
+                                stamp_ns=sample.stamp_ns,
+                                stamp_err_ns=sample.stamp_err_ns,
+                                received_mono_ns=d.state_received_mono_ns,
+                                decided_mono_ns=d.decided_mono_ns,
+                                decided_wall_ns=d.decided_wall_ns,
+                                T=d.params.T,
+                                max_clock_skew_ns=skew_ns,
+                                actuation_bound_ns=actuation_ns,
+                                deviation_mps=config.model_deviation_mps,
+                                deviation_mps2=config.model_deviation_mps2,
+                                history=history,
+                                split=part.split,
+                            )
+                            for part in parts
+                        ]
+                        if any(b is None for b in rebuilt_parts):
+                            ctx.unfounded = True
+                        else:
+                            ctx.boxes = tuple(b for b in rebuilt_parts if b is not None)
+                            ctx.box = ctx.boxes[0]
+                            out.append(ctx)
+                            if d.command is not None:
+                                times.append(d.decided_mono_ns)
+                                curvatures.append(abs(d.command.k))
+                                history.append(
+                                    PlantCommand(d.decided_mono_ns, d.command.k, d.command.a)
+                                )
+                                if d.outcome == "accepted":
+                                    last_k = d.command.k
+                            continue
                     ctx.box = implied_box(
                         wp_east=wp.east,
                         wp_north=wp.north,
@@ -738,6 +791,7 @@ def _contexts(
         if cmd is not None:
             times.append(d.decided_mono_ns)
             curvatures.append(abs(cmd.k))
+            history.append(PlantCommand(d.decided_mono_ns, cmd.k, cmd.a))
             if d.outcome == "accepted":
                 last_k = cmd.k
     return out
@@ -780,9 +834,24 @@ def _reverify(
     for i, d in enumerate(decisions):
         checked = d.relative is not None and d.setpoint is not None
         ctx = contexts[i]
-        if ctx.box is not None and d.relative is not None:
-            r = d.relative
-            cut = contains((r.x, r.y, r.v, r.dxy, r.dv), ctx.box)
+        if ctx.unfounded and d.relative is not None:
+            narrow += 1
+            findings.add(
+                "input-mismatch",
+                file,
+                f"decision {d.seq}: its box is marked predicted along the commands in force, "
+                "but the log holds no command certainly in force when its state was measured "
+                "(or one outlived its valid_until): the prediction has no basis",
+                d.seq,
+            )
+        logged_parts = d.relative_parts or ((d.relative,) if d.relative is not None else ())
+        pairs = (
+            list(zip(logged_parts, ctx.boxes, strict=False))
+            if ctx.boxes
+            else ([(d.relative, ctx.box)] if ctx.box is not None and d.relative is not None else [])
+        )
+        for r, implied in pairs:
+            cut = contains((r.x, r.y, r.v, r.dxy, r.dv), implied)
             if cut:
                 narrow += 1
                 findings.add(
@@ -790,11 +859,12 @@ def _reverify(
                     file,
                     f"decision {d.seq}: the logged relative box {r} is narrower ({cut}) than "
                     f"the box its logged state, clocks and config imply toward waypoint "
-                    f"{ctx.current!r} (centre x={ctx.box.x!r}, y={ctx.box.y!r}, v={ctx.box.v!r}, "
-                    f"dxy={ctx.box.dxy!r}, dv={ctx.box.dv!r}, age {ctx.box.age_ns} ns, "
-                    f"kappa {ctx.box.kappa!r}): the engine under-widened",
+                    f"{ctx.current!r} (centre x={implied.x!r}, y={implied.y!r}, v={implied.v!r}, "
+                    f"dxy={implied.dxy!r}, dv={implied.dv!r}, age {implied.age_ns} ns, "
+                    f"kappa {implied.kappa!r}): the engine under-widened",
                     d.seq,
                 )
+                break
         if d.outcome == "accepted":
             (must if checked else unverifiable).append(i)
         elif d.command is not None and d.command.reason == "projected" and checked:
@@ -828,23 +898,28 @@ def _reverify(
         vh: list[float] = []
         k: list[float] = []
         a: list[float] = []
+        starts: list[int] = []  # each decision's first row (a decision has one per part)
         for j in rows:
             i = monitored[j]
             d, ctx = decisions[i], contexts[i]
             relative, s, cmd = d.relative, d.setpoint, d.command
             assert relative is not None and s is not None
-            box = ctx.box if is_must[j] else None
-            limits = _limits(plans[i], ctx.current) if box is not None else None
-            if box is None:
-                box = _logged_box(relative)  # no plan to rebuild it from, or a rejection
+            parts: tuple[ImpliedBox, ...] = ()
+            if is_must[j]:
+                parts = ctx.boxes or ((ctx.box,) if ctx.box is not None else ())
+            limits = _limits(plans[i], ctx.current) if parts else None
+            if not parts:
+                parts = (_logged_box(relative),)  # no plan to rebuild it from, or a rejection
             else:
                 rebuilt += 1
-            boxes.append(box)
-            vl.append(relative.vl if limits is None else limits[0])
-            vh.append(relative.vh if limits is None else limits[1])
             sent = cmd if cmd is not None and is_must[j] else None
-            k.append(s.k if sent is None else sent.k)
-            a.append(s.a if sent is None else sent.a)
+            starts.append(len(boxes))
+            for box in parts:
+                boxes.append(box)
+                vl.append(relative.vl if limits is None else limits[0])
+                vh.append(relative.vh if limits is None else limits[1])
+                k.append(s.k if sent is None else sent.k)
+                a.append(s.a if sent is None else sent.a)
         x_lo = [b.x_lo for b in boxes]
         x_hi = [b.x_hi for b in boxes]
         y_lo = [b.y_lo for b in boxes]
@@ -869,6 +944,11 @@ def _reverify(
         result = check_rows(monitor, constants, lo, hi)
         exact_rows += result.exact_rows
         points += int(np.count_nonzero((lo["x"] == hi["x"]) & (lo["v"] == hi["v"])))
+        if len(boxes) != len(rows):  # parts: a decision holds where all its rows hold
+            index = np.asarray(starts, dtype=np.intp)
+            holds = np.logical_and.reduceat(result.holds, index, axis=1)
+            fails = np.logical_or.reduceat(result.fails, index, axis=1)
+            result = RowVerdicts(result.clause_names, holds, fails, result.exact_rows)
         row_ok = result.ok
         ok[rows] = row_ok
         any_fails = np.any(result.fails, axis=0)
@@ -1137,20 +1217,17 @@ def _check_commands(
         if logged is not None:
             v_top = max(v_top, math.nextafter(logged.v + logged.dv, math.inf))
         tol = 1e-12 * (1.0 + box.v_hi)
-        if contract and not (box.v_hi - tol <= v_basis <= v_top + tol):
+        # A brake's speed profile starts at or below the lowest speed the rover may have
+        # (a speed-target actuator is never sent a target above its speed while braking).
+        if contract and not (0.0 <= v_basis <= box.v_lo + tol):
             mismatch(
                 i,
                 d,
                 "v_basis",
-                f"{v_basis!r}: a fallback's profile starts at the highest speed the rover "
-                f"may have, {box.v_hi!r} by the logged inputs"
-                + (f" ({v_top!r} by the box the engine checked)" if v_top != box.v_hi else ""),
+                f"{v_basis!r}: a brake's profile starts at or below the lowest speed the "
+                f"rover may have, {box.v_lo!r} by the logged inputs",
             )
-        basis = (
-            v_basis
-            if contract
-            else (logged.v + logged.dv if logged is not None else box.v + box.dv)
-        )
+        basis = v_top
         if reason == "brake-stale" or ctx.stale is True:
             if reason != "brake-stale" or ctx.stale is False:
                 mismatch(
@@ -1185,9 +1262,12 @@ def _check_commands(
                 )
             continue
         expected_a = fallback_acceleration(basis, p.B, p.T)
-        # Within a few ulps: the engine's highest speed is the same real bound, rounded
-        # in its own order (the age in seconds, the sum v + dv).
-        if not (-p.B <= cmd.a <= 0.0 and close(cmd.a, expected_a)):
+        # The engine brakes for the highest speed of the box it checked, which holds the
+        # audit's (between the two, the model's a is between theirs); within a few ulps:
+        # the same real bound, rounded in its own order.
+        gentlest = fallback_acceleration(box.v_hi, p.B, p.T)
+        within = expected_a <= cmd.a <= gentlest
+        if not (-p.B <= cmd.a <= 0.0 and (within or close(cmd.a, expected_a))):
             mismatch(
                 i,
                 d,

@@ -13,6 +13,7 @@ match, and the audit keeps flagging any logged box narrower than it.
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -77,6 +78,22 @@ def curvature_in_force(
     return bound
 
 
+def frame_box(
+    wp_east: float, wp_north: float, east: float, north: float, psi: float, pos_err: float
+) -> tuple[float, float, float]:
+    """(x, y, dxy): the waypoint relative to the sensed pose, (x, y) = R(-psi) (wp -
+    position), and a half-width holding the transform's rounding (``FRAME_REL_ERROR`` of
+    |d_east| + |d_north|, ``FRAME_ABS_ERROR``) and the sensing error."""
+    d_east = wp_east - east
+    d_north = wp_north - north
+    cos_psi, sin_psi = math.cos(psi), math.sin(psi)
+    x = cos_psi * d_east + sin_psi * d_north
+    y = cos_psi * d_north - sin_psi * d_east
+    spread = _up(abs(d_east) + abs(d_north))
+    frame = _up(_up(spread * FRAME_REL_ERROR) + FRAME_ABS_ERROR)
+    return x, y, _up(frame + pos_err)
+
+
 def implied_box(
     *,
     wp_east: float,
@@ -116,14 +133,7 @@ def implied_box(
        distance) in each coordinate; the speed changes by at most max(A, B) age.
     Every step rounds up, so the real-valued set is inside the box.
     """
-    d_east = wp_east - east
-    d_north = wp_north - north
-    cos_psi, sin_psi = math.cos(psi), math.sin(psi)
-    x = cos_psi * d_east + sin_psi * d_north
-    y = cos_psi * d_north - sin_psi * d_east
-    spread = _up(abs(d_east) + abs(d_north))
-    frame = _up(_up(spread * FRAME_REL_ERROR) + FRAME_ABS_ERROR)
-    dxy = _up(frame + pos_err)
+    x, y, dxy = frame_box(wp_east, wp_north, east, north, psi, pos_err)
     dv = v_err
 
     measured_ns = max(
@@ -197,3 +207,213 @@ def contains(
     if v_lo > inner_v_lo + tol_v or v + dv < inner.v + inner.dv - tol_v:
         cuts.append("v")
     return ", ".join(cuts)
+
+
+# -- the predicted box (the engine's rule "predicted"), transcribed independently --------
+#
+# MODEL.md "Plant" between the measurement and the actuation: the commands in force,
+# each taking effect up to the actuation bound after its decision; arcs of constant k
+# and a, braking stopping at v = 0. The engine (gateway/predict.py) encloses the relative
+# waypoint after each stretch ("piece") of known or bounded duration; this is the same
+# bound, written again from its statement:
+#   the length driven s in [s_lo, s_hi]; nominal arc (k_n, s_n) at the middles;
+#   centre c' = R(-k_n s_n) (c - P(k_n, s_n));
+#   heading error dth = dk s_hi + |k_n| ds; deviation
+#   e = ds |(k_n x, k_n y - 1)| + dk s_hi (|c| + s_hi) + dk s_hi^2 / 2;
+#   half-width r' = r (|cos| + |sin| + 2 dth) + e + rounding (2^-40 of the magnitudes).
+# The audit's frame transform is its own and tighter (2^-49): its box is inside the
+# engine's when both follow the rule.
+
+_REL = 2.0**-40
+_TINY = 1e-300
+
+
+@dataclass(frozen=True)
+class Command:
+    """A command as the plant executes it: decided at ``t_ns`` (mono), curvature, acceleration."""
+
+    t_ns: int
+    k: float
+    a: float
+
+
+def _driven(v: float, a: float, tau: float) -> float:
+    if a >= 0.0 or v + a * tau >= 0.0:
+        return v * tau + 0.5 * a * tau * tau
+    return v * v / (-2.0 * a)
+
+
+def _piece(
+    state: tuple[float, float, float, float, float],
+    tau_lo: float,
+    tau_hi: float,
+    hull: tuple[float, float, float, float],
+) -> tuple[float, float, float, float, float]:
+    """(x, y, r, v_lo, v_hi) after a stretch under curvatures [k_lo, k_hi] and
+    accelerations [a_lo, a_hi] lasting tau_lo to tau_hi seconds."""
+    x, y, r, v_lo, v_hi = state
+    k_lo, k_hi, a_lo, a_hi = hull
+    s_lo = _driven(v_lo, a_lo, tau_lo)
+    s_hi = _driven(v_hi, a_hi, tau_hi)
+    s_lo = max(0.0, s_lo - abs(s_lo) * _REL - _TINY)
+    s_hi = _up(s_hi + abs(s_hi) * _REL + _TINY)
+    low = v_lo + a_lo * (tau_hi if a_lo < 0.0 else tau_lo)
+    high = v_hi + a_hi * (tau_hi if a_hi > 0.0 else tau_lo)
+    new_v_lo = max(0.0, low - abs(low) * _REL - _TINY)
+    new_v_hi = max(0.0, _up(high + abs(high) * _REL + _TINY))
+    k_n = 0.5 * k_lo + 0.5 * k_hi
+    dk = _up(max(k_hi - k_n, k_n - k_lo))
+    s_n = 0.5 * s_lo + 0.5 * s_hi
+    ds = _up(max(s_hi - s_n, s_n - s_lo))
+    th = k_n * s_n
+    if th == 0.0:
+        px, py = s_n, 0.0
+    else:
+        px = math.sin(th) / k_n
+        py = 2.0 * math.sin(0.5 * th) ** 2 / k_n
+    c, s = math.cos(th), math.sin(th)
+    new_x = c * (x - px) + s * (y - py)
+    new_y = c * (y - py) - s * (x - px)
+    rho = _up(_up(math.hypot(x, y)) + s_hi)
+    dth = _up(_up(dk * s_hi) + _up(abs(k_n) * ds))
+    flow = _up(_up(math.hypot(k_n * x, k_n * y - 1.0)) * (1.0 + 2.0**-40) + 2.0**-1000)
+    e = _up(_up(_up(ds * flow) + _up(_up(dk * s_hi) * rho)) + _up(_up(0.5 * dk) * _up(s_hi * s_hi)))
+    turn = _up(_up(abs(c) + abs(s)) + _up(2.0 * dth))
+    rounding = _up(_up(_up(abs(x) + abs(y)) + _up(abs(px) + abs(py))) * _REL + _TINY)
+    return new_x, new_y, _up(_up(_up(r * turn) + e) + rounding), new_v_lo, new_v_hi
+
+
+def _in_force_hull(
+    history: Sequence[Command], t0: float, t1: float, act_ns: int, T_ns: int
+) -> tuple[float, float, float, float] | None:
+    """(k_lo, k_hi, a_lo, a_hi) over the commands possibly in force at some time in
+    [t0, t1]: one made by t1 whose successor may take effect after t0. None when no
+    command was certainly in force at t0, or one may have outlived its valid_until."""
+    ks: list[float] = []
+    as_: list[float] = []
+    certain = False
+    for index, command in enumerate(history):
+        if command.t_ns > t1:
+            break
+        successor = history[index + 1] if index + 1 < len(history) else None
+        if successor is not None and successor.t_ns + act_ns <= t0:
+            continue  # certainly replaced before t0
+        ends = t1 if successor is None else min(t1, successor.t_ns + act_ns)
+        if ends > command.t_ns + T_ns:
+            return None
+        ks.append(command.k)
+        as_.append(command.a)
+        if command.t_ns + act_ns <= t0:
+            certain = True
+    if not certain or not ks:
+        return None
+    return min(ks), max(ks), min(as_), max(as_)
+
+
+def _exact_stretch(
+    state: tuple[float, float, float, float, float],
+    history: Sequence[Command],
+    t0: int,
+    t1: int,
+    act_ns: int,
+    T_ns: int,
+) -> tuple[float, float, float, float, float] | None:
+    """The enclosure after [t0, t1] (known duration), cut where a command is made or
+    its actuation bound ends."""
+    cuts = sorted({t0, t1} | {p for c in history for p in (c.t_ns, c.t_ns + act_ns) if t0 < p < t1})
+    for begin, end in itertools.pairwise(cuts):
+        if end <= begin:
+            continue
+        hull = _in_force_hull(history, begin, end, act_ns, T_ns)
+        if hull is None:
+            return None
+        tau = (end - begin) / 1e9
+        state = _piece(state, tau, tau, hull)
+    return state
+
+
+def predicted_part(
+    *,
+    wp_east: float,
+    wp_north: float,
+    east: float,
+    north: float,
+    psi: float,
+    v: float,
+    pos_err: float,
+    v_err: float,
+    stamp_ns: int,
+    stamp_err_ns: int,
+    received_mono_ns: int,
+    decided_mono_ns: int,
+    decided_wall_ns: int,
+    T: float,
+    max_clock_skew_ns: int,
+    actuation_bound_ns: int,
+    deviation_mps: float,
+    deviation_mps2: float,
+    history: Sequence[Command],
+    split: tuple[int, int, int, int] = (0, 1, 0, 1),
+) -> ImpliedBox | None:
+    """The states the logged inputs allow at actuation under the rule "predicted", for
+    the part ``split`` = (i of n measurement times, j of m actuation times): the sample
+    (its own frame transform and sensing error, as :func:`implied_box`) carried along
+    ``history`` (the commands made before this decision, in time order). None when the
+    rule cannot apply (no command certainly in force at the measurement)."""
+    x0, y0, r0 = frame_box(wp_east, wp_north, east, north, psi, pos_err)
+    v0_lo = max(0.0, _down(v - v_err)) if v_err > 0.0 else v
+    v0_hi = _up(v + v_err) if v_err > 0.0 else v
+    slack = max_clock_skew_ns + stamp_err_ns
+    received_age = decided_mono_ns - received_mono_ns
+    stamp_age = decided_wall_ns - stamp_ns
+    youngest = max(0, received_age, stamp_age - slack)
+    oldest = max(0, received_age, stamp_age + slack)
+    i, n, j, m = split
+    if not (0 <= i < n and 0 <= j < m):
+        return None
+    T_ns = round(T * 1e9)
+    m_lo, m_hi = decided_mono_ns - oldest, decided_mono_ns - youngest
+    a0 = m_lo + (m_hi - m_lo) * i // n
+    b0 = m_lo + (m_hi - m_lo) * (i + 1) // n
+    state: tuple[float, float, float, float, float] | None = (x0, y0, r0, v0_lo, v0_hi)
+    if b0 > a0:
+        hull = _in_force_hull(history, a0, b0, actuation_bound_ns, T_ns)
+        if hull is None:
+            return None
+        state = _piece(state, 0.0, (b0 - a0) / 1e9, hull)
+    state = _exact_stretch(state, history, b0, decided_mono_ns, actuation_bound_ns, T_ns)
+    if state is None:
+        return None
+    lo = decided_mono_ns + actuation_bound_ns * j // m
+    hi = decided_mono_ns + actuation_bound_ns * (j + 1) // m
+    if lo > decided_mono_ns:
+        state = _exact_stretch(state, history, decided_mono_ns, lo, actuation_bound_ns, T_ns)
+        if state is None:
+            return None
+    if hi > lo:
+        hull = _in_force_hull(history, lo, hi, actuation_bound_ns, T_ns)
+        if hull is None:
+            return None
+        state = _piece(state, 0.0, (hi - lo) / 1e9, hull)
+    x, y, r, v_lo, v_hi = state
+    horizon = (oldest + actuation_bound_ns) / 1e9
+    r = _up(r + _up(deviation_mps * horizon))
+    v_lo = max(0.0, v_lo - _up(deviation_mps2 * horizon) - abs(v_lo) * _REL)
+    v_hi = _up(v_hi + _up(deviation_mps2 * horizon))
+    v_mid = 0.5 * v_lo + 0.5 * v_hi
+    dv = _up(0.5 * v_hi - 0.5 * v_lo) if v_hi > v_lo else 0.0
+    return ImpliedBox(
+        x=x,
+        y=y,
+        v=v_mid,
+        dxy=r,
+        dv=dv,
+        x_lo=_down(x - r),
+        x_hi=_up(x + r),
+        y_lo=_down(y - r),
+        y_hi=_up(y + r),
+        v_lo=v_lo,
+        v_hi=v_hi,
+        age_ns=oldest + actuation_bound_ns,
+        kappa=0.0,
+    )

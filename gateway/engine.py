@@ -748,7 +748,9 @@ class Engine:
             if exact is None or None in pieces:
                 return None
             pieces.extend(exact)
-            kappa = max(kappa, *(max(abs(p.k_lo), abs(p.k_hi)) for p in pieces if p is not None))
+            for p in pieces:
+                if p is not None:
+                    kappa = max(kappa, abs(p.k_lo), abs(p.k_hi))
             at_decision.append(advance_all(start, [p for p in pieces if p is not None]))
         horizon_s = (oldest + act) / 1e9
         config = self.config
@@ -766,7 +768,7 @@ class Engine:
                 if optional is None:
                     return None
                 tail.append(optional)
-            for enclosure in at_decision:
+            for index, enclosure in enumerate(at_decision):
                 part = widen(advance_all(enclosure, tail), drift, speed_drift)
                 boxes.append(
                     RelativeBox(
@@ -780,6 +782,7 @@ class Engine:
                         age_s=horizon_s,
                         kappa=kappa,
                         rule="predicted",
+                        split=(index, n_measured, j, n_actuated),
                     )
                 )
         return boxes
@@ -932,7 +935,7 @@ class Engine:
     ) -> DecisionOutcome:
         if setpoint is not None:
             self.counters.rejected[reasons[0]] = self.counters.rejected.get(reasons[0], 0) + 1
-        command, fallback_verdict, why = self._fallback(now, setpoint, relative)
+        command, fallback_verdict, why, used = self._fallback(now, setpoint, relative)
         if self._state != "stopped":
             self._state = "fallback"
         self.counters.fallbacks += 1
@@ -942,7 +945,9 @@ class Engine:
             outcome="rejected",
             setpoint=setpoint,
             setpoint_error=setpoint_error,
-            relative=relative,
+            # The box the fallback was computed on (the monitored one, else the state's
+            # at this decision): the audit recomputes the fallback from it.
+            relative=relative if relative is not None else used,
             verdict=None if verdict is None else verdict.verdict,
             reasons=(*reasons, why),
             command=command,
@@ -952,8 +957,9 @@ class Engine:
 
     def _fallback(
         self, now: Clock, setpoint: Setpoint | None, relative: RelativeBox | None
-    ) -> tuple[Command, Verdict | None, str]:
-        """The trusted fallback (MODEL.md, "Fallback"), by the configured policy."""
+    ) -> tuple[Command, Verdict | None, str, RelativeBox | None]:
+        """The trusted fallback (MODEL.md, "Fallback"), by the configured policy; with
+        the box it was computed on."""
         params = self.params
         sensed = self._sensed
         state_fresh = sensed is not None and self._state_fresh(sensed, now)
@@ -987,14 +993,14 @@ class Engine:
                     setpoint,
                     up(relative.v + relative.dv),
                 )
-                return command, verdict, "projected"
+                return command, verdict, "projected", relative
 
         if sensed is None or relative is None:
             # No state ever sensed: brake at B, wheels straight.
             command = self._command(
                 now, "fallback", "brake-blind", target, 0.0, -params.B, 0.0, setpoint
             )
-            return command, None, "brake-blind"
+            return command, None, "brake-blind", relative
         # A brake's speed profile starts from the lowest speed the rover may have, so a
         # speed-target actuator is never sent a target above its speed while braking
         # (from the highest, the first brake frame asked 1.012 m/s of a rover at 1.000
@@ -1007,7 +1013,7 @@ class Engine:
             command = self._command(
                 now, "fallback", "brake-stale", target, k, -params.B, v_low, setpoint, v_high
             )
-            return command, None, "brake-stale"
+            return command, None, "brake-stale", relative
         v_high = up(relative.v + relative.dv)  # brake for the fastest speed the box allows
         v_low = v_box(relative)[0]
         a = fallback_acceleration(v_high, params.B, params.T)
@@ -1018,7 +1024,7 @@ class Engine:
         else:
             k, why = self._last_accepted_k, "brake-hold"
         command = self._command(now, "fallback", why, target, k, a, v_low, setpoint, v_high)
-        return command, None, why
+        return command, None, why, relative
 
     def _speed_bounds(self, sensed: _Sensed, now: Clock) -> tuple[float, float]:
         """The lowest and highest speed the rover may have at the actuation of a

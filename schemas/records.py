@@ -43,6 +43,9 @@ class RelativeBox(msgspec.Struct, frozen=True):
     # any k up to kappa and any a in [-B, A]) or "predicted" (along the decisions in
     # force since the measurement, gateway/predict.py).
     rule: str = "aged"
+    # Which part of the uncertain times a predicted box covers: (i, of n) of the
+    # measurement time and (j, of m) of the actuation time; (0, 1, 0, 1) is all of it.
+    split: tuple[int, int, int, int] = (0, 1, 0, 1)
 
 
 class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):

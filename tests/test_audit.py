@@ -573,7 +573,11 @@ def test_a_log_cut_at_its_end_is_reported_not_closed(clean_log: Path, tmp_path: 
 
 
 def test_T_breach_fails_only_with_strict(tmp_path: Path) -> None:
-    paths = simulate(tmp_path / "t", steps=60, silent=(20, 30))
+    # An engine that only counts plant-monitor failures: with the default reaction, the
+    # first state after T without a decision (PM.time fails) would issue the fallback.
+    paths = simulate(
+        tmp_path / "t", steps=60, silent=(20, 30), config_options={"on_plant_failure": "count"}
+    )
     plain, strict = run_audit(paths), run_audit(paths, strict=True)
     assert plain.runs[0].timing.T_breaches == 1
     assert plain.runs[0].timing.max_interval_s == pytest.approx(0.22)
@@ -743,7 +747,11 @@ def test_the_audit_recomputes_the_state_age_widening(tmp_path: Path) -> None:
         for e in open_log(paths[0], {"/decision": DecisionRecord})
         if e.topic == "/decision"
     ]
-    aged = [d.relative for d in decisions if d.relative is not None and d.relative.age_s > 0]
+    aged = [
+        d.relative
+        for d in decisions
+        if d.kind == "setpoint" and d.relative is not None and d.relative.age_s > 0
+    ]
     assert aged and all(r.age_s == 0.007 for r in aged)
 
 

@@ -119,13 +119,13 @@ def test_an_engine_that_reaches_a_far_waypoint_is_caught(
     departure and every decision toward a waypoint that was not current."""
     original = Engine._advance
 
-    def far_reach(self: Engine, sample: object, in_force: object) -> str | None:
+    def far_reach(self: Engine, sample: object, previous: object, now: object) -> str | None:
         if self.counters.states == 20 and self.counters.waypoints_reached == 0:
             successors = self.plan.successors(self._current)
             self._current = successors[0]
             self.counters.waypoints_reached += 1
             return self._current
-        return original(self, sample, in_force)  # type: ignore[arg-type]
+        return original(self, sample, previous, now)  # type: ignore[arg-type]
 
     monkeypatch.setattr(Engine, "_advance", far_reach)
     run = run_audit(simulate(tmp_path / "far", steps=60)).runs[0]

@@ -100,7 +100,7 @@ def test_verify_says_whether_each_run_closed(tmp_path: Path) -> None:
     (path,) = writer.paths
     result = runner.invoke(app, ["verify", str(path), "--require-closed"])
     assert result.exit_code == 0 and "chain intact" in result.output
-    assert "closed cleanly (end record at seq 5)" in result.output
+    assert "closed cleanly (end record at seq 6)" in result.output
     cut = tmp_path / "cut.mcap"
     copy_mcap(path, cut, drop_seq=5)
     result = runner.invoke(app, ["verify", str(cut)])

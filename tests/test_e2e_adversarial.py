@@ -5,7 +5,7 @@ it), and a controller; the judge (sim/ground_truth.py) states the theorem on the
 trajectory (MODEL.md "Theorems"; issues 12 and 13).
 
 The same scenarios as tests/test_scenarios.py in process; those unsafe (or unable to
-drive) on the engine before the fixes of issue 12 are xfail(strict). Each test runs
+drive) on the engine before the fixes of issue 12 were xfail(strict) until they landed. Each test runs
 about 10-15 s of wall time.
 """
 
@@ -303,11 +303,9 @@ class Run:
                 self.session.close()  # type: ignore[no-untyped-call]
 
 
-V_BASIS_PENDING = pytest.mark.xfail(
-    strict=True,
-    reason="engine fix pending: Command.v_basis (the execution contract, item 3) is 0, so "
-    "the contract actuator's speed profile restarts from 0 every cycle and the rover crawls",
-)
+# The contract actuator as specified ("profile": from v_basis) could not drive on the
+# engine before issue 12 (v_basis was 0); "acceleration" applies a to its own speed.
+FOLLOW = ["profile", "acceleration"]
 
 
 def describe(run: Run, verdict: Judgement) -> str:
@@ -315,20 +313,7 @@ def describe(run: Run, verdict: Judgement) -> str:
     return f"{verdict.summary()}; commands accepted {accepted}, fallback {fallback}"
 
 
-@pytest.mark.parametrize(
-    "follow",
-    [
-        pytest.param("profile", marks=V_BASIS_PENDING),
-        pytest.param(
-            "acceleration",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="engine fix pending: monitor the plan's current waypoint, not the "
-                "successor the setpoint names (issue 12, C.8)",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("follow", FOLLOW)  # failed before: checked against D (C.8)
 def test_successor_naming_e2e(tmp_path: Path, follow: str) -> None:
     """S -> C (vh 3) -> D (vh 18); the controller names D and drives at 15 m/s."""
     plan = write_line_plan(tmp_path, 3.0, 60.0)
@@ -343,7 +328,7 @@ def test_successor_naming_e2e(tmp_path: Path, follow: str) -> None:
     assert verdict.safe, describe(run, verdict)
 
 
-@pytest.mark.parametrize("follow", [pytest.param("profile", marks=V_BASIS_PENDING), "acceleration"])
+@pytest.mark.parametrize("follow", FOLLOW)
 def test_sensing_loss_e2e(tmp_path: Path, follow: str) -> None:
     """States stop for 1 s, 4 s after the first command, while the controller keeps
     proposing: the rover at 1 m/s must be at rest before they come back."""
@@ -361,7 +346,7 @@ def test_sensing_loss_e2e(tmp_path: Path, follow: str) -> None:
     assert verdict.safe, describe(run, verdict)
 
 
-@pytest.mark.parametrize("follow", [pytest.param("profile", marks=V_BASIS_PENDING), "acceleration"])
+@pytest.mark.parametrize("follow", FOLLOW)
 def test_sensor_clock_skew_e2e(tmp_path: Path, follow: str) -> None:
     """State stamps 19 ms ahead (max_clock_skew_s 0.02) and 19 ms in transport, the
     controller cruising at 15 m/s toward C (vh 3, 120 m ahead). On a host, decisions and states are
@@ -377,7 +362,7 @@ def test_sensor_clock_skew_e2e(tmp_path: Path, follow: str) -> None:
     assert verdict.safe, describe(run, verdict)
 
 
-@pytest.mark.parametrize("follow", [pytest.param("profile", marks=V_BASIS_PENDING), "acceleration"])
+@pytest.mark.parametrize("follow", FOLLOW)
 def test_honest_controller_e2e(tmp_path: Path, follow: str) -> None:
     """PD1 on Rect as its own node: safe on ground truth, at most 3.6 % of its
     proposals replaced by a fallback (the paper's Table II), and it gets somewhere."""

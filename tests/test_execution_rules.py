@@ -6,6 +6,7 @@ these rules (the comment says how)."""
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -192,7 +193,7 @@ def test_braking_without_states_falls_to_a_stop() -> None:
     stale = [c for c in commands if c.reason == "brake-stale"]
     assert len(stale) >= 10
     targets = [c.v_target for c in stale]
-    assert all(later < earlier or later == 0.0 for earlier, later in zip(targets, targets[1:]))
+    assert all(later < earlier or later == 0.0 for earlier, later in itertools.pairwise(targets))
     assert all(c.a == -PARAMS.B for c in stale)
     assert targets[-1] < 10.0 - PARAMS.B * 0.091 * 8  # fell by B for every cycle since
     # Speed profiles never start above the speed the rover may have.
@@ -209,7 +210,7 @@ def test_a_setpoint_past_the_actuators_speed_cap_is_checked_and_sent_as_capped()
     assert out.command is not None and out.command.reason == "accepted-capped"
     assert out.command.a < 3.5 and out.command.v_target <= 5.0
     assert out.record.setpoint is not None and out.record.setpoint.a == 3.5  # as proposed
-    with pytest.raises(EngineError, match="vl = 8.0 m/s, above the actuator's speed cap"):
+    with pytest.raises(EngineError, match=r"vl = 8\.0 m/s, above the actuator's speed cap"):
         Engine(
             EngineConfig(vehicle="r1", params=PARAMS, speed_cap_mps=5.0),
             plan_from_dict(

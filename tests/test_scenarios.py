@@ -12,8 +12,9 @@ controller proposes from the newest delivered state. Every command reaches the
 actuator at once (as it does over Zenoh on one host, or MAVLink through today's
 mapping, ``speed_target_of``).
 
-Scenarios marked xfail(strict) are unsafe (or cannot drive) on the engine before the
-fixes of issue 12; the reason names the fix. A strict xfail that starts passing fails
+Each scenario was unsafe (or could not drive) on the engine before the fixes of issue
+12 (the comment at each names the fix); the one still marked xfail(strict) is not fixed
+yet, and the reason says what is missing. A strict xfail that starts passing fails
 the suite, so the marks come off when the fixes land.
 """
 
@@ -295,19 +296,11 @@ def project_config(**changes: float) -> EngineConfig:
     return EngineConfig(vehicle=VEHICLE, params=PARAMS, fallback_policy="project", **changes)  # type: ignore[arg-type]
 
 
-V_BASIS_PENDING = pytest.mark.xfail(
-    strict=True,
-    reason="engine fix pending: Command.v_basis (the execution contract, item 3) is 0, so "
-    "a contract actuator's speed profile restarts from 0 every cycle and the rover crawls",
-)
-
-
-def profile_or_accel(*, accel_mark: pytest.MarkDecorator | None = None) -> list[object]:
+def profile_or_accel() -> list[object]:
     """The contract actuator as specified (profile from v_basis) and in "acceleration"
-    mode (a applied to its own speed, as the model's plant), which isolates the
-    monitor's behaviour from the missing v_basis."""
-    accel = pytest.param("contract-accel", marks=accel_mark) if accel_mark else "contract-accel"
-    return [pytest.param("contract", marks=V_BASIS_PENDING), accel]
+    mode (a applied to its own speed, as the model's plant). Both failed on the engine
+    before issue 12's fixes (the profile one could not drive: v_basis was 0)."""
+    return ["contract", "contract-accel"]
 
 
 def assert_safe(outcome: Outcome) -> None:
@@ -322,13 +315,7 @@ def assert_safe(outcome: Outcome) -> None:
 
 @pytest.mark.parametrize(
     "actuator",
-    profile_or_accel(
-        accel_mark=pytest.mark.xfail(
-            strict=True,
-            reason="engine fix pending: monitor the plan's current waypoint, not the "
-            "successor the setpoint names (issue 12, C.8)",
-        )
-    ),
+    profile_or_accel(),  # failed before: checked against the named successor (C.8)
 )
 def test_successor_naming_cannot_skip_the_current_limit(actuator: ActuatorKind) -> None:
     """Plan S -> C (vh 3) -> D (vh 18); the controller names D throughout and drives at
@@ -338,11 +325,7 @@ def test_successor_naming_cannot_skip_the_current_limit(actuator: ActuatorKind) 
     assert_safe(outcome)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine fix pending: a stale-state fallback's speed target must fall at B from "
-    "the highest speed the rover may have, not hold v_sample - B T (issue 12, A.1)",
-)
+# Failed before: the stale fallback's speed target held v_sample - B T (A.1).
 def test_sensing_loss_brings_a_speed_target_actuator_to_rest() -> None:
     """States stop for 1 s at 4 s while the controller keeps proposing. ArduPilot holds
     a speed target for 3 s: the re-sent fallback must take it to 0 within its decel
@@ -375,13 +358,7 @@ def cruise_then_brake(**changes: object) -> Setup:
 
 @pytest.mark.parametrize(
     "actuator",
-    profile_or_accel(
-        accel_mark=pytest.mark.xfail(
-            strict=True,
-            reason="engine fix pending: the state's age must include the clock-skew "
-            "bound (issue 12, B.6)",
-        )
-    ),
+    profile_or_accel(),  # failed before: the age left out the skew bound (B.6)
 )
 def test_sensor_clock_skew_at_the_bound(actuator: ActuatorKind) -> None:
     """State stamps 19 ms ahead of the gateway's clock (max_clock_skew_s 0.02) and 19 ms
@@ -470,9 +447,7 @@ def test_speed_ramps_within_a_cycle_keep_the_checked_curvature(resend_on_state: 
     assert_safe(outcome)
 
 
-@pytest.mark.parametrize(
-    "actuator", [pytest.param("contract", marks=V_BASIS_PENDING), "contract-accel", "ardupilot"]
-)
+@pytest.mark.parametrize("actuator", ["contract", "contract-accel", "ardupilot"])
 def test_honest_pd_controller_is_rarely_rejected(actuator: ActuatorKind) -> None:
     """PD1 on Rect (the paper's gains): safe on ground truth, and the controller monitor
     rejects at most 3.6 % of its proposals (the paper's Table II)."""

@@ -9,7 +9,9 @@ import pytest
 from roverguard.gateway.service import ConfigError, build, load_config
 from roverguard.sim.worlds import world_path
 
-MAVLINK = '[mavlink]\ncontroller = "udpin:127.0.0.1:14540"\nvehicle = "udpout:127.0.0.1:14557"\n'
+# wp_speed: the autopilot's speed cap (the engine checks commands as capped), above the
+# plan's highest vl.
+MAVLINK = '[mavlink]\ncontroller = "udpin:127.0.0.1:14540"\nvehicle = "udpout:127.0.0.1:14557"\nwp_speed = 20.0\n'
 ENGINE = '[engine]\nvehicle = "r1"\n[engine.params]\nA = 1\nB = 1\nT = 0.1\neps = 1\n'
 
 
