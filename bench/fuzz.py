@@ -220,6 +220,38 @@ def ctrl_holds(values: list[float]) -> bool:
         return False
 
 
+def box_failure(rel: Any, k: float, a: float, p: ModelParams) -> str:
+    """Where the exact controller monitor fails on an accepted relative box: its
+    centre, or (with real sensing error) one of its corners; "" if nowhere."""
+    params = [p.A, p.B, p.T, p.eps]
+    if not ctrl_holds([rel.x, rel.y, rel.v, k, a, rel.vl, rel.vh, *params]):
+        return f"relative={rel}"
+    if rel.dxy > 1e-9 or rel.dv > 0.0:
+        d = rel.dxy
+        for cx in (rel.x - d, rel.x + d):
+            for cy in (rel.y - d, rel.y + d):
+                for cv in {max(0.0, rel.v - rel.dv), rel.v + rel.dv}:
+                    if not ctrl_holds([cx, cy, cv, k, a, rel.vl, rel.vh, *params]):
+                        return f"corner ({cx},{cy},{cv}) of {rel}"
+    return ""
+
+
+def executed_acceleration(a: float, v_low: float, tau: float) -> float:
+    """The acceleration a braking decision executes over the ``tau`` left of its cycle
+    from the lowest speed ``v_low`` (MODEL.md "Plant": v >= 0, the actuators never
+    reverse): a profile that would pass below 0 stops at 0, so the plant monitor is
+    evaluated with the braking that just reaches 0 (0 for a rover at rest), as the
+    engine does -- a rover parked under a brake command is no plant failure."""
+    if a >= 0.0 or tau <= 0.0 or v_low + a * tau >= 0.0:
+        return a
+    if v_low == 0.0:
+        return 0.0
+    executed = max(a, math.nextafter(-v_low / tau, 0.0))
+    while executed < 0.0 and v_low + executed * tau < 0.0:
+        executed = math.nextafter(executed, 0.0)
+    return executed
+
+
 def plant_holds(values: list[float]) -> bool:
     try:
         return all(_PLANT_EXACT(values)[0])
@@ -1294,6 +1326,10 @@ class SetpointHarness(ZenohHarness):
             problems.append("decoded setpoint differs from the input")
         if rec.command is None or (rec.command.k, rec.command.a) != (sp.k, sp.a):
             problems.append("command differs from the accepted setpoint")
+        # Always the plan's current waypoint (the named one is only a hint for the
+        # successor to take): the box checked and the command are the current one's.
+        if rec.command is not None and rec.command.waypoint != rec.current_waypoint:
+            problems.append("command for another waypoint than the current one")
         if sp.vehicle != VEHICLE:
             problems.append("other vehicle accepted")
         current = rec.current_waypoint
@@ -1312,7 +1348,7 @@ class SetpointHarness(ZenohHarness):
         ):
             problems.append("no fresh state")
         else:
-            wp = PLAN_WAYPOINTS.get(sp.waypoint)
+            wp = PLAN_WAYPOINTS.get(current)
             if wp is None:
                 problems.append("unknown waypoint accepted")
             else:
@@ -1327,23 +1363,13 @@ class SetpointHarness(ZenohHarness):
         if problems:
             stats.other += 1
             stats.finding("accepted-wrong", "; ".join(problems), data)
-        params = [p.A, p.B, p.T, p.eps]
-        if not ctrl_holds([rel.x, rel.y, rel.v, sp.k, sp.a, rel.vl, rel.vh, *params]):
-            stats.unsound_accepted += 1
-            stats.finding("unsound-accepted", f"relative={rel} k={sp.k} a={sp.a}", data)
-            return
-        if rel.dxy > 1e-9 or rel.dv > 0.0:  # real sensing error: the box's corners too
-            d = rel.dxy
-            vs = {max(0.0, rel.v - rel.dv), rel.v + rel.dv}
-            for cx in (rel.x - d, rel.x + d):
-                for cy in (rel.y - d, rel.y + d):
-                    for cv in vs:
-                        if not ctrl_holds([cx, cy, cv, sp.k, sp.a, rel.vl, rel.vh, *params]):
-                            stats.unsound_accepted += 1
-                            stats.finding(
-                                "unsound-accepted", f"corner ({cx},{cy},{cv}) {rel}", data
-                            )
-                            return
+        # A box split into parts was accepted on its parts (each checked whole).
+        for box in rec.relative_parts or (rel,):
+            failing = box_failure(box, sp.k, sp.a, p)
+            if failing:
+                stats.unsound_accepted += 1
+                stats.finding("unsound-accepted", f"{failing} k={sp.k} a={sp.a}", data)
+                return
 
 
 class StateHarness(ZenohHarness):
@@ -1375,7 +1401,18 @@ class StateHarness(ZenohHarness):
         before = len(log.records)
         self.bridge._on_state(FakeSample(data, "roverguard/rover1/state"))  # type: ignore[arg-type]
         new = log.records[before:]
-        if len(new) != 1 or new[0][0] not in (STATE_TOPIC, REJECTED_TOPIC):
+        # One record; or, when the plant monitor failed a checked decision, the state's
+        # record and the fallback decided for it (on_plant_failure = "fallback").
+        reaction = (
+            len(new) == 2
+            and new[0][0] == STATE_TOPIC
+            and new[1][0] == DECISION_TOPIC
+            and new[0][1].plant is not None
+            and not new[0][1].plant.ok
+            and new[1][1].kind == "plant"
+            and new[1][1].outcome == "rejected"
+        )
+        if not reaction and (len(new) != 1 or new[0][0] not in (STATE_TOPIC, REJECTED_TOPIC)):
             stats.record_errors += 1
             stats.finding("record", f"records {[t for t, _ in new]}", data)
             return
@@ -1411,7 +1448,7 @@ class StateHarness(ZenohHarness):
                 rel.y,
                 rel.v,
                 rec.k,
-                rec.a,
+                executed_acceleration(rec.a, max(0.0, rel.v - rel.dv), p.T - rec.t),
                 rel.vl,
                 rel.vh,
                 p.A,
@@ -1644,10 +1681,25 @@ class CheckHarness(Harness):
 class MavlinkHarness(Harness):
     """MAVLink frames (controller and vehicle side) through pymavlink's parser into the
     bridge's handlers, with a real Gateway + Engine (system clock: the bridge stamps
-    setpoints with time.time_ns())."""
+    setpoints with time.time_ns()).
+
+    The vehicle side is a flight controller with its own boot clock: each epoch starts
+    with the bridge's TIMESYNC request answered as ArduPilot does (tc1 = boot time in
+    us x 1000, ts1 echoed), and its states carry that clock's ``time_boot_ms`` (the
+    bridge passes no state on before a TIMESYNC answer). The engine checks with the
+    bridge's speed cap (``speed_cap_mps = wp_speed``, as the service requires).
+
+    Every SET_POSITION_TARGET_LOCAL_NED the bridge sends is checked against the command
+    in force (schemas/messages.py Command; adapters/mavlink_bridge.py "Gateway ->
+    vehicle"): BODY_NED, mask 1479, forward speed = the profile max(0, v_basis + a (t -
+    decided_ns)) at t = the send time + command_lead_s, capped at wp_speed, yaw rate -k
+    v_sensed (the last LOCAL_POSITION_NED's |(vx, vy)|, or the speed sent if none);
+    after the command's expiry, the stop (0, 0). The send time is only known to lie
+    between the clock readings around the handler call; re-sent frames are expected."""
 
     path = "mavlink"
     VEHICLE_SYSID = 1
+    WP_SPEED = 5.0  # the plan's highest vh: the cap rarely binds, accepted ones exist
     # Written out here on purpose, not imported from the bridge: the oracle's own list of
     # what may pass unchecked, so a message added to the bridge's relay list is a finding.
     HARMLESS = frozenset(
@@ -1687,7 +1739,9 @@ class MavlinkHarness(Harness):
         self.m = mavlink2
         self.writer_type = _Writer
         self.config = MavlinkConfig(
-            controller="udpin:127.0.0.1:14540", vehicle="udpout:127.0.0.1:14557"
+            controller="udpin:127.0.0.1:14540",
+            vehicle="udpout:127.0.0.1:14557",
+            wp_speed=self.WP_SPEED,
         )
         self.bridge_type = MavlinkBridge
         self.count = 0
@@ -1703,7 +1757,12 @@ class MavlinkHarness(Harness):
         rng = self.rng
         policy = rng.choice(["brake", "project"])
         self.engine = Engine(
-            EngineConfig(vehicle=VEHICLE, params=PARAMS, fallback_policy=policy),  # type: ignore[arg-type]
+            EngineConfig(
+                vehicle=VEHICLE,
+                params=PARAMS,
+                fallback_policy=policy,  # type: ignore[arg-type]
+                speed_cap_mps=self.config.wp_speed,
+            ),
             PLAN,
         )
         self.log = FakeLog()
@@ -1727,7 +1786,31 @@ class MavlinkHarness(Harness):
         self.bridge = bridge
         self.parser = self.m.MAVLink(None)
         self.parser.robust_parsing = True
+        # The vehicle booted a while ago (some epochs past time_boot_ms's uint32 wrap).
+        up_ms = rng.choice([rng.randrange(1, 10**6), rng.randrange(2**32 - 10**5, 2**32 + 10**5)])
+        self.boot0_ns = time.monotonic_ns() - up_ms * 1_000_000
+        self.timesync()
         self.feed_state()
+
+    def vehicle_boot_ms(self) -> int:
+        return ((time.monotonic_ns() - self.boot0_ns) // 1_000_000) % 2**32
+
+    def timesync(self) -> None:
+        """The bridge's TIMESYNC request answered by the vehicle (ArduPilot's
+        handle_timesync: tc1 = its boot time in us x 1000, ts1 echoed)."""
+        bridge = self.bridge
+        before = len(self.to_vehicle)
+        bridge._send_timesync(time.monotonic_ns())
+        requests = [self.parser.decode(bytearray(b)) for b in self.to_vehicle[before:]]
+        del self.to_vehicle[before:]
+        for request in requests:
+            if request.get_type() == "TIMESYNC" and request.tc1 == 0:
+                tc1 = (time.monotonic_ns() - self.boot0_ns) // 1000 * 1000
+                answer = self.m.MAVLink_timesync_message(tc1, request.ts1)
+                frame = answer.pack(self.senders[self.VEHICLE_SYSID])
+                bridge._on_vehicle_message(self.parser.decode(bytearray(frame)))
+        if bridge._clock.estimate is None:
+            raise RuntimeError("fuzz harness: the bridge took no TIMESYNC answer")
 
     def feed_state(self) -> None:
         rng = self.rng
@@ -1760,13 +1843,13 @@ class MavlinkHarness(Harness):
             )
             mask = rng.choice([1511, 1511, 1479, 3559, 2535, rng.randrange(4096)])
             return m.MAVLink_set_position_target_local_ned_message(
-                0, target, 1, frame, mask, 0, 0, 0, vx, vy, 0, 0, 0, 0, 0.0, -k * v_cmd
+                self.count, target, 1, frame, mask, 0, 0, 0, vx, vy, 0, 0, 0, 0, 0.0, -k * v_cmd
             )
         if r < 0.6:
             thrust = v_cmd / self.config.wp_speed
             mask = rng.choice([163, 163, 35, 128 | 35, 64 | 35, rng.randrange(256)])
             return m.MAVLink_set_attitude_target_message(
-                0, target, 1, mask, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, -k * v_cmd, thrust
+                self.count, target, 1, mask, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, -k * v_cmd, thrust
             )
         if r < 0.7:
             command = rng.choice([400, 176, 185, 16, 178, 183, 512, 31000, rng.randrange(65536)])
@@ -1788,11 +1871,12 @@ class MavlinkHarness(Harness):
             return m.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
         if r < 0.9:
             return m.MAVLink_rc_channels_override_message(target, 1, *([1500] * 8))
-        # vehicle side: state
+        # vehicle side: state, measured now by the vehicle's clock (or a little earlier)
+        boot = (self.vehicle_boot_ms() - rng.choice([0, 0, 0, rng.randrange(300)])) % 2**32
         if rng.random() < 0.5:
-            return m.MAVLink_attitude_message(0, 0.0, 0.0, math.pi / 2 - st["psi"], 0, 0, 0)
+            return m.MAVLink_attitude_message(boot, 0.0, 0.0, math.pi / 2 - st["psi"], 0, 0, 0)
         return m.MAVLink_local_position_ned_message(
-            0, st["north"], st["east"], 0.0, st["v"], 0.0, 0.0
+            boot, st["north"], st["east"], 0.0, st["v"], 0.0, 0.0
         )
 
     def generate(self) -> bytes:
@@ -1858,14 +1942,24 @@ class MavlinkHarness(Harness):
                 self.controller_message(msg, data, stats)
 
     def vehicle_message(self, msg: Any, data: bytes, stats: Stats) -> None:
-        before = len(self.log.records)
+        before, before_sent = len(self.log.records), len(self.to_vehicle)
+        in_force = self.bridge._in_force
+        t0 = time.monotonic_ns()
         try:
             self.bridge._on_vehicle_message(msg)
         except Exception as error:
             stats.crashes += 1
             stats.finding("crash", f"vehicle side {error!r}", data, type(error).__name__)
             return
+        t1 = time.monotonic_ns()
         new = self.log.records[before:]
+        # A state read re-sends the command in force (or, after a plant-monitor
+        # reaction in on_state, the new one): each frame as one of them executes now.
+        commands = [c for c in (in_force, self.bridge._in_force) if c is not None]
+        why = self.frames_problem(self.to_vehicle[before_sent:], commands, t0, t1, None)
+        if why:
+            stats.other += 1
+            stats.finding("sent-wrong", f"vehicle {msg.get_type()}: {why}", data)
         if any(t == STATE_TOPIC for t, _ in new):
             stats.accepted += 1
             for t, rec in new:
@@ -1880,12 +1974,14 @@ class MavlinkHarness(Harness):
 
     def controller_message(self, msg: Any, data: bytes, stats: Stats) -> None:
         before_records, before_relay = len(self.log.records), len(self.to_vehicle)
+        t0 = time.monotonic_ns()
         try:
             self.bridge._on_controller_message(msg)
         except Exception as error:
             stats.crashes += 1
             stats.finding("crash", f"controller side {error!r}", data, type(error).__name__)
             return
+        t1 = time.monotonic_ns()
         new = self.log.records[before_records:]
         decisions = [r for t, r in new if t == DECISION_TOPIC]
         rejected = [r for t, r in new if t == REJECTED_TOPIC]
@@ -1915,6 +2011,15 @@ class MavlinkHarness(Harness):
                 stats.finding("accepted-wrong", "relayed bytes differ", data)
             return
         rec = decisions[0]
+        c = rec.command
+        if c is not None:
+            # The decision's command is executed as decided; a setpoint's first frame
+            # echoes its time_boot_ms (the vehicle side correlates by it).
+            echo = None if rec.setpoint is None else int(msg.time_boot_ms)
+            why = self.frames_problem(sent, [c], t0, t1, echo)
+            if why:
+                stats.other += 1
+                stats.finding("sent-wrong", f"{rec.outcome} {name}: {why} for {c}", data)
         if rec.outcome != "accepted":
             stats.rejected += 1
             stats.reasons[rec.reasons[0] if rec.reasons else ""] += 1
@@ -1933,22 +2038,66 @@ class MavlinkHarness(Harness):
             stats.finding("malformed-accepted", f"{why}: {msg}", data, name)
             return
         sp, rel, p = rec.setpoint, rec.relative, rec.params
-        if not ctrl_holds([rel.x, rel.y, rel.v, sp.k, sp.a, rel.vl, rel.vh, p.A, p.B, p.T, p.eps]):
-            stats.unsound_accepted += 1
-            stats.finding("unsound-accepted", f"relative={rel} k={sp.k} a={sp.a}", data)
-        out = [self.parser.decode(bytearray(b)) for b in sent]
-        cmds = [o for o in out if o.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
-        c = rec.command
-        # What ArduPilot Rover drives: the speed capped at WP_SPEED, the checked k at it.
-        speed = min(c.v_target, self.config.wp_speed)
-        if (
-            len(cmds) != 1
-            or (cmds[0].coordinate_frame, cmds[0].type_mask) != (8, 1479)
-            or abs(cmds[0].vx - speed) > 1e-6 * (1 + speed)
-            or abs(cmds[0].yaw_rate + c.k * speed) > 1e-6 * (1 + abs(c.k * speed))
-        ):
+        # The command as executed is the one checked: the setpoint's k, its a (reduced
+        # only where the speed cap would cut the profile short: MODEL.md "Plant").
+        if c is None or c.k != sp.k or not c.a <= sp.a:
             stats.other += 1
-            stats.finding("accepted-wrong", f"sent {cmds} for {c}", data)
+            stats.finding("accepted-wrong", f"command {c} for setpoint {sp}", data)
+            return
+        for box in rec.relative_parts or (rel,):  # a split box: accepted on its parts
+            failing = box_failure(box, c.k, c.a, p)
+            if failing:
+                stats.unsound_accepted += 1
+                stats.finding("unsound-accepted", f"{failing} k={c.k} a={c.a}", data)
+                break
+
+    def frames_problem(
+        self, sent: list[bytes], commands: list[Any], t0: int, t1: int, echo: int | None
+    ) -> str:
+        """Why the SET_POSITION_TARGET_LOCAL_NED frames in ``sent`` (sent between the
+        monotonic readings t0 and t1) are not each one of ``commands`` as the bridge
+        must execute it then (class docstring); "" if they are. ``echo``: the
+        time_boot_ms the first frame must carry (a setpoint's command), and at least
+        one frame is due."""
+        frames = [self.parser.decode(bytearray(b)) for b in sent]
+        frames = [f for f in frames if f.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        if echo is not None:
+            if not frames:
+                return "no frame sent for the decision"
+            if frames[0].time_boot_ms != echo % 2**32:
+                return f"first frame time_boot_ms {frames[0].time_boot_ms}, not {echo}"
+        cap = self.config.wp_speed
+        lead = round(self.config.command_lead_s * 1e9)
+        v_sensed = self.bridge._v_sensed
+        for f in frames:
+            if (f.coordinate_frame, f.type_mask, f.vy, f.vz) != (8, 1479, 0.0, 0.0):
+                return f"frame {f.coordinate_frame} mask {f.type_mask} vy {f.vy} vz {f.vz}"
+            if not any(self.executes(f, c, t0, t1, lead, cap, v_sensed) for c in commands):
+                return f"{f} is no command in force as executed"
+        return ""
+
+    @staticmethod
+    def executes(
+        f: Any, c: Any, t0: int, t1: int, lead: int, cap: float, v_sensed: float | None
+    ) -> bool:
+        """Whether frame ``f``, sent at some time in [t0, t1], is command ``c`` as the
+        bridge executes it then: the stop once expired, else the profile at send + lead
+        (capped) with yaw rate -k v_sensed."""
+        if t1 >= c.valid_until_ns and f.vx == 0.0 and f.yaw_rate == 0.0:
+            return True  # expired (at or after the send): the stop
+        if t0 >= c.valid_until_ns:
+            return False  # expired before the call: only the stop may go out
+
+        def profile(t: int) -> float:
+            return min(cap, max(0.0, c.v_basis + c.a * max(0, t - c.decided_ns) / 1e9))
+
+        lo, hi = sorted((profile(t0 + lead), profile(t1 + lead)))
+        slack = 1e-6 * (1.0 + hi)  # float32 on the wire
+        if not lo - slack <= f.vx <= hi + slack:
+            return False
+        turn = f.vx if v_sensed is None else max(0.0, v_sensed)
+        rate = -c.k * turn
+        return abs(f.yaw_rate - rate) <= 1e-6 * (1.0 + abs(rate))
 
     def harmless(self, msg: Any) -> bool:
         name = msg.get_type()

@@ -136,9 +136,12 @@ def set_timer_slack(ns: int = 1000) -> None:
         libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0)
 
 
-def write_gateway_config(directory: Path, name: str, transport: str, file_name: str) -> Path:
+def write_gateway_config(
+    directory: Path, name: str, transport: str, file_name: str, *, engine: str = ""
+) -> Path:
     """A gateway config for variant ``name`` (GATEWAYS) with the ``transport`` section
-    (TOML text), logging to ``directory/logs`` (``logs-<name>`` for a variant)."""
+    (TOML text), logging to ``directory/logs`` (``logs-<name>`` for a variant);
+    ``engine``: more ``[engine]`` keys (TOML lines)."""
     log_on, switch_ms, log_thread = GATEWAYS[name]
     # A structured status line on stderr every 0.5 s: the MAVLink setups read their
     # log counters from it (no status queryable over MAVLink).
@@ -153,6 +156,7 @@ plan = "{PLAN}"
 {top}
 [engine]
 vehicle = "{VEHICLE}"
+{engine}
 [engine.params]
 A = 3.5
 B = 1.5
@@ -843,6 +847,18 @@ MAV_SPEED = 2.0  # m/s forward, yaw rate 0: the monitor accepts it on the first 
 # An accepted answer carries v_target = the sensed 2 m/s (a = 0); any fallback brakes.
 MAV_ACCEPTED_VX = MAV_SPEED - 0.01
 MAV_RCVBUF = 4 << 20  # asked for the bench's vehicle sockets (the kernel caps it)
+MAV_TIMESYNC_ID = 111
+MAV_TIMESYNC = struct.Struct("<qq")  # tc1, ts1 (ns)
+# The bridge caps every speed it sends at wp_speed, and the engine must check with the
+# same cap (adapters/mavlink_bridge.py check_speed_cap); the engine refuses a cap below
+# a waypoint's vl (rect.toml's highest is 8 m/s): the plan's highest vh, never reached.
+MAV_WP_SPEED = 18.0
+# Each setpoint's seq rides in its yaw rate too (-seq 2^-39 rad/s clockwise, float32-exact
+# for seq < 2^24; k = seq 2^-40 1/m, straight ahead to the monitor, as over Zenoh): the
+# bridge sends an accepted command's yaw rate as -k v_sensed, and with the bench's
+# sensed 2 m/s that is exactly the setpoint's own yaw rate; a
+# fallback brakes with another curvature (toward the waypoint, or the last accepted).
+MAV_RATE_PER_SEQ = 2.0**-39
 HEARTBEAT_PERIOD_NS = 1_000_000_000
 
 
@@ -867,9 +883,15 @@ def write_mavlink_config(
 ) -> Path:
     mavlink = (
         f'[mavlink]\ncontroller = "udpin:127.0.0.1:{controller_port}"\n'
-        f'vehicle = "udpout:127.0.0.1:{vehicle_port}"'
+        f'vehicle = "udpout:127.0.0.1:{vehicle_port}"\nwp_speed = {MAV_WP_SPEED}'
     )
-    return write_gateway_config(directory, name, mavlink, f"{name}-mavlink.toml")
+    return write_gateway_config(
+        directory,
+        name,
+        mavlink,
+        f"{name}-mavlink.toml",
+        engine=f"speed_cap_mps = {MAV_WP_SPEED}",  # = wp_speed: the service checks it
+    )
 
 
 def mav_frames(data: bytes) -> Iterator[tuple[int, bytes]]:
@@ -905,7 +927,13 @@ class _SendTo:
 
 class MavSetup:
     """One MAVLink path: the bench's controller socket -> (gateway | relay | nothing) ->
-    the bench's vehicle socket, whose receive thread stamps every datagram."""
+    the bench's vehicle socket, whose receive thread stamps every datagram.
+
+    The vehicle socket acts as the flight controller's clock too: its states carry
+    ``time_boot_ms`` of its own boot clock (``boot_ns``), and it answers TIMESYNC
+    requests (tc1 = 0) as ArduPilot's ``GCS_MAVLINK::handle_timesync`` does: tc1 = its
+    boot time in us x 1000, ts1 echoed -- the bridge passes no state on before it has
+    such an answer (adapters/mavlink_bridge.py, "Vehicle time")."""
 
     def __init__(
         self,
@@ -934,6 +962,11 @@ class MavSetup:
         self.veh_mav = mavlink2.MAVLink(
             self.state_out, srcSystem=MAV_VEHICLE_SYSID, srcComponent=MAV_VEHICLE_COMPID
         )
+        # veh_mav is used by the pacing thread (states) and the receive thread (TIMESYNC
+        # answers): its sequence number and writes under one lock.
+        self.veh_lock = threading.Lock()
+        self.boot0_ns = time.monotonic_ns()  # the fake vehicle's boot
+        self.timesync_answers = 0
         self.peer = threading.Event()
         self.received: list[tuple[int, bytes]] = []
         self._stop = threading.Event()
@@ -943,6 +976,13 @@ class MavSetup:
     @property
     def pid(self) -> int | None:
         return None if self.proc is None else self.proc.pid
+
+    def boot_ns(self) -> int:
+        """The fake vehicle's clock: ns since its boot."""
+        return time.monotonic_ns() - self.boot0_ns
+
+    def boot_ms(self) -> int:
+        return (self.boot_ns() // 1_000_000) % 2**32
 
     def _receive(self) -> None:
         sock, clock = self.veh_sock, time.monotonic_ns
@@ -957,6 +997,26 @@ class MavSetup:
             if self.state_out.dest is None:
                 self.state_out.dest = addr
                 self.peer.set()
+            # pymavlink sends one frame a datagram: a cheap look at the first frame's
+            # id before parsing (the setpoint answers must not wait on it).
+            if (data[:1] == b"\xfd" and data[7:10] == b"\x6f\x00\x00") or (
+                data[:1] == b"\xfe" and data[5:6] == b"\x6f"
+            ):
+                self._answer_timesync(data)
+
+    def _answer_timesync(self, data: bytes) -> None:
+        """Answer each TIMESYNC request (tc1 = 0) in ``data`` as ArduPilot does: tc1 =
+        the vehicle's boot time in us x 1000 at receipt, ts1 echoed."""
+        for msgid, payload in mav_frames(data):
+            if msgid != MAV_TIMESYNC_ID:
+                continue
+            tc1, ts1 = MAV_TIMESYNC.unpack_from(payload.ljust(MAV_TIMESYNC.size, b"\0"))
+            if tc1 != 0:
+                continue
+            now_us = self.boot_ns() // 1000
+            with self.veh_lock:
+                self.veh_mav.send(mavlink2.MAVLink_timesync_message(now_us * 1000, ts1))
+            self.timesync_answers += 1
 
     def take(self) -> list[tuple[int, bytes]]:
         got, self.received = self.received, []
@@ -973,7 +1033,12 @@ class MavSetup:
                 full = payload.ljust(MAV_SPTL_LEN, b"\0")
                 boot_ms, vx = unpack("<I", full, 0)[0], unpack("<f", full, 16)[0]
                 if boot_ms >= MAV_ID_BASE:
-                    yield t, boot_ms - MAV_ID_BASE, vx >= MAV_ACCEPTED_VX
+                    seq = boot_ms - MAV_ID_BASE
+                    rate = unpack("<f", full, 44)[0]  # yaw_rate: after time, x..afz, yaw
+                    # Accepted: the setpoint's own curvature (its seq marker) and no
+                    # braking; a fallback's frame answers the setpoint with another.
+                    accepted = vx >= MAV_ACCEPTED_VX and rate == -seq * MAV_RATE_PER_SEQ
+                    yield t, seq, accepted
 
     def status(self) -> Status | None:
         """A gateway's first structured status line written after this call (its log
@@ -1010,16 +1075,18 @@ class MavController(Controller):
             return
         now = time.monotonic_ns()
         mav = setup.veh_mav
-        if now >= self._next_heartbeat.get(setup.name, 0):
-            self._next_heartbeat[setup.name] = now + HEARTBEAT_PERIOD_NS
-            # A rover (MAV_TYPE_GROUND_ROVER 10) on ArduPilot (3), armed, GUIDED (15).
-            mav.send(mavlink2.MAVLink_heartbeat_message(10, 3, 128 | 1, 15, 4, 3))
-        t = time.monotonic() - self.t0
-        east = 30.0 + (2.0 * t) % 70.0  # 2 m/s along sw_out -> s_mid, wrapped short of it
-        boot = int(t * 1000) % 2**32
-        # NED: x north, y east; heading east = yaw pi/2; ATTITUDE first (freshness).
-        mav.send(mavlink2.MAVLink_attitude_message(boot, 0.0, 0.0, math.pi / 2, 0.0, 0.0, 0.0))
-        mav.send(mavlink2.MAVLink_local_position_ned_message(boot, 0.0, east, 0.0, 0.0, 2.0, 0.0))
+        with setup.veh_lock:
+            if now >= self._next_heartbeat.get(setup.name, 0):
+                self._next_heartbeat[setup.name] = now + HEARTBEAT_PERIOD_NS
+                # A rover (MAV_TYPE_GROUND_ROVER 10) on ArduPilot (3), armed, GUIDED (15).
+                mav.send(mavlink2.MAVLink_heartbeat_message(10, 3, 128 | 1, 15, 4, 3))
+            t = time.monotonic() - self.t0
+            east = 30.0 + (2.0 * t) % 70.0  # 2 m/s along sw_out -> s_mid, short of it
+            # Measured now on the vehicle's clock, the one its TIMESYNC answers give.
+            boot = setup.boot_ms()
+            # NED: x north, y east; heading east = yaw pi/2; ATTITUDE first (freshness).
+            mav.send(mavlink2.MAVLink_attitude_message(boot, 0, 0, math.pi / 2, 0, 0, 0))
+            mav.send(mavlink2.MAVLink_local_position_ned_message(boot, 0, east, 0, 0, 2.0, 0))
 
     def setpoint(self, setup: Any) -> tuple[int, int]:
         self.seq += 1
@@ -1040,7 +1107,7 @@ class MavController(Controller):
             0.0,
             0.0,
             0.0,
-            0.0,
+            -self.seq * MAV_RATE_PER_SEQ,  # yaw rate: the seq marker (k = seq 2^-40 1/m)
         )
         buf = msg.pack(mav)  # encoded before the stamp, as the Zenoh mode encodes first
         mav.seq = (mav.seq + 1) % 256
