@@ -12,8 +12,9 @@ on ports picked at run time):
 
 * ``gateway``: ``roverguard gateway --config FILE --quiet`` as a process, logging on;
   commands come back on ``roverguard/rover1/command``;
-* ``relay``: ``python -m bench.relay`` as a process, the same libraries republishing
-  every setpoint as a Command, unchecked (express, REAL_TIME, as the gateway);
+* ``relay``: ``python -m bench.relay`` as a process: the gateway's own Zenoh bridge
+  (session config, subscriptions, decode, command publisher: express, REAL_TIME,
+  congestion DROP) republishing every setpoint as a Command, unchecked;
 * ``direct``: the setpoints received straight by the actuator-side session.
 
 The controller and actuator sides are two Zenoh sessions (for ``direct`` the actuator
@@ -27,8 +28,12 @@ only within a round, as differences and ratios, and read medians over rounds (th
 machine stalls for 10-150 ms at a time).
 
 Per setup, rate and round: p50/p90/p99/p99.9/max latency (us), drops (setpoints with no
-answer within the grace time), rejections (fallback answers), the process's CPU time
-(utime+stime of /proc/<pid>/stat, over the run and its grace) and peak RSS (VmHWM).
+answer within the grace time), rejections (fallback answers), CPU time (utime+stime of
+/proc/<pid>/stat, over the run and its grace) and peak RSS (VmHWM) of every process of
+the setup -- the gateway and its children (the log process, found as the gateway's
+child in /proc), each reported and summed. A tail percentile is given only where the
+run's sample supports it (p99: n >= 1000, p99.9: n >= 10000; ``MIN_SAMPLES``); below
+that it is left out ("-") and the max, with n = the setpoints answered, stands for it.
 Then the gateway's difference and ratio to the relay per round, and medians over rounds.
 Finally a rate sweep through the gateway alone, for the highest rate without loss
 (no missing command, no log record dropped, per the status queryable or, over MAVLink,
@@ -69,7 +74,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.zenoh_bridge import keys, session_config
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 
-from bench import GATEWAY_CMD
+from bench import GATEWAY_CMD, children
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "sim" / "worlds" / "rect.toml"
@@ -103,6 +108,10 @@ GRACE_S = 1.0  # an answer later than this after the last send is a drop
 # left unset (gateway/engine.py passes no setpoint to _command on the accepted path).
 K_PER_SEQ = 2.0**-40
 PCTS = (50.0, 90.0, 99.0, 99.9)
+MIN_SAMPLES = {50.0: 1, 90.0: 10, 99.0: 1000, 99.9: 10000}
+"""Fewest samples a percentile is reported from: with fewer than 10 / (1 - p) samples
+above it, a tail percentile is one of the few largest values (p99.9 of 2000 samples is
+the 2nd or 3rd largest), so it is not given; the max is."""
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PYMAVLINK_VERSION = version("pymavlink")
 
@@ -127,6 +136,61 @@ def peak_rss_mib(pid: int) -> float:
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and all its descendants (the gateway's log process is its child)."""
+    found, queue = [], [pid]
+    while queue:
+        current = queue.pop()
+        found.append(current)
+        with contextlib.suppress(OSError):
+            queue += children(current)
+    return found
+
+
+def process_role(pid: int, root: int) -> str:
+    """A short name for a process of a setup: ``main`` (the one started), ``log`` (the
+    gateway's log process, roverguard.gateway.log_process), else ``child <comm>``."""
+    if pid == root:
+        return "main"
+    with contextlib.suppress(OSError):
+        if b"roverguard.gateway.log_process" in Path(f"/proc/{pid}/cmdline").read_bytes():
+            return "log"
+        return "child " + Path(f"/proc/{pid}/comm").read_text().strip()
+    return f"child {pid}"
+
+
+class TreeUsage:
+    """CPU time and peak RSS of a process and its descendants over an interval: a
+    child's CPU is not in its parent's utime+stime (only once it is reaped, as
+    cutime), so each process is read on its own."""
+
+    def __init__(self, root: int) -> None:
+        self.root = root
+        self.start: dict[int, float] = {}
+        for pid in process_tree(root):
+            with contextlib.suppress(OSError):
+                self.start[pid] = cpu_seconds(pid)
+
+    def finish(self) -> tuple[dict[str, float], dict[str, float]]:
+        """({role: CPU seconds since the start}, {role: peak RSS MiB}); a process born
+        meanwhile counts from 0. Roles repeat as ``log``, ``log#2``, ..."""
+        cpu: dict[str, float] = {}
+        rss: dict[str, float] = {}
+        for pid in process_tree(self.root):
+            try:
+                used = cpu_seconds(pid) - self.start.get(pid, 0.0)
+                peak = peak_rss_mib(pid)
+            except OSError:
+                continue  # exited meanwhile
+            role = base = process_role(pid, self.root)
+            n = 1
+            while role in cpu:
+                n += 1
+                role = f"{base}#{n}"
+            cpu[role], rss[role] = used, peak
+        return cpu, rss
 
 
 def set_timer_slack(ns: int = 1000) -> None:
@@ -375,14 +439,25 @@ class Run:
     achieved_hz: float
     pcts_us: dict[str, float] = field(default_factory=dict)
     max_us: float = float("nan")
-    cpu_s: float | None = None
-    peak_rss_mib: float | None = None
+    cpu_s: float | None = None  # every process of the setup, summed
+    peak_rss_mib: float | None = None  # the sum of their peaks (VmHWM)
+    cpu_by_process: dict[str, float] = field(default_factory=dict)  # role -> s
+    rss_by_process: dict[str, float] = field(default_factory=dict)  # role -> MiB
     log_dropped: int | None = None
     log_lag: int | None = None
 
 
 def pct_label(p: float) -> str:
     return f"p{p:g}"
+
+
+def percentiles(values: Any) -> dict[str, float]:
+    """The percentiles of PCTS that ``values`` has enough samples for (MIN_SAMPLES)."""
+    wanted = [p for p in PCTS if values.size >= MIN_SAMPLES[p]]
+    if not wanted:
+        return {}
+    found = np.percentile(values, wanted)
+    return {pct_label(p): float(v) for p, v in zip(wanted, found, strict=True)}
 
 
 def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_no: int) -> Run:
@@ -398,7 +473,7 @@ def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_
     time.sleep(0.02)
     setup.take()
     pid = setup.pid
-    cpu0 = cpu_seconds(pid) if pid else None
+    usage = TreeUsage(pid) if pid else None
     first, sends, late = ctl.pace(setup, rate, count)
     elapsed = (sends[-1] - sends[0]) / 1e9 if count > 1 else 0.0
     # Grace: until every setpoint is answered, or GRACE_S after the last send.
@@ -416,8 +491,7 @@ def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_
         if pending == 0 or time.monotonic() >= end:
             break
         time.sleep(0.01)
-    cpu = None if cpu0 is None or pid is None else cpu_seconds(pid) - cpu0
-    rss = peak_rss_mib(pid) if pid else None
+    cpu_parts, rss_parts = usage.finish() if usage is not None else ({}, {})
     got = latency[~np.isnan(latency)]
     run = Run(
         setup=setup.name,
@@ -429,12 +503,13 @@ def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_
         rejected=int(got.size - accepted[~np.isnan(latency)].sum()),
         late=late,
         achieved_hz=(count - 1) / elapsed if elapsed > 0 else float("nan"),
-        cpu_s=cpu,
-        peak_rss_mib=rss,
+        cpu_s=sum(cpu_parts.values()) if cpu_parts else None,
+        peak_rss_mib=sum(rss_parts.values()) if rss_parts else None,
+        cpu_by_process=cpu_parts,
+        rss_by_process=rss_parts,
     )
     if got.size:
-        values = np.percentile(got, PCTS)
-        run.pcts_us = {pct_label(p): float(v) for p, v in zip(PCTS, values, strict=True)}
+        run.pcts_us = percentiles(got)
         run.max_us = float(got.max())
     after = setup.status()
     if before is not None and after is not None:
@@ -463,12 +538,26 @@ def fmt(value: float | None, width: int = 8, digits: int = 0) -> str:
 HEADER = (
     f"{'setup':8} {'rate':>5} {'rnd':>3} {'sent':>6} {'drops':>5} {'rej':>5} {'late':>5}"
     + "".join(f"{pct_label(p):>8}" for p in PCTS)
-    + f"{'max':>9} {'cpu ms':>7} {'cpu us/sp':>9} {'RSS MiB':>7}"
+    + f"{'max':>9} {'cpu ms':>7} {'log ms':>7} {'cpu us/sp':>9} {'RSS MiB':>7} {'log MiB':>7}"
 )
+CPU_NOTE = (
+    "cpu = utime+stime over the run of every process of the setup (relay, or gateway + "
+    "its log process), summed; log ms = the log process's share; RSS = the sum of the "
+    "processes' peak RSS (VmHWM), log MiB = the log process's. Percentiles only from "
+    "enough samples (p99: n >= 1000, p99.9: n >= 10000; else '-': read max, n = sent - "
+    "drops)."
+)
+
+
+def log_part(parts: Mapping[str, float]) -> float | None:
+    """The log process's share (all ``log`` roles), None when there is none."""
+    found = [v for role, v in parts.items() if role.split("#")[0] == "log"]
+    return sum(found) if found else None
 
 
 def run_line(run: Run) -> str:
     cpu_ms = None if run.cpu_s is None else run.cpu_s * 1e3
+    log_cpu = log_part(run.cpu_by_process)
     per_sp = None if run.cpu_s is None else run.cpu_s * 1e6 / run.sent
     return (
         f"{run.setup:8} {run.rate:5.0f} {run.round:3d} {run.sent:6d} {run.drops:5d} "
@@ -478,9 +567,13 @@ def run_line(run: Run) -> str:
         + " "
         + fmt(cpu_ms, 7)
         + " "
+        + fmt(None if log_cpu is None else log_cpu * 1e3, 7)
+        + " "
         + fmt(per_sp, 9, 1)
         + " "
         + fmt(run.peak_rss_mib, 7, 1)
+        + " "
+        + fmt(log_part(run.rss_by_process), 7, 1)
     )
 
 
@@ -488,6 +581,8 @@ def compare_line(gw: Run, relay: Run) -> str:
     parts = []
     for p in (50.0, 99.0):
         label = pct_label(p)
+        if label not in gw.pcts_us or label not in relay.pcts_us:
+            continue  # too few samples for it
         g, r = gw.pcts_us.get(label, float("nan")), relay.pcts_us.get(label, float("nan"))
         parts.append(f"{label} {g - r:+7.0f} us x{g / r:5.2f}")
     if gw.cpu_s is not None and relay.cpu_s:
@@ -508,7 +603,9 @@ def summary(runs: list[Run], rates: Sequence[float]) -> list[str]:
             if not mine:
                 continue
             cpu = median([r.cpu_s for r in mine])
+            log_cpu = median([log_part(r.cpu_by_process) for r in mine])
             per = median([None if r.cpu_s is None else r.cpu_s * 1e6 / r.sent for r in mine])
+            log_rss = [log_part(r.rss_by_process) for r in mine]
             line = (
                 f"{name:8} {rate:5.0f} {len(mine):3d} {median([r.sent for r in mine]):6.0f} "
                 f"{sum(r.drops for r in mine):5d} {sum(r.rejected for r in mine):5d} "
@@ -518,12 +615,19 @@ def summary(runs: list[Run], rates: Sequence[float]) -> list[str]:
                 + " "
                 + fmt(None if cpu is None else cpu * 1e3, 7)
                 + " "
+                + fmt(None if log_cpu is None else log_cpu * 1e3, 7)
+                + " "
                 + fmt(per, 9, 1)
                 + " "
                 + fmt(max((r.peak_rss_mib or 0.0) for r in mine) or None, 7, 1)
+                + " "
+                + fmt(max((v or 0.0) for v in log_rss) or None, 7, 1)
             )
             lines.append(line)
-    lines.append("  (drops, rej, late: totals over rounds; RSS: the highest VmHWM)")
+    lines.append(
+        "  (drops, rej, late: totals over rounds; RSS: the highest; a percentile is a"
+        " median over rounds that had the samples for it)"
+    )
     lines.append("")
     lines.append("Gateway vs relay, per-round differences and ratios, medians over rounds:")
     for name, rate in [(n, r) for n in GATEWAYS for r in rates]:
@@ -574,22 +678,34 @@ def targets(runs: list[Run]) -> list[str]:
     if not pairs:
         return []
     d50s = [g.pcts_us["p50"] - r.pcts_us["p50"] for g, r in pairs]
-    x99s = [g.pcts_us["p99"] / r.pcts_us["p99"] for g, r in pairs]
-    d50, x99 = statistics.median(d50s), statistics.median(x99s)
+    tail = [(g, r) for g, r in pairs if "p99" in g.pcts_us and "p99" in r.pcts_us]
+    x99s = [g.pcts_us["p99"] / r.pcts_us["p99"] for g, r in tail]
+    d50 = statistics.median(d50s)
     drops = sum(g.drops for g, _ in pairs)
     ok = lambda c: "met" if c else "MISSED"  # noqa: E731
     n = len(pairs)
     within50 = sum(d <= 100 for d in d50s)
-    within99 = sum(x <= 1.5 for x in x99s)
-    return [
+    lines = [
         "",
         "Targets at 1000 Hz (measured, not asserted; medians of per-round figures):",
         f"  gateway p50 - relay p50 = {d50:+.0f} us (target <= +100 us): {ok(d50 <= 100)}"
         f"  [rounds: {min(d50s):+.0f} to {max(d50s):+.0f} us, {within50} of {n} within]",
-        f"  gateway p99 / relay p99 = x{x99:.2f} (target <= x1.5): {ok(x99 <= 1.5)}"
-        f"  [rounds: x{min(x99s):.2f} to x{max(x99s):.2f}, {within99} of {n} within]",
-        f"  gateway drops = {drops} (target 0): {ok(drops == 0)}",
     ]
+    if x99s:
+        x99 = statistics.median(x99s)
+        within99 = sum(x <= 1.5 for x in x99s)
+        lines.append(
+            f"  gateway p99 / relay p99 = x{x99:.2f} (target <= x1.5): {ok(x99 <= 1.5)}"
+            f"  [rounds: x{min(x99s):.2f} to x{max(x99s):.2f}, {within99} of {len(x99s)}"
+            " within]"
+        )
+    else:
+        lines.append(
+            "  gateway p99 / relay p99: not measured (runs of fewer than 1000 setpoints;"
+            " use --duration 1 or more)"
+        )
+    lines.append(f"  gateway drops = {drops} (target 0): {ok(drops == 0)}")
+    return lines
 
 
 # -- sweep ----------------------------------------------------------------------------
@@ -796,8 +912,7 @@ def run_benchmark(
             out(
                 "Per run: one-way latency in us (receipt - send, same monotonic clock); "
                 "drops = unanswered setpoints; rej = fallback answers; late = sends more "
-                "than a period past their deadline; cpu = the process's utime+stime over "
-                "the run (relay/gateway only)."
+                "than a period past their deadline. " + CPU_NOTE
             )
             out(HEADER)
         runs = interleaved_rounds(ctl, made, order, rates, rounds, duration, min_samples, out)
@@ -1124,7 +1239,8 @@ class Capacity:
     pack_us: float
     parse_hz: float
     p50_us: float | None
-    p99_us: float | None
+    p99_us: float | None  # None below MIN_SAMPLES
+    max_us: float | None = None
 
 
 def direct_capacity(ctl: MavController, setup: MavSetup, count: int) -> Capacity:
@@ -1167,7 +1283,8 @@ def direct_capacity(ctl: MavController, setup: MavSetup, count: int) -> Capacity
         pack_us=pack_us,
         parse_hz=parse_hz,
         p50_us=float(np.percentile(values, 50)) if values.size else None,
-        p99_us=float(np.percentile(values, 99)) if values.size else None,
+        p99_us=float(np.percentile(values, 99)) if values.size >= MIN_SAMPLES[99.0] else None,
+        max_us=float(values.max()) if values.size else None,
     )
 
 
@@ -1278,8 +1395,8 @@ def run_mavlink_benchmark(
                 "Per run: one-way latency in us (receipt at the bench's vehicle socket - "
                 "send at its controller socket, same monotonic clock, matched by "
                 "time_boot_ms); drops = setpoints with no answer; rej = answers that "
-                "brake (fallbacks); late = sends more than a period past their deadline; "
-                "cpu = the process's utime+stime over the run (relay/gateway only)."
+                "brake (fallbacks); late = sends more than a period past their deadline. "
+                + CPU_NOTE
             )
             out(HEADER)
         runs = interleaved_rounds(
@@ -1299,7 +1416,8 @@ def run_mavlink_benchmark(
                 f"Direct path flat out ({capacity.sent} setpoints back to back from this "
                 f"process): sent at {capacity.send_hz:.0f} msg/s (pymavlink pack + sendto), "
                 f"received {capacity.received} (p50 {fmt(capacity.p50_us, 0)} us, p99 "
-                f"{fmt(capacity.p99_us, 0)} us); pymavlink in this process: pack "
+                f"{fmt(capacity.p99_us, 0)} us, max {fmt(capacity.max_us, 0)} us); "
+                "pymavlink in this process: pack "
                 f"{capacity.pack_us:.1f} us/msg, parse {capacity.parse_hz:.0f} msg/s"
             )
         if sweep_rates:

@@ -3,13 +3,15 @@
     python -m bench.relay --listen tcp/127.0.0.1:PORT [--vehicle rover1] [--prefix roverguard]
     python -m bench.relay --mavlink-in udpin:127.0.0.1:P --mavlink-out udpout:127.0.0.1:Q
 
-Subscribes ``<prefix>/<vehicle>/setpoint``, decodes each msgpack ``Setpoint`` and
-republishes it, unchecked, as a ``Command`` (``setpoint_seq`` = the setpoint's seq) on
-``<prefix>/<vehicle>/command`` -- express, REAL_TIME, congestion BLOCK, exactly as the
-gateway's Zenoh bridge publishes. Same libraries (zenoh, msgspec), same process shape
-(a separate process, callbacks on Zenoh's threads, one lock around the hand-off), but no
-engine, no monitor and no log. Prints ``ready`` on stdout once declared; SIGTERM or
-SIGINT stops it cleanly.
+The gateway's own Zenoh bridge (adapters/zenoh_bridge.py ``ZenohBridge``: its session
+config -- scouting off, the command queue's depth and drop wait -- its subscriptions,
+decode and size checks, its command publisher -- express, REAL_TIME, congestion DROP --
+and its codec) with a port that republishes each ``Setpoint``, unchecked, as a
+``Command`` (``setpoint_seq`` = the setpoint's seq) through the bridge's
+``send_command``, under one lock as the gateway sends under its decision lock. So the
+relay publishes exactly as the gateway does, by construction, and receives what it
+receives (states too); what it lacks is the engine, the monitor and the log. Prints
+``ready`` on stdout once declared; SIGTERM or SIGINT stops it cleanly.
 
 MAVLink mode (``--mavlink-in`` / ``--mavlink-out``): two pymavlink connections, as the
 gateway's MAVLink bridge opens them (ardupilotmega dialect, MAVLink 2), one receive
@@ -30,43 +32,31 @@ import sys
 import threading
 import time
 from types import FrameType
-from typing import Any
 
-import msgspec
-import zenoh
-from roverguard.adapters.zenoh_bridge import keys, session_config
-from roverguard.schemas.messages import Command, Setpoint
+from roverguard.adapters.zenoh_bridge import ZenohBridge
+from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
+from roverguard.schemas.zenoh import ZenohConfig
 
 VALID_NS = 100_000_000  # commands valid for T = 0.1 s, as the gateway's
 
 
 class Relay:
-    """Setpoint in, Command out, nothing checked."""
+    """Setpoint in, Command out, nothing checked: the gateway's port (adapters/base.py
+    ``GatewayPort``) on the gateway's Zenoh bridge, without the engine."""
 
-    def __init__(self, session: zenoh.Session, prefix: str, vehicle: str) -> None:
+    def __init__(self, config: ZenohConfig, vehicle: str) -> None:
         self.vehicle = vehicle
-        self.keys = keys(prefix, vehicle)
-        self._decoder = msgspec.msgpack.Decoder(Setpoint)
-        self._encoder = msgspec.msgpack.Encoder()
         self._lock = threading.Lock()
         self._seq = 0
         self.relayed = 0
         self.malformed = 0
-        self._pub: Any = session.declare_publisher(
-            self.keys["command"],
-            express=True,
-            priority=zenoh.Priority.REAL_TIME,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
-        self._sub: Any = session.declare_subscriber(self.keys["setpoint"], self._on_setpoint)
+        self.states = 0
+        self._latest: StateSample | None = None
+        self.bridge = ZenohBridge(config, vehicle)
+        self.bridge.start(self)
 
-    def _on_setpoint(self, sample: zenoh.Sample) -> None:
-        raw = sample.payload.to_bytes()
-        try:
-            setpoint = self._decoder.decode(raw)
-        except (msgspec.ValidationError, msgspec.DecodeError):
-            self.malformed += 1
-            return
+    # -- GatewayPort ------------------------------------------------------------------
+    def on_setpoint(self, setpoint: Setpoint, *, transport: str, raw: bytes | None = None) -> None:
         with self._lock:
             self._seq += 1
             mono = time.monotonic_ns()
@@ -85,13 +75,48 @@ class Relay:
                 valid_until_wall_ns=time.time_ns() + VALID_NS,
                 setpoint_seq=setpoint.seq,
             )
-            self._pub.put(self._encoder.encode(command))
+            self.bridge.send_command(command)
             self.relayed += 1
 
+    def on_malformed_setpoint(
+        self, error: str, *, transport: str, raw: bytes | None = None
+    ) -> None:
+        self.malformed += 1
+
+    def on_state(self, sample: StateSample, *, transport: str) -> None:
+        with self._lock:
+            self._latest = sample
+            self.states += 1
+
+    def on_rejected_input(
+        self, channel: str, error: str, *, transport: str, raw: bytes | None = None
+    ) -> None:
+        self.malformed += 1
+
+    def latest_state(self) -> StateSample | None:
+        return self._latest
+
+    def current_waypoint(self) -> str:
+        return ""
+
+    def status(self) -> Status:
+        return Status(
+            vehicle=self.vehicle,
+            healthy=True,
+            state="relay",
+            decisions=self.relayed,
+            accepted=self.relayed,
+            fallbacks=0,
+            rejected_setpoints=0,
+            malformed=self.malformed,
+            plant_failures=0,
+            current_waypoint="",
+            waypoints_reached=0,
+            config_hash="",
+        )
+
     def close(self) -> None:
-        for entity in (self._sub, self._pub):
-            with contextlib.suppress(Exception):  # already gone with the session
-                entity.undeclare()
+        self.bridge.close()
 
 
 class MavlinkRelay:
@@ -188,16 +213,21 @@ def main(argv: list[str] | None = None) -> int:
         if not (args.mavlink_in and args.mavlink_out):
             parser.error("MAVLink mode needs both --mavlink-in and --mavlink-out")
         return main_mavlink(args.mavlink_in, args.mavlink_out, stop)
-    session = zenoh.open(session_config(mode=args.mode, connect=args.connect, listen=args.listen))
-    relay = Relay(session, args.prefix, args.vehicle)
+    config = ZenohConfig(
+        mode=args.mode, connect=args.connect, listen=args.listen, prefix=args.prefix
+    )
+    relay = Relay(config, args.vehicle)
     print("ready", flush=True)
     try:
         while not stop.wait(0.5):
             pass
     finally:
         relay.close()
-        session.close()  # type: ignore[no-untyped-call]
-    print(f"relayed {relay.relayed} malformed {relay.malformed}", file=sys.stderr, flush=True)
+    print(
+        f"relayed {relay.relayed} malformed {relay.malformed} states {relay.states}",
+        file=sys.stderr,
+        flush=True,
+    )
     return 0
 
 

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.gateway import SETUPS, run_benchmark, run_mavlink_benchmark  # noqa: E402
+from bench.gateway import SETUPS, Run, run_benchmark, run_mavlink_benchmark  # noqa: E402
 
 pytestmark = pytest.mark.network
 
@@ -41,6 +41,7 @@ def test_bench_gateway_smoke(tmp_path: Path) -> None:
     relay = next(r for r in report.runs if r.setup == "relay")
     assert gateway.cpu_s is not None and relay.cpu_s is not None
     assert gateway.peak_rss_mib and relay.peak_rss_mib
+    _assert_every_process_counted(gateway, relay)
     assert gateway.log_dropped == 0
     assert [s.rate for s in report.steps] == [500.0]
     assert report.steps[0].run.sent == 150
@@ -76,6 +77,7 @@ def test_bench_gateway_smoke_mavlink(tmp_path: Path) -> None:
     relay = next(r for r in report.runs if r.setup == "relay")
     assert gateway.cpu_s is not None and relay.cpu_s is not None
     assert gateway.peak_rss_mib and relay.peak_rss_mib
+    _assert_every_process_counted(gateway, relay)
     # The gateway's log counters per run, from its structured status lines.
     assert gateway.log_dropped == 0 and gateway.log_lag is not None
     assert [s.rate for s in report.steps] == [500.0]
@@ -91,8 +93,32 @@ def test_bench_gateway_smoke_mavlink(tmp_path: Path) -> None:
     assert "Rate sweep" in text
 
 
+def _assert_every_process_counted(gateway: Run, relay: Run) -> None:
+    """The gateway's CPU and RSS include its log process (a child), reported apart and
+    summed; the relay is one process; 60 samples give no tail percentile."""
+    assert set(gateway.cpu_by_process) == {"main", "log"}, gateway.cpu_by_process
+    assert set(gateway.rss_by_process) == {"main", "log"}
+    assert gateway.cpu_s == sum(gateway.cpu_by_process.values())
+    assert gateway.peak_rss_mib == sum(gateway.rss_by_process.values())
+    assert gateway.rss_by_process["log"] > 0.0
+    assert set(relay.cpu_by_process) == {"main"}
+    for run in (gateway, relay):
+        assert "p99" not in run.pcts_us and "p99.9" not in run.pcts_us
+
+
+def test_percentiles_only_from_enough_samples() -> None:
+    import numpy as np
+
+    from bench.gateway import percentiles
+
+    assert set(percentiles(np.arange(999.0))) == {"p50", "p90"}
+    assert set(percentiles(np.arange(1000.0))) == {"p50", "p90", "p99"}
+    assert set(percentiles(np.arange(10000.0))) == {"p50", "p90", "p99", "p99.9"}
+    assert percentiles(np.arange(0.0)) == {}
+
+
 def test_targets_report_medians_and_spread_over_rounds() -> None:
-    from bench.gateway import Run, targets
+    from bench.gateway import targets
 
     def run(setup: str, round_no: int, p50: float, p99: float, drops: int = 0) -> Run:
         return Run(
