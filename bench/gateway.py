@@ -74,7 +74,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.zenoh_bridge import keys, session_config
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 
-from bench import GATEWAY_CMD, children
+from bench import GATEWAY_CMD, MIN_SAMPLES, PCTS, children, pct_label, percentiles
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "sim" / "worlds" / "rect.toml"
@@ -107,11 +107,6 @@ GRACE_S = 1.0  # an answer later than this after the last send is a drop
 # unchanged, so an accepted Command names its setpoint even where ``setpoint_seq`` is
 # left unset (gateway/engine.py passes no setpoint to _command on the accepted path).
 K_PER_SEQ = 2.0**-40
-PCTS = (50.0, 90.0, 99.0, 99.9)
-MIN_SAMPLES = {50.0: 1, 90.0: 10, 99.0: 1000, 99.9: 10000}
-"""Fewest samples a percentile is reported from: with fewer than 10 / (1 - p) samples
-above it, a tail percentile is one of the few largest values (p99.9 of 2000 samples is
-the 2nd or 3rd largest), so it is not given; the max is."""
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PYMAVLINK_VERSION = version("pymavlink")
 
@@ -445,19 +440,6 @@ class Run:
     rss_by_process: dict[str, float] = field(default_factory=dict)  # role -> MiB
     log_dropped: int | None = None
     log_lag: int | None = None
-
-
-def pct_label(p: float) -> str:
-    return f"p{p:g}"
-
-
-def percentiles(values: Any) -> dict[str, float]:
-    """The percentiles of PCTS that ``values`` has enough samples for (MIN_SAMPLES)."""
-    wanted = [p for p in PCTS if values.size >= MIN_SAMPLES[p]]
-    if not wanted:
-        return {}
-    found = np.percentile(values, wanted)
-    return {pct_label(p): float(v) for p, v in zip(wanted, found, strict=True)}
 
 
 def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_no: int) -> Run:
