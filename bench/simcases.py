@@ -185,6 +185,7 @@ def write_log(run: SimRun, directory: Path) -> tuple[list[Path], int, int]:
     plan = run.plan()
     config = run.engine_config()
     engine = Engine(config, plan)
+    directory.mkdir(parents=True, exist_ok=True)
     writer = DecisionLogWriter(
         directory,
         stem=VEHICLE_ID,
