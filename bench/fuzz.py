@@ -353,6 +353,8 @@ SPECIAL_FLOATS = [
     9007199254740993.0, -1.0, 1.0, 0.5, 1e-9, -1e-9, 100.0, 100.00000000000001, 3600.0,
     3600.0000000000005, 1e7, 10000000.000000002, 0.05, 0.05000000000000001, 60.0, 2.0**63,
 ]  # fmt: skip
+FLOAT32_EXTREMES = [3.4028234663852886e38, -3.4028234663852886e38, 1e38, 1.1754943508222875e-38]
+"""MAVLink's float fields are float32: the largest finite ones (1e308 does not pack)."""
 SPECIAL_INTS = [
     0, 1, -1, 2, 15, 16, 255, 256, 65535, 65536, 2**31 - 1, 2**31, 2**32 - 1, 2**32,
     2**53 + 1, 2**63 - 1, 2**63, 2**64 - 1, 2**64, -(2**63), -(2**63) - 1, 10**30, -(10**30),
@@ -1893,7 +1895,8 @@ class MavlinkHarness(Harness):
                 name = rng.choice(names)
                 old = getattr(msg, name)
                 if isinstance(old, float):
-                    setattr(msg, name, rng.choice([*SPECIAL_FLOATS, old * 10, -old]))
+                    choices = [*SPECIAL_FLOATS, *FLOAT32_EXTREMES, old * 10, -old]
+                    setattr(msg, name, rng.choice(choices))
                 elif isinstance(old, int):
                     setattr(
                         msg,

@@ -338,3 +338,47 @@ def test_mavlink_connection_port_and_newline_are_checked() -> None:
         with pytest.raises(ValueError, match="connection string"):
             MavlinkConfig(controller=bad, vehicle="udpout:127.0.0.1:14557")
     assert MavlinkConfig(controller="udpin:127.0.0.1:65535", vehicle="/dev/ttyACM0")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open (reported by bench): the bridge's yaw rate -k v_sensed overflows float32 "
+    "for a finite but absurd LOCAL_POSITION_NED speed, and the frame is not sent",
+)
+def test_bug_mavlink_yaw_rate_overflows_float32() -> None:
+    """LOCAL_POSITION_NED carries float32 speeds up to 3.4e38 (finite); with a curvature
+    above 1/sqrt(2) in force, -k |(vx, vy)| is beyond float32, struct.pack raises
+    OverflowError and the re-send of the command in force is lost (ArduPilot holds the
+    previous target for 3 s). The bridge must send some frame for the state read (a
+    bounded yaw rate, or the stop) without raising."""
+    import random
+
+    harness = fuzz.MavlinkHarness(random.Random(1))
+    bridge, m = harness.bridge, harness.m
+    now = bridge._mono()
+    from roverguard.schemas.messages import Command
+
+    bridge.send_command(
+        Command(
+            vehicle=fuzz.VEHICLE,
+            seq=1,
+            decision_seq=1,
+            source="fallback",
+            reason="brake-steer",
+            waypoint="w1",
+            k=2.0,
+            a=-1.0,
+            v_target=0.0,
+            v_basis=1.0,
+            decided_ns=now,
+            valid_until_ns=now + 10**8,
+            valid_until_wall_ns=10**18,
+        )
+    )
+    before = len(harness.to_vehicle)
+    huge = 3.4028234663852886e38
+    msg = m.MAVLink_local_position_ned_message(harness.vehicle_boot_ms(), 0, 0, 0, huge, huge, 0)
+    frame = msg.pack(harness.senders[harness.VEHICLE_SYSID])
+    bridge._on_vehicle_message(harness.parser.decode(bytearray(frame)))
+    sent = [harness.parser.decode(bytearray(b)) for b in harness.to_vehicle[before:]]
+    assert any(f.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for f in sent)
