@@ -12,8 +12,9 @@ on ports picked at run time):
 
 * ``gateway``: ``roverguard gateway --config FILE --quiet`` as a process, logging on;
   commands come back on ``roverguard/rover1/command``;
-* ``relay``: ``python -m bench.relay`` as a process, the same libraries republishing
-  every setpoint as a Command, unchecked (express, REAL_TIME, as the gateway);
+* ``relay``: ``python -m bench.relay`` as a process: the gateway's own Zenoh bridge
+  (session config, subscriptions, decode, command publisher: express, REAL_TIME,
+  congestion DROP) republishing every setpoint as a Command, unchecked;
 * ``direct``: the setpoints received straight by the actuator-side session.
 
 The controller and actuator sides are two Zenoh sessions (for ``direct`` the actuator
@@ -27,8 +28,12 @@ only within a round, as differences and ratios, and read medians over rounds (th
 machine stalls for 10-150 ms at a time).
 
 Per setup, rate and round: p50/p90/p99/p99.9/max latency (us), drops (setpoints with no
-answer within the grace time), rejections (fallback answers), the process's CPU time
-(utime+stime of /proc/<pid>/stat, over the run and its grace) and peak RSS (VmHWM).
+answer within the grace time), rejections (fallback answers), CPU time (utime+stime of
+/proc/<pid>/stat, over the run and its grace) and peak RSS (VmHWM) of every process of
+the setup -- the gateway and its children (the log process, found as the gateway's
+child in /proc), each reported and summed. A tail percentile is given only where the
+run's sample supports it (p99: n >= 1000, p99.9: n >= 10000; ``MIN_SAMPLES``); below
+that it is left out ("-") and the max, with n = the setpoints answered, stands for it.
 Then the gateway's difference and ratio to the relay per round, and medians over rounds.
 Finally a rate sweep through the gateway alone, for the highest rate without loss
 (no missing command, no log record dropped, per the status queryable or, over MAVLink,
@@ -69,7 +74,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.zenoh_bridge import keys, session_config
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 
-from bench import GATEWAY_CMD
+from bench import GATEWAY_CMD, MIN_SAMPLES, PCTS, children, pct_label, percentiles
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "sim" / "worlds" / "rect.toml"
@@ -102,7 +107,6 @@ GRACE_S = 1.0  # an answer later than this after the last send is a drop
 # unchanged, so an accepted Command names its setpoint even where ``setpoint_seq`` is
 # left unset (gateway/engine.py passes no setpoint to _command on the accepted path).
 K_PER_SEQ = 2.0**-40
-PCTS = (50.0, 90.0, 99.0, 99.9)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PYMAVLINK_VERSION = version("pymavlink")
 
@@ -129,6 +133,61 @@ def peak_rss_mib(pid: int) -> float:
     return float("nan")
 
 
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and all its descendants (the gateway's log process is its child)."""
+    found, queue = [], [pid]
+    while queue:
+        current = queue.pop()
+        found.append(current)
+        with contextlib.suppress(OSError):
+            queue += children(current)
+    return found
+
+
+def process_role(pid: int, root: int) -> str:
+    """A short name for a process of a setup: ``main`` (the one started), ``log`` (the
+    gateway's log process, roverguard.gateway.log_process), else ``child <comm>``."""
+    if pid == root:
+        return "main"
+    with contextlib.suppress(OSError):
+        if b"roverguard.gateway.log_process" in Path(f"/proc/{pid}/cmdline").read_bytes():
+            return "log"
+        return "child " + Path(f"/proc/{pid}/comm").read_text().strip()
+    return f"child {pid}"
+
+
+class TreeUsage:
+    """CPU time and peak RSS of a process and its descendants over an interval: a
+    child's CPU is not in its parent's utime+stime (only once it is reaped, as
+    cutime), so each process is read on its own."""
+
+    def __init__(self, root: int) -> None:
+        self.root = root
+        self.start: dict[int, float] = {}
+        for pid in process_tree(root):
+            with contextlib.suppress(OSError):
+                self.start[pid] = cpu_seconds(pid)
+
+    def finish(self) -> tuple[dict[str, float], dict[str, float]]:
+        """({role: CPU seconds since the start}, {role: peak RSS MiB}); a process born
+        meanwhile counts from 0. Roles repeat as ``log``, ``log#2``, ..."""
+        cpu: dict[str, float] = {}
+        rss: dict[str, float] = {}
+        for pid in process_tree(self.root):
+            try:
+                used = cpu_seconds(pid) - self.start.get(pid, 0.0)
+                peak = peak_rss_mib(pid)
+            except OSError:
+                continue  # exited meanwhile
+            role = base = process_role(pid, self.root)
+            n = 1
+            while role in cpu:
+                n += 1
+                role = f"{base}#{n}"
+            cpu[role], rss[role] = used, peak
+        return cpu, rss
+
+
 def set_timer_slack(ns: int = 1000) -> None:
     """Linux: tighten the sleep overshoot of this thread (PR_SET_TIMERSLACK)."""
     with contextlib.suppress(OSError, AttributeError):
@@ -136,9 +195,12 @@ def set_timer_slack(ns: int = 1000) -> None:
         libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0)
 
 
-def write_gateway_config(directory: Path, name: str, transport: str, file_name: str) -> Path:
+def write_gateway_config(
+    directory: Path, name: str, transport: str, file_name: str, *, engine: str = ""
+) -> Path:
     """A gateway config for variant ``name`` (GATEWAYS) with the ``transport`` section
-    (TOML text), logging to ``directory/logs`` (``logs-<name>`` for a variant)."""
+    (TOML text), logging to ``directory/logs`` (``logs-<name>`` for a variant);
+    ``engine``: more ``[engine]`` keys (TOML lines)."""
     log_on, switch_ms, log_thread = GATEWAYS[name]
     # A structured status line on stderr every 0.5 s: the MAVLink setups read their
     # log counters from it (no status queryable over MAVLink).
@@ -153,6 +215,7 @@ plan = "{PLAN}"
 {top}
 [engine]
 vehicle = "{VEHICLE}"
+{engine}
 [engine.params]
 A = 3.5
 B = 1.5
@@ -371,14 +434,12 @@ class Run:
     achieved_hz: float
     pcts_us: dict[str, float] = field(default_factory=dict)
     max_us: float = float("nan")
-    cpu_s: float | None = None
-    peak_rss_mib: float | None = None
+    cpu_s: float | None = None  # every process of the setup, summed
+    peak_rss_mib: float | None = None  # the sum of their peaks (VmHWM)
+    cpu_by_process: dict[str, float] = field(default_factory=dict)  # role -> s
+    rss_by_process: dict[str, float] = field(default_factory=dict)  # role -> MiB
     log_dropped: int | None = None
     log_lag: int | None = None
-
-
-def pct_label(p: float) -> str:
-    return f"p{p:g}"
 
 
 def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_no: int) -> Run:
@@ -394,7 +455,7 @@ def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_
     time.sleep(0.02)
     setup.take()
     pid = setup.pid
-    cpu0 = cpu_seconds(pid) if pid else None
+    usage = TreeUsage(pid) if pid else None
     first, sends, late = ctl.pace(setup, rate, count)
     elapsed = (sends[-1] - sends[0]) / 1e9 if count > 1 else 0.0
     # Grace: until every setpoint is answered, or GRACE_S after the last send.
@@ -412,8 +473,7 @@ def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_
         if pending == 0 or time.monotonic() >= end:
             break
         time.sleep(0.01)
-    cpu = None if cpu0 is None or pid is None else cpu_seconds(pid) - cpu0
-    rss = peak_rss_mib(pid) if pid else None
+    cpu_parts, rss_parts = usage.finish() if usage is not None else ({}, {})
     got = latency[~np.isnan(latency)]
     run = Run(
         setup=setup.name,
@@ -425,12 +485,13 @@ def run_once(ctl: Controller, setup: Setup, rate: float, duration: float, round_
         rejected=int(got.size - accepted[~np.isnan(latency)].sum()),
         late=late,
         achieved_hz=(count - 1) / elapsed if elapsed > 0 else float("nan"),
-        cpu_s=cpu,
-        peak_rss_mib=rss,
+        cpu_s=sum(cpu_parts.values()) if cpu_parts else None,
+        peak_rss_mib=sum(rss_parts.values()) if rss_parts else None,
+        cpu_by_process=cpu_parts,
+        rss_by_process=rss_parts,
     )
     if got.size:
-        values = np.percentile(got, PCTS)
-        run.pcts_us = {pct_label(p): float(v) for p, v in zip(PCTS, values, strict=True)}
+        run.pcts_us = percentiles(got)
         run.max_us = float(got.max())
     after = setup.status()
     if before is not None and after is not None:
@@ -459,12 +520,26 @@ def fmt(value: float | None, width: int = 8, digits: int = 0) -> str:
 HEADER = (
     f"{'setup':8} {'rate':>5} {'rnd':>3} {'sent':>6} {'drops':>5} {'rej':>5} {'late':>5}"
     + "".join(f"{pct_label(p):>8}" for p in PCTS)
-    + f"{'max':>9} {'cpu ms':>7} {'cpu us/sp':>9} {'RSS MiB':>7}"
+    + f"{'max':>9} {'cpu ms':>7} {'log ms':>7} {'cpu us/sp':>9} {'RSS MiB':>7} {'log MiB':>7}"
 )
+CPU_NOTE = (
+    "cpu = utime+stime over the run of every process of the setup (relay, or gateway + "
+    "its log process), summed; log ms = the log process's share; RSS = the sum of the "
+    "processes' peak RSS (VmHWM), log MiB = the log process's. Percentiles only from "
+    "enough samples (p99: n >= 1000, p99.9: n >= 10000; else '-': read max, n = sent - "
+    "drops)."
+)
+
+
+def log_part(parts: Mapping[str, float]) -> float | None:
+    """The log process's share (all ``log`` roles), None when there is none."""
+    found = [v for role, v in parts.items() if role.split("#")[0] == "log"]
+    return sum(found) if found else None
 
 
 def run_line(run: Run) -> str:
     cpu_ms = None if run.cpu_s is None else run.cpu_s * 1e3
+    log_cpu = log_part(run.cpu_by_process)
     per_sp = None if run.cpu_s is None else run.cpu_s * 1e6 / run.sent
     return (
         f"{run.setup:8} {run.rate:5.0f} {run.round:3d} {run.sent:6d} {run.drops:5d} "
@@ -474,9 +549,13 @@ def run_line(run: Run) -> str:
         + " "
         + fmt(cpu_ms, 7)
         + " "
+        + fmt(None if log_cpu is None else log_cpu * 1e3, 7)
+        + " "
         + fmt(per_sp, 9, 1)
         + " "
         + fmt(run.peak_rss_mib, 7, 1)
+        + " "
+        + fmt(log_part(run.rss_by_process), 7, 1)
     )
 
 
@@ -484,6 +563,8 @@ def compare_line(gw: Run, relay: Run) -> str:
     parts = []
     for p in (50.0, 99.0):
         label = pct_label(p)
+        if label not in gw.pcts_us or label not in relay.pcts_us:
+            continue  # too few samples for it
         g, r = gw.pcts_us.get(label, float("nan")), relay.pcts_us.get(label, float("nan"))
         parts.append(f"{label} {g - r:+7.0f} us x{g / r:5.2f}")
     if gw.cpu_s is not None and relay.cpu_s:
@@ -504,7 +585,9 @@ def summary(runs: list[Run], rates: Sequence[float]) -> list[str]:
             if not mine:
                 continue
             cpu = median([r.cpu_s for r in mine])
+            log_cpu = median([log_part(r.cpu_by_process) for r in mine])
             per = median([None if r.cpu_s is None else r.cpu_s * 1e6 / r.sent for r in mine])
+            log_rss = [log_part(r.rss_by_process) for r in mine]
             line = (
                 f"{name:8} {rate:5.0f} {len(mine):3d} {median([r.sent for r in mine]):6.0f} "
                 f"{sum(r.drops for r in mine):5d} {sum(r.rejected for r in mine):5d} "
@@ -514,12 +597,19 @@ def summary(runs: list[Run], rates: Sequence[float]) -> list[str]:
                 + " "
                 + fmt(None if cpu is None else cpu * 1e3, 7)
                 + " "
+                + fmt(None if log_cpu is None else log_cpu * 1e3, 7)
+                + " "
                 + fmt(per, 9, 1)
                 + " "
                 + fmt(max((r.peak_rss_mib or 0.0) for r in mine) or None, 7, 1)
+                + " "
+                + fmt(max((v or 0.0) for v in log_rss) or None, 7, 1)
             )
             lines.append(line)
-    lines.append("  (drops, rej, late: totals over rounds; RSS: the highest VmHWM)")
+    lines.append(
+        "  (drops, rej, late: totals over rounds; RSS: the highest; a percentile is a"
+        " median over rounds that had the samples for it)"
+    )
     lines.append("")
     lines.append("Gateway vs relay, per-round differences and ratios, medians over rounds:")
     for name, rate in [(n, r) for n in GATEWAYS for r in rates]:
@@ -570,22 +660,34 @@ def targets(runs: list[Run]) -> list[str]:
     if not pairs:
         return []
     d50s = [g.pcts_us["p50"] - r.pcts_us["p50"] for g, r in pairs]
-    x99s = [g.pcts_us["p99"] / r.pcts_us["p99"] for g, r in pairs]
-    d50, x99 = statistics.median(d50s), statistics.median(x99s)
+    tail = [(g, r) for g, r in pairs if "p99" in g.pcts_us and "p99" in r.pcts_us]
+    x99s = [g.pcts_us["p99"] / r.pcts_us["p99"] for g, r in tail]
+    d50 = statistics.median(d50s)
     drops = sum(g.drops for g, _ in pairs)
     ok = lambda c: "met" if c else "MISSED"  # noqa: E731
     n = len(pairs)
     within50 = sum(d <= 100 for d in d50s)
-    within99 = sum(x <= 1.5 for x in x99s)
-    return [
+    lines = [
         "",
         "Targets at 1000 Hz (measured, not asserted; medians of per-round figures):",
         f"  gateway p50 - relay p50 = {d50:+.0f} us (target <= +100 us): {ok(d50 <= 100)}"
         f"  [rounds: {min(d50s):+.0f} to {max(d50s):+.0f} us, {within50} of {n} within]",
-        f"  gateway p99 / relay p99 = x{x99:.2f} (target <= x1.5): {ok(x99 <= 1.5)}"
-        f"  [rounds: x{min(x99s):.2f} to x{max(x99s):.2f}, {within99} of {n} within]",
-        f"  gateway drops = {drops} (target 0): {ok(drops == 0)}",
     ]
+    if x99s:
+        x99 = statistics.median(x99s)
+        within99 = sum(x <= 1.5 for x in x99s)
+        lines.append(
+            f"  gateway p99 / relay p99 = x{x99:.2f} (target <= x1.5): {ok(x99 <= 1.5)}"
+            f"  [rounds: x{min(x99s):.2f} to x{max(x99s):.2f}, {within99} of {len(x99s)}"
+            " within]"
+        )
+    else:
+        lines.append(
+            "  gateway p99 / relay p99: not measured (runs of fewer than 1000 setpoints;"
+            " use --duration 1 or more)"
+        )
+    lines.append(f"  gateway drops = {drops} (target 0): {ok(drops == 0)}")
+    return lines
 
 
 # -- sweep ----------------------------------------------------------------------------
@@ -792,8 +894,7 @@ def run_benchmark(
             out(
                 "Per run: one-way latency in us (receipt - send, same monotonic clock); "
                 "drops = unanswered setpoints; rej = fallback answers; late = sends more "
-                "than a period past their deadline; cpu = the process's utime+stime over "
-                "the run (relay/gateway only)."
+                "than a period past their deadline. " + CPU_NOTE
             )
             out(HEADER)
         runs = interleaved_rounds(ctl, made, order, rates, rounds, duration, min_samples, out)
@@ -843,6 +944,18 @@ MAV_SPEED = 2.0  # m/s forward, yaw rate 0: the monitor accepts it on the first 
 # An accepted answer carries v_target = the sensed 2 m/s (a = 0); any fallback brakes.
 MAV_ACCEPTED_VX = MAV_SPEED - 0.01
 MAV_RCVBUF = 4 << 20  # asked for the bench's vehicle sockets (the kernel caps it)
+MAV_TIMESYNC_ID = 111
+MAV_TIMESYNC = struct.Struct("<qq")  # tc1, ts1 (ns)
+# The bridge caps every speed it sends at wp_speed, and the engine must check with the
+# same cap (adapters/mavlink_bridge.py check_speed_cap); the engine refuses a cap below
+# a waypoint's vl (rect.toml's highest is 8 m/s): the plan's highest vh, never reached.
+MAV_WP_SPEED = 18.0
+# Each setpoint's seq rides in its yaw rate too (-seq 2^-39 rad/s clockwise, float32-exact
+# for seq < 2^24; k = seq 2^-40 1/m, straight ahead to the monitor, as over Zenoh): the
+# bridge sends an accepted command's yaw rate as -k v_sensed, and with the bench's
+# sensed 2 m/s that is exactly the setpoint's own yaw rate; a
+# fallback brakes with another curvature (toward the waypoint, or the last accepted).
+MAV_RATE_PER_SEQ = 2.0**-39
 HEARTBEAT_PERIOD_NS = 1_000_000_000
 
 
@@ -867,9 +980,15 @@ def write_mavlink_config(
 ) -> Path:
     mavlink = (
         f'[mavlink]\ncontroller = "udpin:127.0.0.1:{controller_port}"\n'
-        f'vehicle = "udpout:127.0.0.1:{vehicle_port}"'
+        f'vehicle = "udpout:127.0.0.1:{vehicle_port}"\nwp_speed = {MAV_WP_SPEED}'
     )
-    return write_gateway_config(directory, name, mavlink, f"{name}-mavlink.toml")
+    return write_gateway_config(
+        directory,
+        name,
+        mavlink,
+        f"{name}-mavlink.toml",
+        engine=f"speed_cap_mps = {MAV_WP_SPEED}",  # = wp_speed: the service checks it
+    )
 
 
 def mav_frames(data: bytes) -> Iterator[tuple[int, bytes]]:
@@ -905,7 +1024,13 @@ class _SendTo:
 
 class MavSetup:
     """One MAVLink path: the bench's controller socket -> (gateway | relay | nothing) ->
-    the bench's vehicle socket, whose receive thread stamps every datagram."""
+    the bench's vehicle socket, whose receive thread stamps every datagram.
+
+    The vehicle socket acts as the flight controller's clock too: its states carry
+    ``time_boot_ms`` of its own boot clock (``boot_ns``), and it answers TIMESYNC
+    requests (tc1 = 0) as ArduPilot's ``GCS_MAVLINK::handle_timesync`` does: tc1 = its
+    boot time in us x 1000, ts1 echoed -- the bridge passes no state on before it has
+    such an answer (adapters/mavlink_bridge.py, "Vehicle time")."""
 
     def __init__(
         self,
@@ -934,6 +1059,11 @@ class MavSetup:
         self.veh_mav = mavlink2.MAVLink(
             self.state_out, srcSystem=MAV_VEHICLE_SYSID, srcComponent=MAV_VEHICLE_COMPID
         )
+        # veh_mav is used by the pacing thread (states) and the receive thread (TIMESYNC
+        # answers): its sequence number and writes under one lock.
+        self.veh_lock = threading.Lock()
+        self.boot0_ns = time.monotonic_ns()  # the fake vehicle's boot
+        self.timesync_answers = 0
         self.peer = threading.Event()
         self.received: list[tuple[int, bytes]] = []
         self._stop = threading.Event()
@@ -943,6 +1073,13 @@ class MavSetup:
     @property
     def pid(self) -> int | None:
         return None if self.proc is None else self.proc.pid
+
+    def boot_ns(self) -> int:
+        """The fake vehicle's clock: ns since its boot."""
+        return time.monotonic_ns() - self.boot0_ns
+
+    def boot_ms(self) -> int:
+        return (self.boot_ns() // 1_000_000) % 2**32
 
     def _receive(self) -> None:
         sock, clock = self.veh_sock, time.monotonic_ns
@@ -957,6 +1094,26 @@ class MavSetup:
             if self.state_out.dest is None:
                 self.state_out.dest = addr
                 self.peer.set()
+            # pymavlink sends one frame a datagram: a cheap look at the first frame's
+            # id before parsing (the setpoint answers must not wait on it).
+            if (data[:1] == b"\xfd" and data[7:10] == b"\x6f\x00\x00") or (
+                data[:1] == b"\xfe" and data[5:6] == b"\x6f"
+            ):
+                self._answer_timesync(data)
+
+    def _answer_timesync(self, data: bytes) -> None:
+        """Answer each TIMESYNC request (tc1 = 0) in ``data`` as ArduPilot does: tc1 =
+        the vehicle's boot time in us x 1000 at receipt, ts1 echoed."""
+        for msgid, payload in mav_frames(data):
+            if msgid != MAV_TIMESYNC_ID:
+                continue
+            tc1, ts1 = MAV_TIMESYNC.unpack_from(payload.ljust(MAV_TIMESYNC.size, b"\0"))
+            if tc1 != 0:
+                continue
+            now_us = self.boot_ns() // 1000
+            with self.veh_lock:
+                self.veh_mav.send(mavlink2.MAVLink_timesync_message(now_us * 1000, ts1))
+            self.timesync_answers += 1
 
     def take(self) -> list[tuple[int, bytes]]:
         got, self.received = self.received, []
@@ -973,7 +1130,12 @@ class MavSetup:
                 full = payload.ljust(MAV_SPTL_LEN, b"\0")
                 boot_ms, vx = unpack("<I", full, 0)[0], unpack("<f", full, 16)[0]
                 if boot_ms >= MAV_ID_BASE:
-                    yield t, boot_ms - MAV_ID_BASE, vx >= MAV_ACCEPTED_VX
+                    seq = boot_ms - MAV_ID_BASE
+                    rate = unpack("<f", full, 44)[0]  # yaw_rate: after time, x..afz, yaw
+                    # Accepted: the setpoint's own curvature (its seq marker) and no
+                    # braking; a fallback's frame answers the setpoint with another.
+                    accepted = vx >= MAV_ACCEPTED_VX and rate == -seq * MAV_RATE_PER_SEQ
+                    yield t, seq, accepted
 
     def status(self) -> Status | None:
         """A gateway's first structured status line written after this call (its log
@@ -1010,16 +1172,18 @@ class MavController(Controller):
             return
         now = time.monotonic_ns()
         mav = setup.veh_mav
-        if now >= self._next_heartbeat.get(setup.name, 0):
-            self._next_heartbeat[setup.name] = now + HEARTBEAT_PERIOD_NS
-            # A rover (MAV_TYPE_GROUND_ROVER 10) on ArduPilot (3), armed, GUIDED (15).
-            mav.send(mavlink2.MAVLink_heartbeat_message(10, 3, 128 | 1, 15, 4, 3))
-        t = time.monotonic() - self.t0
-        east = 30.0 + (2.0 * t) % 70.0  # 2 m/s along sw_out -> s_mid, wrapped short of it
-        boot = int(t * 1000) % 2**32
-        # NED: x north, y east; heading east = yaw pi/2; ATTITUDE first (freshness).
-        mav.send(mavlink2.MAVLink_attitude_message(boot, 0.0, 0.0, math.pi / 2, 0.0, 0.0, 0.0))
-        mav.send(mavlink2.MAVLink_local_position_ned_message(boot, 0.0, east, 0.0, 0.0, 2.0, 0.0))
+        with setup.veh_lock:
+            if now >= self._next_heartbeat.get(setup.name, 0):
+                self._next_heartbeat[setup.name] = now + HEARTBEAT_PERIOD_NS
+                # A rover (MAV_TYPE_GROUND_ROVER 10) on ArduPilot (3), armed, GUIDED (15).
+                mav.send(mavlink2.MAVLink_heartbeat_message(10, 3, 128 | 1, 15, 4, 3))
+            t = time.monotonic() - self.t0
+            east = 30.0 + (2.0 * t) % 70.0  # 2 m/s along sw_out -> s_mid, short of it
+            # Measured now on the vehicle's clock, the one its TIMESYNC answers give.
+            boot = setup.boot_ms()
+            # NED: x north, y east; heading east = yaw pi/2; ATTITUDE first (freshness).
+            mav.send(mavlink2.MAVLink_attitude_message(boot, 0, 0, math.pi / 2, 0, 0, 0))
+            mav.send(mavlink2.MAVLink_local_position_ned_message(boot, 0, east, 0, 0, 2.0, 0))
 
     def setpoint(self, setup: Any) -> tuple[int, int]:
         self.seq += 1
@@ -1040,7 +1204,7 @@ class MavController(Controller):
             0.0,
             0.0,
             0.0,
-            0.0,
+            -self.seq * MAV_RATE_PER_SEQ,  # yaw rate: the seq marker (k = seq 2^-40 1/m)
         )
         buf = msg.pack(mav)  # encoded before the stamp, as the Zenoh mode encodes first
         mav.seq = (mav.seq + 1) % 256
@@ -1057,7 +1221,8 @@ class Capacity:
     pack_us: float
     parse_hz: float
     p50_us: float | None
-    p99_us: float | None
+    p99_us: float | None  # None below MIN_SAMPLES
+    max_us: float | None = None
 
 
 def direct_capacity(ctl: MavController, setup: MavSetup, count: int) -> Capacity:
@@ -1100,7 +1265,8 @@ def direct_capacity(ctl: MavController, setup: MavSetup, count: int) -> Capacity
         pack_us=pack_us,
         parse_hz=parse_hz,
         p50_us=float(np.percentile(values, 50)) if values.size else None,
-        p99_us=float(np.percentile(values, 99)) if values.size else None,
+        p99_us=float(np.percentile(values, 99)) if values.size >= MIN_SAMPLES[99.0] else None,
+        max_us=float(values.max()) if values.size else None,
     )
 
 
@@ -1211,8 +1377,8 @@ def run_mavlink_benchmark(
                 "Per run: one-way latency in us (receipt at the bench's vehicle socket - "
                 "send at its controller socket, same monotonic clock, matched by "
                 "time_boot_ms); drops = setpoints with no answer; rej = answers that "
-                "brake (fallbacks); late = sends more than a period past their deadline; "
-                "cpu = the process's utime+stime over the run (relay/gateway only)."
+                "brake (fallbacks); late = sends more than a period past their deadline. "
+                + CPU_NOTE
             )
             out(HEADER)
         runs = interleaved_rounds(
@@ -1232,7 +1398,8 @@ def run_mavlink_benchmark(
                 f"Direct path flat out ({capacity.sent} setpoints back to back from this "
                 f"process): sent at {capacity.send_hz:.0f} msg/s (pymavlink pack + sendto), "
                 f"received {capacity.received} (p50 {fmt(capacity.p50_us, 0)} us, p99 "
-                f"{fmt(capacity.p99_us, 0)} us); pymavlink in this process: pack "
+                f"{fmt(capacity.p99_us, 0)} us, max {fmt(capacity.max_us, 0)} us); "
+                "pymavlink in this process: pack "
                 f"{capacity.pack_us:.1f} us/msg, parse {capacity.parse_hz:.0f} msg/s"
             )
         if sweep_rates:
