@@ -150,6 +150,7 @@ state by at most this many messages (then the state goes stale and the gateway b
 POLL_WITHOUT_FD_S = 0.001
 """Poll period for a link without a file descriptor to wait on."""
 _SPTL = mavlink2.MAVLink_set_position_target_local_ned_message
+FLOAT32_MAX = 3.4028234663852886e38  # the largest value a MAVLink float field carries
 MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -536,6 +537,8 @@ class MavlinkBridge:
             None
         )
         self.decisions = 0
+        # Setpoints whose speed or yaw rate a float32 cannot carry: a stop went instead.
+        self.unpackable_setpoints = 0
 
     # -- Adapter ---------------------------------------------------------------------------
     def start(self, port: GatewayPort) -> None:
@@ -642,6 +645,16 @@ class MavlinkBridge:
         self._count(self._vehicle_counters, counter)
 
     def _write_setpoint(self, sp: VelocitySetpoint, boot_ms: int, target: int) -> None:
+        if not (
+            abs(sp.vx) <= FLOAT32_MAX
+            and abs(sp.vy) <= FLOAT32_MAX
+            and abs(sp.yaw_rate) <= FLOAT32_MAX
+        ):
+            # A value MAVLink's float32 cannot carry (an absurd sensed speed times k):
+            # the frame could not be packed and the vehicle would hold its last target;
+            # stop instead.
+            self.unpackable_setpoints += 1
+            sp = STOP_SETPOINT
         payload = _SPTL.unpacker.pack(
             boot_ms,
             *(0.0, 0.0, 0.0),  # x, y, z: ignored (type mask)

@@ -340,11 +340,6 @@ def test_mavlink_connection_port_and_newline_are_checked() -> None:
     assert MavlinkConfig(controller="udpin:127.0.0.1:65535", vehicle="/dev/ttyACM0")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (reported by bench): the bridge's yaw rate -k v_sensed overflows float32 "
-    "for a finite but absurd LOCAL_POSITION_NED speed, and the frame is not sent",
-)
 def test_bug_mavlink_yaw_rate_overflows_float32() -> None:
     """LOCAL_POSITION_NED carries float32 speeds up to 3.4e38 (finite); with a curvature
     above 1/sqrt(2) in force, -k |(vx, vy)| is beyond float32, struct.pack raises
