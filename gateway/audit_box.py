@@ -375,13 +375,13 @@ def predicted_part(
     m_lo, m_hi = decided_mono_ns - oldest, decided_mono_ns - youngest
     a0 = m_lo + (m_hi - m_lo) * i // n
     b0 = m_lo + (m_hi - m_lo) * (i + 1) // n
-    state: tuple[float, float, float, float, float] | None = (x0, y0, r0, v0_lo, v0_hi)
+    start: tuple[float, float, float, float, float] = (x0, y0, r0, v0_lo, v0_hi)
     if b0 > a0:
         hull = _in_force_hull(history, a0, b0, actuation_bound_ns, T_ns)
         if hull is None:
             return None
-        state = _piece(state, 0.0, (b0 - a0) / 1e9, hull)
-    state = _exact_stretch(state, history, b0, decided_mono_ns, actuation_bound_ns, T_ns)
+        start = _piece(start, 0.0, (b0 - a0) / 1e9, hull)
+    state = _exact_stretch(start, history, b0, decided_mono_ns, actuation_bound_ns, T_ns)
     if state is None:
         return None
     lo = decided_mono_ns + actuation_bound_ns * j // m

@@ -165,7 +165,12 @@ class ContractActuator:
         return command is not None and self._time_ns >= command.valid_until_ns
 
     def receive(self, command: Command) -> None:
-        """The command takes force now (``time_ns``): call ``advance_to`` first."""
+        """The command takes force now (``time_ns``): call ``advance_to`` first. One
+        older than the command held (by seq: a late delivery) is ignored, as the
+        contract requires (schemas/messages.py, Command)."""
+        held = self._command
+        if held is not None and command.seq <= held.seq:
+            return
         self._command = command
 
     def _profile(self, command: Command, at_ns: int) -> float:

@@ -102,7 +102,7 @@ def test_verify_says_whether_each_run_closed(tmp_path: Path) -> None:
     assert result.exit_code == 0 and "chain intact" in result.output
     assert "closed cleanly (end record at seq 6)" in result.output
     cut = tmp_path / "cut.mcap"
-    copy_mcap(path, cut, drop_seq=5)
+    copy_mcap(path, cut, drop_seq=6)  # the end record (seq 0 is the start record)
     result = runner.invoke(app, ["verify", str(cut)])
-    assert result.exit_code == 0 and "not closed: no end record after seq 4" in result.output
+    assert result.exit_code == 0 and "not closed: no end record after seq 5" in result.output
     assert runner.invoke(app, ["verify", str(cut), "--require-closed"]).exit_code == 1

@@ -4,6 +4,7 @@ what it must."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import msgspec
@@ -30,6 +31,9 @@ MS = 1_000_000
 S = 1_000_000_000
 
 
+_SEQ = itertools.count(1)
+
+
 def command(
     k: float,
     a: float,
@@ -38,9 +42,11 @@ def command(
     *,
     source: str = "accepted",
     waypoint: str = "C",
-    seq: int = 1,
+    seq: int | None = None,
     valid_for_ns: int = 100 * MS,
 ) -> Command:
+    if seq is None:  # each new command is newer (the actuator ignores an older one)
+        seq = next(_SEQ)
     return Command(
         vehicle="rover1",
         seq=seq,

@@ -112,18 +112,29 @@ def run_case(seed: int, skew_ms: float, act_ms: float, steps: int = 60) -> tuple
     seq = 0
     wp = PLAN.waypoint("b")
 
+    applied_seq = [0]
+
+    def take_effect(due: list[tuple[int, Command]], state: Truth, newest: list[int]) -> None:
+        # The actuator applies a command only if it is newer than the one it holds (the
+        # contract: commands carry seq; a late, older one never replaces a newer one).
+        for _, command in sorted(due, key=lambda p: p[0]):
+            if command.seq > newest[0]:
+                state.k, state.a = command.k, command.a
+                newest[0] = command.seq
+
     def step_truth_to(target_ns: int) -> None:
         nonlocal t_ns
         while t_ns < target_ns:
             due = [p for p in pending if p[0] <= t_ns]
+            take_effect(due, truth, applied_seq)
             for p in due:
-                truth.k, truth.a = p[1].k, p[1].a
                 pending.remove(p)
             nxt = min([p[0] for p in pending if p[0] > t_ns] + [target_ns])
             truth.advance((nxt - t_ns) / 1e9)
             t_ns = nxt
-        for p in [p for p in pending if p[0] <= t_ns]:
-            truth.k, truth.a = p[1].k, p[1].a
+        due = [p for p in pending if p[0] <= t_ns]
+        take_effect(due, truth, applied_seq)
+        for p in due:
             pending.remove(p)
 
     def clock(at_ns: int) -> Clock:
@@ -180,12 +191,13 @@ def run_case(seed: int, skew_ms: float, act_ms: float, steps: int = 60) -> tuple
             for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
                 end = now_ns + round(frac * act_ms * MS)
                 probe = Truth(**truth.__dict__)
+                newest = [applied_seq[0]]
                 at = now_ns
                 for when, command in sorted(pending, key=lambda p: p[0]):
                     if when > end:
                         break
                     probe.advance((when - at) / 1e9)
-                    probe.k, probe.a = command.k, command.a
+                    take_effect([(when, command)], probe, newest)
                     at = when
                 probe.advance((end - at) / 1e9)
                 x, y = probe.relative(wp.east, wp.north)
