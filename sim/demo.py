@@ -195,7 +195,9 @@ status_interval_s = 0.5
 vehicle = "{vehicle}"
 max_setpoint_age_s = 0.05
 max_state_age_s = {p.T / c}
-max_clock_skew_s = 0.02
+# One host, one clock stamps the states, the setpoints and the gateway's decisions:
+# the skew between them is 0; 1 ms bounds it with room to spare.
+max_clock_skew_s = 0.001
 watchdog_guard_s = {0.01 / c}
 [engine.params]
 A = {p.A * c * c}
