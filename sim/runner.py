@@ -431,12 +431,15 @@ def run_world(
     plan = load_plan(world_path(world))
     vehicle_id = "rover1"
     # One simulated clock stamps the states and the setpoints: the skew bound is that
-    # of a shared clock (1 ms, conservative), not the default for separate hosts.
+    # of a shared clock (1 ms, conservative), not the default for separate hosts; and
+    # the runner applies each command to the vehicle at its decision instant, so the
+    # check-to-actuation bound is 0 (over a network the default 5 ms holds it).
     config = EngineConfig(
         vehicle=vehicle_id,
         params=params,
         fallback_policy=fallback_policy,
         max_clock_skew_s=0.001,
+        actuation_bound_s=0.0,
     )
     return run(
         plan,
