@@ -982,13 +982,9 @@ def write_mavlink_config(
         f'[mavlink]\ncontroller = "udpin:127.0.0.1:{controller_port}"\n'
         f'vehicle = "udpout:127.0.0.1:{vehicle_port}"\nwp_speed = {MAV_WP_SPEED}'
     )
-    return write_gateway_config(
-        directory,
-        name,
-        mavlink,
-        f"{name}-mavlink.toml",
-        engine=f"speed_cap_mps = {MAV_WP_SPEED}",  # = wp_speed: the service checks it
-    )
+    # The engine's speed cap is taken from wp_speed by the service (no [engine] field,
+    # so a gateway of an older tree, setup gw-alt, reads the same config).
+    return write_gateway_config(directory, name, mavlink, f"{name}-mavlink.toml")
 
 
 def mav_frames(data: bytes) -> Iterator[tuple[int, bytes]]:

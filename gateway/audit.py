@@ -252,6 +252,7 @@ class _State(msgspec.Struct, frozen=True):
     seq: int
     received_mono_ns: int
     sample: _Sample
+    received_wall_ns: int = 0
     relative: RelativeBox | None = None
     plant: _Verdict | None = None
     rejected: str | None = None
@@ -1686,6 +1687,7 @@ def _replay_progress(
     decisions: Sequence[_Decision],
     log_seqs: Sequence[int],
     in_force: Sequence[_PlanInForce],
+    config: EngineConfig | None = None,
 ) -> Any:
     """Plan progress replayed over the run's records in log (envelope seq) order."""
     events: list[tuple[int, EventKind, Any]] = [
@@ -1697,7 +1699,8 @@ def _replay_progress(
     events.extend((seq, "decision", d) for seq, d in zip(log_seqs, decisions, strict=True))
     events.sort(key=lambda event: (event[0], event[1] != "plan"))
     ordered: list[tuple[EventKind, Any]] = [(kind, value) for _, kind, value in events]
-    return replay(ordered, lambda d: d.params.eps)
+    skew_ns = seconds_to_ns(config.max_clock_skew_s) if config is not None else 0
+    return replay(ordered, lambda d: d.params.eps, accel_of=lambda d: d.params.A, skew_ns=skew_ns)
 
 
 def audit_run(
@@ -1735,7 +1738,7 @@ def audit_run(
     in_force = _resolve_plans(decoded, findings, first)
     plans = _plans_of(in_force, log_seqs)
     _report_unavailable(in_force, plans, decisions, findings, first)
-    progress = _replay_progress(decoded, decisions, log_seqs, in_force)
+    progress = _replay_progress(decoded, decisions, log_seqs, in_force, config)
     for departure in progress.departures:
         findings.add("progress", first, departure.message)
     contexts = _contexts(decisions, plans, progress.current, config)

@@ -15,6 +15,9 @@ the current waypoint becomes its successor: at a branch, the one the controller 
 last (in an accepted setpoint, since the last advance) if it is a successor, else the
 first. A waypoint without successors stays current. A new plan (a /plan record after the
 first) restarts at its start's first successor.
+
+It is also reached when the path since the previous used state certainly crossed its
+ball (:func:`crossed`): a fast rover can pass a goal ball between two samples.
 """
 
 from __future__ import annotations
@@ -52,6 +55,47 @@ def reached(
     return True if exact <= limit * (1 - Fraction(BAND)) else None
 
 
+def crossed(
+    wp: tuple[float, float],
+    before: Any,
+    after: Any,
+    *,
+    eps: float,
+    A: float,
+    kappa: float,
+) -> bool:
+    """The path between two sensed positions certainly came within eps of ``wp``: its
+    length is at most L = (v + v_err) dt + A dt^2 / 2 from the first sample (dt between
+    the stamps, plus both stamps' errors), its curvature at most ``kappa``, so every
+    point of the chord lies within kappa L^2 / 2 of it; with the larger sensing error on
+    top, the distance from ``wp`` to the chord must be at most eps minus both. Exact."""
+    dt_ns = after.stamp_ns - before.stamp_ns + before.stamp_err_ns + after.stamp_err_ns
+    if dt_ns <= 0:
+        return False
+    dt = Fraction(dt_ns, 10**9)
+    length = (Fraction(before.v) + Fraction(before.v_err)) * dt + Fraction(A) * dt * dt / 2
+    room = (
+        Fraction(eps)
+        - max(Fraction(before.pos_err), Fraction(after.pos_err))
+        - Fraction(kappa) * length * length / 2
+    )
+    if room < 0:
+        return False
+    ax, ay = (
+        Fraction(after.east) - Fraction(before.east),
+        Fraction(after.north) - Fraction(before.north),
+    )
+    wx, wy = Fraction(wp[0]) - Fraction(before.east), Fraction(wp[1]) - Fraction(before.north)
+    chord = ax * ax + ay * ay
+    t = (
+        Fraction(0)
+        if chord == 0
+        else min(Fraction(1), max(Fraction(0), (wx * ax + wy * ay) / chord))
+    )
+    dx, dy = wx - t * ax, wy - t * ay
+    return dx * dx + dy * dy <= room * room
+
+
 EventKind = Literal["plan", "state", "decision"]
 
 
@@ -76,6 +120,9 @@ class Replay:
 def replay(
     events: Sequence[tuple[EventKind, Any]],
     eps_of: Callable[[Any], float],
+    *,
+    accel_of: Callable[[Any], float] | None = None,
+    skew_ns: int = 0,
 ) -> Replay:
     """Replay progress over ``events`` in log order: ("plan", plan or None) for each
     /plan record (None: its content is not usable), ("state", state record) and
@@ -83,6 +130,10 @@ def replay(
     states use the last one, else 1 m is never assumed: no decision yet means no eps, and
     the first plan's states are replayed with the eps of the first decision after)."""
     out = Replay()
+    # For the crossing rule: the previous used state, and each command's (time, |k|).
+    previous: Any = None
+    commands: list[tuple[int, float]] = []
+    accel: float | None = None
     plan: Any = None
     current: str | None = None
     named: str | None = None
@@ -100,6 +151,10 @@ def replay(
                 current = successors[0] if successors else None
         elif kind == "decision":
             eps = eps_of(value)
+            if accel_of is not None:
+                accel = accel_of(value)
+            if value.command is not None:
+                commands.append((value.decided_mono_ns, abs(value.command.k)))
             out.current.append(current)
             setpoint = value.setpoint
             if (
@@ -113,11 +168,20 @@ def replay(
             if value.rejected is not None or plan is None or current is None or eps is None:
                 continue
             sample = value.sample
+            before, previous = previous, value
             try:
                 wp = plan.waypoint(current)
             except KeyError:
                 continue
             verdict = reached(wp.east, wp.north, sample.east, sample.north, sample.pos_err, eps)
+            if verdict is False and before is not None and accel is not None:
+                kappa = _curvature_since(
+                    commands, _earliest_measurement(before, value, skew_ns), eps
+                )
+                if crossed(
+                    (wp.east, wp.north), before.sample, sample, eps=eps, A=accel, kappa=kappa
+                ):
+                    verdict = True
             recorded = value.advanced_to
             successors = plan.successors(current)
             if verdict is None:
@@ -147,3 +211,27 @@ def replay(
                     )
                 )
     return out
+
+
+def _earliest_measurement(before: Any, now: Any, skew_ns: int) -> int:
+    """The earliest monotonic time the earlier state may have been measured, seen at
+    the later state's receipt (its receipt, or its stamp within the skew bound and the
+    stamp's own error, whichever is earlier)."""
+    slack = skew_ns + before.sample.stamp_err_ns
+    age = max(
+        0,
+        now.received_mono_ns - before.received_mono_ns,
+        now.received_wall_ns - before.sample.stamp_ns + slack,
+    )
+    return int(now.received_mono_ns - age)
+
+
+def _curvature_since(commands: Sequence[tuple[int, float]], since_ns: int, eps: float) -> float:
+    """The largest |k| of the command in force at ``since_ns`` and every later one; at
+    least 1/eps when none was in force then."""
+    bound = 0.0
+    for decided, magnitude in reversed(commands):
+        bound = max(bound, magnitude)
+        if decided <= since_ns:
+            return bound
+    return max(bound, 1.0 / eps)

@@ -438,10 +438,18 @@ class Engine:
                 reaction = self.config.on_plant_failure if in_force.accepted else "count"
                 if reaction != "count":
                     self._sensed.departed = True
-                if reaction == "fallback" and self._state != "stopped":
-                    decision = self._reject(now, kind="plant", reasons=("plant",))
 
         advanced_to = self._advance(sample, previous, now)
+        if (
+            plant is not None
+            and not plant.ok
+            and in_force is not None
+            and in_force.accepted
+            and self.config.on_plant_failure == "fallback"
+            and self._state != "stopped"
+        ):
+            # After the plan's progress: the fallback heads for the waypoint now current.
+            decision = self._reject(now, kind="plant", reasons=("plant",))
         record = StateRecord(
             seq=self._state_seq,
             vehicle=self.config.vehicle,

@@ -329,3 +329,71 @@ def test_a_rewritten_config_fails_the_audit(tmp_path: Path) -> None:
     same = tmp_path / "same.mcap"
     copy_mcap(log, same)
     assert run_audit(same).runs[0].ok
+
+
+# ------------------------------------------------------------------ a crossed goal ball
+
+
+def _crossing_log(directory: Path, north: float) -> Path:
+    """A rover at 40 m/s on a line through C (vh 45), sampled 1.1 m before and 1.1 m
+    after C: no sample in its ball, the chord through it (``north`` = 0) or beside it."""
+    from roverguard.gateway.decision_log import DecisionLogWriter
+    from roverguard.gateway.plan import plan_from_bytes
+    from roverguard.gateway.runtime import Gateway, register_log_topics
+    from roverguard.gateway.service import plan_record
+    from roverguard.schemas.config import EngineConfig
+    from roverguard.schemas.messages import Setpoint, StateSample
+    from test_audit import FakeClock
+    from test_execution_rules import PARAMS, plan_scd_data
+
+    directory.mkdir(parents=True)
+    plan_bytes = json.dumps(plan_scd_data(vh_c=45.0)).encode()
+    plan_file = directory / "scd.json"
+    plan_file.write_bytes(plan_bytes)
+    plan = plan_from_bytes(plan_bytes, "json", "scd.json")
+    config = EngineConfig(vehicle="r1", params=PARAMS, max_clock_skew_s=0.001)
+    engine = Engine(config, plan)
+    writer = DecisionLogWriter(
+        directory,
+        stem="r1",
+        metadata={"config": json.dumps({"engine": msgspec.to_builtins(config)})},
+        attachments=[(plan_file.name, plan_bytes)],
+    )
+    register_log_topics(writer)
+    clock = FakeClock()
+    gateway = Gateway(engine, log=writer, clock=clock)
+    gateway.log_plan(plan_record(plan, plan_file, plan_bytes))
+    seq = 0
+    for east, step_ms in ((57.0, 0.0), (58.9, 47.5), (61.1, 55.0)):
+        clock.ns += round(step_ms * 1_000_000)
+        seq += 1
+        now = clock()
+        gateway.on_state(
+            StateSample(
+                vehicle="r1", seq=seq, stamp_ns=now.wall_ns, east=east, north=north, psi=0.0, v=40.0
+            ),
+            transport="test",
+        )
+        if seq == 1:
+            seq += 1
+            gateway.on_setpoint(
+                Setpoint(vehicle="r1", seq=seq, stamp_ns=now.wall_ns, waypoint="C", k=0.0, a=0.0),
+                transport="test",
+            )
+    gateway.shutdown()
+    (path,) = writer.paths
+    return path
+
+
+def test_a_ball_crossed_between_two_samples_is_replayed_as_reached(tmp_path: Path) -> None:
+    through = run_audit([_crossing_log(tmp_path / "through", 0.0)]).runs[0]
+    assert through.progress_departures == 0, _messages(through, "progress")
+    assert "progress" not in _kinds(through)
+
+
+def test_an_engine_that_claims_a_crossing_it_did_not_make_is_caught(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(Engine, "_passed_through", lambda self, wp, previous, sample, now: True)
+    beside = run_audit([_crossing_log(tmp_path / "beside", 1.1)]).runs[0]
+    assert beside.progress_departures >= 1

@@ -25,7 +25,11 @@ MS = 1_000_000
 
 def plan_scd(vh_c: float = 3.0) -> object:
     """S -> C (vh 3) -> D (vh 18) on one line (issue item 8's plan)."""
-    return plan_from_dict(
+    return plan_from_dict(plan_scd_data(vh_c))
+
+
+def plan_scd_data(vh_c: float = 3.0) -> dict[str, object]:
+    return dict(
         {
             "name": "scd",
             "start": "S",
