@@ -321,13 +321,20 @@ def _exact_stretch(
     """The enclosure after [t0, t1] (known duration), cut where a command is made or
     its actuation bound ends."""
     cuts = sorted({t0, t1} | {p for c in history for p in (c.t_ns, c.t_ns + act_ns) if t0 < p < t1})
+    # Consecutive stretches under the same commands are one (the engine's rule too).
+    stretches: list[tuple[int, tuple[float, float, float, float]]] = []
     for begin, end in itertools.pairwise(cuts):
         if end <= begin:
             continue
         hull = _in_force_hull(history, begin, end, act_ns, T_ns)
         if hull is None:
             return None
-        tau = (end - begin) / 1e9
+        if stretches and stretches[-1][1] == hull:
+            stretches[-1] = (stretches[-1][0] + (end - begin), hull)
+        else:
+            stretches.append((end - begin, hull))
+    for ns, hull in stretches:
+        tau = ns / 1e9
         state = _piece(state, tau, tau, hull)
     return state
 

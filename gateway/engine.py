@@ -38,6 +38,7 @@ T minus ``watchdog_guard_s``: the model assumes a decision at least every T.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import itertools
 import math
@@ -665,65 +666,87 @@ class Engine:
         slack = self._skew_ns + sample.stamp_err_ns
         return max(0, received_age, stamp_age - slack), max(0, received_age, stamp_age + slack)
 
-    def _hull(self, t0: float, t1: float) -> tuple[float, float, float, float] | None:
+    def _window(self, since_ns: int) -> tuple[list[_InForce], list[int]]:
+        """The decisions that may be in force from ``since_ns`` on (the newest made by
+        then, within the actuation bound, and every later one), oldest first, with
+        their decision times (for bisection)."""
+        act = self._actuation_ns
+        window: list[_InForce] = []
+        for decision in reversed(self._decisions):
+            window.append(decision)
+            if decision.decided_mono_ns + act <= since_ns:
+                break
+        window.reverse()
+        return window, [d.decided_mono_ns for d in window]
+
+    def _hull(
+        self, window: list[_InForce], times: list[int], t0: float, t1: float
+    ) -> tuple[float, float, float, float] | None:
         """(k_lo, k_hi, a_lo, a_hi) of the decisions possibly in force at some time in
         [t0, t1] (mono ns): a decision takes effect up to the actuation bound after it
         is made. None when the history does not reach back to a decision certainly in
         force at t0, or one of them may have expired (its valid_until passed: the
         actuator then brakes on its own, which is not a decision)."""
         act = self._actuation_ns
-        decisions = self._decisions
+        T_ns = self._T_ns
+        index = bisect.bisect_right(times, t1) - 1  # the newest made by t1
+        later_ns = times[index + 1] + act if index + 1 < len(times) else None
         k_lo = a_lo = math.inf
         k_hi = a_hi = -math.inf
-        later: _InForce | None = None
-        covered = False
-        for decision in reversed(decisions):
-            if decision.decided_mono_ns > t1:
-                later = decision
-                continue
-            if later is not None and later.decided_mono_ns + act <= t0:
-                covered = True
-                break  # ``later`` was certainly in force from t0 on
-            expiry = decision.decided_mono_ns + self._T_ns
-            until = t1 if later is None else min(t1, later.decided_mono_ns + act)
-            if until > expiry:
+        while index >= 0:
+            decision = window[index]
+            decided = decision.decided_mono_ns
+            until = t1 if later_ns is None or later_ns > t1 else later_ns
+            if until > decided + T_ns:
                 return None
-            k_lo, k_hi = min(k_lo, decision.k), max(k_hi, decision.k)
-            a_lo, a_hi = min(a_lo, decision.a), max(a_hi, decision.a)
-            if decision.decided_mono_ns + act <= t0:
-                covered = True
-                break
-            later = decision
-        if not covered:
-            return None
-        return k_lo, k_hi, a_lo, a_hi
+            k, a = decision.k, decision.a
+            if k < k_lo:
+                k_lo = k
+            if k > k_hi:
+                k_hi = k
+            if a < a_lo:
+                a_lo = a
+            if a > a_hi:
+                a_hi = a
+            if decided + act <= t0:
+                return k_lo, k_hi, a_lo, a_hi  # certainly in force at t0: none older is
+            later_ns = decided + act
+            index -= 1
+        return None
 
-    def _pieces(self, t0: float, t1: float) -> list[Piece] | None:
+    def _pieces(
+        self, window: list[_InForce], times: list[int], t0: float, t1: float
+    ) -> list[Piece] | None:
         """The plant's stretch over [t0, t1] (mono ns), of known duration: one piece
-        between consecutive switch times (a decision, its actuation bound later)."""
+        between consecutive switch times (a decision, its actuation bound later), and
+        consecutive pieces with the same curvatures and accelerations as one (the same
+        motions: a controller that holds its decision adds no pieces)."""
         act = self._actuation_ns
         points = [t0, t1]
-        for decision in reversed(self._decisions):
-            for point in (decision.decided_mono_ns, decision.decided_mono_ns + act):
-                if t0 < point < t1:
-                    points.append(point)
-            if decision.decided_mono_ns + act <= t0:
-                break
+        for decided in times:
+            if t0 < decided < t1:
+                points.append(decided)
+            if t0 < decided + act < t1:
+                points.append(decided + act)
         points.sort()
-        pieces: list[Piece] = []
+        stretches: list[tuple[float, tuple[float, float, float, float]]] = []
         for begin, end in itertools.pairwise(points):
             if end <= begin:
                 continue
-            hull = self._hull(begin, end)
+            hull = self._hull(window, times, begin, end)
             if hull is None:
                 return None
-            tau = (end - begin) / 1e9
-            pieces.append(Piece(tau, tau, *hull))
-        return pieces
+            if stretches and stretches[-1][1] == hull:
+                stretches[-1] = (stretches[-1][0] + (end - begin), hull)
+            else:
+                stretches.append((end - begin, hull))
+        return [Piece(ns / 1e9, ns / 1e9, *hull) for ns, hull in stretches]
 
-    def _optional_piece(self, t0: float, t1: float) -> Piece | None:
+    def _optional_piece(
+        self, window: list[_InForce], times: list[int], t0: float, t1: float
+    ) -> Piece | None:
         """A stretch over [t0, t1] that may last anywhere from 0 to all of it."""
-        hull = self._hull(t0, t1)
+        hull = self._hull(window, times, t0, t1)
         if hull is None:
             return None
         return Piece(0.0, (t1 - t0) / 1e9, *hull)
@@ -744,6 +767,7 @@ class Engine:
         measured_hi = now.mono_ns - youngest
         act = self._actuation_ns
         n_measured, n_actuated = split
+        window, times = self._window(measured_lo)
         v_low, v_high = v_box(base)
         start = Enclosure(base.x, base.y, base.dxy, v_low, v_high)
         kappa = 0.0
@@ -751,8 +775,8 @@ class Engine:
         for i in range(n_measured):
             lo = measured_lo + (measured_hi - measured_lo) * i // n_measured
             hi = measured_lo + (measured_hi - measured_lo) * (i + 1) // n_measured
-            pieces = [] if hi <= lo else [self._optional_piece(lo, hi)]
-            exact = self._pieces(hi, now.mono_ns)
+            pieces = [] if hi <= lo else [self._optional_piece(window, times, lo, hi)]
+            exact = self._pieces(window, times, hi, now.mono_ns)
             if exact is None or None in pieces:
                 return None
             pieces.extend(exact)
@@ -768,11 +792,11 @@ class Engine:
         for j in range(n_actuated):
             lo = now.mono_ns + act * j // n_actuated
             hi = now.mono_ns + act * (j + 1) // n_actuated
-            tail = self._pieces(now.mono_ns, lo) if lo > now.mono_ns else []
+            tail = self._pieces(window, times, now.mono_ns, lo) if lo > now.mono_ns else []
             if tail is None:
                 return None
             if hi > lo:
-                optional = self._optional_piece(lo, hi)
+                optional = self._optional_piece(window, times, lo, hi)
                 if optional is None:
                     return None
                 tail.append(optional)
