@@ -38,8 +38,12 @@ def _finite(struct: msgspec.Struct, names: tuple[str, ...]) -> None:
             raise ValueError(f"`{name}` must be a finite number, got {value!r}")
 
 
-class StateSample(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """The sensed vehicle state (trusted sensing): pose in local ENU and forward speed."""
+class StateSample(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
+    """The sensed vehicle state (trusted sensing): pose in local ENU and forward speed.
+
+    Encoded without its default-valued fields, so a sensor on this schema still talks
+    to a gateway that predates a field it leaves at its default (inputs forbid unknown
+    fields)."""
 
     vehicle: VehicleId
     seq: SeqNo
