@@ -1,4 +1,4 @@
-"""The decision engine: pure, transport-free, clock handed in (MODEL.md; h11-style).
+"""The decision engine: pure, transport-free, clock handed in (docs/model.md; h11-style).
 
 Inputs are events -- a state sample, a proposed setpoint, a clock tick, a malformed
 payload, shutdown -- each with the ``Clock`` reading at which it happened. Outputs are
@@ -17,23 +17,33 @@ Rules, in the order they are applied to a setpoint (any failure rejects it):
    measured (its own stamp) more than that plus the skew bound ago -> ``no-state`` /
    ``state-stale``
 6. the waypoint it names is neither the current target nor a successor in the plan -> ``out-of-plan``
-7. the controller monitor, Feas and Go at the sensed speed, on the box of the relative
-   waypoint (frame rounding and sensing error included, and widened for the motion the
-   plant allows since the state was measured: ``aged_box``), is not certainly true
-   -> ``monitor``
-8. else: accepted, forwarded unchanged.
+7. the controller monitor, Feas and Go at the sensed speed, is not certainly true for
+   the command as the actuator executes it (``_as_executed``: the speed cap), on the box
+   of every state the rover may be in when the command takes effect, toward the plan's
+   CURRENT waypoint (a named successor is only a branch hint): the sample's frame box,
+   aged by its worst-case age (receipt, or stamp + skew bound + stamp error; plus the
+   actuation bound) along the decisions in force (``_predicted``, gateway/predict.py),
+   split into parts where inconclusive; or, with no decision certainly in force at the
+   measurement or a sample that failed the plant monitor, ``aged_box``  -> ``monitor``
+8. else: accepted, forwarded as executed (``accepted``, or ``accepted-capped``).
 
-A rejected setpoint is replaced by the fallback (policy ``brake``: MODEL.md "Fallback",
-a = max(-B, -v/T), steering k* = 2y/(x^2+y^2) toward the waypoint when k* keeps Ann on
-the whole box, else the last accepted k; policy ``project``, for a setpoint that passed
+A rejected setpoint is replaced by the fallback (policy ``brake``: docs/model.md
+"Fallback", a = max(-B, -v_hi/T) for the box's highest speed, its speed profile from the
+box's lowest speed, steering k* = 2y/(x^2+y^2) toward the waypoint when k* keeps Ann on
+the whole box, else the last accepted k; with a stale state a = -B from the speed bound
+carried from the decision in force; policy ``project``, for a setpoint that passed
 rules 1-6 and failed only the monitor: the admissible a nearest the proposal, with the
 proposed k, if Feas holds for it and the full monitor then accepts -- else ``brake``).
-Every command is valid for T from its decision.
+Every command is valid for T from its decision and carries its speed profile
+(``v_basis``); an actuator applies only newer commands.
 
-State samples run the plant monitor against the decision in force and advance the plan
-when the target is certainly within eps (sensing error and rounding included; at a
-branch: the successor the controller named last, else the first). The watchdog (tick) issues a fallback when no decision was made for
-T minus ``watchdog_guard_s``: the model assumes a decision at least every T.
+State samples run the plant monitor at their measurement time against the decision in
+force then (a braked rover at rest with the acceleration it executes, 0); a failure
+against an accepted decision issues the fallback at once (``on_plant_failure``). They
+advance the plan when the target is certainly within eps, or its ball was certainly
+crossed since the previous sample (at a branch: the successor the controller named
+last, else the first). The watchdog (tick) issues a fallback when no decision was made
+for T minus ``watchdog_guard_s``: the model assumes a decision at least every T.
 """
 
 from __future__ import annotations
