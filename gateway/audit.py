@@ -724,50 +724,8 @@ def _contexts(
                         max_clock_skew_ns=skew_ns,
                     )
                     kappa = curvature_in_force(times, curvatures, since, len(times), d.params.eps)
-                    logged = d.relative
-                    if logged is not None and logged.rule == "predicted" and config is not None:
-                        parts = d.relative_parts or (logged,)
-                        rebuilt_parts = [
-                            predicted_part(
-                                wp_east=wp.east,
-                                wp_north=wp.north,
-                                east=sample.east,
-                                north=sample.north,
-                                psi=sample.psi,
-                                v=sample.v,
-                                pos_err=sample.pos_err,
-                                v_err=sample.v_err,
-                                stamp_ns=sample.stamp_ns,
-                                stamp_err_ns=sample.stamp_err_ns,
-                                received_mono_ns=d.state_received_mono_ns,
-                                decided_mono_ns=d.decided_mono_ns,
-                                decided_wall_ns=d.decided_wall_ns,
-                                T=d.params.T,
-                                max_clock_skew_ns=skew_ns,
-                                actuation_bound_ns=actuation_ns,
-                                deviation_mps=config.model_deviation_mps,
-                                deviation_mps2=config.model_deviation_mps2,
-                                history=history,
-                                split=part.split,
-                            )
-                            for part in parts
-                        ]
-                        if any(b is None for b in rebuilt_parts):
-                            ctx.unfounded = True
-                        else:
-                            ctx.boxes = tuple(b for b in rebuilt_parts if b is not None)
-                            ctx.box = ctx.boxes[0]
-                            out.append(ctx)
-                            if d.command is not None:
-                                times.append(d.decided_mono_ns)
-                                curvatures.append(abs(d.command.k))
-                                history.append(
-                                    PlantCommand(d.decided_mono_ns, d.command.k, d.command.a)
-                                )
-                                if d.outcome == "accepted":
-                                    last_k = d.command.k
-                            continue
-                    ctx.box = implied_box(
+                    # What the sample and the decision's clocks say, for either rule.
+                    inputs = dict(
                         wp_east=wp.east,
                         wp_north=wp.north,
                         east=sample.east,
@@ -781,12 +739,34 @@ def _contexts(
                         received_mono_ns=d.state_received_mono_ns,
                         decided_mono_ns=d.decided_mono_ns,
                         decided_wall_ns=d.decided_wall_ns,
-                        A=d.params.A,
-                        B=d.params.B,
                         max_clock_skew_ns=skew_ns,
                         actuation_bound_ns=actuation_ns,
-                        kappa=kappa,
                     )
+                    logged = d.relative
+                    rebuilt: list[ImpliedBox | None] = []
+                    if logged is not None and logged.rule == "predicted" and config is not None:
+                        rebuilt = [
+                            predicted_part(
+                                **inputs,
+                                T=d.params.T,
+                                deviation_mps=config.model_deviation_mps,
+                                deviation_mps2=config.model_deviation_mps2,
+                                history=history,
+                                split=part.split,
+                            )
+                            for part in d.relative_parts or (logged,)
+                        ]
+                    if rebuilt and all(b is not None for b in rebuilt):
+                        ctx.boxes = tuple(b for b in rebuilt if b is not None)
+                        ctx.box = ctx.boxes[0]
+                    else:
+                        ctx.unfounded = bool(rebuilt)
+                        ctx.box = implied_box(
+                            **inputs,
+                            A=d.params.A,
+                            B=d.params.B,
+                            kappa=kappa,
+                        )
         out.append(ctx)
         cmd = d.command
         if cmd is not None:
