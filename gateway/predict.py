@@ -112,31 +112,37 @@ def _arc_displacement(k: float, s: float) -> tuple[float, float, float]:
     return px, py, th
 
 
+INFLATE = 1.0 + 2.0**-40
+"""The bounds below are sums and products of a few dozen non-negative floats: each
+rounding errs by at most 2^-53 relative, so inflating the rounded total by 2^-40 (and
+adding ``TRANSFORM_ABS_ERROR`` against underflow) bounds the real value; one step per
+bound instead of one per operation."""
+
+
 def advance(box: Enclosure, piece: Piece) -> Enclosure:
     """The enclosure after ``piece`` (the module docstring gives the bound)."""
     s_lo, s_hi = _arc_length_bounds(piece, box.v_lo, box.v_hi)
     v_lo, v_hi = _speed_bounds(piece, box.v_lo, box.v_hi)
     k_n = 0.5 * piece.k_lo + 0.5 * piece.k_hi
-    dk = up(max(piece.k_hi - k_n, k_n - piece.k_lo))
+    dk = max(piece.k_hi - k_n, k_n - piece.k_lo) * INFLATE + TRANSFORM_ABS_ERROR
     s_n = 0.5 * s_lo + 0.5 * s_hi
-    ds = up(max(s_hi - s_n, s_n - s_lo))
+    ds = max(s_hi - s_n, s_n - s_lo) * INFLATE + TRANSFORM_ABS_ERROR
     px, py, th = _arc_displacement(k_n, s_n)
     cos_th, sin_th = math.cos(th), math.sin(th)
-    dx, dy = box.x - px, box.y - py
+    bx, by = box.x, box.y
+    dx, dy = bx - px, by - py
     x = cos_th * dx + sin_th * dy
     y = -sin_th * dx + cos_th * dy
-    rho = up(up(math.hypot(box.x, box.y)) + s_hi)
-    heading = up(up(dk * s_hi) + up(abs(k_n) * ds))
+    rho = math.hypot(bx, by) + s_hi
+    heading = (dk * s_hi + abs(k_n) * ds) * INFLATE
     # Along the nominal arc the waypoint turns about the circle's centre (0, 1/k_n) in
-    # the robot frame at the constant rate |(k_n x, k_n y - 1)| per metre driven.
-    flow = up(up(math.hypot(k_n * box.x, k_n * box.y - 1.0)) * (1.0 + 2.0**-40) + 2.0**-1000)
-    deviation = up(up(up(ds * flow) + up(up(dk * s_hi) * rho)) + up(up(0.5 * dk) * up(s_hi * s_hi)))
-    turn = up(up(abs(cos_th) + abs(sin_th)) + up(2.0 * heading))
-    rounding = up(
-        up(up(abs(box.x) + abs(box.y)) + up(abs(px) + abs(py))) * TRANSFORM_REL_ERROR
-        + TRANSFORM_ABS_ERROR
-    )
-    r = up(up(up(box.r * turn) + deviation) + rounding)
+    # the robot frame at the constant rate |(k_n x, k_n y - 1)| per metre driven; the
+    # subtraction may cancel, so its rounding is bounded absolutely.
+    flow = math.hypot(k_n * bx, k_n * by - 1.0) + 2.0**-50 * (abs(k_n * by) + 1.0)
+    deviation = ds * flow + dk * s_hi * rho + 0.5 * dk * s_hi * s_hi
+    turn = abs(cos_th) + abs(sin_th) + 2.0 * heading
+    rounding = (abs(bx) + abs(by) + abs(px) + abs(py)) * TRANSFORM_REL_ERROR
+    r = (box.r * turn + deviation + rounding) * INFLATE + TRANSFORM_ABS_ERROR
     return Enclosure(x=x, y=y, r=r, v_lo=v_lo, v_hi=v_hi)
 
 
