@@ -475,11 +475,19 @@ def demo(
         "rect,turns,clover"
     ),
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress display")] = False,
+    transport: Annotated[
+        str,
+        typer.Option(
+            "--transport",
+            help="zenoh, or mavlink: per world a gateway process, the ArduPilot Rover "
+            "emulator and a MAVLink controller over UDP",
+        ),
+    ] = "zenoh",
 ) -> None:
-    """Gateway + simulated vehicles + PD controllers over Zenoh on 127.0.0.1, all three
-    worlds at once; then the audit summary and a PNG of the trajectories. Exit 0 only if
-    there was no safety violation and every vehicle and controller ran until the end (a
-    process that dies early fails the demo: its stderr is shown, exit status 1)."""
+    """Gateway + simulated vehicles + PD controllers over Zenoh (or MAVLink) on 127.0.0.1,
+    all three worlds at once; then the audit summary and a PNG of the trajectories. Exit 0
+    only if there was no safety violation and every process ran until the end (a process
+    that dies early fails the demo: its stderr is shown, exit status 1)."""
     from roverguard.gateway.plan import PlanError
     from roverguard.gateway.service import ConfigError
     from roverguard.sim.controllers import CONTROLLER_NAMES
@@ -489,6 +497,9 @@ def demo(
     world_names = _choices("demo", "--worlds", worlds, WORLD_NAMES, "world")
     controller = _choice("demo", "--controller", controller, CONTROLLER_NAMES, "controller")
     vehicle = _choice("demo", "--vehicle", vehicle, VEHICLE_KINDS, "vehicle")
+    transport_name = _choice("demo", "--transport", transport, ("zenoh", "mavlink"), "transport")
+    if transport_name == "mavlink" and vehicle != "ideal":
+        _usage_error("demo", "--vehicle: over MAVLink the vehicle is the ArduPilot emulator")
     _positive("demo", "--time-scale", time_scale)
     _positive("demo", "--budget", budget)
     if out.exists() and not out.is_dir():
@@ -509,6 +520,7 @@ def demo(
             time_scale=time_scale,
             budget_s=budget,
             progress=not quiet,
+            transport="mavlink" if transport_name == "mavlink" else "zenoh",
         )
     except (ConfigError, PlanError) as error:
         # The options above are valid one by one; the gateway config the demo generates

@@ -1,4 +1,5 @@
-"""``roverguard demo``: the gateway, simulated vehicles and PD controllers over Zenoh.
+"""``roverguard demo``: the gateway, simulated vehicles and PD controllers, over Zenoh
+(default) or MAVLink (``transport="mavlink"``, ``roverguard demo --transport mavlink``).
 
 For each world (Rect, Turns, Clover) at once: a gateway (in this process, on its own
 Zenoh endpoint ``tcp/127.0.0.1:<free port>``, logging to MCAP), a simulated vehicle and
@@ -23,19 +24,41 @@ demo (``DemoResult.failures``, exit status 1): the demo stops at once and report
 process's exit status and the tail of its stderr. Each process's stderr goes to a file
 (``<out>/processes/<world>-<role>.stderr``), never to a pipe nobody reads, so a chatty
 process cannot block on a full pipe and its last words are kept.
+
+Over MAVLink (issue 12, "Permissive": the same worlds through the MAVLink bridge and the
+simulated ArduPilot vehicle), per world three processes on 127.0.0.1: a real gateway
+(``roverguard gateway`` with a ``[mavlink]`` section: the controller link ``udpin`` and
+the vehicle link ``udpout`` on free UDP ports, ``wp_speed`` above the world's highest
+vh, the same ``[engine]`` as over Zenoh), the ArduPilot Rover emulator
+(``sim/mavlink_vehicle.py``: ``ardupilot_params`` says how it is tuned to the model) as
+the vehicle, and the untrusted MAVLink controller (``sim/mavlink_controller.py``: the
+same PD, sending velocity + yaw rate as a ground station does). Ground truth is the
+emulator's true state, sent to the demo as datagrams each control loop, judged after
+the run by ``roverguard.sim.ground_truth.judge`` against the commands of the gateway's
+decision log (goal balls entered with v outside [vl, vh], annulus exits under accepted
+commands); the log is audited as over Zenoh. Both transports' tables are computed from
+the decision logs: ctrl-fail = controller-monitor rejections / setpoints, plant-fail =
+plant-monitor failures / plant checks (the paper's Table II), and every rejection's
+``reasons`` and failed monitor clauses are counted (``<out>/rejections.txt``).
 """
 
 from __future__ import annotations
 
+import base64
+import bisect
 import contextlib
+import json
 import math
+import socket
 import subprocess
 import sys
 import threading
 import time
 import tomllib
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import msgspec
 import zenoh
@@ -43,11 +66,17 @@ from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.gateway.plan import Plan, load_plan
 from roverguard.gateway.service import Service, build
 from roverguard.schemas.messages import Command
+from roverguard.schemas.model import ModelParams
 from roverguard.schemas.plan import PlanFile
-from roverguard.schemas.records import DecisionRecord
+from roverguard.schemas.records import DecisionRecord, SetpointRecord, StateRecord
+from roverguard.sim.ground_truth import Judgement, ReceivedCommand, TruthSample, judge
+from roverguard.sim.mavlink_vehicle import EmulatorTruth
 from roverguard.sim.runner import PAPER_PARAMS, DecisionCircle, RunResult, TruthTracker
 from roverguard.sim.worlds import world_path
 from roverguard.sim.zenoh_nodes import Truth, truth_key
+
+Transport = Literal["zenoh", "mavlink"]
+TRANSPORTS: tuple[Transport, ...] = ("zenoh", "mavlink")
 
 DEMO_WORLDS = ("rect", "turns", "clover")
 # How much of a failed process's stderr the demo reports.
@@ -185,8 +214,16 @@ class WorldRun:
     plan_eps: float = PAPER_PARAMS.eps
 
 
-def _config_text(plan_file: Path, port: int, log_dir: Path, vehicle: str, time_scale: float) -> str:
-    p = PAPER_PARAMS
+def scaled_params(time_scale: float) -> ModelParams:
+    """The paper's constants dilated by ``time_scale`` (T/c, A c^2, B c^2; module docstring)."""
+    p, c = PAPER_PARAMS, time_scale
+    return ModelParams(A=p.A * c * c, B=p.B * c * c, T=p.T / c, eps=p.eps)
+
+
+def _config_text(
+    plan_file: Path, log_dir: Path, vehicle: str, time_scale: float, transport_section: str
+) -> str:
+    p = scaled_params(time_scale)
     c = time_scale
     return f"""
 plan = "{plan_file}"
@@ -194,34 +231,186 @@ status_interval_s = 0.5
 [engine]
 vehicle = "{vehicle}"
 max_setpoint_age_s = 0.05
-max_state_age_s = {p.T / c}
+max_state_age_s = {p.T}
 # One host, one clock stamps the states, the setpoints and the gateway's decisions:
-# the skew between them is 0; 1 ms bounds it with room to spare.
+# the skew between them is 0; 1 ms bounds it with room to spare. (Over MAVLink the
+# states carry the vehicle's time mapped by TIMESYNC; that mapping's error is in each
+# state's stamp_err_ns, not in this bound.)
 max_clock_skew_s = 0.001
 watchdog_guard_s = {0.01 / c}
 [engine.params]
-A = {p.A * c * c}
-B = {p.B * c * c}
-T = {p.T / c}
+A = {p.A}
+B = {p.B}
+T = {p.T}
 eps = {p.eps}
 [log]
 directory = "{log_dir}"
 stem = "{vehicle}"
-[zenoh]
+{transport_section}"""
+
+
+def _zenoh_section(port: int) -> str:
+    return f"""[zenoh]
 mode = "router"
 listen = ["tcp/127.0.0.1:{port}"]
 """
 
 
+def wp_speed_for(plan: Plan) -> float:
+    """ArduPilot's WP_SPEED (and the bridge's ``wp_speed``, the engine's speed cap) for a
+    plan: a quarter above its highest vh, so the cap never binds on a command the
+    monitor admits near a waypoint and every vl is reachable."""
+    return 1.25 * max(wp.vh for wp in plan.waypoints.values())
+
+
+def _mavlink_section(controller_port: int, vehicle_port: int, wp_speed: float, c: float) -> str:
+    # The emulator sends its states at SCHED_LOOP_RATE (50 c Hz): the bridge re-sends the
+    # command in force at each, its profile half a state period ahead (command_lead_s).
+    return f"""[mavlink]
+controller = "udpin:127.0.0.1:{controller_port}"
+vehicle = "udpout:127.0.0.1:{vehicle_port}"
+wp_speed = {wp_speed}
+command_lead_s = {0.01 / c}
+"""
+
+
+# ArduPilot Rover's turn-rate limits in the paper's (unscaled) time: the worlds' paths
+# need at most 0.55 rad/s (31 deg/s; Turns, k = 0.05 at 11 m/s) and 0.62 g sideways
+# (Turns, 11 m/s on r = 20 m; Clover 42 m/s on r = 300 m: 0.60 g), more than
+# ATC_TURN_MAX_G's default 0.6; the PD's corrections step the turn rate at every
+# decision, which ATC_STR_ACC_MAX's default (120 deg/s^2) would smear over 0.3 s. So:
+# rate cap 360 deg/s, lateral 3 g, no slew limit (ArduPilot: 0 = none). Whether any
+# of them bound is measured (the emulator counts each loop a limit changed the rate).
+TURN_RATE_MAX_DEG_S = 360.0
+TURN_MAX_G = 3.0
+TURN_ACCEL_MAX_DEG_S2 = 0.0
+
+
+def ardupilot_params(params: ModelParams, wp_speed: float, time_scale: float) -> dict[str, float]:
+    """The emulator's ArduPilot parameters for the (time-scaled) model: ATC_ACCEL_MAX =
+    A and ATC_DECEL_MAX = B (the model's), WP_SPEED = the cap, the turn-rate limits
+    above dilated like the model (rates x c, accelerations x c^2), the control loop at
+    50 c Hz and the guided timeout 3 s / c (ArduPilot's 50 Hz and 3 s, dilated)."""
+    c = time_scale
+    return {
+        "WP_SPEED": wp_speed,
+        "ATC_ACCEL_MAX": params.A,
+        "ATC_DECEL_MAX": params.B,
+        "ATC_STR_RAT_MAX": TURN_RATE_MAX_DEG_S * c,
+        "ATC_STR_ACC_MAX": TURN_ACCEL_MAX_DEG_S2 * c * c,
+        "ATC_TURN_MAX_G": TURN_MAX_G * c * c,
+        "SCHED_LOOP_RATE": round(50 * c),
+        "GUID_TIMEOUT": 3.0 / c,
+    }
+
+
+# --- what the decision logs say ------------------------------------------------------
+
+
+@dataclass
+class LogStats:
+    """A world's decision log, counted (the summary table's figures)."""
+
+    decisions: int = 0  # every decision but the shutdown's
+    accepted: int = 0
+    fallbacks: int = 0
+    setpoints: int = 0  # decisions on a setpoint (the controller's proposals)
+    monitor_rejects: int = 0  # ... rejected by the controller monitor
+    plant_checks: int = 0
+    plant_failures: int = 0
+    reasons: Counter[str] = field(default_factory=Counter)  # of every rejected decision
+    clauses: Counter[str] = field(default_factory=Counter)  # failed, of monitor rejections
+    plant_clauses: Counter[str] = field(default_factory=Counter)  # failed plant checks
+    commands: list[ReceivedCommand] = field(default_factory=list)  # as decided, in order
+    setpoint_records: list[SetpointRecord] = field(default_factory=list)
+
+    def pct(self, part: int, whole: int) -> float:
+        return 100.0 * part / whole if whole else 0.0
+
+    @property
+    def ctrl_fail_pct(self) -> float:
+        return self.pct(self.monitor_rejects, self.setpoints)
+
+    @property
+    def plant_fail_pct(self) -> float:
+        return self.pct(self.plant_failures, self.plant_checks)
+
+
+def log_stats(paths: list[Path]) -> LogStats:
+    """Count a world's logs: decisions, monitor rejections and their failed clauses,
+    plant checks; the commands in decision order (for the judge)."""
+    from roverguard.gateway.decision_log import open_log
+
+    stats = LogStats()
+    types: dict[str, type[msgspec.Struct]] = {
+        "/decision": DecisionRecord,
+        "/state": StateRecord,
+        "/setpoint": SetpointRecord,
+    }
+    for path in paths:
+        for entry in open_log(path, types):
+            record = entry.envelope.record
+            if isinstance(record, DecisionRecord):
+                if record.kind == "shutdown":
+                    continue
+                stats.decisions += 1
+                if record.outcome == "accepted":
+                    stats.accepted += 1
+                else:
+                    stats.fallbacks += 1
+                    stats.reasons.update(record.reasons)
+                if record.kind == "setpoint":
+                    stats.setpoints += 1
+                    if record.outcome == "rejected" and record.reasons[:1] == ("monitor",):
+                        stats.monitor_rejects += 1
+                        if record.verdict is not None:
+                            stats.clauses.update(record.verdict.failed)
+                if record.command is not None:
+                    stats.commands.append(
+                        ReceivedCommand(time_ns=record.decided_mono_ns, command=record.command)
+                    )
+            elif isinstance(record, StateRecord) and record.plant is not None:
+                stats.plant_checks += 1
+                if not record.plant.ok:
+                    stats.plant_failures += 1
+                    stats.plant_clauses.update(record.plant.failed)
+            elif isinstance(record, SetpointRecord):
+                stats.setpoint_records.append(record)
+    stats.commands.sort(key=lambda c: c.time_ns)
+    return stats
+
+
+def world_logs(log_dir: Path, vehicle: str) -> list[Path]:
+    return sorted(log_dir.glob(f"{vehicle}*.mcap"))
+
+
+@dataclass
+class Row:
+    """One world's line of the summary table."""
+
+    world: str
+    lap: str
+    stats: LogStats
+    overspeed: int
+    annulus: int
+    underspeed: int
+    notes: list[str] = field(default_factory=list)
+
+
+# --- the demo's worlds ---------------------------------------------------------------
+
+
 @dataclass
 class DemoResult:
-    runs: list[WorldRun]
+    runs: list[WorldRun] | list[MavlinkWorld]
     out: Path
     picture: Path | None
     summary: str
     violations: int
     # One message per process that ended before the demo stopped it (see ``Child``).
     failures: list[str] = field(default_factory=list)
+    rows: list[Row] = field(default_factory=list)
+    transport: Transport = "zenoh"
 
 
 def run_demo(
@@ -233,11 +422,63 @@ def run_demo(
     time_scale: float = 2.0,
     budget_s: float = 45.0,
     progress: bool = True,
+    transport: Transport = "zenoh",
 ) -> DemoResult:
     """Run the demo; every process it starts is stopped before it returns."""
     out = out.resolve()  # the generated configs name their plan and log paths absolutely
     out.mkdir(parents=True, exist_ok=True)
-    c = time_scale
+    if transport == "mavlink":
+        if vehicle_kind != "ideal":
+            raise ValueError(
+                "over MAVLink the vehicle is the ArduPilot Rover emulator (--vehicle ideal)"
+            )
+        runs_m = _run_mavlink(out, worlds, controller, time_scale, budget_s, progress)
+        rows = [_mavlink_row(run) for run in runs_m]
+        failures = [
+            m for run in runs_m for child in run.processes if (m := child.failure(run.world))
+        ]
+        picture = _picture(runs_m, out / "demo.png")
+        summary, violations = _summary(rows, runs_m, time_scale, "MAVLink")
+        result = DemoResult(runs_m, out, picture, summary, violations, failures, rows, transport)
+    else:
+        runs_z = _run_zenoh(out, worlds, controller, vehicle_kind, time_scale, budget_s, progress)
+        rows = [_zenoh_row(run, out / "logs") for run in runs_z]
+        failures = [
+            m for run in runs_z for child in run.processes if (m := child.failure(run.world))
+        ]
+        picture = _picture(runs_z, out / "demo.png")
+        summary, violations = _summary(rows, runs_z, time_scale, "Zenoh")
+        result = DemoResult(runs_z, out, picture, summary, violations, failures, rows, transport)
+    (out / "summary.txt").write_text("\n".join([summary, *failures]) + "\n")
+    (out / "rejections.txt").write_text(_rejections(rows) + "\n")
+    return result
+
+
+def _stop_children(children: list[Child]) -> None:
+    """SIGTERM each (noting who had already ended: a failure), then wait, then SIGKILL."""
+    for child in children:
+        if child.early_exit is None:
+            child.early_exit = child.process.poll()
+        if child.early_exit is None:
+            child.process.terminate()
+    for child in children:
+        try:
+            child.process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.process.kill()
+            child.process.wait()
+
+
+def _run_zenoh(
+    out: Path,
+    worlds: tuple[str, ...],
+    controller: str,
+    vehicle_kind: str,
+    c: float,
+    budget_s: float,
+    progress: bool,
+) -> list[WorldRun]:
+    params = scaled_params(c)
     runs: list[WorldRun] = []
     sessions: list[zenoh.Session] = []
     decoder = msgspec.msgpack.Decoder(Truth)
@@ -248,7 +489,9 @@ def run_demo(
             port = free_port()
             config = out / "config" / f"{world}.toml"
             config.parent.mkdir(parents=True, exist_ok=True)
-            config.write_text(_config_text(plan_file, port, out / "logs", vehicle, c))
+            config.write_text(
+                _config_text(plan_file, out / "logs", vehicle, c, _zenoh_section(port))
+            )
             service = build(config)
             service.start()
             run = WorldRun(
@@ -268,8 +511,8 @@ def run_demo(
             session.declare_subscriber(truth_key(vehicle), on_truth)
             common = [
                 "--connect", f"tcp/127.0.0.1:{port}", "--plan", str(plan_file), "--vehicle", vehicle,
-                "--A", str(PAPER_PARAMS.A * c * c), "--B", str(PAPER_PARAMS.B * c * c),
-                "--T", str(PAPER_PARAMS.T / c), "--eps", str(PAPER_PARAMS.eps),
+                "--A", str(params.A), "--B", str(params.B),
+                "--T", str(params.T), "--eps", str(params.eps),
             ]  # fmt: skip
             node = [sys.executable, "-m", "roverguard.sim.zenoh_nodes"]
             stderr_dir = out / "processes"
@@ -288,44 +531,286 @@ def run_demo(
         started = time.monotonic_ns()
         for run in runs:
             run.started_ns = started
-        _watch(runs, budget_s, progress)
+        _watch(runs, budget_s, progress, _zenoh_info)
     finally:
         for run in runs:
-            for child in run.processes:
-                child.early_exit = child.process.poll()
-                if child.early_exit is None:
-                    child.process.terminate()
-            for child in run.processes:
-                try:
-                    child.process.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    child.process.kill()
-                    child.process.wait()
+            _stop_children(run.processes)
             run.service.close()
         for session in sessions:
             session.close()  # type: ignore[no-untyped-call]
-    picture = _picture(runs, out / "demo.png")
-    summary, violations = _summary(runs, c)
-    failures = [
-        message
-        for run in runs
-        for child in run.processes
-        if (message := child.failure(run.world)) is not None
+    return runs
+
+
+def _zenoh_info(run: WorldRun) -> tuple[int, str]:
+    status = run.service.gateway.status()
+    reached = run.tracker.reached if run.tracker else 0
+    done = "lap done" if run.finished_ns else f"v→{status.current_waypoint}"
+    return reached, f"{done}  decisions {status.decisions}  fallbacks {status.fallbacks}"
+
+
+def _zenoh_row(run: WorldRun, log_dir: Path) -> Row:
+    assert run.result is not None and run.tracker is not None
+    lap = "yes" if run.finished_ns else f"{run.tracker.reached}/{len(run.plan.waypoints)}"
+    stats = log_stats(world_logs(log_dir, run.vehicle))
+    return Row(run.world, lap, stats, run.overspeed, run.result.annulus_violations, run.underspeed)
+
+
+# --- over MAVLink --------------------------------------------------------------------
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+@dataclass
+class MavlinkWorld:
+    """One world over MAVLink: its three processes and the emulator's truth."""
+
+    world: str
+    vehicle: str
+    plan: Plan
+    params: ModelParams
+    out: Path
+    truth_socket: socket.socket
+    processes: list[Child] = field(default_factory=list)
+    truth: list[EmulatorTruth] = field(default_factory=list)
+    tracker: TruthTracker | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    finished_ns: int | None = None
+    collect_until_ns: int | None = None  # truth after this (the gateway stopping) is not judged
+    thread: threading.Thread | None = None
+    judgement: Judgement | None = None
+    trajectory: list[tuple[float, float, str]] = field(default_factory=list)
+    _scratch: RunResult | None = None
+
+    @property
+    def log_dir(self) -> Path:
+        return self.out / "logs"
+
+    def on_truth(self, truth: EmulatorTruth) -> None:
+        with self.lock:
+            if self.collect_until_ns is not None and truth.mono_ns > self.collect_until_ns:
+                return
+            self.truth.append(truth)
+            if self.tracker is None or self.finished_ns is not None:
+                return
+            if self._scratch is None:
+                self._scratch = RunResult(self.world, "", "ardupilot", 0)
+            # Progress only (the judge decides safety after the run).
+            self.tracker.check(self._scratch, truth.east, truth.north, truth.v, self.tracker.target)
+            if self.tracker.laps >= 1 or self.tracker.at_end:
+                self.finished_ns = time.monotonic_ns()
+
+    def receive(self, stop: threading.Event) -> None:
+        decoder = msgspec.msgpack.Decoder(EmulatorTruth)
+        self.truth_socket.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                data = self.truth_socket.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            with contextlib.suppress(msgspec.DecodeError):
+                self.on_truth(decoder.decode(data))
+
+
+def _run_mavlink(
+    out: Path,
+    worlds: tuple[str, ...],
+    controller: str,
+    c: float,
+    budget_s: float,
+    progress: bool,
+) -> list[MavlinkWorld]:
+    params = scaled_params(c)
+    runs: list[MavlinkWorld] = []
+    stop = threading.Event()
+    stderr_dir = out / "processes"
+    python = sys.executable
+    try:
+        for world in worlds:
+            vehicle = f"rover-{world}"
+            plan_file = scaled_plan_file(world, c, out / "plans" / f"{world}.json")
+            plan = load_plan(plan_file)
+            wp_speed = wp_speed_for(plan)
+            controller_port, vehicle_port = free_udp_port(), free_udp_port()
+            config = out / "config" / f"{world}.toml"
+            config.parent.mkdir(parents=True, exist_ok=True)
+            config.write_text(
+                _config_text(
+                    plan_file,
+                    out / "logs",
+                    vehicle,
+                    c,
+                    _mavlink_section(controller_port, vehicle_port, wp_speed, c),
+                )
+            )
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+            sock.bind(("127.0.0.1", 0))
+            run = MavlinkWorld(world, vehicle, plan, params, out, sock)
+            run.tracker = TruthTracker(plan, params.eps)
+            runs.append(run)
+            run.thread = threading.Thread(
+                target=run.receive, args=(stop,), name=f"truth-{world}", daemon=True
+            )
+            run.thread.start()
+            model = [
+                "--A", str(params.A), "--B", str(params.B), "--T", str(params.T),
+                "--eps", str(params.eps),
+            ]  # fmt: skip
+            rover = ardupilot_params(params, wp_speed, c)
+            emulator = [
+                python, "-m", "roverguard.sim.mavlink_vehicle", "--port", str(vehicle_port),
+                "--plan", str(plan_file), *model,
+                *(f"--param={name}={value}" for name, value in rover.items()),
+                "--truth-udp", f"127.0.0.1:{sock.getsockname()[1]}",
+            ]  # fmt: skip
+            gateway = [
+                python, "-m", "roverguard.gateway.cli", "gateway", "--config", str(config), "--quiet",
+            ]  # fmt: skip
+            intent = out / "intent" / f"{world}.jsonl"
+            intent.parent.mkdir(parents=True, exist_ok=True)
+            pd = [
+                python, "-m", "roverguard.sim.mavlink_controller",
+                "--connect", f"udpout:127.0.0.1:{controller_port}", "--plan", str(plan_file),
+                "--vehicle", vehicle, "--controller", controller, *model,
+                "--control-period", str(0.05 / c), "--intent", str(intent),
+            ]  # fmt: skip
+            # The vehicle listens first; the gateway finds it by its HEARTBEAT; the
+            # controller's HEARTBEATs (1 Hz) reach the gateway once it listens.
+            for role, args in (("vehicle", emulator), ("gateway", gateway), ("controller", pd)):
+                run.processes.append(spawn(args, role, stderr_dir / f"{world}-{role}.stderr"))
+        _watch(runs, budget_s, progress, _mavlink_info)
+    finally:
+        for run in runs:
+            by_role = {child.role: child for child in run.processes}
+            # The controller first; then the gateway (it brakes and closes its log) while
+            # the vehicle still listens; then the vehicle. Truth is judged until then.
+            if "controller" in by_role:
+                _stop_children([by_role["controller"]])
+            with run.lock:
+                run.collect_until_ns = time.monotonic_ns()
+            if "gateway" in by_role:
+                _stop_children([by_role["gateway"]])
+            if "vehicle" in by_role:
+                _stop_children([by_role["vehicle"]])
+        stop.set()
+        for run in runs:
+            if run.thread is not None:
+                run.thread.join(timeout=2)
+            run.truth_socket.close()
+    return runs
+
+
+def _mavlink_info(run: MavlinkWorld) -> tuple[int, str]:
+    with run.lock:
+        reached = run.tracker.reached if run.tracker else 0
+        last = run.truth[-1] if run.truth else None
+    if last is None:
+        return reached, "starting"
+    done = "lap done" if run.finished_ns else f"v {last.v:5.1f} m/s"
+    return reached, f"{done}  truth samples {len(run.truth)}"
+
+
+def _source_at(commands: list[ReceivedCommand], times: list[int], at_ns: int) -> str:
+    index = bisect.bisect_right(times, at_ns) - 1
+    if index < 0:
+        return "idle"
+    command = commands[index].command
+    return "expired" if at_ns >= command.valid_until_ns else command.source
+
+
+def _mavlink_row(run: MavlinkWorld) -> Row:
+    stats = log_stats(world_logs(run.log_dir, run.vehicle))
+    with run.lock:
+        truth = sorted(run.truth, key=lambda t: t.mono_ns)
+    samples = [TruthSample(t.mono_ns, t.east, t.north, t.psi, t.v, t.yaw_rate) for t in truth]
+    verdict = judge(run.plan, run.params, samples, stats.commands)
+    run.judgement = verdict
+    times = [c.time_ns for c in stats.commands]
+    run.trajectory = [
+        (t.east, t.north, _source_at(stats.commands, times, t.mono_ns)) for t in truth
     ]
-    (out / "summary.txt").write_text("\n".join([summary, *failures]) + "\n")
-    return DemoResult(
-        runs=runs,
-        out=out,
-        picture=picture,
-        summary=summary,
-        violations=violations,
-        failures=failures,
+    assert run.tracker is not None
+    lap = "yes" if run.finished_ns else f"{run.tracker.reached}/{len(run.plan.waypoints)}"
+    notes = []
+    if truth:
+        last = truth[-1]
+        notes.append(
+            f"turn-rate limits bound in {last.rate_binds} (ATC_STR_RAT_MAX), {last.slew_binds} "
+            f"(ATC_STR_ACC_MAX), {last.lateral_binds} (ATC_TURN_MAX_G) of {len(truth)} loops"
+        )
+    notes.append(_mapping_check(run.out / "intent" / f"{run.world}.jsonl", stats))
+    return Row(
+        run.world,
+        lap,
+        stats,
+        verdict.overspeed,
+        verdict.annulus_exits_accepted,
+        verdict.underspeed,
+        notes,
     )
 
 
-def _watch(runs: list[WorldRun], budget_s: float, progress: bool) -> None:
+def _mapping_check(intent_path: Path, stats: LogStats) -> str:
+    """How the gateway's (k, a) compare with what the controller meant: each setpoint's
+    time_boot_ms is the controller's tag for its intent (sim/mavlink_controller.py)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    try:
+        lines = intent_path.read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return "mapping: no intent file"
+    intents: dict[int, dict[str, float]] = {}
+    for line in lines:
+        with contextlib.suppress(ValueError):
+            item = json.loads(line)
+            intents[int(item["tag"])] = item
+    parser = mavlink2.MAVLink(None)
+    matched = k_off = a_off = 0
+    worst_k = worst_a = 0.0
+    for record in stats.setpoint_records:
+        if record.setpoint is None or record.raw is None or not record.raw.startswith("base64:"):
+            continue
+        with contextlib.suppress(Exception):
+            messages = parser.parse_buffer(base64.b64decode(record.raw[7:])) or []
+            tag = int(messages[0].time_boot_ms)
+            meant = intents.get(tag)
+            if meant is None:
+                continue
+            matched += 1
+            dk = abs(record.setpoint.k - meant["k"])
+            da = abs(record.setpoint.a - meant["a"])
+            # float32 on the wire: k = yaw_rate / vx recovers k to about 1e-7 relative.
+            if dk > 1e-6 * max(1.0, abs(meant["k"])):
+                k_off += 1
+            if da > 1e-3:
+                a_off += 1
+            worst_k, worst_a = max(worst_k, dk), max(worst_a, da)
+    return (
+        f"mapping: {matched} setpoints matched to the controller's intent; k off (>1e-6) "
+        f"{k_off}, max |dk| {worst_k:.2g} 1/m; a off (>1e-3) {a_off}, max |da| {worst_a:.3g} m/s^2"
+    )
+
+
+# --- progress and summary ------------------------------------------------------------
+
+
+def _watch(
+    runs: list[WorldRun] | list[MavlinkWorld],
+    budget_s: float,
+    progress: bool,
+    info: object,
+) -> None:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    describe = info  # (run) -> (waypoints reached, text)
+    assert callable(describe)
     deadline = time.monotonic() + budget_s
     columns = (
         TextColumn("{task.description:>8}"),
@@ -340,41 +825,43 @@ def _watch(runs: list[WorldRun], budget_s: float, progress: bool) -> None:
         }
         while time.monotonic() < deadline:
             for run in runs:
-                status = run.service.gateway.status()
-                reached = run.tracker.reached if run.tracker else 0
-                done = "lap done" if run.finished_ns else f"v→{status.current_waypoint}"
+                reached, text = describe(run)
                 bar.update(
-                    tasks[run.world],
-                    completed=min(reached, len(run.plan.waypoints)),
-                    info=f"{done}  decisions {status.decisions}  fallbacks {status.fallbacks}",
+                    tasks[run.world], completed=min(reached, len(run.plan.waypoints)), info=text
                 )
             if all(run.finished_ns is not None for run in runs):
                 break
             if any(child.process.poll() is not None for run in runs for child in run.processes):
-                break  # a vehicle or controller died: the demo has failed (run_demo reports it)
+                break  # a process died: the demo has failed (run_demo reports it)
             time.sleep(0.2)
 
 
-def _summary(runs: list[WorldRun], time_scale: float) -> tuple[str, int]:
+def _summary(
+    rows: list[Row],
+    runs: list[WorldRun] | list[MavlinkWorld],
+    time_scale: float,
+    transport: str,
+) -> tuple[str, int]:
     lines = [
-        f"roverguard demo: {len(runs)} worlds over Zenoh on 127.0.0.1, time scale {time_scale:g}",
+        f"roverguard demo: {len(rows)} worlds over {transport} on 127.0.0.1, "
+        f"time scale {time_scale:g}",
         f"{'world':8} {'lap':>5} {'decisions':>9} {'accepted':>9} {'fallbacks':>9} "
-        f"{'ctrl-fail':>9} {'plant-fail':>10} {'overspeed':>9} {'annulus':>7} {'below vl':>8}",
+        f"{'setpoints':>9} {'ctrl-fail':>9} {'ctrl %':>6} {'plant-fail':>10} {'plant %':>7} "
+        f"{'overspeed':>9} {'annulus':>7} {'below vl':>8}",
     ]
     violations = 0
-    for run in runs:
-        status = run.service.gateway.status()
-        result = run.result
-        assert result is not None and run.tracker is not None
-        lap = "yes" if run.finished_ns else f"{run.tracker.reached}/{len(run.plan.waypoints)}"
-        monitor_rejects = run.service.gateway.engine.counters.rejected.get("monitor", 0)
-        world_violations = run.overspeed + result.annulus_violations
+    for row in rows:
+        s = row.stats
+        world_violations = row.overspeed + row.annulus
         violations += world_violations
         lines.append(
-            f"{run.world:8} {lap:>5} {status.decisions:9d} {status.accepted:9d} {status.fallbacks:9d} "
-            f"{monitor_rejects:9d} {status.plant_failures:10d} {run.overspeed:9d} "
-            f"{result.annulus_violations:7d} {run.underspeed:8d}"
+            f"{row.world:8} {row.lap:>5} {s.decisions:9d} {s.accepted:9d} {s.fallbacks:9d} "
+            f"{s.setpoints:9d} {s.monitor_rejects:9d} {s.ctrl_fail_pct:6.2f} "
+            f"{s.plant_failures:10d} {s.plant_fail_pct:7.2f} {row.overspeed:9d} "
+            f"{row.annulus:7d} {row.underspeed:8d}"
         )
+    for row in rows:
+        lines.extend(f"  {row.world}: {note}" for note in row.notes)
     lines.append(f"safety violations: {violations}")
     failed = [
         f"{run.world} {child.role}"
@@ -387,7 +874,23 @@ def _summary(runs: list[WorldRun], time_scale: float) -> tuple[str, int]:
     return "\n".join(lines), violations
 
 
-def _picture(runs: list[WorldRun], path: Path) -> Path | None:
+def _rejections(rows: list[Row]) -> str:
+    """Why decisions were rejected, per world: the reasons of every fallback, the failed
+    clauses of the controller-monitor rejections, and of the failed plant checks."""
+    lines = []
+    for row in rows:
+        s = row.stats
+        lines.append(
+            f"{row.world}: rejected {s.fallbacks} of {s.decisions} decisions; reasons "
+            f"{dict(s.reasons.most_common())}; monitor rejections {s.monitor_rejects} of "
+            f"{s.setpoints} setpoints, failed clauses {dict(s.clauses.most_common())}; plant "
+            f"failures {s.plant_failures} of {s.plant_checks}, clauses "
+            f"{dict(s.plant_clauses.most_common())}"
+        )
+    return "\n".join(lines)
+
+
+def _picture(runs: list[WorldRun] | list[MavlinkWorld], path: Path) -> Path | None:
     try:
         import matplotlib
 

@@ -43,19 +43,34 @@ setpoint-like message that reached it (whatever its type).
 With ``signing_key`` it signs what it sends (pymavlink's ``setup_signing``) and drops
 every incoming frame that is not signed with that key (counted in ``signing_rejects``).
 
-Runnable in a thread (``start()`` / ``close()``) or as
-``python -m roverguard.sim.mavlink_vehicle --port N`` (listens on udpin:127.0.0.1:N).
+Ground truth for judges (sim/ground_truth.py): ``truth_sink`` is called after every
+control loop with an ``EmulatorTruth`` (the true pose, speed and turn rate, whether a
+guided target is being held and when the last one arrived, and how often a turn-rate
+limit bound: ``cap_binds``). ``telemetry_gap`` (start, duration), seconds after the first
+guided target: no ATTITUDE / LOCAL_POSITION_NED in that window (sensing lost; the
+vehicle keeps executing what it was last told).
+
+Runnable in a thread (``start()`` / ``close()``) or as its own process:
+``python -m roverguard.sim.mavlink_vehicle --port N`` (listens on udpin:127.0.0.1:N; see
+``--help``: start pose from a plan, the model's constants, ArduPilot parameters by name,
+ground truth as msgpack datagrams to ``--truth-udp``, a telemetry gap). SIGTERM / SIGINT
+stop it (exit 0).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import signal
+import socket
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from types import FrameType
 from typing import Annotated, Any, Literal
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -75,6 +90,7 @@ from roverguard.adapters.mavlink_mapping import (
     body_velocity,
 )
 from roverguard.gateway.frames import Pose, enu_to_ned_pose, wrap_pi
+from roverguard.gateway.plan import load_plan
 from roverguard.schemas.model import ModelParams
 
 MAV_TYPE_GROUND_ROVER = 10
@@ -155,6 +171,29 @@ def rover_params_for(params: ModelParams, **overrides: Any) -> RoverParams:
     return RoverParams(**fields)
 
 
+class EmulatorTruth(msgspec.Struct, frozen=True, array_like=True):
+    """The emulator's true state after one control loop (not its telemetry: for
+    ground-truth judges). Times are the host's monotonic clock, ns."""
+
+    mono_ns: int  # the loop's time
+    east: float  # m, local ENU
+    north: float
+    psi: float  # rad, ccw from east
+    v: float  # m/s, >= 0
+    yaw_rate: float  # rad/s, ccw, the turn rate driven now
+    guided: bool  # a guided target is being held (armed, GUIDED, within GUID_TIMEOUT)
+    target_speed: float  # m/s, the held target's speed (0 when not guided)
+    last_target_ns: int  # arrival of the last guided target (0: none yet)
+    rate_binds: int  # loops where ATC_STR_RAT_MAX cut the turn rate (cumulative)
+    slew_binds: int  # ... where ATC_STR_ACC_MAX slowed its change
+    lateral_binds: int  # ... where ATC_TURN_MAX_G cut it
+    telemetry_dropped: int  # state messages withheld by the telemetry gap
+
+
+BIND_TOLERANCE = 1e-9
+"""rad/s: a limit that changes the turn rate by less than this did not bind."""
+
+
 @dataclass(frozen=True)
 class ReceivedSetpoint:
     """One setpoint-like message as it reached the vehicle."""
@@ -191,12 +230,15 @@ class MavlinkVehicle:
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
         telemetry_delay_s: float = 0.0,
+        truth_sink: Callable[[EmulatorTruth], None] | None = None,
+        telemetry_gap: tuple[float, float] | None = None,
     ) -> None:
         """``rover``: the vehicle's parameters (default: ArduPilot's, with the model's
         A and B as ATC_ACCEL_MAX / ATC_DECEL_MAX). ``timeout_s`` overrides GUID_TIMEOUT
         (PX4: 1 s), ``rate_hz`` SCHED_LOOP_RATE, ``heading_gain`` ATC_STR_ANG_P.
         ``telemetry_delay_s``: each ATTITUDE / LOCAL_POSITION_NED leaves that long
-        after the loop that measured (and stamped) it."""
+        after the loop that measured (and stamped) it. ``truth_sink`` and
+        ``telemetry_gap``: the module docstring."""
         self.params = params or ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
         rover = rover or rover_params_for(self.params)
         overrides: dict[str, Any] = {"SYSID_THISMAV": system_id}
@@ -251,6 +293,16 @@ class MavlinkVehicle:
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic_ns()
         self._last_ns = self._t0
+        self.truth_sink = truth_sink
+        self.telemetry_gap_ns = (
+            None
+            if telemetry_gap is None
+            else (round(telemetry_gap[0] * 1e9), round(telemetry_gap[1] * 1e9))
+        )
+        self.first_target_ns: int | None = None
+        self.last_target_ns = 0
+        self.cap_binds = {"rate": 0, "slew": 0, "lateral": 0}
+        self.telemetry_dropped = 0
 
     # -- life cycle ------------------------------------------------------------------------
     def start(self) -> MavlinkVehicle:
@@ -277,7 +329,13 @@ class MavlinkVehicle:
             if now >= next_tick:
                 with self._lock:
                     self._loop(now)
-                self._telemetry(now)
+                    truth = self._truth(now) if self.truth_sink is not None else None
+                if truth is not None and self.truth_sink is not None:
+                    self.truth_sink(truth)
+                if self._in_telemetry_gap(now):
+                    self.telemetry_dropped += 2
+                else:
+                    self._telemetry(now)
                 next_tick += period_ns
                 if next_tick < now:
                     next_tick = now + period_ns
@@ -315,6 +373,31 @@ class MavlinkVehicle:
         """The true state at each control loop: (monotonic ns, pose, speed, yaw rate ccw)."""
         with self._lock:
             return list(self.trace)
+
+    def _truth(self, now: int) -> EmulatorTruth:
+        """The true state after the loop at ``now``. Under the lock."""
+        guided = self._target_ns is not None and self._guided_active(now)
+        return EmulatorTruth(
+            mono_ns=now,
+            east=self.pose.east,
+            north=self.pose.north,
+            psi=self.pose.psi,
+            v=self.v,
+            yaw_rate=self.yaw_rate_ccw,
+            guided=guided,
+            target_speed=self._target_speed if guided else 0.0,
+            last_target_ns=self.last_target_ns,
+            rate_binds=self.cap_binds["rate"],
+            slew_binds=self.cap_binds["slew"],
+            lateral_binds=self.cap_binds["lateral"],
+            telemetry_dropped=self.telemetry_dropped,
+        )
+
+    def _in_telemetry_gap(self, now: int) -> bool:
+        gap, first = self.telemetry_gap_ns, self.first_target_ns
+        if gap is None or first is None:
+            return False
+        return gap[0] <= now - first < gap[0] + gap[1]
 
     def boot_ns(self, mono_ns: int) -> int:
         """The vehicle's clock (ns since its boot) at the host's monotonic ``mono_ns``."""
@@ -374,13 +457,20 @@ class MavlinkVehicle:
         if rover.ATC_STR_ACC_MAX > 0.0:
             change = math.radians(rover.ATC_STR_ACC_MAX) * dt
             previous = self._desired_rate_cw
-            rate = min(previous + change, max(previous - change, rate))
+            rate = self._bound(rate, previous - change, previous + change, "slew")
         if rover.ATC_STR_RAT_MAX > 0.0:
             cap = math.radians(rover.ATC_STR_RAT_MAX)
-            rate = min(cap, max(-cap, rate))
+            rate = self._bound(rate, -cap, cap, "rate")
         lateral = rover.ATC_TURN_MAX_G * GRAVITY_MSS / max(abs(self.v), STEER_SPEED_MIN)
         cap = max(lateral, math.radians(1.0))
-        return min(cap, max(-cap, rate))
+        return self._bound(rate, -cap, cap, "lateral")
+
+    def _bound(self, rate: float, low: float, high: float, limit: str) -> float:
+        """``rate`` clamped to [low, high]; counted in ``cap_binds`` when that changed it."""
+        bounded = min(high, max(low, rate))
+        if abs(bounded - rate) > BIND_TOLERANCE:
+            self.cap_binds[limit] += 1
+        return bounded
 
     def _integrate(self, dt: float) -> None:
         """Drive ``dt`` seconds: the speed ramps linearly to this loop's desired speed
@@ -640,7 +730,40 @@ class MavlinkVehicle:
         else:
             self._target_rate_cw, self._target_heading = 0.0, None
         self._target_ns = now
+        self.last_target_ns = now
+        if self.first_target_ns is None:
+            self.first_target_ns = now
         return True
+
+
+def _rover_overrides(items: list[str]) -> dict[str, Any]:
+    """``NAME=VALUE`` pairs as RoverParams fields (ints where the field is an int)."""
+    fields: dict[str, Any] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in PARAMETERS:
+            raise SystemExit(
+                f"--param {item!r}: expected NAME=VALUE with NAME one of {', '.join(PARAMETERS)}"
+            )
+        fields[name] = int(value) if name in ("SCHED_LOOP_RATE", "SYSID_THISMAV") else float(value)
+    return fields
+
+
+def _udp_sink(target: str) -> Callable[[EmulatorTruth], None]:
+    """Send each truth as a msgpack datagram to ``host:port`` (loopback in tests); a
+    full socket buffer drops it rather than stalling the control loop."""
+    host, _, port = target.rpartition(":")
+    address = (host or "127.0.0.1", int(port))
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setblocking(False)
+    encoder = msgspec.msgpack.Encoder()
+
+    def send(truth: EmulatorTruth) -> None:
+        # Nobody listening yet, or the buffer full: truth is best effort.
+        with contextlib.suppress(OSError):
+            sock.sendto(encoder.encode(truth), address)
+
+    return send
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -652,18 +775,56 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--timeout", type=float, default=None, help="guided timeout (GUID_TIMEOUT), s"
     )
+    parser.add_argument("--plan", default=None, help="start at this plan's start pose")
+    parser.add_argument("--A", type=float, default=3.5, help="the model's A (ATC_ACCEL_MAX)")
+    parser.add_argument("--B", type=float, default=1.5, help="the model's B (ATC_DECEL_MAX)")
+    parser.add_argument("--T", type=float, default=0.1)
+    parser.add_argument("--eps", type=float, default=1.0)
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an ArduPilot parameter (RoverParams field), e.g. WP_SPEED=20; repeatable",
+    )
+    parser.add_argument(
+        "--truth-udp", default=None, metavar="HOST:PORT", help="send ground truth there"
+    )
+    parser.add_argument(
+        "--telemetry-gap",
+        type=float,
+        nargs=2,
+        metavar=("START", "DURATION"),
+        default=None,
+        help="no ATTITUDE / LOCAL_POSITION_NED for DURATION s from START s after the "
+        "first guided target",
+    )
     args = parser.parse_args(argv)
+    params = ModelParams(A=args.A, B=args.B, T=args.T, eps=args.eps)
+    rover = rover_params_for(params, **_rover_overrides(args.param))
+    start = load_plan(args.plan).start_pose if args.plan else None
+    gap = None if args.telemetry_gap is None else (args.telemetry_gap[0], args.telemetry_gap[1])
     vehicle = MavlinkVehicle(
         f"udpin:{args.host}:{args.port}",
+        params=params,
+        rover=rover,
         autopilot=args.autopilot,
         armed=args.armed,
         timeout_s=args.timeout,
+        system_id=rover.SYSID_THISMAV,
+        start=start,
+        truth_sink=None if args.truth_udp is None else _udp_sink(args.truth_udp),
+        telemetry_gap=gap,
     )
+
+    def stop(_signum: int, _frame: FrameType | None) -> None:
+        vehicle._stop.set()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     print(f"mavlink vehicle on udp {args.host}:{vehicle.port} ({args.autopilot})", flush=True)
     try:
         vehicle.run()
-    except KeyboardInterrupt:
-        pass
     finally:
         vehicle.link.close()
     return 0
