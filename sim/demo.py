@@ -566,6 +566,55 @@ def free_udp_port() -> int:
 
 
 @dataclass
+class MavlinkSetup:
+    """One MAVLink world's processes (the demo's, and tests/test_e2e_mavlink.py's)."""
+
+    plan_file: Path  # already time-scaled
+    log_dir: Path
+    vehicle: str  # the engine's vehicle id (and the log's stem)
+    time_scale: float
+    wp_speed: float
+    truth_port: int  # the emulator sends its truth to 127.0.0.1:truth_port
+    controller: list[str]  # the controller's options: --controller NAME or --cruise V, ...
+    emulator: list[str] = field(default_factory=list)  # further emulator options
+    controller_port: int = field(default_factory=free_udp_port)
+    vehicle_port: int = field(default_factory=free_udp_port)
+
+
+def mavlink_processes(setup: MavlinkSetup, config: Path) -> list[tuple[str, list[str]]]:
+    """Write the gateway's config to ``config``; the command lines of the vehicle (the
+    ArduPilot Rover emulator), the gateway and the controller, in the order they start:
+    the vehicle listens first, the gateway finds it by its HEARTBEAT, the controller's
+    HEARTBEATs (1 Hz) reach the gateway once it listens."""
+    c = setup.time_scale
+    params = scaled_params(c)
+    config.parent.mkdir(parents=True, exist_ok=True)
+    section = _mavlink_section(setup.controller_port, setup.vehicle_port, setup.wp_speed, c)
+    config.write_text(_config_text(setup.plan_file, setup.log_dir, setup.vehicle, c, section))
+    python = sys.executable
+    model = [
+        "--A", str(params.A), "--B", str(params.B), "--T", str(params.T), "--eps", str(params.eps),
+    ]  # fmt: skip
+    rover = ardupilot_params(params, setup.wp_speed, c)
+    emulator = [
+        python, "-m", "roverguard.sim.mavlink_vehicle", "--port", str(setup.vehicle_port),
+        "--plan", str(setup.plan_file), *model,
+        *(f"--param={name}={value}" for name, value in rover.items()),
+        "--truth-udp", f"127.0.0.1:{setup.truth_port}", *setup.emulator,
+    ]  # fmt: skip
+    gateway = [
+        python, "-m", "roverguard.gateway.cli", "gateway", "--config", str(config), "--quiet",
+    ]  # fmt: skip
+    controller = [
+        python, "-m", "roverguard.sim.mavlink_controller",
+        "--connect", f"udpout:127.0.0.1:{setup.controller_port}",
+        "--plan", str(setup.plan_file), "--vehicle", setup.vehicle, *model,
+        "--control-period", str(0.05 / c), *setup.controller,
+    ]  # fmt: skip
+    return [("vehicle", emulator), ("gateway", gateway), ("controller", controller)]
+
+
+@dataclass
 class MavlinkWorld:
     """One world over MAVLink: its three processes and the emulator's truth."""
 
@@ -630,25 +679,11 @@ def _run_mavlink(
     runs: list[MavlinkWorld] = []
     stop = threading.Event()
     stderr_dir = out / "processes"
-    python = sys.executable
     try:
         for world in worlds:
             vehicle = f"rover-{world}"
             plan_file = scaled_plan_file(world, c, out / "plans" / f"{world}.json")
             plan = load_plan(plan_file)
-            wp_speed = wp_speed_for(plan)
-            controller_port, vehicle_port = free_udp_port(), free_udp_port()
-            config = out / "config" / f"{world}.toml"
-            config.parent.mkdir(parents=True, exist_ok=True)
-            config.write_text(
-                _config_text(
-                    plan_file,
-                    out / "logs",
-                    vehicle,
-                    c,
-                    _mavlink_section(controller_port, vehicle_port, wp_speed, c),
-                )
-            )
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
             sock.bind(("127.0.0.1", 0))
@@ -659,31 +694,18 @@ def _run_mavlink(
                 target=run.receive, args=(stop,), name=f"truth-{world}", daemon=True
             )
             run.thread.start()
-            model = [
-                "--A", str(params.A), "--B", str(params.B), "--T", str(params.T),
-                "--eps", str(params.eps),
-            ]  # fmt: skip
-            rover = ardupilot_params(params, wp_speed, c)
-            emulator = [
-                python, "-m", "roverguard.sim.mavlink_vehicle", "--port", str(vehicle_port),
-                "--plan", str(plan_file), *model,
-                *(f"--param={name}={value}" for name, value in rover.items()),
-                "--truth-udp", f"127.0.0.1:{sock.getsockname()[1]}",
-            ]  # fmt: skip
-            gateway = [
-                python, "-m", "roverguard.gateway.cli", "gateway", "--config", str(config), "--quiet",
-            ]  # fmt: skip
             intent = out / "intent" / f"{world}.jsonl"
+            setup = MavlinkSetup(
+                plan_file=plan_file,
+                log_dir=out / "logs",
+                vehicle=vehicle,
+                time_scale=c,
+                wp_speed=wp_speed_for(plan),
+                truth_port=sock.getsockname()[1],
+                controller=["--controller", controller, "--intent", str(intent)],
+            )
             intent.parent.mkdir(parents=True, exist_ok=True)
-            pd = [
-                python, "-m", "roverguard.sim.mavlink_controller",
-                "--connect", f"udpout:127.0.0.1:{controller_port}", "--plan", str(plan_file),
-                "--vehicle", vehicle, "--controller", controller, *model,
-                "--control-period", str(0.05 / c), "--intent", str(intent),
-            ]  # fmt: skip
-            # The vehicle listens first; the gateway finds it by its HEARTBEAT; the
-            # controller's HEARTBEATs (1 Hz) reach the gateway once it listens.
-            for role, args in (("vehicle", emulator), ("gateway", gateway), ("controller", pd)):
+            for role, args in mavlink_processes(setup, out / "config" / f"{world}.toml"):
                 run.processes.append(spawn(args, role, stderr_dir / f"{world}-{role}.stderr"))
         _watch(runs, budget_s, progress, _mavlink_info)
     finally:
