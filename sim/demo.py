@@ -56,9 +56,10 @@ import threading
 import time
 import tomllib
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import msgspec
 import zenoh
@@ -321,6 +322,10 @@ class LogStats:
     reasons: Counter[str] = field(default_factory=Counter)  # of every rejected decision
     clauses: Counter[str] = field(default_factory=Counter)  # failed, of monitor rejections
     plant_clauses: Counter[str] = field(default_factory=Counter)  # failed plant checks
+    # Monitor rejections by what was in force when they came: "accepted", or the
+    # fallback's kind (brake-steer, brake-hold, ...): a rejection while a fallback holds
+    # another curvature is a cascade, not the controller's first miss.
+    rejected_under: Counter[str] = field(default_factory=Counter)
     commands: list[ReceivedCommand] = field(default_factory=list)  # as decided, in order
     setpoint_records: list[SetpointRecord] = field(default_factory=list)
 
@@ -347,12 +352,14 @@ def log_stats(paths: list[Path]) -> LogStats:
         "/state": StateRecord,
         "/setpoint": SetpointRecord,
     }
+    decisions: list[DecisionRecord] = []
     for path in paths:
         for entry in open_log(path, types):
             record = entry.envelope.record
             if isinstance(record, DecisionRecord):
                 if record.kind == "shutdown":
                     continue
+                decisions.append(record)
                 stats.decisions += 1
                 if record.outcome == "accepted":
                     stats.accepted += 1
@@ -377,6 +384,13 @@ def log_stats(paths: list[Path]) -> LogStats:
             elif isinstance(record, SetpointRecord):
                 stats.setpoint_records.append(record)
     stats.commands.sort(key=lambda c: c.time_ns)
+    in_force = "none"
+    for record in sorted(decisions, key=lambda r: r.decided_mono_ns):
+        monitor_reject = record.outcome == "rejected" and record.reasons[:1] == ("monitor",)
+        if record.kind == "setpoint" and monitor_reject:
+            stats.rejected_under[in_force] += 1
+        if record.command is not None:
+            in_force = "accepted" if record.outcome == "accepted" else record.reasons[-1]
     return stats
 
 
@@ -402,7 +416,7 @@ class Row:
 
 @dataclass
 class DemoResult:
-    runs: list[WorldRun] | list[MavlinkWorld]
+    runs: Sequence[WorldRun | MavlinkWorld]
     out: Path
     picture: Path | None
     summary: str
@@ -824,15 +838,13 @@ def _mapping_check(intent_path: Path, stats: LogStats) -> str:
 
 
 def _watch(
-    runs: list[WorldRun] | list[MavlinkWorld],
+    runs: Sequence[WorldRun | MavlinkWorld],
     budget_s: float,
     progress: bool,
-    info: object,
+    describe: Callable[[Any], tuple[int, str]],  # (a run) -> (waypoints reached, text)
 ) -> None:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    describe = info  # (run) -> (waypoints reached, text)
-    assert callable(describe)
     deadline = time.monotonic() + budget_s
     columns = (
         TextColumn("{task.description:>8}"),
@@ -860,7 +872,7 @@ def _watch(
 
 def _summary(
     rows: list[Row],
-    runs: list[WorldRun] | list[MavlinkWorld],
+    runs: Sequence[WorldRun | MavlinkWorld],
     time_scale: float,
     transport: str,
 ) -> tuple[str, int]:
@@ -905,14 +917,15 @@ def _rejections(rows: list[Row]) -> str:
         lines.append(
             f"{row.world}: rejected {s.fallbacks} of {s.decisions} decisions; reasons "
             f"{dict(s.reasons.most_common())}; monitor rejections {s.monitor_rejects} of "
-            f"{s.setpoints} setpoints, failed clauses {dict(s.clauses.most_common())}; plant "
+            f"{s.setpoints} setpoints, failed clauses {dict(s.clauses.most_common())}, "
+            f"with in force {dict(s.rejected_under.most_common())}; plant "
             f"failures {s.plant_failures} of {s.plant_checks}, clauses "
             f"{dict(s.plant_clauses.most_common())}"
         )
     return "\n".join(lines)
 
 
-def _picture(runs: list[WorldRun] | list[MavlinkWorld], path: Path) -> Path | None:
+def _picture(runs: Sequence[WorldRun | MavlinkWorld], path: Path) -> Path | None:
     try:
         import matplotlib
 
