@@ -1274,7 +1274,9 @@ def _check_commands(
                     f"k* = 2y/(x^2+y^2) = {sorted(k_stars)} (x = {box.x!r})",
                 )
             else:
-                steer_rows.append((i, p, box, cmd.k))
+                # On each part the engine checked when it split the box, else the box.
+                for part in ctx.boxes or (box,):
+                    steer_rows.append((i, p, part, cmd.k))
         else:
             mismatch(i, d, "fallback", f"unknown fallback reason {reason!r}")
     # Steering must keep Ann on the whole box (MODEL.md "Fallback"), by the audit's own

@@ -354,6 +354,7 @@ class Engine:
         # The last relative box (sample, waypoint, plan -> box): at 1000 Hz about ten
         # setpoints are checked on each 100 Hz sample, each with its own aged_box.
         self._relative_memo: tuple[StateSample, str, Plan, RelativeBox] | None = None
+        self._fallback_parts: tuple[RelativeBox, ...] = ()
         self.counters = Counters()
         self._T_ns = round(self.params.T * 1e9)
         self._watchdog_ns = round((self.params.T - config.watchdog_guard_s) * 1e9)
@@ -977,6 +978,7 @@ class Engine:
     ) -> DecisionOutcome:
         if setpoint is not None:
             self.counters.rejected[reasons[0]] = self.counters.rejected.get(reasons[0], 0) + 1
+        self._fallback_parts = ()
         command, fallback_verdict, why, used = self._fallback(now, setpoint, relative)
         if self._state != "stopped":
             self._state = "fallback"
@@ -990,6 +992,8 @@ class Engine:
             # The box the fallback was computed on (the monitored one, else the state's
             # at this decision): the audit recomputes the fallback from it.
             relative=relative if relative is not None else used,
+            # A steering fallback checked part by part (``_steering_keeps_ann``).
+            relative_parts=self._fallback_parts,
             verdict=None if verdict is None else verdict.verdict,
             reasons=(*reasons, why),
             command=command,
@@ -1060,13 +1064,45 @@ class Engine:
         v_low = v_box(relative)[0]
         a = fallback_acceleration(v_high, params.B, params.T)
         k_star = steering_curvature(relative.x, relative.y)
-        x_box, y_box = xy_boxes(relative)
-        if relative.x > 0 and check_annulus_box(params.eps, x_box, y_box, k_star).ok:
+        steer_parts = self._steering_keeps_ann(relative, k_star, sensed, target, now)
+        if steer_parts is not None:
             k, why = k_star, "brake-steer"
+            self._fallback_parts = steer_parts
         else:
             k, why = self._last_accepted_k, "brake-hold"
         command = self._command(now, "fallback", why, target, k, a, v_low, setpoint, v_high)
         return command, None, why, relative
+
+    def _steering_keeps_ann(
+        self, relative: RelativeBox, k: float, sensed: _Sensed, waypoint_id: str, now: Clock
+    ) -> tuple[RelativeBox, ...] | None:
+        """Whether steering at ``k`` keeps Ann (docs/model.md "Fallback") on every state
+        the rover may be in: on the whole box, else on each part of the predicted box
+        split by its uncertain times (as ``_split_check``: at speed, far from the
+        waypoint, the whole box is too wide and the fallback would hold the last
+        curvature -- a sharp turn, whose predicted boxes then fail every next setpoint).
+        () for the whole box, the parts when split, None if it does not keep Ann."""
+        eps = self.params.eps
+        x_box, y_box = xy_boxes(relative)
+        if relative.x > 0 and check_annulus_box(eps, x_box, y_box, k).ok:
+            return ()
+        if relative.rule != "predicted" or relative.x <= 0:
+            return None
+        base = self._relative(sensed.sample, waypoint_id)
+        youngest, oldest = self._ages(sensed, now)
+        measured_span, actuated_span = oldest - youngest, self._actuation_ns
+        n_measured = n_actuated = 1
+        for _ in range(SPLIT_DEPTH):
+            if measured_span / n_measured >= actuated_span / n_actuated:
+                n_measured *= 2
+            else:
+                n_actuated *= 2
+            parts = self._predicted(sensed, base, now, (n_measured, n_actuated))
+            if parts is None:
+                return None
+            if all(part.x > 0 and check_annulus_box(eps, *xy_boxes(part), k).ok for part in parts):
+                return tuple(parts)
+        return None
 
     def _speed_bounds(self, sensed: _Sensed, now: Clock) -> tuple[float, float]:
         """The lowest and highest speed the rover may have at the actuation of a

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 from roverguard.gateway.frames import relative_waypoint, wrap_pi, wrap_two_pi
 from roverguard.gateway.model import steering_curvature
@@ -150,6 +150,15 @@ class Situation:
     vh: float  # m/s
 
 
+def _segment_distance(start: tuple[float, float], sample: StateSample, wp: Any) -> float:
+    """Distance from the waypoint to the chord from ``start`` to the sample."""
+    ex, ey = sample.east - start[0], sample.north - start[1]
+    wx, wy = wp.east - start[0], wp.north - start[1]
+    length2 = ex * ex + ey * ey
+    t = 0.0 if length2 == 0.0 else min(1.0, max(0.0, (wx * ex + wy * ey) / length2))
+    return math.hypot(wx - t * ex, wy - t * ey)
+
+
 class PlanFollower:
     """Progress along the plan (shared by all controllers) and the Setpoint plumbing.
 
@@ -168,6 +177,9 @@ class PlanFollower:
         self._previous: str | None = None
         self._target = plan.start_id
         self._seq = 0
+        # The last sensed position: a fast rover can cross a goal ball between two
+        # samples (the gateway then advances, so the controller must too).
+        self._last_position: tuple[float, float] | None = None
 
     @property
     def target(self) -> str:
@@ -185,14 +197,18 @@ class PlanFollower:
                     key=lambda seg: distance_to_segment(seg, sample.east, sample.north),
                 )
                 self._previous, self._target = nearest.from_id, nearest.to_id
+        last, self._last_position = self._last_position, (sample.east, sample.north)
         while True:
             wp = self.plan.waypoint(self._target)
-            if math.hypot(wp.east - sample.east, wp.north - sample.north) > eps:
+            here = math.hypot(wp.east - sample.east, wp.north - sample.north)
+            crossed = last is not None and _segment_distance(last, sample, wp) <= eps
+            if here > eps and not crossed:
                 return
             successors = self.plan.successors(self._target)
             if not successors:
                 return
             self._previous, self._target = self._target, successors[0]
+            last = None  # one crossing advances once
 
     def observe(self, sample: StateSample) -> None:
         """Every state sample the controller receives (its subscription), so a fast
