@@ -242,12 +242,24 @@ def test_box_straddling_a_boundary_is_undecided() -> None:
 
 
 def test_fallback_acceleration_keeps_go_brake_exactly() -> None:
+    """MODEL.md "Fallback": a = max(-B, -v/T), and as a float the one nearest it that
+    keeps v + a T >= 0 exactly (the docstring: stepped toward 0). Not merely -B <= a <= 0
+    with v + a T >= 0 -- a = 0 satisfies that (tests/test_deliberate_bugs.py)."""
     rng = np.random.default_rng(5)
+    hard = 0
     for _ in range(5000):
-        v, T, B = float(rng.uniform(0, 2)), float(rng.uniform(0.01, 0.3)), 10.0
+        v, T = float(rng.uniform(0, 2)), float(rng.uniform(0.01, 0.3))
+        B = float(rng.choice([10.0, rng.uniform(0.5, 10.0)]))
         a = fallback_acceleration(v, B, T)
-        assert -B <= a <= 0.0
+        real = max(Fraction(-B), -Fraction(v) / Fraction(T)) if v > 0 else Fraction(0)
+        assert Fraction(a) >= real  # never harder than the model's brake
         assert Fraction(v) + Fraction(a) * Fraction(T) >= 0
+        # ... and no float lies between: one step harder would pass max(-B, -v/T).
+        assert Fraction(math.nextafter(a, -math.inf)) < real or a == 0.0 == real
+        hard += a == -B
+    assert hard > 100  # the -B branch is exercised too
+    assert fallback_acceleration(0.0, 1.5, 0.1) == 0.0
+    assert fallback_acceleration(3.0, 1.5, 0.1) == -1.5
 
 
 def test_batch_equals_scalar() -> None:
