@@ -4,13 +4,28 @@ Start-up validates everything before any transport opens: the config file (msgsp
 errors naming the file and field), the plan (PlanError), the key file. Then the log,
 the engine, the gateway port and the adapters. SIGINT/SIGTERM: stop accepting, send the
 fallback, close the adapters, flush and close the log, exit 0.
+
+Shutdown never hangs: it has ``shutdown_timeout_s`` (default 5 s) from the signal. Past
+it the process exits with code 3 (``EXIT_SHUTDOWN_TIMEOUT``) whatever it was waiting
+for -- a Zenoh session whose peer vanished, a log process that stopped reading. What was
+done by then stays done: the fallback goes out first (gateway/runtime.py ``shutdown``),
+and a log process (``[log] process``, the default) left behind reads its pipe to the
+end, finishes the file and exits on its own (tests/test_gateway_process.py); an
+in-process log loses what it had not written. A second SIGINT/SIGTERM during shutdown
+exits at once, with the same code. Two mechanisms enforce the deadline: a timer thread,
+and, should the interpreter itself be blocked (a call into native code that holds the
+GIL), ``faulthandler``'s watchdog half a second later, which needs no GIL, prints every
+thread's stack and exits with code 1.
 """
 
 from __future__ import annotations
 
+import contextlib
+import faulthandler
 import hashlib
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -33,6 +48,13 @@ from roverguard.schemas.config import GatewayConfig
 from roverguard.schemas.records import PlanRecord
 
 logger = logging.getLogger("roverguard")
+
+EXIT_SHUTDOWN_TIMEOUT = 3
+"""Exit code when shutdown did not finish within ``shutdown_timeout_s`` (or a second
+signal cut it short)."""
+BACKSTOP_S = 0.5
+"""After the deadline, how long the timer thread gets before faulthandler's watchdog
+(which needs no GIL) ends the process."""
 
 
 class ConfigError(Exception):
@@ -257,6 +279,60 @@ def status_fields(service: Service, rate: float | None = None) -> dict[str, obje
     return fields
 
 
+class ShutdownDeadline:
+    """Ends the process ``timeout_s`` after ``arm`` unless ``disarm`` comes first (see
+    the module docstring): a timer thread that writes one line to stderr and calls
+    ``os._exit(EXIT_SHUTDOWN_TIMEOUT)``, and faulthandler's watchdog ``BACKSTOP_S``
+    later for an interpreter that cannot run the timer."""
+
+    def __init__(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+        self._timer: threading.Timer | None = None
+        self._armed_at = 0.0
+
+    @property
+    def armed(self) -> bool:
+        return self._timer is not None
+
+    def arm(self) -> None:
+        if self._timer is not None:
+            return
+        self._armed_at = time.monotonic()
+        timer = threading.Timer(self.timeout_s, self.expire, args=("deadline passed",))
+        timer.daemon = True
+        timer.name = "roverguard-shutdown-deadline"
+        self._timer = timer
+        timer.start()
+        with contextlib.suppress(ValueError, OSError, RuntimeError):  # stderr closed
+            faulthandler.dump_traceback_later(self.timeout_s + BACKSTOP_S, exit=True)
+
+    def disarm(self) -> None:
+        timer, self._timer = self._timer, None
+        if timer is not None:
+            timer.cancel()
+            faulthandler.cancel_dump_traceback_later()
+
+    def expire(self, why: str) -> None:
+        """Exit now: no lock is taken (the one holding it may be what hangs), one raw
+        write to stderr, then ``os._exit``."""
+        elapsed = time.monotonic() - self._armed_at
+        line = json.dumps(
+            {
+                "ts": round(time.time(), 6),
+                "level": "error",
+                "msg": "shutdown did not finish",
+                "why": why,
+                "after_s": round(elapsed, 3),
+                "timeout_s": self.timeout_s,
+                "exit": EXIT_SHUTDOWN_TIMEOUT,
+            },
+            separators=(",", ":"),
+        )
+        with contextlib.suppress(OSError):
+            os.write(2, (line + "\n").encode())
+        os._exit(EXIT_SHUTDOWN_TIMEOUT)
+
+
 def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = None) -> int:
     """Run the gateway until SIGINT/SIGTERM (or ``duration_s``); returns the exit code."""
     handler = logging.StreamHandler(sys.stderr)
@@ -269,8 +345,11 @@ def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = No
         print(f"roverguard gateway: {error}", file=sys.stderr)
         return 2
     stop = threading.Event()
+    deadline = ShutdownDeadline(service.config.shutdown_timeout_s)
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
+        if stop.is_set() and deadline.armed:
+            deadline.expire(f"second signal {signal.Signals(signum).name} during shutdown")
         stop.set()
 
     signal.signal(signal.SIGINT, on_signal)
@@ -280,7 +359,9 @@ def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = No
         service.start()
     except Exception as error:  # a transport that cannot open: fail closed, clearly
         print(f"roverguard gateway: cannot start transports: {error}", file=sys.stderr)
+        deadline.arm()
         service.close()
+        deadline.disarm()
         return 2
     engine_config = service.config.engine
     logger.info(
@@ -313,7 +394,11 @@ def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = No
             if duration_s is not None and now - started >= duration_s:
                 break
     finally:
-        service.close()
+        deadline.arm()  # from here on, shutdown has shutdown_timeout_s
+        try:
+            service.close()
+        finally:
+            deadline.disarm()
         if interactive:
             print(file=sys.stderr)
         logger.info("stopped", extra={"fields": status_fields(service)})

@@ -118,6 +118,10 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # must yield. CPython's default is 5 ms; in one interleaved benchmark run 0.2 ms cut
     # the MAVLink p99 at 1 kHz by a fifth (bench/gateway.py, gw-5ms against gateway).
     gil_switch_interval_ms: Annotated[float, msgspec.Meta(ge=0.05, le=100.0)] = 0.2
+    # SIGTERM / SIGINT: how long shutdown (the fallback, the log closed, the transports
+    # closed) may take before the process exits anyway, with code 3 (gateway/service.py):
+    # a transport or a log process that hangs must not keep the sidecar alive.
+    shutdown_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=600.0)] = 5.0
 
     def __post_init__(self) -> None:
         zenoh_on = self.zenoh is not None and self.zenoh.enabled
