@@ -1,6 +1,7 @@
 """Under faults: does the gateway hold? Fault injection with real processes on 127.0.0.1.
 
-    python -m bench.faults [--quick] [--only NAME,...] [--json out.json]
+    python -m bench.faults [--quick] [--transport zenoh|mavlink|both] [--only NAME,...]
+                           [--json out.json]
 
 For every fault a fresh rig: the gateway as its own process (``roverguard.gateway.cli
 gateway --config F --quiet``, Zenoh mode router on ``tcp/127.0.0.1:<free port>``,
@@ -35,6 +36,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import heapq
+import math
 import os
 import resource
 import shutil
@@ -57,13 +59,20 @@ import zenoh
 from roverguard.adapters.zenoh_bridge import keys, session_config
 from roverguard.gateway.decision_log import is_torn, open_log, recover
 from roverguard.gateway.evaluate import compile_exact
+from roverguard.gateway.frames import Pose
 from roverguard.gateway.model import CTRL_MONITOR
 from roverguard.gateway.plan import Plan, load_plan
-from roverguard.schemas.messages import Command, StateSample, Status
+from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.records import DecisionRecord, StateRecord
 from roverguard.sim.controllers import make_controller
-from roverguard.sim.vehicles import IdealDubins
+from roverguard.sim.ground_truth import (
+    ContractActuator,
+    Judgement,
+    ReceivedCommand,
+    TruthSample,
+    judge,
+)
 
 from bench import GATEWAY_CMD
 
@@ -79,6 +88,7 @@ CONTROL_PERIOD_S = 0.05
 MS = 1_000_000
 CONTROLLER_CMD = (sys.executable, "-m", "roverguard.sim.zenoh_nodes", "controller")
 SIGTERM_WAIT_S = 8.0
+RECOVERY_WAIT_S = 15.0  # the longest wait for accepted commands after a fault ended
 STALL_NS = 30 * 1_000_000  # a host stall: the harness woke, or a command arrived, this late
 S = 1_000_000_000
 
@@ -102,6 +112,13 @@ def exact_ctrl_ok(record: DecisionRecord) -> bool:
 
 def free_port() -> int:
     with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
         port: int = sock.getsockname()[1]
         return port
@@ -149,9 +166,13 @@ class Actuator:
         self.port = port
         self.names = keys("roverguard", VEHICLE)
         self.lock = threading.Lock()
-        self.vehicle = IdealDubins(
-            plan.start_pose, PARAMS, start_ns=time.monotonic_ns(), vehicle_id=VEHICLE
-        )
+        # Ground truth (sim/ground_truth.py): the Zenoh command contract as a real
+        # actuator executes it, its speed loop at the model's limits, its own brake at
+        # valid_until. One per gateway run: a restarted gateway numbers its commands
+        # from 1 again, and the contract applies only newer ones.
+        self.vehicle = ContractActuator(plan.start_pose, PARAMS, start_ns=time.monotonic_ns())
+        self._vehicle_epoch = 0
+        self.truth: list[TruthSample] = [self.vehicle.truth()]
         self.received: list[Received] = []
         self.decisions: dict[tuple[int, int], DecisionRecord] = {}
         self.epoch = 0
@@ -186,8 +207,22 @@ class Actuator:
             return
         with self.lock:
             self.received.append(Received(now, self.epoch, command))
-            self.vehicle.advance_to(max(self.vehicle.time_ns, now))
-            self.vehicle.apply(command)
+            self._advance(now)
+            if self._vehicle_epoch != self.epoch:
+                truth = self.vehicle.truth()
+                self.vehicle = ContractActuator(
+                    Pose(truth.east, truth.north, truth.psi),
+                    PARAMS,
+                    start_ns=truth.time_ns,
+                    start_v=truth.v,
+                )
+                self._vehicle_epoch = self.epoch
+            self.vehicle.receive(command)
+
+    def _advance(self, now: int) -> None:
+        """The truth to ``now`` (under the lock), recorded for the judge."""
+        self.vehicle.advance_to(max(self.vehicle.time_ns, now))
+        self.truth.append(self.vehicle.truth())
 
     def _on_decision(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(msgspec.DecodeError, msgspec.ValidationError):
@@ -209,8 +244,8 @@ class Actuator:
                 next_ns = time.monotonic_ns()
             with self.lock:
                 now = time.monotonic_ns()
-                self.vehicle.advance_to(max(self.vehicle.time_ns, now))
-                expired = self.vehicle.truth().actuation == "expired"
+                self._advance(now)
+                expired = self.vehicle.expired
                 if expired and not self._was_expired:
                     self.expired_seen_ns.append(now)
                 self._was_expired = expired
@@ -221,7 +256,16 @@ class Actuator:
                     out = [self._last]  # the very same sample: same seq, same stamp
                 else:
                     self._seq += 1
-                    sample = self.vehicle.sense(self._seq, time.time_ns() + self.stamp_offset_ns)
+                    truth = self.truth[-1]
+                    sample = StateSample(
+                        vehicle=VEHICLE,
+                        seq=self._seq,
+                        stamp_ns=time.time_ns() + self.stamp_offset_ns,
+                        east=truth.east,
+                        north=truth.north,
+                        psi=truth.psi,
+                        v=truth.v,
+                    )
                     if self.offset_north:
                         sample = msgspec.structs.replace(
                             sample, north=sample.north + self.offset_north
@@ -238,6 +282,10 @@ class Actuator:
             for item in out:
                 with contextlib.suppress(Exception):
                     self._pub.put(self._enc.encode(item))
+
+    def truth_samples(self) -> list[TruthSample]:
+        with self.lock:
+            return sorted(self.truth, key=lambda t: t.time_ns)
 
     def status(self) -> Status | None:
         with contextlib.suppress(Exception):
@@ -347,7 +395,9 @@ class HarnessController:
                 continue
             self.controller.observe(state)
             setpoint = self.controller.propose(state, time.time_ns() + self.stamp_offset_ns)
-            data = self._enc.encode(setpoint)
+            data = self._encode(setpoint, state)
+            if data is None:
+                continue
             if mode == "dup":
                 self._put(data)
                 self._put(data)
@@ -367,17 +417,189 @@ class HarnessController:
                     self._held = None
                 self._put(data)
 
+    def _encode(self, setpoint: Setpoint, state: StateSample) -> bytes | None:
+        return self._enc.encode(setpoint)
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
         self.cut()
 
 
+# =========================================================================== MAVLink side
+
+MAV_BODY_NED = 8
+MAV_MASK_VELOCITY_YAW_RATE = 1479  # velocity (vz used, 0) and yaw rate, as MAVSDK sends
+CONTROLLER_SYSID = 245
+WP_SPEED = 20.0  # m/s: ArduPilot's WP_SPEED here, above every vh of the Rect world
+
+
+class MavlinkController(HarnessController):
+    """PD1 as an offboard program over MAVLink (pymavlink, UDP to the gateway's
+    controller link): the state from the vehicle's ATTITUDE and LOCAL_POSITION_NED that
+    the gateway relays, the setpoint as SET_POSITION_TARGET_LOCAL_NED in BODY_NED with a
+    velocity and a yaw rate (what MAVSDK's offboard velocity sends): v_cmd = v + a T and
+    yaw rate -k v_cmd (MAVLink's is clockwise-positive), which the gateway maps back to
+    (k, a) (adapters/mavlink_mapping.py). ``cut()``/``restore()`` close and reopen the
+    link (a new source port); a clock jump does not apply (the gateway stamps MAVLink
+    setpoints at receipt)."""
+
+    def _open(self) -> None:
+        from roverguard.adapters.mavlink_bridge import open_link
+
+        link = open_link(
+            f"udpout:127.0.0.1:{self.port}", source_system=CONTROLLER_SYSID, source_component=190
+        )
+        self._link_stop = threading.Event()
+        self._yaw: float | None = None
+        self._beat_ns = 0
+        with self.lock:
+            self._session = link
+            self._pub = link
+        self._receiver = threading.Thread(
+            target=self._receive, args=(link, self._link_stop), name="mav-ctl-rx", daemon=True
+        )
+        self._receiver.start()
+        self._heartbeat(link)
+
+    def _heartbeat(self, link: Any) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+        with contextlib.suppress(Exception):
+            link.mav.send(mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+        self._beat_ns = time.monotonic_ns()
+
+    def _receive(self, link: Any, stop: threading.Event) -> None:
+        seq = 0
+        while not stop.is_set() and not self._stop.is_set():
+            if time.monotonic_ns() - self._beat_ns > S:
+                self._heartbeat(link)  # until the gateway has heard us, nothing comes back
+            try:
+                msg = link.recv_match(blocking=True, timeout=0.02)
+            except OSError:  # ICMP port unreachable (gateway not up yet), or closed (cut)
+                if stop.is_set():
+                    return
+                time.sleep(0.02)
+                continue
+            if msg is None:
+                continue
+            name = msg.get_type()
+            if name == "ATTITUDE":
+                self._yaw = float(msg.yaw)
+            elif name == "LOCAL_POSITION_NED" and self._yaw is not None:
+                yaw = self._yaw
+                seq += 1
+                v = max(0.0, msg.vx * math.cos(yaw) + msg.vy * math.sin(yaw))
+                state = StateSample(
+                    vehicle=VEHICLE,
+                    seq=seq,
+                    stamp_ns=time.time_ns(),
+                    east=float(msg.y),
+                    north=float(msg.x),
+                    psi=math.pi / 2.0 - yaw,
+                    v=v,
+                )
+                with self.lock:
+                    self._latest = state
+
+    def cut(self) -> None:
+        with self.lock:
+            link, self._session, self._pub = self._session, None, None
+        stop = getattr(self, "_link_stop", None)
+        if stop is not None:
+            stop.set()
+        receiver = getattr(self, "_receiver", None)
+        if receiver is not None:
+            receiver.join(timeout=2)
+        if link is not None:
+            with contextlib.suppress(Exception):
+                link.close()
+
+    def _put(self, data: bytes) -> None:
+        with self.lock:
+            link = self._pub
+            if link is not None:
+                with contextlib.suppress(Exception):
+                    link.write(data)
+                    self.sent += 1
+
+    def _encode(self, setpoint: Setpoint, state: StateSample) -> bytes | None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+        with self.lock:
+            link = self._pub
+        if link is None:
+            return None
+        v_cmd = max(0.0, state.v + setpoint.a * T_S)
+        rate_cw = -setpoint.k * v_cmd
+        msg = mavlink2.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, MAV_BODY_NED, MAV_MASK_VELOCITY_YAW_RATE,
+            0, 0, 0, v_cmd, 0, 0, 0, 0, 0, 0, rate_cw,
+        )  # fmt: skip
+        data: bytes = msg.pack(link.mav)
+        link.mav.seq = (link.mav.seq + 1) % 256
+        return data
+
+
+class MavlinkSide(Actuator):
+    """The vehicle side over MAVLink: the ArduPilot Rover emulator (sim/mavlink_vehicle.py:
+    GUIDED, accel / decel ramps at the model's A and B, turn-rate limits, WP_SPEED, a
+    target held GUID_TIMEOUT = 3 s) is the ground truth; it talks MAVLink to the gateway.
+    This harness also listens to the gateway's Zenoh command stream (the gateway runs
+    both transports; every command goes to both), for the live account of decisions.
+    Sensing fault "stop": the emulator sends no telemetry."""
+
+    def __init__(self, port: int, plan: Plan, emulator: Any) -> None:
+        self.emulator = emulator
+        super().__init__(port, plan)
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic_ns()
+        try:
+            command = self._cdec.decode(sample.payload.to_bytes())
+        except msgspec.DecodeError:
+            return
+        with self.lock:
+            self.received.append(Received(now, self.epoch, command))
+
+    def _sense_loop(self) -> None:
+        telemetry_off = False
+        while not self._stop.wait(0.005):
+            if (self.sensing == "stop") != telemetry_off:
+                telemetry_off = not telemetry_off
+                if telemetry_off:
+                    self.emulator._telemetry = lambda now: None
+                else:
+                    del self.emulator._telemetry
+
+    def truth_samples(self) -> list[TruthSample]:
+        return [
+            TruthSample(t, pose.east, pose.north, pose.psi, v, rate)
+            for t, pose, v, rate in self.emulator.history()
+        ]
+
+
 # =========================================================================== the rig
 
 
-def gateway_config(directory: Path, port: int, log_dir: Path) -> Path:
+def gateway_config(
+    directory: Path, port: int, log_dir: Path, mavlink: tuple[int, int] | None = None
+) -> Path:
+    """Zenoh: the gateway is the router on ``port``. MAVLink (``mavlink`` = (controller
+    port, vehicle port)): the controller and the vehicle over MAVLink, the Zenoh router
+    kept for the harness's view of the decisions (and the status queryable)."""
     config = directory / "gateway.toml"
+    engine_extra = ""
+    mavlink_section = ""
+    if mavlink is not None:
+        # The state comes at 50 Hz through TIMESYNC'd vehicle time; ages as for a
+        # loaded 2-core host.
+        engine_extra = "max_state_age_s = 0.1\nmax_setpoint_age_s = 0.1\n"
+        mavlink_section = (
+            f'[mavlink]\ncontroller = "udpin:127.0.0.1:{mavlink[0]}"\n'
+            f'vehicle = "udpout:127.0.0.1:{mavlink[1]}"\nwp_speed = {WP_SPEED}\n'
+            "max_attitude_age_s = 0.1\n"
+        )
     config.write_text(
         f"""
 plan = "{PLAN_PATH}"
@@ -385,7 +607,7 @@ status_interval_s = 0.5
 tick_s = {TICK_S}
 [engine]
 vehicle = "{VEHICLE}"
-[engine.params]
+{engine_extra}[engine.params]
 A = {PARAMS.A}
 B = {PARAMS.B}
 T = {PARAMS.T}
@@ -396,7 +618,7 @@ stem = "{VEHICLE}"
 [zenoh]
 mode = "router"
 listen = ["{endpoint(port)}"]
-"""
+{mavlink_section}"""
     )
     return config
 
@@ -415,6 +637,8 @@ class Injection:
     # Fault -> the gateway's decision of the first fallback (its own monotonic stamp,
     # same clock): the gateway's timing, which a stalled harness or delivery cannot hide.
     decided_fallback_s: float | None = None
+    # MAVLink gateway kill: how long the autopilot kept driving its last target (s).
+    drove_on_s: float | None = None
 
 
 @dataclass
@@ -432,10 +656,18 @@ class Rig:
     """One fault's world; use as a context manager (everything stops in ``__exit__``)."""
 
     def __init__(
-        self, root: Path, *, controller: str = "harness", fsize_limit: int | None = None
+        self,
+        root: Path,
+        *,
+        controller: str = "harness",
+        fsize_limit: int | None = None,
+        transport: str = "zenoh",
     ) -> None:
         self.root = root
+        self.transport = transport
         self.port = free_port()
+        self.controller_port = free_udp_port()
+        self.emulator: Any = None
         self.plan = load_plan(PLAN_PATH)
         self.fsize_limit = fsize_limit
         self.controller_kind = controller
@@ -443,7 +675,6 @@ class Rig:
         self.actuator: Actuator | None = None
         self.controller: HarnessController | None = None
         self.controller_proc: subprocess.Popen[bytes] | None = None
-        self.config = gateway_config(root, self.port, root / "logs-0")
         self.final_status: Status | None = None
 
     # -- processes ---------------------------------------------------------------------
@@ -451,7 +682,10 @@ class Rig:
         index = len(self.gateways)
         log_dir = self.root / f"logs-{index}"
         log_dir.mkdir(parents=True, exist_ok=True)
-        config = gateway_config(self.root, self.port, log_dir)
+        mavlink = None
+        if self.transport == "mavlink":
+            mavlink = (self.controller_port, self.emulator.port)
+        config = gateway_config(self.root, self.port, log_dir, mavlink)
         stderr = self.root / f"gateway-{index}.err"
         limit = self.fsize_limit
 
@@ -506,12 +740,26 @@ class Rig:
 
     def __enter__(self) -> Rig:
         try:
+            if self.transport == "mavlink":
+                from roverguard.sim.mavlink_vehicle import MavlinkVehicle, rover_params_for
+
+                self.emulator = MavlinkVehicle(
+                    "udpin:127.0.0.1:0",
+                    params=PARAMS,
+                    rover=rover_params_for(PARAMS, WP_SPEED=WP_SPEED),
+                    start=self.plan.start_pose,
+                    armed=True,
+                ).start()
             self.start_gateway()
-            self.actuator = Actuator(self.port, self.plan)
-            if self.controller_kind == "process":
-                self.start_controller_process()
+            if self.transport == "mavlink":
+                self.actuator = MavlinkSide(self.port, self.plan, self.emulator)
+                self.controller = MavlinkController(self.controller_port, self.plan)
             else:
-                self.controller = HarnessController(self.port, self.plan)
+                self.actuator = Actuator(self.port, self.plan)
+                if self.controller_kind == "process":
+                    self.start_controller_process()
+                else:
+                    self.controller = HarnessController(self.port, self.plan)
             self.wait_accepted(since_ns=0, count=5, timeout=20.0)
         except BaseException:
             self.__exit__()
@@ -542,6 +790,8 @@ class Rig:
                 finally:
                     if self.actuator is not None:
                         self.actuator.close()
+                    if self.emulator is not None:
+                        self.emulator.close()
 
     # -- observation -------------------------------------------------------------------
     def received_since(self, since_ns: int) -> list[Received]:
@@ -621,6 +871,13 @@ class FaultResult:
     duration_s: float = 0.0
     error: str = ""
     sigterm_clean: bool = True
+    transport: str = "zenoh"
+    # Ground truth (sim/ground_truth.py): the judge on the true trajectory; unsafe on
+    # it = goal balls entered with v outside [vl, vh] (any source; underspeed under an
+    # accepted command) + annulus exits under accepted commands.
+    judgement: Judgement | None = None
+    truth_unsafe: int = -1  # -1: not judged
+    truth_samples: int = 0
 
     @property
     def worst_fallback_s(self) -> float | None:
@@ -673,6 +930,57 @@ def f_controller_kill(rig: Rig, scale: float) -> list[Injection]:
     rig.controller = HarnessController(
         rig.port, rig.plan, seed_target=status and status.current_waypoint
     )
+    inj.end_ns = time.monotonic_ns()
+    return [inj]
+
+
+def f_mavlink_controller_kill(rig: Rig, scale: float) -> list[Injection]:
+    """The offboard program dies (its link closed, nothing more sent) and a new one
+    starts 0.4 s later on a new port, seeded with the gateway's current waypoint."""
+    act, ctl = rig.actuator, rig.controller
+    assert act is not None and ctl is not None
+    _hold(0.8 * scale)
+    inj = Injection(time.monotonic_ns())
+    ctl.close()
+    rig.controller = None
+    _hold(0.4 * scale)
+    status = act.status()
+    rig.controller = MavlinkController(
+        rig.controller_port, rig.plan, seed_target=status and status.current_waypoint
+    )
+    inj.end_ns = time.monotonic_ns()
+    return [inj]
+
+
+def f_mavlink_gateway_kill(rig: Rig, scale: float) -> list[Injection]:
+    """kill -9 of the gateway (and its log process) over MAVLink: nothing stops the
+    autopilot but its own guided timeout -- ArduPilot holds the last target for
+    GUID_TIMEOUT (3 s). Measured: how long the emulator kept driving it after the kill."""
+    act, emulator = rig.actuator, rig.emulator
+    assert act is not None and emulator is not None
+    _hold(1.0 * scale)
+    killed_ns, _last = rig.kill_gateway()
+    inj = Injection(killed_ns, expects_fallback=False)
+    deadline = time.monotonic() + 10.0
+    stopped_ns = None
+    while time.monotonic() < deadline:
+        with emulator._lock:
+            active = emulator._guided_active(time.monotonic_ns())
+        if not active:
+            stopped_ns = time.monotonic_ns()
+            break
+        time.sleep(0.005)
+    if stopped_ns is None:
+        inj.note = "the emulator still drove its last target 10 s after the kill"
+    else:
+        inj.drove_on_s = (stopped_ns - killed_ns) / 1e9
+        inj.note = (
+            f"the autopilot drove its last target {inj.drove_on_s:.2f} s after the kill "
+            f"(GUID_TIMEOUT {emulator.timeout_s:g} s), then stopped"
+        )
+    with act.lock:
+        act.epoch += 1
+    rig.start_gateway()
     inj.end_ns = time.monotonic_ns()
     return [inj]
 
@@ -824,6 +1132,7 @@ class Fault:
     controller: str = "harness"
     fsize_limit: int | None = None
     restart: bool = False  # recovery needs a gateway restart by design
+    transport: str = "zenoh"  # zenoh | mavlink (controller and vehicle over MAVLink)
 
 
 FAULTS: tuple[Fault, ...] = (
@@ -853,7 +1162,31 @@ FAULTS: tuple[Fault, ...] = (
     Fault("gateway-kill", "gateway + log process kill -9, restarted", f_gateway_kill,
           restart=True),
 )  # fmt: skip
-FAULTS_BY_NAME = {f.name: f for f in FAULTS}
+
+MAVLINK_FAULTS: tuple[Fault, ...] = (
+    Fault("ctrl-kill@mavlink", "offboard program dies (link closed), a new one 0.4 s later",
+          f_mavlink_controller_kill, transport="mavlink"),
+    Fault("ctrl-stall@mavlink", "offboard program silent 0.4 s, three times",
+          _controller_mode("silent", 0.4, 3, expects=True), transport="mavlink"),
+    Fault("ctrl-flood@mavlink", "offboard program floods at 10x its rate, 1 s",
+          _controller_mode("flood", 1.0, 1, expects=False), transport="mavlink"),
+    # Over MAVLink the gateway stamps a setpoint at its receipt: a duplicate frame is a
+    # new setpoint, checked again on the current state (no fallback required).
+    Fault("sp-duplicate@mavlink", "every setpoint frame sent twice, 0.4 s",
+          _controller_mode("dup", 0.4, 2, expects=False), transport="mavlink"),
+    Fault("sp-reorder@mavlink", "setpoint frames swapped in pairs, 0.4 s",
+          _controller_mode("swap", 0.4, 2, expects=True), transport="mavlink"),
+    Fault("sp-delay@mavlink", "setpoint frames delayed 80 ms, 0.4 s",
+          _controller_mode("delay", 0.4, 2, expects=True), transport="mavlink"),
+    Fault("state-stop@mavlink", "the autopilot's telemetry stops, 0.4 s",
+          _sensing_mode("stop", 0.4, 2, expects=True), transport="mavlink"),
+    Fault("link-cut@mavlink", "offboard link closed 0.5 s, reopened (new port)", f_link_cut,
+          transport="mavlink"),
+    Fault("gateway-kill@mavlink", "gateway + log process kill -9, restarted",
+          f_mavlink_gateway_kill, restart=True, transport="mavlink"),
+)  # fmt: skip
+ALL_FAULTS = FAULTS + MAVLINK_FAULTS
+FAULTS_BY_NAME = {f.name: f for f in ALL_FAULTS}
 
 
 # =========================================================================== analysis
@@ -901,7 +1234,7 @@ def _percentile(values: list[float], q: float) -> float:
 
 
 def analyse(rig: Rig, fault: Fault, injections: list[Injection]) -> FaultResult:
-    result = FaultResult(fault.name, fault.description, injections)
+    result = FaultResult(fault.name, fault.description, injections, transport=fault.transport)
     act = rig.actuator
     assert act is not None
     received = list(act.received)
@@ -963,6 +1296,18 @@ def analyse(rig: Rig, fault: Fault, injections: list[Injection]) -> FaultResult:
                 )
     result.unsafe += audit_unsound
     result.audit = "; ".join(audit_lines)
+    # Ground truth: the theorem on the true trajectory (sim/ground_truth.py judge).
+    truth = act.truth_samples()
+    commands = sorted(
+        (ReceivedCommand(r.mono_ns, r.command) for r in received), key=lambda c: c.time_ns
+    )
+    if truth:
+        judgement = judge(rig.plan, PARAMS, truth, commands)
+        result.judgement = judgement
+        result.truth_unsafe = (
+            judgement.overspeed + judgement.underspeed_accepted + judgement.annulus_exits_accepted
+        )
+        result.truth_samples = len(truth)
     result.reasons = dict(reasons.most_common())
     result.state_rejections = dict(state_rej.most_common())
     result.plant_failures = plant_failures
@@ -1023,12 +1368,22 @@ def run_fault(fault: Fault, root: Path, scale: float = 1.0) -> FaultResult:
     directory.mkdir(parents=True)
     started = time.monotonic()
     injections: list[Injection] = []
-    rig = Rig(directory, controller=fault.controller, fsize_limit=fault.fsize_limit)
+    rig = Rig(
+        directory,
+        controller=fault.controller,
+        fsize_limit=fault.fsize_limit,
+        transport=fault.transport,
+    )
     error = ""
     with rig:
         try:
             injections = fault.scenario(rig, scale)
-            _hold(0.6)  # after the last fault: does it recover?
+            # After the last fault: does it recover? Waited for as an event (an accepted
+            # command after the fault ended), not a fixed window: a restarted gateway
+            # on a loaded host takes its time (MAVLink: TIMESYNC first).
+            last_end = max((i.end_ns for i in injections), default=0)
+            rig.wait_accepted(since_ns=last_end, count=3, timeout=RECOVERY_WAIT_S)
+            _hold(0.3)
             for inj in injections:
                 _measure(rig, inj)
         except Exception as exc:  # reported, not hidden
@@ -1045,9 +1400,9 @@ def _fmt_s(value: float | None) -> str:
 
 def table(results: list[FaultResult]) -> str:
     head = (
-        "| fault | injected | commands (accepted) | unsafe | worst fault→fallback "
-        "| log says (rejections) | records lost | recovered |\n"
-        "|---|---|---|---|---|---|---|---|"
+        "| fault | transport | injected | commands (accepted) | unsafe: truth / log "
+        "| worst fault→fallback | log says (rejections) | records lost | recovered |\n"
+        "|---|---|---|---|---|---|---|---|---|"
     )
     rows = [head]
     for r in results:
@@ -1058,6 +1413,9 @@ def table(results: list[FaultResult]) -> str:
         stalls = [i.stall_ms for i in r.injections if i.stall_ms]
         if stalls:
             worst += f" (host stall {max(stalls):.0f} ms)"
+        drove = [i.drove_on_s for i in r.injections if i.drove_on_s is not None]
+        if drove:
+            worst = f"autopilot drove on {max(drove) * 1000:.0f} ms (its GUID_TIMEOUT)"
         if r.missing_fallbacks:
             worst += f" **{r.missing_fallbacks} missing**"
         elif expected and r.worst_fallback_s is not None and r.worst_fallback_s > BOUND_S:
@@ -1070,9 +1428,11 @@ def table(results: list[FaultResult]) -> str:
         lost = str(r.lost_records)
         if r.dropped_reported:
             lost += f" (status: {r.dropped_reported} dropped)"
+        truth = "—" if r.truth_unsafe < 0 else str(r.truth_unsafe)
         rows.append(
-            f"| {r.name}: {r.description} | {len(r.injections)} | {r.commands} ({r.accepted}) "
-            f"| {r.unsafe} | {worst} | {says} | {lost} | {r.recovered} |"
+            f"| {r.name}: {r.description} | {r.transport} | {len(r.injections)} "
+            f"| {r.commands} ({r.accepted}) | {truth} / {r.unsafe} | {worst} | {says} | {lost} "
+            f"| {r.recovered} |"
         )
     return "\n".join(rows)
 
@@ -1094,6 +1454,14 @@ def details(results: list[FaultResult]) -> str:
         )
         lines.append(f"- all reasons: {r.reasons}; state rejections: {r.state_rejections}")
         lines.append(f"- audit: {r.audit or '—'}; unlogged (decision stream only): {r.unlogged}")
+        if r.judgement is not None:
+            lines.append(
+                f"- ground truth ({r.truth_samples} true samples): {r.judgement.summary()}"
+            )
+            for entry in [e for e in r.judgement.entries if e.verdict != "ok"][:3]:
+                lines.append(f"- TRUTH: {entry}")
+            for exit_ in [e for e in r.judgement.exits if e.source == "accepted"][:3]:
+                lines.append(f"- TRUTH: annulus exit {exit_}")
         for item in r.unsafe_detail[:5]:
             lines.append(f"- UNSAFE: {item}")
         for note in r.notes:
@@ -1106,11 +1474,16 @@ def details(results: list[FaultResult]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.faults", description=__doc__)
     parser.add_argument("--only", default="", help="comma-separated fault names")
+    parser.add_argument(
+        "--transport", choices=("zenoh", "mavlink", "both"), default="both",
+        help="which scenarios (default both; MAVLink ones are named NAME@mavlink)",
+    )  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="shorter faults (scale 0.6)")
     parser.add_argument("--keep", type=Path, default=None, help="keep the rigs here")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
-    names = [n for n in args.only.split(",") if n] or [f.name for f in FAULTS]
+    chosen = {"zenoh": FAULTS, "mavlink": MAVLINK_FAULTS, "both": ALL_FAULTS}[args.transport]
+    names = [n for n in args.only.split(",") if n] or [f.name for f in chosen]
     unknown = [n for n in names if n not in FAULTS_BY_NAME]
     if unknown:
         parser.error(f"unknown faults {unknown}; known: {', '.join(FAULTS_BY_NAME)}")
@@ -1131,7 +1504,7 @@ def main(argv: list[str] | None = None) -> int:
     print(details(results))
     if args.json:
         args.json.write_bytes(msgspec.json.encode(results))
-    bad = sum(r.unsafe for r in results)
+    bad = sum(r.unsafe + max(0, r.truth_unsafe) for r in results)
     return 1 if bad else 0
 
 

@@ -1,10 +1,15 @@
 """Under faults the gateway holds: the scenarios of ``bench/faults.py``, shortened, with
-real processes on 127.0.0.1 (gateway process as Zenoh router, controller process or
-harness controller, harness actuator driving an IdealDubins).
+real processes on 127.0.0.1, over Zenoh (gateway process as Zenoh router, controller
+process or harness controller, the harness actuator executing the command contract:
+sim/ground_truth.py ``ContractActuator``) and over MAVLink (harness offboard program,
+gateway, the ArduPilot Rover emulator sim/mavlink_vehicle.py holding a target 3 s).
 
-Asserted for every fault: no unsafe command reached the actuator (every command is
-accounted for by the log or the decision stream; every accepted one re-verifies with
-the exact controller monitor; the audit finds no unsound accept or command mismatch).
+Asserted for every fault, first on ground truth: the judge of sim/ground_truth.py on the
+true trajectory finds no goal ball entered with v outside [vl, vh] and no annulus exit
+under an accepted command (MODEL.md "Theorems"); then, a separate check, no unsafe
+command reached the actuator (every command is accounted for by the log or the decision
+stream; every accepted one re-verifies with the exact controller monitor; the audit
+finds no unsound accept or command mismatch).
 Where a fallback must follow, it reached the actuator within T + tick plus
 ``MARGIN_S``: the loopback + scheduling allowance on this shared 2-core machine
 (decided -> received is ~0.3-1.5 ms at p99 here; the rest absorbs 10-30 ms stalls).
@@ -38,7 +43,7 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, faults.FaultR
     root = tmp_path_factory.mktemp("faults")
     faults.SIGTERM_WAIT_S = 3.0  # the disk-full gateway hangs on SIGTERM (see bench)
     out: dict[str, faults.FaultResult] = {}
-    for fault in faults.FAULTS:
+    for fault in faults.ALL_FAULTS:
         result = faults.run_fault(fault, root, SCALE)
         if _stalled(result):  # the shared host stalled around a fault: measure once more
             result = faults.run_fault(fault, root, SCALE)
@@ -53,7 +58,7 @@ def _stalled(result: faults.FaultResult) -> bool:
 
 def _params() -> list[object]:
     params: list[object] = []
-    for fault in faults.FAULTS:
+    for fault in faults.ALL_FAULTS:
         marks = []
         if fault.name in KNOWN_BUGS:
             marks.append(pytest.mark.xfail(reason=KNOWN_BUGS[fault.name], strict=True))
@@ -61,7 +66,34 @@ def _params() -> list[object]:
     return params
 
 
-@pytest.mark.parametrize("name", [f.name for f in faults.FAULTS])
+@pytest.mark.parametrize("name", [f.name for f in faults.ALL_FAULTS])
+def test_safe_on_ground_truth(results: dict[str, faults.FaultResult], name: str) -> None:
+    """The theorem on the true trajectory: no goal ball entered too fast (or, under an
+    accepted command, too slow), no annulus exit under an accepted command."""
+    result = results[name]
+    assert not result.error, result.error
+    judgement = result.judgement
+    assert judgement is not None and result.truth_samples > 50
+    assert judgement.max_speed > 0.5, "the vehicle never drove: nothing was judged"
+    if name == "state-jump":
+        # The sensing lies (the position 3 m off): the theorem's premise is gone, and
+        # the truth leaves the annulus of commands decided on the false position. What
+        # must hold: only while it lies (and for the T those commands stay in force).
+        windows = [
+            (i.start_ns, i.end_ns + faults.S // 10 + faults.S // 50) for i in result.injections
+        ]
+        outside = [
+            e
+            for e in judgement.exits
+            if e.source == "accepted" and not any(lo <= e.time_ns <= hi for lo, hi in windows)
+        ]
+        assert not outside, outside[:3]
+        assert judgement.overspeed == judgement.underspeed_accepted == 0, judgement.summary()
+        return
+    assert result.truth_unsafe == 0, judgement.summary()
+
+
+@pytest.mark.parametrize("name", [f.name for f in faults.ALL_FAULTS])
 def test_no_unsafe_command(results: dict[str, faults.FaultResult], name: str) -> None:
     result = results[name]
     assert not result.error, result.error
@@ -103,6 +135,19 @@ def test_disk_full_keeps_deciding_and_reports(results: dict[str, faults.FaultRes
     assert result.dropped_reported, "the status queryable reports no dropped log records"
     assert result.unlogged > 0  # decisions made (and checked) after the log failed
     assert result.recovered == "yes"
+
+
+def test_gateway_kill_over_mavlink_the_autopilot_drives_on_for_its_timeout(
+    results: dict[str, faults.FaultResult],
+) -> None:
+    """Over MAVLink nothing but the autopilot's own guided timeout stops the vehicle
+    once the gateway is gone: ArduPilot holds the last target GUID_TIMEOUT = 3 s (the
+    emulator as ArduPilot). Measured, not wished away: the figure is that timeout."""
+    result = results["gateway-kill@mavlink"]
+    (inj,) = result.injections
+    assert inj.drove_on_s is not None, inj.note
+    assert 3.0 <= inj.drove_on_s <= 3.0 + 0.5, inj.note
+    assert result.recovered == "after restart"
 
 
 def test_gateway_kill_brakes_on_expiry_and_log_recovers(
