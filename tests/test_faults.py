@@ -110,12 +110,16 @@ def test_fallback_within_T_and_recovery(results: dict[str, faults.FaultResult], 
         if not inj.expects_fallback:
             continue
         assert inj.to_fallback_s is not None, f"no fallback after the fault ({inj.note})"
+        # When the sensing stops, the last state stays usable for max_state_age_s (0.1 s
+        # over MAVLink): decisions on it are checked and may be accepted until then, and
+        # the fallback is due within T + tick of the last of them.
+        bound = BOUND_S + (0.1 if name == "state-stop@mavlink" else 0.0)
         if not inj.stall_ms:
-            assert inj.to_fallback_s <= BOUND_S, (
+            assert inj.to_fallback_s <= bound, (
                 f"fallback {inj.to_fallback_s * 1000:.0f} ms after the fault "
-                f"> T + tick + {MARGIN_S * 1000:.0f} ms ({inj.note})"
+                f"> {bound * 1000:.0f} ms ({inj.note})"
             )
-        elif inj.decided_fallback_s is None or inj.decided_fallback_s > BOUND_S:
+        elif inj.decided_fallback_s is None or inj.decided_fallback_s > bound:
             # The host stalled (the harness woke late, or a command arrived late): the
             # receipt time says nothing about the gateway, and here neither does its own
             # decision stamp. Not a measurement: said, not passed.
@@ -146,7 +150,9 @@ def test_gateway_kill_over_mavlink_the_autopilot_drives_on_for_its_timeout(
     result = results["gateway-kill@mavlink"]
     (inj,) = result.injections
     assert inj.drove_on_s is not None, inj.note
-    assert 3.0 <= inj.drove_on_s <= 3.0 + 0.5, inj.note
+    # GUID_TIMEOUT counts from the last target the autopilot received, which came up to
+    # one re-send period (T/2) before the kill.
+    assert 3.0 - 0.05 <= inj.drove_on_s <= 3.0 + 0.5, inj.note
     assert result.recovered == "after restart"
 
 
