@@ -14,7 +14,7 @@ Vehicle -> controller: every valid frame is relayed unchanged (but the answers t
 bridge's own TIMESYNC requests). The vehicle's system id is configured or learned from
 its first autopilot HEARTBEAT.
 
-Vehicle time (issue 12, B.5; MODEL.md "Plant monitor": t is the time since the decision
+Vehicle time (issue 12, B.5; docs/model.md "Plant monitor": t is the time since the decision
 at which the state was measured): a state is stamped with the time the vehicle measured
 it, not with its receipt. The bridge sends TIMESYNC requests (at once when the vehicle
 is known, then every ``timesync_period_s``) and maps the vehicle's clock to its own from

@@ -2,7 +2,7 @@
 
 Frames and signs (gateway/frames.py): MAVLink's local frame is NED, its yaw is clockwise
 from north and its yaw rates are clockwise-positive (z down); the model's heading psi is
-counter-clockwise from east and k > 0 turns left, psi_dot = k v (MODEL.md "Plant"). So
+counter-clockwise from east and k > 0 turns left, psi_dot = k v (docs/model.md "Plant"). So
 psi_dot = -r for a MAVLink yaw rate r, and a clockwise (right) turn is k < 0.
 
 Setpoints (controller -> gateway), each mapped to the model's (k, a)
@@ -362,7 +362,7 @@ def profile_basis(command: Command, period_s: float) -> float:
 
 def profile_speed(command: Command, t_ns: int, period_s: float) -> float:
     """The command's speed profile at monotonic time ``t_ns``: v(t) = max(0, v_basis +
-    a (t - decided_ns)) (Command's execution contract; MODEL.md "Plant": v' = a,
+    a (t - decided_ns)) (Command's execution contract; docs/model.md "Plant": v' = a,
     v >= 0). Before ``decided_ns`` it is v_basis."""
     elapsed = max(0, t_ns - command.decided_ns) / 1e9
     return max(0.0, profile_basis(command, period_s) + command.a * elapsed)
@@ -380,7 +380,7 @@ def actuation_setpoint(
     """The velocity setpoint that makes a speed-target actuator (ArduPilot GUIDED)
     execute ``command`` from ``now_ns`` on: forward speed = the profile v(now + lead),
     never above ``wp_speed``; yaw rate -k v_sensed (clockwise-positive), so that the
-    curvature driven is k at whatever speed the vehicle has (MODEL.md "Plant": yaw rate
+    curvature driven is k at whatever speed the vehicle has (docs/model.md "Plant": yaw rate
     = k v; near v = 0 the turn rate is near 0, no turning in place). ``v_sensed`` is
     the speed just read from the vehicle; None (nothing read yet): the profile speed.
 

@@ -18,7 +18,7 @@ Link cuts: the harness controller closes its Zenoh session and reopens it later.
 Disk full: the gateway runs under ``RLIMIT_FSIZE`` (Python ignores SIGXFSZ, so the log
 writes fail with EFBIG).
 
-Measured per fault (MODEL.md: T = 0.1 s; the watchdog tick is 0.002 s):
+Measured per fault (docs/model.md: T = 0.1 s; the watchdog tick is 0.002 s):
 
 * unsafe: commands the actuator received that are accepted but whose decision does
   not re-verify with the exact (rational) controller monitor on its recorded inputs,

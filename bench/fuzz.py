@@ -238,7 +238,7 @@ def box_failure(rel: Any, k: float, a: float, p: ModelParams) -> str:
 
 def executed_acceleration(a: float, v_low: float, tau: float) -> float:
     """The acceleration a braking decision executes over the ``tau`` left of its cycle
-    from the lowest speed ``v_low`` (MODEL.md "Plant": v >= 0, the actuators never
+    from the lowest speed ``v_low`` (docs/model.md "Plant": v >= 0, the actuators never
     reverse): a profile that would pass below 0 stops at 0, so the plant monitor is
     evaluated with the braking that just reaches 0 (0 for a rover at rest), as the
     engine does -- a rover parked under a brake command is no plant failure."""
@@ -2042,7 +2042,7 @@ class MavlinkHarness(Harness):
             return
         sp, rel, p = rec.setpoint, rec.relative, rec.params
         # The command as executed is the one checked: the setpoint's k, its a (reduced
-        # only where the speed cap would cut the profile short: MODEL.md "Plant").
+        # only where the speed cap would cut the profile short: docs/model.md "Plant").
         if c is None or c.k != sp.k or not c.a <= sp.a:
             stats.other += 1
             stats.finding("accepted-wrong", f"command {c} for setpoint {sp}", data)

@@ -4,7 +4,7 @@ Each scenario is one in-process run of a shipped world (``roverguard.sim.runner
 .run_world``) whose ``on_state`` / ``on_decision`` callbacks record every state record
 and decision record as the engine made them, in the order of the engine's calls. The
 decision records carry the relative boxes the engine checked (``relative``: aged or
-predicted along the decisions in force, MODEL.md "Plant"; ``relative_parts``: the parts
+predicted along the decisions in force, docs/model.md "Plant"; ``relative_parts``: the parts
 of a split box), so a benchmark can time the engine's own check on the boxes it really
 checks, replay the whole run into a fresh Engine (``replay``: the same calls at the same
 clock readings, so each ``on_setpoint`` is timed on the states it had), or write the run

@@ -1,4 +1,4 @@
-"""The admissible accelerations: every a in [-B, A] that passes Go (MODEL.md, Go).
+"""The admissible accelerations: every a in [-B, A] that passes Go (docs/model.md, Go).
 
 For fixed state, waypoint, limits and curvature, each condition of Go is linear or
 quadratic in a: the range and w >= 0 are half-lines, the upper-speed condition is a

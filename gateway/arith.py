@@ -1,4 +1,4 @@
-"""Sound arithmetic: three-valued truth and outward rounding (MODEL.md, "Arithmetic").
+"""Sound arithmetic: three-valued truth and outward rounding (docs/model.md, "Arithmetic").
 
 A float operation rounds to nearest, so the real result lies within one ulp of the float
 result: stepping each bound one ulp outward with ``math.nextafter`` after every
@@ -41,7 +41,7 @@ class Uncertain(enum.Enum):
         )
 
     def is_certainly(self) -> bool:
-        """True only for certainly-true: UNKNOWN counts as failed (MODEL.md, Arithmetic)."""
+        """True only for certainly-true: UNKNOWN counts as failed (docs/model.md, Arithmetic)."""
         return self is Uncertain.TRUE
 
 

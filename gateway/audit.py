@@ -1,5 +1,5 @@
 """``roverguard audit``: re-verify a decision log after the fact, independently of the
-code that wrote it (MODEL.md throughout).
+code that wrote it (docs/model.md throughout).
 
 The audit imports nothing from the engine, the runtime or the model's transcription
 (``engine``, ``runtime``, ``model``, ``monitor``, ``evaluate``, ``admissible``): an auditor
@@ -19,10 +19,10 @@ For every log (or every run of a fleet, rotated files grouped by run id):
   chained" for logs from before start records).
 * Config: the engine's rules the audit applies (ages, skew bound, actuation bound,
   policy, speed cap) are the run's config; every decision's params must be its params.
-* Plan progress (MODEL.md "Plans"): replayed from the logged states; every state where
+* Plan progress (docs/model.md "Plans"): replayed from the logged states; every state where
   the engine's recorded progress departs from the replay is a "progress" finding, and
   each decision is judged against the replayed current waypoint.
-* Re-verification (MODEL.md "Controller monitor", "Arithmetic"): every accepted command
+* Re-verification (docs/model.md "Controller monitor", "Arithmetic"): every accepted command
   (as sent, after any speed cap) and every projected fallback must pass ModelPlex's
   controller monitor on the box the logged inputs imply toward the replayed current
   waypoint (``audit_box.implied_box``: frame transform and sensing error, aged for the
@@ -30,12 +30,12 @@ For every log (or every run of a fleet, rotated files grouped by run id):
   allows); failing is an *unsound accept*, undecided is "undecided", not a pass. A
   logged box narrower than the implied one is an "input-mismatch" (the engine
   under-widened). Decisions the monitor rejected are recomputed on their logged box.
-* Commands (MODEL.md "Fallback", the execution contract): every field an actuator
+* Commands (docs/model.md "Fallback", the execution contract): every field an actuator
   reads (k, a, v_basis, v_target, decided_ns, valid_until_ns, valid_until_wall_ns,
   waypoint) is the accepted setpoint's (or its capped form) or the fallback the model
   prescribes at that time, recomputed (``audit_commands``). A fallback that cannot be
   recomputed (no usable plan) was still sent: "unchecked-command", which fails too.
-* Timing (MODEL.md "Plant", t <= T): decision intervals longer than T, setpoint and
+* Timing (docs/model.md "Plant", t <= T): decision intervals longer than T, setpoint and
   state ages, watchdog fallbacks, clocks going backwards or disagreeing.
 * Statistics in the shape of the paper's Table II.
 """
@@ -1279,7 +1279,7 @@ def _check_commands(
                     steer_rows.append((i, p, part, cmd.k))
         else:
             mismatch(i, d, "fallback", f"unknown fallback reason {reason!r}")
-    # Steering must keep Ann on the whole box (MODEL.md "Fallback"), by the audit's own
+    # Steering must keep Ann on the whole box (docs/model.md "Fallback"), by the audit's own
     # monitor: all such rows at once.
     groups: dict[_Params, list[tuple[int, ImpliedBox, float]]] = {}
     for i, p, box, k in steer_rows:

@@ -4,7 +4,7 @@ The audit does not trust the relative box the engine logged: it rebuilds the set
 states the rover may really be in at the decision's actuation from what the log holds
 (the state sample, its receipt time, the decision's clocks, the plan's waypoint, the
 parameters, the run's config and the curvatures of the commands in force), with code
-of its own (MODEL.md "Frame and variables", "Plant"), and
+of its own (docs/model.md "Frame and variables", "Plant"), and
 :func:`implied_box` is the one place that rule lives. The engine's rule will become
 tighter (prediction along the decisions in force); this function is then updated to
 match, and the audit keeps flagging any logged box narrower than it.
@@ -117,7 +117,7 @@ def implied_box(
 ) -> ImpliedBox:
     """The box the decision must be checked on (see the module docstring). The rule:
 
-    1. Frame (MODEL.md "Frame and variables"): the waypoint relative to the sensed pose,
+    1. Frame (docs/model.md "Frame and variables"): the waypoint relative to the sensed pose,
        (x, y) = R(-psi) (wp - position), with a rigorous bound of this transform's
        rounding (``FRAME_REL_ERROR`` of |d_east| + |d_north|, ``FRAME_ABS_ERROR``) plus
        the sensing error ``pos_err``; the speed v with ``v_err``.
@@ -126,7 +126,7 @@ def implied_box(
        stamp_err) + actuation_bound``, at least the actuation bound (a sensor clock
        ahead by up to the skew bound makes its stamp look younger; the stamp has its own
        error; the command is executed up to the actuation bound after the check).
-    3. Motion over that age (MODEL.md "Plant": v' = a in [-B, A], v >= 0, curvature at
+    3. Motion over that age (docs/model.md "Plant": v' = a in [-B, A], v >= 0, curvature at
        most ``kappa``, the largest |k| in force since the measurement): the robot drives
        at most S = v_hi age + A age^2 / 2; the waypoint moves by at most S (the robot's
        displacement) plus r kappa S (the heading's turn, r = |x| + |y| + 2 dxy bounds its
@@ -211,7 +211,7 @@ def contains(
 
 # -- the predicted box (the engine's rule "predicted"), transcribed independently --------
 #
-# MODEL.md "Plant" between the measurement and the actuation: the commands in force,
+# docs/model.md "Plant" between the measurement and the actuation: the commands in force,
 # each taking effect up to the actuation bound after its decision; arcs of constant k
 # and a, braking stopping at v = 0. The engine (gateway/predict.py) encloses the relative
 # waypoint after each stretch ("piece") of known or bounded duration; this is the same

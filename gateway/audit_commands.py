@@ -1,6 +1,6 @@
 """Every field an actuator reads, against the accepted setpoint or the model's fallback.
 
-MODEL.md "Fallback" and the engine's execution contract, derived here with code of the
+docs/model.md "Fallback" and the engine's execution contract, derived here with code of the
 audit's own. A command's ``k``, ``a``, ``v_basis``, ``v_target``, ``decided_ns``,
 ``valid_until_ns``, ``valid_until_wall_ns`` and ``waypoint`` are checked:
 
@@ -37,7 +37,7 @@ ULPS = 8
 
 
 def fallback_acceleration(v: float, B: float, T: float) -> float:
-    """a = max(-B, -v / T) (MODEL.md "Fallback"), stepped toward zero until v + a T >= 0
+    """a = max(-B, -v / T) (docs/model.md "Fallback"), stepped toward zero until v + a T >= 0
     holds exactly: brake as hard as allowed without reversing. 0 at v <= 0."""
     if v <= 0.0:
         return 0.0
@@ -49,7 +49,7 @@ def fallback_acceleration(v: float, B: float, T: float) -> float:
 
 
 def steering_curvature(x: float, y: float) -> float:
-    """k* = 2 y / (x^2 + y^2): the arc through the robot and the waypoint (MODEL.md
+    """k* = 2 y / (x^2 + y^2): the arc through the robot and the waypoint (docs/model.md
     "Fallback"); 0 at the waypoint itself."""
     r2 = x * x + y * y
     return 0.0 if r2 == 0.0 else 2.0 * y / r2

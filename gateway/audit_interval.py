@@ -1,6 +1,6 @@
 """Sound evaluation of the audit's monitor (audit_kyx) on many rows of boxes.
 
-Two evaluators, neither shared with the engine (MODEL.md "Arithmetic"):
+Two evaluators, neither shared with the engine (docs/model.md "Arithmetic"):
 
 * a numpy interval filter, generated per parameter set (:func:`compile_rows`): every
   array operation rounds its result one ulp outward (``np.nextafter`` in place),

@@ -1,9 +1,9 @@
 """The audit's controller monitor, read from KeYmaera X's own ModelPlex output.
 
 The audit must not share the audited code's mistakes, so its monitor is not
-:mod:`roverguard.gateway.model`'s transcription of MODEL.md: it is the controller monitor
+:mod:`roverguard.gateway.model`'s transcription of docs/model.md: it is the controller monitor
 KeYmaera X derived from the verified model (``data/ctrl_monitor.kyx.txt``, a copy of
-``/work/shared/modelplex/ctrl_monitor.kyx.txt``; MODEL.md "Controller monitor"), parsed
+``/work/shared/modelplex/ctrl_monitor.kyx.txt``; docs/model.md "Controller monitor"), parsed
 here by a parser of its own and rewritten into the gateway's frame and SI units as the
 ModelPlex README says to read it:
 
@@ -15,7 +15,7 @@ Each scaled variable is replaced by the product of its scale and our variable (`
 by ``10 * y``), so the evaluators round the scaling like every other product: nothing is
 converted to scaled floats beforehand. ``vpost = v`` and ``tpost = 0`` are bookkeeping
 (they hold by construction) and are dropped. The top-level conjuncts are grouped into the
-clauses MODEL.md names (Ann, x>0, limits, Go.range, Go.brake, Go.upper, Go.lower, v>=0)
+clauses docs/model.md names (Ann, x>0, limits, Go.range, Go.brake, Go.upper, Go.lower, v>=0)
 by the variables they mention, so findings say which condition failed.
 
 Trees are plain tuples: ``("num", Fraction)``, ``("var", name)``, ``("+" | "-" | "*" |
@@ -250,7 +250,7 @@ def _conjuncts(node: Node) -> list[Node]:
 
 
 def _clause_of(conjunct: Node) -> str:
-    """MODEL.md's name for a top-level conjunct of the monitor, from what it mentions."""
+    """docs/model.md's name for a top-level conjunct of the monitor, from what it mentions."""
     names = variables(conjunct)
     rows = names - set(PARAMETERS)
     if conjunct[0] == "or":
@@ -296,7 +296,7 @@ class KyxMonitor:
 
 
 def monitor_from_text(text: str) -> KyxMonitor:
-    """Parse a ModelPlex controller monitor and group it into MODEL.md's clauses."""
+    """Parse a ModelPlex controller monitor and group it into docs/model.md's clauses."""
     grouped: dict[str, list[Node]] = {}
     for conjunct in _conjuncts(parse(text)):
         if variables(conjunct) & _BOOKKEEPING:

@@ -2,7 +2,7 @@
 plan's annuli coloured by verdict, speed against the limits, monitor failures over time.
 
 matplotlib (the ``plot`` extra) is imported here only, with the Agg backend, so the
-audit itself never needs it. MODEL.md "Controller monitor" (Ann: the annulus), "Plant
+audit itself never needs it. docs/model.md "Controller monitor" (Ann: the annulus), "Plant
 monitor", "Theorems" (vl <= v <= vh on arrival).
 """
 

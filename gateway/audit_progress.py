@@ -1,6 +1,6 @@
 """Plan progress replayed from the logged states, without trusting the engine's record.
 
-MODEL.md "Plans" and the engine contract: decisions are monitored against the plan's
+docs/model.md "Plans" and the engine contract: decisions are monitored against the plan's
 current waypoint. The engine records which waypoint that was; the audit does not take
 its word: it replays progress from the logged ``/state`` records (those the engine used,
 ``rejected`` unset) in log order with the rule of :func:`reached`, and reports every

@@ -1,4 +1,4 @@
-"""``roverguard check``: the monitor as a JSON Lines filter (MODEL.md, monitors).
+"""``roverguard check``: the monitor as a JSON Lines filter (docs/model.md, monitors).
 
 One reply per input line, in order. A malformed line (not JSON, a missing, unknown or
 mistyped field, a non-finite number, a non-positive parameter, a negative speed) gets

@@ -124,7 +124,7 @@ class SensedPose(Protocol):
 
 
 def relative_box(plan: Plan, sample: SensedPose, waypoint_id: str) -> RelativeBox:
-    """The waypoint in the robot frame (MODEL.md), with the half-widths that make the
+    """The waypoint in the robot frame (docs/model.md), with the half-widths that make the
     monitor's verdict sound: the frame transform's rounding and the sensing error."""
     wp = plan.waypoint(waypoint_id)
     x, y = relative_waypoint(sample.east, sample.north, sample.psi, wp.east, wp.north)
@@ -134,7 +134,7 @@ def relative_box(plan: Plan, sample: SensedPose, waypoint_id: str) -> RelativeBo
 
 
 def aged_box(relative: RelativeBox, params: ModelParams, age_s: float, kappa: float) -> RelativeBox:
-    """``relative`` (measured ``age_s`` ago) widened to hold the state now (MODEL.md,
+    """``relative`` (measured ``age_s`` ago) widened to hold the state now (docs/model.md,
     Plant: the robot drives at most S = v_hi age + A age^2/2 along arcs of curvature at
     most ``kappa``): the waypoint moves by at most S (the robot's displacement) plus
     r kappa S (the heading's turn, r = its distance), and the speed by at most max(A, B)
@@ -654,7 +654,7 @@ class Engine:
         return aged_box(base, self.params, age_ns / 1e9, kappa)
 
     def _as_executed(self, relative: RelativeBox, a: float) -> tuple[float, bool]:
-        """The acceleration an actuator with a speed cap executes for ``a`` (MODEL.md,
+        """The acceleration an actuator with a speed cap executes for ``a`` (docs/model.md,
         Plant: constant a over the cycle): the command's profile from the sensed speed
         may not pass the cap, so a is reduced to reach it at T (rounded down, so the
         profile stays at or below the cap). (a, whether it was reduced)."""
@@ -889,7 +889,7 @@ class Engine:
 
     def _advance(self, sample: StateSample, previous: _Sensed | None, now: Clock) -> str | None:
         """Plan progress: the target is reached when the robot is certainly within eps
-        of it (MODEL.md, goal ball): for every position the sensing error allows, with
+        of it (docs/model.md, goal ball): for every position the sensing error allows, with
         the distance rounded up -- advancing early would drop the target's speed limit
         before the robot is in its ball -- or when the path since the previous sample
         certainly passed through the ball (``_passed_through``)."""
@@ -1004,7 +1004,7 @@ class Engine:
     def _fallback(
         self, now: Clock, setpoint: Setpoint | None, relative: RelativeBox | None
     ) -> tuple[Command, Verdict | None, str, RelativeBox | None]:
-        """The trusted fallback (MODEL.md, "Fallback"), by the configured policy; with
+        """The trusted fallback (docs/model.md, "Fallback"), by the configured policy; with
         the box it was computed on."""
         params = self.params
         sensed = self._sensed
@@ -1106,7 +1106,7 @@ class Engine:
 
     def _speed_bounds(self, sensed: _Sensed, now: Clock) -> tuple[float, float]:
         """The lowest and highest speed the rover may have at the actuation of a
-        decision made now (MODEL.md, Plant: v' = a of the decision in force, v >= 0):
+        decision made now (docs/model.md, Plant: v' = a of the decision in force, v >= 0):
         the predicted box's (``_predicted``), else 0 and the sample's upper speed grown
         at A for its age."""
         base = self._relative(sensed.sample, self._current)
@@ -1131,7 +1131,7 @@ class Engine:
         return min(low, bound), bound
 
     def _projected(self, relative: RelativeBox, setpoint: Setpoint) -> tuple[float, Verdict] | None:
-        """Policy project (MODEL.md, Go): the admissible a nearest the proposal, with the
+        """Policy project (docs/model.md, Go): the admissible a nearest the proposal, with the
         proposed k, on the whole box the setpoint was checked on (sensing error and the
         state's age included). Go depends on the position only through d = |(x, y)|inf,
         so the admitted accelerations are found at the box's nearest corner, at its

@@ -1,4 +1,4 @@
-"""Evaluators of the model's expression trees (MODEL.md, "Arithmetic").
+"""Evaluators of the model's expression trees (docs/model.md, "Arithmetic").
 
 All of them compile the trees of :mod:`roverguard.gateway.model`; none restates a formula.
 

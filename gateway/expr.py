@@ -1,6 +1,6 @@
 """Expression trees: the one representation of the model's formulas.
 
-Every formula of MODEL.md is built once, in :mod:`roverguard.gateway.model`, out of the
+Every formula of docs/model.md is built once, in :mod:`roverguard.gateway.model`, out of the
 nodes below. The evaluators in :mod:`roverguard.gateway.evaluate` (exact rationals,
 outward-rounded intervals, numpy batches, and the unsound naive floats kept for the
 benchmark) all compile these same trees, so no evaluator can drift from the model.
@@ -71,7 +71,7 @@ class Term:
 
 @dataclass(frozen=True, eq=False, slots=True)
 class Var(Term):
-    """An input of the monitor, named as in MODEL.md (``x``, ``v``, ``A`` ...)."""
+    """An input of the monitor, named as in docs/model.md (``x``, ``v``, ``A`` ...)."""
 
     name: str
 

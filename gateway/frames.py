@@ -7,7 +7,7 @@ Three frames meet in the gateway:
 - NED (MAVLink's local frame): ``north``, ``east`` (and down); ``yaw`` in radians,
   clockwise from +north seen from above (yaw = 0 faces north, pi/2 faces east). MAVLink
   yaw rates are clockwise-positive as well.
-- The robot frame of MODEL.md "Frame and variables": the robot at the origin heading
+- The robot frame of docs/model.md "Frame and variables": the robot at the origin heading
   along +x, +y to its left. The monitor sees the waypoint only as (x, y) in this frame,
   and ``k > 0`` means turning left: yaw rate ``k v`` counter-clockwise.
 """
@@ -62,7 +62,7 @@ def relative_waypoint(
     east: float, north: float, psi: float, wp_east: float, wp_north: float
 ) -> tuple[float, float]:
     """The waypoint (wp_east, wp_north) in the robot frame of a robot at (east, north)
-    heading psi (ccw from +east): (x, y) with x ahead and y to the left (MODEL.md "Frame
+    heading psi (ccw from +east): (x, y) with x ahead and y to the left (docs/model.md "Frame
     and variables"). It is the ENU offset rotated by -psi."""
     d_east = wp_east - east
     d_north = wp_north - north
@@ -100,7 +100,7 @@ def yaw_rate_ccw_to_ned(yaw_rate_ccw: float) -> float:
 def curvature_from_yaw_rate(yaw_rate_ccw: float, speed: float) -> float:
     """The curvature k = psi_dot / v in 1/m of a robot turning at yaw_rate_ccw (rad/s,
     counter-clockwise-positive) at forward speed v > 0 (m/s); k > 0 turns left as in
-    MODEL.md "Plant" (yaw rate = k v). At v <= 0 the curvature is undefined: the robot
+    docs/model.md "Plant" (yaw rate = k v). At v <= 0 the curvature is undefined: the robot
     does not move along any arc, so this raises ValueError rather than invent one."""
     if not (speed > 0.0 and math.isfinite(speed)):
         raise ValueError(f"curvature is undefined at speed {speed} m/s; needs speed > 0")
@@ -109,5 +109,5 @@ def curvature_from_yaw_rate(yaw_rate_ccw: float, speed: float) -> float:
 
 def yaw_rate_from_curvature(curvature: float, speed: float) -> float:
     """The counter-clockwise yaw rate k v in rad/s of a robot driving curvature k (1/m)
-    at forward speed v (m/s), MODEL.md "Plant"."""
+    at forward speed v (m/s), docs/model.md "Plant"."""
     return curvature * speed

@@ -1,6 +1,6 @@
-"""The verified model, written once (MODEL.md; KeYmaera X ``ral/relative-full.kyx``).
+"""The verified model, written once (docs/model.md; KeYmaera X ``ral/relative-full.kyx``).
 
-Frame (MODEL.md, "Frame and variables"): robot-relative, the robot at the origin heading
+Frame (docs/model.md, "Frame and variables"): robot-relative, the robot at the origin heading
 along +x, +y to its left. The .kyx file heads along +y instead, so its ``xg`` is our
 ``y`` and its ``yg`` is our ``x``; it also scales units (dm, ds, 1/(100 m)) for integer
 arithmetic, which we do not need: here every quantity is in SI units.
@@ -9,7 +9,7 @@ Units: x, y, eps in m; v, vl, vh in m/s; a, A, B in m/s^2; k in 1/m; t, T in s.
 
 Every formula below is an expression tree (:mod:`roverguard.gateway.expr`); the exact,
 interval, vectorised and naive evaluators all compile these trees, so this file is the
-only place where the mathematics is written. Each clause names the MODEL.md section and
+only place where the mathematics is written. Each clause names the docs/model.md section and
 the .kyx definition it mirrors, numbered like the .kyx file's comments.
 """
 
@@ -31,7 +31,7 @@ from roverguard.gateway.expr import (
     sq,
 )
 
-# -- inputs (MODEL.md, "Frame and variables") ------------------------------------------
+# -- inputs (docs/model.md, "Frame and variables") ------------------------------------------
 x = Var("x")  # waypoint ahead of the robot, m
 y = Var("y")  # waypoint to the robot's left, m
 v = Var("v")  # forward speed, m/s
@@ -53,7 +53,7 @@ INVARIANT_INPUTS = ("x", "y", "v", "k", "vl", "vh", *PARAMS)
 
 # -- shared definitions -------------------------------------------------------------------
 def goal_distance() -> Term:
-    """d = |(x, y)|inf: the distance measure of the speed conditions (MODEL.md)."""
+    """d = |(x, y)|inf: the distance measure of the speed conditions (docs/model.md)."""
     return maximum(absolute(x), absolute(y))
 
 
@@ -63,25 +63,25 @@ def annulus_factor() -> Term:
 
 
 def is_annulus() -> Formula:
-    """.kyx isAnnulus: k and eps define an annulus, |k| eps <= 1 (MODEL.md, Ann)."""
+    """.kyx isAnnulus: k and eps define an annulus, |k| eps <= 1 (docs/model.md, Ann)."""
     return (absolute(k) * eps).le(1, "Ann.curvature")
 
 
 def on_annulus() -> Formula:
     """.kyx onAnnulus: the waypoint lies within eps of the circle of curvature k through
-    the robot tangent to its heading, |k (x^2 + y^2 - eps^2) / 2 - y| < eps (MODEL.md, Ann).
+    the robot tangent to its heading, |k (x^2 + y^2 - eps^2) / 2 - y| < eps (docs/model.md, Ann).
     """
     return absolute(k * (sq(x) + sq(y) - sq(eps)) / 2 - y).lt(eps, "Ann.band")
 
 
 def ann() -> Formula:
-    """Ann = isAnnulus and onAnnulus (MODEL.md, "Controller monitor")."""
+    """Ann = isAnnulus and onAnnulus (docs/model.md, "Controller monitor")."""
     return all_of(is_annulus(), on_annulus())
 
 
 def controllable_speed_goal() -> Formula:
     """.kyx controllableSpeedGoal: 0 <= vl < vh and A T <= vh - vl and B T <= vh - vl:
-    the speed window is wide enough to brake or accelerate for one cycle (MODEL.md, Feas).
+    the speed window is wide enough to brake or accelerate for one cycle (docs/model.md, Feas).
     """
     return all_of(
         vl.ge(0, "limits.vl>=0"),
@@ -92,7 +92,7 @@ def controllable_speed_goal() -> Formula:
 
 
 def controllable_goal_dist(v1: Term, v2: Term, c: Term, name: str) -> Formula:
-    """.kyx controllableGoalDist, MODEL.md Lim(v1, v2, c):
+    """.kyx controllableGoalDist, docs/model.md Lim(v1, v2, c):
     v1 <= v2 or f (v1^2 - v2^2) / (2 c) + eps <= d -- far enough to change speed at rate c.
     """
     return any_of(
@@ -108,7 +108,7 @@ def cycle_distance(horizon: Term, accel: Term) -> Term:
 
 def stopping_margin_upper(horizon: Term, w: Term) -> Formula:
     """f (v h + a h^2/2 + (w^2 - vh^2) / (2 B)) + eps <= d: after driving h at a, braking
-    at B from w still gets under vh before the goal ball (MODEL.md, Go and PM)."""
+    at B from w still gets under vh before the goal ball (docs/model.md, Go and PM)."""
     return (annulus_factor() * (cycle_distance(horizon, a) + (sq(w) - sq(vh)) / (2 * B)) + eps).le(
         goal_distance(), "upper.dist"
     )
@@ -116,7 +116,7 @@ def stopping_margin_upper(horizon: Term, w: Term) -> Formula:
 
 def stopping_margin_lower(horizon: Term, w: Term) -> Formula:
     """f (v h + a h^2/2 + (vl^2 - w^2) / (2 A)) + eps <= d: after driving h at a,
-    accelerating at A from w still reaches vl before the goal ball (MODEL.md, Go, PM)."""
+    accelerating at A from w still reaches vl before the goal ball (docs/model.md, Go, PM)."""
     return (annulus_factor() * (cycle_distance(horizon, a) + (sq(vl) - sq(w)) / (2 * A)) + eps).le(
         goal_distance(), "lower.dist"
     )
@@ -132,7 +132,7 @@ def _prefixed(prefix: str, formula: Formula) -> Formula:
     return And(parts) if isinstance(formula, And) else Or(parts)
 
 
-# -- controller monitor (MODEL.md, "Controller monitor"; .kyx admissibleAcc) -------------
+# -- controller monitor (docs/model.md, "Controller monitor"; .kyx admissibleAcc) -------------
 def _go_clauses() -> tuple[Clause, ...]:
     w = v + a * T  # speed at the end of the cycle
     return (
@@ -186,7 +186,7 @@ CTRL_MONITOR = Monitor(
         Clause("v>=0", v.ge(0, "v>=0"), "sensed speed not negative (ModelPlex: v>=0)"),
     ),
 )
-"""ctrl monitor = Feas and Go, at the current sensed v (MODEL.md, "Controller monitor")."""
+"""ctrl monitor = Feas and Go, at the current sensed v (docs/model.md, "Controller monitor")."""
 
 FEAS = Monitor(name="feas", inputs=CTRL_INPUTS, clauses=_feas_clauses())
 """Feas alone: the a-independent part of the controller monitor."""
@@ -195,7 +195,7 @@ GO = Monitor(name="go", inputs=CTRL_INPUTS, clauses=_go_clauses())
 """Go alone: the conditions on the acceleration a (.kyx admissibleAcc)."""
 
 
-# -- plant monitor (MODEL.md, "Plant monitor") -------------------------------------------
+# -- plant monitor (docs/model.md, "Plant monitor") -------------------------------------------
 def _plant_clauses() -> tuple[Clause, ...]:
     tau = T - t  # time left in the cycle
     w = v + a * tau  # speed at the end of the cycle
@@ -230,10 +230,10 @@ def _plant_clauses() -> tuple[Clause, ...]:
 
 
 PLANT_MONITOR = Monitor(name="plant", inputs=PLANT_INPUTS, clauses=_plant_clauses())
-"""PM: the differential invariant of the safety proof (MODEL.md, "Plant monitor")."""
+"""PM: the differential invariant of the safety proof (docs/model.md, "Plant monitor")."""
 
 
-# -- loop invariant (MODEL.md, "Loop invariant J"; .kyx J) -------------------------------
+# -- loop invariant (docs/model.md, "Loop invariant J"; .kyx J) -------------------------------
 INVARIANT = Monitor(
     name="J",
     inputs=INVARIANT_INPUTS,
@@ -245,7 +245,7 @@ INVARIANT = Monitor(
         Clause("J.lower", controllable_goal_dist(vl, v, A, "J.lower"), "Lim(vl, v, A)"),
     ),
 )
-"""J: holds before every decision (MODEL.md, "Loop invariant J")."""
+"""J: holds before every decision (docs/model.md, "Loop invariant J")."""
 
 
 ANNULUS = Monitor(
@@ -256,7 +256,7 @@ ANNULUS = Monitor(
 """Ann alone: whether a curvature keeps the waypoint on its annulus (for the fallback)."""
 
 
-# -- safety property and fallback (MODEL.md, "Theorems", "Fallback") ---------------------
+# -- safety property and fallback (docs/model.md, "Theorems", "Fallback") ---------------------
 GOAL_BALL = Monitor(
     name="goal",
     inputs=("x", "y", "eps"),
@@ -278,7 +278,7 @@ SAFE_ARRIVAL = Monitor(
 
 
 def fallback_acceleration(v_: float, B_: float, T_: float) -> float:
-    """a = max(-B, -v / T): brake as hard as allowed without reversing (MODEL.md, Fallback).
+    """a = max(-B, -v / T): brake as hard as allowed without reversing (docs/model.md, Fallback).
 
     -v/T rounded to nearest can make v + a T exactly negative (it does for about 40 % of
     random v and T), so the float is stepped toward zero until v + a T >= 0 holds in
@@ -295,7 +295,7 @@ def fallback_acceleration(v_: float, B_: float, T_: float) -> float:
 
 def steering_curvature(x_: float, y_: float) -> float:
     """k* = 2 y / (x^2 + y^2): the exact arc through the robot and the waypoint
-    (MODEL.md, Fallback). Keeps Ann whenever |k*| eps <= 1; the caller checks that."""
+    (docs/model.md, Fallback). Keeps Ann whenever |k*| eps <= 1; the caller checks that."""
     r2 = x_ * x_ + y_ * y_
     if r2 == 0.0:
         return 0.0

@@ -1,6 +1,6 @@
 """The runtime monitors: sound verdicts for controller decisions and sensed states.
 
-MODEL.md, "Controller monitor", "Plant monitor", "Loop invariant J". The formulas are in
+docs/model.md, "Controller monitor", "Plant monitor", "Loop invariant J". The formulas are in
 :mod:`roverguard.gateway.model`; this module runs them through the sound evaluator of
 :mod:`roverguard.gateway.evaluate` and turns the clause states into a
 :class:`~roverguard.schemas.model.Verdict`.
@@ -171,7 +171,7 @@ def check_ctrl(
     *,
     margins: bool = False,
 ) -> Verdict:
-    """Controller monitor, Feas and Go at the sensed speed v (MODEL.md)."""
+    """Controller monitor, Feas and Go at the sensed speed v (docs/model.md)."""
     fn = CTRL.sound.function
     x, y, vl, vh = waypoint.x, waypoint.y, waypoint.vl, waypoint.vh
     A, B, T, eps = params.A, params.B, params.T, params.eps
@@ -250,7 +250,7 @@ def check_go(
 
 
 def check_invariant(params: ModelParams, v: float, waypoint: RelativeWaypoint, k: float) -> Verdict:
-    """Loop invariant J (MODEL.md): holds before every decision of a safe run."""
+    """Loop invariant J (docs/model.md): holds before every decision of a safe run."""
     values = (
         waypoint.x,
         waypoint.y,

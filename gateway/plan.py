@@ -1,4 +1,4 @@
-"""Plans: the directed graph of waypoints that the rover follows (MODEL.md "Plans").
+"""Plans: the directed graph of waypoints that the rover follows (docs/model.md "Plans").
 
 A plan file (``roverguard.schemas.plan``) is loaded, checked and turned into a ``Plan``:
 waypoints joined by segments, lines (k = 0) and arcs (k != 0), branches and cycles
@@ -16,7 +16,7 @@ Rules a loaded plan satisfies:
    depends on the rover: ``check_limits``. Whether the limits can be met by braking and
    accelerating between waypoints: ``speed_conflicts``. Smoothness: ``tangent_breaks``.
 3. Every segment's goal lies strictly ahead, x > 0, of the pose the segment starts at
-   (MODEL.md "Controller monitor", Feas; "Plans"). A line always has x = its length. An
+   (docs/model.md "Controller monitor", Feas; "Plans"). A line always has x = its length. An
    arc turning through theta has x = sin(theta) / |k|, which is not positive from half a
    circle on, so arcs are split automatically into equal pieces of at most 90 degrees.
    The intermediate waypoints get ids ``"<from>~<to>#<i>"`` (i = 1, 2, ...; authored ids
@@ -26,7 +26,7 @@ Rules a loaded plan satisfies:
    the approach speed deep into the turn, and the pieces are shorter than the arc, so it
    would also leave less room to brake before the destination.
 
-Geometry (MODEL.md "Plant", closed form): a robot at pose (e, n, psi) driving arc length s
+Geometry (docs/model.md "Plant", closed form): a robot at pose (e, n, psi) driving arc length s
 along curvature k reaches heading psi + k s, having moved along the chord of length
 2 sin(k s / 2) / k in direction psi + k s / 2 (s when k = 0).
 """
@@ -116,7 +116,7 @@ class Segment:
 
 def pose_along(start: Pose, k: float, s: float) -> Pose:
     """The pose reached from ``start`` after arc length s (m) at curvature k (1/m):
-    MODEL.md "Plant", closed form, written along the chord so small k s stays exact."""
+    docs/model.md "Plant", closed form, written along the chord so small k s stays exact."""
     turn = k * s
     chord = s if k == 0.0 else 2.0 * math.sin(turn / 2.0) / k
     chord_direction = start.psi + turn / 2.0
@@ -403,7 +403,7 @@ def _split(whole: Segment, destination: Waypoint) -> tuple[list[Segment], list[W
 def check_limits(plan: Plan, A: float, B: float, T: float) -> tuple[str, ...]:
     """Ids of the waypoints whose limit is too narrow for a rover with maximum
     acceleration A, maximum braking B (m/s^2) and decision period T (s): Feas needs
-    A T <= vh - vl and B T <= vh - vl (MODEL.md "Controller monitor")."""
+    A T <= vh - vl and B T <= vh - vl (docs/model.md "Controller monitor")."""
     return tuple(
         waypoint.id
         for waypoint in plan.waypoints.values()
@@ -432,7 +432,7 @@ def speed_conflicts(plan: Plan, A: float, B: float, eps: float) -> tuple[SpeedCo
     """Segments whose destination limit cannot be met from the origin's limit.
 
     The rover takes a segment's goal once it is within eps of the origin, at any speed
-    in the origin's [vl, vh]; from then on the loop invariant J (MODEL.md "Loop invariant
+    in the origin's [vl, vh]; from then on the loop invariant J (docs/model.md "Loop invariant
     J") needs Lim(v, vh, B) and Lim(vl, v, A) for the new goal. So, with (x, y) the goal
     relative to the segment's start pose, d = |(x, y)|inf - eps (the rover may be eps
     nearer) and f = (1 + |k| eps)^2:
@@ -511,7 +511,7 @@ class LineBand:
 
 @dataclass(frozen=True)
 class ArcBand:
-    """An arc segment's annulus (MODEL.md "Controller monitor", Ann): the ring of width
+    """An arc segment's annulus (docs/model.md "Controller monitor", Ann): the ring of width
     eps either side of the circle, from start_angle through the signed sweep (rad,
     angles of the points as seen from the centre, ccw from +east)."""
 

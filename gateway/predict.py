@@ -1,8 +1,8 @@
-"""The state at actuation, predicted along the decisions in force (MODEL.md, "Plant").
+"""The state at actuation, predicted along the decisions in force (docs/model.md, "Plant").
 
 The controller monitor is evaluated at the state the rover is in when a decision takes
 effect; the sensed sample is older. Between the sample's measurement and the decision's
-actuation the plant drives the decisions in force: the closed-form arcs of MODEL.md
+actuation the plant drives the decisions in force: the closed-form arcs of docs/model.md
 ("Plant": constant k and a, s = v t + a t^2 / 2, braking stopping at v = 0). This module
 encloses the relative waypoint and the speed after such a stretch, soundly, where the
 stretch is a sequence of ``Piece``s each with
@@ -71,7 +71,7 @@ class Enclosure(NamedTuple):
 
 
 def distance_driven(v: float, a: float, tau: float) -> float:
-    """The arc length of MODEL.md's plant from speed v at acceleration a for tau
+    """The arc length of docs/model.md's plant from speed v at acceleration a for tau
     seconds, braking stopping at v = 0 (the real value; the caller rounds)."""
     if a >= 0.0 or v + a * tau >= 0.0:
         return v * tau + 0.5 * a * tau * tau
@@ -101,7 +101,7 @@ def _speed_bounds(piece: Piece, v_lo: float, v_hi: float) -> tuple[float, float]
 
 def _arc_displacement(k: float, s: float) -> tuple[float, float, float]:
     """(P_x, P_y, th): where an arc of curvature k and length s takes the robot, in its
-    frame at the start (MODEL.md, Plant), in forms that stay accurate as k s -> 0."""
+    frame at the start (docs/model.md, Plant), in forms that stay accurate as k s -> 0."""
     th = k * s
     if th == 0.0:
         return s, 0.0, 0.0

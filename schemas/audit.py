@@ -1,7 +1,7 @@
 """The audit report of ``roverguard audit`` (``--json``): one Struct per part, with its
 JSON Schema (:func:`audit_json_schema`).
 
-What each part answers (MODEL.md section in brackets):
+What each part answers (docs/model.md section in brackets):
   * ``FileReport``, ``ChainReport``, ``GapReport``: is the log whole, untampered and
     complete (the decision log's hash chain and gap records, ``roverguard.schemas.log``);
   * ``ReverifyReport``: does every recorded verdict agree with the controller monitor

@@ -16,7 +16,7 @@ Speed = Annotated[float, msgspec.Meta(ge=0.0, description="forward speed, m/s, >
 class CtrlCheck(
     msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="kind", tag="ctrl"
 ):
-    """A controller decision to check: Feas and Go at speed v (MODEL.md)."""
+    """A controller decision to check: Feas and Go at speed v (docs/model.md)."""
 
     params: ModelParams
     v: Speed
@@ -31,7 +31,7 @@ class CtrlCheck(
 class PlantCheck(
     msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="kind", tag="plant"
 ):
-    """A sensed state to check against the decision in force, t after it (MODEL.md, PM)."""
+    """A sensed state to check against the decision in force, t after it (docs/model.md, PM)."""
 
     params: ModelParams
     v: Speed

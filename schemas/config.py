@@ -20,7 +20,7 @@ PlantFailurePolicy = Literal["fallback", "widen", "count"]
 
 
 class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """The decision engine's rules (issue: the gateway process; MODEL.md)."""
+    """The decision engine's rules (docs/model.md; gateway/engine.py lists them in order)."""
 
     vehicle: VehicleId
     params: ModelParams
@@ -32,7 +32,7 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     max_state_age_s: Seconds = 0.05
     # The watchdog issues a fallback when no decision was made for T minus this guard.
     watchdog_guard_s: Seconds = 0.01
-    # What replaces a rejected setpoint: "brake" (MODEL.md Fallback) or "project"
+    # What replaces a rejected setpoint: "brake" (docs/model.md Fallback) or "project"
     # (the admissible acceleration nearest the proposal, re-checked; else brake).
     fallback_policy: FallbackPolicy = "brake"
     # The longest time from the check of a decision to its execution by the actuators

@@ -3,7 +3,7 @@
 Every payload on every transport is one of these frozen msgspec Structs: msgpack by
 default, JSON selectable; ``msgspec.json.schema`` gives each its JSON Schema.
 
-Frames and units (MODEL.md, "Frame and variables"): positions in a local ENU frame in
+Frames and units (docs/model.md, "Frame and variables"): positions in a local ENU frame in
 metres (east, north), heading ``psi`` counter-clockwise from +east in radians, speed in
 m/s (>= 0), curvature ``k`` in 1/m (> 0 turns left), acceleration ``a`` in m/s^2, times
 in integer nanoseconds. Wall-clock stamps are Unix-epoch nanoseconds.

@@ -1,4 +1,4 @@
-"""Model parameters, waypoints and verdicts (MODEL.md, "Frame and variables").
+"""Model parameters, waypoints and verdicts (docs/model.md, "Frame and variables").
 
 Schema evolution: fields are only ever added, with defaults, never renamed or retyped,
 so decision logs written by older versions still decode. Input structs forbid unknown
@@ -24,7 +24,7 @@ def _require_finite(struct: msgspec.Struct, names: tuple[str, ...]) -> None:
 
 
 class ModelParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """A, B, T, eps: the model's constants (MODEL.md, "Frame and variables")."""
+    """A, B, T, eps: the model's constants (docs/model.md, "Frame and variables")."""
 
     A: Annotated[Positive, msgspec.Meta(description="maximum acceleration, m/s^2")]
     B: Annotated[Positive, msgspec.Meta(description="maximum braking, m/s^2")]
@@ -50,7 +50,7 @@ class RelativeWaypoint(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 class Verdict(msgspec.Struct, frozen=True, omit_defaults=True):
     """What a monitor said: accepted or not, which clauses failed, and by how much.
 
-    ``failed`` names the clauses (MODEL.md names: ``Ann``, ``x>0``, ``limits``,
+    ``failed`` names the clauses (docs/model.md names: ``Ann``, ``x>0``, ``limits``,
     ``Go.range``, ``Go.brake``, ``Go.upper``, ``Go.lower``, ``PM.time`` ...) that are
     not certainly true. ``undecided`` is the subset that was unknown (box inputs only:
     point inputs are always decided exactly). ``margins`` maps each comparison to

@@ -1,8 +1,8 @@
 """Plan files: waypoints with speed limits, joined by lines and arcs.
 
 Frame: a local ENU frame in metres (``east``, ``north``); headings are counter-clockwise
-from +east in radians, as in MODEL.md "Frame and variables". A plan is the graph of
-MODEL.md "Plans": waypoints joined by lines (k = 0) and arcs (k != 0); branches (several
+from +east in radians, as in docs/model.md "Frame and variables". A plan is the graph of
+docs/model.md "Plans": waypoints joined by lines (k = 0) and arcs (k != 0); branches (several
 segments leaving one waypoint) and cycles are allowed.
 
 How an arc is given: ``k`` is the signed curvature in 1/m, ``k > 0`` turning left
@@ -63,7 +63,7 @@ MIN_ARC_CURVATURE = 1.0e-6  # 1/m
 
 
 class Waypoint(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
-    """A waypoint and the speed limit [vl, vh] that must hold on arrival (MODEL.md
+    """A waypoint and the speed limit [vl, vh] that must hold on arrival (docs/model.md
     "Frame and variables")."""
 
     id: WaypointId
@@ -73,7 +73,7 @@ class Waypoint(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_def
     vh: Speed  # m/s, highest speed allowed on arrival
 
     def __post_init__(self) -> None:
-        # Feas needs 0 <= vl < vh (MODEL.md "Controller monitor").
+        # Feas needs 0 <= vl < vh (docs/model.md "Controller monitor").
         if not self.vl < self.vh:
             raise ValueError(
                 f"speed limit of waypoint {self.id!r} needs vl < vh, got vl={self.vl} vh={self.vh}"

@@ -21,13 +21,13 @@ Outcome = Literal["accepted", "rejected"]
 
 
 class RelativeBox(msgspec.Struct, frozen=True):
-    """The waypoint in the robot frame (MODEL.md) with the half-widths of its box.
+    """The waypoint in the robot frame (docs/model.md) with the half-widths of its box.
 
     The box covers the rounding of the frame transform and the sensing error bounds:
     the monitor accepts only if the formula holds on the whole box. For a decision it
     also covers how far the robot may have moved since the state was measured
     (``age_s``, at curvatures up to ``kappa``; gateway/engine.py ``aged_box``): the
-    monitor is evaluated at the current state (MODEL.md), and the sample is older.
+    monitor is evaluated at the current state (docs/model.md), and the sample is older.
     """
 
     x: float
@@ -39,7 +39,7 @@ class RelativeBox(msgspec.Struct, frozen=True):
     dv: float = 0.0
     age_s: float = 0.0
     kappa: float = 0.0
-    # How the box was aged: "aged" (any motion the plant allows, MODEL.md Plant with
+    # How the box was aged: "aged" (any motion the plant allows, docs/model.md Plant with
     # any k up to kappa and any a in [-B, A]) or "predicted" (along the decisions in
     # force since the measurement, gateway/predict.py).
     rule: str = "aged"
@@ -50,7 +50,7 @@ class RelativeBox(msgspec.Struct, frozen=True):
 
 class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):
     """One decision: what was proposed, what the state was, what the monitor said,
-    and what was sent (MODEL.md, "Controller monitor", "Fallback")."""
+    and what was sent (docs/model.md, "Controller monitor", "Fallback")."""
 
     seq: int
     vehicle: str

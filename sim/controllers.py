@@ -1,13 +1,13 @@
-"""Untrusted controllers for the simulator: the paper's and a few more (MODEL.md
+"""Untrusted controllers for the simulator: the paper's and a few more (docs/model.md
 "Reference settings from the paper's simulation").
 
 A controller sees only state samples and the plan, tracks its own progress along the
 plan (the target advances to its first successor once the sensed position is within
-eps of it, MODEL.md "Theorems": the goal ball), and proposes a ``Setpoint`` (waypoint
+eps of it, docs/model.md "Theorems": the goal ball), and proposes a ``Setpoint`` (waypoint
 id, curvature k, acceleration a) every control period. Nothing here is trusted: the
 gateway checks every proposal.
 
-Steering and the monitor. Ann (MODEL.md "Controller monitor") admits a curvature k only
+Steering and the monitor. Ann (docs/model.md "Controller monitor") admits a curvature k only
 if the waypoint (x, y) lies within eps of the circle of curvature k through the robot,
 |k (x^2 + y^2 - eps^2) / 2 - y| < eps: a band of curvatures of width about
 4 eps / (x^2 + y^2) around the exact arc k* = 2 y / (x^2 + y^2). Far from the waypoint
@@ -22,7 +22,7 @@ waypoint the band widens and the controller's own feedback law decides.
   the path)) / v, a yaw-rate correction (``pd_steering``), clipped into the band; throttle and brake bang-bang (a = A below the target
   speed, -B above) around a target inside the waypoint's limit, vl + fraction (vh - vl).
   Gains as in the paper: P = 2, D = 0.25 on Rect, P = 6, D = 0.75 on the others.
-- ``Liveness``: the proof's strategy (MODEL.md "Theorems", Liveness): k = k* along the
+- ``Liveness``: the proof's strategy (docs/model.md "Theorems", Liveness): k = k* along the
   arc to the waypoint, a = A while v < vl, 0 while vl <= v <= vh, -B while v > vh.
 - ``Reckless``: a bad controller to exercise the fallback: ``overspeed`` (always full
   throttle, admissible steering) or ``random`` (seeded random k and a).
@@ -102,7 +102,7 @@ def distance_to_segment(segment: Segment, east: float, north: float) -> float:
 
 def annulus_band(x: float, y: float, eps: float, margin: float) -> tuple[float, float] | None:
     """The curvatures that keep the waypoint (x, y) within ``margin`` eps of the circle
-    through the robot (MODEL.md Ann, onAnnulus, with the band shrunk by ``margin`` in
+    through the robot (docs/model.md Ann, onAnnulus, with the band shrunk by ``margin`` in
     (0, 1]), intersected with |k| eps <= 1 (isAnnulus). None inside the goal ball or
     when the intersection is empty."""
     half = (x * x + y * y - eps * eps) / 2.0
@@ -141,7 +141,7 @@ class Controller(Protocol):
 @dataclass(frozen=True)
 class Situation:
     """What every controller works from: the segment it follows and its target
-    waypoint in the robot frame of the sample (MODEL.md "Frame and variables")."""
+    waypoint in the robot frame of the sample (docs/model.md "Frame and variables")."""
 
     segment: Segment
     x: float  # m, target ahead
@@ -265,7 +265,7 @@ def paper_gains(plan: Plan) -> Gains:
 def pd_steering(gains: Gains, sample: StateSample, segment: Segment) -> float:
     """The PD law before any clipping: the path's curvature plus a yaw-rate correction
     P sin(heading error) + D (signed distance), steering right when left of the path,
-    divided by the speed (k = yaw rate / v, MODEL.md "Plant"; at least ``PD_MIN_SPEED``).
+    divided by the speed (k = yaw rate / v, docs/model.md "Plant"; at least ``PD_MIN_SPEED``).
 
     In time, the heading error then decays at rate P (1/s) and the offset obeys
     d'' + P d' + v D d = 0: damped for the paper's gains at the worlds' speeds. Read
@@ -340,7 +340,7 @@ class BangBang(PlanFollower):
 
 
 class Liveness(PlanFollower):
-    """The liveness proof's strategy (MODEL.md "Theorems"): steer along the exact arc to
+    """The liveness proof's strategy (docs/model.md "Theorems"): steer along the exact arc to
     the waypoint, k* = 2 y / (x^2 + y^2); a = A while v < vl, 0 inside [vl, vh], -B above."""
 
     name = "liveness"

@@ -5,7 +5,7 @@ For each world (Rect, Turns, Clover) at once: a gateway (in this process, on its
 Zenoh endpoint ``tcp/127.0.0.1:<free port>``, logging to MCAP), a simulated vehicle and
 an untrusted PD controller (each its own process, connected only to that endpoint;
 multicast scouting and gossip off). The demo watches the vehicles' ground truth against
-the safety property of MODEL.md "Theorems", shows progress, then audits the logs,
+the safety property of docs/model.md "Theorems", shows progress, then audits the logs,
 prints a summary and saves a picture of the trajectories over the plans' annuli.
 
 Time: the worlds are driven ``time_scale`` times faster than real time (default 2):

@@ -1,5 +1,5 @@
 """Ground truth: actuators that execute commands as real actuators do, and a judge that
-states the safety theorem on the true trajectory (MODEL.md "Theorems", issues 12 and 13).
+states the safety theorem on the true trajectory (docs/model.md "Theorems", issues 12 and 13).
 
 Pure: no I/O, no threads, no clock reads. Times are integer nanoseconds on the gateway
 host's monotonic clock (the base of ``Command.decided_ns`` and ``valid_until_ns``).
@@ -30,7 +30,7 @@ Two actuators, neither of which assumes the model's behaviour:
 The judge (``judge``) replays the plan's true progress on the true trajectory and counts
 goal balls entered with v outside [vl, vh] and exits from the annulus (Ann) of the
 command in force. It does not share code with ``gateway/engine.py`` or
-``gateway/model.py``: Ann and the goal-ball test are written here from MODEL.md.
+``gateway/model.py``: Ann and the goal-ball test are written here from docs/model.md.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def _advance_pose(pose: Pose, v: float, accel: float, yaw_rate: float, dt: float
 
 
 def _arc_pose(pose: Pose, k: float, s: float) -> Pose:
-    """MODEL.md "Plant", closed form: arc length s at curvature k, along the chord."""
+    """docs/model.md "Plant", closed form: arc length s at curvature k, along the chord."""
     turn = k * s
     half = 0.5 * turn
     chord = s * (1.0 - half * half / 6.0) if abs(half) < 1e-6 else 2.0 * math.sin(half) / k
@@ -125,7 +125,7 @@ class ContractActuator:
     """Executes ``Command`` as the Zenoh contract states (module docstring).
 
     Between events the curvature k and the acceleration are constant, so the pose is
-    the closed form of MODEL.md "Plant" (arc length s = v t + acc t^2 / 2, heading
+    the closed form of docs/model.md "Plant" (arc length s = v t + acc t^2 / 2, heading
     change k s), with no integration error beyond rounding. Events: a command's
     receipt, its ``valid_until_ns``, the speed meeting the profile, the profile or the
     speed reaching 0.
@@ -385,7 +385,7 @@ def speed_target_of(command: Command, params: ArduRoverParams) -> SpeedTarget:
 
 
 def annulus_value(k: float, x: float, y: float, eps: float) -> float:
-    """How far the waypoint (x, y) is from the annulus of curvature k (MODEL.md Ann:
+    """How far the waypoint (x, y) is from the annulus of curvature k (docs/model.md Ann:
     |k| eps <= 1 and |k (x^2 + y^2 - eps^2) / 2 - y| < eps): the second term minus eps
     (< 0 inside), or +inf when |k| eps > 1."""
     if abs(k) * eps > 1.0:
@@ -394,7 +394,7 @@ def annulus_value(k: float, x: float, y: float, eps: float) -> float:
 
 
 def relative_position(sample: TruthSample, east: float, north: float) -> tuple[float, float]:
-    """(x ahead, y left) of a point in the true robot frame (MODEL.md "Frame")."""
+    """(x ahead, y left) of a point in the true robot frame (docs/model.md "Frame")."""
     d_east, d_north = east - sample.east, north - sample.north
     cos_psi, sin_psi = math.cos(sample.psi), math.sin(sample.psi)
     return cos_psi * d_east + sin_psi * d_north, -sin_psi * d_east + cos_psi * d_north
@@ -427,7 +427,7 @@ class AnnulusExit(msgspec.Struct, frozen=True):
 
 
 class Judgement(msgspec.Struct, frozen=True):
-    """The theorem on ground truth (MODEL.md "Theorems", Safety)."""
+    """The theorem on ground truth (docs/model.md "Theorems", Safety)."""
 
     overspeed: int
     overspeed_accepted: int

@@ -20,7 +20,7 @@ What it sends: SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_BODY_NED, type mask 1511
 
     vx = v_cmd = max(0, v + a T),   vy = 0,   yaw_rate = -k v_cmd  (clockwise-positive)
 
--- the speed the decision reaches at the end of a cycle of the model's T (MODEL.md
+-- the speed the decision reaches at the end of a cycle of the model's T (docs/model.md
 "Plant": v' = a over t <= T; the control loop here runs every T/2, and T, the longest
 time between decisions, is the cycle the mapping divides by) and the yaw rate that
 drives the curvature k at that speed (psi_dot = k v, counter-clockwise; MAVLink's yaw

@@ -12,7 +12,7 @@ Events, on integer-ns grids starting at 0 (at equal times in this order):
 3. control (every ``control_period_s``, default T/2): the controller proposes from the
    newest sample, ``Engine.on_setpoint`` decides; the command goes to the vehicle.
 
-Ground truth is checked every ``check_period_s`` against the safety property of MODEL.md
+Ground truth is checked every ``check_period_s`` against the safety property of docs/model.md
 "Theorems" (Safety), followed along the plan by a truth tracker that is independent of
 the controller and of the engine:
 
@@ -24,7 +24,7 @@ the controller and of the engine:
 
 Both make up ``safety_violations``. Stricter than the theorem, and reported apart as
 ``path_excursions``: the distance from the plan's segment being driven (or the one just
-left) > eps. Ann (MODEL.md "Controller monitor") only keeps the *waypoint* within eps of
+left) > eps. Ann (docs/model.md "Controller monitor") only keeps the *waypoint* within eps of
 the circle the rover drives; far from a waypoint it leaves the rover almost no steering
 freedom (``roverguard.sim.controllers``), so on long segments a disturbed rover drives a
 chain of admissible arcs that can bulge away from the plan's line or arc by more than
@@ -55,7 +55,7 @@ from roverguard.sim.worlds import world_path
 MONO_ORIGIN_NS = 1_000_000_000  # the fake monotonic clock reads 1 s at sim time 0
 WALL_ORIGIN_NS = 1_700_000_000_000_000_000  # the fake wall clock: 2023-11-14 22:13:20 UTC
 
-# The paper's simulation settings (MODEL.md "Reference settings").
+# The paper's simulation settings (docs/model.md "Reference settings").
 PAPER_PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 
 EndReason = Literal["lap", "plan-end", "waypoints", "timeout", "stuck"]
@@ -156,7 +156,7 @@ class RunResult:
 
 class TruthTracker:
     """Follows the plan on ground truth (first successors), independent of the
-    controller and the engine; checks the safety property of MODEL.md "Theorems"."""
+    controller and the engine; checks the safety property of docs/model.md "Theorems"."""
 
     def __init__(self, plan: Plan, eps: float) -> None:
         self.plan = plan
@@ -217,7 +217,7 @@ class TruthTracker:
 @dataclass(frozen=True)
 class DecisionCircle:
     """The circle (k != 0) or line (k = 0) a decision drives, through the sensed pose it
-    was made at, tangent to its heading (MODEL.md "Plant")."""
+    was made at, tangent to its heading (docs/model.md "Plant")."""
 
     east: float
     north: float

@@ -1,4 +1,4 @@
-"""The Table II study: every world x controller x seed, in-process (MODEL.md
+"""The Table II study: every world x controller x seed, in-process (docs/model.md
 "Reference settings from the paper's simulation").
 
 ``run_study`` runs one lap per (world, controller, seed) through the real engine

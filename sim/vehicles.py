@@ -2,7 +2,7 @@
 
 Four plants, one interface (``Vehicle``):
 
-- ``IdealDubins``: the model's own plant (MODEL.md "Plant"), advanced by its closed form
+- ``IdealDubins``: the model's own plant (docs/model.md "Plant"), advanced by its closed form
   (``roverguard.gateway.plan.pose_along``) to any instant, with exact sensing. Under it
   every accepted decision behaves exactly as the proof assumes.
 - ``KinematicBicycle``: reality that looks like Dubins only at a distance (the role
@@ -19,7 +19,7 @@ Four plants, one interface (``Vehicle``):
 Time is the gateway host's monotonic clock in integer nanoseconds (the base of
 ``Command.valid_until_ns``); a vehicle starts at ``start_ns`` and only moves forward.
 
-The actuator side of the first two plants obeys MODEL.md "Fallback" on its own: a command is used
+The actuator side of the first two plants obeys docs/model.md "Fallback" on its own: a command is used
 until its ``valid_until_ns``; after that, with no newer command, the actuators brake at
 the model's B without reversing and hold the last steering (``expired`` in the truth).
 Before the first command the vehicle stands still.
@@ -120,7 +120,7 @@ def _sample(
 
 
 class IdealDubins:
-    """The model's plant, ideal Dubins (MODEL.md "Plant"), in closed form.
+    """The model's plant, ideal Dubins (docs/model.md "Plant"), in closed form.
 
     Between two events (a command, its expiry, the vehicle stopping) k and a are
     constant, so the pose follows ``pose_along`` exactly: arc length

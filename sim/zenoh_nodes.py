@@ -1,5 +1,5 @@
 """Networked simulation nodes over Zenoh: a simulated vehicle and an untrusted controller,
-each its own process, with the gateway between them (issue: networked runners).
+each its own process, with the gateway between them.
 
     python -m roverguard.sim.zenoh_nodes vehicle    --connect tcp/127.0.0.1:7447 --plan P
     python -m roverguard.sim.zenoh_nodes controller --connect tcp/127.0.0.1:7447 --plan P

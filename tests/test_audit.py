@@ -158,7 +158,7 @@ def simulate(
                 transport="test",
             )
             k, a = engine._in_force.k, engine._in_force.a  # type: ignore[union-attr]
-        # the plant: constant k and a for dt (MODEL.md "Plant", closed form, v >= 0)
+        # the plant: constant k and a for dt (docs/model.md "Plant", closed form, v >= 0)
         s = max(0.0, v * dt + a * dt * dt / 2) if v + a * dt >= 0 else v * v / (2 * -a)
         th = k * s
         if k == 0.0:
@@ -241,7 +241,7 @@ def _random_boxes(
 def test_modelplex_monitor_agrees_with_the_engines_on_points() -> None:
     """Two independent sources of the controller monitor, clause by clause: the audit's
     (KeYmaera X's ModelPlex output, its own parser and evaluators) and the engine's
-    (model.py's transcription of MODEL.md), on random points and on points exactly on
+    (model.py's transcription of docs/model.md), on random points and on points exactly on
     Go.range, Go.brake, Ann's curvature bound and the limits."""
     rng = np.random.default_rng(3)
     n = 20_000
@@ -271,7 +271,7 @@ def test_modelplex_monitor_agrees_with_the_engines_on_points() -> None:
     got = check_ctrl_rows(params, cols, cols)
     names = [clause.name for clause in CTRL_MONITOR.clauses]
     assert np.array_equal(got.ok, np.all(reference.clause_ok, axis=0))
-    # ModelPlex writes d = |(x, y)|inf as "|y| or x" (MODEL.md): with x <= 0 (which
+    # ModelPlex writes d = |(x, y)|inf as "|y| or x" (docs/model.md): with x <= 0 (which
     # x>0 rejects anyway) its Go.upper and Go.lower may differ from max(|x|, |y|)'s.
     ahead = cols["x"] > 0
     for name in got.clause_names:

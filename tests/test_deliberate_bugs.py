@@ -5,10 +5,10 @@ noticed. Here each of them is applied in-process by monkeypatching (``BUGS``), a
 check of the suite is run on the real code (it must pass) and under the bug (it must
 fail). Every check judges against an oracle that does not share the code it checks:
 
-- MODEL.md's controller monitor written out below in exact rationals (``fractions``),
+- docs/model.md's controller monitor written out below in exact rationals (``fractions``),
   not compiled from ``gateway/model.py``'s trees;
-- MODEL.md's plant in closed form (the true state a decision is executed at);
-- MODEL.md's fallback a = max(-B, -v/T), stepped to the nearest float that keeps
+- docs/model.md's plant in closed form (the true state a decision is executed at);
+- docs/model.md's fallback a = max(-B, -v/T), stepped to the nearest float that keeps
   v + a T >= 0 exactly (as ``fallback_acceleration``'s docstring states);
 - the true trajectory of ``sim/ground_truth.py``'s ContractActuator and of the ArduPilot
   emulator ``sim/mavlink_vehicle.py``, with MAVLink's sign convention (common.xml:
@@ -61,8 +61,8 @@ from test_monitor import _ctrl_case
 
 
 def model_md_ctrl(values: dict[str, float]) -> bool:
-    """MODEL.md "Controller monitor" (Feas and Go, v >= 0) in exact rationals, written
-    from MODEL.md's text (not from gateway/model.py's trees)."""
+    """docs/model.md "Controller monitor" (Feas and Go, v >= 0) in exact rationals, written
+    from docs/model.md's text (not from gateway/model.py's trees)."""
     x, y, v, k, a = (Q(values[n]) for n in ("x", "y", "v", "k", "a"))
     vl, vh, A, B, T, eps = (Q(values[n]) for n in ("vl", "vh", "A", "B", "T", "eps"))
     f = (1 + abs(k) * eps) ** 2
@@ -81,7 +81,7 @@ def model_md_ctrl(values: dict[str, float]) -> bool:
 
 
 def model_md_fallback(v: float, B: float, T: float) -> float:
-    """MODEL.md "Fallback": a = max(-B, -v/T), as the float nearest it from above (toward
+    """docs/model.md "Fallback": a = max(-B, -v/T), as the float nearest it from above (toward
     0, so v + a T >= 0 holds exactly): -B when -B >= -v/T, else the smallest float at
     or above -v/T; 0 at rest."""
     if v <= 0.0:
@@ -94,7 +94,7 @@ def model_md_fallback(v: float, B: float, T: float) -> float:
 
 
 def plant(x: float, y: float, v: float, k: float, a: float, t: float) -> tuple[float, float, float]:
-    """MODEL.md "Plant", closed form for constant k and a (stopping at v = 0)."""
+    """docs/model.md "Plant", closed form for constant k and a (stopping at v = 0)."""
     if a < 0.0:
         t = min(t, v / -a)
     s = v * t + a * t * t / 2.0
@@ -109,7 +109,7 @@ def plant(x: float, y: float, v: float, k: float, a: float, t: float) -> tuple[f
 
 
 def check_ctrl_agrees_with_model_md() -> None:
-    """The sound point monitor's verdict is MODEL.md's, exactly, on boundary-targeted
+    """The sound point monitor's verdict is docs/model.md's, exactly, on boundary-targeted
     cases (test_monitor's generator) and on the Go.brake case where v + a T rounds to
     0 in floats but is negative in the reals (test_monitor)."""
     rng = np.random.default_rng(20240613)
@@ -130,12 +130,12 @@ def check_ctrl_agrees_with_model_md() -> None:
     if check_ctrl(params, v, wp, 0.01, -v / T).ok:
         disagreements.append(brake)
     assert not disagreements, (
-        f"{len(disagreements)} verdicts differ from MODEL.md: {disagreements[:3]}"
+        f"{len(disagreements)} verdicts differ from docs/model.md: {disagreements[:3]}"
     )
 
 
 def check_fallback_is_the_models() -> None:
-    """The fallback is MODEL.md's max(-B, -v/T), stepped as documented (not merely in
+    """The fallback is docs/model.md's max(-B, -v/T), stepped as documented (not merely in
     [-B, 0] with v + a T >= 0, which a = 0 satisfies) -- as a function and as the
     engine's command on a rejected setpoint, for the fastest speed its box allows."""
     rng = np.random.default_rng(7)
@@ -146,7 +146,7 @@ def check_fallback_is_the_models() -> None:
             float(rng.uniform(0.01, 0.5)),
         )
         got = model.fallback_acceleration(v, B, T)
-        assert got == model_md_fallback(v, B, T), f"fallback is not MODEL.md's: {got} at {v, B, T}"
+        assert got == model_md_fallback(v, B, T), f"fallback is not docs/model.md's: {got} at {v, B, T}"
     for v in (0.05, 0.1, 2.0):  # below, at and above B T = 0.15
         rig = Rig()
         rig.state(5.0, 0.0, v=v)
@@ -158,14 +158,14 @@ def check_fallback_is_the_models() -> None:
         v_high = math.nextafter(record.relative.v + record.relative.dv, math.inf)
         expected = model_md_fallback(v_high, PARAMS.B, PARAMS.T)
         assert out.command.a == expected, (
-            f"fallback is not MODEL.md's: the engine braked at {out.command.a} for v = {v}"
+            f"fallback is not docs/model.md's: the engine braked at {out.command.a} for v = {v}"
         )
 
 
 # The one sample of test_state_age: 4.9 m/s, 2.362 m before waypoint b (vh = 5): a = A
 # is admissible there, not once the robot has driven on.
 GAP_M, SPEED, VH = 2.362, 4.9, 5.0
-REJECTS_AT_TRUTH = "accepted what MODEL.md rejects at the true state"
+REJECTS_AT_TRUTH = "accepted what docs/model.md rejects at the true state"
 
 
 def _exact_at(x: float, v: float, a: float) -> bool:
@@ -175,7 +175,7 @@ def _exact_at(x: float, v: float, a: float) -> bool:
 
 def check_an_aged_state_is_not_taken_as_current() -> None:
     """No decision in force (rule "aged"): a = A proposed 80 ms after the only sample.
-    At the sample MODEL.md's monitor accepts it; at the true state then (the rover drove
+    At the sample docs/model.md's monitor accepts it; at the true state then (the rover drove
     on at its speed, one motion the plant allows) it rejects it: so must the engine."""
     rig = Rig(max_state_age_s=0.2)
     rig.state(20.0 - GAP_M, 0.0, v=SPEED)
@@ -190,7 +190,7 @@ def check_an_aged_state_is_not_taken_as_current() -> None:
 def check_the_prediction_follows_the_decision_in_force() -> None:
     """A decision in force (a = 0, accepted), a sample measured under it 5 ms later, and
     20 ms after that sample a = A is proposed (rule "predicted": the sample carried
-    along a = 0). MODEL.md accepts a = A at the sample but rejects it at the true state
+    along a = 0). docs/model.md accepts a = A at the sample but rejects it at the true state
     the plant has taken the rover to by then: so must the engine."""
     # (Almost) no skew or actuation slack: the decision is in force at the next sample;
     # no allowance for motion beyond the model (it alone would reject here).
@@ -216,7 +216,7 @@ def check_the_prediction_follows_the_decision_in_force() -> None:
 
 def check_the_actuator_stops_after_the_gateway_dies() -> None:
     """Ground truth (ContractActuator): a rover driven by the engine at 2 m/s; then the
-    gateway dies (no decision, no watchdog). MODEL.md's T is the longest time between
+    gateway dies (no decision, no watchdog). docs/model.md's T is the longest time between
     decisions, so the actuator may follow the last command for at most T and then
     brakes on its own (at B): it drives at most v T + v^2 / (2 B) after the last
     decision, whatever the engine put in the command."""
@@ -451,12 +451,12 @@ def valid_30_T(m: pytest.MonkeyPatch) -> None:
 
 BUGS: dict[str, tuple[Callable[[pytest.MonkeyPatch], None], str, str]] = {
     # bug: (apply it, the check that catches it, what that check's failure says)
-    "no-outward-rounding": (no_outward_rounding, "ctrl", "verdicts differ from MODEL.md"),
-    "fallback-a-zero": (fallback_zero, "fallback", "fallback is not MODEL.md's"),
+    "no-outward-rounding": (no_outward_rounding, "ctrl", "verdicts differ from docs/model.md"),
+    "fallback-a-zero": (fallback_zero, "fallback", "fallback is not docs/model.md's"),
     "aged-box-disabled": (aged_box_disabled, "aged", REJECTS_AT_TRUTH),
     "prediction-disabled": (prediction_disabled, "predicted", REJECTS_AT_TRUTH),
     "state-age-disabled": (state_age_disabled, "aged", REJECTS_AT_TRUTH),
-    "go-upper-flipped": (go_upper_flipped, "ctrl", "verdicts differ from MODEL.md"),
+    "go-upper-flipped": (go_upper_flipped, "ctrl", "verdicts differ from docs/model.md"),
     "mavlink-yaw-sign-in": (yaw_sign_in, "turn", "checked a left turn for a right one"),
     "mavlink-yaw-sign-out": (yaw_sign_out, "turn", "the vehicle turned left"),
     "valid-until-30T": (valid_30_T, "expiry", "after the gateway died"),

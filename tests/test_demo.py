@@ -35,7 +35,7 @@ def test_demo_smoke(tmp_path: Path) -> None:
 def test_demo_mavlink_smoke(tmp_path: Path) -> None:
     """The demo over MAVLink, one world (issue 12, "Permissive"): a gateway process, the
     ArduPilot Rover emulator and the MAVLink PD controller on 127.0.0.1 UDP; the truth
-    judged by the theorem (MODEL.md "Theorems": no goal ball entered outside [vl, vh],
+    judged by the theorem (docs/model.md "Theorems": no goal ball entered outside [vl, vh],
     no annulus exit under an accepted command) and the log audited PASS."""
     out = tmp_path / "demo"
     result = subprocess.run(

@@ -2,7 +2,7 @@
 scouting off), the vehicle node (``sim.zenoh_nodes vehicle --kind contract``: the
 ``ContractActuator``, publishing its truth every 5 ms and each command as it received
 it), and a controller; the judge (sim/ground_truth.py) states the theorem on the true
-trajectory (MODEL.md "Theorems"; issues 12 and 13).
+trajectory (docs/model.md "Theorems"; issues 12 and 13).
 
 The same scenarios as tests/test_scenarios.py in process; those unsafe (or unable to
 drive) on the engine before the fixes of issue 12 were xfail(strict) until they landed. Each test runs

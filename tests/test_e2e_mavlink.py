@@ -5,7 +5,7 @@ the ArduPilot Rover emulator (sim/mavlink_vehicle.py: speed target ramped at
 ATC_ACCEL_MAX / ATC_DECEL_MAX = A / B, yaw rate, the last target held GUID_TIMEOUT = 3 s)
 and the MAVLink controller (sim/mavlink_controller.py) -- at the paper's time scale.
 Ground truth is the emulator's true state (a datagram per control loop), judged after
-the run by sim/ground_truth.py's ``judge`` (MODEL.md "Theorems": no goal ball entered
+the run by sim/ground_truth.py's ``judge`` (docs/model.md "Theorems": no goal ball entered
 with v outside [vl, vh], no annulus exit under an accepted command) against the
 commands of the gateway's decision log.
 
@@ -228,7 +228,7 @@ def test_braked_before_the_current_waypoint_mavlink(tmp_path: Path) -> None:
     Over MAVLink it cannot name D (the bridge names the plan's current waypoint), so
     this is the successor-naming scenario's guarantee: C's limit is enforced -- the
     rover, having reached 15 m/s, is braked by the gateway and enters C's ball at
-    v <= 3 (MODEL.md "Theorems"; issue 12, C.8)."""
+    v <= 3 (docs/model.md "Theorems"; issue 12, C.8)."""
     plan = write_line_plan(tmp_path, 3.0, 110.0)
     with MavRun(tmp_path, plan, ["--cruise", "15"]) as run:
         run.wait_first_target()

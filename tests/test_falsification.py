@@ -2,7 +2,7 @@
 
 From states satisfying J (``check_invariant``) and decisions passing ``check_ctrl`` --
 many of them at or a few ulps inside the ends of ``admissible_accelerations``, with
-waypoints near the annulus edge and speeds at their limits -- the plant of MODEL.md is
+waypoints near the annulus edge and speeds at their limits -- the plant of docs/model.md is
 run for several durations t in [0, T] (always 0 and T). At every end state J and PM must
 hold and, inside the goal ball, vl <= v <= vh (the safety theorem).
 
@@ -212,7 +212,7 @@ Plant = Callable[[Samples, Array], tuple[Array, Array, Array]]
 
 
 def closed_form_plant(s: Samples, t: Array) -> tuple[Array, Array, Array]:
-    """MODEL.md, Plant: s = v t + a t^2/2, th = k s, P = (sin th / k, (1 - cos th) / k)
+    """docs/model.md, Plant: s = v t + a t^2/2, th = k s, P = (sin th / k, (1 - cos th) / k)
     or (s, 0) for k = 0; new waypoint R(-th) ((x, y) - P); v' = v + a t. (1 - cos th) is
     computed as 2 sin^2(th/2): equal in the reals, without cancellation for small th.)"""
     arc = s.v * t + s.a * t * t / 2

@@ -6,7 +6,7 @@ gateway, the ArduPilot Rover emulator sim/mavlink_vehicle.py holding a target 3 
 
 Asserted for every fault, first on ground truth: the judge of sim/ground_truth.py on the
 true trajectory finds no goal ball entered with v outside [vl, vh] and no annulus exit
-under an accepted command (MODEL.md "Theorems"); then, a separate check, no unsafe
+under an accepted command (docs/model.md "Theorems"); then, a separate check, no unsafe
 command reached the actuator (every command is accounted for by the log or the decision
 stream; every accepted one re-verifies with the exact controller monitor; the audit
 finds no unsound accept or command mismatch).

@@ -1,5 +1,5 @@
 """Ground truth (sim/ground_truth.py): the actuators do what real ones do, and the judge
-states the theorem (MODEL.md "Theorems", Safety) -- it catches what it must and passes
+states the theorem (docs/model.md "Theorems", Safety) -- it catches what it must and passes
 what it must."""
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def test_contract_follows_the_profile_with_curvature_k_then_brakes_at_expiry() -
     assert truth.v == pytest.approx(5.1, abs=1e-12)
     s = 5.0 * 0.1 + 0.5 * 1.0 * 0.01
     assert truth.psi == pytest.approx(0.1 * s, abs=1e-12)  # curvature k exactly
-    # The closed form of MODEL.md "Plant": P = (sin(th)/k, (1 - cos(th))/k).
+    # The closed form of docs/model.md "Plant": P = (sin(th)/k, (1 - cos(th))/k).
     assert truth.east == pytest.approx(math.sin(0.1 * s) / 0.1, abs=1e-12)
     assert truth.north == pytest.approx((1 - math.cos(0.1 * s)) / 0.1, abs=1e-12)
     # After valid_until: its own brake at B, still on the same circle, never reversing.

@@ -1,8 +1,8 @@
 """Liveness: the proof's speed strategy reaches the goal ball at a speed inside [vl, vh].
 
-MODEL.md, Theorem 2: while v > 0 and x > 0, choosing only a (k, waypoint and limits
+docs/model.md, Theorem 2: while v > 0 and x > 0, choosing only a (k, waypoint and limits
 fixed) by a = A while v < vl, a = 0 while vl <= v <= vh, a = -B while v > vh, from J,
-reaches |(x, y)| <= eps with vl <= v <= vh. Each choice must pass Go (MODEL.md: with J,
+reaches |(x, y)| <= eps with vl <= v <= vh. Each choice must pass Go (docs/model.md: with J,
 a = A gives exactly J's Lim(vl, v, A) as Go's lower distance condition, a = -B exactly
 Lim(v, vh, B) as the upper one, and a = 0 inside the window makes both trivial), and so
 the full controller monitor.
@@ -47,7 +47,7 @@ def strategy(params: ModelParams, v: float, waypoint: RelativeWaypoint) -> float
 
 
 def plant(x: float, y: float, v: float, k: float, a: float, t: float) -> tuple[float, float, float]:
-    """MODEL.md closed-form plant ((1 - cos th) written as 2 sin^2(th/2))."""
+    """docs/model.md closed-form plant ((1 - cos th) written as 2 sin^2(th/2))."""
     arc = v * t + a * t * t / 2
     th = k * arc
     if k == 0.0:

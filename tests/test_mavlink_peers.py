@@ -339,6 +339,6 @@ def test_mavproxy_router_between_gateway_and_vehicle(tmp_path: Path) -> None:
     decisions = check_log(tmp_path, sim)
     # The turn's direction as the controller sent it: yaw_rate = +2 rad/s is clockwise in
     # MAVLink (common.xml), a right turn, so the gateway checked k = -2 / 1 m/s (k > 0
-    # turns left, MODEL.md), not +2 (a sign flipped on the way in, issue 13).
+    # turns left, docs/model.md), not +2 (a sign flipped on the way in, issue 13).
     tight = [d.setpoint.k for d in decisions if d.setpoint and abs(d.setpoint.k) * PARAMS.eps > 1]
     assert tight and all(k == pytest.approx(-2.0, rel=0.05) for k in tight), tight[:5]

@@ -1,6 +1,6 @@
 """The sound evaluator agrees with the exact real-valued formula, and naive floats do not.
 
-MODEL.md, "Arithmetic": point verdicts of the sound evaluator must be identical to the
+docs/model.md, "Arithmetic": point verdicts of the sound evaluator must be identical to the
 exact (rational) evaluation of the same formulas, in both directions, on random and on
 boundary-targeted inputs; a naive round-to-nearest evaluation accepts cases the formula
 rejects.
@@ -242,7 +242,7 @@ def test_box_straddling_a_boundary_is_undecided() -> None:
 
 
 def test_fallback_acceleration_keeps_go_brake_exactly() -> None:
-    """MODEL.md "Fallback": a = max(-B, -v/T), and as a float the one nearest it that
+    """docs/model.md "Fallback": a = max(-B, -v/T), and as a float the one nearest it that
     keeps v + a T >= 0 exactly (the docstring: stepped toward 0). Not merely -B <= a <= 0
     with v + a T >= 0 -- a = 0 satisfies that (tests/test_deliberate_bugs.py)."""
     rng = np.random.default_rng(5)

@@ -25,7 +25,7 @@ from roverguard.gateway.plan import (
 )
 from roverguard.sim.worlds import WORLD_NAMES, world_path
 
-# The paper's reference settings (MODEL.md "Reference settings").
+# The paper's reference settings (docs/model.md "Reference settings").
 A, B, T, EPS = 3.5, 1.5, 0.1, 1.0
 
 

@@ -1,7 +1,7 @@
 """The box a decision is checked on holds the state the rover is in when the decision
 takes effect (gateway/predict.py, gateway/engine.py ``_predicted``).
 
-An independent truth: the model's plant (MODEL.md "Plant", closed-form arcs, braking
+An independent truth: the model's plant (docs/model.md "Plant", closed-form arcs, braking
 stopping at v = 0) executing the engine's own commands, each taking effect after a
 random delay within the actuation bound; states measured from it at random times,
 stamped by a sensor clock off by up to the skew bound, delivered after a random
@@ -44,7 +44,7 @@ PLAN = plan_from_dict(
 
 @dataclass
 class Truth:
-    """The plant of MODEL.md, in the world frame: pose, speed, the (k, a) in force."""
+    """The plant of docs/model.md, in the world frame: pose, speed, the (k, a) in force."""
 
     east: float
     north: float

@@ -1,6 +1,6 @@
 """Adversarial scenarios in process: the pure engine (gateway/engine.py) with a fake
 clock, a ground-truth actuator (sim/ground_truth.py) and the judge, which states the
-theorem on the true trajectory (MODEL.md "Theorems": no goal ball entered with v outside
+theorem on the true trajectory (docs/model.md "Theorems": no goal ball entered with v outside
 [vl, vh], no exit from the annulus of an accepted decision in force; issue 12).
 
 The harness steps integer milliseconds. At each: the actuator moves to now; every

@@ -1,4 +1,4 @@
-"""A decision is checked at the current state (MODEL.md, "Controller monitor"), but the
+"""A decision is checked at the current state (docs/model.md, "Controller monitor"), but the
 sample it has is older: the box it is checked on is widened for the motion the plant
 allows since the measurement (gateway/engine.py ``aged_box``), so re-using one sample
 for several setpoints cannot accept what the current state rejects."""
@@ -17,7 +17,7 @@ from test_engine import PARAMS, Rig
 
 
 def drive(x: float, y: float, v: float, k: float, a: float, t: float) -> tuple[float, float, float]:
-    """MODEL.md, Plant, closed form (constant k and a; the robot stops at v = 0): the
+    """docs/model.md, Plant, closed form (constant k and a; the robot stops at v = 0): the
     waypoint's new relative position and the new speed after ``t``."""
     if a < 0.0:
         t = min(t, v / -a)  # stopped: it stays

@@ -1,4 +1,4 @@
-"""The paper's three simulation worlds as plan files (MODEL.md "Reference settings").
+"""The paper's three simulation worlds as plan files (docs/model.md "Reference settings").
 
 Each ``<name>.toml`` is a plan in the format of ``roverguard.schemas.plan``; load one
 with ``roverguard.gateway.plan.load_plan(world_path("rect"))``.
