@@ -496,9 +496,17 @@ class Engine:
         # Always the plan's current waypoint: naming a successor is only a hint for the
         # branch to take once the current goal ball is certainly reached (_advance).
         target = self._current
-        relative = self._decision_relative(sensed, target, now)
+        # The cheap sound box first (a young state at a moderate speed passes on it);
+        # then the prediction along the decisions in force, then its parts.
+        relative = self._aged_relative(sensed, target, now)
         a, capped = self._as_executed(relative, setpoint.a)
         check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
+        if not check.ok:
+            predicted = self._decision_relative(sensed, target, now)
+            if predicted.rule == "predicted":
+                relative = predicted
+                a, capped = self._as_executed(relative, setpoint.a)
+                check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
         parts: tuple[RelativeBox, ...] = ()
         if not check.ok and relative.rule == "predicted":
             split = self._split_check(sensed, target, now, setpoint.k, a)
@@ -636,11 +644,18 @@ class Engine:
         the decision's actuation along the decisions in force (``_predicted``), or,
         where that is not available, widened for any motion the plant allows since the
         measurement (``aged_box``)."""
-        sample = sensed.sample
-        base = self._relative(sample, waypoint_id)
+        base = self._relative(sensed.sample, waypoint_id)
         predicted = self._predicted(sensed, base, now)
         if predicted is not None:
             return predicted[0]
+        return self._aged_relative(sensed, waypoint_id, now)
+
+    def _aged_relative(self, sensed: _Sensed, waypoint_id: str, now: Clock) -> RelativeBox:
+        """The sample's box widened for any motion the plant allows since the measurement
+        (``aged_box``: any a in [-B, A], any curvature up to the largest in force):
+        sound, cheaper than the prediction, and enough whenever the state is young."""
+        sample = sensed.sample
+        base = self._relative(sample, waypoint_id)
         age_ns = state_age_ns(
             now.mono_ns,
             now.wall_ns,

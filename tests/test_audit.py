@@ -762,6 +762,7 @@ def test_an_accept_on_a_box_not_widened_for_the_state_age_fails(
         return self._relative(sensed.sample, waypoint_id)  # type: ignore[attr-defined]
 
     monkeypatch.setattr(Engine, "_decision_relative", unaged)
+    monkeypatch.setattr(Engine, "_aged_relative", unaged)
     paths = simulate(tmp_path / "s", steps=60, setpoint_delay_ms=7)
     run = run_audit(paths).runs[0]
     mismatches = _findings(run, "input-mismatch")

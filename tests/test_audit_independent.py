@@ -167,6 +167,7 @@ def test_an_engine_that_leaves_the_skew_bound_out_of_the_age_is_caught(
 
     options = {"max_clock_skew_s": 0.02, "actuation_bound_s": 0.005}
     monkeypatch.setattr(Engine, "_decision_relative", old_rule)
+    monkeypatch.setattr(Engine, "_aged_relative", old_rule)
     run = run_audit(simulate(tmp_path / "skew", steps=60, config_options=options)).runs[0]
     assert run.reverify.narrow_boxes > 50
     assert all("under-widened" in m for m in _messages(run, "input-mismatch"))

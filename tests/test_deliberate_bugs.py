@@ -146,7 +146,9 @@ def check_fallback_is_the_models() -> None:
             float(rng.uniform(0.01, 0.5)),
         )
         got = model.fallback_acceleration(v, B, T)
-        assert got == model_md_fallback(v, B, T), f"fallback is not docs/model.md's: {got} at {v, B, T}"
+        assert got == model_md_fallback(v, B, T), (
+            f"fallback is not docs/model.md's: {got} at {v, B, T}"
+        )
     for v in (0.05, 0.1, 2.0):  # below, at and above B T = 0.15
         rig = Rig()
         rig.state(5.0, 0.0, v=v)

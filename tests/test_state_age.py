@@ -119,10 +119,14 @@ def test_the_box_follows_the_decision_in_force() -> None:
     first = rig.setpoint(k=0.0, a=0.5)
     assert first.record.outcome == "accepted"
     fresh = first.record.relative
-    assert fresh is not None and fresh.rule == "predicted"
+    assert fresh is not None
     rig.advance(20)
-    older = rig.setpoint(k=0.0, a=0.5).record.relative
-    assert fresh is not None and older is not None
+    sensed = rig.engine._sensed
+    assert sensed is not None
+    # The predicted box (the engine tries the cheaper aged box first, and the state is
+    # young enough here for it to pass: the prediction is what this test is about).
+    older = rig.engine._decision_relative(sensed, rig.engine.current_waypoint, rig.now())
+    assert fresh is not None
     assert older.rule == "predicted" and older.age_s == pytest.approx(rig.engine_age_s())
     assert older.kappa == 0.0  # the decision in force since: k = 0
     # The true state, for every time the model allows: on the line, 2 t + t^2/4 on.
