@@ -53,7 +53,7 @@ import hashlib
 import itertools
 import math
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Literal, NamedTuple, Protocol
@@ -845,12 +845,10 @@ class Engine:
                 )
         return boxes
 
-    def _split_check(
-        self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float
-    ) -> tuple[list[RelativeBox], BoxCheck] | None:
-        """The monitor on the predicted box split by the uncertain times: each round
-        doubles the parts of the one whose parts are longer, up to 2^SPLIT_DEPTH boxes.
-        The parts and one part's check when every part passes, else None."""
+    def _splits(self, sensed: _Sensed, waypoint_id: str, now: Clock) -> Iterator[list[RelativeBox]]:
+        """The predicted box in ever finer parts: each round doubles the parts of the
+        uncertain time (measurement or actuation) whose parts are longer, up to
+        2^SPLIT_DEPTH boxes; stops where the prediction is not available."""
         base = self._relative(sensed.sample, waypoint_id)
         youngest, oldest = self._ages(sensed, now)
         measured_span, actuated_span = oldest - youngest, self._actuation_ns
@@ -862,7 +860,16 @@ class Engine:
                 n_actuated *= 2
             parts = self._predicted(sensed, base, now, (n_measured, n_actuated))
             if parts is None:
-                return None
+                return
+            yield parts
+
+    def _split_check(
+        self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float
+    ) -> tuple[list[RelativeBox], BoxCheck] | None:
+        """The monitor on the predicted box split by the uncertain times: each round
+        doubles the parts of the one whose parts are longer, up to 2^SPLIT_DEPTH boxes.
+        The parts and one part's check when every part passes, else None."""
+        for parts in self._splits(sensed, waypoint_id, now):
             first: BoxCheck | None = None
             for part in parts:
                 check = ctrl_box_check(self.params, self._ctrl_boxes(part, k, a))
@@ -1103,18 +1110,7 @@ class Engine:
             return ()
         if relative.rule != "predicted" or relative.x <= 0:
             return None
-        base = self._relative(sensed.sample, waypoint_id)
-        youngest, oldest = self._ages(sensed, now)
-        measured_span, actuated_span = oldest - youngest, self._actuation_ns
-        n_measured = n_actuated = 1
-        for _ in range(SPLIT_DEPTH):
-            if measured_span / n_measured >= actuated_span / n_actuated:
-                n_measured *= 2
-            else:
-                n_actuated *= 2
-            parts = self._predicted(sensed, base, now, (n_measured, n_actuated))
-            if parts is None:
-                return None
+        for parts in self._splits(sensed, waypoint_id, now):
             if all(part.x > 0 and check_annulus_box(eps, *xy_boxes(part), k).ok for part in parts):
                 return tuple(parts)
         return None
