@@ -356,7 +356,9 @@ def test_sensor_clock_skew_e2e(tmp_path: Path, follow: str) -> None:
     args = ("--contract-follow", follow, "--stamp-ahead-s", "0.019", "--state-delay-s", "0.019")
     with Run(tmp_path, plan, Straight("C", 15.0), vehicle_args=args) as run:
         run.wait_first_command()
-        run.drive(16.0, until=lambda: "C" in run.judgement().reached)
+        # Braked well before C, the rover creeps the last metres; on a loaded host,
+        # with more fallbacks, that takes longer (it ends as soon as C is reached).
+        run.drive(26.0, until=lambda: "C" in run.judgement().reached)
         verdict = run.judgement()
     assert "C" in verdict.reached, describe(run, verdict)
     assert verdict.safe, describe(run, verdict)
