@@ -23,7 +23,13 @@ def drive(x: float, y: float, v: float, k: float, a: float, t: float) -> tuple[f
         t = min(t, v / -a)  # stopped: it stays
     s = v * t + a * t * t / 2.0
     th = k * s
-    px, py = (s, 0.0) if k == 0.0 else (math.sin(th) / k, (1.0 - math.cos(th)) / k)
+    # The arc as s sin(th) / th rather than sin(th) / k: with a subnormal k the product
+    # th rounds (k = 5e-324, s = 0.625 gave th = 5e-324 and sin(th) / k = 1.0 m for a
+    # 0.625 m drive; a mutation run's shrinker found it), the ratio does not.
+    if th == 0.0:
+        px, py = s, 0.0
+    else:
+        px, py = s * (math.sin(th) / th), s * ((1.0 - math.cos(th)) / th)
     dx, dy = x - px, y - py
     c, si = math.cos(th), math.sin(th)
     return c * dx + si * dy, -si * dx + c * dy, v + a * t
