@@ -50,7 +50,7 @@ from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
 
-# -- gateway/arith.py (MODEL.md, "Arithmetic") ----------------------------------------
+# -- gateway/arith.py (docs/model.md, "Arithmetic") ----------------------------------------
 
 
 def test_up_and_down_step_one_ulp_outward() -> None:
@@ -148,7 +148,7 @@ def test_three_valued_truth_is_a_kleene_lattice() -> None:
     [(0.5, 0.5, 1.0), (-0.1, 0.25, -0.4), (0.3, 3.0, 0.1), (0.02, 1e-3, 20.0)],
 )
 def test_curvature_at_slow_speeds(yaw_rate: float, speed: float, k: float) -> None:
-    """k = psi_dot / v for every v > 0, slow ones included (MODEL.md, "Plant"): a
+    """k = psi_dot / v for every v > 0, slow ones included (docs/model.md, "Plant"): a
     rover creeping at 0.5 m/s turning at 0.5 rad/s drives a 1 m radius."""
     assert curvature_from_yaw_rate(yaw_rate, speed) == pytest.approx(k, rel=1e-15)
 
@@ -159,7 +159,7 @@ def test_curvature_undefined_without_forward_speed(speed: float) -> None:
         curvature_from_yaw_rate(0.1, speed)
 
 
-# -- gateway/model.py: the fallback and the steering arc (MODEL.md, "Fallback") --------
+# -- gateway/model.py: the fallback and the steering arc (docs/model.md, "Fallback") --------
 
 
 def _smallest_float_at_least(value: Fraction) -> float:
@@ -178,7 +178,7 @@ def _smallest_float_at_least(value: Fraction) -> float:
     ],
 )
 def test_fallback_acceleration_by_hand(v: float, B: float, T: float, expected: float) -> None:
-    """max(-B, -v/T), and 0 at v <= 0 (MODEL.md, "Fallback")."""
+    """max(-B, -v/T), and 0 at v <= 0 (docs/model.md, "Fallback")."""
     a = fallback_acceleration(v, B, T)
     assert a == expected
     assert Fraction(v) + Fraction(a) * Fraction(T) >= 0 or v <= 0
@@ -326,7 +326,7 @@ def test_profile_speed_one_second_on_is_v_basis_plus_a() -> None:
 
 @pytest.mark.parametrize("v_sensed", [None, 0.0, 1.0, 2.5])
 def test_the_setpoint_has_no_sideways_velocity(v_sensed: float | None) -> None:
-    """The model's rover moves along its heading (MODEL.md, Plant): body vy is 0."""
+    """The model's rover moves along its heading (docs/model.md, Plant): body vy is 0."""
     sp = actuation_setpoint(
         _command(k=0.3, a=1.0, v_basis=1.0, v_target=1.1),
         10**12,
@@ -455,7 +455,7 @@ def test_a_capped_command_reaches_the_cap_at_t_and_not_above(
     cap: float, v: float, a: float
 ) -> None:
     """Past a speed-target actuator's cap the executed acceleration is the one that
-    reaches the cap at the end of the cycle (MODEL.md, Plant: constant a over T):
+    reaches the cap at the end of the cycle (docs/model.md, Plant: constant a over T):
     (cap - v) / T for the profile's start v, never a profile above the cap."""
     rig = _Rig(speed_cap_mps=cap)
     rig.state(0.0, v)
@@ -481,7 +481,7 @@ def test_a_command_within_the_cap_is_sent_as_proposed(v: float, a: float) -> Non
 
 
 def test_no_state_yet_brakes_at_b_with_the_wheels_straight() -> None:
-    """MODEL.md, "Fallback" with no state ever sensed: a = -B, k = 0 (no steering
+    """docs/model.md, "Fallback" with no state ever sensed: a = -B, k = 0 (no steering
     without knowing where the waypoint is)."""
     rig = _Rig()
     out = rig.setpoint(k=0.4, a=1.0)
@@ -505,7 +505,7 @@ def test_the_goal_ball_has_radius_eps(eps: float, inside: float, outside: float)
 
 @pytest.mark.parametrize(("east", "steers"), [(59.0, True), (60.0, False)])
 def test_the_fallback_steers_only_toward_a_waypoint_ahead(east: float, steers: bool) -> None:
-    """MODEL.md, "Fallback" and "Plans": the arc k* = 2 y / (x^2 + y^2) keeps Ann for a
+    """docs/model.md, "Fallback" and "Plans": the arc k* = 2 y / (x^2 + y^2) keeps Ann for a
     waypoint ahead (x > 0); at x = 0 it is a half circle, which plans never ask for, so
     the fallback holds the curvature instead. Rover 10 m right of C's line, at rest."""
     rig = _Rig()
@@ -529,7 +529,7 @@ def test_the_fallback_steers_only_toward_a_waypoint_ahead(east: float, steers: b
 
 def test_a_blind_brake_commands_no_speed() -> None:
     """With no state ever sensed the brake's profile starts at 0 m/s (a speed, never
-    negative: MODEL.md, v >= 0) and its target is 0."""
+    negative: docs/model.md, v >= 0) and its target is 0."""
     rig = _Rig()
     command = rig.setpoint(a=1.0).command
     assert command is not None and command.reason == "brake-blind"
@@ -553,7 +553,7 @@ def test_the_project_policy_is_read_by_value() -> None:
 
 def _arc_truth(x: float, y: float, k: float, s: float) -> tuple[float, float]:
     """The waypoint (x, y) seen from the robot after it drove an arc of curvature k and
-    length s from the origin heading +x (MODEL.md, Plant), by rotating the world."""
+    length s from the origin heading +x (docs/model.md, Plant), by rotating the world."""
     if k == 0.0:
         px, py, th = s, 0.0, 0.0
     else:
