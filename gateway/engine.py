@@ -275,7 +275,6 @@ class _InForce:
     k: float
     a: float
     decided_mono_ns: int
-    v_basis: float = 0.0
     accepted: bool = False  # a checked setpoint (the model's ctrl), not a fallback
     # The highest speed the rover may have had when it took effect (inf: unknown).
     v_high: float = math.inf
@@ -354,7 +353,6 @@ class Engine:
         # The last relative box (sample, waypoint, plan -> box): at 1000 Hz about ten
         # setpoints are checked on each 100 Hz sample, each with its own aged_box.
         self._relative_memo: tuple[StateSample, str, Plan, RelativeBox] | None = None
-        self._fallback_parts: tuple[RelativeBox, ...] = ()
         self.counters = Counters()
         self._T_ns = round(self.params.T * 1e9)
         self._watchdog_ns = round((self.params.T - config.watchdog_guard_s) * 1e9)
@@ -1000,8 +998,7 @@ class Engine:
     ) -> DecisionOutcome:
         if setpoint is not None:
             self.counters.rejected[reasons[0]] = self.counters.rejected.get(reasons[0], 0) + 1
-        self._fallback_parts = ()
-        command, fallback_verdict, why, used = self._fallback(now, setpoint, relative)
+        command, fallback_verdict, why, used, parts = self._fallback(now, setpoint, relative)
         if self._state != "stopped":
             self._state = "fallback"
         self.counters.fallbacks += 1
@@ -1015,7 +1012,7 @@ class Engine:
             # at this decision): the audit recomputes the fallback from it.
             relative=relative if relative is not None else used,
             # A steering fallback checked part by part (``_steering_keeps_ann``).
-            relative_parts=self._fallback_parts,
+            relative_parts=parts,
             verdict=None if verdict is None else verdict.verdict,
             reasons=(*reasons, why),
             command=command,
@@ -1025,9 +1022,10 @@ class Engine:
 
     def _fallback(
         self, now: Clock, setpoint: Setpoint | None, relative: RelativeBox | None
-    ) -> tuple[Command, Verdict | None, str, RelativeBox | None]:
+    ) -> tuple[Command, Verdict | None, str, RelativeBox | None, tuple[RelativeBox, ...]]:
         """The trusted fallback (docs/model.md, "Fallback"), by the configured policy; with
-        the box it was computed on."""
+        the box it was computed on, and the parts its steering was checked on when the
+        whole box was too wide (``_steering_keeps_ann``)."""
         params = self.params
         sensed = self._sensed
         state_fresh = sensed is not None and self._state_fresh(sensed, now)
@@ -1061,14 +1059,14 @@ class Engine:
                     setpoint,
                     up(relative.v + relative.dv),
                 )
-                return command, verdict, "projected", relative
+                return command, verdict, "projected", relative, ()
 
         if sensed is None or relative is None:
             # No state ever sensed: brake at B, wheels straight.
             command = self._command(
                 now, "fallback", "brake-blind", target, 0.0, -params.B, 0.0, setpoint
             )
-            return command, None, "brake-blind", relative
+            return command, None, "brake-blind", relative, ()
         # A brake's speed profile starts from the lowest speed the rover may have, so a
         # speed-target actuator is never sent a target above its speed while braking
         # (from the highest, the first brake frame asked 1.012 m/s of a rover at 1.000
@@ -1081,7 +1079,7 @@ class Engine:
             command = self._command(
                 now, "fallback", "brake-stale", target, k, -params.B, v_low, setpoint, v_high
             )
-            return command, None, "brake-stale", relative
+            return command, None, "brake-stale", relative, ()
         v_high = up(relative.v + relative.dv)  # brake for the fastest speed the box allows
         v_low = v_box(relative)[0]
         a = fallback_acceleration(v_high, params.B, params.T)
@@ -1089,11 +1087,10 @@ class Engine:
         steer_parts = self._steering_keeps_ann(relative, k_star, sensed, target, now)
         if steer_parts is not None:
             k, why = k_star, "brake-steer"
-            self._fallback_parts = steer_parts
         else:
             k, why = self._last_accepted_k, "brake-hold"
         command = self._command(now, "fallback", why, target, k, a, v_low, setpoint, v_high)
-        return command, None, why, relative
+        return command, None, why, relative, steer_parts or ()
 
     def _steering_keeps_ann(
         self, relative: RelativeBox, k: float, sensed: _Sensed, waypoint_id: str, now: Clock
@@ -1208,9 +1205,7 @@ class Engine:
         horizon = now.mono_ns - self._k_horizon_ns
         while len(history) > 1 and history[1][0] <= horizon:
             history.popleft()  # the next one was already in force at the horizon
-        in_force = _InForce(
-            self._seq, waypoint, k, a, now.mono_ns, max(0.0, v), source == "accepted", v_high
-        )
+        in_force = _InForce(self._seq, waypoint, k, a, now.mono_ns, source == "accepted", v_high)
         self._in_force = in_force
         decisions = self._decisions
         decisions.append(in_force)
