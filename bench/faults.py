@@ -1255,14 +1255,14 @@ def analyse(rig: Rig, fault: Fault, injections: list[Injection]) -> FaultResult:
         for path in files:
             for entry in open_log(path, {"/decision": DecisionRecord, "/state": StateRecord}):
                 record = entry.envelope.record
-                if entry.topic == "/decision":
+                if entry.kind == "/decision":
                     logged[record.seq] = record
                     if record.outcome == "rejected":
                         reasons[record.reasons[0]] += 1
                     if record.outcome == "accepted" and record.state is not None:
                         age = (record.decided_wall_ns - record.state.stamp_ns) / 1e6
                         result.max_state_age_ms = max(result.max_state_age_ms, age)
-                elif entry.topic == "/state":
+                elif entry.kind == "/state":
                     if record.rejected is not None:
                         state_rej[record.rejected] += 1
                     elif record.plant is not None and not record.plant.ok:

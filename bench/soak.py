@@ -148,7 +148,7 @@ listen = ["tcp/127.0.0.1:{port}"]
     for path in log_files(work / "logs"):
         for entry in open_log(path, {"/decision": DecisionRecord}):
             record = entry.envelope.record
-            if entry.topic == "/decision" and record.setpoint is not None:
+            if entry.kind == "/decision" and record.setpoint is not None:
                 elapsed = (record.decided_wall_ns - started_wall) / 1e9
                 latency = (record.decided_wall_ns - record.setpoint.stamp_ns) / 1000
                 latencies.append((elapsed, latency))

@@ -100,6 +100,7 @@ from roverguard.schemas.log import (
     META_RUN,
     META_RUN_ID,
     GapRecord,
+    record_kind,
 )
 from roverguard.schemas.records import PlanRecord, RelativeBox
 
@@ -380,18 +381,23 @@ def _decode_files(files: Sequence[_FileMeta]) -> _Decoded:
     """One linear pass over every whole file: decisions, states, gaps, plans, seqs."""
     from mcap.records import Attachment, Channel, DataEnd, Message
     from mcap.stream_reader import StreamReader
+    from roverguard.gateway.decision_log import is_derived
 
     out = _Decoded()
     for meta in files:
         if meta.torn or meta.error:
             continue
         channels: dict[int, str] = {}
+        derived: set[int] = set()
         count, first, last = 0, None, None
         try:
             with open(meta.path, "rb") as f:
                 for record in StreamReader(f, validate_crcs=False).records:
                     if isinstance(record, Message):
-                        topic = channels.get(record.channel_id, "")
+                        if record.channel_id in derived:
+                            continue  # the Foxglove scene: a view, not a record
+                        # ``/<vehicle>/decision`` and the old ``/decision`` alike
+                        topic = record_kind(channels.get(record.channel_id, ""))
                         data = record.data
                         try:
                             if topic == DECISION_TOPIC:
@@ -428,6 +434,8 @@ def _decode_files(files: Sequence[_FileMeta]) -> _Decoded:
                         last = seq
                     elif isinstance(record, Channel):
                         channels[record.id] = record.topic
+                        if is_derived(record):
+                            derived.add(record.id)
                     elif isinstance(record, Attachment):
                         # every file of a run carries the plan: each copy is checked
                         out.attachments.append((str(meta.path), record.name, bytes(record.data)))

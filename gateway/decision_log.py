@@ -48,7 +48,9 @@ from roverguard.schemas.log import (
     CHAIN_KEYED,
     CHAIN_PERSON_PREFIX,
     CHAIN_UNKEYED,
+    DERIVED_CHANNEL_KEY,
     END_TOPIC,
+    RECORD_KINDS,
     GAP_TOPIC,
     LOG_FORMAT,
     META_CHAIN,
@@ -68,6 +70,8 @@ from roverguard.schemas.log import (
     GapRecord,
     LogCounters,
     RunEndRecord,
+    SceneSource,
+    record_kind,
     RunStartRecord,
 )
 
@@ -312,12 +316,111 @@ class _OpenFile:
         self.stream = stream
         self.writer = writer
         self.channels: dict[str, int] = {}
+        self.derived: dict[str, int] = {}  # scene channels (outside the chain)
         self.opened_at = time.monotonic()
         self.pending = 0  # uncompressed bytes added since the last flush
         self.ratio = 1.0  # compressed / uncompressed of the last flushed chunk
         # File size at the last flush: the rotation check uses it instead of calling
         # tell() per record (a system call that cost the decision path at kHz rates).
         self.flushed_size = 0
+
+
+class _SceneChannels:
+    """The Foxglove scene of a run's records (gateway/scene.py), written beside them on
+    derived channels: plain JSON (what Foxglove reads), outside the hash chain (views
+    of chained records; the audit reads only the records). A failure here never
+    touches the records: the scene stops and ``error`` says why."""
+
+    def __init__(self, builder: Any) -> None:
+        self.builder = builder
+        self.error = ""
+        from roverguard.gateway.scene import SCHEMAS
+
+        self._schemas = SCHEMAS
+
+    @classmethod
+    def make(
+        cls, source: SceneSource | None, attachments: list[tuple[str, bytes]]
+    ) -> _SceneChannels | None:
+        if source is None:
+            return None
+        from roverguard.gateway.plan import plan_from_bytes
+        from roverguard.gateway.scene import SceneBuilder
+
+        data = dict(attachments).get(source.plan_attachment)
+        if data is None:
+            raise DecisionLogError(f"scene: no attachment {source.plan_attachment!r}")
+        from roverguard.gateway.plan import PlanError
+
+        plan_format = "json" if source.plan_format == "json" else "toml"
+        try:
+            plan = plan_from_bytes(data, plan_format, source.plan_attachment)
+        except PlanError as error:
+            raise DecisionLogError(f"scene: {error}") from None
+        return cls(SceneBuilder(source.vehicle, source.eps, plan))
+
+    def _channel(self, opened: _OpenFile, topic: str, schema_name: str) -> int:
+        channel = opened.derived.get(topic)
+        if channel is None:
+            schema = opened.writer.register_schema(
+                schema_name, "jsonschema", self._schemas[schema_name]
+            )
+            channel = opened.writer.register_channel(
+                topic, "json", schema, metadata={DERIVED_CHANNEL_KEY: "scene"}
+            )
+            opened.derived[topic] = channel
+        return channel
+
+    def _write(self, opened: _OpenFile, messages: list[tuple[str, str, bytes]], t: int) -> int:
+        size = 0
+        for topic, schema_name, payload in messages:
+            opened.writer.add_message(
+                self._channel(opened, topic, schema_name),
+                log_time=t,
+                data=payload,
+                publish_time=t,
+            )
+            size += len(payload)
+        return size
+
+    def file_opened(self, opened: _OpenFile, now_ns: int) -> None:
+        """Every file starts with the scene's channels and the plan."""
+        if self.error:
+            return
+        for topic, schema_name in self.builder.topics():
+            self._channel(opened, topic, schema_name)
+        self._write(opened, self.builder.plan_scene(now_ns), now_ns)
+
+    def derive(self, opened: _OpenFile, topic: str, data: bytes, log_time_ns: int) -> int:
+        """The scene messages of one record (bytes added), if it has any."""
+        if self.error:
+            return 0
+        kind = record_kind(topic)
+        if kind not in ("/decision", "/state", "/plan"):
+            return 0
+        from roverguard.schemas.records import DecisionRecord, PlanRecord, StateRecord
+
+        try:
+            if kind == "/decision":
+                messages = self.builder.decision(
+                    msgspec.json.decode(data, type=DecisionRecord), log_time_ns
+                )
+            elif kind == "/state":
+                messages = self.builder.state(
+                    msgspec.json.decode(data, type=StateRecord), log_time_ns
+                )
+            else:
+                plan = msgspec.json.decode(data, type=PlanRecord)
+                if plan.content is None:
+                    return 0  # the plan the run started with: already drawn
+                from roverguard.gateway.plan import plan_from_bytes
+
+                self.builder.set_plan(plan_from_bytes(plan.content.encode(), "json", plan.source))
+                messages = self.builder.plan_scene(log_time_ns)
+            return self._write(opened, messages, log_time_ns)
+        except Exception as error:  # the scene is a view: it must never cost a record
+            self.error = f"{type(error).__name__}: {error}"
+            return 0
 
 
 class DecisionLogWriter:
@@ -351,6 +454,7 @@ class DecisionLogWriter:
         library: str = "roverguard",
         run_id: str | None = None,
         started: datetime | None = None,
+        scene: SceneSource | None = None,
     ) -> None:
         directory = Path(directory)
         if not directory.is_dir():
@@ -384,6 +488,8 @@ class DecisionLogWriter:
         self._stamp = started.strftime("%Y%m%dT%H%M%S") + f"{started.microsecond // 1000:03d}Z"
 
         self._topics: dict[str, _Topic] = {}
+        # The Foxglove scene beside the records (derived channels, outside the chain).
+        self._scene = _SceneChannels.make(scene, self._attachments)
         self._lock = threading.Lock()
         self._queue: queue.SimpleQueue[_Item | object] = queue.SimpleQueue()
         self._next_seq = 0
@@ -550,6 +656,8 @@ class DecisionLogWriter:
             writer.add_attachment(now_ns, now_ns, name, "application/octet-stream", data)
         opened = _OpenFile(path, stream, writer)
         self._sync_channels(opened)
+        if self._scene is not None:
+            self._scene.file_opened(opened, now_ns)
         writer.flush()  # type: ignore[no-untyped-call]
         stream.flush()
         os.fsync(stream.fileno())
@@ -615,6 +723,8 @@ class DecisionLogWriter:
         self._link = link
         self._last_seq = seq
         self._written += counted  # the end record is the log's own: not counted
+        if self._scene is not None:
+            opened.pending += self._scene.derive(opened, topic, data, log_time_ns)
         opened.pending += len(message)
         if (
             not final
@@ -723,6 +833,12 @@ class LogEntry(NamedTuple):
     seq: int
     log_time_ns: int
     envelope: Envelope[Any]
+
+    @property
+    def kind(self) -> str:
+        """The record kind: ``/decision`` for ``/<vehicle>/decision`` and for the old
+        ``/decision`` alike (schemas/log.py ``record_kind``)."""
+        return record_kind(self.topic)
 
 
 @dataclass(frozen=True, slots=True)
@@ -883,6 +999,21 @@ def _log_meta(path: Path, records: Sequence[object]) -> dict[str, str]:
 _RAW_ENVELOPE = msgspec.json.Decoder(Envelope[msgspec.Raw])
 
 
+def is_derived(channel: Channel) -> bool:
+    """A derived channel (the Foxglove scene): outside the chain (schemas/log.py)."""
+    return DERIVED_CHANNEL_KEY in channel.metadata
+
+
+def _derived_refused(channel: Channel) -> str:
+    """Why a channel marked derived may not be (a record topic: the mark would hide
+    its records from verification), or ""."""
+    topic = channel.topic
+    kind = record_kind(topic)
+    if kind.lstrip("/") in RECORD_KINDS or topic in (START_TOPIC, GAP_TOPIC, END_TOPIC):
+        return f"channel {topic!r} is a record topic but marked derived"
+    return ""
+
+
 def open_log(
     path: Path | str, types: dict[str, type[msgspec.Struct]] | None = None
 ) -> Iterator[LogEntry]:
@@ -901,13 +1032,19 @@ def open_log(
         decoders[topic] = msgspec.json.Decoder(_ENVELOPE[struct_type])
     fallback: msgspec.json.Decoder[Any] = msgspec.json.Decoder(Envelope[Any])
     channels: dict[int, str] = {}
+    derived: set[int] = set()
     for record in _scan_whole(path).records:
         if isinstance(record, Channel):
             channels[record.id] = record.topic
+            if is_derived(record):
+                derived.add(record.id)
         elif isinstance(record, Message):
+            if record.channel_id in derived:
+                continue  # the scene: a view of the records, not a record
             topic = channels[record.channel_id]
+            decoder = decoders.get(topic) or decoders.get(record_kind(topic), fallback)
             try:
-                envelope = decoders.get(topic, fallback).decode(record.data)
+                envelope = decoder.decode(record.data)
             except msgspec.DecodeError as exc:
                 raise DecisionLogError(
                     f"{path}: record on {topic!r} at log time {record.log_time} does not "
@@ -1035,13 +1172,21 @@ def _verify_run(
             last_seq = int(meta[META_NEXT_SEQ]) - 1  # a lone later file: from where it starts
         link = start
         channels: dict[int, str] = {}
+        derived: set[int] = set()
         position = -1
         for record in records:
             if isinstance(record, Channel):
                 channels[record.id] = record.topic
+                if is_derived(record):
+                    why = _derived_refused(record)
+                    if why:
+                        return ChainBreak(last_seq + 1, record.topic, str(path), position, why)
+                    derived.add(record.id)
                 continue
             if not isinstance(record, Message):
                 continue
+            if record.channel_id in derived:
+                continue  # the scene: views of chained records, outside the chain
             position += 1
             topic = channels.get(record.channel_id, "")
             where = (str(path), position)

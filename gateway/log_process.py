@@ -57,7 +57,7 @@ from roverguard.gateway.decision_log import (
     refuse_other_type,
     refuse_record,
 )
-from roverguard.schemas.log import GAP_TOPIC, GapRecord, LogCounters
+from roverguard.schemas.log import GAP_TOPIC, GapRecord, LogCounters, SceneSource
 
 __all__ = ["DecisionLogProcess", "main"]
 
@@ -95,6 +95,7 @@ class _Init(msgspec.Struct, frozen=True, kw_only=True):
     library: str
     run_id: str
     started_utc: str
+    scene: SceneSource | None = None
 
 
 class _Report(msgspec.Struct, frozen=True, kw_only=True):
@@ -131,6 +132,7 @@ class DecisionLogProcess:
         library: str = "roverguard",
         run_id: str | None = None,
         start_timeout_s: float = 30.0,
+        scene: SceneSource | None = None,
     ) -> None:
         directory = Path(directory)
         if queue_limit < 1:
@@ -153,6 +155,7 @@ class DecisionLogProcess:
             library=library,
             run_id=self.run_id,
             started_utc=datetime.now(UTC).isoformat(),
+            scene=scene,
         )
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "roverguard.gateway.log_process"],
@@ -443,6 +446,7 @@ def main() -> int:
             library=init.library,
             run_id=init.run_id,
             started=datetime.fromisoformat(init.started_utc),
+            scene=init.scene,
         )
     except (
         DecisionLogError,

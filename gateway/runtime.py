@@ -12,12 +12,15 @@ import base64
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import msgspec
 from roverguard.adapters.base import CommandSink
 from roverguard.gateway.decision_log import DecisionLog, DecisionLogError
 from roverguard.gateway.engine import Clock, DecisionOutcome, Engine
 from roverguard.gateway.plan import Plan
+from roverguard.schemas.log import vehicle_topic
 from roverguard.schemas.messages import Setpoint, StateSample, Status
 from roverguard.schemas.records import (
     DecisionRecord,
@@ -26,6 +29,11 @@ from roverguard.schemas.records import (
     SetpointRecord,
     StateRecord,
 )
+
+# The record kinds, by their old (un-namespaced) topic names: what ``record_kind``
+# maps every record topic to. The gateway writes ``/<vehicle>/<kind>`` (``LogTopics``).
+if TYPE_CHECKING:
+    from roverguard.gateway.live_view import LiveFeed
 
 DECISION_TOPIC = "/decision"
 STATE_TOPIC = "/state"
@@ -40,6 +48,42 @@ LOG_TOPICS: dict[str, type[msgspec.Struct]] = {
     PLAN_TOPIC: PlanRecord,
     REJECTED_TOPIC: RejectedInputRecord,
 }
+
+
+@dataclass(frozen=True)
+class LogTopics:
+    """One vehicle's record topics, ``/<vehicle>/decision`` and so on (schemas/log.py
+    ``RECORD_KINDS``): a fleet's logs merged into one directory or file do not collide."""
+
+    vehicle: str
+
+    def topic(self, kind_topic: str) -> str:
+        """``/<vehicle>/decision`` for ``/decision`` (a ``LOG_TOPICS`` key)."""
+        return vehicle_topic(self.vehicle, kind_topic.lstrip("/"))
+
+    @property
+    def decision(self) -> str:
+        return self.topic(DECISION_TOPIC)
+
+    @property
+    def state(self) -> str:
+        return self.topic(STATE_TOPIC)
+
+    @property
+    def setpoint(self) -> str:
+        return self.topic(SETPOINT_TOPIC)
+
+    @property
+    def plan(self) -> str:
+        return self.topic(PLAN_TOPIC)
+
+    @property
+    def rejected(self) -> str:
+        return self.topic(REJECTED_TOPIC)
+
+    def types(self) -> dict[str, type[msgspec.Struct]]:
+        """Topic -> record type, for ``open_log`` and ``register``."""
+        return {self.topic(kind): struct_type for kind, struct_type in LOG_TOPICS.items()}
 
 
 def raw_text(raw: bytes | None) -> str | None:
@@ -57,8 +101,12 @@ def system_clock() -> Clock:
     return Clock(time.monotonic_ns(), time.time_ns())
 
 
-def register_log_topics(log: DecisionLog) -> None:
-    for topic, struct_type in LOG_TOPICS.items():
+def register_log_topics(log: DecisionLog, vehicle: str | None = None) -> None:
+    """Register the record topics of ``vehicle`` (``/<vehicle>/decision`` ...; the
+    gateway does so itself); without a vehicle the old names (``/decision`` ...), for
+    tools and tests that write records themselves as logs before issue 15 did."""
+    types = LOG_TOPICS if vehicle is None else LogTopics(vehicle).types()
+    for topic, struct_type in types.items():
         log.register(topic, struct_type)
 
 
@@ -75,6 +123,10 @@ class Gateway:
     ) -> None:
         self.engine = engine
         self.log = log
+        self.topics = LogTopics(engine.config.vehicle)
+        if log is not None:
+            register_log_topics(log, engine.config.vehicle)
+        self.live: LiveFeed | None = None
         self._clock = clock
         self._lock = threading.Lock()
         self._sinks: list[CommandSink] = []
@@ -134,7 +186,9 @@ class Gateway:
                 self._latest_state = sample
             log = self._open_log()
             if log is not None:
-                log.write(STATE_TOPIC, outcome.record, now.wall_ns)
+                log.write(self.topics.state, outcome.record, now.wall_ns)
+            if self.live is not None:  # never waits: a full feed drops and counts
+                self.live.offer(outcome.record, now.wall_ns)
             if outcome.decision is not None:  # a plant-monitor failure's fallback
                 self._emit(outcome.decision, now)
 
@@ -155,7 +209,7 @@ class Gateway:
             self.rejected_inputs += 1
             log = self._open_log()
             if log is not None:
-                log.write(REJECTED_TOPIC, record, now.wall_ns)
+                log.write(self.topics.rejected, record, now.wall_ns)
 
     def latest_state(self) -> StateSample | None:
         return self._latest_state
@@ -174,6 +228,8 @@ class Gateway:
             send_max_us=self.send_max_ns / 1e3,
             send_overruns=self.send_overruns,
         )
+        if self.live is not None:
+            status = msgspec.structs.replace(status, live_dropped=self.live.dropped)
         if self.log is not None:
             counters = self.log.counters()
             status = msgspec.structs.replace(
@@ -191,7 +247,9 @@ class Gateway:
     def log_plan(self, record: PlanRecord) -> None:
         log = self._open_log()
         if log is not None:
-            log.write(PLAN_TOPIC, record, self._clock().wall_ns)
+            log.write(self.topics.plan, record, self._clock().wall_ns)
+        if self.live is not None:
+            self.live.offer_plan(self.engine.plan)
 
     def replace_plan(self, plan: Plan, record: PlanRecord) -> None:
         """Swap in a new trusted plan (from the plan channel) and log it: under the lock,
@@ -285,7 +343,9 @@ class Gateway:
                 self.sink_errors += 1
         log = self._open_log()
         if log is not None:
-            log.write(DECISION_TOPIC, record, now.wall_ns)
+            log.write(self.topics.decision, record, now.wall_ns)
+        if self.live is not None:  # never waits: a full feed drops and counts
+            self.live.offer(record, now.wall_ns)
 
     def _log_setpoint(
         self,
@@ -301,7 +361,7 @@ class Gateway:
             return
         text = raw_text(raw)
         log.write(
-            SETPOINT_TOPIC,
+            self.topics.setpoint,
             SetpointRecord(
                 received_mono_ns=now.mono_ns,
                 received_wall_ns=now.wall_ns,

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from importlib.metadata import version
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgspec
 from roverguard.adapters.base import Adapter
@@ -45,7 +45,11 @@ from roverguard.gateway.log_process import DecisionLogProcess
 from roverguard.gateway.plan import Plan, PlanError, load_plan, plan_from_bytes
 from roverguard.gateway.runtime import Gateway, register_log_topics
 from roverguard.schemas.config import GatewayConfig
+from roverguard.schemas.log import SceneSource
 from roverguard.schemas.records import PlanRecord
+
+if TYPE_CHECKING:
+    from roverguard.gateway.live_view import LiveView
 
 logger = logging.getLogger("roverguard")
 
@@ -119,6 +123,9 @@ class Service:
     gateway: Gateway
     adapters: list[Adapter] = field(default_factory=list)
     log: DecisionLog | None = None
+    # The live view ([foxglove]) this service started, closed with it; a view shared
+    # by several services (the demo's) is closed by its owner.
+    live_view: LiveView | None = None
 
     def start(self) -> None:
         """Open the transports, connect them to the gateway, start the watchdog."""
@@ -133,6 +140,8 @@ class Service:
         finally:
             for adapter in self.adapters:
                 adapter.close()
+            if self.live_view is not None:
+                self.live_view.close()
 
 
 def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfig:
@@ -155,8 +164,11 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
     return config
 
 
-def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
-    """Everything up to running: validated config, plan, log, engine, adapters."""
+def build(
+    config_path: Path, *, log_directory: Path | None = None, live_view: LiveView | None = None
+) -> Service:
+    """Everything up to running: validated config, plan, log, engine, adapters; the live
+    view if ``[foxglove]`` is configured (or ``live_view``, a view shared with others)."""
     config = load_config(config_path)
     plan_path = resolve(config_path, config.plan)
     try:
@@ -197,6 +209,12 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
                 },
                 attachments=[(plan_path.name, plan_bytes)],
                 hmac_key=key,
+                scene=SceneSource(
+                    vehicle=config.engine.vehicle,
+                    eps=config.engine.params.eps,
+                    plan_attachment=plan_path.name,
+                    plan_format="json" if plan_path.suffix.lower() == ".json" else "toml",
+                ),
                 queue_limit=config.log.queue_limit,
             )
         except OSError as error:  # e.g. the directory is a file, or not writable
@@ -206,10 +224,21 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
             ) from None
         except DecisionLogError as error:
             raise ConfigError(f"config {config_path}: at `$.log`: {error}") from None
-        register_log_topics(log)
+        register_log_topics(log, config.engine.vehicle)
     gateway = Gateway(engine, log=log, tick_s=config.tick_s)
     gateway.log_plan(plan_record(plan, plan_path, plan_bytes))
     service = Service(config=config, config_path=config_path, gateway=gateway, log=log)
+    view = live_view
+    if view is None and config.foxglove is not None:
+        from roverguard.gateway.live_view import LiveView, LiveViewError
+
+        try:
+            view = service.live_view = LiveView(config.foxglove.port, config.foxglove.host)
+        except LiveViewError as error:
+            gateway.shutdown()
+            raise ConfigError(f"config {config_path}: at `$.foxglove`: {error}") from None
+    if view is not None:
+        view.attach(gateway, config.foxglove.queue_limit if config.foxglove else 4096)
 
     if config.zenoh is not None and config.zenoh.enabled:
         from roverguard.adapters.zenoh_bridge import ZenohBridge

@@ -95,13 +95,28 @@ class LogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     process: bool = True
 
 
+class FoxgloveConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """``[foxglove]``: the live view, a Foxglove WebSocket server (foxglove-sdk, the
+    ``foxglove`` extra) showing the plan, the decisions and the rover as a 3D scene
+    (gateway/live_view.py). Off unless the section is present. Never on the decision
+    path: the gateway hands records to a bounded queue that drops (and counts) rather
+    than waits; the server runs in its own thread."""
+
+    # The WebSocket port (0: pick a free one, reported in the start-up log line).
+    port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 8765
+    # The address to listen on: loopback by default (the view carries the whole run).
+    host: str = "127.0.0.1"
+    # Records that may wait for the view before new ones are dropped.
+    queue_limit: Annotated[int, msgspec.Meta(ge=16, le=1_000_000)] = 4096
+
+
 class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """``roverguard gateway --config FILE``: everything the sidecar needs.
 
     ``plan`` is the trusted plan file (TOML or JSON; relative to the config file).
     ``[engine]`` the decision rules with ``[engine.params]`` the model's A, B, T, eps;
     ``[log]`` the decision log; ``[zenoh]`` and ``[mavlink]`` the transports (either or
-    both). ``status_interval_s``: how often the console status line and the structured
+    both); ``[foxglove]`` the live view (off unless present). ``status_interval_s``: how often the console status line and the structured
     summary log line are refreshed.
     """
 
@@ -110,6 +125,7 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     log: LogConfig = msgspec.field(default_factory=LogConfig)
     zenoh: ZenohConfig | None = None
     mavlink: MavlinkConfig | None = None
+    foxglove: FoxgloveConfig | None = None
     status_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 1.0
     # Watchdog resolution: the fallback goes out within T plus one tick of silence.
     tick_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.05)] = 0.002

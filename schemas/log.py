@@ -164,3 +164,62 @@ class LogCounters(msgspec.Struct, frozen=True, kw_only=True):
     bytes: int  # bytes in all files of this run, as of the last flush
     files: int  # files opened
     failed: str  # "" while healthy; the writer thread's error otherwise
+
+
+# --- topic names -------------------------------------------------------------------
+
+RECORD_KINDS = ("decision", "state", "setpoint", "plan", "rejected")
+"""The gateway's record topics. Since issue 15 each is namespaced by the vehicle,
+``/<vehicle>/<kind>`` (a fleet's merged logs do not collide); logs written before carry
+``/<kind>``. Readers accept both (``record_kind``)."""
+
+_VEHICLE_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_.-")
+
+
+def vehicle_topic(vehicle: str, kind: str) -> str:
+    """The topic of ``kind`` records (a ``RECORD_KINDS`` name) for ``vehicle``."""
+    return f"/{vehicle}/{kind}"
+
+
+def record_kind(topic: str) -> str:
+    """``/decision`` for ``/decision`` (the old name) and for ``/<vehicle>/decision``;
+    likewise for every ``RECORD_KINDS``; any other topic is returned unchanged."""
+    parts = topic.split("/")
+    if len(parts) == 2 and parts[0] == "" and parts[1] in RECORD_KINDS:
+        return topic
+    if (
+        len(parts) == 3
+        and parts[0] == ""
+        and parts[2] in RECORD_KINDS
+        and parts[1]
+        and set(parts[1]) <= _VEHICLE_CHARS
+    ):
+        return "/" + parts[2]
+    return topic
+
+
+def topic_vehicle(topic: str) -> str | None:
+    """The vehicle a ``/<vehicle>/<kind>`` record topic names; None for the old names
+    and for every other topic."""
+    parts = topic.split("/")
+    if len(parts) == 3 and record_kind(topic) != topic:
+        return parts[1]
+    return None
+
+
+DERIVED_CHANNEL_KEY = "roverguard.derived"
+"""MCAP channel metadata key of a derived channel (the Foxglove scene, gateway/scene.py):
+plain JSON messages outside the hash chain, views of chained records that verify, the
+audit and ``open_log`` skip. Hiding a chained record by relabelling its channel derived
+cannot pass unnoticed: its seq would be missing from the chain, which verify reports."""
+
+
+class SceneSource(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """What a log writer needs to add the Foxglove scene of a run (gateway/scene.py)
+    beside its records: the vehicle, the model's eps, and which attachment is the plan
+    (its file name, and "toml" or "json")."""
+
+    vehicle: str
+    eps: float
+    plan_attachment: str
+    plan_format: str = "toml"

@@ -151,3 +151,6 @@ class Status(msgspec.Struct, frozen=True):
     # longer than the engine's actuation_bound_s (the box was aged by that bound).
     send_max_us: float = 0.0
     send_overruns: int = 0
+    # Records the live view (gateway/live_view.py) dropped rather than let a decision
+    # wait for it; 0 without a live view.
+    live_dropped: int = 0

@@ -33,6 +33,7 @@ from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import CTRL_MONITOR, steering_curvature
 from roverguard.gateway.monitor import CTRL, check_batch, check_ctrl_box
 from roverguard.gateway.plan import load_plan, plan_from_bytes
+from roverguard.schemas.log import record_kind
 from roverguard.gateway.runtime import DECISION_TOPIC, PLAN_TOPIC, Gateway, register_log_topics
 from roverguard.gateway.service import plan_record
 from roverguard.schemas.audit import AuditReport, audit_json_schema
@@ -745,7 +746,7 @@ def test_the_audit_recomputes_the_state_age_widening(tmp_path: Path) -> None:
     decisions = [
         e.envelope.record
         for e in open_log(paths[0], {"/decision": DecisionRecord})
-        if e.topic == "/decision"
+        if record_kind(e.topic) == "/decision"
     ]
     aged = [
         d.relative

@@ -96,7 +96,7 @@ def test_sigterm_sends_fallback_and_closes_the_log(tmp_path: Path) -> None:
     decisions = [
         e.envelope.record
         for e in open_log(log, {"/decision": DecisionRecord})
-        if e.topic == "/decision"
+        if e.kind == "/decision"
     ]
     assert decisions[-1].kind == "shutdown"
     assert verify_chain(log) is None
@@ -146,7 +146,7 @@ def logged_decisions(log: Path) -> set[int]:
     return {
         e.envelope.record.seq
         for e in open_log(log, {"/decision": DecisionRecord})
-        if e.topic == "/decision"
+        if e.kind == "/decision"
     }
 
 
@@ -381,6 +381,6 @@ def test_a_shutdown_that_hangs_is_cut_at_the_deadline(tmp_path: Path) -> None:
     decisions = [
         e.envelope.record
         for e in open_log(log, {"/decision": DecisionRecord})
-        if e.topic == "/decision"
+        if e.kind == "/decision"
     ]
     assert decisions[-1].kind == "shutdown"

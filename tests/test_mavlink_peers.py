@@ -122,7 +122,7 @@ def check_log(tmp_path: Path, vehicle: MavlinkVehicle) -> list[DecisionRecord]:
         e.envelope.record
         for path in paths
         for e in open_log(path, {"/decision": DecisionRecord})
-        if e.topic == "/decision"
+        if e.kind == "/decision"
     ]
     setpoints = [d for d in decisions if d.kind == "setpoint" and d.setpoint is not None]
     unsafe = [d for d in setpoints if abs(d.setpoint.k) * PARAMS.eps > 1.0]  # type: ignore[union-attr]

@@ -158,8 +158,8 @@ def test_zenoh_end_to_end(tmp_path: Path, encoding: str) -> None:
         service.close()
 
     records = logged(tmp_path, {"/decision": DecisionRecord, "/setpoint": SetpointRecord})
-    decisions = [e.envelope.record for e in records if e.topic == "/decision"]
-    setpoint_records = [e.envelope.record for e in records if e.topic == "/setpoint"]
+    decisions = [e.envelope.record for e in records if e.kind == "/decision"]
+    setpoint_records = [e.envelope.record for e in records if e.kind == "/setpoint"]
     by_kind = [d for d in decisions if d.kind in ("setpoint", "malformed")]
     # Every setpoint has exactly one decision.
     assert len(by_kind) == 100 == len(setpoint_records)
@@ -250,10 +250,10 @@ def test_oversized_payloads_are_refused_unread(tmp_path: Path) -> None:
     malformed = [
         e.envelope.record
         for e in records
-        if e.topic == "/decision" and e.envelope.record.kind == "malformed"
+        if e.kind == "/decision" and e.envelope.record.kind == "malformed"
     ]
     (decision,) = malformed
     assert f"exceeds {MAX_MESSAGE_BYTES}" in (decision.setpoint_error or "")
-    (rejected,) = [e.envelope.record for e in records if e.topic == "/rejected"]
+    (rejected,) = [e.envelope.record for e in records if e.kind == "/rejected"]
     assert rejected.channel == "state" and "exceeds" in rejected.error
     assert rejected.raw is not None and len(rejected.raw) == OVERSIZED_LOG_BYTES
