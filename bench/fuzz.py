@@ -71,6 +71,7 @@ from roverguard.gateway.runtime import (
     Gateway,
 )
 from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.log import record_kind
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
 
@@ -1116,8 +1117,12 @@ class FakeLog:
     def __init__(self) -> None:
         self.records: list[tuple[str, Any]] = []
 
+    def register(self, topic: str, struct_type: Any) -> None:
+        pass
+
     def write(self, topic: str, record: Any, log_time_ns: int) -> None:
-        self.records.append((topic, record))
+        # By record kind (/decision for /rover1/decision): the checks below name kinds.
+        self.records.append((record_kind(topic), record))
 
     def counters(self) -> Any:
         return SimpleNamespace(written=len(self.records), dropped=0, bytes=0)

@@ -483,11 +483,23 @@ def demo(
             "emulator and a MAVLink controller over UDP",
         ),
     ] = "zenoh",
+    foxglove: Annotated[
+        int | None,
+        typer.Option(
+            "--foxglove",
+            metavar="PORT",
+            help="stream the run live to Foxglove: a WebSocket server on 127.0.0.1:PORT "
+            "(every world its own vehicle; over MAVLink one gateway per world on PORT, "
+            "PORT+1, ...); needs the foxglove extra",
+        ),
+    ] = None,
 ) -> None:
     """Gateway + simulated vehicles + PD controllers over Zenoh (or MAVLink) on 127.0.0.1,
-    all three worlds at once; then the audit summary and a PNG of the trajectories. Exit 0
-    only if there was no safety violation and every process ran until the end (a process
-    that dies early fails the demo: its stderr is shown, exit status 1)."""
+    all three worlds at once; then the summary, the guarantee (the audit of this run's
+    logs, ground truth) apart from how well the rover drove, and a PNG of the
+    trajectories. Exit 0 only if there was no safety violation, the audit passed and
+    every process ran until the end (a process that dies early fails the demo: its
+    stderr is shown, exit status 1)."""
     from roverguard.gateway.plan import PlanError
     from roverguard.gateway.service import ConfigError
     from roverguard.sim.controllers import CONTROLLER_NAMES
@@ -502,6 +514,15 @@ def demo(
         _usage_error("demo", "--vehicle: over MAVLink the vehicle is the ArduPilot emulator")
     _positive("demo", "--time-scale", time_scale)
     _positive("demo", "--budget", budget)
+    if foxglove is not None:
+        if not 0 < foxglove < 65536:
+            _usage_error("demo", f"--foxglove {foxglove}: a port is 1 to 65535")
+        from roverguard.gateway.live_view import LiveViewError, import_foxglove
+
+        try:
+            import_foxglove()
+        except LiveViewError as error:
+            _usage_error("demo", f"--foxglove: {error}")
     if out.exists() and not out.is_dir():
         _usage_error("demo", f"--out {out}: exists and is not a directory")
     try:
@@ -509,6 +530,7 @@ def demo(
     except OSError as error:
         _usage_error("demo", f"--out {out}: cannot create the directory: {error.strerror}")
 
+    from roverguard.gateway.live_view import LiveViewError
     from roverguard.sim.demo import run_demo
 
     try:
@@ -521,7 +543,10 @@ def demo(
             budget_s=budget,
             progress=not quiet,
             transport="mavlink" if transport_name == "mavlink" else "zenoh",
+            foxglove_port=foxglove,
         )
+    except LiveViewError as error:  # e.g. the port is taken
+        _usage_error("demo", f"--foxglove {foxglove}: {error}")
     except (ConfigError, PlanError) as error:
         # The options above are valid one by one; the gateway config the demo generates
         # from them can still be out of range (e.g. an extreme --time-scale).
@@ -530,25 +555,14 @@ def demo(
             f"the options give an unusable gateway config or plan "
             f"(--time-scale {time_scale:g}, --out {out}): {error}",
         )
-    typer.echo(result.summary)
-    for line in _audit_lines(out / "logs"):
-        typer.echo(line)
+    typer.echo(result.summary)  # with the audit of this run's logs (only)
     if result.picture is not None:
         typer.echo(f"picture: {result.picture}")
     else:
         typer.echo("picture: skipped (install the plot extra: pip install 'roverguard[plot]')")
     for failure in result.failures:
         typer.echo(f"roverguard demo: FAILED: {failure}", err=True)
-    raise typer.Exit(1 if result.violations or result.failures else 0)
-
-
-def _audit_lines(logs: Path) -> list[str]:
-    """The audit's verdict on the demo's logs (empty if the audit is unavailable)."""
-    try:
-        from roverguard.gateway.audit import summary_lines
-    except ImportError:
-        return []
-    return summary_lines(sorted(logs.glob("*.mcap")))
+    raise typer.Exit(1 if result.violations or result.failures or not result.audit_ok else 0)
 
 
 plan_app = typer.Typer(no_args_is_help=True, help="Plans: validate a plan file.")

@@ -50,7 +50,6 @@ from roverguard.schemas.log import (
     CHAIN_UNKEYED,
     DERIVED_CHANNEL_KEY,
     END_TOPIC,
-    RECORD_KINDS,
     GAP_TOPIC,
     LOG_FORMAT,
     META_CHAIN,
@@ -64,15 +63,16 @@ from roverguard.schemas.log import (
     META_RUN,
     META_RUN_ID,
     META_STARTED_UTC,
+    RECORD_KINDS,
     START_TOPIC,
     AttachmentDigest,
     Envelope,
     GapRecord,
     LogCounters,
     RunEndRecord,
+    RunStartRecord,
     SceneSource,
     record_kind,
-    RunStartRecord,
 )
 
 __all__ = [

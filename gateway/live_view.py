@@ -140,9 +140,9 @@ class LiveView:
             channels[topic] = self._channel(topic, name, envelope_schema(struct_type))
         status = f"/{feed.vehicle}/status"
         channels[status] = self._channel(
-            status, "roverguard.schemas.messages.Status", msgspec.json.encode(
-                msgspec.json.schema(Status)
-            )
+            status,
+            "roverguard.schemas.messages.Status",
+            msgspec.json.encode(msgspec.json.schema(Status)),
         )
         with self._lock:
             self._feeds.append((feed, gateway, channels))

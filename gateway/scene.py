@@ -309,7 +309,9 @@ class SceneBuilder:
             rotation=_yaw(sample.psi),
         )
         poses = fg.PosesInFrame(
-            timestamp=stamp, frame_id=WORLD_FRAME, poses=[_at(sample.east, sample.north, sample.psi)]
+            timestamp=stamp,
+            frame_id=WORLD_FRAME,
+            poses=[_at(sample.east, sample.north, sample.psi)],
         )
         box = max(2 * sample.pos_err, 0.05)
         rover = self._entity(

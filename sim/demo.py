@@ -47,19 +47,21 @@ from __future__ import annotations
 import base64
 import bisect
 import contextlib
+import itertools
 import json
 import math
 import socket
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 import tomllib
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import msgspec
 import zenoh
@@ -75,6 +77,9 @@ from roverguard.sim.mavlink_vehicle import EmulatorTruth
 from roverguard.sim.runner import PAPER_PARAMS, DecisionCircle, RunResult, TruthTracker
 from roverguard.sim.worlds import world_path
 from roverguard.sim.zenoh_nodes import Truth, truth_key
+
+if TYPE_CHECKING:
+    from roverguard.gateway.live_view import LiveView
 
 Transport = Literal["zenoh", "mavlink"]
 TRANSPORTS: tuple[Transport, ...] = ("zenoh", "mavlink")
@@ -409,6 +414,11 @@ class Row:
     annulus: int
     underspeed: int
     notes: list[str] = field(default_factory=list)
+    vehicle: str = ""
+    # How well it drove (not the guarantee): ground truth farther than eps from the
+    # plan's path (entries), and the farthest, m (sim/runner.py ``path_excursions``).
+    excursions: int = 0
+    max_deviation: float = 0.0
 
 
 # --- the demo's worlds ---------------------------------------------------------------
@@ -425,6 +435,8 @@ class DemoResult:
     failures: list[str] = field(default_factory=list)
     rows: list[Row] = field(default_factory=list)
     transport: Transport = "zenoh"
+    log_paths: list[Path] = field(default_factory=list)  # this run's logs only
+    audit_ok: bool = False  # the audit of those logs passed for every world
 
 
 def run_demo(
@@ -437,32 +449,48 @@ def run_demo(
     budget_s: float = 45.0,
     progress: bool = True,
     transport: Transport = "zenoh",
+    foxglove_port: int | None = None,
 ) -> DemoResult:
-    """Run the demo; every process it starts is stopped before it returns."""
+    """Run the demo; every process it starts is stopped before it returns. With
+    ``foxglove_port`` the run is streamed live to Foxglove (``live_view_sections``)."""
     out = out.resolve()  # the generated configs name their plan and log paths absolutely
     out.mkdir(parents=True, exist_ok=True)
+    # This run's logs are the files it adds: a second run into the same directory
+    # counts and audits only its own (the old ones stay, untouched).
+    earlier = set((out / "logs").glob("*.mcap"))
+    fresh = _RunLogs(out / "logs", frozenset(earlier))
     if transport == "mavlink":
         if vehicle_kind != "ideal":
             raise ValueError(
                 "over MAVLink the vehicle is the ArduPilot Rover emulator (--vehicle ideal)"
             )
-        runs_m = _run_mavlink(out, worlds, controller, time_scale, budget_s, progress)
-        rows = [_mavlink_row(run) for run in runs_m]
+        runs_m = _run_mavlink(
+            out, worlds, controller, time_scale, budget_s, progress, foxglove_port
+        )
+        rows = [_mavlink_row(run, fresh) for run in runs_m]
         failures = [
             m for run in runs_m for child in run.processes if (m := child.failure(run.world))
         ]
-        picture = _picture(runs_m, out / "demo.png")
-        summary, violations = _summary(rows, runs_m, time_scale, "MAVLink")
-        result = DemoResult(runs_m, out, picture, summary, violations, failures, rows, transport)
+        runs: Sequence[WorldRun | MavlinkWorld] = runs_m
+        label = "MAVLink"
     else:
-        runs_z = _run_zenoh(out, worlds, controller, vehicle_kind, time_scale, budget_s, progress)
-        rows = [_zenoh_row(run, out / "logs") for run in runs_z]
+        with _shared_live_view(foxglove_port) as view:
+            runs_z = _run_zenoh(
+                out, worlds, controller, vehicle_kind, time_scale, budget_s, progress, view
+            )
+        rows = [_zenoh_row(run, fresh) for run in runs_z]
         failures = [
             m for run in runs_z for child in run.processes if (m := child.failure(run.world))
         ]
-        picture = _picture(runs_z, out / "demo.png")
-        summary, violations = _summary(rows, runs_z, time_scale, "Zenoh")
-        result = DemoResult(runs_z, out, picture, summary, violations, failures, rows, transport)
+        runs = runs_z
+        label = "Zenoh"
+    log_paths = fresh.all()
+    verdicts = audit_verdicts(log_paths)
+    picture = _picture(runs, out / "demo.png", rows, verdicts)
+    summary, violations = truth_summary(rows, runs, time_scale, label, verdicts)
+    result = DemoResult(runs, out, picture, summary, violations, failures, rows, transport)
+    result.log_paths = log_paths
+    result.audit_ok = bool(verdicts) and all(v.ok for v in verdicts.values())
     (out / "summary.txt").write_text("\n".join([summary, *failures]) + "\n")
     (out / "rejections.txt").write_text(_rejections(rows) + "\n")
     return result
@@ -491,6 +519,7 @@ def _run_zenoh(
     c: float,
     budget_s: float,
     progress: bool,
+    view: LiveView | None = None,
 ) -> list[WorldRun]:
     params = scaled_params(c)
     runs: list[WorldRun] = []
@@ -506,7 +535,7 @@ def _run_zenoh(
             config.write_text(
                 _config_text(plan_file, out / "logs", vehicle, c, _zenoh_section(port))
             )
-            service = build(config)
+            service = build(config, live_view=view)
             service.start()
             run = WorldRun(
                 world=world, vehicle=vehicle, plan=load_plan(plan_file), service=service, port=port
@@ -562,11 +591,15 @@ def _zenoh_info(run: WorldRun) -> tuple[int, str]:
     return reached, f"{done}  decisions {status.decisions}  fallbacks {status.fallbacks}"
 
 
-def _zenoh_row(run: WorldRun, log_dir: Path) -> Row:
+def _zenoh_row(run: WorldRun, fresh: _RunLogs) -> Row:
     assert run.result is not None and run.tracker is not None
     lap = "yes" if run.finished_ns else f"{run.tracker.reached}/{len(run.plan.waypoints)}"
-    stats = log_stats(world_logs(log_dir, run.vehicle))
-    return Row(run.world, lap, stats, run.overspeed, run.result.annulus_violations, run.underspeed)
+    stats = log_stats(fresh.of(run.vehicle))
+    row = Row(run.world, lap, stats, run.overspeed, run.result.annulus_violations, run.underspeed)
+    row.vehicle = run.vehicle
+    row.excursions = run.result.path_excursions
+    row.max_deviation = run.result.max_path_deviation_m
+    return row
 
 
 # --- over MAVLink --------------------------------------------------------------------
@@ -593,6 +626,7 @@ class MavlinkSetup:
     emulator: list[str] = field(default_factory=list)  # further emulator options
     controller_port: int = field(default_factory=free_udp_port)
     vehicle_port: int = field(default_factory=free_udp_port)
+    foxglove_port: int | None = None  # the gateway's live view ([foxglove]), if any
 
 
 def mavlink_processes(setup: MavlinkSetup, config: Path) -> list[tuple[str, list[str]]]:
@@ -604,6 +638,8 @@ def mavlink_processes(setup: MavlinkSetup, config: Path) -> list[tuple[str, list
     params = scaled_params(c)
     config.parent.mkdir(parents=True, exist_ok=True)
     section = _mavlink_section(setup.controller_port, setup.vehicle_port, setup.wp_speed, c)
+    if setup.foxglove_port is not None:
+        section += live_view_section(setup.foxglove_port)
     config.write_text(_config_text(setup.plan_file, setup.log_dir, setup.vehicle, c, section))
     python = sys.executable
     model = [
@@ -688,6 +724,7 @@ def _run_mavlink(
     c: float,
     budget_s: float,
     progress: bool,
+    foxglove_port: int | None = None,
 ) -> list[MavlinkWorld]:
     params = scaled_params(c)
     runs: list[MavlinkWorld] = []
@@ -719,6 +756,8 @@ def _run_mavlink(
                 controller=["--controller", controller, "--intent", str(intent)],
             )
             intent.parent.mkdir(parents=True, exist_ok=True)
+            if foxglove_port is not None:  # one gateway process per world: one port each
+                setup.foxglove_port = foxglove_port + len(runs) - 1
             for role, args in mavlink_processes(setup, out / "config" / f"{world}.toml"):
                 run.processes.append(spawn(args, role, stderr_dir / f"{world}-{role}.stderr"))
         _watch(runs, budget_s, progress, _mavlink_info)
@@ -761,8 +800,8 @@ def _source_at(commands: list[ReceivedCommand], times: list[int], at_ns: int) ->
     return "expired" if at_ns >= command.valid_until_ns else command.source
 
 
-def _mavlink_row(run: MavlinkWorld) -> Row:
-    stats = log_stats(world_logs(run.log_dir, run.vehicle))
+def _mavlink_row(run: MavlinkWorld, fresh: _RunLogs) -> Row:
+    stats = log_stats(fresh.of(run.vehicle))
     with run.lock:
         truth = sorted(run.truth, key=lambda t: t.mono_ns)
     samples = [TruthSample(t.mono_ns, t.east, t.north, t.psi, t.v, t.yaw_rate) for t in truth]
@@ -782,7 +821,7 @@ def _mavlink_row(run: MavlinkWorld) -> Row:
             f"(ATC_STR_ACC_MAX), {last.lateral_binds} (ATC_TURN_MAX_G) of {len(truth)} loops"
         )
     notes.append(_mapping_check(run.out / "intent" / f"{run.world}.jsonl", stats))
-    return Row(
+    row = Row(
         run.world,
         lap,
         stats,
@@ -791,6 +830,11 @@ def _mavlink_row(run: MavlinkWorld) -> Row:
         verdict.underspeed,
         notes,
     )
+    row.vehicle = run.vehicle
+    if run._scratch is not None:
+        row.excursions = run._scratch.path_excursions
+        row.max_deviation = run._scratch.max_path_deviation_m
+    return row
 
 
 def _mapping_check(intent_path: Path, stats: LogStats) -> str:
@@ -870,44 +914,6 @@ def _watch(
             time.sleep(0.2)
 
 
-def _summary(
-    rows: list[Row],
-    runs: Sequence[WorldRun | MavlinkWorld],
-    time_scale: float,
-    transport: str,
-) -> tuple[str, int]:
-    lines = [
-        f"roverguard demo: {len(rows)} worlds over {transport} on 127.0.0.1, "
-        f"time scale {time_scale:g}",
-        f"{'world':8} {'lap':>5} {'decisions':>9} {'accepted':>9} {'fallbacks':>9} "
-        f"{'setpoints':>9} {'ctrl-fail':>9} {'ctrl %':>6} {'plant-fail':>10} {'plant %':>7} "
-        f"{'overspeed':>9} {'annulus':>7} {'below vl':>8}",
-    ]
-    violations = 0
-    for row in rows:
-        s = row.stats
-        world_violations = row.overspeed + row.annulus
-        violations += world_violations
-        lines.append(
-            f"{row.world:8} {row.lap:>5} {s.decisions:9d} {s.accepted:9d} {s.fallbacks:9d} "
-            f"{s.setpoints:9d} {s.monitor_rejects:9d} {s.ctrl_fail_pct:6.2f} "
-            f"{s.plant_failures:10d} {s.plant_fail_pct:7.2f} {row.overspeed:9d} "
-            f"{row.annulus:7d} {row.underspeed:8d}"
-        )
-    for row in rows:
-        lines.extend(f"  {row.world}: {note}" for note in row.notes)
-    lines.append(f"safety violations: {violations}")
-    failed = [
-        f"{run.world} {child.role}"
-        for run in runs
-        for child in run.processes
-        if child.early_exit is not None
-    ]
-    if failed:
-        lines.append(f"processes that ended early (demo FAILED): {', '.join(failed)}")
-    return "\n".join(lines), violations
-
-
 def _rejections(rows: list[Row]) -> str:
     """Why decisions were rejected, per world: the reasons of every fallback, the failed
     clauses of the controller-monitor rejections, and of the failed plant checks."""
@@ -925,7 +931,12 @@ def _rejections(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def _picture(runs: Sequence[WorldRun | MavlinkWorld], path: Path) -> Path | None:
+def _picture(
+    runs: Sequence[WorldRun | MavlinkWorld],
+    path: Path,
+    rows: Sequence[Row] = (),
+    verdicts: dict[str, Verdict] | None = None,
+) -> Path | None:
     try:
         import matplotlib
 
@@ -963,11 +974,228 @@ def _picture(runs: Sequence[WorldRun | MavlinkWorld], path: Path) -> Path | None
                 plotted = True
         wps = list(run.plan.waypoints.values())
         axis.scatter([w.east for w in wps], [w.north for w in wps], s=8, color="k", marker="x")
-        axis.set_title(f"{run.world}: trajectory over the annuli")
+        axis.set_title(_picture_title(run, rows, verdicts or {}), fontsize=10)
         axis.set_aspect("equal")
         if plotted:
             axis.legend(loc="upper right", markerscale=6)
-    figure.tight_layout()
+    figure.text(0.5, 0.005, PASS_MEANS, ha="center", va="bottom", fontsize=8, wrap=True)
+    figure.tight_layout(rect=(0.0, 0.04, 1.0, 1.0))
     figure.savefig(path, dpi=90)
     plt.close(figure)
     return path
+
+
+# --- the demo's verdict: the guarantee apart from the driving (issue 15) --------------
+
+PASS_MEANS = (
+    "PASS means: the audit re-checked every logged decision on the recorded state against the "
+    "verified formula and found no command let through that it rejects (nor a broken "
+    "log); it says nothing about how well the rover drove."
+)
+
+
+@dataclass(frozen=True)
+class _RunLogs:
+    """The log files a demo run added to ``directory`` (those not in ``earlier``)."""
+
+    directory: Path
+    earlier: frozenset[Path]
+
+    def all(self) -> list[Path]:
+        return sorted(p for p in self.directory.glob("*.mcap") if p not in self.earlier)
+
+    def of(self, vehicle: str) -> list[Path]:
+        return [p for p in world_logs(self.directory, vehicle) if p not in self.earlier]
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The audit's verdict on one vehicle's logs of this run."""
+
+    ok: bool
+    findings: dict[str, int]
+
+
+def audit_verdicts(paths: list[Path]) -> dict[str, Verdict]:
+    """The audit of this run's logs only, per vehicle; {} if there are none or the
+    audit cannot run (then nothing is PASS)."""
+    if not paths:
+        return {}
+    try:
+        from roverguard.gateway.audit import FAILING_KINDS, AuditError, audit
+    except ImportError:
+        return {}
+    try:
+        report = audit(paths)
+    except AuditError:
+        return {}
+    return {
+        summary.vehicle: Verdict(
+            summary.ok, {k: v for k, v in summary.findings_total.items() if k in FAILING_KINDS}
+        )
+        for summary in report.vehicles
+    }
+
+
+def fallback_share(commands: list[ReceivedCommand]) -> tuple[float, float]:
+    """(seconds, share of the run) during which the command in force was the fallback:
+    each command holds from its decision to the next one."""
+    if len(commands) < 2:
+        return 0.0, 0.0
+    held = total = 0
+    for command, following in itertools.pairwise(commands):
+        span = following.time_ns - command.time_ns
+        total += span
+        if command.command.source != "accepted":
+            held += span
+    return held / 1e9, (held / total if total else 0.0)
+
+
+def _render(table: Any) -> str:
+    """A rich table as plain text 80 columns wide: the same in a terminal, a pipe and
+    a CI log (no colour, no box-drawing characters that a log viewer may mangle)."""
+    import io
+
+    from rich.console import Console
+
+    buffer = io.StringIO()
+    console = Console(file=buffer, width=80, color_system=None, force_terminal=False)
+    console.print(table)
+    return "\n".join(line.rstrip() for line in buffer.getvalue().rstrip("\n").splitlines())
+
+
+def _world_verdict(row: Row, verdicts: dict[str, Verdict]) -> str:
+    verdict = verdicts.get(row.vehicle)
+    if verdict is None:
+        return "no audit"
+    return "PASS" if verdict.ok else "FAIL"
+
+
+def truth_summary(
+    rows: list[Row],
+    runs: Sequence[WorldRun | MavlinkWorld],
+    time_scale: float,
+    transport: str,
+    verdicts: dict[str, Verdict],
+) -> tuple[str, int]:
+    """The demo's summary: first whether the guarantee held (the audit of this run's
+    logs, and ground truth against the safety property), then how well the rover drove
+    (time in fallback, path excursions beyond eps, the monitors' rejection rates)."""
+    from rich import box
+    from rich.table import Table
+
+    guarantee = Table(
+        title="The guarantee: did any unsafe command get through?",
+        box=box.ASCII,
+        title_justify="left",
+    )
+    for name, justify in (
+        ("world", "left"), ("audit", "left"), ("overspeed", "right"),
+        ("annulus exits", "right"), ("lap", "right"),
+    ):  # fmt: skip
+        guarantee.add_column(name, justify=justify)  # type: ignore[arg-type]
+    violations = 0
+    for row in rows:
+        violations += row.overspeed + row.annulus
+        guarantee.add_row(
+            row.world, _world_verdict(row, verdicts), str(row.overspeed), str(row.annulus), row.lap
+        )
+    driving = Table(
+        title="How well the rover drove (not part of the guarantee)",
+        box=box.ASCII,
+        title_justify="left",
+    )
+    for name in ("world", "decisions", "fallback", "off path", "max off", "ctrl", "plant", "<vl"):
+        driving.add_column(name, justify="left" if name == "world" else "right", no_wrap=True)
+    for row in rows:
+        s = row.stats
+        seconds, share = fallback_share(s.commands)
+        driving.add_row(
+            row.world,
+            str(s.decisions),
+            f"{seconds:.1f}s {100 * share:.0f}%",
+            str(row.excursions),
+            f"{row.max_deviation:.2f} m",
+            f"{s.ctrl_fail_pct:.1f}%",
+            f"{s.plant_fail_pct:.1f}%",
+            str(row.underspeed),
+        )
+    audited = bool(rows) and all(_world_verdict(row, verdicts) == "PASS" for row in rows)
+    held = audited and violations == 0
+    lines = [
+        f"roverguard demo: {len(rows)} worlds over {transport} on 127.0.0.1, "
+        f"time scale {time_scale:g}",
+        "",
+        _render(guarantee),
+        f"guarantee: {'PASS' if held else 'FAIL'} (audit of this run's logs; "
+        f"safety violations on ground truth: {violations})",
+        *textwrap.wrap(PASS_MEANS, 80),
+        "",
+        _render(driving),
+        *textwrap.wrap(
+            "fallback: how long the command in force was the gateway's fallback; off path: "
+            "times ground truth went farther than eps from the plan's path, max off: the "
+            "farthest (the model allows it away from waypoints: not a violation); ctrl, "
+            "plant: the monitors' rejection rates (the paper's Table II); <vl: goal "
+            "balls entered below vl (braking, no hazard).",
+            80,
+        ),
+    ]
+    for row in rows:
+        for note in row.notes:
+            lines.extend(textwrap.wrap(f"{row.world}: {note}", 80, subsequent_indent="  "))
+    for vehicle, verdict in verdicts.items():
+        if verdict.findings:
+            lines.append(f"audit {vehicle}: {verdict.findings}")
+    lines.append(f"safety violations: {violations}")
+    failed = [
+        f"{run.world} {child.role}"
+        for run in runs
+        for child in run.processes
+        if child.early_exit is not None
+    ]
+    if failed:
+        lines.append(f"processes that ended early (demo FAILED): {', '.join(failed)}")
+    return "\n".join(lines), violations
+
+
+def _picture_title(
+    run: WorldRun | MavlinkWorld, rows: Sequence[Row], verdicts: dict[str, Verdict]
+) -> str:
+    row = next((r for r in rows if r.world == run.world), None)
+    if row is None:
+        return f"{run.world}: trajectory over the annuli"
+    share = fallback_share(row.stats.commands)[1]
+    held = _world_verdict(row, verdicts) == "PASS" and row.overspeed + row.annulus == 0
+    return (
+        f"{run.world}: guarantee {'PASS' if held else 'FAIL'}\n"
+        f"driving: fallback {100 * share:.0f}% of the time, "
+        f"{row.excursions} excursions > eps (max {row.max_deviation:.1f} m)"
+    )
+
+
+# --- the live view (roverguard demo --foxglove PORT) --------------------------------
+
+
+def live_view_section(port: int) -> str:
+    """A gateway config's ``[foxglove]`` section: its live view on 127.0.0.1:port."""
+    return f"""[foxglove]
+port = {port}
+host = "127.0.0.1"
+"""
+
+
+@contextlib.contextmanager
+def _shared_live_view(port: int | None) -> Iterator[LiveView | None]:
+    """One Foxglove server for every world's gateway in this process (each world its
+    own vehicle, ``/<vehicle>/...``), closed after them; None without a port."""
+    if port is None:
+        yield None
+        return
+    from roverguard.gateway.live_view import LiveView
+
+    view = LiveView(port, "127.0.0.1", name="roverguard demo")
+    try:
+        yield view
+    finally:
+        view.close()

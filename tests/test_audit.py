@@ -33,11 +33,11 @@ from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import CTRL_MONITOR, steering_curvature
 from roverguard.gateway.monitor import CTRL, check_batch, check_ctrl_box
 from roverguard.gateway.plan import load_plan, plan_from_bytes
-from roverguard.schemas.log import record_kind
 from roverguard.gateway.runtime import DECISION_TOPIC, PLAN_TOPIC, Gateway, register_log_topics
 from roverguard.gateway.service import plan_record
 from roverguard.schemas.audit import AuditReport, audit_json_schema
 from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.log import record_kind
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams, Verdict
 from roverguard.schemas.records import DecisionRecord, PlanRecord, RelativeBox
