@@ -352,9 +352,10 @@ class _SceneChannels:
             raise DecisionLogError(f"scene: no attachment {source.plan_attachment!r}")
         from roverguard.gateway.plan import PlanError
 
-        plan_format = "json" if source.plan_format == "json" else "toml"
         try:
-            plan = plan_from_bytes(data, plan_format, source.plan_attachment)
+            plan = plan_from_bytes(
+                data, "json" if source.plan_format == "json" else "toml", source.plan_attachment
+            )
         except PlanError as error:
             raise DecisionLogError(f"scene: {error}") from None
         return cls(SceneBuilder(source.vehicle, source.eps, plan))

@@ -12,6 +12,17 @@ from roverguard.gateway.decision_log import verify_chain
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
+def table_rows(stdout: str, world: str) -> list[list[str]]:
+    """The cells of ``world``'s rows in the summary's tables, in order: the guarantee
+    (world, audit, overspeed, annulus exits, lap), then the driving (world, decisions,
+    fallback, off path, max off, ctrl, plant, <vl)."""
+    return [
+        [cell.strip() for cell in line.strip("|").split("|")]
+        for line in stdout.splitlines()
+        if line.startswith(f"| {world} ")
+    ]
+
+
 def test_demo_smoke(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     # A relative --out, as in the Quick start (run from tmp_path).
@@ -28,8 +39,9 @@ def test_demo_smoke(tmp_path: Path) -> None:
     logs = sorted((out / "logs").glob("*.mcap"))
     assert logs and verify_chain(logs[0]) is None
     assert (out / "summary.txt").exists()
-    decisions = int(result.stdout.split("rect")[1].split()[1])
-    assert decisions > 100  # it really drove: ~40 decisions/s for 8 s
+    guarantee, driving = table_rows(result.stdout, "rect")
+    assert guarantee[1] == "PASS" and "guarantee: PASS" in result.stdout
+    assert int(driving[1]) > 100  # it really drove: ~40 decisions/s for 8 s
 
 
 def test_demo_mavlink_smoke(tmp_path: Path) -> None:
@@ -49,10 +61,10 @@ def test_demo_mavlink_smoke(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stdout + result.stderr
     assert "over MAVLink" in result.stdout
     assert "safety violations: 0" in result.stdout, result.stdout
-    assert "audit rover-rect: PASS" in result.stdout, result.stdout
+    guarantee, driving = table_rows(result.stdout, "rect")
+    assert guarantee[1] == "PASS", result.stdout  # the audit of its log
     logs = sorted((out / "logs").glob("*.mcap"))
     assert logs and verify_chain(logs[0]) is None
-    row = result.stdout.split("\nrect")[1].split()
-    lap, decisions, setpoints = row[0], int(row[1]), int(row[4])
-    assert decisions > 100 and setpoints > 100, result.stdout  # it drove: ~40 setpoints/s
+    lap, decisions = guarantee[4], int(driving[1])
+    assert decisions > 100, result.stdout  # it drove: ~40 decisions/s
     assert lap == "yes" or int(lap.split("/")[0]) >= 1, result.stdout  # and got somewhere
