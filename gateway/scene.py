@@ -354,3 +354,110 @@ class SceneBuilder:
             self._message("rover", fg.SceneUpdate(entities=[rover])),
             self._message("plot", plot),
         ]
+
+
+# --- a Foxglove layout that shows a run at a glance (deploy/foxglove/) ---------------
+
+
+def foxglove_layout(vehicles: Iterable[str]) -> dict[str, object]:
+    """A Foxglove layout (Layouts > Import from file) for these vehicles' channels, live
+    or from their logs: the 3D scene (plan, annulus in force, decisions, rover) of every
+    vehicle, the speed of each against its waypoint's [vl, vh], when the fallback was in
+    force, the decisions as they come, and the live status."""
+    vehicles = list(vehicles)
+    scene_topics = {
+        f"/{v}/{suffix}": {"visible": True}
+        for v in vehicles
+        for suffix in ("scene", "annulus", "markers", "rover", "pose")
+    }
+    panels: dict[str, object] = {
+        "3D!scene": {
+            "followMode": "follow-none",
+            "followTf": WORLD_FRAME,
+            "scene": {"transforms": {"showLabel": False}},
+            "cameraState": {
+                "perspective": False,
+                "distance": 250,
+                "phi": 0,
+                "thetaOffset": 0,
+                "target": [0, 0, 0],
+                "targetOffset": [0, 0, 0],
+                "targetOrientation": [0, 0, 0, 1],
+                "fovy": 45,
+                "near": 0.5,
+                "far": 5000,
+            },
+            "topics": scene_topics,
+            "layers": {
+                "grid": {
+                    "visible": True,
+                    "layerId": "foxglove.Grid",
+                    "frameId": WORLD_FRAME,
+                    "size": 1000,
+                    "divisions": 100,
+                }
+            },
+        },
+        "Plot!speed": {
+            "title": "speed against the waypoint's [vl, vh]",
+            "showLegend": True,
+            "xAxisVal": "timestamp",
+            "paths": [
+                {
+                    "value": f'/{v}/plot{{kind=="state"}}.{field}',
+                    "enabled": True,
+                    "timestampMethod": "receiveTime",
+                    "label": f"{v} {field}",
+                }
+                for v in vehicles
+                for field in ("v", "vl", "vh")
+            ],
+        },
+        "StateTransitions!fallback": {
+            "title": "fallback in force (1) or accepted command (0)",
+            "paths": [
+                {
+                    "value": f'/{v}/plot{{kind=="decision"}}.fallback',
+                    "timestampMethod": "receiveTime",
+                    "label": v,
+                }
+                for v in vehicles
+            ],
+        },
+        "RawMessages!decision": {
+            "topicPath": f"/{vehicles[0]}/decision.record" if vehicles else "",
+            "diffEnabled": False,
+            "expansion": "none",
+        },
+        "RawMessages!status": {
+            "topicPath": f"/{vehicles[0]}/status" if vehicles else "",
+            "expansion": "all",
+        },
+    }
+    layout = {
+        "direction": "row",
+        "splitPercentage": 55,
+        "first": "3D!scene",
+        "second": {
+            "direction": "column",
+            "splitPercentage": 40,
+            "first": "Plot!speed",
+            "second": {
+                "direction": "column",
+                "splitPercentage": 35,
+                "first": "StateTransitions!fallback",
+                "second": {
+                    "direction": "row",
+                    "first": "RawMessages!decision",
+                    "second": "RawMessages!status",
+                },
+            },
+        },
+    }
+    return {
+        "configById": panels,
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": layout,
+    }

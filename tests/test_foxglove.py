@@ -294,3 +294,37 @@ def test_a_second_demo_run_audits_only_its_own_logs(tmp_path: Path) -> None:
     for line in text.splitlines():
         if not line.startswith("picture: "):  # a path, as long as the machine's
             assert len(line) <= 80, line
+
+
+def test_the_shipped_layout_is_the_generated_one_and_names_real_channels() -> None:
+    from roverguard.gateway.scene import SCENE_TOPICS, foxglove_layout
+    from roverguard.sim.demo import DEMO_WORLDS
+
+    vehicles = [f"rover-{world}" for world in DEMO_WORLDS]
+    shipped = json.loads((ROOT / "deploy" / "foxglove" / "roverguard-demo.json").read_text())
+    assert shipped == foxglove_layout(vehicles)
+    known = {f"/{v}/{s}" for v in vehicles for s in [*SCENE_TOPICS, "decision", "status"]}
+    scene = shipped["configById"]["3D!scene"]["topics"]
+    assert scene and set(scene) <= known
+    plotted = [p["value"].split("{")[0] for p in shipped["configById"]["Plot!speed"]["paths"]]
+    assert plotted and set(plotted) <= known
+
+
+def test_a_gateway_config_with_a_foxglove_section_serves_the_live_view(tmp_path: Path) -> None:
+    from roverguard.gateway.service import build
+
+    plan = ROOT / "sim" / "worlds" / "rect.toml"
+    config = tmp_path / "gateway.toml"
+    config.write_text(
+        f'plan = "{plan}"\n[engine]\nvehicle = "r9"\n[engine.params]\n'
+        "A = 3.5\nB = 1.5\nT = 0.1\neps = 1.0\n[log]\nenabled = false\n"
+        f'[zenoh]\nmode = "peer"\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n'
+        "[foxglove]\nport = 0\n"
+    )
+    service = build(config)
+    try:
+        assert service.live_view is not None and service.live_view.port > 0
+        assert service.gateway.live is not None and service.gateway.live.vehicle == "r9"
+        assert service.gateway.status().live_dropped == 0
+    finally:
+        service.close()
