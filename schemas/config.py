@@ -116,8 +116,8 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ``plan`` is the trusted plan file (TOML or JSON; relative to the config file).
     ``[engine]`` the decision rules with ``[engine.params]`` the model's A, B, T, eps;
     ``[log]`` the decision log; ``[zenoh]`` and ``[mavlink]`` the transports (either or
-    both); ``[foxglove]`` the live view (off unless present). ``status_interval_s``: how often the console status line and the structured
-    summary log line are refreshed.
+    both); ``[foxglove]`` the live view (off unless present). ``status_interval_s``: how
+    often the console status line and the structured summary log line are refreshed.
     """
 
     plan: str
