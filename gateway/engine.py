@@ -73,6 +73,7 @@ from roverguard.gateway.monitor import (
     Box,
     BoxCheck,
     check_annulus_box,
+    check_annulus_drift_box,
     check_ctrl_box,
     check_feasible,
     check_plant_box,
@@ -133,18 +134,24 @@ def relative_box(plan: Plan, sample: SensedPose, waypoint_id: str) -> RelativeBo
     return RelativeBox(x=x, y=y, vl=wp.vl, vh=wp.vh, v=sample.v, dxy=dxy, dv=sample.v_err)
 
 
-def aged_box(relative: RelativeBox, params: ModelParams, age_s: float, kappa: float) -> RelativeBox:
+def aged_box(
+    relative: RelativeBox, params: ModelParams, age_s: float, kappa: float, turn_slack: float = 0.0
+) -> RelativeBox:
     """``relative`` (measured ``age_s`` ago) widened to hold the state now (docs/model.md,
     Plant: the robot drives at most S = v_hi age + A age^2/2 along arcs of curvature at
     most ``kappa``): the waypoint moves by at most S (the robot's displacement) plus
     r kappa S (the heading's turn, r = its distance), and the speed by at most max(A, B)
-    age. Every step rounds up, so the box holds the real-valued bound."""
+    age. A yaw-rate actuator may turn ``turn_slack`` (rad) more than kappa S: the
+    waypoint then turns by that much more about the robot, and the robot's path bends
+    by at most turn_slack S. Every step rounds up, so the box holds the real-valued bound."""
     if age_s <= 0.0:
         return msgspec.structs.replace(relative, age_s=0.0, kappa=kappa)
     v_high = up(relative.v + relative.dv)
     driven = up(up(v_high * age_s) + up(up(0.5 * params.A * age_s) * age_s))
     distance = up(up(abs(relative.x) + abs(relative.y)) + up(2.0 * relative.dxy))
     moved = up(driven + up(up(distance * kappa) * driven))
+    if turn_slack > 0.0:
+        moved = up(moved + up(up(distance + driven) * turn_slack))
     return msgspec.structs.replace(
         relative,
         dxy=up(relative.dxy + moved),
@@ -152,6 +159,42 @@ def aged_box(relative: RelativeBox, params: ModelParams, age_s: float, kappa: fl
         age_s=age_s,
         kappa=kappa,
     )
+
+
+def yaw_rate_turn_error_rate(
+    k: float, a: float, v_err: float, a_before: float, age_s: float, T: float
+) -> float:
+    """The largest |omega - k v| (rad/s) while a decision (k, a) is in force, for a
+    yaw-rate actuator (EngineConfig.steering): it drives omega = k v_sensed from the
+    newest speed reading, which is at least as new as the decision's sample (age_s old
+    at its actuation) and off by at most v_err; since then the true speed changed at
+    most at ``a_before`` (the decisions in force before) until the actuation and at
+    |a| for up to T after: |v_sensed - v| <= v_err + a_before age_s + |a| T
+    (docs/model.md "The command as executed"). Rounded up."""
+    speed_error = up(up(v_err + up(a_before * age_s)) + up(abs(a) * T))
+    return up(abs(k) * speed_error)
+
+
+def yaw_rate_turn_error(
+    k: float, a: float, v_err: float, a_before: float, age_s: float, T: float
+) -> float:
+    """How far the heading a yaw-rate actuator drives may differ from the plant's k s over
+    one decision's life (rad): the integral over [0, T] of |k| |v_sensed - v| <= |k| (T
+    (v_err + a_before age_s) + |a| T^2 / 2) (``yaw_rate_turn_error_rate``). Rounded up."""
+    steady = up(T * up(v_err + up(a_before * age_s)))
+    ramp = up(up(0.5 * abs(a)) * up(T * T))
+    return up(abs(k) * up(steady + ramp))
+
+
+def annulus_drift(relative: RelativeBox, a: float, T: float, turn_error: float) -> float:
+    """The band value's drift over a decision's life (model.py ANNULUS_DRIFT, m): g' = x
+    (omega - k v), so |delta g| <= max|x| integral |omega - k v| <= (|x| + r + S)
+    ``turn_error``, with S = v_hi T + max(a, 0) T^2 / 2 the farthest the robot drives
+    (|x| changes at most at the speed). Rounded up."""
+    v_high = up(relative.v + relative.dv)
+    driven = up(up(v_high * T) + up(up(0.5 * max(a, 0.0) * T) * T))
+    x_far = up(up(abs(relative.x) + relative.dxy) + driven)
+    return up(x_far * turn_error)
 
 
 def state_age_ns(
@@ -278,6 +321,8 @@ class _InForce:
     accepted: bool = False  # a checked setpoint (the model's ctrl), not a fallback
     # The highest speed the rover may have had when it took effect (inf: unknown).
     v_high: float = math.inf
+    # A yaw-rate actuator's largest |omega - k v| under it, rad/s (0: it drives k).
+    turn_rate_error: float = 0.0
 
 
 @dataclass
@@ -350,6 +395,7 @@ class Engine:
         self._skew_ns = round(config.max_clock_skew_s * 1e9)
         self._actuation_ns = round(config.actuation_bound_s * 1e9)
         self._speed_cap = config.speed_cap_mps
+        self._yaw_rate = config.steering == "yaw-rate"
         # The last relative box (sample, waypoint, plan -> box): at 1000 Hz about ten
         # setpoints are checked on each 100 Hz sample, each with its own aged_box.
         self._relative_memo: tuple[StateSample, str, Plan, RelativeBox] | None = None
@@ -520,6 +566,17 @@ class Engine:
                 relative=relative,
                 verdict=check,
             )
+        if not self._drift_keeps_ann(parts or (relative,), setpoint.k, a, now):
+            # The model accepts it, but the yaw rate the actuator holds would not drive
+            # it: its drift leaves Ann's band within the cycle.
+            return self._reject(
+                now,
+                kind="setpoint",
+                reasons=("annulus-drift",),
+                setpoint=setpoint,
+                relative=relative,
+                verdict=check,
+            )
         if setpoint.waypoint != self._current:
             self._named_successor = setpoint.waypoint
         command = self._command(
@@ -664,7 +721,47 @@ class Engine:
             self._actuation_ns,
         )
         kappa = curvature_bound(self._k_history, now.mono_ns - age_ns, self.params.eps)
-        return aged_box(base, self.params, age_ns / 1e9, kappa)
+        slack = 0.0
+        if self._yaw_rate:
+            window, _ = self._window(now.mono_ns - age_ns)
+            rate = max((d.turn_rate_error for d in window), default=0.0)
+            slack = up(rate * (age_ns / 1e9))
+        return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
+
+    # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------
+    def _yaw_rate_inputs(self, now: Clock) -> tuple[float, float, float]:
+        """(v_err, a_before, age_s) of ``yaw_rate_turn_error`` for a decision made now:
+        the sample's speed error, the largest |a| in force since its measurement (max(A,
+        B) where the history does not reach back), and its worst-case age at actuation."""
+        sensed = self._sensed
+        params = self.params
+        if sensed is None:
+            return 0.0, max(params.A, params.B), 0.0
+        oldest = self._ages(sensed, now)[1]
+        since = now.mono_ns - oldest
+        window, _ = self._window(since)
+        if window and window[0].decided_mono_ns + self._actuation_ns <= since:
+            a_before = max(abs(d.a) for d in window)
+        else:
+            a_before = max(params.A, params.B)
+        return sensed.sample.v_err, a_before, (oldest + self._actuation_ns) / 1e9
+
+    def _drift_keeps_ann(
+        self, boxes: Sequence[RelativeBox], k: float, a: float, now: Clock
+    ) -> bool:
+        """For a yaw-rate actuator: Ann with the band narrowed by the drift its turn may
+        add over the decision's life (model.py ANNULUS_DRIFT) on every box; always true
+        for an actuator that drives the curvature itself."""
+        if not self._yaw_rate:
+            return True
+        v_err, a_before, age_s = self._yaw_rate_inputs(now)
+        T, eps = self.params.T, self.params.eps
+        turn = yaw_rate_turn_error(k, a, v_err, a_before, age_s, T)
+        for box in boxes:
+            drift = annulus_drift(box, a, T, turn)
+            if not check_annulus_drift_box(eps, *xy_boxes(box), k, drift).ok:
+                return False
+        return True
 
     def _as_executed(self, relative: RelativeBox, a: float) -> tuple[float, bool]:
         """The acceleration an actuator with a speed cap executes for ``a`` (docs/model.md,
@@ -705,8 +802,8 @@ class Engine:
 
     def _hull(
         self, window: list[_InForce], times: list[int], t0: float, t1: float
-    ) -> tuple[float, float, float, float] | None:
-        """(k_lo, k_hi, a_lo, a_hi) of the decisions possibly in force at some time in
+    ) -> tuple[float, float, float, float, float] | None:
+        """(k_lo, k_hi, a_lo, a_hi, turn_rate_error) of the decisions possibly in force at some time in
         [t0, t1] (mono ns): a decision takes effect up to the actuation bound after it
         is made. None when the history does not reach back to a decision certainly in
         force at t0, or one of them may have expired (its valid_until passed: the
@@ -717,6 +814,7 @@ class Engine:
         later_ns = times[index + 1] + act if index + 1 < len(times) else None
         k_lo = a_lo = math.inf
         k_hi = a_hi = -math.inf
+        turn = 0.0
         while index >= 0:
             decision = window[index]
             decided = decision.decided_mono_ns
@@ -732,8 +830,10 @@ class Engine:
                 a_lo = a
             if a > a_hi:
                 a_hi = a
+            if decision.turn_rate_error > turn:
+                turn = decision.turn_rate_error
             if decided + act <= t0:
-                return k_lo, k_hi, a_lo, a_hi  # certainly in force at t0: none older is
+                return k_lo, k_hi, a_lo, a_hi, turn  # certainly in force at t0: none older is
             later_ns = decided + act
             index -= 1
         return None
@@ -753,7 +853,7 @@ class Engine:
             if t0 < decided + act < t1:
                 points.append(decided + act)
         points.sort()
-        stretches: list[tuple[float, tuple[float, float, float, float]]] = []
+        stretches: list[tuple[float, tuple[float, float, float, float, float]]] = []
         for begin, end in itertools.pairwise(points):
             if end <= begin:
                 continue
@@ -1046,6 +1146,10 @@ class Engine:
             and self._state != "stopped"
         ):
             projected = self._projected(relative, setpoint)
+            if projected is not None and not self._drift_keeps_ann(
+                (relative,), setpoint.k, projected[0], now
+            ):
+                projected = None
             if projected is not None:
                 a, verdict = projected
                 command = self._command(
@@ -1084,7 +1188,7 @@ class Engine:
         v_low = v_box(relative)[0]
         a = fallback_acceleration(v_high, params.B, params.T)
         k_star = steering_curvature(relative.x, relative.y)
-        steer_parts = self._steering_keeps_ann(relative, k_star, sensed, target, now)
+        steer_parts = self._steering_keeps_ann(relative, k_star, sensed, target, now, a)
         if steer_parts is not None:
             k, why = k_star, "brake-steer"
         else:
@@ -1093,7 +1197,13 @@ class Engine:
         return command, None, why, relative, steer_parts or ()
 
     def _steering_keeps_ann(
-        self, relative: RelativeBox, k: float, sensed: _Sensed, waypoint_id: str, now: Clock
+        self,
+        relative: RelativeBox,
+        k: float,
+        sensed: _Sensed,
+        waypoint_id: str,
+        now: Clock,
+        a: float,
     ) -> tuple[RelativeBox, ...] | None:
         """Whether steering at ``k`` keeps Ann (docs/model.md "Fallback") on every state
         the rover may be in: on the whole box, else on each part of the predicted box
@@ -1103,12 +1213,18 @@ class Engine:
         () for the whole box, the parts when split, None if it does not keep Ann."""
         eps = self.params.eps
         x_box, y_box = xy_boxes(relative)
-        if relative.x > 0 and check_annulus_box(eps, x_box, y_box, k).ok:
+        if (
+            relative.x > 0
+            and check_annulus_box(eps, x_box, y_box, k).ok
+            and self._drift_keeps_ann((relative,), k, a, now)
+        ):
             return ()
         if relative.rule != "predicted" or relative.x <= 0:
             return None
         for parts in self._splits(sensed, waypoint_id, now):
-            if all(part.x > 0 and check_annulus_box(eps, *xy_boxes(part), k).ok for part in parts):
+            if all(
+                part.x > 0 and check_annulus_box(eps, *xy_boxes(part), k).ok for part in parts
+            ) and self._drift_keeps_ann(parts, k, a, now):
                 return tuple(parts)
         return None
 
@@ -1205,7 +1321,14 @@ class Engine:
         horizon = now.mono_ns - self._k_horizon_ns
         while len(history) > 1 and history[1][0] <= horizon:
             history.popleft()  # the next one was already in force at the horizon
-        in_force = _InForce(self._seq, waypoint, k, a, now.mono_ns, source == "accepted", v_high)
+        turn_rate_error = 0.0
+        if self._yaw_rate and k != 0.0:
+            turn_rate_error = yaw_rate_turn_error_rate(
+                k, a, *self._yaw_rate_inputs(now), self.params.T
+            )
+        in_force = _InForce(
+            self._seq, waypoint, k, a, now.mono_ns, source == "accepted", v_high, turn_rate_error
+        )
         self._in_force = in_force
         decisions = self._decisions
         decisions.append(in_force)

@@ -44,6 +44,9 @@ A = Var("A")  # maximum acceleration, m/s^2 (> 0)
 B = Var("B")  # maximum braking, m/s^2 (> 0)
 T = Var("T")  # longest time between decisions, s (> 0)
 eps = Var("eps")  # width of the bloated path and radius of the goal ball, m (> 0)
+# roverguard's addition (docs/model.md "The command as executed"): how far the band
+# value k (x^2 + y^2 - eps^2) / 2 - y may move while a decision is in force, m (>= 0).
+m = Var("m")
 
 PARAMS = ("A", "B", "T", "eps")
 CTRL_INPUTS = ("x", "y", "v", "k", "a", "vl", "vh", *PARAMS)
@@ -254,6 +257,29 @@ ANNULUS = Monitor(
     clauses=(Clause("Ann", ann(), "on the annulus of curvature k (isAnnulus, onAnnulus)"),),
 )
 """Ann alone: whether a curvature keeps the waypoint on its annulus (for the fallback)."""
+
+
+def on_annulus_with_drift() -> Formula:
+    """onAnnulus with the band narrowed by the drift m: |k (x^2 + y^2 - eps^2) / 2 - y| + m
+    < eps. Along any motion the band value g changes at g' = x (omega - k v) (omega the
+    yaw rate driven), 0 when the curvature driven is k (the plant); a yaw-rate actuator
+    drives omega = k v_sensed, so g moves by at most m = max|x| |k| integral |v_sensed - v|
+    (docs/model.md "The command as executed"), and this keeps Ann for the whole cycle."""
+    return (absolute(k * (sq(x) + sq(y) - sq(eps)) / 2 - y) + m).lt(eps, "AnnDrift.band")
+
+
+ANNULUS_DRIFT = Monitor(
+    name="ann-drift",
+    inputs=("x", "y", "k", "m", "eps"),
+    clauses=(
+        Clause(
+            "AnnDrift",
+            all_of(is_annulus(), on_annulus_with_drift()),
+            "on the annulus of curvature k with room for the yaw-rate actuator's drift m",
+        ),
+    ),
+)
+"""Ann for a yaw-rate actuator: the band narrowed by the drift its turn may add."""
 
 
 # -- safety property and fallback (docs/model.md, "Theorems", "Fallback") ---------------------

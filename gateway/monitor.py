@@ -33,7 +33,15 @@ from roverguard.gateway.evaluate import (
     compile_numpy,
 )
 from roverguard.gateway.expr import Monitor
-from roverguard.gateway.model import ANNULUS, CTRL_MONITOR, FEAS, GO, INVARIANT, PLANT_MONITOR
+from roverguard.gateway.model import (
+    ANNULUS,
+    ANNULUS_DRIFT,
+    CTRL_MONITOR,
+    FEAS,
+    GO,
+    INVARIANT,
+    PLANT_MONITOR,
+)
 from roverguard.schemas.model import ModelParams, RelativeWaypoint, Verdict
 
 Box = tuple[float, float]
@@ -69,11 +77,12 @@ FEASIBLE = _compile(FEAS)
 GO_ONLY = _compile(GO)
 J = _compile(INVARIANT)
 ANN = _compile(ANNULUS)
+ANN_DRIFT = _compile(ANNULUS_DRIFT)
 
 
 def exact_fallback_count() -> int:
     """How many comparisons the exact evaluator has decided in this process."""
-    return sum(c.sound.exact_calls[0] for c in (CTRL, PLANT, FEASIBLE, GO_ONLY, J, ANN))
+    return sum(c.sound.exact_calls[0] for c in (CTRL, PLANT, FEASIBLE, GO_ONLY, J, ANN, ANN_DRIFT))
 
 
 def _verdict(
@@ -269,6 +278,12 @@ def check_invariant(params: ModelParams, v: float, waypoint: RelativeWaypoint, k
 def check_annulus_box(eps: float, x: Box, y: Box, k: float) -> Verdict:
     """Ann over a box of waypoint positions: does curvature k keep every point on it?"""
     return evaluate_boxes(ANN, (x, y, (k, k), (eps, eps)))
+
+
+def check_annulus_drift_box(eps: float, x: Box, y: Box, k: float, drift: float) -> Verdict:
+    """Ann with the band narrowed by ``drift`` (model.py ANNULUS_DRIFT) over a box: does a
+    yaw-rate actuator steering k keep every point on it on the annulus for the cycle?"""
+    return evaluate_boxes(ANN_DRIFT, (x, y, (k, k), (drift, drift), (eps, eps)))
 
 
 def check_ctrl_box(

@@ -57,6 +57,9 @@ class Piece(NamedTuple):
     k_hi: float
     a_lo: float
     a_hi: float
+    # A yaw-rate actuator's largest |omega - k v| over the piece, rad/s: the heading may
+    # differ from k s by up to this times the duration (EngineConfig.steering).
+    turn_rate_error: float = 0.0
 
 
 class Enclosure(NamedTuple):
@@ -134,12 +137,15 @@ def advance(box: Enclosure, piece: Piece) -> Enclosure:
     x = cos_th * dx + sin_th * dy
     y = -sin_th * dx + cos_th * dy
     rho = math.hypot(bx, by) + s_hi
-    heading = (dk * s_hi + abs(k_n) * ds) * INFLATE
+    # A yaw-rate actuator's extra turn: the waypoint turns that much more about the
+    # robot (rho times it) and the robot's path bends by at most s_hi times it.
+    extra_turn = piece.turn_rate_error * piece.tau_hi
+    heading = (dk * s_hi + abs(k_n) * ds + extra_turn) * INFLATE
     # Along the nominal arc the waypoint turns about the circle's centre (0, 1/k_n) in
     # the robot frame at the constant rate |(k_n x, k_n y - 1)| per metre driven; the
     # subtraction may cancel, so its rounding is bounded absolutely.
     flow = math.hypot(k_n * bx, k_n * by - 1.0) + 2.0**-50 * (abs(k_n * by) + 1.0)
-    deviation = ds * flow + dk * s_hi * rho + 0.5 * dk * s_hi * s_hi
+    deviation = ds * flow + dk * s_hi * rho + 0.5 * dk * s_hi * s_hi + extra_turn * (rho + s_hi)
     turn = abs(cos_th) + abs(sin_th) + 2.0 * heading
     rounding = (abs(bx) + abs(by) + abs(px) + abs(py)) * TRANSFORM_REL_ERROR
     r = (box.r * turn + deviation + rounding) * INFLATE + TRANSFORM_ABS_ERROR

@@ -144,6 +144,10 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
     if mavlink is None or not mavlink.enabled:
         return config
     cap = config.engine.speed_cap_mps
+    # The bridge sends a yaw rate (k v_sensed), not a curvature: check it as such.
+    config = msgspec.structs.replace(
+        config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
+    )
     if cap == 0.0:
         engine = msgspec.structs.replace(config.engine, speed_cap_mps=mavlink.wp_speed)
         return msgspec.structs.replace(config, engine=engine)

@@ -55,6 +55,13 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # model itself; this covers the small lag and slip it would not flag.
     model_deviation_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3)] = 0.5
     model_deviation_mps2: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3)] = 1.0
+    # How the actuator executes a command's curvature k (docs/model.md "The command as
+    # executed"): "curvature" (it drives k itself: the Zenoh command contract) or
+    # "yaw-rate" (it holds a yaw rate k v_sensed, from the newest speed reading, between
+    # re-sends: MAVLink, ArduPilot GUIDED). With "yaw-rate" the executed turn differs
+    # from k s while the speed changes, so the monitor checks Ann with the band
+    # narrowed by the drift this allows and predicts the state with the extra turn.
+    steering: Literal["curvature", "yaw-rate"] = "curvature"
 
     def __post_init__(self) -> None:
         if self.actuation_bound_s > self.watchdog_guard_s:

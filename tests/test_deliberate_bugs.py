@@ -387,7 +387,9 @@ def fallback_zero(m: pytest.MonkeyPatch) -> None:
 
 
 def aged_box_disabled(m: pytest.MonkeyPatch) -> None:
-    def aged_box(relative: Any, params: Any, age_s: float, kappa: float) -> Any:
+    def aged_box(
+        relative: Any, params: Any, age_s: float, kappa: float, turn_slack: float = 0.0
+    ) -> Any:
         return msgspec.structs.replace(relative, age_s=age_s, kappa=kappa)
 
     m.setattr(engine_module, "aged_box", aged_box)

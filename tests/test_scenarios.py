@@ -26,11 +26,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
+import msgspec
 import pytest
+from roverguard.adapters.mavlink_mapping import actuation_setpoint
 from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.frames import relative_waypoint
+from roverguard.gateway.frames import Pose, relative_waypoint
 from roverguard.gateway.plan import Plan, load_plan, plan_from_dict
 from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.controllers import make_controller
@@ -43,7 +46,9 @@ from roverguard.sim.ground_truth import (
     SpeedTarget,
     SpeedTargetActuator,
     TruthSample,
+    annulus_value,
     judge,
+    relative_position,
     speed_target_of,
 )
 from roverguard.sim.worlds import world_path
@@ -53,6 +58,10 @@ MONO0 = 1_000_000_000
 WALL0 = 1_700_000_000_000_000_000
 MS = 1_000_000
 VEHICLE = "rover1"
+BRIDGE_LEAD_NS = round(  # the bridge's default lead (MavlinkConfig.command_lead_s)
+    next(f.default for f in msgspec.structs.fields(MavlinkConfig) if f.name == "command_lead_s")
+    * 1e9
+)
 TUNED_ARDUPILOT = ArduRoverParams(WP_SPEED=100.0, ATC_ACCEL_MAX=PARAMS.A, ATC_DECEL_MAX=PARAMS.B)
 
 ActuatorKind = Literal["contract", "contract-accel", "ardupilot"]
@@ -84,9 +93,14 @@ class Setup:
     # Propose at every delivered state (an event-driven controller) instead of every
     # control_ms: each decision is made on a state of computed age 0.
     control_on_state: bool = False
-    # Re-send the command in force at every delivered state with yaw rate k v_sensed
-    # (the execution contract's "yaw rate k v"), for the speed-target actuator.
-    resend_on_state: bool = False
+    # The speed-target actuator gets what the MAVLink bridge sends: the command in force
+    # re-sent at every delivered state and at least every T/2 as its profile then (with
+    # the bridge's lead), yaw rate k v_sensed, a stop once it expired
+    # (adapters/mavlink_bridge.py). False: the mapping before issue 12 (one target per
+    # decision, v_target and yaw rate k v_target, held).
+    resend_on_state: bool = True
+    # What the engine is told its actuator steers by (None: as the actuator really does).
+    steering_checked: Literal["curvature", "yaw-rate"] | None = None
 
 
 @dataclass
@@ -117,9 +131,30 @@ def clock(t_ns: int) -> Clock:
     return Clock(mono_ns=MONO0 + t_ns, wall_ns=WALL0 + t_ns)
 
 
+def bridge_target(command: Command, now_ns: int, v_sensed: float | None) -> SpeedTarget:
+    """What the MAVLink bridge sends for ``command`` at ``now_ns`` (actuation_setpoint)."""
+    if now_ns >= command.valid_until_ns:
+        return SpeedTarget(0.0, 0.0)
+    sp = actuation_setpoint(
+        command,
+        now_ns,
+        lead_ns=BRIDGE_LEAD_NS,
+        period_s=PARAMS.T,
+        v_sensed=v_sensed,
+        wp_speed=TUNED_ARDUPILOT.WP_SPEED,
+    )
+    return SpeedTarget(sp.vx, -sp.yaw_rate)  # MAVLink's yaw rate is clockwise
+
+
 def simulate(setup: Setup) -> Outcome:
     plan, params = setup.plan, setup.config.params
-    engine = Engine(setup.config, plan)
+    config = setup.config
+    if setup.steering_checked is not None:
+        config = msgspec.structs.replace(config, steering=setup.steering_checked)
+    elif setup.actuator == "ardupilot" and setup.resend_on_state:
+        # The bridge's engine checks a yaw-rate actuator as one (gateway/service.py).
+        config = msgspec.structs.replace(config, steering="yaw-rate")
+    engine = Engine(config, plan)
     start = plan.start_pose
     contract: ContractActuator | None = None
     ardupilot: SpeedTargetActuator | None = None
@@ -138,7 +173,15 @@ def simulate(setup: Setup) -> Outcome:
     pending: deque[tuple[int, StateSample]] = deque()
     latest: StateSample | None = None
     in_force: Command | None = None
+    v_sensed: float | None = None
+    last_sent_ns = 0
     seq = 0
+
+    def actuate(t_ns: int) -> None:
+        nonlocal last_sent_ns
+        assert ardupilot is not None and in_force is not None
+        ardupilot.receive(bridge_target(in_force, MONO0 + t_ns, v_sensed))
+        last_sent_ns = t_ns
 
     def send(command: Command | None, named: str | None, t_ns: int) -> None:
         nonlocal in_force
@@ -148,6 +191,8 @@ def simulate(setup: Setup) -> Outcome:
         received.append(ReceivedCommand(MONO0 + t_ns, command, named))
         if contract is not None:
             contract.receive(command)
+        elif ardupilot is not None and setup.resend_on_state:
+            actuate(t_ns)
         elif ardupilot is not None:
             ardupilot.receive(speed_target_of(command, setup.ardupilot))
 
@@ -179,14 +224,17 @@ def simulate(setup: Setup) -> Outcome:
             engine.on_state(sample, clock(t_ns))
             latest = sample
             setup.controller.observe(sample)
-            if (
-                setup.resend_on_state
-                and ardupilot is not None
-                and in_force is not None
-                and MONO0 + t_ns < in_force.valid_until_ns
-            ):
-                target = speed_target_of(in_force, setup.ardupilot)
-                ardupilot.receive(SpeedTarget(target.speed, in_force.k * sample.v))
+            if setup.resend_on_state and ardupilot is not None:
+                v_sensed = sample.v
+                if in_force is not None:
+                    actuate(t_ns)
+        if (
+            setup.resend_on_state
+            and ardupilot is not None
+            and in_force is not None
+            and (t_ns - last_sent_ns) * 2 >= round(params.T * 1e9)
+        ):
+            actuate(t_ns)  # states are late: the bridge's T/2 re-send
         if t_ms % setup.tick_ms == 0:
             tick = engine.on_tick(clock(t_ns))
             if tick is not None:
@@ -293,6 +341,7 @@ def line_plan(c_vh: float, c_east: float = 60.0) -> Plan:
 
 
 def project_config(**changes: float) -> EngineConfig:
+    """Policy "project" (the admissible a nearest the proposal), with ``changes``."""
     return EngineConfig(vehicle=VEHICLE, params=PARAMS, fallback_policy="project", **changes)  # type: ignore[arg-type]
 
 
@@ -416,35 +465,109 @@ def arc_plan() -> Plan:
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine fix pending: the curvature executed must be the one checked -- a "
-    "speed-target actuator's yaw rate is fixed while its speed ramps, and a skid-steer "
-    "turns in place at v = 0; bound the remaining turn in the box (issue 12, A.2)",
+# The yaw-rate hold alone: no lateral-acceleration cap or turn-rate slew in the way, a
+# loop that reads every target at once (the actuation bound is 0 here). ArduPilot's
+# lateral-G cap and its 50 Hz loop are bounds of their own (issue 14).
+YAW_RATE_ONLY_ARDUPILOT = msgspec.structs.replace(
+    TUNED_ARDUPILOT, ATC_TURN_MAX_G=10.0, ATC_STR_ACC_MAX=1e6, SCHED_LOOP_RATE=1000.0
 )
-@pytest.mark.parametrize("resend_on_state", [False, True], ids=["per-decision", "per-state"])
-def test_speed_ramps_within_a_cycle_keep_the_checked_curvature(resend_on_state: bool) -> None:
-    """Full throttle from rest on the speed-target actuator, steering on the edge of
-    Ann's band (1 mm inside, the engine's policy "project" choosing a): the yaw rate is
-    fixed while the speed ramps, so the curvature driven is not the one checked. States
-    every 10 ms and a decision every 50 ms on a state of computed age 0, so the engine
-    accepts down to the smallest margin. "per-state": the command in force is re-sent
-    at every state with yaw rate k v_sensed."""
+
+
+@pytest.mark.parametrize("edge", [0.999, 0.9], ids=["1mm-inside", "10cm-inside"])
+def test_speed_ramps_within_a_cycle_keep_the_checked_curvature(edge: float) -> None:
+    """Full throttle from rest on the speed-target actuator through the bridge's mapping
+    (the command in force re-sent at each state, yaw rate k v_sensed), steering ``edge``
+    eps off the arc, on Ann's band (the engine's policy "project" choosing a): while the
+    speed ramps between two re-sends the yaw rate lags k v, so the curvature driven is
+    not the one checked. States every 10 ms and a decision every 50 ms on a state of
+    computed age 0 (no skew allowance, the actuator's 1 ms loop as the actuation bound), so the engine accepts down to
+    the smallest margin it can prove. Safe on ground truth either way (the monitor
+    narrows Ann's band by the drift the yaw rate may add: model.py ANNULUS_DRIFT); 10 cm
+    inside the band leaves room for that drift, so the rover drives. Unsafe before issue
+    12, A.2: 0.1-0.4 mm annulus exits."""
     plan = arc_plan()
     outcome = simulate(
         Setup(
             plan,
-            Follow(plan, edge=0.999),
+            Follow(plan, edge=edge),
             "ardupilot",
             seconds=8.0,
-            config=project_config(),
+            config=project_config(max_clock_skew_s=0.0, actuation_bound_s=0.001),
             sensor_ms=10,
             control_ms=50,
-            resend_on_state=resend_on_state,
+            ardupilot=YAW_RATE_ONLY_ARDUPILOT,
         )
     )
-    assert outcome.accepted > 0.5 * outcome.proposals, outcome.describe()
     assert_safe(outcome)
+    if edge < 0.99:
+        assert outcome.accepted > 0.5 * outcome.proposals, outcome.describe()
+        assert "C" in outcome.judgement.reached, outcome.describe()
+
+
+def test_the_drift_margin_rejects_what_a_held_yaw_rate_drives_out_of_the_band() -> None:
+    """One decision from a state of age 0 at 5 m/s, full throttle, the waypoint 5 mm
+    inside Ann's band of the proposed k: the model accepts it (an engine told the
+    actuator drives the curvature accepts), but the yaw rate k v_sensed held for the
+    cycle while the speed ramps drives the band value |x| |k| a T^2 / 2 (about 1.4 cm here)
+    further, out of the band on ground truth; the engine told the truth about its
+    actuator rejects it (annulus-drift) and its fallback stays inside."""
+    k, eps = 0.02, PARAMS.eps
+    x = 40.0
+    # g = k (x^2 + y^2 - eps^2) / 2 - y = -(eps - 5 mm), solved for y (the root near
+    # 22 m): a yaw rate that lags the rising speed turns too little, g' = x (omega - k v)
+    # < 0, which moves g out through -eps.
+    g = -(eps - 0.005)
+    y = (1.0 - math.sqrt(1.0 - k * (k * (x * x - eps * eps) - 2.0 * g))) / k
+    plan = plan_from_dict(
+        {
+            "name": "drift",
+            "start": "S",
+            "waypoints": [
+                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 20.0},
+                {"id": "C", "east": x, "north": y, "vl": 0.0, "vh": 20.0},
+            ],
+            "segments": [{"kind": "line", "from": "S", "to": "C"}],
+        }
+    )
+    sample = StateSample(
+        vehicle=VEHICLE, seq=1, stamp_ns=WALL0, east=0.0, north=0.0, psi=0.0, v=5.0
+    )
+    setpoint = Setpoint(vehicle=VEHICLE, seq=1, stamp_ns=WALL0, waypoint="C", k=k, a=PARAMS.A)
+    outcomes = {}
+    for steering in ("curvature", "yaw-rate"):
+        config = EngineConfig(
+            vehicle=VEHICLE,
+            params=PARAMS,
+            max_clock_skew_s=0.0,
+            actuation_bound_s=0.0,
+            steering=steering,
+        )
+        engine = Engine(config, plan)
+        engine.on_state(sample, clock(0))
+        outcomes[steering] = engine.on_setpoint(setpoint, clock(0))
+    assert outcomes["curvature"].command.source == "accepted"
+    rejected = outcomes["yaw-rate"]
+    assert rejected.command.source == "fallback"
+    assert rejected.record.reasons[0] == "annulus-drift"
+
+    # Ground truth: the speed-target actuator as the bridge drives it when no newer
+    # state arrives: the command re-sent every T/2 as its profile then, yaw rate k times
+    # the last speed read (the sample's).
+    def band_excess(command: Command) -> float:
+        actuator = SpeedTargetActuator(
+            Pose(0.0, 0.0, 0.0), params=YAW_RATE_ONLY_ARDUPILOT, start_ns=MONO0, start_v=5.0
+        )
+        worst = -math.inf
+        for t_ms in range(0, 101):
+            actuator.advance_to(MONO0 + t_ms * MS)
+            if t_ms % 50 == 0:
+                actuator.receive(bridge_target(command, MONO0 + t_ms * MS, sample.v))
+            wx, wy = relative_position(actuator.truth(), x, y)
+            worst = max(worst, annulus_value(command.k, wx, wy, eps))
+        return worst
+
+    assert band_excess(outcomes["curvature"].command) > 0.0  # out of the band
+    assert band_excess(rejected.command) < 0.0
 
 
 @pytest.mark.parametrize("actuator", ["contract", "contract-accel", "ardupilot"])
