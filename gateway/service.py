@@ -240,6 +240,15 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         except MavlinkError as error:  # e.g. a signing key file that is missing or open
             raise ConfigError(f"config {config_path}: at `$.mavlink`: {error}") from None
         service.adapters.append(bridge)
+    if config.ros2 is not None and config.ros2.enabled:
+        from roverguard.adapters.ros2_zenoh import Ros2Bridge, Ros2Error
+        from roverguard.adapters.ros_wire import RosWireError
+
+        try:
+            ros2 = Ros2Bridge(config.ros2, config.engine, base_dir=config_path.parent)
+        except (Ros2Error, RosWireError) as error:
+            raise ConfigError(f"config {config_path}: at `$.ros2`: {error}") from None
+        service.adapters.append(ros2)
     return service
 
 

@@ -12,6 +12,7 @@ import msgspec
 from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import VehicleId
 from roverguard.schemas.model import ModelParams
+from roverguard.schemas.ros2 import Ros2Config
 from roverguard.schemas.zenoh import ZenohConfig
 
 Seconds = Annotated[float, msgspec.Meta(ge=0.0, le=3600.0, description="seconds")]
@@ -100,8 +101,8 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     ``plan`` is the trusted plan file (TOML or JSON; relative to the config file).
     ``[engine]`` the decision rules with ``[engine.params]`` the model's A, B, T, eps;
-    ``[log]`` the decision log; ``[zenoh]`` and ``[mavlink]`` the transports (either or
-    both). ``status_interval_s``: how often the console status line and the structured
+    ``[log]`` the decision log; ``[zenoh]``, ``[mavlink]`` and ``[ros2]`` the transports
+    (any of them; ``[ros2]``: a ROS 2 robot over rmw_zenoh, schemas/ros2.py). ``status_interval_s``: how often the console status line and the structured
     summary log line are refreshed.
     """
 
@@ -110,6 +111,7 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     log: LogConfig = msgspec.field(default_factory=LogConfig)
     zenoh: ZenohConfig | None = None
     mavlink: MavlinkConfig | None = None
+    ros2: Ros2Config | None = None
     status_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 1.0
     # Watchdog resolution: the fallback goes out within T plus one tick of silence.
     tick_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.05)] = 0.002
@@ -126,9 +128,10 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     def __post_init__(self) -> None:
         zenoh_on = self.zenoh is not None and self.zenoh.enabled
         mavlink_on = self.mavlink is not None and self.mavlink.enabled
-        if not (zenoh_on or mavlink_on):
+        ros2_on = self.ros2 is not None and self.ros2.enabled
+        if not (zenoh_on or mavlink_on or ros2_on):
             # A gateway with no transport guards nothing; say so rather than run idle.
             raise ValueError(
-                "no transport: enable `[zenoh]` or `[mavlink]` (a gateway with neither "
-                "guards nothing)"
+                "no transport: enable `[zenoh]` or `[mavlink]` or `[ros2]` (a gateway "
+                "with none guards nothing)"
             )
