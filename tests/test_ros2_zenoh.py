@@ -404,3 +404,66 @@ def test_gateway_guards_cmd_vel_over_rmw_zenoh(tmp_path: Path) -> None:
         if r.command is not None
     )
     assert any(r.setpoint_error and "turning in place" in r.setpoint_error for r in ros)
+
+
+# -- access rules: deploy/zenoh/ros2-acl.json5 on a router ----------------------------------
+ROS2_ACL = Path(__file__).resolve().parent.parent / "deploy" / "zenoh" / "ros2-acl.json5"
+
+
+@pytest.mark.network
+def test_ros2_acl_keeps_other_nodes_off_cmd_vel_safe(tmp_path: Path) -> None:
+    import os
+
+    from roverguard.adapters.zenoh_security import build_config, router_config
+    from roverguard.schemas.zenoh import ZenohConfig
+    from test_zenoh_security import Topology, assert_denied, deliver
+
+    names = ("gateway", "base_driver", "ros_node")
+    passwords = {n: os.urandom(6).hex() for n in names}
+    files = {}
+    for name in names:
+        files[name] = tmp_path / f"{name}.usrpwd"
+        files[name].write_text(f"{name}:{passwords[name]}\n")
+        files[name].chmod(0o600)
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text("".join(f"{n}:{p}\n" for n, p in passwords.items()))
+    dictionary.chmod(0o600)
+    safe = rw.topic_key(0, "/cmd_vel_safe", TWIST, TYPES.type_hash(TWIST))
+    odom = rw.topic_key(0, "/odom", ODOMETRY, TYPES.type_hash(ODOMETRY))
+    cmd = rw.topic_key(0, "/cmd_vel", TWIST, TYPES.type_hash(TWIST))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    top = Topology()
+    try:
+        top.open(
+            router_config(
+                listen=[endpoint], access_control_file=ROS2_ACL, dictionary_file=dictionary
+            )
+        )
+
+        def client(name: str) -> zenoh.Session:
+            conf = ZenohConfig(mode="client", connect=[endpoint], usrpwd_file=str(files[name]))
+            return top.open(build_config(conf))
+
+        gateway, base, nav2, listener = (client(n) for n in (*names, "ros_node"))
+        at_base = top.subscribe(base, safe)
+        at_listener = top.subscribe(listener, safe)  # another node that echoes the topic
+        odom_at_gateway = top.subscribe(gateway, odom)
+        cmd_at_gateway = top.subscribe(gateway, cmd)
+        # Positive controls: the gateway drives the base; the base's odometry and Nav2's
+        # commands reach the gateway.
+        assert deliver(gateway, safe, at_base, "gateway")
+        assert deliver(base, odom, odom_at_gateway, "odom")
+        assert deliver(nav2, cmd, cmd_at_gateway, "nav2")
+        # Nav2 (any ros_node) cannot reach the base on cmd_vel_safe, nor forge odometry;
+        # the base driver cannot put on cmd_vel_safe either (seen by another node).
+        assert_denied(lambda p: nav2.put(safe, p), lambda m: gateway.put(safe, m), at_base)
+        assert_denied(lambda p: base.put(safe, p), lambda m: gateway.put(safe, m), at_listener)
+        assert_denied(lambda p: nav2.put(odom, p), lambda m: base.put(odom, m), odom_at_gateway)
+        # The graph still works for everyone: liveliness tokens cross the router.
+        token = nav2.liveliness().declare_token("@ros2_lv/0/abc/0/0/NN/%/%/nav2")
+        assert wait_for(
+            lambda: any(r.ok for r in gateway.liveliness().get("@ros2_lv/0/**")), timeout=5
+        )
+        token.undeclare()
+    finally:
+        top.close()
