@@ -467,3 +467,157 @@ def test_ros2_acl_keeps_other_nodes_off_cmd_vel_safe(tmp_path: Path) -> None:
         token.undeclare()
     finally:
         top.close()
+
+
+# -- the adapter in-process: a fake gateway port, TwistStamped in and out -----------------
+class FakePort:
+    """The gateway side of adapters.base.GatewayPort, recording what the adapter hands it."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.setpoints: list = []
+        self.malformed: list[str] = []
+        self.states: list = []
+        self.rejected: list[str] = []
+
+    def on_setpoint(self, setpoint, *, transport, raw=None) -> None:
+        with self.lock:
+            self.setpoints.append(setpoint)
+
+    def on_malformed_setpoint(self, error, *, transport, raw=None) -> None:
+        with self.lock:
+            self.malformed.append(error)
+
+    def on_state(self, sample, *, transport) -> None:
+        with self.lock:
+            self.states.append(sample)
+
+    def on_rejected_input(self, channel, error, *, transport, raw=None) -> None:
+        with self.lock:
+            self.rejected.append(error)
+
+    def latest_state(self):
+        with self.lock:
+            return self.states[-1] if self.states else None
+
+    def current_waypoint(self) -> str:
+        return "s_mid"
+
+    def status(self):  # pragma: no cover - not used by this adapter
+        raise NotImplementedError
+
+
+def stamped(vx: float, wz: float, frame: str = "base_link"):
+    header = T_["std_msgs/msg/Header"](T_["builtin_interfaces/msg/Time"](5, 0), frame)
+    return T_[TWIST_STAMPED](header=header, twist=twist(vx, wz))
+
+
+@pytest.mark.network
+def test_adapter_maps_stamped_commands_and_resends_the_command_in_force() -> None:
+    from roverguard.adapters.ros2_zenoh import Ros2Bridge
+    from roverguard.schemas.config import EngineConfig
+    from roverguard.schemas.zenoh import ZenohConfig
+
+    port_no = free_port()
+    config = Ros2Config(
+        zenoh=ZenohConfig(mode="peer", listen=[f"tcp/127.0.0.1:{port_no}"]),
+        cmd_type="twist_stamped",
+        safe_type="twist_stamped",
+    )
+    bridge = Ros2Bridge(config, EngineConfig(vehicle="rover1", params=PARAMS))
+    port = FakePort()
+    bridge.start(port)  # type: ignore[arg-type]
+    peer = client_session(port_no)
+    outputs: list = []
+    lock = threading.Lock()
+
+    def on_safe(sample: zenoh.Sample) -> None:
+        with lock:
+            outputs.append(TYPES.decode(sample.payload.to_bytes(), TWIST_STAMPED))
+
+    try:
+        keys = bridge.keys
+        assert keys["cmd"].endswith(
+            "geometry_msgs::msg::dds_::TwistStamped_/RIHS01_" + UPSTREAM_TWIST_STAMPED
+        )
+        sub = peer.declare_subscriber(keys["safe"], on_safe)
+        gid = bytes(16)
+        odom_pub, cmd_pub = (
+            peer.declare_publisher(keys["odom"]),
+            peer.declare_publisher(keys["cmd"]),
+        )
+
+        def put(pub, payload: bytes, seq: int, stamp_ns: int | None = None) -> None:
+            pub.put(
+                payload, attachment=rw.Attachment(seq, stamp_ns or time.time_ns(), gid).encode()
+            )
+
+        # State: odometry becomes a StateSample in the plan's ENU frame.
+        stamp = time.time_ns()
+        assert wait_for(
+            lambda: (
+                put(odom_pub, TYPES.encode(odometry(31.0, 0.5, 0.1, 1.5, stamp), ODOMETRY), 1),
+                bool(port.states),
+            )[1]
+        )
+        state = port.states[0]
+        assert (state.east, state.north, state.v, state.stamp_ns) == (31.0, 0.5, 1.5, stamp)
+        assert state.psi == pytest.approx(0.1)
+        # A stamped command: (k, a) from it, stamped with the attachment's time.
+        put(cmd_pub, TYPES.encode(stamped(2.0, 0.5), TWIST_STAMPED), 2, stamp_ns=123_456_789)
+        assert wait_for(lambda: bool(port.setpoints))
+        sp = port.setpoints[0]
+        assert (sp.k, sp.waypoint, sp.stamp_ns) == (pytest.approx(0.25), "s_mid", 123_456_789)
+        assert sp.a == pytest.approx(min(PARAMS.A, (2.0 - 1.5) / PARAMS.T))
+        # Refused: no attachment, the wrong frame, an undecodable payload.
+        cmd_pub.put(TYPES.encode(stamped(2.0, 0.5), TWIST_STAMPED))
+        put(cmd_pub, TYPES.encode(stamped(2.0, 0.5, frame="map"), TWIST_STAMPED), 3)
+        put(cmd_pub, b"\x00\x01\x00\x00\x01", 4)
+        assert wait_for(lambda: len(port.malformed) >= 3)
+        assert any("attachment: missing" in m for m in port.malformed)
+        assert any("frame_id 'map'" in m for m in port.malformed)
+        assert any("does not decode" in m for m in port.malformed)
+        # The command in force: re-sent (no odometry comes now) with angular/linear = k,
+        # then stops once it expires.
+        now = time.monotonic_ns()
+        cmd = Command(
+            vehicle="rover1",
+            seq=1,
+            decision_seq=1,
+            source="fallback",
+            reason="test",
+            waypoint="s_mid",
+            k=0.5,
+            a=-1.0,
+            v_target=1.8,
+            decided_ns=now,
+            valid_until_ns=now + 300_000_000,
+            valid_until_wall_ns=time.time_ns() + 300_000_000,
+            v_basis=2.0,
+        )
+        bridge.send_command(cmd)
+        assert wait_for(lambda: bridge.report()["expired_stops"] >= 2, timeout=10)
+        with lock:
+            got = list(outputs)
+        moving = [m for m in got if m.twist.linear.x > 0.0]
+        assert len(moving) >= 2 and bridge.report()["resent"] >= 1
+        assert all(m.twist.angular.z == pytest.approx(0.5 * m.twist.linear.x) for m in moving)
+        assert all(m.header.frame_id == "base_link" for m in got)
+        assert got[-1].twist.linear.x == 0.0 and got[-1].twist.angular.z == 0.0
+        # Another publisher announcing /cmd_vel_safe is counted.
+        token = peer.liveliness().declare_token(
+            "@ros2_lv/0/abcdef/0/7/MP/%/%/rogue/%cmd_vel_safe/"
+            "geometry_msgs::msg::dds_::TwistStamped_/RIHS01_"
+            + UPSTREAM_TWIST_STAMPED
+            + "/::,:,:,:,,"
+        )
+        assert wait_for(lambda: bridge.report()["foreign_safe_publishers"] == 1)
+        token.undeclare()
+        assert wait_for(lambda: bridge.report()["foreign_safe_publishers"] == 0)
+        sub.undeclare()
+    finally:
+        bridge.close()
+        peer.close()
+
+
+UPSTREAM_TWIST_STAMPED = "5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"
