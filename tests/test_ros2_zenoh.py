@@ -621,3 +621,12 @@ def test_adapter_maps_stamped_commands_and_resends_the_command_in_force() -> Non
 
 
 UPSTREAM_TWIST_STAMPED = "5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"
+
+
+def test_a_bad_ros2_section_is_a_config_error(tmp_path: Path) -> None:
+    from roverguard.gateway.service import ConfigError, build
+
+    config = write_config(tmp_path, free_port())
+    config.write_text(config.read_text().replace("[ros2]\n", '[ros2]\ncmd_topic = "cmd_vel"\n'))
+    with pytest.raises(ConfigError, match=r"ros2\.cmd_topic"):
+        build(config)
