@@ -140,6 +140,13 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
     autopilot caps the speed at ``wp_speed`` (ArduPilot's WP_SPEED), so the engine's
     ``speed_cap_mps`` is that cap -- taken from ``[mavlink] wp_speed`` when the engine
     sets none, refused when the two differ."""
+    ros2 = config.ros2
+    if ros2 is not None and ros2.enabled:
+        # The base driver holds each Twist (a yaw rate k v) until the next one while its
+        # speed ramps: check it as a yaw-rate actuator (docs/model.md).
+        config = msgspec.structs.replace(
+            config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
+        )
     mavlink = config.mavlink
     if mavlink is None or not mavlink.enabled:
         return config
