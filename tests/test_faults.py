@@ -18,6 +18,7 @@ Raw figures are printed by ``python -m bench.faults``.
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -35,6 +36,10 @@ SCALE = 0.6
 MARGIN_S = 0.030
 BOUND_S = faults.BOUND_S + MARGIN_S
 
+# A fault whose fallback timing was hidden by a host stall is run again, up to this
+# many times; still stalled, its timing test fails (a stall is never a pass or a skip),
+# unless ROVERGUARD_STALL_SKIP=1 says this host is known to stall (then it skips).
+STALL_RERUNS = 3
 KNOWN_BUGS: dict[str, str] = {}  # fault -> reason; state-repeat was fixed in the engine
 
 
@@ -45,7 +50,9 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, faults.FaultR
     out: dict[str, faults.FaultResult] = {}
     for fault in faults.ALL_FAULTS:
         result = faults.run_fault(fault, root, SCALE)
-        if _stalled(result):  # the shared host stalled around a fault: measure once more
+        for _ in range(STALL_RERUNS):  # the host stalled around a fault: measure again
+            if not _stalled(result):
+                break
             result = faults.run_fault(fault, root, SCALE)
         out[fault.name] = result
     print("\n" + faults.table(list(out.values())) + "\n\n" + faults.details(list(out.values())))
@@ -131,7 +138,13 @@ def test_fallback_within_T_and_recovery(results: dict[str, faults.FaultResult], 
     expected = "after restart" if faults.FAULTS_BY_NAME[name].restart else "yes"
     assert result.recovered == expected
     if unmeasured:
-        pytest.skip("not measurable under a host stall: " + "; ".join(unmeasured))
+        message = (
+            f"not measurable under a host stall after {STALL_RERUNS} reruns: "
+            + "; ".join(unmeasured)
+        )
+        if os.environ.get("ROVERGUARD_STALL_SKIP") == "1":
+            pytest.skip(message)
+        pytest.fail(message)
 
 
 def test_disk_full_keeps_deciding_and_reports(results: dict[str, faults.FaultResult]) -> None:
