@@ -515,8 +515,13 @@ class MavlinkBridge:
         self._expired = False
         self._last_actuation_ns = 0
         self._v_sensed: float | None = None  # the speed last read from the vehicle
+        self._v_sensed_ns: int | None = None  # when it was measured (our mono clock)
         self._period_s = engine.params.T
-        self._resend_ns = max(1, round(engine.params.T * 1e9) // 2)
+        # At least every T/2, and often enough that one yaw rate is held (this re-send
+        # plus the autopilot's loop) no longer than the engine allows for.
+        self._resend_ns = max(
+            1, min(round(engine.params.T * 1e9) // 2, round(engine.yaw_rate_hold_s * 1e9) // 2)
+        )
         self._lead_ns = round(config.command_lead_s * 1e9)
         self._speed_cap_error = check_speed_cap(engine.speed_cap_mps, config.wp_speed)
         if engine.speed_cap_mps > 0.0 and self._speed_cap_error is not None:
@@ -622,6 +627,7 @@ class MavlinkBridge:
             period_s=self._period_s,
             v_sensed=self._v_sensed,
             wp_speed=self.config.wp_speed,
+            v_sensed_at_ns=self._v_sensed_ns,
         )
 
     def _actuate(self) -> None:
@@ -887,8 +893,10 @@ class MavlinkBridge:
         elif name == "LOCAL_POSITION_NED" and self.config.state_source == "local_position_ned":
             vn, ve = float(msg.vx), float(msg.vy)
             if math.isfinite(vn) and math.isfinite(ve):
-                # The speed just read (ground speed: no heading needed) for the yaw rate.
+                # The speed just read (ground speed: no heading needed) for the yaw rate,
+                # with its measurement time (TIMESYNC; else its receipt).
                 self._v_sensed = math.hypot(vn, ve)
+                self._v_sensed_ns = self._measured_mono(int(msg.time_boot_ms))
                 self._actuate()
             reading = PositionReading(int(msg.time_boot_ms), float(msg.x), float(msg.y), vn, ve)
             for pairing in self._pairer.on_position(reading):
@@ -941,6 +949,7 @@ class MavlinkBridge:
             self._rejected_input("state", str(error), msg)
             return
         self._v_sensed = v
+        self._v_sensed_ns = self._measured_mono_us(int(msg.time_usec))
         self._actuate()
         if self._clock.estimate is None:
             self._count(self._vehicle_counters, "untimed")
@@ -956,6 +965,18 @@ class MavlinkBridge:
             extra_err_ns=0,
             msg=msg,
         )
+
+    def _measured_mono(self, boot_ms: int) -> int:
+        """A reading's measurement time on our monotonic clock (TIMESYNC), else now."""
+        now = self._mono()
+        vehicle_ns = self._clock.boot_ms_to_vehicle_ns(boot_ms, now)
+        mapped = None if vehicle_ns is None else self._clock.to_mono(vehicle_ns, now)
+        return now if mapped is None else min(now, mapped[0])
+
+    def _measured_mono_us(self, time_usec: int) -> int:
+        now = self._mono()
+        mapped = self._clock.to_mono(time_usec * 1_000, now)
+        return now if mapped is None else min(now, mapped[0])
 
     def _state(
         self,

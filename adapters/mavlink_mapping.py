@@ -376,10 +376,13 @@ def actuation_setpoint(
     period_s: float,
     v_sensed: float | None,
     wp_speed: float,
+    v_sensed_at_ns: int | None = None,
 ) -> VelocitySetpoint:
     """The velocity setpoint that makes a speed-target actuator (ArduPilot GUIDED)
     execute ``command`` from ``now_ns`` on: forward speed = the profile v(now + lead),
-    never above ``wp_speed``; yaw rate -k v_sensed (clockwise-positive), so that the
+    never above ``wp_speed``; yaw rate -k v_sensed (clockwise-positive; with
+    ``v_sensed_at_ns``, the reading's measurement time, v_sensed carried to now at the
+    command's a), so that the
     curvature driven is k at whatever speed the vehicle has (docs/model.md "Plant": yaw rate
     = k v; near v = 0 the turn rate is near 0, no turning in place). ``v_sensed`` is
     the speed just read from the vehicle; None (nothing read yet): the profile speed.
@@ -390,7 +393,18 @@ def actuation_setpoint(
     |a| max(lead, gap - lead), which is |a| gap / 2 (3.5 m/s^2 x 10 ms = 3.5 cm/s at
     50 Hz states, about 3.5 mm of distance over a 0.1 s cycle)."""
     speed = min(profile_speed(command, now_ns + lead_ns, period_s), wp_speed)
-    turn_speed = speed if v_sensed is None else max(0.0, v_sensed)
+    if v_sensed is None:
+        turn_speed = speed
+    elif v_sensed_at_ns is None:
+        turn_speed = max(0.0, v_sensed)
+    else:
+        # The reading carried to now along the command in force (docs/model.md, Plant:
+        # v' = a, v >= 0, never above the cap): its yaw rate then lags the speed only by
+        # what the engine's drift bound allows for (engine.yaw_rate_speed_error), not by
+        # the acceleration times the reading's age.
+        elapsed = max(0, now_ns - v_sensed_at_ns) / 1e9
+        turn_speed = min(max(0.0, v_sensed + command.a * elapsed), max(v_sensed, wp_speed))
+
     rate_cw = yaw_rate_ccw_to_ned(yaw_rate_from_curvature(command.k, turn_speed))
     if rate_cw == 0.0:
         rate_cw = 0.0  # never -0.0 on the wire

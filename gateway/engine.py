@@ -95,6 +95,9 @@ FRAME_ABS_ERROR = 2.2250738585072014e-308
 # Policy "project" aims this far (relative) inside the boundary; see _projected.
 PROJECTION_MARGIN = 1e-9
 SPLIT_DEPTH = 3
+MONITOR_REASONS = frozenset({"monitor", "annulus-drift"})
+"""The first reasons of a setpoint the controller monitor rejected: the model's formula,
+or Ann narrowed by a yaw-rate actuator's drift (what counts as a ctrl-monitor failure)."""
 """When the predicted box is inconclusive, the uncertain actuation time is halved up to
 this many times (at most 2^3 boxes, 15 checks in all) before the setpoint is rejected."""
 PROJECTION_TRIES = 8
@@ -161,29 +164,48 @@ def aged_box(
     )
 
 
-def yaw_rate_turn_error_rate(
-    k: float, a: float, v_err: float, a_before: float, age_s: float, T: float
-) -> float:
+class YawRateInputs(NamedTuple):
+    """What bounds a yaw-rate actuator's speed estimate for a decision (docs/model.md "The
+    command as executed"): the reading's speed error (m/s), the largest change of
+    acceleration since the decision's sample was measured (|a_i - a| over the decisions
+    in force since; m/s^2), that sample's worst-case age at actuation and its stamp's
+    error (s), and how long one yaw rate is held (s)."""
+
+    v_err: float
+    a_change: float
+    age_s: float
+    stamp_err_s: float
+    hold_s: float
+
+
+def yaw_rate_speed_error(a: float, inputs: YawRateInputs, *, mean: bool) -> float:
+    """How far the speed a yaw-rate actuator's yaw rate stands for, v_est = v_sensed + a
+    (t - t_measured) (adapters/mavlink_mapping.py ``actuation_setpoint``: the newest
+    reading carried along the command in force), is from the true speed while the
+    decision (a) is in force: the reading's error; since the reading (at least as new as
+    the decision's sample), the accelerations in force before this decision's actuation
+    that differ from a; the reading's stamp error times |a|; and the speed change over a
+    held yaw rate, |a| hold (``mean``: its average over the hold, |a| hold / 2).
+    Rounded up."""
+    held = up(abs(a) * inputs.hold_s)
+    if mean:
+        held = up(0.5 * held)
+    stale = up(inputs.a_change * inputs.age_s)
+    stamp = up(abs(a) * inputs.stamp_err_s)
+    return up(up(up(inputs.v_err + stale) + stamp) + held)
+
+
+def yaw_rate_turn_error_rate(k: float, a: float, inputs: YawRateInputs) -> float:
     """The largest |omega - k v| (rad/s) while a decision (k, a) is in force, for a
-    yaw-rate actuator (EngineConfig.steering): it drives omega = k v_sensed from the
-    newest speed reading, which is at least as new as the decision's sample (age_s old
-    at its actuation) and off by at most v_err; since then the true speed changed at
-    most at ``a_before`` (the decisions in force before) until the actuation and at
-    |a| for up to T after: |v_sensed - v| <= v_err + a_before age_s + |a| T
-    (docs/model.md "The command as executed"). Rounded up."""
-    speed_error = up(up(v_err + up(a_before * age_s)) + up(abs(a) * T))
-    return up(abs(k) * speed_error)
+    yaw-rate actuator (EngineConfig.steering): omega = k v_est. Rounded up."""
+    return up(abs(k) * yaw_rate_speed_error(a, inputs, mean=False))
 
 
-def yaw_rate_turn_error(
-    k: float, a: float, v_err: float, a_before: float, age_s: float, T: float
-) -> float:
+def yaw_rate_turn_error(k: float, a: float, inputs: YawRateInputs, T: float) -> float:
     """How far the heading a yaw-rate actuator drives may differ from the plant's k s over
-    one decision's life (rad): the integral over [0, T] of |k| |v_sensed - v| <= |k| (T
-    (v_err + a_before age_s) + |a| T^2 / 2) (``yaw_rate_turn_error_rate``). Rounded up."""
-    steady = up(T * up(v_err + up(a_before * age_s)))
-    ramp = up(up(0.5 * abs(a)) * up(T * T))
-    return up(abs(k) * up(steady + ramp))
+    one decision's life (rad): the integral over [0, T] of |omega - k v| <= T |k| times
+    the mean speed error (``yaw_rate_speed_error``). Rounded up."""
+    return up(up(abs(k) * T) * yaw_rate_speed_error(a, inputs, mean=True))
 
 
 def annulus_drift(relative: RelativeBox, a: float, T: float, turn_error: float) -> float:
@@ -729,22 +751,30 @@ class Engine:
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
 
     # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------
-    def _yaw_rate_inputs(self, now: Clock) -> tuple[float, float, float]:
-        """(v_err, a_before, age_s) of ``yaw_rate_turn_error`` for a decision made now:
-        the sample's speed error, the largest |a| in force since its measurement (max(A,
-        B) where the history does not reach back), and its worst-case age at actuation."""
+    def _yaw_rate_inputs(self, a: float, now: Clock) -> YawRateInputs:
+        """``YawRateInputs`` for a decision with acceleration ``a`` made now: the largest
+        |a_i - a| over the decisions in force since its sample's measurement (A + B
+        where the history does not reach back)."""
         sensed = self._sensed
         params = self.params
+        hold = self.config.yaw_rate_hold_s
         if sensed is None:
-            return 0.0, max(params.A, params.B), 0.0
+            return YawRateInputs(0.0, params.A + params.B, 0.0, 0.0, hold)
         oldest = self._ages(sensed, now)[1]
         since = now.mono_ns - oldest
         window, _ = self._window(since)
         if window and window[0].decided_mono_ns + self._actuation_ns <= since:
-            a_before = max(abs(d.a) for d in window)
+            a_change = max(abs(d.a - a) for d in window)
         else:
-            a_before = max(params.A, params.B)
-        return sensed.sample.v_err, a_before, (oldest + self._actuation_ns) / 1e9
+            a_change = params.A + params.B
+        sample = sensed.sample
+        return YawRateInputs(
+            sample.v_err,
+            a_change,
+            (oldest + self._actuation_ns) / 1e9,
+            sample.stamp_err_ns / 1e9,
+            hold,
+        )
 
     def _drift_keeps_ann(
         self, boxes: Sequence[RelativeBox], k: float, a: float, now: Clock
@@ -754,9 +784,8 @@ class Engine:
         for an actuator that drives the curvature itself."""
         if not self._yaw_rate:
             return True
-        v_err, a_before, age_s = self._yaw_rate_inputs(now)
         T, eps = self.params.T, self.params.eps
-        turn = yaw_rate_turn_error(k, a, v_err, a_before, age_s, T)
+        turn = yaw_rate_turn_error(k, a, self._yaw_rate_inputs(a, now), T)
         for box in boxes:
             drift = annulus_drift(box, a, T, turn)
             if not check_annulus_drift_box(eps, *xy_boxes(box), k, drift).ok:
@@ -1323,9 +1352,7 @@ class Engine:
             history.popleft()  # the next one was already in force at the horizon
         turn_rate_error = 0.0
         if self._yaw_rate and k != 0.0:
-            turn_rate_error = yaw_rate_turn_error_rate(
-                k, a, *self._yaw_rate_inputs(now), self.params.T
-            )
+            turn_rate_error = yaw_rate_turn_error_rate(k, a, self._yaw_rate_inputs(a, now))
         in_force = _InForce(
             self._seq, waypoint, k, a, now.mono_ns, source == "accepted", v_high, turn_rate_error
         )

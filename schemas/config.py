@@ -63,6 +63,10 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # from k s while the speed changes, so the monitor checks Ann with the band
     # narrowed by the drift this allows and predicts the state with the extra turn.
     steering: Literal["curvature", "yaw-rate"] = "curvature"
+    # With "yaw-rate": the longest the actuator drives one yaw rate (its re-send period
+    # plus the autopilot's own loop: ArduPilot reads targets at 50 Hz). The MAVLink
+    # bridge re-sends the command in force at least every half of it.
+    yaw_rate_hold_s: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.04
 
     def __post_init__(self) -> None:
         if self.actuation_bound_s > self.watchdog_guard_s:
@@ -71,6 +75,10 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             raise ValueError(
                 f"`actuation_bound_s` ({self.actuation_bound_s}) must not exceed"
                 f" `watchdog_guard_s` ({self.watchdog_guard_s})"
+            )
+        if self.yaw_rate_hold_s > self.params.T:
+            raise ValueError(
+                f"`yaw_rate_hold_s` ({self.yaw_rate_hold_s}) must not exceed T ({self.params.T})"
             )
         if self.watchdog_guard_s >= self.params.T:
             raise ValueError(

@@ -64,6 +64,7 @@ from typing import Any, Literal
 import msgspec
 import zenoh
 from roverguard.adapters.zenoh_bridge import session_config
+from roverguard.gateway.engine import MONITOR_REASONS
 from roverguard.gateway.plan import Plan, load_plan
 from roverguard.gateway.service import Service, build
 from roverguard.schemas.messages import Command
@@ -368,7 +369,7 @@ def log_stats(paths: list[Path]) -> LogStats:
                     stats.reasons.update(record.reasons)
                 if record.kind == "setpoint":
                     stats.setpoints += 1
-                    if record.outcome == "rejected" and record.reasons[:1] == ("monitor",):
+                    if record.outcome == "rejected" and record.reasons[0] in MONITOR_REASONS:
                         stats.monitor_rejects += 1
                         if record.verdict is not None:
                             stats.clauses.update(record.verdict.failed)
@@ -386,7 +387,7 @@ def log_stats(paths: list[Path]) -> LogStats:
     stats.commands.sort(key=lambda c: c.time_ns)
     in_force = "none"
     for record in sorted(decisions, key=lambda r: r.decided_mono_ns):
-        monitor_reject = record.outcome == "rejected" and record.reasons[:1] == ("monitor",)
+        monitor_reject = record.outcome == "rejected" and record.reasons[0] in MONITOR_REASONS
         if record.kind == "setpoint" and monitor_reject:
             stats.rejected_under[in_force] += 1
         if record.command is not None:

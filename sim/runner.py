@@ -42,7 +42,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
-from roverguard.gateway.engine import Clock, Engine
+from roverguard.gateway.engine import MONITOR_REASONS, Clock, Engine
 from roverguard.gateway.plan import Plan, Segment, load_plan
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, StateSample
@@ -399,7 +399,7 @@ def run(
                 decision = engine.on_setpoint(setpoint, clock)
                 if decision.record.outcome == "accepted":
                     result.accepted += 1
-                elif "monitor" in decision.record.reasons:
+                elif decision.record.reasons[0] in MONITOR_REASONS:
                     result.ctrl_failures += 1
                 else:
                     result.screened += 1

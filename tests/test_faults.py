@@ -138,9 +138,8 @@ def test_fallback_within_T_and_recovery(results: dict[str, faults.FaultResult], 
     expected = "after restart" if faults.FAULTS_BY_NAME[name].restart else "yes"
     assert result.recovered == expected
     if unmeasured:
-        message = (
-            f"not measurable under a host stall after {STALL_RERUNS} reruns: "
-            + "; ".join(unmeasured)
+        message = f"not measurable under a host stall after {STALL_RERUNS} reruns: " + "; ".join(
+            unmeasured
         )
         if os.environ.get("ROVERGUARD_STALL_SKIP") == "1":
             pytest.skip(message)

@@ -264,7 +264,9 @@ def test_the_bridge_resends_the_command_in_force_at_each_state() -> None:
         rig.state_pair(clock.mono_ns - 5 * MS, north=0.1 * i, vn=1.9)
         sent = rig.setpoints()[-1]
         assert sent.vx == pytest.approx(2.0 - 1.5 * (0.02 * i + 0.01))
-        assert sent.yaw_rate == pytest.approx(-0.2 * 1.9)  # k > 0: left, clockwise < 0
+        # k > 0: left, clockwise < 0; the speed read (measured 5 ms ago, to the ms)
+        # carried to now along the command's a = -1.5.
+        assert sent.yaw_rate == pytest.approx(-0.2 * (1.9 - 1.5 * 0.005), abs=0.2 * 1.5 * 0.0011)
     status = rig.bridge.status()
     assert status.vehicle.resent == 3 and status.vehicle.sent == 1 and status.command == "in_force"
 
@@ -290,21 +292,22 @@ def test_the_bridge_stops_the_vehicle_once_the_command_expires() -> None:
 
 
 def test_the_timer_resends_when_states_are_late() -> None:
-    """No state arrives: the receive loop re-sends the command in force every T/2."""
+    """No state arrives: the receive loop re-sends the command in force every
+    yaw_rate_hold_s / 2 (20 ms by default; never less often than T/2)."""
     rig = Rig(wp_speed=5.0)
     clock = rig.clock
     rig.bridge._timers(50 * MS)  # heartbeat, TIMESYNC request
     start = clock.mono_ns
     rig.bridge.send_command(command(start, a=-1.5, v_basis=3.0, source="fallback"))
     sent = len(rig.setpoints())
-    clock.advance_ms(49)
+    clock.advance_ms(19)
     wake = rig.bridge._timers(50 * MS)
-    assert len(rig.setpoints()) == sent and wake <= start + T_NS // 2
+    assert len(rig.setpoints()) == sent and wake <= start + 20 * MS <= start + T_NS // 2
     clock.advance_ms(1)
     rig.bridge._timers(50 * MS)
     assert len(rig.setpoints()) == sent + 1
-    assert rig.setpoints()[-1].vx == pytest.approx(3.0 - 1.5 * 0.06)
-    clock.advance_ms(50)  # at valid_until: the stop
+    assert rig.setpoints()[-1].vx == pytest.approx(3.0 - 1.5 * 0.03)
+    clock.advance_ms(80)  # at valid_until: the stop
     rig.bridge._timers(50 * MS)
     assert rig.setpoints()[-1].vx == 0.0 and rig.bridge.status().vehicle.expired_stops == 1
 

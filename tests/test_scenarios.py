@@ -131,7 +131,9 @@ def clock(t_ns: int) -> Clock:
     return Clock(mono_ns=MONO0 + t_ns, wall_ns=WALL0 + t_ns)
 
 
-def bridge_target(command: Command, now_ns: int, v_sensed: float | None) -> SpeedTarget:
+def bridge_target(
+    command: Command, now_ns: int, v_sensed: float | None, v_sensed_at_ns: int | None
+) -> SpeedTarget:
     """What the MAVLink bridge sends for ``command`` at ``now_ns`` (actuation_setpoint)."""
     if now_ns >= command.valid_until_ns:
         return SpeedTarget(0.0, 0.0)
@@ -142,6 +144,7 @@ def bridge_target(command: Command, now_ns: int, v_sensed: float | None) -> Spee
         period_s=PARAMS.T,
         v_sensed=v_sensed,
         wp_speed=TUNED_ARDUPILOT.WP_SPEED,
+        v_sensed_at_ns=v_sensed_at_ns,
     )
     return SpeedTarget(sp.vx, -sp.yaw_rate)  # MAVLink's yaw rate is clockwise
 
@@ -174,13 +177,14 @@ def simulate(setup: Setup) -> Outcome:
     latest: StateSample | None = None
     in_force: Command | None = None
     v_sensed: float | None = None
+    v_sensed_at_ns: int | None = None
     last_sent_ns = 0
     seq = 0
 
     def actuate(t_ns: int) -> None:
         nonlocal last_sent_ns
         assert ardupilot is not None and in_force is not None
-        ardupilot.receive(bridge_target(in_force, MONO0 + t_ns, v_sensed))
+        ardupilot.receive(bridge_target(in_force, MONO0 + t_ns, v_sensed, v_sensed_at_ns))
         last_sent_ns = t_ns
 
     def send(command: Command | None, named: str | None, t_ns: int) -> None:
@@ -226,15 +230,16 @@ def simulate(setup: Setup) -> Outcome:
             setup.controller.observe(sample)
             if setup.resend_on_state and ardupilot is not None:
                 v_sensed = sample.v
+                v_sensed_at_ns = MONO0 + sample.stamp_ns - WALL0 - setup.stamp_ahead_ms * MS
                 if in_force is not None:
                     actuate(t_ns)
         if (
             setup.resend_on_state
             and ardupilot is not None
             and in_force is not None
-            and (t_ns - last_sent_ns) * 2 >= round(params.T * 1e9)
+            and (t_ns - last_sent_ns) * 2 >= round(config.yaw_rate_hold_s * 1e9)
         ):
-            actuate(t_ns)  # states are late: the bridge's T/2 re-send
+            actuate(t_ns)  # states are late: the bridge's own re-send
         if t_ms % setup.tick_ms == 0:
             tick = engine.on_tick(clock(t_ns))
             if tick is not None:
@@ -505,18 +510,20 @@ def test_speed_ramps_within_a_cycle_keep_the_checked_curvature(edge: float) -> N
 
 
 def test_the_drift_margin_rejects_what_a_held_yaw_rate_drives_out_of_the_band() -> None:
-    """One decision from a state of age 0 at 5 m/s, full throttle, the waypoint 5 mm
-    inside Ann's band of the proposed k: the model accepts it (an engine told the
-    actuator drives the curvature accepts), but the yaw rate k v_sensed held for the
-    cycle while the speed ramps drives the band value |x| |k| a T^2 / 2 (about 1.4 cm here)
-    further, out of the band on ground truth; the engine told the truth about its
-    actuator rejects it (annulus-drift) and its fallback stays inside."""
+    """One decision from a state of age 0 at 5 m/s, full throttle, the waypoint 1 mm
+    inside Ann's band of the proposed k: the model accepts it (an engine told its
+    actuator drives the curvature accepts), but the bridge re-sends the yaw rate only
+    every yaw_rate_hold_s / 2 (the speed estimate carried along the command), so each
+    yaw rate lags the ramping speed for that long, and the band value moves about |x|
+    |k| a hold T / 4 (about 1.4 mm here), out of the band on ground truth. The engine
+    told the truth about its actuator rejects it (annulus-drift); its fallback stays
+    inside."""
     k, eps = 0.02, PARAMS.eps
     x = 40.0
-    # g = k (x^2 + y^2 - eps^2) / 2 - y = -(eps - 5 mm), solved for y (the root near
+    # g = k (x^2 + y^2 - eps^2) / 2 - y = -(eps - 1 mm), solved for y (the root near
     # 22 m): a yaw rate that lags the rising speed turns too little, g' = x (omega - k v)
     # < 0, which moves g out through -eps.
-    g = -(eps - 0.005)
+    g = -(eps - 0.001)
     y = (1.0 - math.sqrt(1.0 - k * (k * (x * x - eps * eps) - 2.0 * g))) / k
     plan = plan_from_dict(
         {
@@ -551,8 +558,10 @@ def test_the_drift_margin_rejects_what_a_held_yaw_rate_drives_out_of_the_band() 
     assert rejected.record.reasons[0] == "annulus-drift"
 
     # Ground truth: the speed-target actuator as the bridge drives it when no newer
-    # state arrives: the command re-sent every T/2 as its profile then, yaw rate k times
-    # the last speed read (the sample's).
+    # state arrives: the command re-sent every yaw_rate_hold_s / 2 as its profile then,
+    # yaw rate k times the sample's speed carried along the command.
+    resend_ms = round(EngineConfig(vehicle=VEHICLE, params=PARAMS).yaw_rate_hold_s * 500)
+
     def band_excess(command: Command) -> float:
         actuator = SpeedTargetActuator(
             Pose(0.0, 0.0, 0.0), params=YAW_RATE_ONLY_ARDUPILOT, start_ns=MONO0, start_v=5.0
@@ -560,8 +569,8 @@ def test_the_drift_margin_rejects_what_a_held_yaw_rate_drives_out_of_the_band() 
         worst = -math.inf
         for t_ms in range(0, 101):
             actuator.advance_to(MONO0 + t_ms * MS)
-            if t_ms % 50 == 0:
-                actuator.receive(bridge_target(command, MONO0 + t_ms * MS, sample.v))
+            if t_ms % resend_ms == 0:
+                actuator.receive(bridge_target(command, MONO0 + t_ms * MS, sample.v, MONO0))
             wx, wy = relative_position(actuator.truth(), x, y)
             worst = max(worst, annulus_value(command.k, wx, wy, eps))
         return worst
