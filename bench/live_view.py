@@ -72,8 +72,14 @@ CLIENT = textwrap.dedent(
                 break
             if isinstance(frame, str):
                 message = json.loads(frame)
+                new = []
                 if message["op"] == "advertise":
                     new = [c["id"] for c in message["channels"] if c["id"] not in subscribed]
+                elif message["op"] == "status" and "Unknown channel" in message["message"]:
+                    # advertised a moment before it takes subscriptions: again
+                    time.sleep(0.05)
+                    new = [int(message["message"].rsplit(":", 1)[1])]
+                if new:
                     subscribed.update(new)
                     ws.send(json.dumps({"op": "subscribe",
                         "subscriptions": [{"id": c, "channelId": c} for c in new]}))

@@ -217,24 +217,30 @@ def test_the_demo_streams_live_to_a_foxglove_client_and_logs_scenes(tmp_path: Pa
                     if message["op"] == "advertise":
                         for channel in message["channels"]:
                             channels[channel["topic"]] = channel
-                        wanted = [
-                            (i, channels[t]["id"])
-                            for i, t in enumerate(ADVERTISED)
-                            if t in channels and i not in subscribed
-                        ]
-                        if wanted:
-                            ws.send(
-                                json.dumps(
-                                    {
-                                        "op": "subscribe",
-                                        "subscriptions": [
-                                            {"id": i, "channelId": c} for i, c in wanted
-                                        ],
-                                    }
-                                )
+                    elif message["op"] == "status" and "Unknown channel" in message["message"]:
+                        # foxglove-sdk may advertise a channel a moment before it takes
+                        # subscriptions to it: subscribe again
+                        unknown = int(message["message"].rsplit(":", 1)[1])
+                        subscribed = {
+                            i: t for i, t in subscribed.items() if channels[t]["id"] != unknown
+                        }
+                        time.sleep(0.1)
+                    wanted = [
+                        (i, channels[t]["id"])
+                        for i, t in enumerate(ADVERTISED)
+                        if t in channels and i not in subscribed
+                    ]
+                    if wanted:
+                        ws.send(
+                            json.dumps(
+                                {
+                                    "op": "subscribe",
+                                    "subscriptions": [{"id": i, "channelId": c} for i, c in wanted],
+                                }
                             )
-                            for i, _ in wanted:
-                                subscribed[i] = list(ADVERTISED)[i]
+                        )
+                        for i, _ in wanted:
+                            subscribed[i] = list(ADVERTISED)[i]
                     continue
                 opcode, subscription, _stamp = struct.unpack_from("<BIQ", frame)
                 assert opcode == 1  # message data

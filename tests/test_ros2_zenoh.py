@@ -392,7 +392,7 @@ def test_gateway_guards_cmd_vel_over_rmw_zenoh(tmp_path: Path) -> None:
     records = [
         e.envelope.record
         for e in open_log(next((tmp_path / "logs").glob("*.mcap")), {"/decision": DecisionRecord})
-        if e.topic == "/decision"
+        if e.kind == "/decision"
     ]
     ros = [r for r in records if r.setpoint is not None or r.setpoint_error is not None]
     accepted = [r for r in ros if r.command is not None and r.command.source == "accepted"]
