@@ -110,6 +110,7 @@ class LiveView:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.published = 0
+        self.error = ""
         self._thread = threading.Thread(target=self._run, name="roverguard-live-view", daemon=True)
         self._thread.start()
 
@@ -150,6 +151,14 @@ class LiveView:
     # ---------------------------------------------------------------- the view's thread
 
     def _run(self) -> None:
+        # A view that fails stops viewing, never the gateway: its feeds then fill and
+        # drop (counted), and ``error`` says why.
+        try:
+            self._serve()
+        except Exception as error:
+            self.error = f"{type(error).__name__}: {error}"
+
+    def _serve(self) -> None:
         encode = msgspec.json.encode
         next_status = next_plan = 0.0
         seq = 0
