@@ -6,6 +6,7 @@
   them while subscribed; the demo's MCAP files, read back by the mcap library's own
   reader, carry ``foxglove.SceneUpdate`` (and FrameTransform, PosesInFrame) on
   ``/<vehicle>/...`` topics beside the records, verify and audit.
+* The demo audits only its own run's logs; its summary fits 80 columns, plain.
 * A log written with the old topic names (``/decision`` ...) still verifies and audits.
 * The scene's channels are outside the chain, and cannot hide a record: a record
   channel marked derived is a chain break.
@@ -189,8 +190,14 @@ def connect(port: int, deadline: float, demo: subprocess.Popen[bytes]):  # type:
 
 
 def test_the_demo_streams_live_to_a_foxglove_client_and_logs_scenes(tmp_path: Path) -> None:
+    """Also: the demo counts and audits only its own run's logs (an earlier file in the
+    directory that fails the audit fails nothing), and its summary fits 80 columns
+    without colour codes in a pipe."""
     port = free_port()
     out = tmp_path / "demo"
+    (out / "logs").mkdir(parents=True)
+    earlier = out / "logs" / "rover-rect-19700101T000000000Z-0000.mcap"
+    earlier.write_bytes(b"not a log: an earlier run's file the audit would fail")
     demo = subprocess.Popen(
         [sys.executable, "-m", "roverguard.gateway.cli", "demo", "--out", str(out),
          "--worlds", "rect", "--budget", "5", "--quiet", "--foxglove", str(port)],
@@ -262,7 +269,7 @@ def test_the_demo_streams_live_to_a_foxglove_client_and_logs_scenes(tmp_path: Pa
     live = [json.loads(f)["record"]["seq"] for f in by_topic["/rover-rect/decision"]]
 
     # The log: read back by the mcap library's reader, not roverguard's.
-    (log,) = sorted((out / "logs").glob("*.mcap"))
+    (log,) = sorted(p for p in (out / "logs").glob("*.mcap") if p != earlier)
     topics = topics_and_schemas(log)
     assert topics["/rover-rect/scene"] == "foxglove.SceneUpdate"
     assert topics["/rover-rect/tf"] == "foxglove.FrameTransform"
@@ -279,23 +286,8 @@ def test_the_demo_streams_live_to_a_foxglove_client_and_logs_scenes(tmp_path: Pa
     # (the feed drops only when full, and the status says so).
     window = [seq for seq in logged if min(live) <= seq <= max(live)]
     assert len(live) > 20 and sorted(live) == window
-    assert "guarantee: PASS" in stdout.decode()
-
-
-def test_a_second_demo_run_audits_only_its_own_logs(tmp_path: Path) -> None:
-    """A run into a directory holding an earlier run's logs counts and audits only its
-    own: an earlier log that fails the audit does not fail it, nor is it counted."""
-    out = tmp_path / "demo"
-    (out / "logs").mkdir(parents=True)
-    (out / "logs" / "rover-rect-19700101T000000000Z-0000.mcap").write_bytes(b"not a log")
-    demo = subprocess.run(
-        [sys.executable, "-m", "roverguard.gateway.cli", "demo", "--out", str(out),
-         "--worlds", "rect", "--budget", "3", "--quiet"],
-        env=process_env(tmp_path), capture_output=True, timeout=180,
-    )  # fmt: skip
-    text = demo.stdout.decode()
-    assert demo.returncode == 0, (text[-3000:], demo.stderr.decode()[-3000:])
-    assert "guarantee: PASS" in text
+    text = stdout.decode()
+    assert "guarantee: PASS" in text  # the earlier file was not audited
     assert "\x1b" not in text  # no colour codes in a pipe
     for line in text.splitlines():
         if not line.startswith("picture: "):  # a path, as long as the machine's
