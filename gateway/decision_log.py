@@ -1308,6 +1308,7 @@ def recover(torn: Path | str, out: Path | str) -> RecoverReport:
     assert scan.header is not None  # _scan raises otherwise
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
+    derived_ids: set[int] = set()  # the scene's channels: copied, their messages not counted
     counts = {"schemas": 0, "channels": 0, "metadata": 0, "attachments": 0, "records": 0}
     first_seq: int | None = None
     last_seq: int | None = None
@@ -1332,6 +1333,8 @@ def recover(torn: Path | str, out: Path | str) -> RecoverReport:
                     record.metadata,
                 )
                 counts["channels"] += 1
+                if is_derived(record):
+                    derived_ids.add(record.id)
             elif isinstance(record, Message):
                 if record.channel_id not in channel_ids:
                     raise DecisionLogError(
@@ -1344,6 +1347,8 @@ def recover(torn: Path | str, out: Path | str) -> RecoverReport:
                     publish_time=record.publish_time,
                     sequence=record.sequence,
                 )
+                if record.channel_id in derived_ids:
+                    continue  # the scene: copied, not a record
                 counts["records"] += 1
                 try:
                     seq = _RAW_ENVELOPE.decode(record.data).seq

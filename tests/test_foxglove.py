@@ -326,3 +326,19 @@ def test_a_gateway_config_with_a_foxglove_section_serves_the_live_view(tmp_path:
         assert service.gateway.status().live_dropped == 0
     finally:
         service.close()
+
+
+def test_a_torn_log_with_the_scene_recovers_and_verifies(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from roverguard.gateway.decision_log import recover
+
+    (path,) = scene_simulation(tmp_path, monkeypatch)
+    torn = tmp_path / "torn.mcap"
+    data = path.read_bytes()
+    torn.write_bytes(data[: len(data) * 2 // 3])  # killed mid-run: no summary
+    report = recover(torn, tmp_path / "recovered.mcap")
+    assert verify_chain(tmp_path / "recovered.mcap") is None
+    records = [e for e in open_log(tmp_path / "recovered.mcap")]
+    assert report.records == len(records) > 0  # the scene is copied, not counted
+    assert "foxglove.SceneUpdate" in topics_and_schemas(tmp_path / "recovered.mcap").values()
