@@ -77,7 +77,9 @@ from roverguard.sim.ground_truth import (
 from bench import GATEWAY_CMD
 
 ROOT = Path(__file__).resolve().parent.parent
-PLAN_PATH = ROOT / "sim" / "worlds" / "rect.toml"
+# The yard: a goal ball every 2-4 m, so that a run of a few seconds enters some
+# (ground truth judges the speed limits, not only the annulus).
+PLAN_PATH = ROOT / "sim" / "worlds" / "yard.toml"
 VEHICLE = "rover1"
 PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 T_S = PARAMS.T
@@ -431,7 +433,7 @@ class HarnessController:
 MAV_BODY_NED = 8
 MAV_MASK_VELOCITY_YAW_RATE = 1479  # velocity (vz used, 0) and yaw rate, as MAVSDK sends
 CONTROLLER_SYSID = 245
-WP_SPEED = 20.0  # m/s: ArduPilot's WP_SPEED here, above every vh of the Rect world
+WP_SPEED = 20.0  # m/s: ArduPilot's WP_SPEED here, above every vh of the yard
 
 
 class MavlinkController(HarnessController):

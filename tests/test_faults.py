@@ -178,3 +178,14 @@ def test_gateway_kill_brakes_on_expiry_and_log_recovers(
     assert any("roverguard recover" in note for note in result.notes)
     # only the tail since the last flush may be lost (decision_log: ~0.2-0.3 s)
     assert result.lost_records <= 20
+
+
+def test_the_runs_enter_goal_balls(results: dict[str, faults.FaultResult]) -> None:
+    """The speed condition of the theorem is judged, not vacuous: most fault runs drive
+    into at least one goal ball (the yard world has one every 2-4 m)."""
+    entering = [
+        name
+        for name, result in results.items()
+        if result.judgement is not None and result.judgement.entries
+    ]
+    assert len(entering) >= len(results) // 2, sorted(set(results) - set(entering))
