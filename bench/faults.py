@@ -80,6 +80,10 @@ ROOT = Path(__file__).resolve().parent.parent
 # The yard: a goal ball every 2-4 m, so that a run of a few seconds enters some
 # (ground truth judges the speed limits, not only the annulus).
 PLAN_PATH = ROOT / "sim" / "worlds" / "yard.toml"
+# Rect, for a gateway killed over MAVLink: the autopilot drives on at its last target
+# for GUID_TIMEOUT (3 s), past waypoints of the yard that a restarted gateway, whose
+# plan progress starts over, would still head for.
+RECT_PATH = ROOT / "sim" / "worlds" / "rect.toml"
 VEHICLE = "rover1"
 PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 T_S = PARAMS.T
@@ -585,7 +589,11 @@ class MavlinkSide(Actuator):
 
 
 def gateway_config(
-    directory: Path, port: int, log_dir: Path, mavlink: tuple[int, int] | None = None
+    directory: Path,
+    port: int,
+    log_dir: Path,
+    mavlink: tuple[int, int] | None = None,
+    plan_path: Path = PLAN_PATH,
 ) -> Path:
     """Zenoh: the gateway is the router on ``port``. MAVLink (``mavlink`` = (controller
     port, vehicle port)): the controller and the vehicle over MAVLink, the Zenoh router
@@ -604,7 +612,7 @@ def gateway_config(
         )
     config.write_text(
         f"""
-plan = "{PLAN_PATH}"
+plan = "{plan_path}"
 status_interval_s = 0.5
 tick_s = {TICK_S}
 [engine]
@@ -664,13 +672,15 @@ class Rig:
         controller: str = "harness",
         fsize_limit: int | None = None,
         transport: str = "zenoh",
+        plan_path: Path = PLAN_PATH,
     ) -> None:
         self.root = root
+        self.plan_path = plan_path
         self.transport = transport
         self.port = free_port()
         self.controller_port = free_udp_port()
         self.emulator: Any = None
-        self.plan = load_plan(PLAN_PATH)
+        self.plan = load_plan(plan_path)
         self.fsize_limit = fsize_limit
         self.controller_kind = controller
         self.gateways: list[GatewayRun] = []
@@ -687,7 +697,7 @@ class Rig:
         mavlink = None
         if self.transport == "mavlink":
             mavlink = (self.controller_port, self.emulator.port)
-        config = gateway_config(self.root, self.port, log_dir, mavlink)
+        config = gateway_config(self.root, self.port, log_dir, mavlink, self.plan_path)
         stderr = self.root / f"gateway-{index}.err"
         limit = self.fsize_limit
 
@@ -732,7 +742,14 @@ class Rig:
         return subprocess.Popen(
             [
                 *CONTROLLER_CMD,
-                *("--connect", endpoint(self.port), "--plan", str(PLAN_PATH), "--mode", "client"),
+                *(
+                    "--connect",
+                    endpoint(self.port),
+                    "--plan",
+                    str(self.plan_path),
+                    "--mode",
+                    "client",
+                ),
                 *("--controller", "PD1", "--vehicle", VEHICLE),
                 *("--control-period", str(CONTROL_PERIOD_S)),
             ],
@@ -1135,6 +1152,7 @@ class Fault:
     fsize_limit: int | None = None
     restart: bool = False  # recovery needs a gateway restart by design
     transport: str = "zenoh"  # zenoh | mavlink (controller and vehicle over MAVLink)
+    plan: Path = PLAN_PATH
 
 
 FAULTS: tuple[Fault, ...] = (
@@ -1185,7 +1203,7 @@ MAVLINK_FAULTS: tuple[Fault, ...] = (
     Fault("link-cut@mavlink", "offboard link closed 0.5 s, reopened (new port)", f_link_cut,
           transport="mavlink"),
     Fault("gateway-kill@mavlink", "gateway + log process kill -9, restarted",
-          f_mavlink_gateway_kill, restart=True, transport="mavlink"),
+          f_mavlink_gateway_kill, restart=True, transport="mavlink", plan=RECT_PATH),
 )  # fmt: skip
 ALL_FAULTS = FAULTS + MAVLINK_FAULTS
 FAULTS_BY_NAME = {f.name: f for f in ALL_FAULTS}
@@ -1375,6 +1393,7 @@ def run_fault(fault: Fault, root: Path, scale: float = 1.0) -> FaultResult:
         controller=fault.controller,
         fsize_limit=fault.fsize_limit,
         transport=fault.transport,
+        plan_path=fault.plan,
     )
     error = ""
     with rig:
