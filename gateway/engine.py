@@ -788,7 +788,7 @@ class Engine:
         turn = yaw_rate_turn_error(k, a, self._yaw_rate_inputs(a, now), T)
         for box in boxes:
             drift = annulus_drift(box, a, T, turn)
-            if not check_annulus_drift_box(eps, *xy_boxes(box), k, drift).ok:
+            if not check_annulus_drift_box(eps, box.x, box.y, box.dxy, k, drift).ok:
                 return False
         return True
 

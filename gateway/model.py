@@ -45,8 +45,10 @@ B = Var("B")  # maximum braking, m/s^2 (> 0)
 T = Var("T")  # longest time between decisions, s (> 0)
 eps = Var("eps")  # width of the bloated path and radius of the goal ball, m (> 0)
 # roverguard's addition (docs/model.md "The command as executed"): how far the band
-# value k (x^2 + y^2 - eps^2) / 2 - y may move while a decision is in force, m (>= 0).
+# value k (x^2 + y^2 - eps^2) / 2 - y may move while a decision is in force, m (>= 0),
+# and the waypoint written as a point (cx, cy) plus an offset (dx, dy) from it, m.
 m = Var("m")
+cx, cy, dx, dy = Var("cx"), Var("cy"), Var("dx"), Var("dy")
 
 PARAMS = ("A", "B", "T", "eps")
 CTRL_INPUTS = ("x", "y", "v", "k", "a", "vl", "vh", *PARAMS)
@@ -260,17 +262,25 @@ ANNULUS = Monitor(
 
 
 def on_annulus_with_drift() -> Formula:
-    """onAnnulus with the band narrowed by the drift m: |k (x^2 + y^2 - eps^2) / 2 - y| + m
-    < eps. Along any motion the band value g changes at g' = x (omega - k v) (omega the
-    yaw rate driven), 0 when the curvature driven is k (the plant); a yaw-rate actuator
-    drives omega = k v_sensed, so g moves by at most m = max|x| |k| integral |v_sensed - v|
-    (docs/model.md "The command as executed"), and this keeps Ann for the whole cycle."""
-    return (absolute(k * (sq(x) + sq(y) - sq(eps)) / 2 - y) + m).lt(eps, "AnnDrift.band")
+    """onAnnulus with the band narrowed by the drift m: |g| + m < eps, g = k (x^2 + y^2 -
+    eps^2) / 2 - y. Along any motion g changes at g' = x (omega - k v) (omega the yaw
+    rate driven), 0 when the curvature driven is k (the plant); a yaw-rate actuator
+    drives omega = k v_est, so g moves by at most m = max|x| integral |omega - k v|
+    (docs/model.md "The command as executed"), and this keeps Ann for the whole cycle.
+
+    g is written around a point: with x = cx + dx, y = cy + dy it is exactly
+    k (cx^2 + cy^2 - eps^2) / 2 - cy + dx k (2 cx + dx) / 2 + dy (k (2 cy + dy) / 2 - 1),
+    so that over a box (dx, dy in [-r, r]) interval arithmetic sees g's slope (about
+    |k cx| and |k cy - 1|) instead of the widths of x^2 and y^2 (far from the robot the
+    plain form is wider than the band itself)."""
+    at_centre = k * (sq(cx) + sq(cy) - sq(eps)) / 2 - cy
+    offset = dx * (k * (2 * cx + dx) / 2) + dy * (k * (2 * cy + dy) / 2 - 1)
+    return (absolute(at_centre + offset) + m).lt(eps, "AnnDrift.band")
 
 
 ANNULUS_DRIFT = Monitor(
     name="ann-drift",
-    inputs=("x", "y", "k", "m", "eps"),
+    inputs=("cx", "cy", "dx", "dy", "k", "m", "eps"),
     clauses=(
         Clause(
             "AnnDrift",

@@ -280,10 +280,16 @@ def check_annulus_box(eps: float, x: Box, y: Box, k: float) -> Verdict:
     return evaluate_boxes(ANN, (x, y, (k, k), (eps, eps)))
 
 
-def check_annulus_drift_box(eps: float, x: Box, y: Box, k: float, drift: float) -> Verdict:
-    """Ann with the band narrowed by ``drift`` (model.py ANNULUS_DRIFT) over a box: does a
-    yaw-rate actuator steering k keep every point on it on the annulus for the cycle?"""
-    return evaluate_boxes(ANN_DRIFT, (x, y, (k, k), (drift, drift), (eps, eps)))
+def check_annulus_drift_box(
+    eps: float, x: float, y: float, half_width: float, k: float, drift: float
+) -> Verdict:
+    """Ann with the band narrowed by ``drift`` (model.py ANNULUS_DRIFT) over the box of
+    waypoints within ``half_width`` of (x, y) in the max norm: does a yaw-rate actuator
+    steering k keep every point on it on the annulus for the cycle?"""
+    offset = (-half_width, half_width)
+    return evaluate_boxes(
+        ANN_DRIFT, ((x, x), (y, y), offset, offset, (k, k), (drift, drift), (eps, eps))
+    )
 
 
 def check_ctrl_box(
