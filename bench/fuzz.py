@@ -2072,20 +2072,31 @@ class MavlinkHarness(Harness):
         cap = self.config.wp_speed
         lead = round(self.config.command_lead_s * 1e9)
         v_sensed = self.bridge._v_sensed
+        v_sensed_ns = self.bridge._v_sensed_ns
         for f in frames:
             if (f.coordinate_frame, f.type_mask, f.vy, f.vz) != (8, 1479, 0.0, 0.0):
                 return f"frame {f.coordinate_frame} mask {f.type_mask} vy {f.vy} vz {f.vz}"
-            if not any(self.executes(f, c, t0, t1, lead, cap, v_sensed) for c in commands):
+            if not any(
+                self.executes(f, c, t0, t1, lead, cap, v_sensed, v_sensed_ns) for c in commands
+            ):
                 return f"{f} is no command in force as executed"
         return ""
 
     @staticmethod
     def executes(
-        f: Any, c: Any, t0: int, t1: int, lead: int, cap: float, v_sensed: float | None
+        f: Any,
+        c: Any,
+        t0: int,
+        t1: int,
+        lead: int,
+        cap: float,
+        v_sensed: float | None,
+        v_sensed_ns: int | None = None,
     ) -> bool:
         """Whether frame ``f``, sent at some time in [t0, t1], is command ``c`` as the
         bridge executes it then: the stop once expired, else the profile at send + lead
-        (capped) with yaw rate -k v_sensed."""
+        (capped) with yaw rate -k v_est, v_est = v_sensed carried to the send at c's a
+        from its measurement time (never below 0, never above the cap unless read so)."""
         if t1 >= c.valid_until_ns and f.vx == 0.0 and f.yaw_rate == 0.0:
             return True  # expired (at or after the send): the stop
         if t0 >= c.valid_until_ns:
@@ -2098,9 +2109,18 @@ class MavlinkHarness(Harness):
         slack = 1e-6 * (1.0 + hi)  # float32 on the wire
         if not lo - slack <= f.vx <= hi + slack:
             return False
-        turn = f.vx if v_sensed is None else max(0.0, v_sensed)
-        rate = -c.k * turn
-        return abs(f.yaw_rate - rate) <= 1e-6 * (1.0 + abs(rate))
+        if v_sensed is None:
+            turns = [f.vx]
+        elif v_sensed_ns is None:
+            turns = [max(0.0, v_sensed)]
+        else:
+            top = max(v_sensed, cap)
+            turns = [
+                min(max(0.0, v_sensed + c.a * max(0, t - v_sensed_ns) / 1e9), top) for t in (t0, t1)
+            ]
+        rates = sorted(-c.k * turn for turn in turns)
+        slack = 1e-6 * (1.0 + max(abs(r) for r in rates))
+        return rates[0] - slack <= f.yaw_rate <= rates[-1] + slack
 
     def harmless(self, msg: Any) -> bool:
         name = msg.get_type()
