@@ -84,6 +84,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import hmac
+import logging
 import math
 import os
 import select
@@ -142,6 +143,8 @@ __all__ = [
     "signature_failure",
     "signing_timestamp_now",
 ]
+
+logger = logging.getLogger("roverguard.mavlink")
 
 DIALECT = "ardupilotmega"
 CONTROLLER_BURST = 64
@@ -390,9 +393,15 @@ _SIGNATURE_REASONS = {
 
 
 def open_link(
-    connection: str, *, baud: int = 115200, source_system: int = 255, source_component: int = 0
+    connection: str,
+    *,
+    baud: int = 115200,
+    source_system: int = 255,
+    source_component: int = 0,
+    retries: int = 3,
 ) -> Any:
-    """A pymavlink connection on the ``ardupilotmega`` dialect, MAVLink 2."""
+    """A pymavlink connection on the ``ardupilotmega`` dialect, MAVLink 2. ``retries``:
+    TCP connection attempts, a second apart (pymavlink's; 0 = one attempt, no sleep)."""
     try:
         return mavutil.mavlink_connection(
             connection,
@@ -401,9 +410,73 @@ def open_link(
             source_component=source_component,
             dialect=DIALECT,
             autoreconnect=False,
+            retries=retries,
         )
     except (OSError, ValueError) as error:
         raise MavlinkError(f"mavlink: cannot open {connection!r}: {error}") from error
+
+
+def reopenable(connection: str) -> bool:
+    """Whether a lost link of this kind is closed and opened again: a serial device or
+    a TCP connection (a UDP socket stays open; the peer's datagrams simply resume)."""
+    return not connection.startswith(("udpin:", "udpout:", "udp:"))
+
+
+def _raise_on_tcp_eof(link: Any) -> None:
+    """pymavlink's TCP link reports a peer that closed (EOF, reset) by printing and
+    returning no data when it may not reconnect: make both an OSError, so that the
+    bridge sees the link lost (``MavlinkBridge._vehicle_lost``)."""
+    if not isinstance(link, mavutil.mavtcp):
+        return
+
+    def eof() -> None:
+        raise ConnectionResetError("TCP peer closed the connection")
+
+    link.handle_eof = eof
+    link.handle_disconnect = eof
+
+
+SERIAL_WRITE_TIMEOUT_S = 0.02
+"""A serial write waits at most this long for room in the line's buffer, then the frame
+is dropped (pymavlink counts the port dead): a flight controller that stops reading
+must not block the thread that sends the gateway's commands."""
+
+
+def _bound_serial_writes(link: Any) -> None:
+    """pyserial blocks a write until it is done, for ever by default: bound it."""
+    if isinstance(link, mavutil.mavserial):
+        link.port.write_timeout = SERIAL_WRITE_TIMEOUT_S
+
+
+class _LinkDown:
+    """The vehicle link while it is lost and not yet reopened: nothing to read or wait
+    on; ``MavlinkBridge._vehicle_write`` drops (and counts) what would go to it."""
+
+    fd = None
+    first_byte = False
+
+    def recv(self) -> bytes:
+        return b""
+
+    def write(self, buf: bytes) -> None:
+        raise OSError("the vehicle link is down")
+
+    def close(self) -> None:
+        return None
+
+
+LINK_DOWN = _LinkDown()
+
+
+class _VehicleOutput:
+    """The vehicle link as pymavlink's encoder writes to it: through the bridge, so a
+    frame written while the link is down or failing is counted and the loss noticed."""
+
+    def __init__(self, bridge: MavlinkBridge) -> None:
+        self.bridge = bridge
+
+    def write(self, buf: bytes) -> None:
+        self.bridge._vehicle_write(bytes(buf))
 
 
 def bound_port(link: Any) -> int | None:
@@ -539,6 +612,16 @@ class MavlinkBridge:
         self.decisions = 0
         # Setpoints whose speed or yaw rate a float32 cannot carry: a stop went instead.
         self.unpackable_setpoints = 0
+        # Vehicle link supervision (``_vehicle_lost``, ``_reconnect``, ``_resumed``).
+        self._link_phase: Literal["up", "lost", "resuming"] = "up"
+        self._link_phase_ns = 0
+        self._last_vehicle_frame_ns: int | None = None  # None: nothing heard yet
+        self._next_reconnect_ns = 0
+        self._write_failed: str | None = None  # a write error, noticed by the receive thread
+        # After a loss: the time of the first state read on the new link; commands
+        # decided before it are not executed (a stop goes instead).
+        self._resumed_ns: int | None = None
+        self._reopenable = reopenable(config.vehicle)
 
     # -- Adapter ---------------------------------------------------------------------------
     def start(self, port: GatewayPort) -> None:
@@ -547,12 +630,7 @@ class MavlinkBridge:
             raise MavlinkError("mavlink: bridge already started")
         self._port = port
         cfg = self.config
-        self._vehicle = open_link(
-            cfg.vehicle,
-            baud=cfg.baud,
-            source_system=cfg.gateway_system_id,
-            source_component=cfg.gateway_component_id,
-        )
+        self._vehicle = self._open_vehicle()
         try:
             self._controller = open_link(
                 cfg.controller,
@@ -563,12 +641,11 @@ class MavlinkBridge:
         except MavlinkError:
             self._vehicle.close()
             raise
-        if self._vehicle_key is not None:
-            require_signatures(self._vehicle, self._vehicle_key)
+        _bound_serial_writes(self._controller)
         if self._controller_key is not None:
             require_signatures(self._controller, self._controller_key)
         self._gateway_mav = mavlink2.MAVLink(
-            _Writer(self._vehicle, self._vehicle_signer),
+            _Writer(_VehicleOutput(self), self._vehicle_signer),
             srcSystem=cfg.gateway_system_id,
             srcComponent=cfg.gateway_component_id,
         )
@@ -576,6 +653,138 @@ class MavlinkBridge:
         thread = threading.Thread(target=self._run, name="roverguard-mavlink", daemon=True)
         self._threads.append(thread)
         thread.start()
+
+    def _open_vehicle(self, retries: int = 3) -> Any:
+        """The vehicle link, opened, with signature checks when it has a key."""
+        cfg = self.config
+        link = open_link(
+            cfg.vehicle,
+            baud=cfg.baud,
+            source_system=cfg.gateway_system_id,
+            source_component=cfg.gateway_component_id,
+            retries=retries,
+        )
+        _raise_on_tcp_eof(link)
+        _bound_serial_writes(link)
+        if self._vehicle_key is not None:
+            require_signatures(link, self._vehicle_key)
+        return link
+
+    # -- vehicle link supervision ----------------------------------------------------------
+    def _vehicle_write(self, frame: bytes) -> None:
+        """``frame`` to the vehicle link; the caller holds ``_vehicle_lock``. Down: the
+        frame is dropped and counted; a write error marks the link lost (the receive
+        thread reopens it, ``_supervise_link``)."""
+        link = self._vehicle
+        if link is LINK_DOWN:
+            self._count(self._vehicle_counters, "link_down_drops")
+            return
+        try:
+            link.write(frame)
+        except OSError as error:
+            self._count(self._vehicle_counters, "link_down_drops")
+            if self._reopenable and self._write_failed is None:
+                self._write_failed = f"write failed: {error}"
+
+    def _set_link_phase(self, phase: Literal["up", "lost", "resuming"], now: int) -> None:
+        self._link_phase = phase
+        self._link_phase_ns = now
+
+    def _vehicle_lost(self, why: str) -> None:
+        """The vehicle link is lost (receive thread): say so, forget the vehicle's clock
+        and state pairing (a reboot restarts its clock), and close a serial or TCP link
+        to reopen it. The engine gets no state meanwhile: its state goes stale and it
+        brakes; what the bridge sends until guarding resumes is a stop (``_resumed``)."""
+        if self._link_phase == "lost":
+            return
+        now = self._mono()
+        self._set_link_phase("lost", now)
+        self._resumed_ns = None
+        self._count(self._vehicle_counters, "link_losses")
+        self._clock.reset()
+        self._pairer = AttitudePairer(round(self.config.max_attitude_age_s * 1000))
+        self._v_sensed = None
+        if self._reopenable:
+            with self._vehicle_lock:
+                old, self._vehicle = self._vehicle, LINK_DOWN
+            with contextlib.suppress(Exception):
+                old.close()
+            self._next_reconnect_ns = now
+        message = f"vehicle link {self.config.vehicle} lost ({why}): braking, reconnecting"
+        logger.warning(message, extra={"fields": {"link": self.config.vehicle, "why": why}})
+        self._link_event(message)
+
+    def _reconnect(self, now: int) -> None:
+        """Try to reopen a lost serial or TCP link (one attempt, no sleep)."""
+        self._next_reconnect_ns = now + round(self.config.reconnect_period_s * 1e9)
+        try:
+            link = self._open_vehicle(retries=0)
+        except MavlinkError:
+            return
+        with self._vehicle_lock:
+            self._vehicle = link
+        self._write_failed = None
+        self._last_vehicle_frame_ns = self._mono()
+        self._count(self._vehicle_counters, "reconnects")
+        self._set_link_phase("resuming", self._mono())
+        self._next_timesync_ns = 0
+        self._next_heartbeat_ns = 0
+        message = (
+            f"vehicle link {self.config.vehicle} reopened: stopping until a decision on a new state"
+        )
+        logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
+        self._link_event(message)
+
+    def _heard_vehicle(self, now: int) -> None:
+        """A valid frame from the vehicle link: a UDP link that had gone silent resumes."""
+        self._last_vehicle_frame_ns = now
+        if self._link_phase == "lost" and not self._reopenable:
+            self._set_link_phase("resuming", now)
+            self._next_timesync_ns = 0
+            message = f"vehicle link {self.config.vehicle} heard again: stopping until a decision on a new state"
+            logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
+            self._link_event(message)
+
+    def _resumed(self, now: int) -> None:
+        """The first state read on the link since it came back went to the gateway:
+        commands decided from now on are executed again."""
+        self._resumed_ns = now
+        self._set_link_phase("up", now)
+        message = f"vehicle link {self.config.vehicle}: state flowing again, guarding resumes"
+        logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
+        self._link_event(message)
+
+    def _held_back(self, command: Command) -> bool:
+        """Whether ``command`` is held back (a stop goes instead) after a vehicle link
+        loss: while the link is lost or resuming, and for commands decided before the
+        first state read on the new link (a fallback decided on the old state would
+        command the speed the vehicle had then, not the standstill it may be in now)."""
+        if self._link_phase != "up":
+            return True
+        return self._resumed_ns is not None and command.decided_ns < self._resumed_ns
+
+    def _supervise_link(self, now: int) -> int:
+        """Receive thread: a write error or silence loses the link; a lost serial or
+        TCP link is reopened when due. Returns when to look again."""
+        failed = self._write_failed
+        if failed is not None and self._link_phase != "lost":
+            self._write_failed = None
+            self._vehicle_lost(failed)
+        silence_ns = round(self.config.vehicle_silence_s * 1e9)
+        last = self._last_vehicle_frame_ns
+        if self._link_phase != "lost" and last is not None and now - last > silence_ns:
+            self._vehicle_lost(f"no frame for {(now - last) / 1e9:.1f} s")
+        if self._link_phase == "lost" and self._reopenable:
+            if now >= self._next_reconnect_ns:
+                self._reconnect(now)
+            return self._next_reconnect_ns
+        return (last or now) + silence_ns + 1
+
+    def _link_event(self, text: str) -> None:
+        """A link event for the ground station (``announce``, rate-limited) if any."""
+        announce = getattr(self, "announce", None)
+        if announce is not None:
+            announce(text)
 
     def close(self) -> None:
         """Stop and join the receive threads, then close both links."""
@@ -602,6 +811,9 @@ class MavlinkBridge:
             if now >= command.valid_until_ns:  # arrived expired: the stop, as _actuate
                 self._expired = True
                 sp = STOP_SETPOINT
+            elif self._held_back(command):
+                sp = STOP_SETPOINT
+                self._count(self._vehicle_counters, "resume_stops")
             else:
                 sp = self._setpoint_now(command, now)
             # The command echoes the setpoint's time_boot_ms so the vehicle side can correlate.
@@ -635,7 +847,9 @@ class MavlinkBridge:
             if command is None or target is None or self._gateway_mav is None:
                 return
             now = self._mono()
-            if now < command.valid_until_ns:
+            if now < command.valid_until_ns and self._held_back(command):
+                sp, counter = STOP_SETPOINT, "resume_stops"
+            elif now < command.valid_until_ns:
                 sp, counter = self._setpoint_now(command, now), "resent"
             else:
                 self._expired = True
@@ -674,7 +888,7 @@ class MavlinkBridge:
                 _SPTL, mav.seq, mav.srcSystem, mav.srcComponent, payload, self._vehicle_signer
             )
             mav.seq = (mav.seq + 1) % 256
-            self._vehicle.write(frame)
+            self._vehicle_write(frame)
 
     def send_decision(self, record: DecisionRecord) -> None:
         """Decisions are not sent over MAVLink (the decision log has them); counted."""
@@ -705,6 +919,19 @@ class MavlinkBridge:
             notes.append("the command in force expired with no new one: the bridge commands a stop")
         if self._speed_cap_error is not None:
             notes.append(self._speed_cap_error)
+        phase = self._link_phase
+        phase_s = (now - self._link_phase_ns) / 1e9 if self._link_phase_ns else None
+        if phase == "lost":
+            notes.append(
+                f"vehicle link {self.config.vehicle} lost {phase_s:.1f} s ago: the gateway "
+                "brakes (stale state); "
+                + ("reconnecting" if self._reopenable else "waiting for the vehicle's frames")
+            )
+        elif phase == "resuming":
+            notes.append(
+                f"vehicle link {self.config.vehicle} back: commanding a stop until a "
+                "decision on a state read on the new link"
+            )
         with self._counters_lock:
             return MavlinkStatus(
                 controller=self._controller_counters.snapshot(),
@@ -717,6 +944,8 @@ class MavlinkBridge:
                 clock_error_ns=error,
                 speed_cap_checked=self._speed_cap_error is None,
                 notes=notes,
+                vehicle_link=phase,
+                vehicle_link_phase_s=phase_s,
             )
 
     def report(self) -> dict[str, object]:
@@ -748,10 +977,14 @@ class MavlinkBridge:
             if link.first_byte:
                 link.auto_mavlink_version(data)
             messages = link.mav.parse_buffer(data)
-        except (OSError, ValueError):  # a closed socket at shutdown, a serial hiccup
-            if not self._stop.is_set():
-                self._count(counters, "filtered")
-                time.sleep(self.config.recv_timeout_s)
+        except (OSError, ValueError) as error:  # a closed socket at shutdown, a lost link
+            if self._stop.is_set():
+                return []
+            if link is self._vehicle and self._reopenable:
+                self._vehicle_lost(f"read failed: {error}")
+                return []
+            self._count(counters, "filtered")
+            time.sleep(self.config.recv_timeout_s)
             return []
         if not messages:
             return []
@@ -761,7 +994,9 @@ class MavlinkBridge:
     def _wait(self, timeout: float) -> None:
         """Until either link has data (or ``timeout``); polls links without a file."""
         fds = [fd for fd in (self._controller.fd, self._vehicle.fd) if fd is not None]
-        if len(fds) < 2:
+        if self._vehicle is LINK_DOWN and len(fds) == 1:
+            fds = [self._controller.fd]  # the vehicle link is being reopened
+        elif len(fds) < 2:
             time.sleep(min(timeout, POLL_WITHOUT_FD_S))
             return
         try:
@@ -777,7 +1012,8 @@ class MavlinkBridge:
             if not busy:
                 self._wait(max(0, wake - self._mono()) / 1e9)
             busy = self._controller_burst()
-            messages = self._read(self._vehicle, self._vehicle_counters)
+            vehicle = self._vehicle
+            messages = None if vehicle is LINK_DOWN else self._read(vehicle, self._vehicle_counters)
             if messages is not None:
                 busy = True
                 for msg in messages:
@@ -791,11 +1027,12 @@ class MavlinkBridge:
         came to re-send it -- the command in force, at least every T/2. Returns when
         the next is due (at most ``timeout_ns`` from now). Receive thread."""
         now = self._mono()
+        link_wake = self._supervise_link(now)
         if now >= self._next_heartbeat_ns:
             self._send_heartbeat()
         if now >= self._next_timesync_ns:
             self._send_timesync(now)
-        wake = min(self._next_heartbeat_ns, self._next_timesync_ns, now + timeout_ns)
+        wake = min(self._next_heartbeat_ns, self._next_timesync_ns, now + timeout_ns, link_wake)
         if self._in_force is not None:
             resend_at = self._last_actuation_ns + self._resend_ns
             if now >= resend_at:
@@ -855,6 +1092,7 @@ class MavlinkBridge:
         ):
             self._count(self._vehicle_counters, "filtered")
             return
+        self._heard_vehicle(self._mono())
         src = int(msg.get_srcSystem())
         from_autopilot = (
             src == self._vehicle_system_id
@@ -1021,6 +1259,8 @@ class MavlinkBridge:
         )
         self._count(self._vehicle_counters, "states")
         self._port.on_state(sample, transport=self.transport)
+        if self._link_phase == "resuming":
+            self._resumed(self._mono())
 
     def _send_timesync(self, now: int) -> None:
         """A TIMESYNC request to the vehicle (tc1 = 0, ts1 = our clock); the answer
@@ -1100,7 +1340,7 @@ class MavlinkBridge:
             self._on_setpoint(msg, received_ns)
         elif verdict is Verdict.RELAY:
             with self._vehicle_lock:
-                self._vehicle.write(reframe(msg.get_msgbuf(), self._vehicle_signer))
+                self._vehicle_write(reframe(msg.get_msgbuf(), self._vehicle_signer))
             self._count(counters, "relayed")
         elif verdict is Verdict.FILTER:
             self._count(counters, "filtered")

@@ -19,9 +19,10 @@ PositiveSeconds = Annotated[float, msgspec.Meta(gt=0.0, le=60.0, description="se
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
 
 # pymavlink connection strings the bridge accepts: UDP/TCP on host:port, or a serial
-# device path (its baud rate in ``baud``).
+# device's absolute path (its baud rate in ``baud``): /dev/ttyACM0, a udev link such as
+# /dev/serial/by-id/usb-ArduPilot_..., a pseudo-terminal.
 _CONNECTION = re.compile(
-    r"(?:(?:udpin|udpout|udp|tcp|tcpin):[^:\s]+:(?P<port>\d{1,5})|/dev/\S+|COM\d+)"
+    r"(?:(?:udpin|udpout|udp|tcp|tcpin):[^:\s]+:(?P<port>\d{1,5})|/\S+|COM\d+)"
 )
 # PX4's custom_mode: main mode in bits 16-23, sub mode in bits 24-31.
 PX4_OFFBOARD = 6 << 16
@@ -118,6 +119,14 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     controller_signing_link_id: SigningLinkId = 0
     # The link id the gateway signs with on the vehicle link.
     vehicle_signing_link_id: SigningLinkId = 1
+    # Vehicle link supervision (the autopilot reboots, the cable is replugged): no valid
+    # frame from the vehicle for this long, or a read / write error on a serial or TCP
+    # link, and the link is lost: a serial or TCP link is closed and reopened every
+    # reconnect_period_s; meanwhile the engine's state goes stale and it brakes. When
+    # the link is back the bridge commands a stop until a decision made on a state
+    # read on the new link (the status and the log say which phase it is in), s.
+    vehicle_silence_s: PositiveSeconds = 3.0
+    reconnect_period_s: PositiveSeconds = 0.5
 
     def __post_init__(self) -> None:
         for name in ("controller", "vehicle"):
@@ -181,6 +190,13 @@ class LinkCounters(msgspec.Struct, frozen=True):
     untimed: int = 0
     unpaired: int = 0
     bad_stamp: int = 0
+    # Vehicle link supervision: times the link was lost (read / write error, silence),
+    # reopened, frames not written because it was down, and stops the bridge sent
+    # after it came back, before a decision on a state read on the new link.
+    link_losses: int = 0
+    reconnects: int = 0
+    link_down_drops: int = 0
+    resume_stops: int = 0
 
 
 class MavlinkStatus(msgspec.Struct, frozen=True):
@@ -205,3 +221,8 @@ class MavlinkStatus(msgspec.Struct, frozen=True):
     speed_cap_checked: bool = True
     # What is wrong, in words (empty: nothing).
     notes: list[str] = msgspec.field(default_factory=list)
+    # The vehicle link: "up", "lost" (no frame for vehicle_silence_s, or an error:
+    # being reopened), "resuming" (back, the bridge commands a stop until a decision
+    # on a state read on the new link); how long it has been in that phase, s.
+    vehicle_link: Literal["up", "lost", "resuming"] = "up"
+    vehicle_link_phase_s: float | None = None
