@@ -352,15 +352,30 @@ def gateway(
     duration: Annotated[
         float | None, typer.Option("--duration", help="stop after this many seconds (tests, demos)")
     ] = None,
+    check: Annotated[
+        bool,
+        typer.Option(
+            "--check",
+            help="validate the config and everything it names (plan, key files, "
+            "directories) without opening a transport: exit 0, or one line and exit 2",
+        ),
+    ] = False,
+    log_dir: Annotated[
+        Path | None,
+        typer.Option("--log-dir", help="write the decision log here instead of [log] directory"),
+    ] = None,
 ) -> None:
     """Run the gateway: check every setpoint, enforce T, send the fallback, log to MCAP.
 
     SIGINT/SIGTERM: fallback, flush, exit 0. A config error names the file and the
-    field, exit status 2. The config file's fields follow (from its schema).
+    field, exit status 2. Relative paths in the file are relative to its folder. The
+    config file's fields follow (from its schema).
     """
-    from roverguard.gateway.service import run
+    from roverguard.gateway.service import run, run_check
 
-    raise typer.Exit(run(config, quiet=quiet, duration_s=duration))
+    if check:
+        raise typer.Exit(run_check(config, log_directory=log_dir))
+    raise typer.Exit(run(config, quiet=quiet, duration_s=duration, log_directory=log_dir))
 
 
 @app.command()

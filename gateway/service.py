@@ -155,8 +155,17 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
     return config
 
 
-def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
-    """Everything up to running: validated config, plan, log, engine, adapters."""
+@dataclass
+class _Loaded:
+    config: GatewayConfig
+    plan: Plan
+    plan_path: Path
+    plan_bytes: bytes
+    engine: Engine
+
+
+def _load(config_path: Path) -> _Loaded:
+    """The validated config, its plan (read and checked) and the engine built on them."""
     config = load_config(config_path)
     plan_path = resolve(config_path, config.plan)
     try:
@@ -174,6 +183,72 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         engine = Engine(config.engine, plan)
     except EngineError as error:  # e.g. a waypoint's vl above the actuator's speed cap
         raise ConfigError(f"config {config_path}: {error}") from None
+    return _Loaded(config, plan, plan_path, plan_bytes, engine)
+
+
+def _usable_directory(directory: Path) -> str | None:
+    """Why the log cannot be written in ``directory`` (None: it can): it must be a
+    writable directory, or be creatable (its nearest existing ancestor a writable
+    directory)."""
+    probe = directory
+    while not probe.exists():
+        if probe.parent == probe:
+            return "no existing parent"
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{probe} is not a directory"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        if probe == directory:
+            return f"{directory} is not writable"
+        return f"{directory} cannot be created: {probe} is not writable"
+    return None
+
+
+def check(config_path: Path, *, log_directory: Path | None = None) -> str:
+    """``roverguard gateway --check``: everything ``build`` validates -- the config, the
+    plan, the engine on them, the log's key file and directory, the transports'
+    sections with every file they name (Zenoh TLS certificates and keys, password and
+    ACL files, MAVLink signing keys) -- without opening a transport or writing a file.
+    Returns a one-line summary; raises ConfigError (what and where) otherwise."""
+    loaded = _load(config_path)
+    config = _with_actuator_cap(loaded.config, config_path)
+    if config.log.enabled:
+        if config.log.hmac_key_file:
+            read_key(resolve(config_path, config.log.hmac_key_file), "log key file")
+        directory = log_directory or resolve(config_path, config.log.directory)
+        why = _usable_directory(directory)
+        if why is not None:
+            raise ConfigError(f"config {config_path}: at `$.log.directory`: {why}")
+    transports: list[str] = []
+    if config.zenoh is not None and config.zenoh.enabled:
+        from roverguard.adapters.zenoh_security import build_config
+
+        try:
+            build_config(config.zenoh, base_dir=config_path.parent)
+        except Exception as error:  # ZenohSecurityError, zenoh's own: one line, where
+            raise ConfigError(f"config {config_path}: at `$.zenoh`: {error}") from None
+        transports.append(f"zenoh {config.zenoh.mode}")
+    if config.mavlink is not None and config.mavlink.enabled:
+        from roverguard.adapters.mavlink_bridge import MavlinkBridge
+        from roverguard.adapters.mavlink_mapping import MavlinkError
+
+        try:
+            MavlinkBridge(config.mavlink, config.engine, base_dir=config_path.parent)
+        except MavlinkError as error:
+            raise ConfigError(f"config {config_path}: at `$.mavlink`: {error}") from None
+        transports.append(f"mavlink {config.mavlink.vehicle} <-> {config.mavlink.controller}")
+    plan = loaded.plan
+    return (
+        f"config {config_path}: ok (plan {plan.name!r}: {len(plan.waypoints)} waypoints; "
+        f"{'; '.join(transports)})"
+    )
+
+
+def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
+    """Everything up to running: validated config, plan, log, engine, adapters."""
+    loaded = _load(config_path)
+    config, plan, plan_path = loaded.config, loaded.plan, loaded.plan_path
+    plan_bytes, engine = loaded.plan_bytes, loaded.engine
 
     log: DecisionLog | None = None
     if config.log.enabled:
@@ -333,14 +408,32 @@ class ShutdownDeadline:
         os._exit(EXIT_SHUTDOWN_TIMEOUT)
 
 
-def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = None) -> int:
-    """Run the gateway until SIGINT/SIGTERM (or ``duration_s``); returns the exit code."""
+def run_check(config_path: Path, *, log_directory: Path | None = None) -> int:
+    """``--check``: the summary line on stdout and 0, or one error line on stderr and 2."""
+    try:
+        summary = check(config_path, log_directory=log_directory)
+    except (ConfigError, PlanError) as error:
+        print(f"roverguard gateway: {error}", file=sys.stderr)
+        return 2
+    print(summary)
+    return 0
+
+
+def run(
+    config_path: Path,
+    *,
+    quiet: bool = False,
+    duration_s: float | None = None,
+    log_directory: Path | None = None,
+) -> int:
+    """Run the gateway until SIGINT/SIGTERM (or ``duration_s``); returns the exit code.
+    ``log_directory`` overrides ``[log] directory`` (the systemd unit's /var/log)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonLogFormatter())
     logger.addHandler(handler)
     logger.setLevel(logging.INFO)
     try:
-        service = build(config_path)
+        service = build(config_path, log_directory=log_directory)
     except (ConfigError, PlanError) as error:
         print(f"roverguard gateway: {error}", file=sys.stderr)
         return 2
