@@ -43,11 +43,28 @@ each message one verdict:
   other modes, missions and guided waypoints, PARAM_SET, FTP / SERIAL_CONTROL, sensor
   injection (GPS_INPUT, VISION_*, ODOMETRY, ...), every COMMAND_LONG / COMMAND_INT not on
   a short allowlist (DO_SET_SERVO, DO_SET_ACTUATOR, DO_REPOSITION, NAV_*, DO_CHANGE_SPEED,
-  DO_MOTOR_TEST, ...; the full lists are in the mapping module): dropped, counted,
-  reported as a malformed setpoint (so the gateway brakes), and a command is answered
-  with COMMAND_ACK DENIED;
+  DO_MOTOR_TEST, ...; the full lists are in the mapping module): dropped, counted as
+  blocked and reported as a rejected input -- it never reaches the vehicle, so it cannot
+  move it and the gateway does not brake for it (a setpoint it cannot map does make it
+  brake) -- and answered where the sender waits: COMMAND_LONG / COMMAND_INT and SET_MODE
+  with COMMAND_ACK DENIED, PARAM_SET with the parameter's current value (a
+  PARAM_REQUEST_READ to the vehicle, whose PARAM_VALUE is relayed back), PARAM_EXT_SET
+  with PARAM_EXT_ACK FAILED, FTP with a NAK;
 - filter: not ours (a controller system or component id off its allowlist, motion
   addressed to another system) or unknown / undecodable: dropped and counted.
+
+Ground station notices: STATUSTEXT on the controller link (from the vehicle's system id
+and the gateway's component), at most one per kind every ``statustext_interval_s``, when
+guarding starts (the first state passed on) or stops (shutdown, the vehicle link lost),
+a fallback begins or ends, or something is blocked (``announce``).
+
+Vehicle link supervision: a read or write error on a serial or TCP vehicle link, or no
+valid frame for ``vehicle_silence_s``, loses the link: it is said (log warning, status
+``vehicle_link`` and notes, STATUSTEXT), the vehicle's clock mapping is dropped, and a
+serial or TCP link is closed and reopened every ``reconnect_period_s``. The engine gets
+no state meanwhile, so it brakes. When the link is back, the bridge commands a stop
+until a command decided after the first state read on the new link (``_held_back``):
+a fallback decided on the old state would ask for the speed the vehicle had then.
 
 Mode changes: SET_MODE's custom_mode, and MAV_CMD_DO_SET_MODE's param2 on ArduPilot or
 (main << 16 | sub << 24) from param2 / param3 on PX4 (the vehicle's HEARTBEAT says
@@ -159,6 +176,11 @@ MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_STATE_ACTIVE = 4
 MAV_RESULT_DENIED = 2
+MAV_SEVERITY_NOTICE = 5
+MSG_ID_SET_MODE = 11  # ArduPilot acks SET_MODE with COMMAND_ACK(command = 11)
+PARAM_ACK_FAILED = 2
+FTP_OPCODE_NAK = 129
+FTP_ERROR_FAIL = 1
 MAV_AUTOPILOT_PX4 = 12
 BOOT_MS_RESOLUTION_NS = 1_000_000  # time_boot_ms: whole ms (truncated)
 TIME_USEC_RESOLUTION_NS = 1_000  # ODOMETRY time_usec: whole us
@@ -622,6 +644,13 @@ class MavlinkBridge:
         # decided before it are not executed (a stop goes instead).
         self._resumed_ns: int | None = None
         self._reopenable = reopenable(config.vehicle)
+        # STATUSTEXT for the ground station (``announce``): queued texts, and per key
+        # when one was last sent and how many repeats it has held back since.
+        self._announce_lock = threading.Lock()
+        self._announcements: list[tuple[str, str]] = []
+        self._announced: dict[str, tuple[int | None, int]] = {}
+        self._in_fallback = False
+        self._guarding = False
 
     # -- Adapter ---------------------------------------------------------------------------
     def start(self, port: GatewayPort) -> None:
@@ -712,7 +741,7 @@ class MavlinkBridge:
             self._next_reconnect_ns = now
         message = f"vehicle link {self.config.vehicle} lost ({why}): braking, reconnecting"
         logger.warning(message, extra={"fields": {"link": self.config.vehicle, "why": why}})
-        self._link_event(message)
+        self._link_event("vehicle link lost: braking, reconnecting")
 
     def _reconnect(self, now: int) -> None:
         """Try to reopen a lost serial or TCP link (one attempt, no sleep)."""
@@ -733,7 +762,7 @@ class MavlinkBridge:
             f"vehicle link {self.config.vehicle} reopened: stopping until a decision on a new state"
         )
         logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
-        self._link_event(message)
+        self._link_event("vehicle link back: stop until a new decision")
 
     def _heard_vehicle(self, now: int) -> None:
         """A valid frame from the vehicle link: a UDP link that had gone silent resumes."""
@@ -741,9 +770,12 @@ class MavlinkBridge:
         if self._link_phase == "lost" and not self._reopenable:
             self._set_link_phase("resuming", now)
             self._next_timesync_ns = 0
-            message = f"vehicle link {self.config.vehicle} heard again: stopping until a decision on a new state"
+            message = (
+                f"vehicle link {self.config.vehicle} heard again: stopping until a decision "
+                "on a new state"
+            )
             logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
-            self._link_event(message)
+            self._link_event("vehicle heard again: stop until a new decision")
 
     def _resumed(self, now: int) -> None:
         """The first state read on the link since it came back went to the gateway:
@@ -752,7 +784,7 @@ class MavlinkBridge:
         self._set_link_phase("up", now)
         message = f"vehicle link {self.config.vehicle}: state flowing again, guarding resumes"
         logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
-        self._link_event(message)
+        self._link_event("guarding resumes: state flowing again")
 
     def _held_back(self, command: Command) -> bool:
         """Whether ``command`` is held back (a stop goes instead) after a vehicle link
@@ -781,13 +813,16 @@ class MavlinkBridge:
         return (last or now) + silence_ns + 1
 
     def _link_event(self, text: str) -> None:
-        """A link event for the ground station (``announce``, rate-limited) if any."""
-        announce = getattr(self, "announce", None)
-        if announce is not None:
-            announce(text)
+        """A link event for the ground station: guarding stops (lost) or resumes."""
+        self._guarding = self._link_phase == "up"
+        self.announce(text, key="link")
 
     def close(self) -> None:
-        """Stop and join the receive threads, then close both links."""
+        """Stop and join the receive threads, then close both links (the ground
+        station is told that guarding stops)."""
+        if self._threads and self._guarding:
+            with contextlib.suppress(Exception):
+                self._statustext("roverguard: guarding stopped (gateway shutting down)")
         self._stop.set()
         for thread in self._threads:
             thread.join(timeout=2.0)
@@ -800,6 +835,7 @@ class MavlinkBridge:
         """The checked command (or fallback) to the vehicle as a velocity setpoint, and
         from now on the command in force, re-sent at each state read and at least every
         T/2 as its profile then (``_actuate``). Called under the gateway's lock."""
+        self._announce_command(command)
         with self._actuation_lock:
             self._in_force = command
             self._expired = False
@@ -1028,6 +1064,8 @@ class MavlinkBridge:
         the next is due (at most ``timeout_ns`` from now). Receive thread."""
         now = self._mono()
         link_wake = self._supervise_link(now)
+        if self._announcements:
+            self._flush_announcements(now)
         if now >= self._next_heartbeat_ns:
             self._send_heartbeat()
         if now >= self._next_timesync_ns:
@@ -1259,6 +1297,9 @@ class MavlinkBridge:
         )
         self._count(self._vehicle_counters, "states")
         self._port.on_state(sample, transport=self.transport)
+        if not self._guarding and self._link_phase == "up":
+            self._guarding = True
+            self.announce("guarding: state flowing, setpoints checked", key="guarding")
         if self._link_phase == "resuming":
             self._resumed(self._mono())
 
@@ -1347,10 +1388,7 @@ class MavlinkBridge:
             self._rejected_input("controller", f"filtered: {route.reason}", msg)
         else:
             assert verdict is Verdict.BLOCK
-            self._count(counters, "blocked")
-            self._malformed(f"blocked: {route.reason}", msg)
-            if name in ("COMMAND_LONG", "COMMAND_INT"):
-                self._deny(msg)
+            self._blocked(route.reason, msg)
 
     def _on_setpoint(self, msg: Any, received_ns: int) -> None:
         """A setpoint to the gateway; counted (``setpoints``, and ``mapped`` or
@@ -1414,21 +1452,140 @@ class MavlinkBridge:
         if hook is not None:
             hook(channel, error, transport=self.transport, raw=bytes(msg.get_msgbuf()))
 
-    def _deny(self, msg: Any) -> None:
-        """COMMAND_ACK DENIED to the controller, as if from the vehicle."""
+    # -- ground stations: blocked traffic answered, events announced ------------------------
+    def _blocked(self, reason: str, msg: Any) -> None:
+        """A blocked message (it never reaches the vehicle, so it cannot move it): counted
+        as blocked and reported as a rejected input -- not as a malformed setpoint, so
+        the gateway does not brake for it -- answered where the sender waits for an
+        answer (``_answer_blocked``) and announced to the ground station (STATUSTEXT,
+        rate-limited)."""
+        self._count(self._controller_counters, "blocked")
+        self._rejected_input("controller", f"blocked: {reason}", msg)
+        self._answer_blocked(msg)
+        self.announce(f"blocked {msg.get_type()}", key=f"blocked:{msg.get_type()}")
+
+    def _answer_blocked(self, msg: Any) -> None:
+        """What a sender waits for: COMMAND_LONG / COMMAND_INT a COMMAND_ACK DENIED,
+        SET_MODE a COMMAND_ACK DENIED for SET_MODE (as ArduPilot acks it), PARAM_SET the
+        parameter's current value (a PARAM_REQUEST_READ for it to the vehicle: its
+        PARAM_VALUE is relayed back as always), PARAM_EXT_SET a PARAM_EXT_ACK FAILED,
+        FTP a NAK. Other blocked messages (RC override, manual control) get none."""
+        name = msg.get_type()
+        if name in ("COMMAND_LONG", "COMMAND_INT"):
+            self._deny(msg, int(msg.command))
+        elif name == "SET_MODE":
+            self._deny(msg, MSG_ID_SET_MODE)
+        elif name == "PARAM_SET":
+            self._request_param(msg)
+        elif name == "PARAM_EXT_SET":
+            self._to_controller(
+                mavlink2.MAVLink_param_ext_ack_message(
+                    msg.param_id.encode() if isinstance(msg.param_id, str) else msg.param_id,
+                    b"",
+                    int(msg.param_type),
+                    PARAM_ACK_FAILED,
+                )
+            )
+        elif name == "FILE_TRANSFER_PROTOCOL":
+            self._ftp_nak(msg)
+
+    def _request_param(self, msg: Any) -> None:
+        """PARAM_SET blocked: ask the vehicle for the parameter's value, which it
+        broadcasts (PARAM_VALUE) and the bridge relays: the sender sees it unchanged."""
+        vehicle = self._vehicle_system_id
+        if vehicle is None or self._gateway_mav is None:
+            return
+        param_id = msg.param_id.encode() if isinstance(msg.param_id, str) else msg.param_id
+        request = mavlink2.MAVLink_param_request_read_message(
+            vehicle, int(msg.target_component), param_id, -1
+        )
+        with self._vehicle_lock:
+            self._gateway_mav.send(request)
+
+    def _ftp_nak(self, msg: Any) -> None:
+        """MAVLink FTP: a NAK (opcode 129, error Fail) to the request, so a ground
+        station falls back or gives up at once instead of timing out."""
+        payload = bytes(msg.payload)
+        if len(payload) < 12:
+            return
+        seq = (payload[0] | (payload[1] << 8)) + 1
+        header = struct.pack(
+            "<HBBBBBBI", seq % 65536, payload[2], FTP_OPCODE_NAK, 1, payload[3], 0, 0, 0
+        )
+        reply = (header + bytes((FTP_ERROR_FAIL,))).ljust(251, b"\0")
+        self._to_controller(
+            mavlink2.MAVLink_file_transfer_protocol_message(
+                0, msg.get_srcSystem(), msg.get_srcComponent(), reply
+            )
+        )
+
+    def _to_controller(self, message: Any, *, component: int | None = None) -> None:
+        """A message to the controller link as from the vehicle's system (the answers
+        an autopilot would give; component: the autopilot's unless given)."""
         vehicle = self._vehicle_system_id
         if vehicle is None:
             return
         mav = mavlink2.MAVLink(
             _Writer(self._controller, self._controller_signer),
             srcSystem=vehicle,
-            srcComponent=self.config.vehicle_component_id,
-        )
-        ack = mavlink2.MAVLink_command_ack_message(
-            int(msg.command), MAV_RESULT_DENIED, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            srcComponent=self.config.vehicle_component_id if component is None else component,
         )
         with self._controller_lock:
-            mav.send(ack)
+            mav.send(message)
+
+    def _deny(self, msg: Any, command: int) -> None:
+        """COMMAND_ACK DENIED to the controller, as if from the vehicle."""
+        ack = mavlink2.MAVLink_command_ack_message(
+            command, MAV_RESULT_DENIED, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+        self._to_controller(ack)
+
+    def announce(self, text: str, *, key: str | None = None) -> None:
+        """A STATUSTEXT for the ground station: queued (any thread; cheap on the
+        command path) and sent by the receive thread, at most one per ``key`` (default:
+        the text) every ``statustext_interval_s``; the repeats meanwhile are counted
+        into the next one ("(x12)")."""
+        with self._announce_lock:
+            self._announcements.append((key or text, text))
+
+    def _flush_announcements(self, now: int) -> None:
+        """Receive thread: send what ``announce`` queued, rate-limited per key."""
+        interval_ns = round(self.config.statustext_interval_s * 1e9)
+        with self._announce_lock:
+            queued, self._announcements = self._announcements, []
+        for key, text in queued:
+            last, repeats = self._announced.get(key, (None, 0))
+            if last is not None and now - last < interval_ns:
+                self._announced[key] = (last, repeats + 1)
+                continue
+            suffix = f" (x{repeats + 1})" if repeats else ""
+            self._announced[key] = (now, 0)
+            self._statustext(f"roverguard: {text}{suffix}")
+
+    def _statustext(self, text: str) -> None:
+        """One STATUSTEXT (severity NOTICE) to the controller link, from the vehicle's
+        system and the gateway's component (a companion computer is a component of the
+        vehicle's system), cut to MAVLink's 50 characters."""
+        if self._vehicle_system_id is None or self._controller is None:
+            return
+        message = mavlink2.MAVLink_statustext_message(
+            MAV_SEVERITY_NOTICE, text.encode("utf-8", "replace")[:50]
+        )
+        with contextlib.suppress(OSError):
+            self._to_controller(message, component=self.config.gateway_component_id)
+        self._count(self._controller_counters, "statustexts")
+
+    def _announce_command(self, command: Command) -> None:
+        """Fallbacks beginning and ending, for the ground station (from send_command:
+        only a comparison and, on a change, a queued text)."""
+        fallback = command.source == "fallback"
+        if fallback == self._in_fallback:
+            return
+        self._in_fallback = fallback
+        if fallback:
+            self.announce(f"fallback: {command.reason}"[:40], key="fallback")
+        else:
+            self.announce("fallback ended: setpoint accepted", key="fallback-end")
 
     # -- helpers ---------------------------------------------------------------------------
     def _count(self, counters: _Counters, name: str, n: int = 1) -> None:

@@ -16,10 +16,11 @@ With ``yaw`` the sensed NED heading, ``v`` the gateway's latest sensed forward s
 | velocity + yaw rate (1511; 1479    | local frames (1, 7): vx cos yaw |                          |
 | with vz used, MAVSDK body)         | + vy sin yaw; body frames (8,   |                          |
 |                                    | 9): vx                          |                          |
-| ... velocity only (3559)           | \\|(vx, vy)\\|                    | -heading_gain * e, e =   |
+| ... velocity only (3559, 4039)     | \\|(vx, vy)\\|                    | -heading_gain * e, e =   |
 |                                    |                                 | wrap(bearing(vx,vy)-yaw) |
 |                                    |                                 | (body frames: bearing is |
-|                                    |                                 | relative to the heading) |
+|                                    |                                 | relative to the heading),|
+|                                    |                                 | at most v_cmd / eps      |
 | ... velocity + yaw (2535)          | forward component, as 1511      | -heading_gain * e, e =   |
 |                                    |                                 | wrap(yaw_target - yaw)   |
 | SET_ATTITUDE_TARGET, yaw rate +    | wp_speed * clamp(thrust, -1, 1) | -body_yaw_rate           |
@@ -37,8 +38,9 @@ Rejected (reported to the gateway as malformed, which answers with the fallback)
 - v_cmd < 0 (reverse: thrust < 0, a negative forward component, a bearing more than
   90 degrees off the heading): the model's v is never negative;
 - psi_dot != 0 at v_cmd = 0 (turning in place: not an arc);
-- position targets (any of x, y, z used: ArduPilot never times them out), acceleration or
-  force targets, yaw and yaw rate both used, vx / vy partly ignored, no velocity at all
+- position targets (x or y used: ArduPilot never times them out), acceleration or
+  force targets (ax or ay used; z, vz, az and the force flag alone mean nothing to a
+  ground vehicle and are ignored, as ArduPilot Rover does), yaw and yaw rate both used, vx / vy partly ignored, no velocity at all
   (heading-only or yaw-rate-only: turning in place), frames other than LOCAL_NED (1),
   LOCAL_OFFSET_NED (7), BODY_NED (8), BODY_OFFSET_NED (9), non-finite fields, a
   SET_ATTITUDE_TARGET with the throttle ignored;
@@ -113,6 +115,12 @@ PT_FORCE_SET = 512
 PT_YAW, PT_YAW_RATE = 1024, 2048
 PT_POSITION = PT_X | PT_Y | PT_Z
 PT_ACCELERATION = PT_AX | PT_AY | PT_AZ
+# What a ground vehicle reads of a mask (ArduPilot Rover, Rover/defines.h): x|y, vx|vy,
+# ax|ay. z, vz, az and the force flag (which only changes what the acceleration fields
+# mean) are ignored, whatever their bits: MAVProxy's `velocity` sends 4039 (force set),
+# MAVSDK 1479 (vz used), ArduPilot's own examples 3559.
+PT_HORIZONTAL_POSITION = PT_X | PT_Y
+PT_HORIZONTAL_ACCELERATION = PT_AX | PT_AY
 MASK_VELOCITY = 3559  # ArduPilot Rover "Use Velocity"
 MASK_VELOCITY_YAW = 2535  # "Use Vel+Yaw"
 MASK_VELOCITY_YAW_RATE = 1511  # "Use Vel+Yaw Rate" (vz ignored)
@@ -246,10 +254,11 @@ def map_position_target_local_ned(
     mask = int(msg.type_mask)
     where = f"SET_POSITION_TARGET_LOCAL_NED type_mask {mask}"
     # (1) position targets win on ArduPilot and never time out there: never ours.
-    if mask & PT_POSITION != PT_POSITION:
-        raise MavlinkError(f"{where}: position targets are not accepted (x, y or z used)")
+    # A ground vehicle reads x and y only (z, vz, az and the force flag: ignored).
+    if mask & PT_HORIZONTAL_POSITION != PT_HORIZONTAL_POSITION:
+        raise MavlinkError(f"{where}: position targets are not accepted (x or y used)")
     # (2) acceleration and force targets: ArduPilot ignores the message, we reject it.
-    if mask & PT_ACCELERATION != PT_ACCELERATION or mask & PT_FORCE_SET:
+    if mask & PT_HORIZONTAL_ACCELERATION != PT_HORIZONTAL_ACCELERATION:
         raise MavlinkError(f"{where}: acceleration/force targets are not accepted")
     # (3) a velocity, whole: heading-only and yaw-rate-only targets turn in place.
     ignored_velocity = mask & (PT_VX | PT_VY)
@@ -284,9 +293,19 @@ def map_position_target_local_ned(
     if speed == 0.0:
         return intent("velocity", 0.0, 0.0, sensed, params)
     bearing = math.atan2(right, forward)  # clockwise from the heading
-    return intent(
-        "velocity", speed, heading_turn_rate(bearing, heading_gain, where), sensed, params
-    )
+    rate = heading_turn_rate(bearing, heading_gain, where)
+    return intent("velocity", speed, within_model_turn(rate, speed, params), sensed, params)
+
+
+def within_model_turn(yaw_rate_ccw: float, speed: float, params: ModelParams) -> float:
+    """A velocity-only target's turn toward its bearing, as a speed target within the
+    model: the turn rate ``heading_gain`` x error would give, capped so that the
+    curvature is at most the model's 1 / eps (docs/model.md, Ann: |k| eps <= 1). A
+    ground station's "go that way at this speed" is then the tightest arc the model
+    admits toward that way (which the monitor then checks like any other), not a
+    curvature no check would accept (a 90 degree error at 1 m/s would ask k = pi)."""
+    cap = speed / params.eps
+    return max(-cap, min(cap, yaw_rate_ccw))
 
 
 def quaternion_yaw(q: Sequence[float]) -> float:

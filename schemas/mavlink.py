@@ -127,6 +127,9 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # read on the new link (the status and the log say which phase it is in), s.
     vehicle_silence_s: PositiveSeconds = 3.0
     reconnect_period_s: PositiveSeconds = 0.5
+    # STATUSTEXT to the ground station (guarding starts / stops, a fallback begins /
+    # ends, something is blocked): at most one per kind this often, s.
+    statustext_interval_s: PositiveSeconds = 1.0
 
     def __post_init__(self) -> None:
         for name in ("controller", "vehicle"):
@@ -197,6 +200,8 @@ class LinkCounters(msgspec.Struct, frozen=True):
     reconnects: int = 0
     link_down_drops: int = 0
     resume_stops: int = 0
+    # Controller link: STATUSTEXT sent to the ground station.
+    statustexts: int = 0
 
 
 class MavlinkStatus(msgspec.Struct, frozen=True):

@@ -393,7 +393,9 @@ def test_bridge_maps_blocks_and_filters(vehicle: MavlinkVehicle) -> None:
         assert vel.k == pytest.approx(0.2) and vel.a == pytest.approx(3.5)  # clamped to A
         assert att.waypoint == "b" and abs(att.stamp_ns - time.time_ns()) < 2e9
 
-        # Actuator-direct and motion commands are blocked and reported (fail closed).
+        # Actuator-direct and motion commands are blocked (they never reach the vehicle)
+        # and reported as rejected inputs, not as malformed setpoints: no fallback for
+        # what cannot move the vehicle. Unmappable setpoints are malformed (fail closed).
         client.send(mavlink2.MAVLink_manual_control_message(1, 500, 0, 500, 0, 0))
         client.send(mavlink2.MAVLink_rc_channels_override_message(1, 1, *([1900] * 8)))
         client.send(mavlink2.MAVLink_command_long_message(1, 1, 183, 0, 1, 1900, 0, 0, 0, 0, 0))
@@ -405,11 +407,13 @@ def test_bridge_maps_blocks_and_filters(vehicle: MavlinkVehicle) -> None:
             )
         )
         client.send(velocity(-1.0))  # reverse
-        assert wait_for(lambda: len(port.malformed) == 7)
-        assert port.malformed[0].startswith("blocked: MANUAL_CONTROL")
-        assert port.malformed[2].startswith("blocked: COMMAND_LONG command 183")
-        assert "position targets" in port.malformed[4] and "global" in port.malformed[5]
-        assert "reverse" in port.malformed[6]
+        assert wait_for(lambda: len(port.malformed) == 3)
+        blocked = [r for r in port.rejected if r.startswith("blocked: ")]
+        assert len(blocked) == 4, port.rejected
+        assert blocked[0].startswith("blocked: MANUAL_CONTROL")
+        assert blocked[2].startswith("blocked: COMMAND_LONG command 183")
+        assert "position targets" in port.malformed[0] and "global" in port.malformed[1]
+        assert "reverse" in port.malformed[2]
         assert wait_for(
             lambda: any(a.command == 183 and a.result == 2 for a in client.messages("COMMAND_ACK"))
         )
@@ -419,7 +423,7 @@ def test_bridge_maps_blocks_and_filters(vehicle: MavlinkVehicle) -> None:
         client.send(velocity(1.0, target=9))
         assert wait_for(lambda: bridge.status().controller.filtered >= 2)
         time.sleep(0.1)
-        assert len(port.setpoints) == 2 and len(port.malformed) == 7
+        assert len(port.setpoints) == 2 and len(port.malformed) == 3
         status = bridge.status().controller
         assert (status.blocked, status.rejected, status.mapped) == (4, 3, 2)
 

@@ -129,15 +129,27 @@ def test_velocity_only_steers_toward_the_velocity_bearing() -> None:
     out = local(target(MASK_VELOCITY, 1.0, 1.0), yaw=NORTH, v=math.sqrt(2.0))
     assert out.kind == "velocity"
     assert out.v_cmd == pytest.approx(math.sqrt(2.0))
-    assert out.yaw_rate_ccw == pytest.approx(-GAIN * math.pi / 4.0)
-    assert out.k == pytest.approx(-GAIN * math.pi / 4.0 / math.sqrt(2.0))
+    # GAIN x 45 degrees would be k = -1.11 1/m: capped at the model's 1 / eps.
+    assert -GAIN * math.pi / 4.0 / math.sqrt(2.0) < -1.0 / PARAMS.eps
+    assert out.k == pytest.approx(-1.0 / PARAMS.eps)
+    gentle = local(target(MASK_VELOCITY, 1.0, 0.1), yaw=NORTH, v=1.0)
+    assert gentle.yaw_rate_ccw == pytest.approx(-GAIN * math.atan2(0.1, 1.0))
     straight = local(target(MASK_VELOCITY, 0.0, 3.0), yaw=EAST, v=3.0)
     assert straight.k == pytest.approx(0.0, abs=1e-12)
 
 
 def test_velocity_only_body_frame_bearing_is_relative() -> None:
-    out = local(target(MASK_VELOCITY, 1.0, -1.0, frame=MAV_FRAME_BODY_NED), yaw=SOUTH)
-    assert out.yaw_rate_ccw == pytest.approx(GAIN * math.pi / 4.0)  # left of the heading
+    out = local(target(MASK_VELOCITY, 1.0, -0.1, frame=MAV_FRAME_BODY_NED), yaw=SOUTH)
+    assert out.yaw_rate_ccw == pytest.approx(GAIN * math.atan2(0.1, 1.0))  # left of the heading
+
+
+@pytest.mark.parametrize("mask", [3559, 4039, 3527, 3559 & ~4, 3559 & ~256, 4039 & ~32])
+def test_velocity_only_whatever_the_bits_a_rover_ignores(mask: int) -> None:
+    """MAVProxy's `velocity 1 0 0` (BODY_NED, 4039: the force flag set), 3559, vz used,
+    z used, az used: x|y, vx|vy, ax|ay and yaw / yaw rate say velocity only."""
+    out = local(target(mask, 1.0, 0.0, frame=MAV_FRAME_BODY_NED), yaw=EAST, v=0.5)
+    assert out.kind == "velocity" and out.v_cmd == 1.0 and out.k == 0.0
+    assert out.a == pytest.approx(min(PARAMS.A, 0.5 / PARAMS.T))
 
 
 def test_velocity_only_behind_the_vehicle_is_rejected() -> None:
@@ -158,7 +170,6 @@ def test_velocity_and_yaw_steers_toward_the_yaw() -> None:
         (3580, "position targets"),  # ArduPilot "Use Position"
         (0b110111000000, "position targets"),  # position + velocity
         (0b110000000111, "acceleration"),
-        (MASK_VELOCITY_YAW_RATE | 512, "acceleration/force"),
         (1535, "no velocity"),  # yaw rate only: turning in place
         (2559, "no velocity"),  # yaw only
         (MASK_VELOCITY_YAW_RATE | 8, "vx and vy"),
