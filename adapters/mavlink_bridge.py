@@ -53,8 +53,8 @@ each message one verdict:
 - filter: not ours (a controller system or component id off its allowlist, motion
   addressed to another system) or unknown / undecodable: dropped and counted.
 
-Ground station notices: STATUSTEXT on the controller link (from the vehicle's system id
-and the gateway's component), at most one per kind every ``statustext_interval_s``, when
+Ground station notices: STATUSTEXT on the controller link (as from the vehicle's
+autopilot, "roverguard: ..."), at most one per kind every ``statustext_interval_s``, when
 guarding starts (the first state passed on) or stops (shutdown, the vehicle link lost),
 a fallback begins or ends, or something is blocked (``announce``).
 
@@ -1462,7 +1462,7 @@ class MavlinkBridge:
         self._count(self._controller_counters, "blocked")
         self._rejected_input("controller", f"blocked: {reason}", msg)
         self._answer_blocked(msg)
-        self.announce(f"blocked {msg.get_type()}", key=f"blocked:{msg.get_type()}")
+        self.announce(f"blocked {reason}"[:38], key=f"blocked:{msg.get_type()}")
 
     def _answer_blocked(self, msg: Any) -> None:
         """What a sender waits for: COMMAND_LONG / COMMAND_INT a COMMAND_ACK DENIED,
@@ -1563,16 +1563,18 @@ class MavlinkBridge:
             self._statustext(f"roverguard: {text}{suffix}")
 
     def _statustext(self, text: str) -> None:
-        """One STATUSTEXT (severity NOTICE) to the controller link, from the vehicle's
-        system and the gateway's component (a companion computer is a component of the
-        vehicle's system), cut to MAVLink's 50 characters."""
+        """One STATUSTEXT (severity NOTICE) to the controller link, cut to MAVLink's 50
+        characters, from the vehicle's system and autopilot component, as the gateway's
+        other answers (COMMAND_ACK): ground stations show the texts of the vehicle they
+        follow only (MAVProxy drops other components'); the "roverguard:" prefix says
+        whose it is."""
         if self._vehicle_system_id is None or self._controller is None:
             return
         message = mavlink2.MAVLink_statustext_message(
             MAV_SEVERITY_NOTICE, text.encode("utf-8", "replace")[:50]
         )
         with contextlib.suppress(OSError):
-            self._to_controller(message, component=self.config.gateway_component_id)
+            self._to_controller(message)
         self._count(self._controller_counters, "statustexts")
 
     def _announce_command(self, command: Command) -> None:
