@@ -237,6 +237,16 @@ def check(config_path: Path, *, log_directory: Path | None = None) -> str:
         except MavlinkError as error:
             raise ConfigError(f"config {config_path}: at `$.mavlink`: {error}") from None
         transports.append(f"mavlink {config.mavlink.vehicle} <-> {config.mavlink.controller}")
+    # PX4's own Zenoh link ([px4_zenoh], adapters/px4_zenoh.py): its session's files.
+    px4 = getattr(config, "px4_zenoh", None)
+    if px4 is not None and px4.enabled:
+        from roverguard.adapters.zenoh_security import build_config
+
+        try:
+            build_config(px4.session, base_dir=config_path.parent)
+        except Exception as error:
+            raise ConfigError(f"config {config_path}: at `$.px4_zenoh.session`: {error}") from None
+        transports.append("px4 zenoh")
     plan = loaded.plan
     return (
         f"config {config_path}: ok (plan {plan.name!r}: {len(plan.waypoints)} waypoints; "
