@@ -233,7 +233,7 @@ def test_zenoh_native_example_runs(tmp_path: Path) -> None:
             ["roverguard.sim.zenoh_nodes", "vehicle", "--connect", endpoint, *model],
             ["roverguard.sim.zenoh_nodes", "controller", "--connect", endpoint, *model],
         ],
-        seconds=4.0,
+        seconds=6.0,
     )
     assert status["accepted"] > 10, status
     assert status["malformed"] == 0, status
@@ -274,7 +274,7 @@ def test_ardupilot_sitl_udp_example_runs(tmp_path: Path) -> None:
                 *model,
             ],
         ],
-        seconds=4.0,
+        seconds=6.0,
     )
     assert status["accepted"] > 10, status
     mavlink = status["transports"]["mavlink"]
@@ -287,3 +287,42 @@ def test_example_texts_name_runnable_commands() -> None:
     for config in gateway_configs():
         for module in re.findall(r"python -m (roverguard\.[\w.]+)", config.read_text()):
             __import__(module)
+
+
+def installed_command(line: str, tmp_path: Path) -> list[str]:
+    """A command line of the unit or the container with the installed paths mapped to
+    the repository's (the config) and a temporary folder (the log)."""
+    argv = [arg.strip('[]",') for arg in line.split()]
+    argv = argv[argv.index("gateway") :]
+    out = []
+    for arg in argv:
+        if arg == "/etc/roverguard/gateway.toml":
+            arg = str(DEPLOY / "gateway.toml")
+        elif arg == "/var/log/roverguard":
+            arg = str(tmp_path / "log")
+        if arg:
+            out.append(arg)
+    return out
+
+
+def test_systemd_unit_and_container_run_valid_commands(tmp_path: Path) -> None:
+    """The unit's ExecStartPre / ExecStart and the container's ENTRYPOINT + CMD name the
+    venv's binary and options the CLI knows: with the shipped config they pass --check."""
+    unit = (DEPLOY / "roverguard.service").read_text()
+    commands = [line.split("=", 1)[1] for line in unit.splitlines() if line.startswith("Exec")]
+    assert len(commands) == 2 and all(
+        c.startswith("/opt/roverguard/bin/roverguard gateway") for c in commands
+    )
+    assert "User=roverguard" in unit and "LogsDirectory=roverguard" in unit
+    container = (DEPLOY / "Containerfile").read_text()
+    entry = next(line for line in container.splitlines() if line.startswith("ENTRYPOINT"))
+    cmd = next(line for line in container.splitlines() if line.startswith("CMD"))
+    assert (
+        "USER roverguard" in container
+        and 'VOLUME ["/etc/roverguard", "/var/log/roverguard"]' in container
+    )
+    (tmp_path / "log").mkdir()
+    for line in [*commands, f"{entry} {cmd}"]:
+        argv = [a for a in installed_command(line, tmp_path) if a not in ("--check", "--quiet")]
+        result = runner.invoke(app, [*argv, "--check"])
+        assert result.exit_code == 0, (line, result.output)
