@@ -222,7 +222,7 @@ def check(config_path: Path, *, log_directory: Path | None = None) -> str:
     ACL files, MAVLink signing keys) -- without opening a transport or writing a file.
     Returns a one-line summary; raises ConfigError (what and where) otherwise."""
     loaded = _load(config_path)
-    config = _with_actuator_cap(loaded.config, config_path)
+    config = loaded.config
     if config.log.enabled:
         if config.log.hmac_key_file:
             read_key(resolve(config_path, config.log.hmac_key_file), "log key file")
@@ -248,16 +248,22 @@ def check(config_path: Path, *, log_directory: Path | None = None) -> str:
         except MavlinkError as error:
             raise ConfigError(f"config {config_path}: at `$.mavlink`: {error}") from None
         transports.append(f"mavlink {config.mavlink.vehicle} <-> {config.mavlink.controller}")
-    # PX4's own Zenoh link ([px4_zenoh], adapters/px4_zenoh.py): its session's files.
+    # The other Zenoh sessions: a ROS 2 robot over rmw_zenoh ([ros2.zenoh]) and PX4's
+    # own Zenoh link ([px4_zenoh.session]): their files.
+    sessions = []
+    if config.ros2 is not None and config.ros2.enabled:
+        sessions.append(("ros2.zenoh", config.ros2.zenoh, "ros2"))
     px4 = getattr(config, "px4_zenoh", None)
     if px4 is not None and px4.enabled:
+        sessions.append(("px4_zenoh.session", px4.session, "px4 zenoh"))
+    for where, session, name in sessions:
         from roverguard.adapters.zenoh_security import build_config
 
         try:
-            build_config(px4.session, base_dir=config_path.parent)
+            build_config(session, base_dir=config_path.parent)
         except Exception as error:
-            raise ConfigError(f"config {config_path}: at `$.px4_zenoh.session`: {error}") from None
-        transports.append("px4 zenoh")
+            raise ConfigError(f"config {config_path}: at `$.{where}`: {error}") from None
+        transports.append(name)
     plan = loaded.plan
     return (
         f"config {config_path}: ok (plan {plan.name!r}: {len(plan.waypoints)} waypoints; "

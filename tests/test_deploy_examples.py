@@ -322,7 +322,7 @@ def test_systemd_unit_and_container_run_valid_commands(tmp_path: Path) -> None:
         and 'VOLUME ["/etc/roverguard", "/var/log/roverguard"]' in container
     )
     (tmp_path / "log").mkdir()
-    for line in [*commands, f"{entry} {cmd}"]:
+    for line in [*commands, f"{entry} {cmd.removeprefix('CMD')}"]:
         argv = [a for a in installed_command(line, tmp_path) if a not in ("--check", "--quiet")]
         result = runner.invoke(app, [*argv, "--check"])
         assert result.exit_code == 0, (line, result.output)
