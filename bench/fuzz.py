@@ -2126,7 +2126,9 @@ class MavlinkHarness(Harness):
             return "another system's setpoint"
         if name == "SET_POSITION_TARGET_LOCAL_NED":
             mask = msg.type_mask
-            if mask & 7 != 7 or mask & 448 != 448 or mask & 512 or mask & 24:
+            # A ground vehicle reads x|y, vx|vy, ax|ay (ArduPilot Rover): z, vz, az and
+            # the force flag are ignored whatever their bits (adapters/mavlink_mapping.py).
+            if mask & 3 != 3 or mask & 192 != 192 or mask & 24:
                 return "type_mask"
             if not mask & 1024 and not mask & 2048:
                 return "yaw and yaw rate"
