@@ -84,6 +84,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import hmac
+import logging
 import math
 import os
 import select
@@ -100,6 +101,7 @@ os.environ.setdefault("MAVLINK20", "1")  # pymavlink reads it at import and at s
 import msgspec
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from roverguard.adapters import px4_mavlink
 from roverguard.adapters.base import GatewayPort
 from roverguard.adapters.mavlink_mapping import (
     MOTION_MESSAGES,
@@ -144,6 +146,7 @@ __all__ = [
 ]
 
 DIALECT = "ardupilotmega"
+logger = logging.getLogger("roverguard")
 CONTROLLER_BURST = 64
 """Controller reads per vehicle read: a flood from the controller delays the vehicle's
 state by at most this many messages (then the state goes stale and the gateway brakes)."""
@@ -504,6 +507,12 @@ class MavlinkBridge:
         self._vehicle_system_id: int | None = config.vehicle_system_id
         self._vehicle_autopilot: int | None = None
         self._vehicle_custom_mode: int | None = None
+        self._vehicle_type: int | None = None
+        # A PX4 rover is not guarded over MAVLink (adapters/px4_mavlink.py): the reason,
+        # from the profile at once or from the vehicle's HEARTBEAT.
+        self._px4_refusal = px4_mavlink.px4_rover_refusal(config.autopilot, None, None)
+        self._px4_refusal_logged = False
+        self.hold_requests = 0
         # Vehicle time: TIMESYNC mapping, position/attitude pairing by time_boot_ms.
         self._clock = VehicleClock(drift_ppm=config.clock_drift_ppm)
         self._pairer = AttitudePairer(round(config.max_attitude_age_s * 1000))
@@ -533,9 +542,9 @@ class MavlinkBridge:
         self._started_ns = self._mono()
         self._next_heartbeat_ns = 0
         self._gateway_mav: Any = None  # encoder for our own frames on the vehicle link
-        self._policy_cache: tuple[tuple[int | None, bool, bool, int | None], RoutePolicy] | None = (
-            None
-        )
+        self._policy_cache: (
+            tuple[tuple[int | None, bool, bool, int | None, bool], RoutePolicy] | None
+        ) = None
         self.decisions = 0
         # Setpoints whose speed or yaw rate a float32 cannot carry: a stop went instead.
         self.unpackable_setpoints = 0
@@ -705,6 +714,8 @@ class MavlinkBridge:
             notes.append("the command in force expired with no new one: the bridge commands a stop")
         if self._speed_cap_error is not None:
             notes.append(self._speed_cap_error)
+        if self._px4_refusal is not None:
+            notes.append(self._px4_refusal)
         with self._counters_lock:
             return MavlinkStatus(
                 controller=self._controller_counters.snapshot(),
@@ -880,6 +891,8 @@ class MavlinkBridge:
         if name == "HEARTBEAT":
             self._vehicle_autopilot = int(msg.autopilot)
             self._vehicle_custom_mode = int(msg.custom_mode)
+            self._vehicle_type = int(msg.type)
+            self._check_px4_refusal()
         elif name == "ATTITUDE":
             if self.config.state_source == "local_position_ned":
                 for pairing in self._pairer.on_attitude(int(msg.time_boot_ms), float(msg.yaw)):
@@ -1035,6 +1048,41 @@ class MavlinkBridge:
             self._gateway_mav.send(msg)
         self._count(self._vehicle_counters, "timesync_sent")
 
+    def _check_px4_refusal(self) -> None:
+        """After a HEARTBEAT from the autopilot: whether this is a PX4 rover the bridge
+        must not guard (adapters/px4_mavlink.py). Refused: said once (log, rejected
+        input in the decision log), and a vehicle in OFFBOARD is commanded to Hold at
+        every HEARTBEAT that still shows OFFBOARD. Receive thread."""
+        refusal = px4_mavlink.px4_rover_refusal(
+            self.config.autopilot, self._vehicle_autopilot, self._vehicle_type
+        )
+        if refusal is None:
+            # A profile-refused vehicle stays refused; only "generic" depends on HEARTBEATs.
+            return
+        self._px4_refusal = refusal
+        if not self._px4_refusal_logged:
+            self._px4_refusal_logged = True
+            logger.warning(refusal, extra={"fields": {"transport": self.transport}})
+            hook = getattr(self._port, "on_rejected_input", None)
+            if hook is not None:
+                hook("vehicle", refusal, transport=self.transport, raw=None)
+        if px4_mavlink.in_px4_offboard(self._vehicle_custom_mode):
+            self._send_hold()
+
+    def _send_hold(self) -> None:
+        """COMMAND_LONG DO_SET_MODE Hold to the vehicle (a refused PX4 rover in OFFBOARD)."""
+        target = self._vehicle_system_id
+        if target is None or self._gateway_mav is None:
+            return
+        command, params = px4_mavlink.hold_command()
+        msg = mavlink2.MAVLink_command_long_message(
+            target, self.config.vehicle_component_id, command, 0, *params
+        )
+        with self._vehicle_lock:
+            self._gateway_mav.send(msg)
+        self.hold_requests += 1
+        self._count(self._vehicle_counters, "hold_requests")
+
     def _send_heartbeat(self) -> None:
         self._next_heartbeat_ns = self._mono() + round(self.config.heartbeat_period_s * 1e9)
         msg = mavlink2.MAVLink_heartbeat_message(
@@ -1052,6 +1100,7 @@ class MavlinkBridge:
             self._vehicle_autopilot == MAV_AUTOPILOT_PX4,
             self._vehicle_autopilot is not None,
             self._vehicle_custom_mode,
+            self._px4_refusal is not None,
         )
         cached = self._policy_cache
         if cached is not None and cached[0] == key:
@@ -1060,7 +1109,7 @@ class MavlinkBridge:
         policy = RoutePolicy(
             controller_system_ids=frozenset(cfg.controller_system_ids),
             vehicle_system_id=key[0],
-            allowed_custom_modes=frozenset(cfg.allowed_custom_modes),
+            allowed_custom_modes=px4_mavlink.allowed_modes(cfg.allowed_custom_modes, key[4]),
             relay_extra=frozenset(cfg.relay_extra),
             controller_component_ids=frozenset(cfg.controller_component_ids),
             px4_modes=key[1],
@@ -1137,6 +1186,8 @@ class MavlinkBridge:
 
     def _map(self, msg: Any, port: GatewayPort, received_ns: int) -> Setpoint:
         name = msg.get_type()
+        if self._px4_refusal is not None:
+            raise MavlinkError(f"{name}: {self._px4_refusal}")
         if name == "SET_POSITION_TARGET_GLOBAL_INT":
             raise MavlinkError(f"{name}: global targets are not accepted (position or frame)")
         if self._vehicle_system_id is None:

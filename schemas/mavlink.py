@@ -28,6 +28,7 @@ PX4_OFFBOARD = 6 << 16
 PX4_HOLD = (4 << 16) | (3 << 24)  # AUTO_LOITER: a rover holds (MAVSDK's offboard stop)
 # ArduPilot Rover HOLD (4) and GUIDED (15); PX4 OFFBOARD and HOLD.
 DEFAULT_ALLOWED_MODES = (4, 15, PX4_OFFBOARD, PX4_HOLD)
+AutopilotProfile = Literal["ardupilot-rover", "px4-rover", "generic"]
 
 
 class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -118,6 +119,11 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     controller_signing_link_id: SigningLinkId = 0
     # The link id the gateway signs with on the vehicle link.
     vehicle_signing_link_id: SigningLinkId = 1
+    # Which autopilot the vehicle link has: "ardupilot-rover", "px4-rover" or "generic"
+    # (told by the vehicle's HEARTBEAT). A PX4 rover is not guarded over MAVLink
+    # (adapters/px4_mavlink.py: it steers to the velocity's bearing and never reads the
+    # yaw rate): OFFBOARD is blocked, setpoints fail closed, the rover is held.
+    autopilot: AutopilotProfile = "generic"
 
     def __post_init__(self) -> None:
         for name in ("controller", "vehicle"):
@@ -181,6 +187,9 @@ class LinkCounters(msgspec.Struct, frozen=True):
     untimed: int = 0
     unpaired: int = 0
     bad_stamp: int = 0
+    # Vehicle link: DO_SET_MODE Hold sent to a PX4 rover in OFFBOARD that the bridge
+    # does not guard (adapters/px4_mavlink.py).
+    hold_requests: int = 0
 
 
 class MavlinkStatus(msgspec.Struct, frozen=True):

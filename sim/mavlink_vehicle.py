@@ -22,7 +22,9 @@ stops. SET_POSITION_TARGET_LOCAL_NED with a velocity sets the guided target: spe
 |(vx, vy)| (negative forward component: 0 here, the emulator does not reverse) clamped
 to WP_SPEED, and the yaw rate as sent (velocity + yaw rate, "TurnRateAndSpeed"), or a
 turn rate toward the velocity's bearing / the yaw target, ``heading_gain`` x the heading
-error (ATC_STR_ANG_P). Each loop (1/SCHED_LOOP_RATE):
+error (ATC_STR_ANG_P). As PX4 (``autopilot="px4"``) it always steers to the velocity's
+bearing and never reads the yaw rate (PX4's rover offboard velocity mode,
+adapters/px4_mavlink.py). Each loop (1/SCHED_LOOP_RATE):
 
 - speed: the desired speed moves toward the target by at most ATC_ACCEL_MAX x dt (or
   ATC_DECEL_MAX x dt when slowing, if set), from the previous desired speed; the vehicle
@@ -707,6 +709,10 @@ class MavlinkVehicle:
         if mask & (PT_VX | PT_VY):
             return False  # no (whole) velocity
         yaw_used, rate_used = not mask & PT_YAW, not mask & PT_YAW_RATE
+        if self.autopilot == "px4":
+            # PX4's rover offboard velocity mode (DifferentialOffboardMode.cpp): speed
+            # |v| and a yaw setpoint at the velocity's bearing; yaw and yaw rate unread.
+            yaw_used = rate_used = False
         if yaw_used and rate_used:
             return False  # ArduPilot ignores the message
         frame = int(msg.coordinate_frame)
