@@ -3,8 +3,10 @@ service.build with its decision log), on 127.0.0.1 with free ports picked at run
 
 - MAVSDK-Python (``pip install mavsdk``, the native binding, v4) as the untrusted
   controller: sim/mavsdk_offboard.py, which never heard of roverguard, connects to the
-  gateway's controller link as to a PX4 rover, arms, starts offboard, streams velocity
-  setpoints (some far too tight a turn), stops offboard, disarms;
+  gateway's controller link as to a rover (ArduPilot Rover: MAVSDK's offboard is its
+  GUIDED), arms, starts offboard, streams velocity setpoints (some far too tight a
+  turn), stops offboard, disarms; against a PX4 rover the gateway refuses (PX4 steers
+  to the velocity's bearing, adapters/px4_mavlink.py): offboard start is denied;
 - MAVProxy (``pip install mavproxy``) as a router between the gateway's vehicle link and
   the vehicle emulator, with a scripted pymavlink offboard client, both links signed.
 
@@ -186,9 +188,16 @@ def mavsdk_v4() -> None:
         pytest.skip(f"mavsdk {mavsdk.__version__}: sim/mavsdk_offboard.py needs the v4 binding")
 
 
+ARDUPILOT_HOLD = 4
+
+
 @pytest.fixture
 def px4_vehicle() -> Iterator[MavlinkVehicle]:
-    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, autopilot="px4", mode=PX4_HOLD).start()
+    """The vehicle MAVSDK drives through the gateway: ArduPilot Rover in HOLD (a PX4
+    rover is refused over MAVLink: test_mavsdk_offboard_on_px4_is_refused)."""
+    sim = MavlinkVehicle(
+        "udpin:127.0.0.1:0", params=PARAMS, autopilot="ardupilot", mode=ARDUPILOT_HOLD
+    ).start()
     try:
         yield sim
     finally:
@@ -231,8 +240,8 @@ def test_mavsdk_offboard_through_the_gateway(tmp_path: Path, px4_vehicle: Mavlin
         names = [e["event"] for e in events]
         for step in ("connected", "position", "armed", "offboard_started", "offboard_stopped"):
             assert step in names, diagnostics
-        # The vehicle followed: armed, was in OFFBOARD, moved east, is back in HOLD.
-        assert px4_vehicle.mode == PX4_HOLD
+        # The vehicle followed: armed, was in GUIDED, moved east, is back in HOLD.
+        assert px4_vehicle.mode == ARDUPILOT_HOLD
         assert px4_vehicle.snapshot()[0].east > 0.5
         assert any(s.used for s in px4_vehicle.setpoints())
         status = bridge_of(service).status()
@@ -248,6 +257,53 @@ def test_mavsdk_offboard_through_the_gateway(tmp_path: Path, px4_vehicle: Mavlin
     # MAVSDK's own requests (AUTOPILOT_VERSION, HOME_POSITION, message intervals, the
     # mode changes) went through untouched: nothing it sent was blocked.
     assert not [d for d in decisions if d.kind == "malformed"]
+
+
+def test_mavsdk_offboard_on_px4_is_refused(tmp_path: Path) -> None:
+    """MAVSDK against a PX4 rover through the gateway: offboard start is denied, the
+    rover stays in HOLD and never moves, and the decision log says why."""
+    mavsdk_v4()
+    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, autopilot="px4", mode=PX4_HOLD).start()
+    assert sim.port is not None
+    port = free_udp_port()
+    service = build(
+        write_config(tmp_path, f"udpout:127.0.0.1:{port}", f"udpout:127.0.0.1:{sim.port}")
+    )
+    proc: subprocess.Popen[Any] | None = None
+    try:
+        service.start()
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "roverguard.sim.mavsdk_offboard",
+                "--connect",
+                f"udpin://127.0.0.1:{port}",
+                "--timeout",
+                "15",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        out, _ = proc.communicate(timeout=45.0)
+        events = [json.loads(line) for line in out.splitlines()]
+        assert proc.returncode == 1, events
+        assert "COMMAND_DENIED" in events[-1].get("error", ""), events
+        assert sim.mode == PX4_HOLD and sim.snapshot()[1] == 0.0
+        assert any("bearing" in note for note in bridge_of(service).status().notes)
+    finally:
+        if proc is not None:
+            stop(proc)
+        service.close()
+        sim.close()
+    decisions = [
+        e.envelope.record
+        for path in sorted((tmp_path / "logs").glob("*.mcap"))
+        for e in open_log(path, {"/decision": DecisionRecord})
+        if e.topic == "/decision"
+    ]
+    assert all(d.outcome != "accepted" for d in decisions)
 
 
 # -- MAVProxy as a router on the vehicle side --------------------------------------------
