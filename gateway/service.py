@@ -240,6 +240,15 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         except MavlinkError as error:  # e.g. a signing key file that is missing or open
             raise ConfigError(f"config {config_path}: at `$.mavlink`: {error}") from None
         service.adapters.append(bridge)
+    if config.px4_zenoh is not None and config.px4_zenoh.enabled:
+        from roverguard.adapters.px4_zenoh import Px4ZenohAdapter
+        from roverguard.adapters.ros_wire import RosWireError
+
+        try:
+            px4 = Px4ZenohAdapter(config.px4_zenoh, config.engine, base_dir=config_path.parent)
+        except RosWireError as error:  # a shipped definition that does not load
+            raise ConfigError(f"config {config_path}: at `$.px4_zenoh`: {error}") from None
+        service.adapters.append(px4)
     return service
 
 

@@ -12,6 +12,7 @@ import msgspec
 from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import VehicleId
 from roverguard.schemas.model import ModelParams
+from roverguard.schemas.px4_zenoh import Px4ZenohConfig
 from roverguard.schemas.zenoh import ZenohConfig
 
 Seconds = Annotated[float, msgspec.Meta(ge=0.0, le=3600.0, description="seconds")]
@@ -101,7 +102,7 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ``plan`` is the trusted plan file (TOML or JSON; relative to the config file).
     ``[engine]`` the decision rules with ``[engine.params]`` the model's A, B, T, eps;
     ``[log]`` the decision log; ``[zenoh]`` and ``[mavlink]`` the transports (either or
-    both). ``status_interval_s``: how often the console status line and the structured
+    both); ``[px4_zenoh]`` a PX4 rover over its own Zenoh link (with ``[zenoh]``). ``status_interval_s``: how often the console status line and the structured
     summary log line are refreshed.
     """
 
@@ -110,6 +111,9 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     log: LogConfig = msgspec.field(default_factory=LogConfig)
     zenoh: ZenohConfig | None = None
     mavlink: MavlinkConfig | None = None
+    # PX4 over its own Zenoh link (adapters/px4_zenoh.py): the vehicle side, streaming
+    # the command in force as PX4 rover setpoints and reading its odometry as the state.
+    px4_zenoh: Px4ZenohConfig | None = None
     status_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 1.0
     # Watchdog resolution: the fallback goes out within T plus one tick of silence.
     tick_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.05)] = 0.002
@@ -126,6 +130,13 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     def __post_init__(self) -> None:
         zenoh_on = self.zenoh is not None and self.zenoh.enabled
         mavlink_on = self.mavlink is not None and self.mavlink.enabled
+        px4_on = self.px4_zenoh is not None and self.px4_zenoh.enabled
+        if px4_on and not zenoh_on:
+            # PX4's link carries the vehicle side only: the controller needs its own.
+            raise ValueError(
+                "`[px4_zenoh]` is the vehicle side only: enable `[zenoh]` for the "
+                "controller's setpoints"
+            )
         if not (zenoh_on or mavlink_on):
             # A gateway with no transport guards nothing; say so rather than run idle.
             raise ValueError(
