@@ -14,6 +14,7 @@ from typer.core import TyperCommand
 if TYPE_CHECKING:
     from msgspec.inspect import StructType
     from msgspec.inspect import Type as SchemaType
+    from roverguard.sim.demo import Transport
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -470,7 +471,15 @@ def demo(
             help="BB, PD1, PD2, PD3, liveness, or the reckless overspeed, random",
         ),
     ] = "PD3",
-    vehicle: Annotated[str, typer.Option("--vehicle", help="ideal or bicycle")] = "ideal",
+    vehicle: Annotated[
+        str,
+        typer.Option(
+            "--vehicle",
+            help="ideal or bicycle (simulated, over Zenoh); ardupilot (= --transport "
+            "mavlink); px4-zenoh (the PX4 rover emulator on PX4's Zenoh link); px4-mavlink "
+            "(PX4 over MAVLink: the gateway refuses it, nothing drives)",
+        ),
+    ] = "ideal",
     worlds: Annotated[str, typer.Option("--worlds", help="comma-separated: rect,turns,clover")] = (
         "rect,turns,clover"
     ),
@@ -496,9 +505,17 @@ def demo(
 
     world_names = _choices("demo", "--worlds", worlds, WORLD_NAMES, "world")
     controller = _choice("demo", "--controller", controller, CONTROLLER_NAMES, "controller")
-    vehicle = _choice("demo", "--vehicle", vehicle, VEHICLE_KINDS, "vehicle")
+    autopilots = ("ardupilot", "px4-zenoh", "px4-mavlink")
+    vehicle = _choice("demo", "--vehicle", vehicle, (*VEHICLE_KINDS, *autopilots), "vehicle")
     transport_name = _choice("demo", "--transport", transport, ("zenoh", "mavlink"), "transport")
-    if transport_name == "mavlink" and vehicle != "ideal":
+    if vehicle in autopilots:
+        if transport_name == "mavlink" and vehicle == "px4-zenoh":
+            _usage_error(
+                "demo", "--vehicle px4-zenoh runs on PX4's Zenoh link, not --transport mavlink"
+            )
+        transport_name = "mavlink" if vehicle == "ardupilot" else vehicle
+        vehicle = "ideal"
+    elif transport_name == "mavlink" and vehicle != "ideal":
         _usage_error("demo", "--vehicle: over MAVLink the vehicle is the ArduPilot emulator")
     _positive("demo", "--time-scale", time_scale)
     _positive("demo", "--budget", budget)
@@ -520,7 +537,7 @@ def demo(
             time_scale=time_scale,
             budget_s=budget,
             progress=not quiet,
-            transport="mavlink" if transport_name == "mavlink" else "zenoh",
+            transport=_demo_transport(transport_name),
         )
     except (ConfigError, PlanError) as error:
         # The options above are valid one by one; the gateway config the demo generates
@@ -540,6 +557,15 @@ def demo(
     for failure in result.failures:
         typer.echo(f"roverguard demo: FAILED: {failure}", err=True)
     raise typer.Exit(1 if result.violations or result.failures else 0)
+
+
+def _demo_transport(name: str) -> Transport:
+    from roverguard.sim.demo import TRANSPORTS
+
+    for transport in TRANSPORTS:
+        if transport == name:
+            return transport
+    raise ValueError(f"unknown demo transport {name!r}")
 
 
 def _audit_lines(logs: Path) -> list[str]:

@@ -76,8 +76,8 @@ from roverguard.sim.runner import PAPER_PARAMS, DecisionCircle, RunResult, Truth
 from roverguard.sim.worlds import world_path
 from roverguard.sim.zenoh_nodes import Truth, truth_key
 
-Transport = Literal["zenoh", "mavlink"]
-TRANSPORTS: tuple[Transport, ...] = ("zenoh", "mavlink")
+Transport = Literal["zenoh", "mavlink", "px4-zenoh", "px4-mavlink"]
+TRANSPORTS: tuple[Transport, ...] = ("zenoh", "mavlink", "px4-zenoh", "px4-mavlink")
 
 DEMO_WORLDS = ("rect", "turns", "clover")
 # How much of a failed process's stderr the demo reports.
@@ -328,6 +328,8 @@ class LogStats:
     rejected_under: Counter[str] = field(default_factory=Counter)
     commands: list[ReceivedCommand] = field(default_factory=list)  # as decided, in order
     setpoint_records: list[SetpointRecord] = field(default_factory=list)
+    # Why setpoints could not be decided (malformed: the mapping's or transport's words).
+    setpoint_errors: Counter[str] = field(default_factory=Counter)
 
     def pct(self, part: int, whole: int) -> float:
         return 100.0 * part / whole if whole else 0.0
@@ -366,6 +368,8 @@ def log_stats(paths: list[Path]) -> LogStats:
                 else:
                     stats.fallbacks += 1
                     stats.reasons.update(record.reasons)
+                if record.setpoint_error is not None:
+                    stats.setpoint_errors[record.setpoint_error.split(": ", 1)[-1]] += 1
                 if record.kind == "setpoint":
                     stats.setpoints += 1
                     if record.outcome == "rejected" and record.reasons[:1] == ("monitor",):
@@ -441,7 +445,17 @@ def run_demo(
     """Run the demo; every process it starts is stopped before it returns."""
     out = out.resolve()  # the generated configs name their plan and log paths absolutely
     out.mkdir(parents=True, exist_ok=True)
-    if transport == "mavlink":
+    if transport in ("px4-zenoh", "px4-mavlink"):
+        runs_p = _run_px4(out, worlds, controller, time_scale, budget_s, progress, transport)
+        rows = [_px4_row(run, transport) for run in runs_p]
+        failures = [
+            m for run in runs_p for child in run.processes if (m := child.failure(run.world))
+        ]
+        picture = _picture(runs_p, out / "demo.png")
+        label = "PX4's Zenoh link" if transport == "px4-zenoh" else "MAVLink to PX4"
+        summary, violations = _summary(rows, runs_p, time_scale, label)
+        result = DemoResult(runs_p, out, picture, summary, violations, failures, rows, transport)
+    elif transport == "mavlink":
         if vehicle_kind != "ideal":
             raise ValueError(
                 "over MAVLink the vehicle is the ArduPilot Rover emulator (--vehicle ideal)"
@@ -741,6 +755,272 @@ def _run_mavlink(
                 run.thread.join(timeout=2)
             run.truth_socket.close()
     return runs
+
+
+# --- PX4 -----------------------------------------------------------------------------
+
+# PX4's rover limits for the (time-scaled) model, as ArduPilot's above: the speed and
+# its ramps the model's (RO_ACCEL_LIM = A, RO_DECEL_LIM = B), the yaw-rate cap 360 deg/s
+# dilated, no yaw slew and no rate threshold (whether a limit bound is measured), the
+# rover module's 100 Hz and odometry at 50 Hz dilated, and offboard loss after
+# COM_OF_LOSS_T = 0.5 s (the README's advice) dilated, then Hold.
+PX4_SPEED_LIMIT_FACTOR = 10.0  # RO_SPEED_LIM far above every vh: never binds
+
+
+def px4_params(params: ModelParams, plan: Plan, time_scale: float) -> dict[str, float]:
+    c = time_scale
+    return {
+        "RO_SPEED_LIM": PX4_SPEED_LIMIT_FACTOR * max(wp.vh for wp in plan.waypoints.values()),
+        "RO_ACCEL_LIM": params.A,
+        "RO_DECEL_LIM": params.B,
+        "RO_YAW_RATE_LIM": TURN_RATE_MAX_DEG_S * c,
+        "RO_YAW_RATE_TH": 0.0,
+        "RO_YAW_ACCEL_LIM": -1.0,
+        "RO_YAW_DECEL_LIM": -1.0,
+        "COM_OF_LOSS_T": 0.5 / c,
+    }
+
+
+def _px4_zenoh_section(controller_port: int, px4_port: int, c: float) -> str:
+    return f"""[zenoh]
+mode = "router"
+listen = ["tcp/127.0.0.1:{controller_port}"]
+[px4_zenoh]
+stream_hz = {50.0 * c}
+command_lead_s = {0.01 / c}
+[px4_zenoh.session]
+mode = "client"
+connect = ["tcp/127.0.0.1:{px4_port}"]
+"""
+
+
+def px4_processes(
+    transport: Transport,
+    world: str,
+    plan_file: Path,
+    plan: Plan,
+    log_dir: Path,
+    vehicle: str,
+    c: float,
+    truth_port: int,
+    controller: str,
+    config: Path,
+) -> list[tuple[str, list[str]]]:
+    """The command lines of one PX4 world (vehicle, gateway, controller, in the order
+    they start) and its gateway config, written to ``config``.
+
+    px4-zenoh: the PX4 rover emulator on PX4's Zenoh link (its own router, which the
+    gateway's ``[px4_zenoh]`` session joins), the gateway, and the Zenoh PD controller
+    on the gateway's ``[zenoh]`` router, reading the emulator's simulated sensing.
+    px4-mavlink: the MAVLink emulator as PX4 (armed, in OFFBOARD), the gateway with a
+    ``[mavlink]`` section (profile "generic": the HEARTBEAT tells it), the MAVLink PD
+    controller -- which the gateway must refuse."""
+    params = scaled_params(c)
+    python = sys.executable
+    model = [
+        "--A", str(params.A), "--B", str(params.B), "--T", str(params.T), "--eps", str(params.eps),
+    ]  # fmt: skip
+    config.parent.mkdir(parents=True, exist_ok=True)
+    gateway = [
+        python, "-m", "roverguard.gateway.cli", "gateway", "--config", str(config), "--quiet",
+    ]  # fmt: skip
+    if transport == "px4-zenoh":
+        controller_port, px4_port = free_port(), free_port()
+        config.write_text(
+            _config_text(
+                plan_file, log_dir, vehicle, c, _px4_zenoh_section(controller_port, px4_port, c)
+            )
+        )
+        sensed = f"sim/{vehicle}/sensed"
+        rover = px4_params(params, plan, c)
+        emulator = [
+            python, "-m", "roverguard.sim.px4_zenoh_vehicle",
+            "--listen", f"tcp/127.0.0.1:{px4_port}", "--plan", str(plan_file),
+            "--loop-hz", str(100.0 * c), "--odometry-hz", str(50.0 * c),
+            *(f"--param={name}={value}" for name, value in rover.items()),
+            "--truth-udp", f"127.0.0.1:{truth_port}", "--sensed-key", sensed,
+            "--vehicle", vehicle,
+        ]  # fmt: skip
+        pd = [
+            python, "-m", "roverguard.sim.zenoh_nodes", "controller", "--mode", "peer",
+            "--connect", f"tcp/127.0.0.1:{controller_port}",
+            "--connect", f"tcp/127.0.0.1:{px4_port}", "--state-key", sensed,
+            "--plan", str(plan_file), "--vehicle", vehicle, *model,
+            "--controller", controller, "--control-period", str(0.05 / c),
+        ]  # fmt: skip
+        return [("vehicle", emulator), ("gateway", gateway), ("controller", pd)]
+    controller_port, vehicle_port = free_udp_port(), free_udp_port()
+    wp_speed = wp_speed_for(plan)
+    section = _mavlink_section(controller_port, vehicle_port, wp_speed, c)
+    config.write_text(_config_text(plan_file, log_dir, vehicle, c, section))
+    emulator = [
+        python, "-m", "roverguard.sim.mavlink_vehicle", "--port", str(vehicle_port),
+        "--autopilot", "px4", "--armed", "--plan", str(plan_file), *model,
+        *(f"--param={n}={v}" for n, v in ardupilot_params(params, wp_speed, c).items()),
+        "--truth-udp", f"127.0.0.1:{truth_port}",
+    ]  # fmt: skip
+    pd = [
+        python, "-m", "roverguard.sim.mavlink_controller",
+        "--connect", f"udpout:127.0.0.1:{controller_port}",
+        "--plan", str(plan_file), "--vehicle", vehicle, *model,
+        "--control-period", str(0.05 / c), "--controller", controller,
+    ]  # fmt: skip
+    return [("vehicle", emulator), ("gateway", gateway), ("controller", pd)]
+
+
+def _run_px4(
+    out: Path,
+    worlds: tuple[str, ...],
+    controller: str,
+    c: float,
+    budget_s: float,
+    progress: bool,
+    transport: Transport,
+) -> list[MavlinkWorld]:
+    """The worlds on a PX4 emulator (``px4_processes``); the truth arrives as over
+    MAVLink (EmulatorTruth datagrams) and is judged the same way."""
+    params = scaled_params(c)
+    runs: list[MavlinkWorld] = []
+    stop = threading.Event()
+    stderr_dir = out / "processes"
+    try:
+        for world in worlds:
+            vehicle = f"rover-{world}"
+            plan_file = scaled_plan_file(world, c, out / "plans" / f"{world}.json")
+            plan = load_plan(plan_file)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+            sock.bind(("127.0.0.1", 0))
+            run = MavlinkWorld(world, vehicle, plan, params, out, sock)
+            run.tracker = TruthTracker(plan, params.eps)
+            runs.append(run)
+            run.thread = threading.Thread(
+                target=run.receive, args=(stop,), name=f"truth-{world}", daemon=True
+            )
+            run.thread.start()
+            commands = px4_processes(
+                transport,
+                world,
+                plan_file,
+                plan,
+                out / "logs",
+                vehicle,
+                c,
+                sock.getsockname()[1],
+                controller,
+                out / "config" / f"{world}.toml",
+            )
+            for role, args in commands:
+                run.processes.append(spawn(args, role, stderr_dir / f"{world}-{role}.stderr"))
+        # Over MAVLink to PX4 nothing may drive: the budget is the wait for that.
+        _watch(runs, budget_s, progress, _mavlink_info)
+    finally:
+        for run in runs:
+            by_role = {child.role: child for child in run.processes}
+            if "controller" in by_role:
+                _stop_children([by_role["controller"]])
+            with run.lock:
+                run.collect_until_ns = time.monotonic_ns()
+            if "gateway" in by_role:
+                _stop_children([by_role["gateway"]])
+            if "vehicle" in by_role:
+                _stop_children([by_role["vehicle"]])
+        stop.set()
+        for run in runs:
+            if run.thread is not None:
+                run.thread.join(timeout=2)
+            run.truth_socket.close()
+    return runs
+
+
+CURVATURE_MIN_SPEED_FRACTION = 0.2
+"""Executed curvature (yaw rate / v) is compared only where v is at least this fraction
+of the world's lowest vh (below, yaw rate / v amplifies the speed's own error)."""
+
+
+@dataclass
+class CurvatureError:
+    """Executed (true yaw rate / true speed) against the curvature of the command in
+    force, over the truth samples under an unexpired command."""
+
+    samples: int = 0
+    median: float = 0.0
+    p99: float = 0.0
+    max: float = 0.0
+
+
+def curvature_error(
+    truth: list[EmulatorTruth], commands: list[ReceivedCommand], min_speed: float
+) -> CurvatureError:
+    times = [c.time_ns for c in commands]
+    errors: list[float] = []
+    for t in truth:
+        index = bisect.bisect_right(times, t.mono_ns) - 1
+        if index < 0 or t.v < min_speed:
+            continue
+        command = commands[index].command
+        if t.mono_ns >= command.valid_until_ns:
+            continue
+        errors.append(abs(t.yaw_rate / t.v - command.k))
+    if not errors:
+        return CurvatureError()
+    errors.sort()
+    return CurvatureError(
+        len(errors),
+        errors[len(errors) // 2],
+        errors[min(len(errors) - 1, int(0.99 * len(errors)))],
+        errors[-1],
+    )
+
+
+def _px4_row(run: MavlinkWorld, transport: Transport) -> Row:
+    stats = log_stats(world_logs(run.log_dir, run.vehicle))
+    with run.lock:
+        truth = sorted(run.truth, key=lambda t: t.mono_ns)
+    samples = [TruthSample(t.mono_ns, t.east, t.north, t.psi, t.v, t.yaw_rate) for t in truth]
+    verdict = judge(run.plan, run.params, samples, stats.commands)
+    run.judgement = verdict
+    times = [c.time_ns for c in stats.commands]
+    run.trajectory = [
+        (t.east, t.north, _source_at(stats.commands, times, t.mono_ns)) for t in truth
+    ]
+    assert run.tracker is not None
+    lap = "yes" if run.finished_ns else f"{run.tracker.reached}/{len(run.plan.waypoints)}"
+    notes = []
+    if transport == "px4-zenoh":
+        min_speed = CURVATURE_MIN_SPEED_FRACTION * min(wp.vh for wp in run.plan.waypoints.values())
+        error = curvature_error(truth, stats.commands, min_speed)
+        notes.append(
+            f"executed vs checked curvature |yaw rate / v - k| over {error.samples} truth "
+            f"samples: median {error.median:.2g}, p99 {error.p99:.2g}, max {error.max:.2g} 1/m"
+        )
+        if truth:
+            last = truth[-1]
+            notes.append(
+                f"PX4 limits bound in {last.rate_binds} (RO_YAW_RATE_LIM), {last.slew_binds} "
+                f"(RO_YAW_ACCEL_LIM), {last.lateral_binds} (RO_YAW_RATE_TH) of {len(truth)} loops"
+            )
+    else:
+        start = run.plan.start_pose
+        moved = max(
+            (math.hypot(t.east - start.east, t.north - start.north) for t in truth), default=0.0
+        )
+        top = max((t.v for t in truth), default=0.0)
+        notes.append(
+            f"did not drive: {len(truth)} truth samples, farthest {moved:.3f} m from the "
+            f"start, top speed {top:.3f} m/s; accepted {stats.accepted} of {stats.decisions}"
+        )
+        for why, count in stats.setpoint_errors.most_common(1):
+            notes.append(f"gateway's reason ({count} setpoints): {why}")
+    return Row(
+        run.world,
+        lap,
+        stats,
+        verdict.overspeed,
+        verdict.annulus_exits_accepted,
+        verdict.underspeed,
+        notes,
+    )
 
 
 def _mavlink_info(run: MavlinkWorld) -> tuple[int, str]:

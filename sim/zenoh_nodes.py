@@ -109,7 +109,7 @@ def run_vehicle(args: argparse.Namespace) -> int:
         contract=ContractSettings(follow=args.contract_follow),
     )
     names = keys(args.prefix, args.vehicle)
-    session = zenoh.open(session_config(mode=args.mode, connect=[args.connect]))
+    session = zenoh.open(session_config(mode=args.mode, connect=args.connect))
     decoder = msgspec.msgpack.Decoder(Command)
     encoder = msgspec.msgpack.Encoder()
     lock = threading.Lock()
@@ -195,7 +195,7 @@ def run_controller(args: argparse.Namespace) -> int:
         args.controller, plan, params, seed=args.seed, vehicle_id=args.vehicle
     )
     names = keys(args.prefix, args.vehicle)
-    session = zenoh.open(session_config(mode=args.mode, connect=[args.connect]))
+    session = zenoh.open(session_config(mode=args.mode, connect=args.connect))
     decoder = msgspec.msgpack.Decoder(StateSample)
     encoder = msgspec.msgpack.Encoder()
     latest: list[StateSample] = []
@@ -210,7 +210,7 @@ def run_controller(args: argparse.Namespace) -> int:
         with lock:
             latest[:] = [state]
 
-    subscriber = session.declare_subscriber(names["state"], on_state)
+    subscriber = session.declare_subscriber(args.state_key or names["state"], on_state)
     setpoint_pub = session.declare_publisher(names["setpoint"], express=True)
     period_ns = round(args.control_period * 1e9)
     next_ns = time.monotonic_ns()
@@ -236,7 +236,18 @@ def run_controller(args: argparse.Namespace) -> int:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m roverguard.sim.zenoh_nodes", description=__doc__)
     p.add_argument("role", choices=["vehicle", "controller"])
-    p.add_argument("--connect", required=True, help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument(
+        "--connect",
+        required=True,
+        action="append",
+        help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447 (repeat with --mode peer for several)",
+    )
+    p.add_argument(
+        "--state-key",
+        default=None,
+        help="controller: read the state here instead of <prefix>/<vehicle>/state (the "
+        "PX4 emulator's simulated sensing, sim/<vehicle>/sensed)",
+    )
     p.add_argument("--plan", required=True, help="plan file (already time-scaled if scaling)")
     p.add_argument("--vehicle", default="rover1")
     p.add_argument("--mode", default="client", choices=["client", "peer"], help="Zenoh mode")
