@@ -31,6 +31,7 @@ from roverguard.adapters.px4_zenoh import (
 )
 from roverguard.adapters.ros_wire import RosTypes
 from roverguard.adapters.zenoh_bridge import session_config
+from roverguard.adapters.zenoh_security import router_config
 from roverguard.gateway.decision_log import open_log
 from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.service import ConfigError, build, load_config
@@ -38,6 +39,7 @@ from roverguard.schemas.messages import Setpoint
 from roverguard.schemas.px4_zenoh import Px4ZenohConfig
 from roverguard.schemas.records import DecisionRecord
 from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, Px4ZenohVehicle
+from test_zenoh_security import Topology, assert_denied, client, deliver, secrets  # noqa: F401
 
 HEADER = b"\x00\x01\x00\x00"
 # Type hashes of PX4's own build, as an independent Zenoh program (a Julia PX4
@@ -391,3 +393,45 @@ def test_adapter_sends_the_profile_and_stops_after_expiry() -> None:
     speed, rate_cw, expired = adapter.setpoint_now(decided + 50_000_000)
     assert speed == pytest.approx(2.05) and rate_cw == pytest.approx(-0.2) and not expired
     assert adapter.setpoint_now(decided + 100_000_000) == (0.0, 0.0, True)
+
+
+# -- who may put to PX4's inputs (deploy/zenoh/px4_acl.json5) ---------------------------
+@pytest.mark.network
+def test_only_the_gateway_puts_to_px4s_inputs(
+    tmp_path: Path,
+    wire: Px4Wire,
+    secrets: dict[str, Path],  # noqa: F811 (test_zenoh_security's fixture)
+) -> None:
+    """The router with deploy/zenoh/px4_acl.json5: the gateway's put on the remapped
+    input reaches PX4, the controller's does not, nor can it forge PX4's odometry. (On
+    loopback every session arrives on "lo", so PX4 is named by its user here instead of
+    its interface.)"""
+    acl = Path(__file__).resolve().parent.parent / "deploy" / "zenoh" / "px4_acl.json5"
+    text = acl.read_text()
+    assert '{ id: "px4", interfaces: ["eth1"] }' in text
+    local = tmp_path / "px4_acl.json5"
+    local.write_text(text.replace('interfaces: ["eth1"]', 'usernames: ["vehicle"]'))
+    top = Topology()
+    try:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        top.open(
+            router_config(
+                listen=[endpoint], access_control_file=local, dictionary_file=secrets["dictionary"]
+            )
+        )
+        px4 = top.open(client(endpoint, usrpwd=secrets["vehicle"]))
+        gateway = top.open(client(endpoint, usrpwd=secrets["gateway"]))
+        controller = top.open(client(endpoint, usrpwd=secrets["controller"]))
+        speed_key, odometry_key = wire.keys[SPEED_SETPOINT], wire.keys[VEHICLE_ODOMETRY]
+        inputs = top.subscribe(px4, speed_key)
+        assert deliver(gateway, speed_key, inputs, "gateway")
+        assert_denied(
+            lambda p: controller.put(speed_key, p), lambda m: gateway.put(speed_key, m), inputs
+        )
+        odometry = top.subscribe(gateway, odometry_key)
+        assert deliver(px4, odometry_key, odometry, "px4")
+        assert_denied(
+            lambda p: controller.put(odometry_key, p), lambda m: px4.put(odometry_key, m), odometry
+        )
+    finally:
+        top.close()
