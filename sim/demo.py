@@ -451,6 +451,16 @@ def run_demo(
         failures = [
             m for run in runs_p for child in run.processes if (m := child.failure(run.world))
         ]
+        if transport == "px4-mavlink":
+            # "Did not drive" counts only where the vehicle was heard and the gateway
+            # was seen refusing it: an empty run (a machine too slow to start the
+            # processes within the budget) proves nothing.
+            failures += [
+                f"{row.world}: the gateway's refusal was not observed within the budget "
+                f"({len(run.truth)} truth samples, {row.stats.decisions} decisions)"
+                for run, row in zip(runs_p, rows, strict=True)
+                if not run.truth or not any("PX4" in why for why in row.stats.setpoint_errors)
+            ]
         picture = _picture(runs_p, out / "demo.png")
         label = "PX4's Zenoh link" if transport == "px4-zenoh" else "MAVLink to PX4"
         summary, violations = _summary(rows, runs_p, time_scale, label)
