@@ -435,8 +435,8 @@ class Px4ZenohAdapter:
         try:
             odometry = self.wire.decode_odometry(raw)
             pose, v = state_from_vehicle_odometry(odometry)
-        except (RosWireError, MavlinkError) as error:
-            self._reject(f"at {sample.key_expr}: {error}", raw)
+        except (RosWireError, MavlinkError) as bad:
+            self._reject(f"at {sample.key_expr}: {bad}", raw)
             return
         with self._lock:
             self._v_sensed = v
