@@ -14,8 +14,12 @@ Out (the command in force, docs/model.md "The command as executed"): at ``stream
 (>= 30 Hz) and at once on every new command, four samples on ``input_prefix`` --
 OffboardControlMode {velocity}, SurfaceVehicleSpeedSetpoint {speed_body_x = v(t +
 lead), speed_body_y = NaN}, SurfaceVehicleRateSetpoint {yaw_rate_setpoint = -k
-v_sensed} (NED: clockwise-positive; v_sensed the speed last read, so the curvature
-driven is k whatever the speed) and SurfaceVehicleAttitudeSetpoint {yaw NaN}. The speed
+v_sensed} (NED: clockwise-positive; v_sensed the speed last read, carried from its
+measurement to now at the command's a, so the curvature driven is k whatever the
+speed) and SurfaceVehicleAttitudeSetpoint {yaw NaN}. PX4 holds each yaw rate until the
+next (one stream period plus its 10 ms rover loop): the engine checks it as a
+yaw-rate actuator (``steering = "yaw-rate"``, set by gateway/service.py, which refuses
+a ``yaw_rate_hold_s`` shorter than that hold). The speed
 follows the command's profile v(t) = max(0, v_basis + a (t - decided)), capped at the
 engine's ``speed_cap_mps`` when it has one (adapters/mavlink_mapping.py
 ``actuation_setpoint``, shared with the MAVLink bridge). Once the command in force has
@@ -103,6 +107,23 @@ TIMESTAMP_RESOLUTION_NS = 1_000  # PX4 stamps in whole microseconds
 MAX_PAYLOAD_BYTES = 4096
 """Largest VehicleOdometry payload read (it is 118 bytes; PX4 may pad)."""
 MAX_STAMP_ERR_NS = 10**12  # StateSample.stamp_err_ns's bound
+PX4_ROVER_LOOP_S = 0.01
+"""PX4's rover module runs every 10 ms (RoverDifferential::init, ScheduleOnInterval):
+a rate setpoint may wait that long before it is driven."""
+
+
+def yaw_rate_hold_error(config: Px4ZenohConfig, engine: EngineConfig) -> str | None:
+    """Why the engine cannot check this link as a yaw-rate actuator (None: it can): PX4
+    drives one yaw rate for up to the stream period plus its rover loop, which the
+    engine's ``yaw_rate_hold_s`` must cover (docs/model.md "The command as executed")."""
+    hold = 1.0 / config.stream_hz + PX4_ROVER_LOOP_S
+    if engine.yaw_rate_hold_s < hold:
+        return (
+            f"PX4 holds a yaw rate up to 1/stream_hz + {PX4_ROVER_LOOP_S} s = {hold:.4f} s, "
+            f"more than [engine] yaw_rate_hold_s = {engine.yaw_rate_hold_s}: raise stream_hz "
+            "or yaw_rate_hold_s"
+        )
+    return None
 
 
 def px4_msg_root() -> Path:
@@ -284,6 +305,7 @@ class Px4ZenohAdapter:
         self._send_lock = threading.Lock()  # orders the samples of each send
         self._in_force: Command | None = None
         self._v_sensed: float | None = None
+        self._v_sensed_ns: int | None = None  # its measurement, gateway monotonic
         self._state_seq = 0
         self._sequence = 0
         self._gids = {typename: gid_of(key) for typename, key in self.keys.items()}
@@ -357,7 +379,7 @@ class Px4ZenohAdapter:
         for at ``now_ns``: its profile ``lead`` ahead and -k v_sensed; speed 0 and yaw
         rate 0 once it has expired or before the first."""
         with self._lock:
-            command, v_sensed = self._in_force, self._v_sensed
+            command, v_sensed, v_sensed_ns = self._in_force, self._v_sensed, self._v_sensed_ns
         if command is None or now_ns >= command.valid_until_ns:
             return 0.0, 0.0, True
         sp = actuation_setpoint(
@@ -367,6 +389,7 @@ class Px4ZenohAdapter:
             period_s=self._period_s,
             v_sensed=v_sensed,
             wp_speed=self._speed_cap,
+            v_sensed_at_ns=v_sensed_ns,
         )
         return sp.vx, sp.yaw_rate, False
 
@@ -439,7 +462,7 @@ class Px4ZenohAdapter:
             self._reject(f"at {sample.key_expr}: {bad}", raw)
             return
         with self._lock:
-            self._v_sensed = v
+            self._v_sensed, self._v_sensed_ns = v, None
         sent_ns = int(odometry.timestamp) * 1_000
         measured_ns = int(odometry.timestamp_sample) * 1_000
         if measured_ns > sent_ns or measured_ns <= 0:
@@ -467,6 +490,8 @@ class Px4ZenohAdapter:
                 raw,
             )
             return
+        with self._lock:
+            self._v_sensed_ns = mono  # the reading is carried to each send from here
         self._state_seq += 1
         wall_minus_mono = self._wall() - self._mono()
         try:
