@@ -1078,7 +1078,7 @@ class MavlinkBridge:
             self.config.autopilot, self._vehicle_autopilot, self._vehicle_type
         )
         if refusal is None:
-            # A profile-refused vehicle stays refused; only "generic" depends on HEARTBEATs.
+            # A vehicle once refused stays refused (a PX4 HEARTBEAT is not taken back).
             return
         self._px4_refusal = refusal
         if not self._px4_refusal_logged:

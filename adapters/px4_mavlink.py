@@ -10,8 +10,8 @@ controller monitor checked (docs/model.md "The command as executed") is not the 
 driven, whatever k was accepted, the fallback's included. Speed + yaw rate reaches a PX4
 rover only through uORB, e.g. PX4's own Zenoh link (adapters/px4_zenoh.py).
 
-So with ``[mavlink] autopilot = "px4-rover"``, or under ``"generic"`` when the vehicle's
-HEARTBEAT says MAV_AUTOPILOT_PX4 and MAV_TYPE_GROUND_ROVER, the bridge
+So with ``[mavlink] autopilot = "px4-rover"``, or whenever the vehicle's HEARTBEAT says
+MAV_AUTOPILOT_PX4 and MAV_TYPE_GROUND_ROVER, the bridge
 (adapters/mavlink_bridge.py) does not guard: a mode change to OFFBOARD is blocked
 (``allowed_modes``), every setpoint is reported to the gateway as malformed with
 ``REFUSAL`` as the reason (so the decision log says why and the fallback brakes), a
@@ -46,15 +46,11 @@ def px4_rover_refusal(profile: str, autopilot: int | None, vehicle_type: int | N
 
     ``profile`` is ``[mavlink] autopilot``; ``autopilot`` and ``vehicle_type`` are the
     vehicle's HEARTBEAT fields (None until it is heard). ``"px4-rover"`` is refused from
-    the start; ``"generic"`` once the HEARTBEAT names a PX4 ground rover. (A HEARTBEAT
-    that contradicts the ``"ardupilot-rover"`` profile is the profile check's business.)"""
+    the start; any profile once the HEARTBEAT names a PX4 ground rover (under
+    ``"ardupilot-rover"`` that is also a profile mismatch, which refuses on its own)."""
     if profile == "px4-rover":
         return REFUSAL
-    if (
-        profile == "generic"
-        and autopilot == MAV_AUTOPILOT_PX4
-        and vehicle_type == MAV_TYPE_GROUND_ROVER
-    ):
+    if autopilot == MAV_AUTOPILOT_PX4 and vehicle_type == MAV_TYPE_GROUND_ROVER:
         return REFUSAL
     return None
 

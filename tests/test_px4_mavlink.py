@@ -48,6 +48,7 @@ def test_which_vehicles_are_refused() -> None:
     assert refusal("generic", 3, 10) is None  # ArduPilot rover
     assert refusal("generic", 12, 2) is None  # a PX4 quadrotor is not a rover
     assert refusal("ardupilot-rover", 3, 10) is None
+    assert refusal("ardupilot-rover", 12, 10) == px4_mavlink.REFUSAL  # whatever the profile
     assert "bearing" in px4_mavlink.REFUSAL and "yaw rate" in px4_mavlink.REFUSAL
 
 
