@@ -147,6 +147,18 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
         config = msgspec.structs.replace(
             config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
         )
+    px4 = config.px4_zenoh
+    if px4 is not None and px4.enabled:
+        # PX4 holds each rate setpoint (k v_sensed) until the next: a yaw-rate actuator,
+        # whose hold is the stream period plus PX4's rover loop.
+        from roverguard.adapters.px4_zenoh import yaw_rate_hold_error
+
+        error = yaw_rate_hold_error(px4, config.engine)
+        if error is not None:
+            raise ConfigError(f"config {config_path}: at `$.px4_zenoh.stream_hz`: {error}")
+        config = msgspec.structs.replace(
+            config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
+        )
     mavlink = config.mavlink
     if mavlink is None or not mavlink.enabled:
         return config
@@ -351,6 +363,15 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         except (Ros2Error, RosWireError) as error:
             raise ConfigError(f"config {config_path}: at `$.ros2`: {error}") from None
         service.adapters.append(ros2)
+    if config.px4_zenoh is not None and config.px4_zenoh.enabled:
+        from roverguard.adapters.px4_zenoh import Px4ZenohAdapter
+        from roverguard.adapters.ros_wire import RosWireError
+
+        try:
+            px4 = Px4ZenohAdapter(config.px4_zenoh, config.engine, base_dir=config_path.parent)
+        except RosWireError as error:  # a shipped definition that does not load
+            raise ConfigError(f"config {config_path}: at `$.px4_zenoh`: {error}") from None
+        service.adapters.append(px4)
     return service
 
 

@@ -12,6 +12,7 @@ import msgspec
 from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import VehicleId
 from roverguard.schemas.model import ModelParams
+from roverguard.schemas.px4_zenoh import Px4ZenohConfig
 from roverguard.schemas.ros2 import Ros2Config
 from roverguard.schemas.zenoh import ZenohConfig
 
@@ -117,8 +118,10 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ``plan`` is the trusted plan file (TOML or JSON; relative to the config file).
     ``[engine]`` the decision rules with ``[engine.params]`` the model's A, B, T, eps;
     ``[log]`` the decision log; ``[zenoh]``, ``[mavlink]`` and ``[ros2]`` the transports
-    (any of them; ``[ros2]``: a ROS 2 robot over rmw_zenoh, schemas/ros2.py). ``status_interval_s``: how often the console status line and the structured
-    summary log line are refreshed.
+    (any of them; ``[ros2]``: a ROS 2 robot over rmw_zenoh, schemas/ros2.py);
+    ``[px4_zenoh]`` a PX4 rover over its own Zenoh link (with ``[zenoh]``).
+    ``status_interval_s``: how often the console status line and the structured summary
+    log line are refreshed.
     """
 
     plan: str
@@ -127,6 +130,9 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     zenoh: ZenohConfig | None = None
     mavlink: MavlinkConfig | None = None
     ros2: Ros2Config | None = None
+    # PX4 over its own Zenoh link (adapters/px4_zenoh.py): the vehicle side, streaming
+    # the command in force as PX4 rover setpoints and reading its odometry as the state.
+    px4_zenoh: Px4ZenohConfig | None = None
     status_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 1.0
     # Watchdog resolution: the fallback goes out within T plus one tick of silence.
     tick_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.05)] = 0.002
@@ -144,6 +150,13 @@ class GatewayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         zenoh_on = self.zenoh is not None and self.zenoh.enabled
         mavlink_on = self.mavlink is not None and self.mavlink.enabled
         ros2_on = self.ros2 is not None and self.ros2.enabled
+        px4_on = self.px4_zenoh is not None and self.px4_zenoh.enabled
+        if px4_on and not zenoh_on:
+            # PX4's link carries the vehicle side only: the controller needs its own.
+            raise ValueError(
+                "`[px4_zenoh]` is the vehicle side only: enable `[zenoh]` for the "
+                "controller's setpoints"
+            )
         if not (zenoh_on or mavlink_on or ros2_on):
             # A gateway with no transport guards nothing; say so rather than run idle.
             raise ValueError(
