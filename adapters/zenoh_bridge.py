@@ -8,6 +8,7 @@
 | ``command``  | out       | ``Command``, express, REAL_TIME  |
 | ``decision`` | out       | ``DecisionRecord``               |
 | ``status``   | queryable | ``Status``                       |
+| ``status``   | out       | ``Status``, every status_period_s |
 
 Payloads are msgspec Structs from ``schemas/``, msgpack by default, JSON selectable.
 Inputs larger than ``MAX_MESSAGE_BYTES`` (setpoint, state) or ``MAX_PLAN_BYTES`` (plan)
@@ -146,6 +147,8 @@ class ZenohBridge:
         self._command_pub: Any = None
         self._decision_pub: Any = None
         self._lock = threading.Lock()
+        self._status_stop = threading.Event()
+        self._status_thread: threading.Thread | None = None
         self.counters = {
             "setpoints": 0,
             "states": 0,
@@ -181,6 +184,29 @@ class ZenohBridge:
             self._command_pub,
             self._decision_pub,
         ]
+        if self.config.status_period_s > 0:
+            # Off the decision path: its own thread, lowest priority, DROP (a fleet
+            # view that stalls must not hold anything the gateway does).
+            status_pub = session.declare_publisher(
+                self.keys["status"],
+                priority=zenoh.Priority.BACKGROUND,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            self._declared.append(status_pub)
+            self._status_stop.clear()
+            self._status_thread = threading.Thread(
+                target=self._publish_status,
+                args=(status_pub, port, self.config.status_period_s),
+                name="roverguard-zenoh-status",
+                daemon=True,
+            )
+            self._status_thread.start()
+
+    def _publish_status(self, publisher: Any, port: GatewayPort, period_s: float) -> None:
+        """The status, every ``period_s``, for fleet views (``roverguard fleet status``)."""
+        while not self._status_stop.wait(period_s):
+            with contextlib.suppress(Exception):  # the session closing under us
+                publisher.put(self.codec.encode(port.status()))
 
     # -- in ----------------------------------------------------------------------------
     def _oversized(
@@ -279,6 +305,10 @@ class ZenohBridge:
         return dict(self.counters)
 
     def close(self) -> None:
+        self._status_stop.set()
+        if self._status_thread is not None:
+            self._status_thread.join(timeout=2.0)
+            self._status_thread = None
         for entity in reversed(self._declared):
             with contextlib.suppress(Exception):  # already gone with the session
                 entity.undeclare()

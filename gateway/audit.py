@@ -1937,7 +1937,12 @@ def audit(
 
 
 def audit_command(
-    paths: Sequence[Path | str], json_out: bool, strict: bool, plot: Path | None, key: bytes | None
+    paths: Sequence[Path | str],
+    json_out: bool,
+    strict: bool,
+    plot: Path | None,
+    key: bytes | None,
+    workers: int = 2,
 ) -> int:
     """``roverguard audit FILE_OR_DIR... [--json] [--strict] [--plot out.png]
     [--key-file K]``: print the report (rich, or JSON) and return the exit code:
@@ -1949,7 +1954,7 @@ def audit_command(
     import sys
 
     try:
-        report = audit(paths, key=key, strict=strict, plot=plot)
+        report = audit(paths, key=key, strict=strict, plot=plot, workers=workers)
     except AuditError as exc:
         print(f"roverguard audit: {exc}", file=sys.stderr)
         return 2
@@ -2061,15 +2066,22 @@ def print_report(report: AuditReport) -> None:
         )
 
 
-def summary_lines(paths: Sequence[Path | str], key: bytes | None = None) -> list[str]:
-    """A few lines of audit verdict for other commands (``roverguard demo``): per vehicle
-    Table II figures and PASS/FAIL, then the total with its failing findings."""
+def summary_lines(
+    paths: Sequence[Path | str], key: bytes | None = None, *, workers: int = 2
+) -> list[str]:
+    """A few lines of audit verdict for other commands (``roverguard demo``, ``fleet
+    demo``): per vehicle Table II figures and PASS/FAIL, then the total with its failing
+    findings; the runs audited in ``workers`` processes."""
     if not paths:
         return ["audit: no logs"]
     try:
-        report = audit(paths, key=key)
+        report = audit(paths, key=key, workers=workers)
     except AuditError as exc:
         return [f"audit: {exc}"]
+    return _summary_texts(report)
+
+
+def _summary_texts(report: AuditReport) -> list[str]:
     lines = []
     for summary in [*report.vehicles, report.total]:
         s = summary.stats
@@ -2083,3 +2095,21 @@ def summary_lines(paths: Sequence[Path | str], key: bytes | None = None) -> list
             + (f"; {failing}" if failing else "")
         )
     return lines
+
+
+def summary_report(
+    paths: Sequence[Path | str], strict: bool, key: bytes | None, workers: int
+) -> int:
+    """``roverguard audit --summary``: one line per vehicle (the vehicle named by each
+    log's metadata) and the total, for a fleet's directory of logs; the exit code of
+    :func:`audit_command`."""
+    import sys
+
+    try:
+        report = audit(paths, key=key, strict=strict, workers=workers)
+    except AuditError as exc:
+        print(f"roverguard audit: {exc}", file=sys.stderr)
+        return 2
+    for line in _summary_texts(report):
+        print(line)
+    return report.exit_code

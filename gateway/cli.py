@@ -433,6 +433,12 @@ def audit(
         Path | None, typer.Option("--plot", help="write a PNG of the run(s) here")
     ] = None,
     key_file: Annotated[Path | None, typer.Option("--key-file", help="hash-chain key file")] = None,
+    workers: Annotated[
+        int, typer.Option("--workers", help="audit this many runs at once, in processes")
+    ] = 2,
+    summary: Annotated[
+        bool, typer.Option("--summary", help="only one line per vehicle and the total")
+    ] = False,
 ) -> None:
     """Re-verify every decision of a log without trusting the gateway that wrote it:
     integrity (MCAP, gaps, hash chain), the plan, unsound accepts, each accept's inputs,
@@ -445,12 +451,20 @@ def audit(
     from roverguard.gateway.audit import audit_command
     from roverguard.gateway.service import ConfigError, read_key
 
+    if not 1 <= workers <= 256:
+        _usage_error("audit", f"--workers {workers}: must be 1 to 256")
+    if summary and (json_out or plot is not None):
+        _usage_error("audit", "--summary: not with --json or --plot")
     try:
         key = read_key(key_file, "key file") if key_file is not None else None
     except ConfigError as error:
         typer.echo(f"roverguard audit: {error}", err=True)
         raise typer.Exit(2) from None
-    raise typer.Exit(audit_command([Path(p) for p in paths], json_out, strict, plot, key))
+    if summary:
+        from roverguard.gateway.audit import summary_report
+
+        raise typer.Exit(summary_report([Path(p) for p in paths], strict, key, workers))
+    raise typer.Exit(audit_command([Path(p) for p in paths], json_out, strict, plot, key, workers))
 
 
 @app.command()
@@ -670,6 +684,163 @@ def sim_study(
             markdown_path=markdown,
         )
     )
+
+
+fleet_app = typer.Typer(
+    no_args_is_help=True, help="A fleet on one Zenoh network: router, live status, demo."
+)
+app.add_typer(fleet_app, name="fleet")
+
+
+@fleet_app.command("router")
+def fleet_router(
+    listen: Annotated[
+        list[str],
+        typer.Option(
+            "--listen", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)"
+        ),
+    ],
+) -> None:
+    """A Zenoh router for the fleet (a Zenoh session in router mode; multicast scouting
+    and gossip off): every sidecar gateway, vehicle, controller and status view connects
+    to it. Runs until SIGINT/SIGTERM."""
+    import signal
+    import threading
+
+    from roverguard.adapters.zenoh_fleet import serve_router
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        typer.echo(f"roverguard fleet router: listening on {', '.join(listen)}", err=True)
+        serve_router(listen, stop)
+    except Exception as error:  # zenoh.ZError: a bad endpoint, a port in use
+        _usage_error("fleet router", f"--listen {' '.join(listen)}: {error}")
+
+
+@fleet_app.command("status")
+def fleet_status(
+    connect: Annotated[
+        list[str], typer.Option("--connect", help="the fleet's router, e.g. tcp/127.0.0.1:7447")
+    ],
+    prefix: Annotated[
+        str, typer.Option("--prefix", help="the gateways' key prefix")
+    ] = "roverguard",
+    encoding: Annotated[str, typer.Option("--encoding", help="msgpack or json")] = "msgpack",
+    once: Annotated[
+        bool, typer.Option("--once", help="print the table once and exit (1 if none answered)")
+    ] = False,
+    wait: Annotated[
+        float, typer.Option("--wait", help="with --once: seconds to wait for vehicles")
+    ] = 2.0,
+    expect: Annotated[
+        int, typer.Option("--expect", help="with --once: stop waiting once this many answered")
+    ] = 0,
+    json_out: Annotated[bool, typer.Option("--json", help="JSON instead of a table")] = False,
+    interval: Annotated[float, typer.Option("--interval", help="refresh every S seconds")] = 1.0,
+    stale_after: Annotated[
+        float, typer.Option("--stale-after", help="a status older than S seconds is STALE")
+    ] = 3.0,
+) -> None:
+    """Every vehicle's live status in one table, from <prefix>/*/status through the
+    router: updating in place on a terminal, plain lines otherwise, once with --once."""
+    import signal
+    import threading
+
+    import zenoh
+    from roverguard.adapters.zenoh_bridge import session_config
+    from roverguard.adapters.zenoh_fleet import FleetWatcher
+    from roverguard.gateway.fleet_status import show
+
+    codec = _choice("fleet status", "--encoding", encoding, ("msgpack", "json"), "encoding")
+    _positive("fleet status", "--interval", interval)
+    _positive("fleet status", "--stale-after", stale_after)
+    if wait < 0:
+        _usage_error("fleet status", f"--wait {wait}: must be >= 0")
+    try:
+        session = zenoh.open(session_config(mode="client", connect=list(connect)))
+    except Exception as error:  # zenoh.ZError: bad endpoint
+        _usage_error("fleet status", f"--connect {' '.join(connect)}: {error}")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        watcher = FleetWatcher(
+            session, prefix=prefix, encoding="json" if codec == "json" else "msgpack"
+        )
+        watcher.query(timeout_s=max(wait, 0.5))
+        if once:
+            watcher.wait_for(expect if expect > 0 else 10**9, wait)
+        code = show(
+            watcher.snapshot,
+            once=once,
+            json_out=json_out,
+            interval_s=interval,
+            stale_after_s=stale_after,
+            stop=stop,
+        )
+        watcher.close()
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+    raise typer.Exit(code)
+
+
+@fleet_app.command("demo")
+def fleet_demo(
+    rovers: Annotated[int, typer.Option("--rovers", help="how many rovers")] = 3,
+    out: Annotated[
+        Path, typer.Option("--out", help="directory for this run's logs, configs, plans")
+    ] = Path("roverguard-fleet"),
+    budget: Annotated[float, typer.Option("--budget", help="seconds of driving at most")] = 40.0,
+    time_scale: Annotated[
+        float, typer.Option("--time-scale", help="run the worlds this many times faster")
+    ] = 1.0,
+    controller: Annotated[str, typer.Option("--controller", help="BB, PD1, PD2, PD3, ...")] = "PD3",
+    worlds: Annotated[str, typer.Option("--worlds", help="comma-separated: rect,turns,clover")] = (
+        "rect,turns,clover"
+    ),
+    workers: Annotated[int, typer.Option("--workers", help="audit processes")] = 2,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no live table")] = False,
+) -> None:
+    """N simulated rovers on one Zenoh network: a router process, and per rover its own
+    sidecar gateway, vehicle and PD controller (each a process, a client of the router),
+    the worlds in turn. Judged on ground truth, then the logs audited in parallel. Exit 0
+    only with no safety violation, a clean audit and every process running to the end."""
+    from roverguard.sim.controllers import CONTROLLER_NAMES
+    from roverguard.sim.worlds import WORLD_NAMES
+
+    world_names = _choices("fleet demo", "--worlds", worlds, WORLD_NAMES, "world")
+    controller = _choice("fleet demo", "--controller", controller, CONTROLLER_NAMES, "controller")
+    if not 1 <= rovers <= 256:
+        _usage_error("fleet demo", f"--rovers {rovers}: must be 1 to 256")
+    if not 1 <= workers <= 256:
+        _usage_error("fleet demo", f"--workers {workers}: must be 1 to 256")
+    _positive("fleet demo", "--time-scale", time_scale)
+    _positive("fleet demo", "--budget", budget)
+    if out.exists() and not out.is_dir():
+        _usage_error("fleet demo", f"--out {out}: exists and is not a directory")
+
+    from roverguard.sim.fleet import run_fleet
+
+    result = run_fleet(
+        out,
+        rovers=rovers,
+        worlds=world_names,
+        controller=controller,
+        time_scale=time_scale,
+        budget_s=budget,
+        workers=workers,
+        progress=not quiet,
+    )
+    typer.echo(result.summary)
+    for line in result.audit_lines:
+        typer.echo(line)
+    typer.echo(f"run: {result.out}")
+    for failure in result.failures:
+        typer.echo(f"roverguard fleet demo: FAILED: {failure}", err=True)
+    failed = result.violations or result.failures or not result.audit_ok
+    raise typer.Exit(1 if failed else 0)
 
 
 def main() -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 import msgspec
 
@@ -25,6 +25,10 @@ class ZenohConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # decision, status.
     prefix: str = "roverguard"
     encoding: Literal["msgpack", "json"] = "msgpack"
+    # Every this many seconds the gateway also publishes its Status on
+    # <prefix>/<vehicle>/status (``roverguard fleet status`` subscribes to
+    # <prefix>/*/status); 0 = only the status queryable answers.
+    status_period_s: Annotated[float, msgspec.Meta(ge=0.0, le=3600.0)] = 1.0
     multicast_scouting: bool = False
     # A Zenoh JSON5 configuration file merged *under* the settings above: mode,
     # scouting and (when non-empty) connect/listen above win over the file's.
