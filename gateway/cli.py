@@ -823,16 +823,25 @@ def fleet_demo(
 
     from roverguard.sim.fleet import run_fleet
 
-    result = run_fleet(
-        out,
-        rovers=rovers,
-        worlds=world_names,
-        controller=controller,
-        time_scale=time_scale,
-        budget_s=budget,
-        workers=workers,
-        progress=not quiet,
-    )
+    try:
+        result = run_fleet(
+            out,
+            rovers=rovers,
+            worlds=world_names,
+            controller=controller,
+            time_scale=time_scale,
+            budget_s=budget,
+            workers=workers,
+            progress=not quiet,
+        )
+    except KeyboardInterrupt:
+        typer.echo(
+            "roverguard fleet demo: interrupted; every process it started is stopped", err=True
+        )
+        raise typer.Exit(130) from None
+    except RuntimeError as error:  # the router or the gateways did not come up
+        typer.echo(f"roverguard fleet demo: FAILED: {error}", err=True)
+        raise typer.Exit(1) from None
     typer.echo(result.summary)
     for line in result.audit_lines:
         typer.echo(line)

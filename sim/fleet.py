@@ -60,6 +60,8 @@ from roverguard.sim.zenoh_nodes import Actuated, Truth
 
 PREFIX = "roverguard"
 STATUS_PERIOD_S = 0.5
+STARTUP_TIMEOUT_S = 120.0
+"""Longest the fleet may take to start (every gateway's first status)."""
 
 
 def rover_names(rovers: int, worlds: tuple[str, ...]) -> list[tuple[str, str]]:
@@ -182,7 +184,6 @@ def _watch(
     the budget is spent; on a terminal the fleet's status table, live."""
     from roverguard.gateway.fleet_status import rich_table
 
-    deadline = time.monotonic() + budget_s
     laps = {rover.vehicle: len(rover.plan.waypoints) for rover in rovers}
 
     def done() -> bool:
@@ -204,6 +205,18 @@ def _watch(
             table.update(rich_table(watcher.snapshot(), time.monotonic(), 3.0))
 
     with live:
+        # The budget counts from when every gateway is up (its status came): starting
+        # dozens of processes on a busy host takes a while.
+        startup_end = time.monotonic() + STARTUP_TIMEOUT_S
+        while len(watcher.snapshot()) < len(rovers) and not died():
+            if time.monotonic() > startup_end:
+                raise RuntimeError(
+                    f"only {len(watcher.snapshot())} of {len(rovers)} gateways reported "
+                    f"their status within {STARTUP_TIMEOUT_S:g} s"
+                )
+            update()
+            time.sleep(0.25)
+        deadline = time.monotonic() + budget_s
         while time.monotonic() < deadline and not done() and not died():
             update()
             time.sleep(0.25)
