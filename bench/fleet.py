@@ -69,6 +69,13 @@ def free_port() -> int:
         return port
 
 
+def machine_ticks() -> tuple[int, int]:
+    """(busy, total) jiffies of all CPUs since boot, from /proc/stat."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = fields[3] + fields[4]  # idle + iowait
+    return sum(fields) - idle, sum(fields)
+
+
 def vehicle_name(i: int) -> str:
     return f"rover{i + 1:02d}"
 
@@ -269,6 +276,7 @@ class FleetRun:
     late: int = 0
     log_dropped: int | None = None
     wall_s: float = 0.0
+    machine_busy_pct: float = 0.0  # every process on the host, % of all its CPUs
 
     @property
     def drops(self) -> int:
@@ -319,9 +327,12 @@ def run_fleet_size(
         router_usage = TreeUsage(router.pid)
         driver_usages = [TreeUsage(p.pid) for p in drivers]
         started = time.monotonic()
+        busy0, total0 = machine_ticks()
         go.set()
         got = [msgspec.msgpack.decode(results.get(timeout=300), type=DriverResult) for _ in groups]
         run.wall_s = time.monotonic() - started
+        busy1, total1 = machine_ticks()
+        run.machine_busy_pct = 100.0 * (busy1 - busy0) / max(1, total1 - total0)
         for result in got:
             if result.error:
                 raise RuntimeError(f"a driver failed: {result.error}")
@@ -391,7 +402,7 @@ def us(value: float) -> str:
 
 HEADER = (
     "| rovers | CPU/rover % | router % | drivers % | p50 us | vs 1 rover | "
-    "p90 us | p99 us | max us | setpoints | drops | log drops | load before |"
+    "p90 us | p99 us | max us | setpoints | drops | log drops | load before | host busy % |"
 )
 
 
@@ -405,12 +416,12 @@ def table(runs: list[FleetRun]) -> list[str]:
             f"{r.drivers_pct:.1f} | {us(p50)} | {p50 / base:.2f}x | {us(median(r.p90_us))} | "
             f"{us(median(r.p99_us))} | {us(r.max_us)} | {r.sent} | {r.drops} | "
             f"{'-' if r.log_dropped is None else r.log_dropped} | "
-            f"{r.load_before[0]:.1f} |"
+            f"{r.load_before[0]:.1f} | {r.machine_busy_pct:.0f} |"
         )
     return lines
 
 
-HEADER_RULE = "|" + "---:|" * 13
+HEADER_RULE = "|" + "---:|" * 14
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -439,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"p50 {us(median(run.p50_us))} us, p90 {us(median(run.p90_us))} us, "
                 f"p99 {us(median(run.p99_us))} us, max {us(run.max_us)} us, sent {run.sent}, drops {run.drops}, "
                 f"rejected {run.rejected}, late sends {run.late}, log drops {run.log_dropped}, "
-                f"load before {run.load_before[0]:.2f}",
+                f"load before {run.load_before[0]:.2f}, host busy {run.machine_busy_pct:.0f}%",
                 flush=True,
             )
     lines = table(runs)
