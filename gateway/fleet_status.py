@@ -105,10 +105,13 @@ def show(
     interval_s: float,
     stale_after_s: float,
     stop: threading.Event,
-    out: TextIO = sys.stdout,
+    out: TextIO | None = None,
 ) -> int:
     """Print (``once``) or follow the fleet until ``stop``; ``snapshot`` gives the
-    current statuses. Returns the exit status: 0, or 1 when ``once`` found no vehicle."""
+    current statuses; ``out`` defaults to the current ``sys.stdout``. Returns the exit
+    status: 0, or 1 when ``once`` found no vehicle."""
+    if out is None:
+        out = sys.stdout
     if once:
         entries = snapshot()
         now = time.monotonic()

@@ -9,10 +9,13 @@ stopped by its pid.
 
 from __future__ import annotations
 
+import io
 import json
 import socket
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,8 +24,12 @@ from netutil import free_port, wait_for
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.adapters.zenoh_fleet import FleetWatcher, open_router, vehicle_of_key
 from roverguard.gateway.audit import audit
-from roverguard.gateway.fleet_status import plain_lines
+from roverguard.gateway.cli import app
+from roverguard.gateway.fleet_status import plain_lines, show
+from roverguard.sim import fleet as fleet_module
+from roverguard.sim.demo import Child
 from roverguard.sim.fleet import FleetResult, gateway_section, rover_names, run_fleet
+from typer.testing import CliRunner
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
@@ -111,9 +118,9 @@ def test_fleet_status_once_reads_every_gateway_through_the_router(
     for item in items:
         assert item["status"]["vehicle"] == item["vehicle"]
         assert item["status"]["state"] in ("waiting", "running")
-    # The table, in a pipe: plain fixed-width lines, a header and one per vehicle.
-    table = subprocess.run([*command, "--wait", "30"], capture_output=True, text=True, timeout=60)
-    assert table.returncode == 0, table.stderr
+    # The table, not on a terminal: plain fixed-width lines, a header and one per vehicle.
+    table = CliRunner().invoke(app, [*command[len(CLI) :], "--wait", "30"])
+    assert table.exit_code == 0, table.output
     lines = table.stdout.splitlines()
     assert lines[0].split()[:3] == ["vehicle", "state", "ok"]
     assert [line.split()[0] for line in lines[1:]] == vehicles
@@ -165,6 +172,65 @@ def test_names_and_keys() -> None:
     assert vehicle_of_key("roverguard/rover01-rect/status", "roverguard") == "rover01-rect"
     assert vehicle_of_key("fleet/a/status", "fleet/") == "a"
     assert plain_lines([], 0.0, 3.0)[0].startswith("vehicle")
+
+
+def test_fleet_status_follows_in_plain_lines_when_not_a_terminal() -> None:
+    """Not --once, not a terminal: one timestamped line per vehicle per refresh until
+    stopped."""
+    from roverguard.adapters.zenoh_fleet import VehicleStatus
+    from roverguard.schemas.messages import Status
+
+    status = Status(
+        vehicle="alpha", healthy=True, state="running", decisions=40, accepted=39,
+        fallbacks=1, rejected_setpoints=1, malformed=0, plant_failures=0,
+        current_waypoint="s_mid", waypoints_reached=2, config_hash="h",
+    )  # fmt: skip
+    entry = VehicleStatus("alpha", status, time.monotonic(), 20.0)
+    out = io.StringIO()
+    stop = threading.Event()
+    refreshes: list[int] = []
+
+    def snapshot() -> list[VehicleStatus]:
+        refreshes.append(1)
+        if len(refreshes) >= 2:
+            stop.set()
+        return [entry]
+
+    code = show(snapshot, once=False, json_out=False, interval_s=0.01, stale_after_s=3.0,
+                stop=stop, out=out)  # fmt: skip
+    assert code == 0
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 4  # two refreshes: a header and alpha's line each
+    cells = lines[1].split()
+    assert cells[1:8] == ["alpha", "running", "yes", "20.0", "40", "97.5", "1"]
+    assert cells[8] == "s_mid(2)"
+
+
+def test_fleet_demo_stops_every_process_on_ctrl_c(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C (KeyboardInterrupt) once the fleet is up: every process the demo started
+    (router, gateway, vehicle, controller) has exited when run_fleet returns."""
+    started: list[Child] = []
+    real_spawn = fleet_module.spawn
+
+    def spawn(args: list[str], role: str, stderr_path: Path) -> Child:
+        child = real_spawn(args, role, stderr_path)
+        started.append(child)
+        return child
+
+    def interrupted_watch(rovers: list[object], watcher: object, *_: object) -> None:
+        assert watcher.wait_for(len(rovers), 60)  # type: ignore[attr-defined]
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fleet_module, "spawn", spawn)
+    monkeypatch.setattr(fleet_module, "_watch", interrupted_watch)
+    with pytest.raises(KeyboardInterrupt):
+        run_fleet(tmp_path, rovers=1, budget_s=30.0, progress=False, audit=False)
+    assert sorted(child.role for child in started) == [
+        "controller", "gateway", "router", "vehicle",
+    ]  # fmt: skip
+    assert all(child.process.poll() is not None for child in started)
 
 
 @pytest.fixture(scope="module")
