@@ -34,10 +34,14 @@ def open_router(listen: Sequence[str]) -> zenoh.Session:
     return zenoh.open(session_config(mode="router", listen=list(listen)))
 
 
-def serve_router(listen: Sequence[str], stop: threading.Event) -> None:
-    """Run a router until ``stop`` is set."""
+def serve_router(
+    listen: Sequence[str], stop: threading.Event, on_listening: Callable[[], None] | None = None
+) -> None:
+    """Run a router until ``stop`` is set; ``on_listening`` once it listens."""
     session = open_router(listen)
     try:
+        if on_listening is not None:
+            on_listening()
         stop.wait()
     finally:
         session.close()  # type: ignore[no-untyped-call]

@@ -713,8 +713,13 @@ def fleet_router(
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        typer.echo(f"roverguard fleet router: listening on {', '.join(listen)}", err=True)
-        serve_router(listen, stop)
+        serve_router(
+            listen,
+            stop,
+            lambda: typer.echo(
+                f"roverguard fleet router: listening on {', '.join(listen)}", err=True
+            ),
+        )
     except Exception as error:  # zenoh.ZError: a bad endpoint, a port in use
         _usage_error("fleet router", f"--listen {' '.join(listen)}: {error}")
 
