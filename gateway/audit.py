@@ -1682,7 +1682,19 @@ def _replay_progress(
     events.sort(key=lambda event: (event[0], event[1] != "plan"))
     ordered: list[tuple[EventKind, Any]] = [(kind, value) for _, kind, value in events]
     skew_ns = seconds_to_ns(config.max_clock_skew_s) if config is not None else 0
-    return replay(ordered, lambda d: d.params.eps, accel_of=lambda d: d.params.A, skew_ns=skew_ns)
+    # As the engine computes it (gateway/engine.py, _k_horizon_ns), to the ns.
+    history_ns = (
+        round((config.max_state_age_s + config.max_clock_skew_s + config.params.T) * 1e9)
+        if config is not None
+        else None
+    )
+    return replay(
+        ordered,
+        lambda d: d.params.eps,
+        accel_of=lambda d: d.params.A,
+        skew_ns=skew_ns,
+        history_ns=history_ns,
+    )
 
 
 def audit_run(

@@ -123,6 +123,7 @@ def replay(
     *,
     accel_of: Callable[[Any], float] | None = None,
     skew_ns: int = 0,
+    history_ns: int | None = None,
 ) -> Replay:
     """Replay progress over ``events`` in log order: ("plan", plan or None) for each
     /plan record (None: its content is not usable), ("state", state record) and
@@ -140,6 +141,9 @@ def replay(
     eps: float | None = None
     # eps comes with the decisions; states before the first decision wait for it.
     first_eps = next((eps_of(value) for kind, value in events if kind == "decision"), None)
+    # The engine keeps the curvatures in force for ``history_ns`` (max_state_age_s +
+    # max_clock_skew_s + T) before its newest decision, and the one in force then: a
+    # crossing since a state older than that is judged with 1/eps, as it does.
     eps = first_eps
     for kind, value in events:
         if kind == "plan":
@@ -155,6 +159,10 @@ def replay(
                 accel = accel_of(value)
             if value.command is not None:
                 commands.append((value.decided_mono_ns, abs(value.command.k)))
+                if history_ns is not None:
+                    horizon = value.decided_mono_ns - history_ns
+                    while len(commands) > 1 and commands[1][0] <= horizon:
+                        del commands[0]
             out.current.append(current)
             setpoint = value.setpoint
             if (

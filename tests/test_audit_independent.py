@@ -335,9 +335,11 @@ def test_a_rewritten_config_fails_the_audit(tmp_path: Path) -> None:
 # ------------------------------------------------------------------ a crossed goal ball
 
 
-def _crossing_log(directory: Path, north: float) -> Path:
+def _crossing_log(directory: Path, north: float, gap_ms: float = 55.0) -> Path:
     """A rover at 40 m/s on a line through C (vh 45), sampled 1.1 m before and 1.1 m
-    after C: no sample in its ball, the chord through it (``north`` = 0) or beside it."""
+    after C: no sample in its ball, the chord through it (``north`` = 0) or beside it.
+    ``gap_ms``: the time between the last two samples; the watchdog decides (it brakes on
+    the stale state) every T meanwhile."""
     from roverguard.gateway.decision_log import DecisionLogWriter
     from roverguard.gateway.plan import plan_from_bytes
     from roverguard.gateway.runtime import Gateway, register_log_topics
@@ -365,7 +367,11 @@ def _crossing_log(directory: Path, north: float) -> Path:
     gateway = Gateway(engine, log=writer, clock=clock)
     gateway.log_plan(plan_record(plan, plan_file, plan_bytes))
     seq = 0
-    for east, step_ms in ((57.0, 0.0), (58.9, 47.5), (61.1, 55.0)):
+    for east, step_ms in ((57.0, 0.0), (58.9, 47.5), (61.1, gap_ms)):
+        while step_ms > 100.0:  # a decision every T while the states stay away
+            clock.ns += 100_000_000
+            step_ms -= 100.0
+            gateway.tick()
         clock.ns += round(step_ms * 1_000_000)
         seq += 1
         now = clock()
@@ -390,6 +396,18 @@ def test_a_ball_crossed_between_two_samples_is_replayed_as_reached(tmp_path: Pat
     through = run_audit([_crossing_log(tmp_path / "through", 0.0)]).runs[0]
     assert through.progress_departures == 0, _messages(through, "progress")
     assert "progress" not in _kinds(through)
+
+
+def test_a_crossing_after_a_gap_longer_than_the_engines_history_is_judged_as_it_judges(
+    tmp_path: Path,
+) -> None:
+    """The engine keeps the curvatures in force for max_state_age_s + max_clock_skew_s
+    + T before its newest decision; a crossing since a state older than that is judged
+    with the largest curvature Ann admits (1/eps), so it is not certain, and the engine
+    does not advance. The audit's replay keeps the same history: it agrees (found in a
+    fleet run on a loaded host: the audit replayed an advance the engine did not make)."""
+    run = run_audit([_crossing_log(tmp_path / "gap", 0.0, gap_ms=350.0)]).runs[0]
+    assert run.progress_departures == 0, _messages(run, "progress")
 
 
 def test_an_engine_that_claims_a_crossing_it_did_not_make_is_caught(
