@@ -36,12 +36,19 @@ os.environ["PATH"] = f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"
 
 
 def _function_ranges(source: pathlib.Path, names: list[str]) -> list[str]:
-    """ "start-end" line ranges of the named top-level functions or Class.method s."""
+    """ "start-end" line ranges of the named top-level functions, Class.method s or
+    module-level assignments."""
     tree = ast.parse(source.read_text())
     found: dict[str, ast.AST] = {}
     for node in tree.body:
         if isinstance(node, ast.FunctionDef):
             found[node.name] = node
+        elif isinstance(node, ast.Assign | ast.AnnAssign):
+            # a module-level constant built by code (``CTRL_MONITOR = Monitor(...)``)
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            for target in targets:
+                if isinstance(target, ast.Name):
+                    found[target.id] = node
         elif isinstance(node, ast.ClassDef):
             for item in node.body:
                 if isinstance(item, ast.FunctionDef):
