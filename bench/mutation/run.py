@@ -72,6 +72,58 @@ def _check_tree(module_path: str) -> None:
         raise SystemExit(f"{module_path} differs from HEAD: commit or restore it first")
 
 
+ANNOTATION_SKIP = "annotation: never evaluated (from __future__ import annotations)"
+
+
+def _annotation_spans(source: pathlib.Path) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """(start, end) (row, col) of every annotation in a module that never evaluates
+    them (``from __future__ import annotations``); [] for any other module."""
+    tree = ast.parse(source.read_text())
+    postponed = any(
+        isinstance(node, ast.ImportFrom)
+        and node.module == "__future__"
+        and any(alias.name == "annotations" for alias in node.names)
+        for node in tree.body
+    )
+    if not postponed:
+        return []
+    found: list[ast.expr] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.returns:
+            found.append(node.returns)
+        elif (isinstance(node, ast.arg) and node.annotation is not None) or isinstance(
+            node, ast.AnnAssign
+        ):
+            found.append(node.annotation)
+    return [
+        ((n.lineno, n.col_offset), (n.end_lineno or n.lineno, n.end_col_offset or 0)) for n in found
+    ]
+
+
+def _skip_annotations(session: pathlib.Path, source: pathlib.Path) -> None:
+    """Mark the mutants inside annotations skipped before sampling: with postponed
+    evaluation an annotation is a string nobody evaluates (the engine's and the log's
+    ``X | None`` gave dozens of such survivors, all equivalent), so they are counted
+    apart, not run."""
+    spans = _annotation_spans(source)
+    db = sqlite3.connect(session)
+    pending = db.execute(
+        "SELECT job_id, start_pos_row, start_pos_col FROM mutation_specs"
+        " WHERE job_id NOT IN (SELECT job_id FROM work_results)"
+    ).fetchall()
+    inside = [
+        (job,)
+        for job, row, col in pending
+        if any(start <= (row, col) < end for start, end in spans)
+    ]
+    db.executemany(
+        "INSERT INTO work_results (job_id, worker_outcome, output) VALUES (?, 'SKIPPED', ?)",
+        [(job, ANNOTATION_SKIP) for (job,) in inside],
+    )
+    db.commit()
+    print(f"annotations: skipped {len(inside)} mutants inside annotations", flush=True)
+
+
 def _sample(session: pathlib.Path, fraction: float, seed: int) -> None:
     """Skip all but a seeded ``fraction`` of the pending mutants. The draw is over the
     mutants sorted by (operator, occurrence), not cosmic-ray's random job ids, so the
@@ -110,6 +162,7 @@ def _summary(name: str, session: pathlib.Path) -> None:
         "SELECT worker_outcome, test_outcome, output = 'timeout', output FROM work_results"
     ).fetchall()
     run = [r for r in rows if r[0] != "SKIPPED"]
+    annotations = sum(1 for r in rows if r[0] == "SKIPPED" and r[3] == ANNOTATION_SKIP)
     killed = sum(1 for r in run if r[1] == "KILLED")
     timeouts = sum(1 for r in run if r[1] == "KILLED" and r[2])
     survived = sum(1 for r in run if r[1] == "SURVIVED")
@@ -118,7 +171,8 @@ def _summary(name: str, session: pathlib.Path) -> None:
     print(
         f"{name}: killed {killed} / {len(run)} run (of which {timeouts} by timeout), "
         f"survived {survived}, incompetent {other}, pending {pending}, "
-        f"not run {len(rows) - len(run)} of {total} generated",
+        f"not run {len(rows) - len(run)} of {total} generated "
+        f"({annotations} of them inside annotations)",
         flush=True,
     )
     # With -x, the first failing test file is the one that killed the mutant: the
@@ -209,6 +263,7 @@ def main() -> int:
             _run(str(BIN / "cr-filter-lines"), "--config", str(run_config), str(session))
         if config["cosmic-ray"].get("filters", {}).get("operators-filter"):
             _run(str(BIN / "cr-filter-operators"), str(session), str(run_config))
+        _skip_annotations(session, ROOT / module_path)
         if "sample" in own:
             _sample(session, float(own["sample"]), int(own.get("seed", 0)))
         if args.init_only:
