@@ -233,7 +233,9 @@ MONITORS: list[tuple[object, Callable[[Env], dict[str, bool]]]] = [
 
 
 @pytest.mark.parametrize(
-    ("monitor", "oracle"), MONITORS, ids=[m.name for m, _ in MONITORS]  # type: ignore[attr-defined]
+    ("monitor", "oracle"),
+    MONITORS,
+    ids=[m.name for m, _ in MONITORS],  # type: ignore[attr-defined]
 )
 def test_the_exact_evaluator_of_each_monitor_is_docs_model_md(
     monitor: object, oracle: Callable[[Env], dict[str, bool]]
