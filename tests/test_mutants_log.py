@@ -15,11 +15,15 @@ import hashlib
 import json
 import re
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
 from roverguard.gateway.decision_log import DecisionLogWriter, verify_chain, verify_runs
 from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, START_TOPIC
 
@@ -134,3 +138,136 @@ def test_note_dropped_and_gap_record_count_inclusive_ranges() -> None:
     assert record.count == 6 and record.dropped_total == 17
     assert [tuple(m) for m in record.missing] == [(3, 5), (9, 9), (11, 12)]
     assert GAP_TOPIC.startswith("/roverguard/log/")
+
+
+# -- tampered logs, built by hand ----------------------------------------------------------
+def _rewrite(
+    src: Path,
+    dst: Path,
+    *,
+    messages: Callable[[list[tuple[str, int, int, bytes]]], list[tuple[str, int, int, bytes]]]
+    | None = None,
+    meta: Callable[[dict[str, str]], dict[str, str]] | None = None,
+    raw: Callable[[int, bytes], bytes] | None = None,
+) -> None:
+    """Copy a log file with mcap's own Writer. ``messages`` edits the (topic, log_time,
+    seq, record) list, which is then chained again from the file's previous link with
+    the documented formula (unkeyed: anyone can do it); ``meta`` edits the chain
+    metadata; ``raw`` replaces a message's bytes by position, unchained."""
+    with src.open("rb") as stream:
+        records = list(StreamReader(stream).records)
+    with dst.open("wb") as out:
+        writer = Writer(out)
+        topics: dict[int, str] = {}
+        ids: dict[str, int] = {}
+        pending: list[tuple[str, int, int, bytes]] = []
+        stored: list[tuple[int, int, bytes]] = []
+        link = b""
+        for record in records:
+            if isinstance(record, Header):
+                writer.start(record.profile, record.library)
+            elif isinstance(record, DataEnd):
+                break
+            elif isinstance(record, Schema):
+                writer.register_schema(record.name, record.encoding, record.data)
+            elif isinstance(record, Channel):
+                ids[record.topic] = writer.register_channel(
+                    record.topic, record.message_encoding, record.schema_id
+                )
+                topics[record.id] = record.topic
+            elif isinstance(record, Metadata):
+                data = dict(record.metadata)
+                if record.name == "roverguard.log":
+                    link = bytes.fromhex(data["previous_link"])
+                    data = meta(data) if meta else data
+                writer.add_metadata(record.name, data)
+            elif isinstance(record, Attachment):
+                writer.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                )
+            elif isinstance(record, Message):
+                envelope = json.loads(record.data)
+                body = record.data[record.data.index(b'"record":') + 9 : -1]
+                pending.append((topics[record.channel_id], record.log_time, envelope["seq"], body))
+                stored.append((record.channel_id, record.log_time, record.data))
+        if messages is None:
+            for position, (channel_id, log_time, data) in enumerate(stored):
+                data = raw(position, data) if raw else data
+                writer.add_message(channel_id, log_time, data, log_time)
+        else:
+            for topic, log_time, seq, body in messages(pending):
+                header = struct.pack("<QQI", seq, log_time, len(topic.encode()))
+                link = hashlib.blake2b(
+                    link + header + topic.encode() + body, digest_size=32
+                ).digest()
+                frame = b'{"seq":%d,"link":"%s","record":%s}' % (seq, link.hex().encode(), body)
+                writer.add_message(ids[topic], log_time, frame, log_time)
+        writer.finish()
+
+
+def test_a_rechained_copy_verifies(tmp_path: Path) -> None:
+    """The hand-built copies below differ from the original only where each test says:
+    unchanged, a copy chained again by this file's formula verifies."""
+    (path,) = _write(tmp_path, None).paths
+    copy = tmp_path / "copy.mcap"
+    _rewrite(path, copy, messages=lambda m: m)
+    assert verify_chain(copy) is None
+
+
+def test_a_record_replayed_with_an_earlier_seq_is_refused(tmp_path: Path) -> None:
+    """An unkeyed chain can be rebuilt by anyone: a record replayed later with its old
+    seq (2 after 4) and every link recomputed must still fail, on the seq order."""
+    (path,) = _write(tmp_path, None).paths
+    copy = tmp_path / "replayed.mcap"
+
+    def replay(m: list[tuple[str, int, int, bytes]]) -> list[tuple[str, int, int, bytes]]:
+        assert [seq for _, _, seq, _ in m[:5]] == [0, 1, 2, 3, 4]
+        return [*m[:5], m[2], *m[5:]]
+
+    _rewrite(path, copy, messages=replay)
+    broken = verify_chain(copy)
+    assert broken is not None and broken.seq == 2 and "does not follow 4" in broken.reason, broken
+
+
+def test_a_message_that_is_not_an_envelope_breaks_with_seq_minus_1(tmp_path: Path) -> None:
+    """ChainBreak.seq is -1 where the record has no seq to name (its envelope does not
+    decode)."""
+    (path,) = _write(tmp_path, None).paths
+    copy = tmp_path / "garbage.mcap"
+    _rewrite(path, copy, raw=lambda i, data: b"not an envelope" if i == 3 else data)
+    broken = verify_chain(copy)
+    assert broken is not None, broken
+    assert (broken.seq, broken.position, broken.topic) == (-1, 3, "/tick"), broken
+    assert "envelope does not decode" in broken.reason
+
+
+def _two_files(tmp_path: Path) -> list[Path]:
+    """The first two files of a run rotated at 4 KiB (the writer is asynchronous, so
+    how many files 200 records fill is not fixed; two at least)."""
+    writer = DecisionLogWriter(tmp_path, stem="run", rotate_bytes=4096, run_id="run-0001")
+    writer.register("/tick", Tick)
+    for n in range(200):
+        writer.write("/tick", Tick(n=n, label="x" * 40), 1000 + n)
+    writer.close()
+    assert len(writer.paths) >= 2
+    return writer.paths[:2]
+
+
+def test_a_file_that_does_not_continue_the_previous_link_is_refused(tmp_path: Path) -> None:
+    """File 1 claims a previous link of all zeros (below every real link, so a mutant
+    comparing links by ``>`` would let it through to the next check): the break is the
+    file not continuing file 0, at the first seq file 1 would hold."""
+    first, second = _two_files(tmp_path)
+    assert verify_chain([first, second]) is None
+    with second.open("rb") as stream:
+        next_seq = int(
+            {m.name: m.metadata for m in make_reader(stream).iter_metadata()}["roverguard.log"][
+                "next_seq"
+            ]
+        )
+    forged = tmp_path / "forged" / second.name
+    forged.parent.mkdir()
+    _rewrite(second, forged, meta=lambda d: {**d, "previous_link": "00" * 32})
+    broken = verify_chain([first, forged])
+    assert broken is not None and "does not continue" in broken.reason, broken
+    assert broken.seq == next_seq and broken.position == 0, broken
