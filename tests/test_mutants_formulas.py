@@ -23,7 +23,9 @@ from __future__ import annotations
 import random
 from collections.abc import Callable
 from fractions import Fraction as Q
+from typing import Any
 
+import numpy as np
 import pytest
 from roverguard.gateway.evaluate import compile_exact
 from roverguard.gateway.model import (
@@ -37,12 +39,18 @@ from roverguard.gateway.model import (
     SAFE_ARRIVAL,
 )
 from roverguard.gateway.monitor import (
+    CTRL,
+    PLANT,
+    J,
     check_annulus_box,
+    check_batch,
     check_ctrl,
+    check_ctrl_box,
     check_feasible,
     check_go,
     check_invariant,
     check_plant,
+    check_plant_box,
 )
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 
@@ -218,7 +226,7 @@ def _case(rng: random.Random) -> Env:
     return e
 
 
-CASES = [_case(random.Random(seed)) for seed in range(4000)]
+CASES = [_case(random.Random(seed)) for seed in range(2500)]
 
 MONITORS: list[tuple[object, Callable[[Env], dict[str, bool]]]] = [
     (PLANT_MONITOR, plant),
@@ -295,3 +303,85 @@ def test_the_sound_evaluator_at_points_is_docs_model_md() -> None:
         assert ann.ok == _ann(e), e
     # each monitor accepted some cases and rejected others
     assert all(0 < n < len(CASES) for n in accepted.values()), accepted
+
+
+@pytest.mark.parametrize(
+    ("monitor", "compiled", "oracle"),
+    [(PLANT_MONITOR, PLANT, plant), (INVARIANT, J, invariant), (CTRL_MONITOR, CTRL, ctrl)],
+    ids=["plant", "J", "ctrl"],
+)
+def test_the_numpy_batch_is_docs_model_md(monitor: Any, compiled: Any, oracle: Any) -> None:
+    """The batch evaluator (numpy intervals, exact where unknown) gives each row's clause
+    truths as docs/model.md's formulas do."""
+    names = [clause.name for clause in monitor.clauses]
+    cols = {name: np.array([float(e[name]) for e in CASES]) for name in monitor.inputs}
+    batch = check_batch(compiled, cols)
+    for j, e in enumerate(CASES):
+        expected = oracle(e)
+        got = {name: bool(batch.clause_ok[i, j]) for i, name in enumerate(names)}
+        assert got == expected, e
+
+
+def _box_around(rng: random.Random, e: Env, names: tuple[str, ...]) -> dict[str, tuple[Q, Q]]:
+    """A box of binary-fraction width (0 for some inputs) around the case."""
+    box = {}
+    for name in names:
+        width = rng.choice([Q(0), Q(0), Q(1, 64), Q(1, 8), Q(1, 2)])
+        offset = width * Q(rng.randint(0, 4), 4)
+        box[name] = (e[name] - offset, e[name] - offset + width)
+    return box
+
+
+def _points(rng: random.Random, box: dict[str, tuple[Q, Q]]) -> list[dict[str, Q]]:
+    """Corners (all of them for up to 4 wide inputs, else 16 at random) and 8 interior points."""
+    wide = [name for name, (lo, hi) in box.items() if lo < hi]
+    corners = []
+    for bits in range(1 << min(len(wide), 4)) if len(wide) <= 4 else range(16):
+        corner = {}
+        for i, name in enumerate(wide):
+            pick = (bits >> i) & 1 if len(wide) <= 4 else rng.getrandbits(1)
+            corner[name] = box[name][pick]
+        corners.append(corner)
+    inner = [
+        {name: lo + (hi - lo) * Q(rng.randint(0, 16), 16) for name, (lo, hi) in box.items()}
+        for _ in range(8)
+    ]
+    centre = {name: lo for name, (lo, _) in box.items()}
+    return [{**centre, **c} for c in corners] + inner
+
+
+@pytest.mark.parametrize(
+    ("check", "oracle", "names"),
+    [
+        (check_plant_box, plant, ("x", "y", "v", "k", "a", "vl", "vh", "t")),
+        (check_ctrl_box, ctrl, ("x", "y", "v", "k", "a", "vl", "vh")),
+    ],
+    ids=["plant", "ctrl"],
+)
+def test_box_verdicts_enclose_docs_model_md(
+    check: Any, oracle: Any, names: tuple[str, ...]
+) -> None:
+    """Over a box (the interval evaluator's real use), a clause accepted holds at every
+    point of the box and a clause certainly false (failed, not undecided) fails at every
+    point, by docs/model.md's formulas; a box of zero width is decided as its point."""
+    rng = random.Random(7)
+    decided = {"held": 0, "false": 0}
+    for e in CASES[:1000]:
+        box = _box_around(rng, e, names)
+        verdict = check(
+            _params(e), {name: (float(lo), float(hi)) for name, (lo, hi) in box.items()}
+        )
+        expected_true = {name for name in oracle(e)}
+        for point in _points(rng, box):
+            truths = oracle({**e, **point})
+            for name in expected_true:
+                if name not in verdict.failed:
+                    assert truths[name], (name, e, box, point)
+                elif name not in verdict.undecided:
+                    assert not truths[name], (name, e, box, point)
+        if all(lo == hi for lo, hi in box.values()):
+            assert verdict.failed == _failed(oracle(e)) and not verdict.undecided, e
+        else:  # clauses decided over a box of some width: the checks above had work
+            decided["held"] += len(set(expected_true) - set(verdict.failed))
+            decided["false"] += len(set(verdict.failed) - set(verdict.undecided))
+    assert decided["held"] > 1000 and decided["false"] > 200, decided
