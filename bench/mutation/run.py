@@ -145,11 +145,25 @@ def _sample(session: pathlib.Path, fraction: float, seed: int) -> None:
     print(f"sample: kept {len(keep)} of {len(pending)} mutants (seed {seed})", flush=True)
 
 
-def _reset_survivors(session: pathlib.Path) -> None:
+def _reset_survivors(session: pathlib.Path, flaky: list[str]) -> None:
     """Mark the surviving mutants pending again (after new tests): a mutant the old
-    tests killed stays killed, since the test command only gains tests."""
+    tests killed stays killed, since the test command only gains tests. Mutants whose
+    first failure was one of the ``flaky`` tests (pytest node ids) run again too: a
+    kill by a test that fails on a loaded machine proves nothing."""
     db = sqlite3.connect(session)
     n = db.execute("DELETE FROM work_results WHERE test_outcome = 'SURVIVED'").rowcount
+    for test in flaky:
+        killed = db.execute(
+            "SELECT job_id, output FROM work_results WHERE test_outcome = 'KILLED'"
+        ).fetchall()
+        again = [
+            (job,)
+            for job, output in killed
+            if (found := re.search(r"^(?:FAILED|ERROR) (\S+)", output or "", re.M))
+            and found.group(1) == test
+        ]
+        db.executemany("DELETE FROM work_results WHERE job_id = ?", again)
+        print(f"recheck: {len(again)} mutants first killed by {test} to run again", flush=True)
     db.commit()
     print(f"recheck: {n} survivors to run again", flush=True)
 
@@ -232,6 +246,13 @@ def main() -> int:
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument("--recheck", action="store_true", help="re-run only the survivors")
     parser.add_argument("--init-only", action="store_true", help="count the mutants, run none")
+    parser.add_argument(
+        "--flaky",
+        action="append",
+        default=[],
+        metavar="NODEID",
+        help="with --recheck: also re-run the mutants this test killed first",
+    )
     args = parser.parse_args()
     config_path = HERE / f"{args.name}.toml"
     config = tomllib.loads(config_path.read_text())
@@ -252,7 +273,7 @@ def main() -> int:
     if args.recheck:
         _check_tree(module_path)
         _baseline(config)
-        _reset_survivors(session)
+        _reset_survivors(session, args.flaky)
         if _exec(run_config, session, module_path):
             return 2
     elif not args.report_only:
