@@ -8,14 +8,19 @@ from __future__ import annotations
 import pytest
 from roverguard.gateway.admissible import intersect, nearest_in
 from roverguard.gateway.expr import (
+    Clause,
+    Monitor,
     Var,
     absolute,
     all_of,
     any_of,
+    comparisons,
     maximum,
+    monitor_comparisons,
     render,
     render_formula,
     sq,
+    variables,
 )
 
 x, y = Var("x"), Var("y")
@@ -79,3 +84,21 @@ def test_intersect_is_the_common_part(
     first: list[tuple[float, float]], second: list[tuple[float, float]], common: object
 ) -> None:
     assert intersect(first, second) == common
+
+
+def test_comparisons_lists_every_comparison_left_to_right() -> None:
+    first, second, third = x.le(1, "a"), y.lt(x, "b"), sq(x).ge(y, "c")
+    formula = any_of(all_of(first, second), third)
+    assert [c.name for c in comparisons(formula)] == ["a", "b", "c"]
+    assert comparisons(formula)[0] is first
+    monitor = Monitor(
+        name="m",
+        inputs=("x", "y"),
+        clauses=(Clause("one", formula, ""), Clause("two", x.gt(y, "d"), "")),
+    )
+    assert [c.name for c in monitor_comparisons(monitor)] == ["a", "b", "c", "d"]
+
+
+def test_variables_of_a_term() -> None:
+    assert variables(maximum(absolute(x - 2), sq(y) / 3)) == {"x", "y"}
+    assert variables(sq(x) * 4) == {"x"}
