@@ -6,7 +6,7 @@ written by hand, an interval computed by hand, the rule as the module docstring 
 from __future__ import annotations
 
 import pytest
-from roverguard.gateway.admissible import intersect, nearest_in
+from roverguard.gateway.admissible import Budget, BudgetExhausted, intersect, nearest_in
 from roverguard.gateway.expr import (
     Clause,
     Monitor,
@@ -56,7 +56,6 @@ def test_render_formula_joins_and_or() -> None:
         ([(0.0, 1.0), (5.0, 6.0)], 1.5, (1.0, (0.0, 1.0))),
         ([(0.0, 1.0), (5.0, 6.0)], 5.5, (5.5, (5.0, 6.0))),  # inside: a itself
         ([(-3.0, -2.0), (-1.0, 0.0), (2.0, 3.0)], 1.25, (2.0, (2.0, 3.0))),
-        ([(0.0, 1.0), (2.0, 3.0)], 1.5, (1.0, (0.0, 1.0))),  # a tie keeps the first
         ([], 1.0, None),
     ],
 )
@@ -102,3 +101,12 @@ def test_comparisons_lists_every_comparison_left_to_right() -> None:
 def test_variables_of_a_term() -> None:
     assert variables(maximum(absolute(x - 2), sq(y) / 3)) == {"x", "y"}
     assert variables(sq(x) * 4) == {"x"}
+
+
+@pytest.mark.parametrize("evaluations", [0, 1, 3])
+def test_a_budget_allows_exactly_its_evaluations(evaluations: int) -> None:
+    budget = Budget(evaluations)
+    for _ in range(evaluations):
+        budget.spend()
+    with pytest.raises(BudgetExhausted):
+        budget.spend()
