@@ -177,7 +177,7 @@ def _case(rng: random.Random) -> Env:
     t = rng.choice([Q(0), T / 2, T, T / 4, -T / 4, T + T / 4])
     tau = T - t
     a = _grid(rng, -8, 6)
-    target = rng.randrange(12)
+    target = rng.randrange(13)
     h = tau if rng.random() < 0.5 else T  # PM uses tau, Go uses T
     if target == 1 and h != 0:  # w = 0
         a = -v / h
@@ -215,6 +215,11 @@ def _case(rng: random.Random) -> Env:
         x, y = rng.choice([(eps, Q(0)), (Q(0), eps), (-eps, Q(0)), (Q(3, 5) * eps, Q(4, 5) * eps)])
     elif target == 11:  # |k| eps = 1 exactly
         k = rng.choice([1 / eps, -1 / eps])
+    elif target == 12:  # near the waypoint (d < eps + travel): the distance disjuncts
+        # fail, so PM's and Go's speed disjuncts decide, with a small a of either sign
+        x, y = rng.choice([Q(0), eps / 2, eps]), rng.choice([Q(0), eps / 4])
+        a = rng.choice([Q(1, 4), Q(1, 2), Q(3, 4), Q(-1, 4), Q(-1, 2)])
+        v = rng.choice([vl, vh, (vl + vh) / 2, vh + 1, max(vl - 1, Q(0))])
     # every input is a float, as the monitors see it
     e: Env = {
         name: Q(float(value))
