@@ -22,6 +22,9 @@ from roverguard.gateway.expr import (
     sq,
     variables,
 )
+from roverguard.gateway.plan import plan_from_dict
+from roverguard.schemas.messages import StateSample
+from test_execution_rules import Rig, plan_scd
 
 x, y = Var("x"), Var("y")
 
@@ -110,3 +113,72 @@ def test_a_budget_allows_exactly_its_evaluations(evaluations: int) -> None:
         budget.spend()
     with pytest.raises(BudgetExhausted):
         budget.spend()
+
+
+# -- gateway/engine.py: screening and passing through the goal ball ------------------------
+def _sample(rig: Rig, east: float, north: float, v: float, vehicle: str = "r1") -> StateSample:
+    rig.seq += 1
+    return StateSample(
+        vehicle=vehicle, seq=rig.seq, stamp_ns=rig.wall, east=east, north=north, psi=0.0, v=v
+    )
+
+
+def test_a_state_of_any_other_vehicle_is_refused() -> None:
+    """Rule: a sample of another vehicle is never used, whatever its name sorts as."""
+    for other in ("r0", "r2", "R1", ""):
+        rig = Rig()
+        out = rig.engine.on_state(_sample(rig, 0.0, 0.0, 1.0, vehicle=other), rig.now())
+        assert out.record.rejected == "vehicle", other
+        # not taken as the rover's state: a setpoint then still has none to be checked on
+        assert rig.setpoint("C").record.reasons[0] == "no-state", other
+
+
+def test_a_setpoint_naming_a_waypoint_off_the_plan_is_refused_whatever_its_name() -> None:
+    """Z -> M -> Y -> A: at M (successor Y) a setpoint naming A, which sorts below M,
+    is out of plan, as one naming Z, which sorts above it."""
+    plan = plan_from_dict(
+        {
+            "name": "names",
+            "start": "Z",
+            "waypoints": [
+                {"id": "Z", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
+                {"id": "M", "east": 60.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
+                {"id": "Y", "east": 120.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
+                {"id": "A", "east": 180.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
+            ],
+            "segments": [
+                {"kind": "line", "from": "Z", "to": "M"},
+                {"kind": "line", "from": "M", "to": "Y"},
+                {"kind": "line", "from": "Y", "to": "A"},
+            ],
+        }
+    )
+    for name, reason in (("A", "out-of-plan"), ("Z", "out-of-plan")):
+        rig = Rig(plan)
+        rig.state(0.0, 2.0)  # in Z's ball: M is current
+        assert rig.engine.current_waypoint == "M"
+        assert rig.setpoint(name).record.reasons[0] == reason, name
+    rig = Rig(plan)
+    rig.state(0.0, 2.0)
+    assert "out-of-plan" not in rig.setpoint("Y").record.reasons  # the successor is in plan
+
+
+@pytest.mark.parametrize(("offset", "advances"), [(0.0, True), (1.2, False)])
+def test_a_ball_crossed_diagonally_between_two_samples_advances_the_plan(
+    offset: float, advances: bool
+) -> None:
+    """At 60 m/s the rover drives 3.3 m in 55 ms: from (58.9, -1.1) to (61.1, 1.1) its
+    straight path (k = 0 in force) passes through C = (60, 0), with neither sample in
+    C's ball (1.56 m away). The chord's closest point to C is found by projecting on the
+    chord, |e|^2 = ex^2 + ey^2; the same chord shifted 1.2 m north-west (perpendicular
+    to it) passes 1.2 m from C: no visit."""
+    shift_e, shift_n = -offset / 2**0.5, offset / 2**0.5
+    rig = Rig(plan_scd(vh_c=65.0))
+    rig.engine.on_state(_sample(rig, 57.0 + shift_e, -3.0 + shift_n, 60.0), rig.now())
+    assert rig.setpoint("C", k=0.0, a=0.0).command is not None  # k = 0 in force
+    rig.advance(47.5)
+    before = rig.engine.on_state(_sample(rig, 58.9 + shift_e, -1.1 + shift_n, 60.0), rig.now())
+    assert before.record.advanced_to is None
+    rig.advance(55)
+    after = rig.engine.on_state(_sample(rig, 61.1 + shift_e, 1.1 + shift_n, 60.0), rig.now())
+    assert (after.record.advanced_to == "D") is advances
