@@ -182,3 +182,20 @@ def test_a_ball_crossed_diagonally_between_two_samples_advances_the_plan(
     rig.advance(55)
     after = rig.engine.on_state(_sample(rig, 61.1 + shift_e, 1.1 + shift_n, 60.0), rig.now())
     assert (after.record.advanced_to == "D") is advances
+
+
+def test_without_a_decision_in_force_a_crossing_is_not_certain() -> None:
+    """With no decision in force the path may curve at up to 1/eps (curvature_bound),
+    and a curve of length L strays up to L^2 / (2 eps) from its chord: at 40 m/s over
+    55 ms (L = 2.2 m, 2.4 m of doubt > eps) the straight chord through C proves nothing,
+    so the plan does not advance (with the time in seconds mis-scaled, L = 0.93 m, it
+    did)."""
+    rig = Rig(plan_scd(vh_c=45.0))
+    rig.engine.on_state(_sample(rig, 57.0, 0.0, 40.0), rig.now())
+    rig.advance(47.5)
+    before = rig.engine.on_state(_sample(rig, 58.9, 0.0, 40.0), rig.now())
+    assert before.record.advanced_to is None
+    rig.advance(55)
+    after = rig.engine.on_state(_sample(rig, 61.1, 0.0, 40.0), rig.now())
+    assert after.record.advanced_to is None
+    assert rig.engine.current_waypoint == "C"
