@@ -247,6 +247,12 @@ def main() -> int:
     parser.add_argument("--recheck", action="store_true", help="re-run only the survivors")
     parser.add_argument("--init-only", action="store_true", help="count the mutants, run none")
     parser.add_argument(
+        "--tests",
+        nargs="+",
+        metavar="FILE",
+        help="with --recheck: run the survivors against these test files only",
+    )
+    parser.add_argument(
         "--flaky",
         action="append",
         default=[],
@@ -262,14 +268,24 @@ def main() -> int:
     session = sessions / f"{args.name}.sqlite"
     own = config.get("roverguard-mutation", {})
     functions = own.get("functions", [])
-    run_config = sessions / f"{args.name}.derived.toml" if functions else config_path
-    if functions and not args.report_only:
-        ranges = _function_ranges(ROOT / module_path, functions)
-        lines = ", ".join(f'"{r}"' for r in ranges)
-        run_config.write_text(
-            config_path.read_text()
-            + f'\n[cosmic-ray.filters.line-filter.lines]\n"{module_path}" = [{lines}]\n'
-        )
+    text = config_path.read_text()
+    if args.tests:
+        # --recheck --tests FILES: the survivors of the whole command run against the
+        # new test files only (they already passed the rest): same kills, less time.
+        if not args.recheck:
+            raise SystemExit("--tests goes with --recheck")
+        old = config["cosmic-ray"]["test-command"]
+        new = old[: old.index("tests/")] + " ".join(args.tests)
+        text = text.replace(f'test-command = "{old}"', f'test-command = "{new}"')
+        config["cosmic-ray"]["test-command"] = new
+    derived = bool(functions or args.tests)
+    run_config = sessions / f"{args.name}.derived.toml" if derived else config_path
+    if derived and not args.report_only:
+        if functions:
+            ranges = _function_ranges(ROOT / module_path, functions)
+            lines = ", ".join(f'"{r}"' for r in ranges)
+            text += f'\n[cosmic-ray.filters.line-filter.lines]\n"{module_path}" = [{lines}]\n'
+        run_config.write_text(text)
     if args.recheck:
         _check_tree(module_path)
         _baseline(config)
