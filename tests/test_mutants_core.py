@@ -5,6 +5,9 @@ written by hand, an interval computed by hand, the rule as the module docstring 
 
 from __future__ import annotations
 
+from fractions import Fraction
+
+import msgspec
 import pytest
 from roverguard.gateway.admissible import Budget, BudgetExhausted, intersect, nearest_in
 from roverguard.gateway.expr import (
@@ -24,7 +27,7 @@ from roverguard.gateway.expr import (
 )
 from roverguard.gateway.plan import plan_from_dict
 from roverguard.schemas.messages import StateSample
-from test_execution_rules import Rig, plan_scd
+from test_execution_rules import PARAMS, Rig, plan_scd
 
 x, y = Var("x"), Var("y")
 
@@ -199,3 +202,45 @@ def test_without_a_decision_in_force_a_crossing_is_not_certain() -> None:
     after = rig.engine.on_state(_sample(rig, 61.1, 0.0, 40.0), rig.now())
     assert after.record.advanced_to is None
     assert rig.engine.current_waypoint == "C"
+
+
+@pytest.mark.parametrize(
+    ("v", "stamp_err_ns", "advances"),
+    [(40.0, 0, True), (40.0, 100_000, True), (45.0, 0, False)],
+)
+def test_a_crossing_on_a_curve_leaves_a_margin_of_kappa_l_squared_over_2(
+    v: float, stamp_err_ns: int, advances: bool
+) -> None:
+    """_passed_through's rule (its docstring) on exact numbers: with curvature kappa in
+    force the path may stray kappa L^2 / 2 from the chord, L = v dt + A dt^2 / 2 and dt
+    the time between the stamps plus both stamp errors. The chord from (59.25, -0.75) to
+    (60.75, 0.75) runs through C = (60, 0); both ends are 1.06 m from C, outside its
+    ball. k = 1/3 in force (accepted at 10 m/s: the arc from (57, -3) through C), then
+    the rover is sensed at 40 m/s (the plant monitor's fallback, if any, counts in kappa
+    too): at 40 m/s over 55 ms
+    (+0.2 ms of stamp error) the margin 1 - L^2 / 6 is about 0.19 m >= 0: it passed;
+    at 45 m/s L = 2.48 m and the margin is negative: not certain."""
+    rig = Rig(plan_scd(vh_c=65.0))
+    rig.engine.on_state(_sample(rig, 57.0, -3.0, 10.0), rig.now())
+    out = rig.setpoint("C", k=1.0 / 3.0, a=0.0)
+    assert out.command is not None and out.command.reason == "accepted"
+    commanded = [out.command.k]
+    rig.advance(47.5)
+    before = _sample(rig, 59.25, -0.75, v)
+    before = msgspec.structs.replace(before, stamp_err_ns=stamp_err_ns)
+    seen = rig.engine.on_state(before, rig.now())
+    assert seen.record.advanced_to is None
+    if seen.decision is not None:  # the plant monitor's fallback (the speed jumped)
+        assert seen.decision.command is not None
+        commanded.append(seen.decision.command.k)
+    kappa = Fraction(max(abs(k) for k in commanded))  # the largest in force since
+    assert kappa > 0
+    rig.advance(55)
+    after = msgspec.structs.replace(_sample(rig, 60.75, 0.75, v), stamp_err_ns=stamp_err_ns)
+    # the docstring's rule, in exact arithmetic (the chord passes through C: d = 0)
+    dt = Fraction(after.stamp_ns - before.stamp_ns + 2 * stamp_err_ns, 10**9)
+    length = Fraction(v) * dt + Fraction(PARAMS.A) * dt * dt / 2
+    margin = Fraction(PARAMS.eps) - kappa * length * length / 2
+    assert (margin >= 0) is advances, (float(kappa), float(length), float(margin))
+    result = rig.engine.on_state(after, rig.now())
+    assert (result.record.advanced_to == "D") is advances
