@@ -26,8 +26,8 @@ from roverguard.gateway.expr import (
     variables,
 )
 from roverguard.gateway.plan import plan_from_dict
-from roverguard.schemas.messages import StateSample
-from test_execution_rules import PARAMS, Rig, plan_scd
+from roverguard.schemas.messages import Setpoint, StateSample
+from test_execution_rules import MS, PARAMS, Rig, plan_scd
 
 x, y = Var("x"), Var("y")
 
@@ -244,3 +244,15 @@ def test_a_crossing_on_a_curve_leaves_a_margin_of_kappa_l_squared_over_2(
     assert (margin >= 0) is advances, (float(kappa), float(length), float(margin))
     result = rig.engine.on_state(after, rig.now())
     assert (result.record.advanced_to == "D") is advances
+
+
+def test_a_setpoint_of_any_other_vehicle_is_refused() -> None:
+    for other in ("r0", "r2", ""):
+        rig = Rig()
+        rig.state(0.0, 1.0)
+        rig.seq += 1
+        setpoint = Setpoint(
+            vehicle=other, seq=rig.seq, stamp_ns=rig.wall - MS, waypoint="C", k=0.0, a=0.0
+        )
+        out = rig.engine.on_setpoint(setpoint, rig.now())
+        assert out.record.reasons[0] == "vehicle", other
