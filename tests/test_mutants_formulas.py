@@ -30,6 +30,7 @@ import pytest
 from roverguard.gateway.evaluate import compile_exact
 from roverguard.gateway.model import (
     ANNULUS,
+    ANNULUS_DRIFT,
     CTRL_MONITOR,
     FEAS,
     GO,
@@ -144,6 +145,14 @@ def annulus(e: Env) -> dict[str, bool]:
     return {"Ann": _ann(e)}
 
 
+def annulus_drift(e: Env) -> dict[str, bool]:
+    """Ann with the band narrowed by the drift m (docs/model.md, "The command as
+    executed"): |k| eps <= 1 and |k (x^2 + y^2 - eps^2) / 2 - y| + m < eps."""
+    k, x, y, eps = e["k"], e["x"], e["y"], e["eps"]
+    band = abs(k * (x * x + y * y - eps * eps) / 2 - y)
+    return {"AnnDrift": abs(k) * eps <= 1 and band + e["m"] < eps}
+
+
 def goal_ball(e: Env) -> dict[str, bool]:
     """|(x, y)| <= eps."""
     return {"goal": e["x"] ** 2 + e["y"] ** 2 <= e["eps"] ** 2}
@@ -220,12 +229,15 @@ def _case(rng: random.Random) -> Env:
         x, y = rng.choice([Q(0), eps / 2, eps]), rng.choice([Q(0), eps / 4])
         a = rng.choice([Q(1, 4), Q(1, 2), Q(3, 4), Q(-1, 4), Q(-1, 2)])
         v = rng.choice([vl, vh, (vl + vh) / 2, vh + 1, max(vl - 1, Q(0))])
+    # the yaw-rate actuator's drift (ANNULUS_DRIFT), drawn last: the draws above are
+    # those of the cases before the drift monitor existed
+    drift = rng.choice([Q(0), eps / 8, eps / 4, eps / 2, eps])
     # every input is a float, as the monitors see it
     e: Env = {
         name: Q(float(value))
         for name, value in {
             "x": x, "y": y, "v": v, "k": k, "a": a, "vl": vl, "vh": vh,
-            "A": A, "B": B, "T": T, "eps": eps, "t": t,
+            "A": A, "B": B, "T": T, "eps": eps, "t": t, "m": drift,
         }.items()
     }  # fmt: skip
     return e
@@ -240,6 +252,7 @@ MONITORS: list[tuple[object, Callable[[Env], dict[str, bool]]]] = [
     (FEAS, feas),
     (GO, go),
     (ANNULUS, annulus),
+    (ANNULUS_DRIFT, annulus_drift),
     (GOAL_BALL, goal_ball),
     (SAFE_ARRIVAL, safe_arrival),
 ]
