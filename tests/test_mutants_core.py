@@ -256,3 +256,25 @@ def test_a_setpoint_of_any_other_vehicle_is_refused() -> None:
         )
         out = rig.engine.on_setpoint(setpoint, rig.now())
         assert out.record.reasons[0] == "vehicle", other
+
+
+@pytest.mark.parametrize(("policy", "accepted"), [("widen", False), ("count", True)])
+def test_after_a_plant_failure_the_prediction_is_withheld(policy: str, accepted: bool) -> None:
+    """A sample the plant monitor rejects (1.05 m beside C's line with k = 0 in force:
+    Ann fails) departed from the model, so unless the policy only counts failures the
+    next decision is not checked on boxes predicted along the decisions in force, which
+    assume that model. 1.4 m before C (vh 3) at 2.95 m/s, 20 ms later, a setpoint steering
+    onto the arc through C: the box aged at A for 20 ms reaches 3.02 m/s and fails
+    Go.upper; the prediction (a = 0 in force) keeps 2.95 and passes. So "widen" (whose
+    name sorts above "count", as "fallback" does) rejects and "count" accepts."""
+    rig = Rig(on_plant_failure=policy)
+    rig.bootstrap(58.6, 2.95)
+    rig.advance(5)
+    seen = rig.engine.on_state(_sample(rig, 58.63, -1.05, 2.95), rig.now())
+    assert seen.record.plant is not None and seen.record.plant.failed == ("Ann",)
+    rig.advance(20)
+    x, y = 60.0 - 58.63 - 2.95 * 0.02, 1.05
+    out = rig.setpoint(rig.engine.current_waypoint, k=2 * y / (x * x + y * y))
+    assert (out.record.outcome == "accepted") is accepted, out.record.reasons
+    assert out.record.relative is not None
+    assert (out.record.relative.rule == "predicted") is accepted
