@@ -403,3 +403,26 @@ def test_box_verdicts_enclose_docs_model_md(
             decided["held"] += len(set(expected_true) - set(verdict.failed))
             decided["false"] += len(set(verdict.failed) - set(verdict.undecided))
     assert decided["held"] > 1000 and decided["false"] > 200, decided
+
+
+@pytest.mark.parametrize(("x", "y"), [(12.0, 0.5), (0.5, 12.0), (-12.0, 3.0)])
+def test_a_distance_margin_is_d_minus_the_stopping_distance(x: float, y: float) -> None:
+    """The margins (docs: rhs - lhs, for people and plots) of Go's distance comparisons
+    use d = max(|x|, |y|): docs/model.md's Go.upper.dist and Go.lower.dist by hand."""
+    A, B, T, eps = 3.5, 1.5, 0.1, 1.0
+    v, k, a, vl, vh = 9.0, 0.01, 0.5, 2.0, 6.0
+    verdict = check_ctrl(
+        ModelParams(A=A, B=B, T=T, eps=eps),
+        v,
+        RelativeWaypoint(x=x, y=y, vl=vl, vh=vh),
+        k,
+        a,
+        margins=True,
+    )
+    assert verdict.margins is not None
+    f, d, w = (1 + abs(k) * eps) ** 2, max(abs(x), abs(y)), v + a * T
+    travel = v * T + a * T * T / 2
+    upper = f * (travel + (w * w - vh * vh) / (2 * B)) + eps
+    lower = f * (travel + (vl * vl - w * w) / (2 * A)) + eps
+    assert verdict.margins["Go.upper.dist"] == pytest.approx(d - upper, rel=1e-12)
+    assert verdict.margins["Go.lower.dist"] == pytest.approx(d - lower, rel=1e-12)
