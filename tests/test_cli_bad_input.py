@@ -233,6 +233,8 @@ def test_gateway_help_lists_every_config_field() -> None:
     from roverguard.schemas.config import EngineConfig, GatewayConfig, LogConfig
     from roverguard.schemas.mavlink import MavlinkConfig
     from roverguard.schemas.model import ModelParams
+    from roverguard.schemas.px4_zenoh import Px4ZenohConfig
+    from roverguard.schemas.ros2 import Ros2Config
     from roverguard.schemas.zenoh import ZenohConfig
 
     structs = _config_structs()
@@ -243,6 +245,8 @@ def test_gateway_help_lists_every_config_field() -> None:
         LogConfig,
         ZenohConfig,
         MavlinkConfig,
+        Ros2Config,
+        Px4ZenohConfig,
     }
     result = runner.invoke(app, ["gateway", "--help"])
     assert result.exit_code == 0, result.output
