@@ -147,8 +147,10 @@ def annulus(e: Env) -> dict[str, bool]:
 
 def annulus_drift(e: Env) -> dict[str, bool]:
     """Ann with the band narrowed by the drift m (docs/model.md, "The command as
-    executed"): |k| eps <= 1 and |k (x^2 + y^2 - eps^2) / 2 - y| + m < eps."""
-    k, x, y, eps = e["k"], e["x"], e["y"], e["eps"]
+    executed"): |k| eps <= 1 and |k (x^2 + y^2 - eps^2) / 2 - y| + m < eps, the
+    waypoint given as a point plus an offset, x = cx + dx, y = cy + dy."""
+    k, eps = e["k"], e["eps"]
+    x, y = e["cx"] + e["dx"], e["cy"] + e["dy"]
     band = abs(k * (x * x + y * y - eps * eps) / 2 - y)
     return {"AnnDrift": abs(k) * eps <= 1 and band + e["m"] < eps}
 
@@ -232,12 +234,14 @@ def _case(rng: random.Random) -> Env:
     # the yaw-rate actuator's drift (ANNULUS_DRIFT), drawn last: the draws above are
     # those of the cases before the drift monitor existed
     drift = rng.choice([Q(0), eps / 8, eps / 4, eps / 2, eps])
+    dx, dy = rng.choice([Q(0), eps / 4, -eps / 2]), rng.choice([Q(0), -eps / 4, eps / 2])
     # every input is a float, as the monitors see it
     e: Env = {
         name: Q(float(value))
         for name, value in {
             "x": x, "y": y, "v": v, "k": k, "a": a, "vl": vl, "vh": vh,
             "A": A, "B": B, "T": T, "eps": eps, "t": t, "m": drift,
+            "cx": x - dx, "cy": y - dy, "dx": dx, "dy": dy,
         }.items()
     }  # fmt: skip
     return e
