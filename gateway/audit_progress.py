@@ -87,6 +87,11 @@ def crossed(
     )
     wx, wy = Fraction(wp[0]) - Fraction(before.east), Fraction(wp[1]) - Fraction(before.north)
     chord = ax * ax + ay * ay
+    # Farther apart than the rover can have driven (plus both sensing errors): not a
+    # motion of the model, so the chord says nothing about the path.
+    reach = length + Fraction(before.pos_err) + Fraction(after.pos_err)
+    if chord > reach * reach:
+        return False
     t = (
         Fraction(0)
         if chord == 0

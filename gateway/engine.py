@@ -1105,6 +1105,12 @@ class Engine:
         ex, ey = Fraction(sample.east) - x0, Fraction(sample.north) - y0
         wx, wy = Fraction(wp.east) - x0, Fraction(wp.north) - y0
         chord2 = ex * ex + ey * ey
+        # The sensed positions farther apart than the rover can have driven (plus both
+        # sensing errors): the samples are not a motion of the model (a glitch, a jump),
+        # and a chord through the ball says nothing about the path.
+        reach = length + Fraction(before.pos_err) + Fraction(sample.pos_err)
+        if chord2 > reach * reach:
+            return False
         t = (
             Fraction(0)
             if chord2 == 0

@@ -159,6 +159,21 @@ def test_a_ball_crossed_between_two_samples_advances_the_plan() -> None:
 
     _, through = crossing(0.0)
     assert through.record.advanced_to == "D"  # type: ignore[attr-defined]
+    # The same chord sensed as a jump (2.2 m in 55 ms is 40 m/s; at 10 m/s the rover can
+    # drive 0.6 m): not a motion the sensing explains, no advance.
+    jump = Rig(plan_scd(vh_c=45.0))
+    for seq, east, v, wait in ((1, 57.0, 10.0, 0.0), (3, 58.9, 10.0, 47.5), (4, 61.1, 10.0, 55.0)):
+        jump.advance(wait)
+        outcome = jump.engine.on_state(
+            StateSample(
+                vehicle="r1", seq=seq, stamp_ns=jump.wall, east=east, north=0.0, psi=0.0, v=v
+            ),
+            jump.now(),
+        )
+        if seq == 1:
+            jump.seq = 1
+            assert jump.setpoint("C", k=0.0, a=0.0).command is not None
+    assert outcome.record.advanced_to is None and jump.engine.current_waypoint == "C"
     # Passing 1.1 m to the side is not a visit: no advance.
     side, passed = crossing(1.1)
     assert passed.record.advanced_to is None  # type: ignore[attr-defined]
