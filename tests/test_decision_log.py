@@ -272,13 +272,16 @@ def test_gap_pending_at_close_is_written(tmp_path: Path) -> None:
     counters = writer.close()
     got = messages(writer.paths[0])
     written = {env["seq"] for topic, env, _ in got if topic != GAP_TOPIC}
+    # A gap record takes a seq of its own (mid-stream when the queue drains, else at close).
+    gap_seqs = {env["seq"] for topic, env, _ in got if topic == GAP_TOPIC}
     declared = set()
     for topic, env, _ in got:
         if topic == GAP_TOPIC:
             declared |= set(msgspec.convert(env["record"], GapRecord).seqs())
     assert counters.dropped == len(declared) > 0
-    assert written | declared == set(range(1, 2001))
-    assert not written & declared
+    assert len(written) + len(declared) == 2000
+    assert written | declared | gap_seqs == set(range(1, 2001 + len(gap_seqs)))
+    assert not written & declared and not gap_seqs & (written | declared)
     assert verify_chain(writer.paths[0]) is None
 
 
