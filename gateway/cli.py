@@ -14,6 +14,7 @@ from typer.core import TyperCommand
 if TYPE_CHECKING:
     from msgspec.inspect import StructType
     from msgspec.inspect import Type as SchemaType
+    from roverguard.sim.demo import Transport
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -352,15 +353,30 @@ def gateway(
     duration: Annotated[
         float | None, typer.Option("--duration", help="stop after this many seconds (tests, demos)")
     ] = None,
+    check: Annotated[
+        bool,
+        typer.Option(
+            "--check",
+            help="validate the config and everything it names (plan, key files, "
+            "directories) without opening a transport: exit 0, or one line and exit 2",
+        ),
+    ] = False,
+    log_dir: Annotated[
+        Path | None,
+        typer.Option("--log-dir", help="write the decision log here instead of [log] directory"),
+    ] = None,
 ) -> None:
     """Run the gateway: check every setpoint, enforce T, send the fallback, log to MCAP.
 
     SIGINT/SIGTERM: fallback, flush, exit 0. A config error names the file and the
-    field, exit status 2. The config file's fields follow (from its schema).
+    field, exit status 2. Relative paths in the file are relative to its folder. The
+    config file's fields follow (from its schema).
     """
-    from roverguard.gateway.service import run
+    from roverguard.gateway.service import run, run_check
 
-    raise typer.Exit(run(config, quiet=quiet, duration_s=duration))
+    if check:
+        raise typer.Exit(run_check(config, log_directory=log_dir))
+    raise typer.Exit(run(config, quiet=quiet, duration_s=duration, log_directory=log_dir))
 
 
 @app.command()
@@ -433,6 +449,12 @@ def audit(
         Path | None, typer.Option("--plot", help="write a PNG of the run(s) here")
     ] = None,
     key_file: Annotated[Path | None, typer.Option("--key-file", help="hash-chain key file")] = None,
+    workers: Annotated[
+        int, typer.Option("--workers", help="audit this many runs at once, in processes")
+    ] = 2,
+    summary: Annotated[
+        bool, typer.Option("--summary", help="only one line per vehicle and the total")
+    ] = False,
 ) -> None:
     """Re-verify every decision of a log without trusting the gateway that wrote it:
     integrity (MCAP, gaps, hash chain), the plan, unsound accepts, each accept's inputs,
@@ -445,12 +467,20 @@ def audit(
     from roverguard.gateway.audit import audit_command
     from roverguard.gateway.service import ConfigError, read_key
 
+    if not 1 <= workers <= 256:
+        _usage_error("audit", f"--workers {workers}: must be 1 to 256")
+    if summary and (json_out or plot is not None):
+        _usage_error("audit", "--summary: not with --json or --plot")
     try:
         key = read_key(key_file, "key file") if key_file is not None else None
     except ConfigError as error:
         typer.echo(f"roverguard audit: {error}", err=True)
         raise typer.Exit(2) from None
-    raise typer.Exit(audit_command([Path(p) for p in paths], json_out, strict, plot, key))
+    if summary:
+        from roverguard.gateway.audit import summary_report
+
+        raise typer.Exit(summary_report([Path(p) for p in paths], strict, key, workers))
+    raise typer.Exit(audit_command([Path(p) for p in paths], json_out, strict, plot, key, workers))
 
 
 @app.command()
@@ -470,7 +500,15 @@ def demo(
             help="BB, PD1, PD2, PD3, liveness, or the reckless overspeed, random",
         ),
     ] = "PD3",
-    vehicle: Annotated[str, typer.Option("--vehicle", help="ideal or bicycle")] = "ideal",
+    vehicle: Annotated[
+        str,
+        typer.Option(
+            "--vehicle",
+            help="ideal or bicycle (simulated, over Zenoh); ardupilot (= --transport "
+            "mavlink); px4-zenoh (the PX4 rover emulator on PX4's Zenoh link); px4-mavlink "
+            "(PX4 over MAVLink: the gateway refuses it, nothing drives)",
+        ),
+    ] = "ideal",
     worlds: Annotated[str, typer.Option("--worlds", help="comma-separated: rect,turns,clover")] = (
         "rect,turns,clover"
     ),
@@ -508,15 +546,25 @@ def demo(
 
     world_names = _choices("demo", "--worlds", worlds, WORLD_NAMES, "world")
     controller = _choice("demo", "--controller", controller, CONTROLLER_NAMES, "controller")
-    vehicle = _choice("demo", "--vehicle", vehicle, VEHICLE_KINDS, "vehicle")
+    autopilots = ("ardupilot", "px4-zenoh", "px4-mavlink")
+    vehicle = _choice("demo", "--vehicle", vehicle, (*VEHICLE_KINDS, *autopilots), "vehicle")
     transport_name = _choice("demo", "--transport", transport, ("zenoh", "mavlink"), "transport")
-    if transport_name == "mavlink" and vehicle != "ideal":
+    if vehicle in autopilots:
+        if transport_name == "mavlink" and vehicle == "px4-zenoh":
+            _usage_error(
+                "demo", "--vehicle px4-zenoh runs on PX4's Zenoh link, not --transport mavlink"
+            )
+        transport_name = "mavlink" if vehicle == "ardupilot" else vehicle
+        vehicle = "ideal"
+    elif transport_name == "mavlink" and vehicle != "ideal":
         _usage_error("demo", "--vehicle: over MAVLink the vehicle is the ArduPilot emulator")
     _positive("demo", "--time-scale", time_scale)
     _positive("demo", "--budget", budget)
     if foxglove is not None:
         if not 0 < foxglove < 65536:
             _usage_error("demo", f"--foxglove {foxglove}: a port is 1 to 65535")
+        if transport_name not in ("zenoh", "mavlink"):
+            _usage_error("demo", f"--foxglove: over Zenoh or MAVLink only, not {transport_name}")
         from roverguard.gateway.live_view import LiveViewError, import_foxglove
 
         try:
@@ -542,7 +590,7 @@ def demo(
             time_scale=time_scale,
             budget_s=budget,
             progress=not quiet,
-            transport="mavlink" if transport_name == "mavlink" else "zenoh",
+            transport=_demo_transport(transport_name),
             foxglove_port=foxglove,
         )
     except LiveViewError as error:  # e.g. the port is taken
@@ -563,6 +611,15 @@ def demo(
     for failure in result.failures:
         typer.echo(f"roverguard demo: FAILED: {failure}", err=True)
     raise typer.Exit(1 if result.violations or result.failures or not result.audit_ok else 0)
+
+
+def _demo_transport(name: str) -> Transport:
+    from roverguard.sim.demo import TRANSPORTS
+
+    for transport in TRANSPORTS:
+        if transport == name:
+            return transport
+    raise ValueError(f"unknown demo transport {name!r}")
 
 
 plan_app = typer.Typer(no_args_is_help=True, help="Plans: validate a plan file.")
@@ -684,6 +741,177 @@ def sim_study(
             markdown_path=markdown,
         )
     )
+
+
+fleet_app = typer.Typer(
+    no_args_is_help=True, help="A fleet on one Zenoh network: router, live status, demo."
+)
+app.add_typer(fleet_app, name="fleet")
+
+
+@fleet_app.command("router")
+def fleet_router(
+    listen: Annotated[
+        list[str],
+        typer.Option(
+            "--listen", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)"
+        ),
+    ],
+) -> None:
+    """A Zenoh router for the fleet (a Zenoh session in router mode; multicast scouting
+    and gossip off): every sidecar gateway, vehicle, controller and status view connects
+    to it. Runs until SIGINT/SIGTERM."""
+    import signal
+    import threading
+
+    from roverguard.adapters.zenoh_fleet import serve_router
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        serve_router(
+            listen,
+            stop,
+            lambda: typer.echo(
+                f"roverguard fleet router: listening on {', '.join(listen)}", err=True
+            ),
+        )
+    except Exception as error:  # zenoh.ZError: a bad endpoint, a port in use
+        _usage_error("fleet router", f"--listen {' '.join(listen)}: {error}")
+
+
+@fleet_app.command("status")
+def fleet_status(
+    connect: Annotated[
+        list[str], typer.Option("--connect", help="the fleet's router, e.g. tcp/127.0.0.1:7447")
+    ],
+    prefix: Annotated[
+        str, typer.Option("--prefix", help="the gateways' key prefix")
+    ] = "roverguard",
+    encoding: Annotated[str, typer.Option("--encoding", help="msgpack or json")] = "msgpack",
+    once: Annotated[
+        bool, typer.Option("--once", help="print the table once and exit (1 if none answered)")
+    ] = False,
+    wait: Annotated[
+        float, typer.Option("--wait", help="with --once: seconds to wait for vehicles")
+    ] = 2.0,
+    expect: Annotated[
+        int, typer.Option("--expect", help="with --once: stop waiting once this many answered")
+    ] = 0,
+    json_out: Annotated[bool, typer.Option("--json", help="JSON instead of a table")] = False,
+    interval: Annotated[float, typer.Option("--interval", help="refresh every S seconds")] = 1.0,
+    stale_after: Annotated[
+        float, typer.Option("--stale-after", help="a status older than S seconds is STALE")
+    ] = 3.0,
+) -> None:
+    """Every vehicle's live status in one table, from <prefix>/*/status through the
+    router: updating in place on a terminal, plain lines otherwise, once with --once."""
+    import signal
+    import threading
+
+    import zenoh
+    from roverguard.adapters.zenoh_bridge import session_config
+    from roverguard.adapters.zenoh_fleet import FleetWatcher
+    from roverguard.gateway.fleet_status import show
+
+    codec = _choice("fleet status", "--encoding", encoding, ("msgpack", "json"), "encoding")
+    _positive("fleet status", "--interval", interval)
+    _positive("fleet status", "--stale-after", stale_after)
+    if wait < 0:
+        _usage_error("fleet status", f"--wait {wait}: must be >= 0")
+    try:
+        session = zenoh.open(session_config(mode="client", connect=list(connect)))
+    except Exception as error:  # zenoh.ZError: bad endpoint
+        _usage_error("fleet status", f"--connect {' '.join(connect)}: {error}")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        watcher = FleetWatcher(
+            session, prefix=prefix, encoding="json" if codec == "json" else "msgpack"
+        )
+        watcher.query(timeout_s=max(wait, 0.5))
+        if once:
+            watcher.wait_for(expect if expect > 0 else 10**9, wait)
+        code = show(
+            watcher.snapshot,
+            once=once,
+            json_out=json_out,
+            interval_s=interval,
+            stale_after_s=stale_after,
+            stop=stop,
+        )
+        watcher.close()
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+    raise typer.Exit(code)
+
+
+@fleet_app.command("demo")
+def fleet_demo(
+    rovers: Annotated[int, typer.Option("--rovers", help="how many rovers")] = 3,
+    out: Annotated[
+        Path, typer.Option("--out", help="directory for this run's logs, configs, plans")
+    ] = Path("roverguard-fleet"),
+    budget: Annotated[float, typer.Option("--budget", help="seconds of driving at most")] = 40.0,
+    time_scale: Annotated[
+        float, typer.Option("--time-scale", help="run the worlds this many times faster")
+    ] = 1.0,
+    controller: Annotated[str, typer.Option("--controller", help="BB, PD1, PD2, PD3, ...")] = "PD3",
+    worlds: Annotated[str, typer.Option("--worlds", help="comma-separated: rect,turns,clover")] = (
+        "rect,turns,clover"
+    ),
+    workers: Annotated[int, typer.Option("--workers", help="audit processes")] = 2,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no live table")] = False,
+) -> None:
+    """N simulated rovers on one Zenoh network: a router process, and per rover its own
+    sidecar gateway, vehicle and PD controller (each a process, a client of the router),
+    the worlds in turn. Judged on ground truth, then the logs audited in parallel. Exit 0
+    only with no safety violation, a clean audit and every process running to the end."""
+    from roverguard.sim.controllers import CONTROLLER_NAMES
+    from roverguard.sim.worlds import WORLD_NAMES
+
+    world_names = _choices("fleet demo", "--worlds", worlds, WORLD_NAMES, "world")
+    controller = _choice("fleet demo", "--controller", controller, CONTROLLER_NAMES, "controller")
+    if not 1 <= rovers <= 256:
+        _usage_error("fleet demo", f"--rovers {rovers}: must be 1 to 256")
+    if not 1 <= workers <= 256:
+        _usage_error("fleet demo", f"--workers {workers}: must be 1 to 256")
+    _positive("fleet demo", "--time-scale", time_scale)
+    _positive("fleet demo", "--budget", budget)
+    if out.exists() and not out.is_dir():
+        _usage_error("fleet demo", f"--out {out}: exists and is not a directory")
+
+    from roverguard.sim.fleet import run_fleet
+
+    try:
+        result = run_fleet(
+            out,
+            rovers=rovers,
+            worlds=world_names,
+            controller=controller,
+            time_scale=time_scale,
+            budget_s=budget,
+            workers=workers,
+            progress=not quiet,
+        )
+    except KeyboardInterrupt:
+        typer.echo(
+            "roverguard fleet demo: interrupted; every process it started is stopped", err=True
+        )
+        raise typer.Exit(130) from None
+    except RuntimeError as error:  # the router or the gateways did not come up
+        typer.echo(f"roverguard fleet demo: FAILED: {error}", err=True)
+        raise typer.Exit(1) from None
+    typer.echo(result.summary)
+    for line in result.audit_lines:
+        typer.echo(line)
+    typer.echo(f"run: {result.out}")
+    for failure in result.failures:
+        typer.echo(f"roverguard fleet demo: FAILED: {failure}", err=True)
+    failed = result.violations or result.failures or not result.audit_ok
+    raise typer.Exit(1 if failed else 0)
 
 
 def main() -> None:
