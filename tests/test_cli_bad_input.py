@@ -230,7 +230,7 @@ def _config_structs() -> dict[str, type[msgspec.Struct]]:
 
 
 def test_gateway_help_lists_every_config_field() -> None:
-    from roverguard.schemas.config import EngineConfig, GatewayConfig, LogConfig
+    from roverguard.schemas.config import EngineConfig, FoxgloveConfig, GatewayConfig, LogConfig
     from roverguard.schemas.mavlink import MavlinkConfig
     from roverguard.schemas.model import ModelParams
     from roverguard.schemas.px4_zenoh import Px4ZenohConfig
@@ -247,6 +247,7 @@ def test_gateway_help_lists_every_config_field() -> None:
         MavlinkConfig,
         Ros2Config,
         Px4ZenohConfig,
+        FoxgloveConfig,
     }
     result = runner.invoke(app, ["gateway", "--help"])
     assert result.exit_code == 0, result.output

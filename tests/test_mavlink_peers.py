@@ -301,7 +301,7 @@ def test_mavsdk_offboard_on_px4_is_refused(tmp_path: Path) -> None:
         e.envelope.record
         for path in sorted((tmp_path / "logs").glob("*.mcap"))
         for e in open_log(path, {"/decision": DecisionRecord})
-        if e.topic == "/decision"
+        if e.kind == "/decision"
     ]
     assert all(d.outcome != "accepted" for d in decisions)
 

@@ -357,7 +357,7 @@ def test_gateway_drives_the_px4_emulator_over_zenoh(tmp_path: Path) -> None:
         e.envelope.record
         for path in sorted((tmp_path / "logs").glob("*.mcap"))
         for e in open_log(path, {"/decision": DecisionRecord})
-        if e.topic == "/decision"
+        if e.kind == "/decision"
     ]
     assert any(d.outcome == "accepted" for d in decisions)
     assert any(d.outcome == "rejected" and "monitor" in d.reasons for d in decisions)
