@@ -25,6 +25,9 @@ Rules, in the order they are applied to a setpoint (any failure rejects it):
    actuation bound) along the decisions in force (``_predicted``, gateway/predict.py),
    split into parts where inconclusive; or, with no decision certainly in force at the
    measurement or a sample that failed the plant monitor, ``aged_box``  -> ``monitor``
+7a. the vehicle's execution limits would change it (turn-rate cap and slew, lateral
+   acceleration, speed ramp: ``execution_violation``, gateway/execution_limits.py, at the
+   box's highest speed over the cycle)                          -> ``execution-limit``
 8. else: accepted, forwarded as executed (``accepted``, or ``accepted-capped``).
 
 A rejected setpoint is replaced by the fallback (policy ``brake``: docs/model.md
@@ -67,6 +70,7 @@ from roverguard.gateway.admissible import (
     nearest_in,
 )
 from roverguard.gateway.arith import up
+from roverguard.gateway.execution_limits import execution_violation, tightest
 from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import fallback_acceleration, steering_curvature
 from roverguard.gateway.monitor import (
@@ -81,6 +85,7 @@ from roverguard.gateway.monitor import (
 from roverguard.gateway.plan import Plan
 from roverguard.gateway.predict import Enclosure, Piece, advance_all, widen
 from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams, RelativeWaypoint, Verdict
 from roverguard.schemas.plan import Waypoint
@@ -350,6 +355,7 @@ class Engine:
         self._skew_ns = round(config.max_clock_skew_s * 1e9)
         self._actuation_ns = round(config.actuation_bound_s * 1e9)
         self._speed_cap = config.speed_cap_mps
+        self._execution_limits = config.execution_limits
         # The last relative box (sample, waypoint, plan -> box): at 1000 Hz about ten
         # setpoints are checked on each 100 Hz sample, each with its own aged_box.
         self._relative_memo: tuple[StateSample, str, Plan, RelativeBox] | None = None
@@ -477,6 +483,21 @@ class Engine:
         )
         return StateOutcome(record, advanced=advanced_to is not None, decision=decision)
 
+    def set_vehicle_limits(self, limits: ExecutionLimits | None) -> None:
+        """The execution limits the vehicle reports (rule 7a): from now on the tighter of
+        these and the configured ones are checked; None: the configured ones only."""
+        self._execution_limits = tightest(self.config.execution_limits, limits)
+
+    def _execution_violation(self, k: float, a: float, relative: RelativeBox) -> str | None:
+        """Rule 7a for (k, a) on ``relative`` after the decision in force."""
+        limits = self._execution_limits
+        if limits is None:
+            return None
+        in_force = self._in_force
+        k_in_force = 0.0 if in_force is None else in_force.k
+        v_high = up(relative.v + relative.dv)
+        return execution_violation(limits, k, a, v_high, k_in_force, self.params.T)
+
     def _in_force_at(self, mono_ns: int) -> _InForce | None:
         """The decision in force at ``mono_ns``: the newest made by then."""
         for decision in reversed(self._decisions):
@@ -519,6 +540,11 @@ class Engine:
                 setpoint=setpoint,
                 relative=relative,
                 verdict=check,
+            )
+        violation = self._execution_violation(setpoint.k, a, relative)
+        if violation is not None:
+            return self._reject(
+                now, kind="setpoint", reasons=("execution-limit", violation), setpoint=setpoint
             )
         if setpoint.waypoint != self._current:
             self._named_successor = setpoint.waypoint
@@ -1046,6 +1072,10 @@ class Engine:
             and self._state != "stopped"
         ):
             projected = self._projected(relative, setpoint)
+            if projected is not None and (
+                self._execution_violation(setpoint.k, projected[0], relative) is not None
+            ):
+                projected = None  # the vehicle would not execute it as checked: brake
             if projected is not None:
                 a, verdict = projected
                 command = self._command(
@@ -1084,7 +1114,13 @@ class Engine:
         v_low = v_box(relative)[0]
         a = fallback_acceleration(v_high, params.B, params.T)
         k_star = steering_curvature(relative.x, relative.y)
-        steer_parts = self._steering_keeps_ann(relative, k_star, sensed, target, now)
+        # Steer toward the waypoint only on an arc the vehicle executes (rule 7a); else
+        # hold the last accepted k, which was checked against the same limits.
+        steer_parts = (
+            self._steering_keeps_ann(relative, k_star, sensed, target, now)
+            if self._execution_violation(k_star, a, relative) is None
+            else None
+        )
         if steer_parts is not None:
             k, why = k_star, "brake-steer"
         else:

@@ -18,6 +18,7 @@ from roverguard.adapters.base import CommandSink
 from roverguard.gateway.decision_log import DecisionLog, DecisionLogError
 from roverguard.gateway.engine import Clock, DecisionOutcome, Engine
 from roverguard.gateway.plan import Plan
+from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.messages import Setpoint, StateSample, Status
 from roverguard.schemas.records import (
     DecisionRecord,
@@ -156,6 +157,13 @@ class Gateway:
             log = self._open_log()
             if log is not None:
                 log.write(REJECTED_TOPIC, record, now.wall_ns)
+
+    def on_vehicle_limits(self, limits: ExecutionLimits | None) -> None:
+        """The execution limits a transport read from the vehicle (the MAVLink bridge's
+        ArduPilot profile, at start and on every change): the engine checks the tighter
+        of them and the configured ones from the next decision on (rule 7a)."""
+        with self._lock:
+            self.engine.set_vehicle_limits(limits)
 
     def latest_state(self) -> StateSample | None:
         return self._latest_state

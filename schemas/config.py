@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import msgspec
+from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import VehicleId
 from roverguard.schemas.model import ModelParams
@@ -55,6 +56,12 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # model itself; this covers the small lag and slip it would not flag.
     model_deviation_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3)] = 0.5
     model_deviation_mps2: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3)] = 1.0
+    # The vehicle's own limits on what it executes (turn-rate cap and slew, lateral
+    # acceleration, speed ramp; schemas/execution.py): a command they would change is
+    # rejected (rule 7a, gateway/execution_limits.py). None: none configured. The MAVLink
+    # bridge's ArduPilot profile adds the limits it reads from the vehicle (the tighter
+    # of the two is checked).
+    execution_limits: ExecutionLimits | None = None
 
     def __post_init__(self) -> None:
         if self.actuation_bound_s > self.watchdog_guard_s:

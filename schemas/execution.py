@@ -1,0 +1,50 @@
+"""What the vehicle's own controllers let it execute (issue 14, Deliver 1).
+
+An autopilot does not turn every curvature it is sent: ArduPilot Rover's steering
+controller (libraries/APM_Control/AR_AttitudeControl.cpp, ``get_steering_out_rate``)
+slews the desired turn rate by ATC_STR_ACC_MAX, caps it at ATC_STR_RAT_MAX and at the
+lateral-acceleration limit max(ATC_TURN_MAX_G g / max(|v|, 1 m/s), 1 deg/s); its speed
+controller (``get_desired_speed_accel_limited``) ramps the speed by ATC_ACCEL_MAX /
+ATC_DECEL_MAX. A command outside these limits is executed as another command than the
+one checked. ``ExecutionLimits`` holds them in SI units; gateway/execution_limits.py
+decides whether a command stays inside them.
+
+Schema evolution: fields are only added, with defaults, never renamed or retyped.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+import msgspec
+
+Limit = Annotated[float, msgspec.Meta(ge=0.0, description="0 = no limit")]
+
+
+class ExecutionLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The vehicle's execution limits; 0 in a field means the vehicle has no such limit.
+
+    ``turn_rate_max_rad_s``: |yaw rate| cap (ArduPilot ATC_STR_RAT_MAX, deg/s there).
+    ``turn_accel_max_rad_s2``: how fast the yaw-rate target may change (ATC_STR_ACC_MAX,
+    deg/s^2 there). ``lateral_accel_max_mps2``: |yaw rate| <= this / max(v,
+    ``lateral_speed_floor_mps``) (ATC_TURN_MAX_G, in g there, at least 0.1 g; the floor is
+    AR_ATTCONTROL_STEER_SPEED_MIN = 1 m/s), but never below ``turn_rate_floor_rad_s``
+    (ArduPilot: 1 deg/s). ``accel_max_mps2`` / ``decel_max_mps2``: the speed ramp
+    (ATC_ACCEL_MAX / ATC_DECEL_MAX)."""
+
+    turn_rate_max_rad_s: Limit = 0.0
+    turn_accel_max_rad_s2: Limit = 0.0
+    lateral_accel_max_mps2: Limit = 0.0
+    lateral_speed_floor_mps: Limit = 0.0
+    turn_rate_floor_rad_s: Limit = 0.0
+    accel_max_mps2: Limit = 0.0
+    decel_max_mps2: Limit = 0.0
+
+    def __post_init__(self) -> None:
+        for name in self.__struct_fields__:
+            value = getattr(self, name)
+            if not math.isfinite(value):
+                raise ValueError(
+                    f"execution limits: `{name}` must be a finite number, got {value!r}"
+                )
