@@ -100,6 +100,7 @@ os.environ.setdefault("MAVLINK20", "1")  # pymavlink reads it at import and at s
 import msgspec
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from roverguard.adapters.autopilot_profile import ProfileGate
 from roverguard.adapters.base import GatewayPort
 from roverguard.adapters.mavlink_mapping import (
     MOTION_MESSAGES,
@@ -521,6 +522,12 @@ class MavlinkBridge:
         self._speed_cap_error = check_speed_cap(engine.speed_cap_mps, config.wp_speed)
         if engine.speed_cap_mps > 0.0 and self._speed_cap_error is not None:
             raise MavlinkError(self._speed_cap_error)
+        # The autopilot profile (adapters/autopilot_profile.py): HEARTBEAT and parameter
+        # checks; while it refuses, setpoints go to the gateway as malformed (brake).
+        self._profile = ProfileGate(config.autopilot, engine.params, config.wp_speed)
+        self._guarding = False  # the profile last allowed guarding (a refusal is announced)
+        self._next_param_request_ns = 0
+        self._param_retry_ns = round(config.param_retry_s * 1e9)
         self._setpoint_seq = 0
         # (seq of the Setpoint being decided, its message's time_boot_ms) while
         # port.on_setpoint runs: the command answering it echoes that time_boot_ms.
@@ -705,6 +712,9 @@ class MavlinkBridge:
             notes.append("the command in force expired with no new one: the bridge commands a stop")
         if self._speed_cap_error is not None:
             notes.append(self._speed_cap_error)
+        refusal = self._profile.refusal
+        if refusal is not None:
+            notes.append(f"not guarding: {refusal}")
         with self._counters_lock:
             return MavlinkStatus(
                 controller=self._controller_counters.snapshot(),
@@ -717,6 +727,9 @@ class MavlinkBridge:
                 clock_error_ns=error,
                 speed_cap_checked=self._speed_cap_error is None,
                 notes=notes,
+                autopilot_profile=self.config.autopilot,
+                refusal=refusal,
+                vehicle_params=dict(self._profile.values),
             )
 
     def report(self) -> dict[str, object]:
@@ -795,7 +808,14 @@ class MavlinkBridge:
             self._send_heartbeat()
         if now >= self._next_timesync_ns:
             self._send_timesync(now)
-        wake = min(self._next_heartbeat_ns, self._next_timesync_ns, now + timeout_ns)
+        if now >= self._next_param_request_ns:
+            self._request_parameters(now)
+        wake = min(
+            self._next_heartbeat_ns,
+            self._next_timesync_ns,
+            self._next_param_request_ns,
+            now + timeout_ns,
+        )
         if self._in_force is not None:
             resend_at = self._last_actuation_ns + self._resend_ns
             if now >= resend_at:
@@ -880,6 +900,12 @@ class MavlinkBridge:
         if name == "HEARTBEAT":
             self._vehicle_autopilot = int(msg.autopilot)
             self._vehicle_custom_mode = int(msg.custom_mode)
+            if self._profile.on_heartbeat(int(msg.autopilot), int(msg.type)):
+                self._next_param_request_ns = 0  # ask for the parameters at once
+                self._profile_changed(msg)
+        elif name == "PARAM_VALUE":
+            if self._profile.on_param_value(str(msg.param_id), float(msg.param_value)):
+                self._profile_changed(msg)
         elif name == "ATTITUDE":
             if self.config.state_source == "local_position_ned":
                 for pairing in self._pairer.on_attitude(int(msg.time_boot_ms), float(msg.yaw)):
@@ -1035,6 +1061,34 @@ class MavlinkBridge:
             self._gateway_mav.send(msg)
         self._count(self._vehicle_counters, "timesync_sent")
 
+    def _request_parameters(self, now: int) -> None:
+        """PARAM_REQUEST_READ (by name) for each parameter the profile still needs, then
+        again every ``param_retry_s`` while any is missing. Receive thread."""
+        self._next_param_request_ns = now + self._param_retry_ns
+        target = self._vehicle_system_id
+        if target is None or self._gateway_mav is None:
+            return
+        for name in self._profile.parameters_to_request():
+            msg = mavlink2.MAVLink_param_request_read_message(
+                target, self.config.vehicle_component_id, name.encode(), -1
+            )
+            with self._vehicle_lock:
+                self._gateway_mav.send(msg)
+            self._count(self._vehicle_counters, "param_requests")
+
+    def _profile_changed(self, msg: Any) -> None:
+        """The profile's verdict changed (a HEARTBEAT or a parameter): the engine gets
+        the vehicle's execution limits (None while refused), and a refusal that ends
+        guarding is said at once as a malformed setpoint -- the fallback brakes now, and
+        the log keeps why. Receive thread."""
+        hook = getattr(self._port, "on_vehicle_limits", None)
+        if hook is not None and self._profile.reads_parameters:
+            hook(self._profile.limits)
+        refusal = self._profile.refusal
+        if refusal is not None and self._guarding:
+            self._malformed(f"not guarding: {refusal}", msg)
+        self._guarding = refusal is None
+
     def _send_heartbeat(self) -> None:
         self._next_heartbeat_ns = self._mono() + round(self.config.heartbeat_period_s * 1e9)
         msg = mavlink2.MAVLink_heartbeat_message(
@@ -1118,6 +1172,11 @@ class MavlinkBridge:
         port = self._port
         assert port is not None
         counters = self._controller_counters
+        refusal = self._profile.refusal
+        if refusal is not None:
+            self._count_each(counters, "setpoints", "rejected")
+            self._malformed(f"not guarding: {refusal}", msg)
+            return
         try:
             setpoint = self._map(msg, port, received_ns)
         except MavlinkError as error:

@@ -38,6 +38,18 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     controller: str
     vehicle: str
     enabled: bool = True
+    # The autopilot the vehicle link must lead to (adapters/autopilot_profile.py), checked
+    # against its HEARTBEAT; a mismatch refuses to guard (every setpoint is replaced by
+    # the fallback, which brakes, and the reason is logged). "ardupilot-rover": ArduPilot
+    # Rover; the parameters that bound execution (WP_SPEED, ATC_STR_RAT_MAX,
+    # ATC_STR_ACC_MAX, ATC_TURN_MAX_G, ATC_ACCEL_MAX, ATC_DECEL_MAX; GUID_TIMEOUT where
+    # present) are read at start and on change, and guarding waits for them and
+    # refuses while the vehicle cannot realise the model. "px4-rover": a PX4 rover.
+    # "generic": no check -- outside the verified reading (the vehicle may not execute
+    # what was checked).
+    autopilot: Literal["ardupilot-rover", "px4-rover", "generic"] = "ardupilot-rover"
+    # Parameters not yet known are asked for again this often (PARAM_REQUEST_READ), s.
+    param_retry_s: PositiveSeconds = 0.5
     # Speed that SET_ATTITUDE_TARGET thrust +-1 stands for (ArduPilot Rover WP_SPEED), m/s.
     wp_speed: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
     # Baud rate of a serial link (either side).
@@ -181,6 +193,8 @@ class LinkCounters(msgspec.Struct, frozen=True):
     untimed: int = 0
     unpaired: int = 0
     bad_stamp: int = 0
+    # Vehicle link: PARAM_REQUEST_READs the autopilot profile sent.
+    param_requests: int = 0
 
 
 class MavlinkStatus(msgspec.Struct, frozen=True):
@@ -205,3 +219,8 @@ class MavlinkStatus(msgspec.Struct, frozen=True):
     speed_cap_checked: bool = True
     # What is wrong, in words (empty: nothing).
     notes: list[str] = msgspec.field(default_factory=list)
+    # The autopilot profile ([mavlink] autopilot) and why it refuses to guard now (None:
+    # it guards); the vehicle's parameters it has read, by ArduPilot's names.
+    autopilot_profile: str = "generic"
+    refusal: str | None = None
+    vehicle_params: dict[str, float] = msgspec.field(default_factory=dict)

@@ -336,7 +336,9 @@ class SpeedTargetActuator:
             if p.ATC_STR_RAT_MAX > 0.0:
                 cap = math.radians(p.ATC_STR_RAT_MAX)
                 rate = min(max(rate, -cap), cap)
-            g_cap = max(p.ATC_TURN_MAX_G * GRAVITY / max(abs(self._v), 1.0), math.radians(1.0))
+            # get_turn_lat_accel_max: MAX(ATC_TURN_MAX_G, 0.1) g (AR_AttitudeControl.h).
+            lateral = max(p.ATC_TURN_MAX_G, 0.1) * GRAVITY / max(abs(self._v), 1.0)
+            g_cap = max(lateral, math.radians(1.0))
             rate = min(max(rate, -g_cap), g_cap)
             self._rate = rate
         desired = self._desired_speed

@@ -10,7 +10,8 @@ MAVSDK and MAVProxy: COMMAND_ACK for every COMMAND_LONG / COMMAND_INT (arm/disar
 DO_SET_MODE -- PX4's main / sub mode in param2 / param3, ArduPilot's mode in param2 --,
 REQUEST_MESSAGE, SET_MESSAGE_INTERVAL, REQUEST_AUTOPILOT_CAPABILITIES accepted, others
 UNSUPPORTED), AUTOPILOT_VERSION and HOME_POSITION on request, SET_MODE, PARAM_VALUE for
-PARAM_REQUEST_LIST / _READ, PING, and TIMESYNC as ArduPilot's
+PARAM_REQUEST_LIST / _READ (by name or index) and PARAM_SET (``set_param``: the new
+value, broadcast), PING, and TIMESYNC as ArduPilot's
 ``GCS_MAVLINK::handle_timesync`` does: a request (tc1 = 0) is answered with tc1 = its
 boot time in microseconds x 1000 at the request's receipt and ts1 echoed; answers
 (tc1 != 0) are not answered.
@@ -461,7 +462,8 @@ class MavlinkVehicle:
         if rover.ATC_STR_RAT_MAX > 0.0:
             cap = math.radians(rover.ATC_STR_RAT_MAX)
             rate = self._bound(rate, -cap, cap, "rate")
-        lateral = rover.ATC_TURN_MAX_G * GRAVITY_MSS / max(abs(self.v), STEER_SPEED_MIN)
+        # get_turn_lat_accel_max: MAX(ATC_TURN_MAX_G, 0.1) g; get_turn_rate_from_lat_accel.
+        lateral = max(rover.ATC_TURN_MAX_G, 0.1) * GRAVITY_MSS / max(abs(self.v), STEER_SPEED_MIN)
         cap = max(lateral, math.radians(1.0))
         return self._bound(rate, -cap, cap, "lateral")
 
@@ -591,6 +593,18 @@ class MavlinkVehicle:
             )
         )
 
+    def set_param(self, name: str, value: float) -> None:
+        """Set a parameter as a ground station's PARAM_SET does (GCS_Param.cpp,
+        ``handle_param_set``: the value is stored and a PARAM_VALUE with it goes out on
+        every link, so a companion computer sees the change unasked). The control loop
+        reads ``rover`` each cycle: the change takes effect at the next loop."""
+        if name not in PARAMETERS:
+            raise ValueError(f"emulator: no parameter {name!r} (known: {', '.join(PARAMETERS)})")
+        field_type = type(getattr(self.rover, name))
+        with self._lock:
+            self.rover = msgspec.structs.replace(self.rover, **{name: field_type(value)})
+        self._param_value(PARAMETERS.index(name))
+
     def _set_mode(self, custom_mode: int) -> None:
         with self._lock:
             self.mode = custom_mode
@@ -650,6 +664,14 @@ class MavlinkVehicle:
                 self._param_value(PARAMETERS.index(param_id))
             elif 0 <= msg.param_index < len(PARAMETERS):
                 self._param_value(int(msg.param_index))
+        elif name == "PARAM_SET":
+            param_id = msg.param_id if isinstance(msg.param_id, str) else ""
+            value = float(msg.param_value)
+            if param_id in PARAMETERS and math.isfinite(value):
+                try:
+                    self.set_param(param_id, value)
+                except (ValueError, msgspec.ValidationError):
+                    self._param_value(PARAMETERS.index(param_id))  # refused: the old value
         elif name == "PING":
             if msg.target_system == 0:  # a request: answer it
                 self._send(
