@@ -70,7 +70,14 @@ from roverguard.schemas.messages import Command
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.plan import PlanFile
 from roverguard.schemas.records import DecisionRecord, SetpointRecord, StateRecord
-from roverguard.sim.ground_truth import Judgement, ReceivedCommand, TruthSample, judge
+from roverguard.sim.ground_truth import (
+    CurvatureError,
+    Judgement,
+    ReceivedCommand,
+    TruthSample,
+    curvature_error,
+    judge,
+)
 from roverguard.sim.mavlink_vehicle import EmulatorTruth
 from roverguard.sim.runner import PAPER_PARAMS, DecisionCircle, RunResult, TruthTracker
 from roverguard.sim.worlds import world_path
@@ -317,6 +324,9 @@ class LogStats:
     fallbacks: int = 0
     setpoints: int = 0  # decisions on a setpoint (the controller's proposals)
     monitor_rejects: int = 0  # ... rejected by the controller monitor
+    # ... rejected because the vehicle would not execute them as checked (engine rule
+    # 7a: its turn-rate, lateral-acceleration and ramp limits); counted in ctrl-fail too.
+    execution_rejects: int = 0
     plant_checks: int = 0
     plant_failures: int = 0
     reasons: Counter[str] = field(default_factory=Counter)  # of every rejected decision
@@ -334,7 +344,7 @@ class LogStats:
 
     @property
     def ctrl_fail_pct(self) -> float:
-        return self.pct(self.monitor_rejects, self.setpoints)
+        return self.pct(self.monitor_rejects + self.execution_rejects, self.setpoints)
 
     @property
     def plant_fail_pct(self) -> float:
@@ -372,6 +382,10 @@ def log_stats(paths: list[Path]) -> LogStats:
                         stats.monitor_rejects += 1
                         if record.verdict is not None:
                             stats.clauses.update(record.verdict.failed)
+                    elif record.outcome == "rejected" and record.reasons[:1] == (
+                        "execution-limit",
+                    ):
+                        stats.execution_rejects += 1
                 if record.command is not None:
                     stats.commands.append(
                         ReceivedCommand(time_ns=record.decided_mono_ns, command=record.command)
@@ -648,6 +662,8 @@ class MavlinkWorld:
     judgement: Judgement | None = None
     trajectory: list[tuple[float, float, str]] = field(default_factory=list)
     _scratch: RunResult | None = None
+    time_scale: float = 2.0
+    curvature: CurvatureError | None = None  # executed vs checked, after the run
 
     @property
     def log_dir(self) -> Path:
@@ -701,7 +717,7 @@ def _run_mavlink(
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
             sock.bind(("127.0.0.1", 0))
-            run = MavlinkWorld(world, vehicle, plan, params, out, sock)
+            run = MavlinkWorld(world, vehicle, plan, params, out, sock, time_scale=c)
             run.tracker = TruthTracker(plan, params.eps)
             runs.append(run)
             run.thread = threading.Thread(
@@ -781,6 +797,17 @@ def _mavlink_row(run: MavlinkWorld) -> Row:
             f"turn-rate limits bound in {last.rate_binds} (ATC_STR_RAT_MAX), {last.slew_binds} "
             f"(ATC_STR_ACC_MAX), {last.lateral_binds} (ATC_TURN_MAX_G) of {len(truth)} loops"
         )
+    # One emulator loop (50 c Hz) and the bridge's send after the decision: before that
+    # the vehicle still drives the previous command.
+    settle_ns = 2 * round(1e9 / (50 * run.time_scale))
+    error = curvature_error(samples, stats.commands, settle_ns=settle_ns)
+    notes.append(
+        f"executed vs checked curvature (accepted, settled {settle_ns / 1e6:g} ms, v >= 1 m/s,"
+        f" {error.samples} truth samples): max |k_exec - k| {error.max_abs:.3g} 1/m, p99"
+        f" {error.p99_abs:.3g} 1/m, max relative {error.max_rel:.3g}; execution-limit"
+        f" rejections {stats.execution_rejects} of {stats.setpoints} setpoints"
+    )
+    run.curvature = error
     notes.append(_mapping_check(run.out / "intent" / f"{run.world}.jsonl", stats))
     return Row(
         run.world,

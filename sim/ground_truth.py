@@ -631,3 +631,49 @@ def judge(
         max_speed=max_speed,
         final_waypoint=current,
     )
+
+
+class CurvatureError(msgspec.Struct, frozen=True):
+    """How far the curvature the vehicle truly drove was from the one the gateway
+    checked, over the truth samples under accepted commands (``curvature_error``)."""
+
+    samples: int  # truth samples measured
+    max_abs: float  # 1/m, max |k_exec - k_checked|
+    p99_abs: float  # 1/m, its 99th percentile
+    max_rel: float  # max |k_exec - k_checked| / max(|k_checked|, 1e-3)
+
+
+def curvature_error(
+    truth: Sequence[TruthSample],
+    commands: Sequence[ReceivedCommand],
+    *,
+    settle_ns: int,
+    v_min: float = 1.0,
+) -> CurvatureError:
+    """The executed-vs-checked curvature error (issue 14, Deliver 2): at every truth
+    sample while an accepted, unexpired command is in force (the newest by ``time_ns``),
+    at least ``settle_ns`` after its decision (the vehicle's own loop must have run on
+    it once: before that it still drives the previous command) and at a true speed of
+    at least ``v_min`` (k_exec = yaw rate / v is ill-conditioned near rest),
+    |yaw_rate / v - k|. ``commands`` in time order."""
+    times = [c.time_ns for c in commands]
+    errors: list[float] = []
+    max_rel = 0.0
+    for sample in truth:
+        index = bisect.bisect_right(times, sample.time_ns) - 1
+        if index < 0:
+            continue
+        received = commands[index]
+        command = received.command
+        if command.source != "accepted" or sample.time_ns >= command.valid_until_ns:
+            continue
+        if sample.time_ns - received.time_ns < settle_ns or sample.v < v_min:
+            continue
+        error = abs(sample.yaw_rate / sample.v - command.k)
+        errors.append(error)
+        max_rel = max(max_rel, error / max(abs(command.k), 1e-3))
+    if not errors:
+        return CurvatureError(0, 0.0, 0.0, 0.0)
+    errors.sort()
+    p99 = errors[min(len(errors) - 1, int(0.99 * len(errors)))]
+    return CurvatureError(len(errors), errors[-1], p99, max_rel)
