@@ -797,9 +797,9 @@ def _mavlink_row(run: MavlinkWorld) -> Row:
             f"turn-rate limits bound in {last.rate_binds} (ATC_STR_RAT_MAX), {last.slew_binds} "
             f"(ATC_STR_ACC_MAX), {last.lateral_binds} (ATC_TURN_MAX_G) of {len(truth)} loops"
         )
-    # One emulator loop (50 c Hz) and the bridge's send after the decision: before that
-    # the vehicle still drives the previous command.
-    settle_ns = 2 * round(1e9 / (50 * run.time_scale))
+    # The emulator's next loop (50 c Hz) after the command arrived: before it the vehicle
+    # still drives the previous command. 1.5 loops leaves half a loop for the send.
+    settle_ns = 3 * round(1e9 / (50 * run.time_scale)) // 2
     error = curvature_error(samples, stats.commands, settle_ns=settle_ns)
     notes.append(
         f"executed vs checked curvature (accepted, settled {settle_ns / 1e6:g} ms, v >= 1 m/s,"
