@@ -73,6 +73,18 @@ target for 3 s. Accepted setpoints are re-encoded this way too, never forwarded 
 received. A command's first frame echoes the time_boot_ms of the setpoint it answers
 (so the vehicle side can correlate); every other frame carries the bridge's clock.
 
+Autopilot profiles (issue 14; adapters/autopilot_profile.py, ``[mavlink] autopilot``):
+the autopilot's HEARTBEAT must be the configured autopilot's (default ``ardupilot-rover``:
+ArduPilot, a ground rover); for ArduPilot the bridge reads the parameters that bound
+execution (PARAM_REQUEST_READ by name, again every ``param_retry_s`` while any is
+missing; every PARAM_VALUE the autopilot sends later, as after a ground station's
+PARAM_SET, is read too) and hands their limits to the gateway (``on_vehicle_limits``,
+optional on the port: engine rule 7a). While the profile refuses -- no HEARTBEAT, the
+wrong autopilot, parameters unknown, ATC_DECEL_MAX below B, WP_SPEED below
+``wp_speed`` -- every setpoint goes to the gateway as malformed, "not guarding: <why>"
+(the fallback brakes; the log keeps why), and a refusal that ends guarding is said at
+once, without waiting for a setpoint. ``generic`` checks nothing.
+
 Speed cap (issue 12, A.3): the bridge caps at ``wp_speed`` (ArduPilot's WP_SPEED), so
 the engine must check commands with the same cap: ``check_speed_cap`` says why not;
 the bridge refuses to be built when the engine has a cap that differs, and reports

@@ -375,7 +375,9 @@ def log_stats(paths: list[Path]) -> LogStats:
                     stats.accepted += 1
                 else:
                     stats.fallbacks += 1
-                    stats.reasons.update(record.reasons)
+                    # A reason may carry its numbers after a colon (rule 7a's
+                    # "execution-limit slew: ..."): counted by what precedes it.
+                    stats.reasons.update(reason.split(":")[0] for reason in record.reasons)
                 if record.kind == "setpoint":
                     stats.setpoints += 1
                     if record.outcome == "rejected" and record.reasons[:1] == ("monitor",):
