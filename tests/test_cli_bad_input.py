@@ -231,6 +231,7 @@ def _config_structs() -> dict[str, type[msgspec.Struct]]:
 
 def test_gateway_help_lists_every_config_field() -> None:
     from roverguard.schemas.config import EngineConfig, GatewayConfig, LogConfig
+    from roverguard.schemas.execution import ExecutionLimits
     from roverguard.schemas.mavlink import MavlinkConfig
     from roverguard.schemas.model import ModelParams
     from roverguard.schemas.zenoh import ZenohConfig
@@ -240,6 +241,7 @@ def test_gateway_help_lists_every_config_field() -> None:
         GatewayConfig,
         EngineConfig,
         ModelParams,
+        ExecutionLimits,
         LogConfig,
         ZenohConfig,
         MavlinkConfig,
