@@ -1096,6 +1096,31 @@ class MavSetup:
                 data[:1] == b"\xfe" and data[5:6] == b"\x6f"
             ):
                 self._answer_timesync(data)
+            elif data[:1] == b"\xfd" and data[7:10] == b"\x14\x00\x00":
+                self._answer_param_request(data)
+
+    def _answer_param_request(self, data: bytes) -> None:
+        """PARAM_VALUE for each PARAM_REQUEST_READ (the gateway's ArduPilot profile reads
+        the execution limits before it guards, adapters/autopilot_profile.py): WP_SPEED
+        the bench's, the steering and speed-ramp limits off (0; ATC_TURN_MAX_G at its
+        10 g maximum), so the bench measures the decision path, not the limits."""
+        values = {
+            "WP_SPEED": MAV_WP_SPEED,
+            "ATC_STR_RAT_MAX": 0.0,
+            "ATC_STR_ACC_MAX": 0.0,
+            "ATC_TURN_MAX_G": 10.0,
+            "ATC_ACCEL_MAX": 0.0,
+            "ATC_DECEL_MAX": 0.0,
+        }
+        with contextlib.suppress(Exception):  # not ours to judge: the gateway's frames
+            for msg in mavlink2.MAVLink(None).parse_buffer(data) or []:
+                name = str(getattr(msg, "param_id", ""))
+                if msg.get_type() == "PARAM_REQUEST_READ" and name in values:
+                    reply = mavlink2.MAVLink_param_value_message(
+                        name.encode(), values[name], 9, len(values), 65535
+                    )
+                    with self.veh_lock:
+                        self.veh_mav.send(reply)
 
     def _answer_timesync(self, data: bytes) -> None:
         """Answer each TIMESYNC request (tc1 = 0) in ``data`` as ArduPilot does: tc1 =
