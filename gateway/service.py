@@ -140,10 +140,21 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
     autopilot caps the speed at ``wp_speed`` (ArduPilot's WP_SPEED), so the engine's
     ``speed_cap_mps`` is that cap -- taken from ``[mavlink] wp_speed`` when the engine
     sets none, refused when the two differ."""
+    ros2 = config.ros2
+    if ros2 is not None and ros2.enabled:
+        # The base driver holds each Twist (a yaw rate k v) until the next one while its
+        # speed ramps: check it as a yaw-rate actuator (docs/model.md).
+        config = msgspec.structs.replace(
+            config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
+        )
     mavlink = config.mavlink
     if mavlink is None or not mavlink.enabled:
         return config
     cap = config.engine.speed_cap_mps
+    # The bridge sends a yaw rate (k v_sensed), not a curvature: check it as such.
+    config = msgspec.structs.replace(
+        config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
+    )
     if cap == 0.0:
         engine = msgspec.structs.replace(config.engine, speed_cap_mps=mavlink.wp_speed)
         return msgspec.structs.replace(config, engine=engine)
@@ -240,6 +251,15 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         except MavlinkError as error:  # e.g. a signing key file that is missing or open
             raise ConfigError(f"config {config_path}: at `$.mavlink`: {error}") from None
         service.adapters.append(bridge)
+    if config.ros2 is not None and config.ros2.enabled:
+        from roverguard.adapters.ros2_zenoh import Ros2Bridge, Ros2Error
+        from roverguard.adapters.ros_wire import RosWireError
+
+        try:
+            ros2 = Ros2Bridge(config.ros2, config.engine, base_dir=config_path.parent)
+        except (Ros2Error, RosWireError) as error:
+            raise ConfigError(f"config {config_path}: at `$.ros2`: {error}") from None
+        service.adapters.append(ros2)
     return service
 
 

@@ -64,6 +64,7 @@ from typing import Any, Literal
 import msgspec
 import zenoh
 from roverguard.adapters.zenoh_bridge import session_config
+from roverguard.gateway.engine import MONITOR_REASONS
 from roverguard.gateway.plan import Plan, load_plan
 from roverguard.gateway.service import Service, build
 from roverguard.schemas.messages import Command
@@ -324,8 +325,8 @@ class LogStats:
     fallbacks: int = 0
     setpoints: int = 0  # decisions on a setpoint (the controller's proposals)
     monitor_rejects: int = 0  # ... rejected by the controller monitor
-    # ... rejected because the vehicle would not execute them as checked (engine rule
-    # 7a: its turn-rate, lateral-acceleration and ramp limits); counted in ctrl-fail too.
+    # ... of which because the vehicle would not execute them as checked (engine rule
+    # 7a: its turn-rate, lateral-acceleration and ramp limits; in MONITOR_REASONS).
     execution_rejects: int = 0
     plant_checks: int = 0
     plant_failures: int = 0
@@ -344,7 +345,7 @@ class LogStats:
 
     @property
     def ctrl_fail_pct(self) -> float:
-        return self.pct(self.monitor_rejects + self.execution_rejects, self.setpoints)
+        return self.pct(self.monitor_rejects, self.setpoints)
 
     @property
     def plant_fail_pct(self) -> float:
@@ -380,13 +381,11 @@ def log_stats(paths: list[Path]) -> LogStats:
                     stats.reasons.update(reason.split(":")[0] for reason in record.reasons)
                 if record.kind == "setpoint":
                     stats.setpoints += 1
-                    if record.outcome == "rejected" and record.reasons[:1] == ("monitor",):
+                    if record.outcome == "rejected" and record.reasons[0] in MONITOR_REASONS:
                         stats.monitor_rejects += 1
                         if record.verdict is not None:
                             stats.clauses.update(record.verdict.failed)
-                    elif record.outcome == "rejected" and record.reasons[:1] == (
-                        "execution-limit",
-                    ):
+                    if record.outcome == "rejected" and record.reasons[0] == "execution-limit":
                         stats.execution_rejects += 1
                 if record.command is not None:
                     stats.commands.append(
@@ -402,7 +401,7 @@ def log_stats(paths: list[Path]) -> LogStats:
     stats.commands.sort(key=lambda c: c.time_ns)
     in_force = "none"
     for record in sorted(decisions, key=lambda r: r.decided_mono_ns):
-        monitor_reject = record.outcome == "rejected" and record.reasons[:1] == ("monitor",)
+        monitor_reject = record.outcome == "rejected" and record.reasons[0] in MONITOR_REASONS
         if record.kind == "setpoint" and monitor_reject:
             stats.rejected_under[in_force] += 1
         if record.command is not None:
