@@ -234,6 +234,7 @@ def test_gateway_help_lists_every_config_field() -> None:
     from roverguard.schemas.execution import ExecutionLimits
     from roverguard.schemas.mavlink import MavlinkConfig
     from roverguard.schemas.model import ModelParams
+    from roverguard.schemas.ros2 import Ros2Config
     from roverguard.schemas.zenoh import ZenohConfig
 
     structs = _config_structs()
@@ -245,6 +246,7 @@ def test_gateway_help_lists_every_config_field() -> None:
         LogConfig,
         ZenohConfig,
         MavlinkConfig,
+        Ros2Config,
     }
     result = runner.invoke(app, ["gateway", "--help"])
     assert result.exit_code == 0, result.output
