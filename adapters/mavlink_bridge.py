@@ -43,11 +43,28 @@ each message one verdict:
   other modes, missions and guided waypoints, PARAM_SET, FTP / SERIAL_CONTROL, sensor
   injection (GPS_INPUT, VISION_*, ODOMETRY, ...), every COMMAND_LONG / COMMAND_INT not on
   a short allowlist (DO_SET_SERVO, DO_SET_ACTUATOR, DO_REPOSITION, NAV_*, DO_CHANGE_SPEED,
-  DO_MOTOR_TEST, ...; the full lists are in the mapping module): dropped, counted,
-  reported as a malformed setpoint (so the gateway brakes), and a command is answered
-  with COMMAND_ACK DENIED;
+  DO_MOTOR_TEST, ...; the full lists are in the mapping module): dropped, counted as
+  blocked and reported as a rejected input -- it never reaches the vehicle, so it cannot
+  move it and the gateway does not brake for it (a setpoint it cannot map does make it
+  brake) -- and answered where the sender waits: COMMAND_LONG / COMMAND_INT and SET_MODE
+  with COMMAND_ACK DENIED, PARAM_SET with the parameter's current value (a
+  PARAM_REQUEST_READ to the vehicle, whose PARAM_VALUE is relayed back), PARAM_EXT_SET
+  with PARAM_EXT_ACK FAILED, FTP with a NAK;
 - filter: not ours (a controller system or component id off its allowlist, motion
   addressed to another system) or unknown / undecodable: dropped and counted.
+
+Ground station notices: STATUSTEXT on the controller link (as from the vehicle's
+autopilot, "roverguard: ..."), at most one per kind every ``statustext_interval_s``, when
+guarding starts (the first state passed on) or stops (shutdown, the vehicle link lost),
+a fallback begins or ends, or something is blocked (``announce``).
+
+Vehicle link supervision: a read or write error on a serial or TCP vehicle link, or no
+valid frame for ``vehicle_silence_s``, loses the link: it is said (log warning, status
+``vehicle_link`` and notes, STATUSTEXT), the vehicle's clock mapping is dropped, and a
+serial or TCP link is closed and reopened every ``reconnect_period_s``. The engine gets
+no state meanwhile, so it brakes. When the link is back, the bridge commands a stop
+until a command decided after the first state read on the new link (``_held_back``):
+a fallback decided on the old state would ask for the speed the vehicle had then.
 
 Mode changes: SET_MODE's custom_mode, and MAV_CMD_DO_SET_MODE's param2 on ArduPilot or
 (main << 16 | sub << 24) from param2 / param3 on PX4 (the vehicle's HEARTBEAT says
@@ -96,6 +113,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import hmac
+import logging
 import math
 import os
 import select
@@ -112,6 +130,7 @@ os.environ.setdefault("MAVLINK20", "1")  # pymavlink reads it at import and at s
 import msgspec
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from roverguard.adapters import px4_mavlink
 from roverguard.adapters.autopilot_profile import ProfileGate
 from roverguard.adapters.base import GatewayPort
 from roverguard.adapters.mavlink_mapping import (
@@ -156,7 +175,10 @@ __all__ = [
     "signing_timestamp_now",
 ]
 
+logger = logging.getLogger("roverguard.mavlink")
+
 DIALECT = "ardupilotmega"
+logger = logging.getLogger("roverguard")
 CONTROLLER_BURST = 64
 """Controller reads per vehicle read: a flood from the controller delays the vehicle's
 state by at most this many messages (then the state goes stale and the gateway brakes)."""
@@ -169,6 +191,11 @@ MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_STATE_ACTIVE = 4
 MAV_RESULT_DENIED = 2
+MAV_SEVERITY_NOTICE = 5
+MSG_ID_SET_MODE = 11  # ArduPilot acks SET_MODE with COMMAND_ACK(command = 11)
+PARAM_ACK_FAILED = 2
+FTP_OPCODE_NAK = 129
+FTP_ERROR_FAIL = 1
 MAV_AUTOPILOT_PX4 = 12
 BOOT_MS_RESOLUTION_NS = 1_000_000  # time_boot_ms: whole ms (truncated)
 TIME_USEC_RESOLUTION_NS = 1_000  # ODOMETRY time_usec: whole us
@@ -403,9 +430,15 @@ _SIGNATURE_REASONS = {
 
 
 def open_link(
-    connection: str, *, baud: int = 115200, source_system: int = 255, source_component: int = 0
+    connection: str,
+    *,
+    baud: int = 115200,
+    source_system: int = 255,
+    source_component: int = 0,
+    retries: int = 3,
 ) -> Any:
-    """A pymavlink connection on the ``ardupilotmega`` dialect, MAVLink 2."""
+    """A pymavlink connection on the ``ardupilotmega`` dialect, MAVLink 2. ``retries``:
+    TCP connection attempts, a second apart (pymavlink's; 0 = one attempt, no sleep)."""
     try:
         return mavutil.mavlink_connection(
             connection,
@@ -414,9 +447,73 @@ def open_link(
             source_component=source_component,
             dialect=DIALECT,
             autoreconnect=False,
+            retries=retries,
         )
     except (OSError, ValueError) as error:
         raise MavlinkError(f"mavlink: cannot open {connection!r}: {error}") from error
+
+
+def reopenable(connection: str) -> bool:
+    """Whether a lost link of this kind is closed and opened again: a serial device or
+    a TCP connection (a UDP socket stays open; the peer's datagrams simply resume)."""
+    return not connection.startswith(("udpin:", "udpout:", "udp:"))
+
+
+def _raise_on_tcp_eof(link: Any) -> None:
+    """pymavlink's TCP link reports a peer that closed (EOF, reset) by printing and
+    returning no data when it may not reconnect: make both an OSError, so that the
+    bridge sees the link lost (``MavlinkBridge._vehicle_lost``)."""
+    if not isinstance(link, mavutil.mavtcp):
+        return
+
+    def eof() -> None:
+        raise ConnectionResetError("TCP peer closed the connection")
+
+    link.handle_eof = eof
+    link.handle_disconnect = eof
+
+
+SERIAL_WRITE_TIMEOUT_S = 0.02
+"""A serial write waits at most this long for room in the line's buffer, then the frame
+is dropped (pymavlink counts the port dead): a flight controller that stops reading
+must not block the thread that sends the gateway's commands."""
+
+
+def _bound_serial_writes(link: Any) -> None:
+    """pyserial blocks a write until it is done, for ever by default: bound it."""
+    if isinstance(link, mavutil.mavserial):
+        link.port.write_timeout = SERIAL_WRITE_TIMEOUT_S
+
+
+class _LinkDown:
+    """The vehicle link while it is lost and not yet reopened: nothing to read or wait
+    on; ``MavlinkBridge._vehicle_write`` drops (and counts) what would go to it."""
+
+    fd = None
+    first_byte = False
+
+    def recv(self) -> bytes:
+        return b""
+
+    def write(self, buf: bytes) -> None:
+        raise OSError("the vehicle link is down")
+
+    def close(self) -> None:
+        return None
+
+
+LINK_DOWN = _LinkDown()
+
+
+class _VehicleOutput:
+    """The vehicle link as pymavlink's encoder writes to it: through the bridge, so a
+    frame written while the link is down or failing is counted and the loss noticed."""
+
+    def __init__(self, bridge: MavlinkBridge) -> None:
+        self.bridge = bridge
+
+    def write(self, buf: bytes) -> None:
+        self.bridge._vehicle_write(bytes(buf))
 
 
 def bound_port(link: Any) -> int | None:
@@ -517,6 +614,12 @@ class MavlinkBridge:
         self._vehicle_system_id: int | None = config.vehicle_system_id
         self._vehicle_autopilot: int | None = None
         self._vehicle_custom_mode: int | None = None
+        self._vehicle_type: int | None = None
+        # A PX4 rover is not guarded over MAVLink (adapters/px4_mavlink.py): the reason,
+        # from the profile at once or from the vehicle's HEARTBEAT.
+        self._px4_refusal = px4_mavlink.px4_rover_refusal(config.autopilot, None, None)
+        self._px4_refusal_logged = False
+        self.hold_requests = 0
         # Vehicle time: TIMESYNC mapping, position/attitude pairing by time_boot_ms.
         self._clock = VehicleClock(drift_ppm=config.clock_drift_ppm)
         self._pairer = AttitudePairer(round(config.max_attitude_age_s * 1000))
@@ -557,12 +660,29 @@ class MavlinkBridge:
         self._started_ns = self._mono()
         self._next_heartbeat_ns = 0
         self._gateway_mav: Any = None  # encoder for our own frames on the vehicle link
-        self._policy_cache: tuple[tuple[int | None, bool, bool, int | None], RoutePolicy] | None = (
-            None
-        )
+        self._policy_cache: (
+            tuple[tuple[int | None, bool, bool, int | None, bool], RoutePolicy] | None
+        ) = None
         self.decisions = 0
         # Setpoints whose speed or yaw rate a float32 cannot carry: a stop went instead.
         self.unpackable_setpoints = 0
+        # Vehicle link supervision (``_vehicle_lost``, ``_reconnect``, ``_resumed``).
+        self._link_phase: Literal["up", "lost", "resuming"] = "up"
+        self._link_phase_ns = 0
+        self._last_vehicle_frame_ns: int | None = None  # None: nothing heard yet
+        self._next_reconnect_ns = 0
+        self._write_failed: str | None = None  # a write error, noticed by the receive thread
+        # After a loss: the time of the first state read on the new link; commands
+        # decided before it are not executed (a stop goes instead).
+        self._resumed_ns: int | None = None
+        self._reopenable = reopenable(config.vehicle)
+        # STATUSTEXT for the ground station (``announce``): queued texts, and per key
+        # when one was last sent and how many repeats it has held back since.
+        self._announce_lock = threading.Lock()
+        self._announcements: list[tuple[str, str]] = []
+        self._announced: dict[str, tuple[int | None, int]] = {}
+        self._in_fallback = False
+        self._guarding = False
 
     # -- Adapter ---------------------------------------------------------------------------
     def start(self, port: GatewayPort) -> None:
@@ -571,12 +691,7 @@ class MavlinkBridge:
             raise MavlinkError("mavlink: bridge already started")
         self._port = port
         cfg = self.config
-        self._vehicle = open_link(
-            cfg.vehicle,
-            baud=cfg.baud,
-            source_system=cfg.gateway_system_id,
-            source_component=cfg.gateway_component_id,
-        )
+        self._vehicle = self._open_vehicle()
         try:
             self._controller = open_link(
                 cfg.controller,
@@ -587,12 +702,11 @@ class MavlinkBridge:
         except MavlinkError:
             self._vehicle.close()
             raise
-        if self._vehicle_key is not None:
-            require_signatures(self._vehicle, self._vehicle_key)
+        _bound_serial_writes(self._controller)
         if self._controller_key is not None:
             require_signatures(self._controller, self._controller_key)
         self._gateway_mav = mavlink2.MAVLink(
-            _Writer(self._vehicle, self._vehicle_signer),
+            _Writer(_VehicleOutput(self), self._vehicle_signer),
             srcSystem=cfg.gateway_system_id,
             srcComponent=cfg.gateway_component_id,
         )
@@ -601,8 +715,146 @@ class MavlinkBridge:
         self._threads.append(thread)
         thread.start()
 
+    def _open_vehicle(self, retries: int = 3) -> Any:
+        """The vehicle link, opened, with signature checks when it has a key."""
+        cfg = self.config
+        link = open_link(
+            cfg.vehicle,
+            baud=cfg.baud,
+            source_system=cfg.gateway_system_id,
+            source_component=cfg.gateway_component_id,
+            retries=retries,
+        )
+        _raise_on_tcp_eof(link)
+        _bound_serial_writes(link)
+        if self._vehicle_key is not None:
+            require_signatures(link, self._vehicle_key)
+        return link
+
+    # -- vehicle link supervision ----------------------------------------------------------
+    def _vehicle_write(self, frame: bytes) -> None:
+        """``frame`` to the vehicle link; the caller holds ``_vehicle_lock``. Down: the
+        frame is dropped and counted; a write error marks the link lost (the receive
+        thread reopens it, ``_supervise_link``)."""
+        link = self._vehicle
+        if link is LINK_DOWN:
+            self._count(self._vehicle_counters, "link_down_drops")
+            return
+        try:
+            link.write(frame)
+        except OSError as error:
+            self._count(self._vehicle_counters, "link_down_drops")
+            if self._reopenable and self._write_failed is None:
+                self._write_failed = f"write failed: {error}"
+
+    def _set_link_phase(self, phase: Literal["up", "lost", "resuming"], now: int) -> None:
+        self._link_phase = phase
+        self._link_phase_ns = now
+
+    def _vehicle_lost(self, why: str) -> None:
+        """The vehicle link is lost (receive thread): say so, forget the vehicle's clock
+        and state pairing (a reboot restarts its clock), and close a serial or TCP link
+        to reopen it. The engine gets no state meanwhile: its state goes stale and it
+        brakes; what the bridge sends until guarding resumes is a stop (``_resumed``)."""
+        if self._link_phase == "lost":
+            return
+        now = self._mono()
+        self._set_link_phase("lost", now)
+        self._resumed_ns = None
+        self._count(self._vehicle_counters, "link_losses")
+        self._clock.reset()
+        self._pairer = AttitudePairer(round(self.config.max_attitude_age_s * 1000))
+        self._v_sensed = None
+        if self._reopenable:
+            with self._vehicle_lock:
+                old, self._vehicle = self._vehicle, LINK_DOWN
+            with contextlib.suppress(Exception):
+                old.close()
+            self._next_reconnect_ns = now
+        message = f"vehicle link {self.config.vehicle} lost ({why}): braking, reconnecting"
+        logger.warning(message, extra={"fields": {"link": self.config.vehicle, "why": why}})
+        self._link_event("vehicle link lost: braking, reconnecting")
+
+    def _reconnect(self, now: int) -> None:
+        """Try to reopen a lost serial or TCP link (one attempt, no sleep)."""
+        self._next_reconnect_ns = now + round(self.config.reconnect_period_s * 1e9)
+        try:
+            link = self._open_vehicle(retries=0)
+        except MavlinkError:
+            return
+        with self._vehicle_lock:
+            self._vehicle = link
+        self._write_failed = None
+        self._last_vehicle_frame_ns = self._mono()
+        self._count(self._vehicle_counters, "reconnects")
+        self._set_link_phase("resuming", self._mono())
+        self._next_timesync_ns = 0
+        self._next_heartbeat_ns = 0
+        message = (
+            f"vehicle link {self.config.vehicle} reopened: stopping until a decision on a new state"
+        )
+        logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
+        self._link_event("vehicle link back: stop until a new decision")
+
+    def _heard_vehicle(self, now: int) -> None:
+        """A valid frame from the vehicle link: a UDP link that had gone silent resumes."""
+        self._last_vehicle_frame_ns = now
+        if self._link_phase == "lost" and not self._reopenable:
+            self._set_link_phase("resuming", now)
+            self._next_timesync_ns = 0
+            message = (
+                f"vehicle link {self.config.vehicle} heard again: stopping until a decision "
+                "on a new state"
+            )
+            logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
+            self._link_event("vehicle heard again: stop until a new decision")
+
+    def _resumed(self, now: int) -> None:
+        """The first state read on the link since it came back went to the gateway:
+        commands decided from now on are executed again."""
+        self._resumed_ns = now
+        self._set_link_phase("up", now)
+        message = f"vehicle link {self.config.vehicle}: state flowing again, guarding resumes"
+        logger.warning(message, extra={"fields": {"link": self.config.vehicle}})
+        self._link_event("guarding resumes: state flowing again")
+
+    def _held_back(self, command: Command) -> bool:
+        """Whether ``command`` is held back (a stop goes instead) after a vehicle link
+        loss: while the link is lost or resuming, and for commands decided before the
+        first state read on the new link (a fallback decided on the old state would
+        command the speed the vehicle had then, not the standstill it may be in now)."""
+        if self._link_phase != "up":
+            return True
+        return self._resumed_ns is not None and command.decided_ns < self._resumed_ns
+
+    def _supervise_link(self, now: int) -> int:
+        """Receive thread: a write error or silence loses the link; a lost serial or
+        TCP link is reopened when due. Returns when to look again."""
+        failed = self._write_failed
+        if failed is not None and self._link_phase != "lost":
+            self._write_failed = None
+            self._vehicle_lost(failed)
+        silence_ns = round(self.config.vehicle_silence_s * 1e9)
+        last = self._last_vehicle_frame_ns
+        if self._link_phase != "lost" and last is not None and now - last > silence_ns:
+            self._vehicle_lost(f"no frame for {(now - last) / 1e9:.1f} s")
+        if self._link_phase == "lost" and self._reopenable:
+            if now >= self._next_reconnect_ns:
+                self._reconnect(now)
+            return self._next_reconnect_ns
+        return (last or now) + silence_ns + 1
+
+    def _link_event(self, text: str) -> None:
+        """A link event for the ground station: guarding stops (lost) or resumes."""
+        self._guarding = self._link_phase == "up"
+        self.announce(text, key="link")
+
     def close(self) -> None:
-        """Stop and join the receive threads, then close both links."""
+        """Stop and join the receive threads, then close both links (the ground
+        station is told that guarding stops)."""
+        if self._threads and self._guarding:
+            with contextlib.suppress(Exception):
+                self._statustext("roverguard: guarding stopped (gateway shutting down)")
         self._stop.set()
         for thread in self._threads:
             thread.join(timeout=2.0)
@@ -615,6 +867,7 @@ class MavlinkBridge:
         """The checked command (or fallback) to the vehicle as a velocity setpoint, and
         from now on the command in force, re-sent at each state read and at least every
         T/2 as its profile then (``_actuate``). Called under the gateway's lock."""
+        self._announce_command(command)
         with self._actuation_lock:
             self._in_force = command
             self._expired = False
@@ -626,6 +879,9 @@ class MavlinkBridge:
             if now >= command.valid_until_ns:  # arrived expired: the stop, as _actuate
                 self._expired = True
                 sp = STOP_SETPOINT
+            elif self._held_back(command):
+                sp = STOP_SETPOINT
+                self._count(self._vehicle_counters, "resume_stops")
             else:
                 sp = self._setpoint_now(command, now)
             # The command echoes the setpoint's time_boot_ms so the vehicle side can correlate.
@@ -660,7 +916,9 @@ class MavlinkBridge:
             if command is None or target is None or self._gateway_mav is None:
                 return
             now = self._mono()
-            if now < command.valid_until_ns:
+            if now < command.valid_until_ns and self._held_back(command):
+                sp, counter = STOP_SETPOINT, "resume_stops"
+            elif now < command.valid_until_ns:
                 sp, counter = self._setpoint_now(command, now), "resent"
             else:
                 self._expired = True
@@ -699,7 +957,7 @@ class MavlinkBridge:
                 _SPTL, mav.seq, mav.srcSystem, mav.srcComponent, payload, self._vehicle_signer
             )
             mav.seq = (mav.seq + 1) % 256
-            self._vehicle.write(frame)
+            self._vehicle_write(frame)
 
     def send_decision(self, record: DecisionRecord) -> None:
         """Decisions are not sent over MAVLink (the decision log has them); counted."""
@@ -730,6 +988,21 @@ class MavlinkBridge:
             notes.append("the command in force expired with no new one: the bridge commands a stop")
         if self._speed_cap_error is not None:
             notes.append(self._speed_cap_error)
+        phase = self._link_phase
+        phase_s = (now - self._link_phase_ns) / 1e9 if self._link_phase_ns else None
+        if phase == "lost":
+            notes.append(
+                f"vehicle link {self.config.vehicle} lost {phase_s:.1f} s ago: the gateway "
+                "brakes (stale state); "
+                + ("reconnecting" if self._reopenable else "waiting for the vehicle's frames")
+            )
+        elif phase == "resuming":
+            notes.append(
+                f"vehicle link {self.config.vehicle} back: commanding a stop until a "
+                "decision on a state read on the new link"
+            )
+        if self._px4_refusal is not None:
+            notes.append(self._px4_refusal)
         refusal = self._profile.refusal
         if refusal is not None:
             notes.append(f"not guarding: {refusal}")
@@ -745,6 +1018,8 @@ class MavlinkBridge:
                 clock_error_ns=error,
                 speed_cap_checked=self._speed_cap_error is None,
                 notes=notes,
+                vehicle_link=phase,
+                vehicle_link_phase_s=phase_s,
                 autopilot_profile=self.config.autopilot,
                 refusal=refusal,
                 vehicle_params=dict(self._profile.values),
@@ -779,10 +1054,14 @@ class MavlinkBridge:
             if link.first_byte:
                 link.auto_mavlink_version(data)
             messages = link.mav.parse_buffer(data)
-        except (OSError, ValueError):  # a closed socket at shutdown, a serial hiccup
-            if not self._stop.is_set():
-                self._count(counters, "filtered")
-                time.sleep(self.config.recv_timeout_s)
+        except (OSError, ValueError) as error:  # a closed socket at shutdown, a lost link
+            if self._stop.is_set():
+                return []
+            if link is self._vehicle and self._reopenable:
+                self._vehicle_lost(f"read failed: {error}")
+                return []
+            self._count(counters, "filtered")
+            time.sleep(self.config.recv_timeout_s)
             return []
         if not messages:
             return []
@@ -792,7 +1071,9 @@ class MavlinkBridge:
     def _wait(self, timeout: float) -> None:
         """Until either link has data (or ``timeout``); polls links without a file."""
         fds = [fd for fd in (self._controller.fd, self._vehicle.fd) if fd is not None]
-        if len(fds) < 2:
+        if self._vehicle is LINK_DOWN and len(fds) == 1:
+            fds = [self._controller.fd]  # the vehicle link is being reopened
+        elif len(fds) < 2:
             time.sleep(min(timeout, POLL_WITHOUT_FD_S))
             return
         try:
@@ -808,7 +1089,8 @@ class MavlinkBridge:
             if not busy:
                 self._wait(max(0, wake - self._mono()) / 1e9)
             busy = self._controller_burst()
-            messages = self._read(self._vehicle, self._vehicle_counters)
+            vehicle = self._vehicle
+            messages = None if vehicle is LINK_DOWN else self._read(vehicle, self._vehicle_counters)
             if messages is not None:
                 busy = True
                 for msg in messages:
@@ -822,6 +1104,9 @@ class MavlinkBridge:
         came to re-send it -- the command in force, at least every T/2. Returns when
         the next is due (at most ``timeout_ns`` from now). Receive thread."""
         now = self._mono()
+        link_wake = self._supervise_link(now)
+        if self._announcements:
+            self._flush_announcements(now)
         if now >= self._next_heartbeat_ns:
             self._send_heartbeat()
         if now >= self._next_timesync_ns:
@@ -833,6 +1118,7 @@ class MavlinkBridge:
             self._next_timesync_ns,
             self._next_param_request_ns,
             now + timeout_ns,
+            link_wake,
         )
         if self._in_force is not None:
             resend_at = self._last_actuation_ns + self._resend_ns
@@ -893,6 +1179,7 @@ class MavlinkBridge:
         ):
             self._count(self._vehicle_counters, "filtered")
             return
+        self._heard_vehicle(self._mono())
         src = int(msg.get_srcSystem())
         from_autopilot = (
             src == self._vehicle_system_id
@@ -918,6 +1205,8 @@ class MavlinkBridge:
         if name == "HEARTBEAT":
             self._vehicle_autopilot = int(msg.autopilot)
             self._vehicle_custom_mode = int(msg.custom_mode)
+            self._vehicle_type = int(msg.type)
+            self._check_px4_refusal()
             if self._profile.on_heartbeat(int(msg.autopilot), int(msg.type)):
                 self._next_param_request_ns = 0  # ask for the parameters at once
                 self._profile_changed(msg)
@@ -1080,6 +1369,11 @@ class MavlinkBridge:
         )
         self._count(self._vehicle_counters, "states")
         self._port.on_state(sample, transport=self.transport)
+        if not self._guarding and self._link_phase == "up":
+            self._guarding = True
+            self.announce("guarding: state flowing, setpoints checked", key="guarding")
+        if self._link_phase == "resuming":
+            self._resumed(self._mono())
 
     def _send_timesync(self, now: int) -> None:
         """A TIMESYNC request to the vehicle (tc1 = 0, ts1 = our clock); the answer
@@ -1093,6 +1387,41 @@ class MavlinkBridge:
         with self._vehicle_lock:
             self._gateway_mav.send(msg)
         self._count(self._vehicle_counters, "timesync_sent")
+
+    def _check_px4_refusal(self) -> None:
+        """After a HEARTBEAT from the autopilot: whether this is a PX4 rover the bridge
+        must not guard (adapters/px4_mavlink.py). Refused: said once (log, rejected
+        input in the decision log), and a vehicle in OFFBOARD is commanded to Hold at
+        every HEARTBEAT that still shows OFFBOARD. Receive thread."""
+        refusal = px4_mavlink.px4_rover_refusal(
+            self.config.autopilot, self._vehicle_autopilot, self._vehicle_type
+        )
+        if refusal is None:
+            # A vehicle once refused stays refused (a PX4 HEARTBEAT is not taken back).
+            return
+        self._px4_refusal = refusal
+        if not self._px4_refusal_logged:
+            self._px4_refusal_logged = True
+            logger.warning(refusal, extra={"fields": {"transport": self.transport}})
+            hook = getattr(self._port, "on_rejected_input", None)
+            if hook is not None:
+                hook("vehicle", refusal, transport=self.transport, raw=None)
+        if px4_mavlink.in_px4_offboard(self._vehicle_custom_mode):
+            self._send_hold()
+
+    def _send_hold(self) -> None:
+        """COMMAND_LONG DO_SET_MODE Hold to the vehicle (a refused PX4 rover in OFFBOARD)."""
+        target = self._vehicle_system_id
+        if target is None or self._gateway_mav is None:
+            return
+        command, params = px4_mavlink.hold_command()
+        msg = mavlink2.MAVLink_command_long_message(
+            target, self.config.vehicle_component_id, command, 0, *params
+        )
+        with self._vehicle_lock:
+            self._gateway_mav.send(msg)
+        self.hold_requests += 1
+        self._count(self._vehicle_counters, "hold_requests")
 
     def _request_parameters(self, now: int) -> None:
         """PARAM_REQUEST_READ (by name) for each parameter the profile still needs, then
@@ -1139,6 +1468,7 @@ class MavlinkBridge:
             self._vehicle_autopilot == MAV_AUTOPILOT_PX4,
             self._vehicle_autopilot is not None,
             self._vehicle_custom_mode,
+            self._px4_refusal is not None,
         )
         cached = self._policy_cache
         if cached is not None and cached[0] == key:
@@ -1147,7 +1477,7 @@ class MavlinkBridge:
         policy = RoutePolicy(
             controller_system_ids=frozenset(cfg.controller_system_ids),
             vehicle_system_id=key[0],
-            allowed_custom_modes=frozenset(cfg.allowed_custom_modes),
+            allowed_custom_modes=px4_mavlink.allowed_modes(cfg.allowed_custom_modes, key[4]),
             relay_extra=frozenset(cfg.relay_extra),
             controller_component_ids=frozenset(cfg.controller_component_ids),
             px4_modes=key[1],
@@ -1187,17 +1517,14 @@ class MavlinkBridge:
             self._on_setpoint(msg, received_ns)
         elif verdict is Verdict.RELAY:
             with self._vehicle_lock:
-                self._vehicle.write(reframe(msg.get_msgbuf(), self._vehicle_signer))
+                self._vehicle_write(reframe(msg.get_msgbuf(), self._vehicle_signer))
             self._count(counters, "relayed")
         elif verdict is Verdict.FILTER:
             self._count(counters, "filtered")
             self._rejected_input("controller", f"filtered: {route.reason}", msg)
         else:
             assert verdict is Verdict.BLOCK
-            self._count(counters, "blocked")
-            self._malformed(f"blocked: {route.reason}", msg)
-            if name in ("COMMAND_LONG", "COMMAND_INT"):
-                self._deny(msg)
+            self._blocked(route.reason, msg)
 
     def _on_setpoint(self, msg: Any, received_ns: int) -> None:
         """A setpoint to the gateway; counted (``setpoints``, and ``mapped`` or
@@ -1206,7 +1533,8 @@ class MavlinkBridge:
         assert port is not None
         counters = self._controller_counters
         refusal = self._profile.refusal
-        if refusal is not None:
+        # A PX4 rover's own refusal (adapters/px4_mavlink.py, in _map) says more.
+        if refusal is not None and self._px4_refusal is None:
             self._count_each(counters, "setpoints", "rejected")
             self._malformed(f"not guarding: {refusal}", msg)
             return
@@ -1229,6 +1557,8 @@ class MavlinkBridge:
 
     def _map(self, msg: Any, port: GatewayPort, received_ns: int) -> Setpoint:
         name = msg.get_type()
+        if self._px4_refusal is not None:
+            raise MavlinkError(f"{name}: {self._px4_refusal}")
         if name == "SET_POSITION_TARGET_GLOBAL_INT":
             raise MavlinkError(f"{name}: global targets are not accepted (position or frame)")
         if self._vehicle_system_id is None:
@@ -1266,21 +1596,142 @@ class MavlinkBridge:
         if hook is not None:
             hook(channel, error, transport=self.transport, raw=bytes(msg.get_msgbuf()))
 
-    def _deny(self, msg: Any) -> None:
-        """COMMAND_ACK DENIED to the controller, as if from the vehicle."""
+    # -- ground stations: blocked traffic answered, events announced ------------------------
+    def _blocked(self, reason: str, msg: Any) -> None:
+        """A blocked message (it never reaches the vehicle, so it cannot move it): counted
+        as blocked and reported as a rejected input -- not as a malformed setpoint, so
+        the gateway does not brake for it -- answered where the sender waits for an
+        answer (``_answer_blocked``) and announced to the ground station (STATUSTEXT,
+        rate-limited)."""
+        self._count(self._controller_counters, "blocked")
+        self._rejected_input("controller", f"blocked: {reason}", msg)
+        self._answer_blocked(msg)
+        self.announce(f"blocked {reason}"[:38], key=f"blocked:{msg.get_type()}")
+
+    def _answer_blocked(self, msg: Any) -> None:
+        """What a sender waits for: COMMAND_LONG / COMMAND_INT a COMMAND_ACK DENIED,
+        SET_MODE a COMMAND_ACK DENIED for SET_MODE (as ArduPilot acks it), PARAM_SET the
+        parameter's current value (a PARAM_REQUEST_READ for it to the vehicle: its
+        PARAM_VALUE is relayed back as always), PARAM_EXT_SET a PARAM_EXT_ACK FAILED,
+        FTP a NAK. Other blocked messages (RC override, manual control) get none."""
+        name = msg.get_type()
+        if name in ("COMMAND_LONG", "COMMAND_INT"):
+            self._deny(msg, int(msg.command))
+        elif name == "SET_MODE":
+            self._deny(msg, MSG_ID_SET_MODE)
+        elif name == "PARAM_SET":
+            self._request_param(msg)
+        elif name == "PARAM_EXT_SET":
+            self._to_controller(
+                mavlink2.MAVLink_param_ext_ack_message(
+                    msg.param_id.encode() if isinstance(msg.param_id, str) else msg.param_id,
+                    b"",
+                    int(msg.param_type),
+                    PARAM_ACK_FAILED,
+                )
+            )
+        elif name == "FILE_TRANSFER_PROTOCOL":
+            self._ftp_nak(msg)
+
+    def _request_param(self, msg: Any) -> None:
+        """PARAM_SET blocked: ask the vehicle for the parameter's value, which it
+        broadcasts (PARAM_VALUE) and the bridge relays: the sender sees it unchanged."""
+        vehicle = self._vehicle_system_id
+        if vehicle is None or self._gateway_mav is None:
+            return
+        param_id = msg.param_id.encode() if isinstance(msg.param_id, str) else msg.param_id
+        request = mavlink2.MAVLink_param_request_read_message(
+            vehicle, int(msg.target_component), param_id, -1
+        )
+        with self._vehicle_lock:
+            self._gateway_mav.send(request)
+
+    def _ftp_nak(self, msg: Any) -> None:
+        """MAVLink FTP: a NAK (opcode 129, error Fail) to the request, so a ground
+        station falls back or gives up at once instead of timing out."""
+        payload = bytes(msg.payload)
+        if len(payload) < 12:
+            return
+        seq = (payload[0] | (payload[1] << 8)) + 1
+        header = struct.pack(
+            "<HBBBBBBI", seq % 65536, payload[2], FTP_OPCODE_NAK, 1, payload[3], 0, 0, 0
+        )
+        reply = (header + bytes((FTP_ERROR_FAIL,))).ljust(251, b"\0")
+        self._to_controller(
+            mavlink2.MAVLink_file_transfer_protocol_message(
+                0, msg.get_srcSystem(), msg.get_srcComponent(), reply
+            )
+        )
+
+    def _to_controller(self, message: Any, *, component: int | None = None) -> None:
+        """A message to the controller link as from the vehicle's system (the answers
+        an autopilot would give; component: the autopilot's unless given)."""
         vehicle = self._vehicle_system_id
         if vehicle is None:
             return
         mav = mavlink2.MAVLink(
             _Writer(self._controller, self._controller_signer),
             srcSystem=vehicle,
-            srcComponent=self.config.vehicle_component_id,
-        )
-        ack = mavlink2.MAVLink_command_ack_message(
-            int(msg.command), MAV_RESULT_DENIED, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            srcComponent=self.config.vehicle_component_id if component is None else component,
         )
         with self._controller_lock:
-            mav.send(ack)
+            mav.send(message)
+
+    def _deny(self, msg: Any, command: int) -> None:
+        """COMMAND_ACK DENIED to the controller, as if from the vehicle."""
+        ack = mavlink2.MAVLink_command_ack_message(
+            command, MAV_RESULT_DENIED, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+        self._to_controller(ack)
+
+    def announce(self, text: str, *, key: str | None = None) -> None:
+        """A STATUSTEXT for the ground station: queued (any thread; cheap on the
+        command path) and sent by the receive thread, at most one per ``key`` (default:
+        the text) every ``statustext_interval_s``; the repeats meanwhile are counted
+        into the next one ("(x12)")."""
+        with self._announce_lock:
+            self._announcements.append((key or text, text))
+
+    def _flush_announcements(self, now: int) -> None:
+        """Receive thread: send what ``announce`` queued, rate-limited per key."""
+        interval_ns = round(self.config.statustext_interval_s * 1e9)
+        with self._announce_lock:
+            queued, self._announcements = self._announcements, []
+        for key, text in queued:
+            last, repeats = self._announced.get(key, (None, 0))
+            if last is not None and now - last < interval_ns:
+                self._announced[key] = (last, repeats + 1)
+                continue
+            suffix = f" (x{repeats + 1})" if repeats else ""
+            self._announced[key] = (now, 0)
+            self._statustext(f"roverguard: {text}{suffix}")
+
+    def _statustext(self, text: str) -> None:
+        """One STATUSTEXT (severity NOTICE) to the controller link, cut to MAVLink's 50
+        characters, from the vehicle's system and autopilot component, as the gateway's
+        other answers (COMMAND_ACK): ground stations show the texts of the vehicle they
+        follow only (MAVProxy drops other components'); the "roverguard:" prefix says
+        whose it is."""
+        if self._vehicle_system_id is None or self._controller is None:
+            return
+        message = mavlink2.MAVLink_statustext_message(
+            MAV_SEVERITY_NOTICE, text.encode("utf-8", "replace")[:50]
+        )
+        with contextlib.suppress(OSError):
+            self._to_controller(message)
+        self._count(self._controller_counters, "statustexts")
+
+    def _announce_command(self, command: Command) -> None:
+        """Fallbacks beginning and ending, for the ground station (from send_command:
+        only a comparison and, on a change, a queued text)."""
+        fallback = command.source == "fallback"
+        if fallback == self._in_fallback:
+            return
+        self._in_fallback = fallback
+        if fallback:
+            self.announce(f"fallback: {command.reason}"[:40], key="fallback")
+        else:
+            self.announce("fallback ended: setpoint accepted", key="fallback-end")
 
     # -- helpers ---------------------------------------------------------------------------
     def _count(self, counters: _Counters, name: str, n: int = 1) -> None:

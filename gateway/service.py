@@ -147,6 +147,18 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
         config = msgspec.structs.replace(
             config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
         )
+    px4 = config.px4_zenoh
+    if px4 is not None and px4.enabled:
+        # PX4 holds each rate setpoint (k v_sensed) until the next: a yaw-rate actuator,
+        # whose hold is the stream period plus PX4's rover loop.
+        from roverguard.adapters.px4_zenoh import yaw_rate_hold_error
+
+        error = yaw_rate_hold_error(px4, config.engine)
+        if error is not None:
+            raise ConfigError(f"config {config_path}: at `$.px4_zenoh.stream_hz`: {error}")
+        config = msgspec.structs.replace(
+            config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
+        )
     mavlink = config.mavlink
     if mavlink is None or not mavlink.enabled:
         return config
@@ -166,8 +178,17 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
     return config
 
 
-def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
-    """Everything up to running: validated config, plan, log, engine, adapters."""
+@dataclass
+class _Loaded:
+    config: GatewayConfig
+    plan: Plan
+    plan_path: Path
+    plan_bytes: bytes
+    engine: Engine
+
+
+def _load(config_path: Path) -> _Loaded:
+    """The validated config, its plan (read and checked) and the engine built on them."""
     config = load_config(config_path)
     plan_path = resolve(config_path, config.plan)
     try:
@@ -185,6 +206,88 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         engine = Engine(config.engine, plan)
     except EngineError as error:  # e.g. a waypoint's vl above the actuator's speed cap
         raise ConfigError(f"config {config_path}: {error}") from None
+    return _Loaded(config, plan, plan_path, plan_bytes, engine)
+
+
+def _usable_directory(directory: Path) -> str | None:
+    """Why the log cannot be written in ``directory`` (None: it can): it must be a
+    writable directory, or be creatable (its nearest existing ancestor a writable
+    directory)."""
+    probe = directory
+    while not probe.exists():
+        if probe.parent == probe:
+            return "no existing parent"
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{probe} is not a directory"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        if probe == directory:
+            return f"{directory} is not writable"
+        return f"{directory} cannot be created: {probe} is not writable"
+    return None
+
+
+def check(config_path: Path, *, log_directory: Path | None = None) -> str:
+    """``roverguard gateway --check``: everything ``build`` validates -- the config, the
+    plan, the engine on them, the log's key file and directory, the transports'
+    sections with every file they name (Zenoh TLS certificates and keys, password and
+    ACL files, MAVLink signing keys) -- without opening a transport or writing a file.
+    Returns a one-line summary; raises ConfigError (what and where) otherwise."""
+    loaded = _load(config_path)
+    config = loaded.config
+    if config.log.enabled:
+        if config.log.hmac_key_file:
+            read_key(resolve(config_path, config.log.hmac_key_file), "log key file")
+        directory = log_directory or resolve(config_path, config.log.directory)
+        why = _usable_directory(directory)
+        if why is not None:
+            raise ConfigError(f"config {config_path}: at `$.log.directory`: {why}")
+    transports: list[str] = []
+    if config.zenoh is not None and config.zenoh.enabled:
+        from roverguard.adapters.zenoh_security import build_config
+
+        try:
+            build_config(config.zenoh, base_dir=config_path.parent)
+        except Exception as error:  # ZenohSecurityError, zenoh's own: one line, where
+            raise ConfigError(f"config {config_path}: at `$.zenoh`: {error}") from None
+        transports.append(f"zenoh {config.zenoh.mode}")
+    if config.mavlink is not None and config.mavlink.enabled:
+        from roverguard.adapters.mavlink_bridge import MavlinkBridge
+        from roverguard.adapters.mavlink_mapping import MavlinkError
+
+        try:
+            MavlinkBridge(config.mavlink, config.engine, base_dir=config_path.parent)
+        except MavlinkError as error:
+            raise ConfigError(f"config {config_path}: at `$.mavlink`: {error}") from None
+        transports.append(f"mavlink {config.mavlink.vehicle} <-> {config.mavlink.controller}")
+    # The other Zenoh sessions: a ROS 2 robot over rmw_zenoh ([ros2.zenoh]) and PX4's
+    # own Zenoh link ([px4_zenoh.session]): their files.
+    sessions = []
+    if config.ros2 is not None and config.ros2.enabled:
+        sessions.append(("ros2.zenoh", config.ros2.zenoh, "ros2"))
+    px4 = getattr(config, "px4_zenoh", None)
+    if px4 is not None and px4.enabled:
+        sessions.append(("px4_zenoh.session", px4.session, "px4 zenoh"))
+    for where, session, name in sessions:
+        from roverguard.adapters.zenoh_security import build_config
+
+        try:
+            build_config(session, base_dir=config_path.parent)
+        except Exception as error:
+            raise ConfigError(f"config {config_path}: at `$.{where}`: {error}") from None
+        transports.append(name)
+    plan = loaded.plan
+    return (
+        f"config {config_path}: ok (plan {plan.name!r}: {len(plan.waypoints)} waypoints; "
+        f"{'; '.join(transports)})"
+    )
+
+
+def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
+    """Everything up to running: validated config, plan, log, engine, adapters."""
+    loaded = _load(config_path)
+    config, plan, plan_path = loaded.config, loaded.plan, loaded.plan_path
+    plan_bytes, engine = loaded.plan_bytes, loaded.engine
 
     log: DecisionLog | None = None
     if config.log.enabled:
@@ -260,6 +363,15 @@ def build(config_path: Path, *, log_directory: Path | None = None) -> Service:
         except (Ros2Error, RosWireError) as error:
             raise ConfigError(f"config {config_path}: at `$.ros2`: {error}") from None
         service.adapters.append(ros2)
+    if config.px4_zenoh is not None and config.px4_zenoh.enabled:
+        from roverguard.adapters.px4_zenoh import Px4ZenohAdapter
+        from roverguard.adapters.ros_wire import RosWireError
+
+        try:
+            px4 = Px4ZenohAdapter(config.px4_zenoh, config.engine, base_dir=config_path.parent)
+        except RosWireError as error:  # a shipped definition that does not load
+            raise ConfigError(f"config {config_path}: at `$.px4_zenoh`: {error}") from None
+        service.adapters.append(px4)
     return service
 
 
@@ -353,14 +465,32 @@ class ShutdownDeadline:
         os._exit(EXIT_SHUTDOWN_TIMEOUT)
 
 
-def run(config_path: Path, *, quiet: bool = False, duration_s: float | None = None) -> int:
-    """Run the gateway until SIGINT/SIGTERM (or ``duration_s``); returns the exit code."""
+def run_check(config_path: Path, *, log_directory: Path | None = None) -> int:
+    """``--check``: the summary line on stdout and 0, or one error line on stderr and 2."""
+    try:
+        summary = check(config_path, log_directory=log_directory)
+    except (ConfigError, PlanError) as error:
+        print(f"roverguard gateway: {error}", file=sys.stderr)
+        return 2
+    print(summary)
+    return 0
+
+
+def run(
+    config_path: Path,
+    *,
+    quiet: bool = False,
+    duration_s: float | None = None,
+    log_directory: Path | None = None,
+) -> int:
+    """Run the gateway until SIGINT/SIGTERM (or ``duration_s``); returns the exit code.
+    ``log_directory`` overrides ``[log] directory`` (the systemd unit's /var/log)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonLogFormatter())
     logger.addHandler(handler)
     logger.setLevel(logging.INFO)
     try:
-        service = build(config_path)
+        service = build(config_path, log_directory=log_directory)
     except (ConfigError, PlanError) as error:
         print(f"roverguard gateway: {error}", file=sys.stderr)
         return 2

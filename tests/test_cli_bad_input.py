@@ -234,6 +234,7 @@ def test_gateway_help_lists_every_config_field() -> None:
     from roverguard.schemas.execution import ExecutionLimits
     from roverguard.schemas.mavlink import MavlinkConfig
     from roverguard.schemas.model import ModelParams
+    from roverguard.schemas.px4_zenoh import Px4ZenohConfig
     from roverguard.schemas.ros2 import Ros2Config
     from roverguard.schemas.zenoh import ZenohConfig
 
@@ -247,6 +248,7 @@ def test_gateway_help_lists_every_config_field() -> None:
         ZenohConfig,
         MavlinkConfig,
         Ros2Config,
+        Px4ZenohConfig,
     }
     result = runner.invoke(app, ["gateway", "--help"])
     assert result.exit_code == 0, result.output
