@@ -31,6 +31,7 @@ PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 ROVER = 10
 ARDUPILOT = 3
 PX4 = 12
+BOAT = 11  # MAV_TYPE_SURFACE_BOAT
 VALUES = {
     "WP_SPEED": 2.0,
     "ATC_STR_RAT_MAX": 120.0,
@@ -168,17 +169,29 @@ def test_the_default_profile_is_ardupilot_and_refuses_before_any_heartbeat() -> 
 def test_heartbeat_mismatch_refuses_to_guard(rig: Any) -> None:
     vehicle, bridge, port, controller = rig
     assert wait_for(lambda: bool(vehicle.received))  # the bridge's HEARTBEAT: a peer to answer
-    vehicle.heartbeat(PX4)  # a PX4 rover behind an ArduPilot profile
-    assert wait_for(lambda: "autopilot 12" in (refusal(bridge) or ""))
+    vehicle.heartbeat(ARDUPILOT, BOAT)  # ArduPilot, but a boat, behind the rover profile
+    assert wait_for(lambda: "autopilot 3, type 11" in (refusal(bridge) or ""))
     controller.mav.send(velocity())
     assert wait_for(lambda: bool(port.errors()))
     error = port.errors()[0]
     assert error.startswith(
         "not guarding: autopilot profile ardupilot-rover: the vehicle's HEARTBEAT"
     )
-    assert "MAV_AUTOPILOT_ARDUPILOTMEGA" in error
+    assert "MAV_TYPE_GROUND_ROVER" in error
     assert vehicle.requested() == set()  # not the vehicle this profile reads
     assert any("not guarding" in note for note in bridge.status().notes)
+
+
+def test_a_px4_rover_behind_the_ardupilot_profile_is_refused(rig: Any) -> None:
+    """A PX4 rover fails the profile too; the PX4 refusal (adapters/px4_mavlink.py) is
+    the reason the setpoints get (it says what to use instead)."""
+    vehicle, bridge, port, controller = rig
+    assert wait_for(lambda: bool(vehicle.received))
+    vehicle.heartbeat(PX4)
+    assert wait_for(lambda: "autopilot 12" in (refusal(bridge) or ""))
+    controller.mav.send(velocity())
+    assert wait_for(lambda: bool(port.errors()))
+    assert "PX4" in port.errors()[0]
 
 
 def test_parameters_unknown_refuse_then_guard_and_changes_take_effect(rig: Any) -> None:
