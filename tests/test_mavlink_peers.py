@@ -209,15 +209,8 @@ def test_mavsdk_offboard_through_the_gateway(tmp_path: Path, px4_vehicle: Mavlin
     assert px4_vehicle.port is not None
     port = free_udp_port()
     # MAVSDK listens (udpin, as for PX4 SITL on 14540); the gateway sends to it.
-    # A PX4 vehicle: the default profile (ardupilot-rover) would refuse it; this test is
-    # about MAVSDK's protocol, so the unchecked profile.
     service = build(
-        write_config(
-            tmp_path,
-            f"udpout:127.0.0.1:{port}",
-            f"udpout:127.0.0.1:{px4_vehicle.port}",
-            'autopilot = "generic"',
-        )
+        write_config(tmp_path, f"udpout:127.0.0.1:{port}", f"udpout:127.0.0.1:{px4_vehicle.port}")
     )
     stdout = (tmp_path / "mavsdk.out").open("w")
     stderr = (tmp_path / "mavsdk.err").open("w")
