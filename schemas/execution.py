@@ -20,6 +20,7 @@ from typing import Annotated
 import msgspec
 
 Limit = Annotated[float, msgspec.Meta(ge=0.0, description="0 = no limit")]
+Floor = Annotated[float, msgspec.Meta(ge=0.0, description="0 = none")]
 
 
 class ExecutionLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -33,12 +34,19 @@ class ExecutionLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     (ArduPilot: 1 deg/s). ``accel_max_mps2`` / ``decel_max_mps2``: the speed ramp
     (ATC_ACCEL_MAX / ATC_DECEL_MAX)."""
 
+    # |yaw rate| cap, rad/s (ArduPilot: radians(ATC_STR_RAT_MAX)).
     turn_rate_max_rad_s: Limit = 0.0
+    # How fast the yaw-rate target may change, rad/s^2 (radians(ATC_STR_ACC_MAX)).
     turn_accel_max_rad_s2: Limit = 0.0
+    # Lateral acceleration cap, m/s^2 (max(ATC_TURN_MAX_G, 0.1) x 9.80665).
     lateral_accel_max_mps2: Limit = 0.0
-    lateral_speed_floor_mps: Limit = 0.0
-    turn_rate_floor_rad_s: Limit = 0.0
+    # The lateral cap divides by max(v, this), m/s (AR_ATTCONTROL_STEER_SPEED_MIN, 1).
+    lateral_speed_floor_mps: Floor = 0.0
+    # The lateral cap never goes below this yaw rate, rad/s (ArduPilot: 1 deg/s).
+    turn_rate_floor_rad_s: Floor = 0.0
+    # Speed ramp up, m/s^2 (ATC_ACCEL_MAX).
     accel_max_mps2: Limit = 0.0
+    # Speed ramp down, m/s^2 (ATC_DECEL_MAX; 0 there = ATC_ACCEL_MAX).
     decel_max_mps2: Limit = 0.0
 
     def __post_init__(self) -> None:
