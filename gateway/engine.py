@@ -557,15 +557,25 @@ class Engine:
         these and the configured ones are checked; None: the configured ones only."""
         self._execution_limits = tightest(self.config.execution_limits, limits)
 
-    def _execution_violation(self, k: float, a: float, relative: RelativeBox) -> str | None:
-        """Rule 7a for (k, a) on ``relative`` after the decision in force."""
+    def _execution_violation(
+        self, k: float, a: float, relative: RelativeBox, now: Clock
+    ) -> str | None:
+        """Rule 7a for (k, a) on ``relative`` after the decision in force. The vehicle
+        may be driving the yaw rate of the decision in force, or -- none yet, or it may
+        have expired by the time this one takes effect (the actuator then stops: yaw
+        rate 0) -- none: the slew is checked from each."""
         limits = self._execution_limits
         if limits is None:
             return None
-        in_force = self._in_force
-        k_in_force = 0.0 if in_force is None else in_force.k
         v_high = up(relative.v + relative.dv)
-        return execution_violation(limits, k, a, v_high, k_in_force, self.params.T)
+        T = self.params.T
+        in_force = self._in_force
+        if in_force is not None:
+            why = execution_violation(limits, k, a, v_high, in_force.k, T)
+            live = now.mono_ns + self._actuation_ns < in_force.decided_mono_ns + self._T_ns
+            if why is not None or live:
+                return why
+        return execution_violation(limits, k, a, v_high, 0.0, T)
 
     def _in_force_at(self, mono_ns: int) -> _InForce | None:
         """The decision in force at ``mono_ns``: the newest made by then."""
@@ -621,7 +631,7 @@ class Engine:
                 relative=relative,
                 verdict=check,
             )
-        violation = self._execution_violation(setpoint.k, a, relative)
+        violation = self._execution_violation(setpoint.k, a, relative, now)
         if violation is not None:
             return self._reject(
                 now, kind="setpoint", reasons=("execution-limit", violation), setpoint=setpoint
@@ -1213,7 +1223,7 @@ class Engine:
             ):
                 projected = None
             if projected is not None and (
-                self._execution_violation(setpoint.k, projected[0], relative) is not None
+                self._execution_violation(setpoint.k, projected[0], relative, now) is not None
             ):
                 projected = None  # the vehicle would not execute it as checked: brake
             if projected is not None:
@@ -1258,7 +1268,7 @@ class Engine:
         # hold the last accepted k, which was checked against the same limits.
         steer_parts = (
             self._steering_keeps_ann(relative, k_star, sensed, target, now, a)
-            if self._execution_violation(k_star, a, relative) is None
+            if self._execution_violation(k_star, a, relative, now) is None
             else None
         )
         if steer_parts is not None:

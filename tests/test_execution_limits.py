@@ -152,3 +152,22 @@ def test_fallback_holds_the_last_k_when_the_arc_to_the_waypoint_is_not_executabl
     assert out.record.reasons[0] == "monitor"
     assert out.command is not None and out.command.reason == "brake-hold"
     assert out.command.k == 0.0
+
+
+def test_slew_is_checked_from_rest_once_the_decision_in_force_expires() -> None:
+    """After the decision in force expires the actuator stops (yaw rate 0): the next
+    command's yaw-rate step is checked from 0, not from the expired k."""
+    rig = Rig(on_plant_failure="count")  # no fallback at once for the late state
+    # 0.05 rad/s^2 over T = 0.1 s: a yaw-rate step of at most 0.005 rad/s.
+    rig.engine.set_vehicle_limits(ExecutionLimits(turn_accel_max_rad_s2=0.05))
+    rig.state(0.0, 0.0, v=2.0)
+    assert rig.setpoint(k=0.002, a=0.0).record.outcome == "accepted"  # 0 -> 0.004 rad/s
+    rig.advance(10)
+    rig.state(0.02, 0.0, v=2.0)
+    assert rig.setpoint(k=0.004, a=0.0).record.outcome == "accepted"  # 0.004 -> 0.008
+    rig.advance(150)  # past T: the actuator has stopped
+    rig.state(0.32, 0.0, v=2.0)
+    assert rig.engine._in_force is not None and rig.engine._in_force.k == 0.004
+    out = rig.setpoint(k=0.004, a=0.0)  # 0 -> 0.008 rad/s: more than 0.005
+    assert out.record.reasons[0] == "execution-limit"
+    assert out.record.reasons[1].startswith("execution-limit slew")
