@@ -951,8 +951,20 @@ class Engine:
         dt_ns = sample.stamp_ns - before.stamp_ns + before.stamp_err_ns + sample.stamp_err_ns
         if dt_ns <= 0:
             return False
-        dt = Fraction(dt_ns, 10**9)
         eps = self.params.eps
+        # The same test first on a float bound at least as large as ``near`` below
+        # (relative slack far above the few roundings, absolute slack above any
+        # subnormal's): far from the ball by it is far by ``near`` too, without the
+        # rationals. A non-finite bound compares False and goes on to the exact test.
+        dt_f = dt_ns / 1e9
+        length_f = (before.v + before.v_err) * dt_f + self.params.A * dt_f * dt_f / 2
+        far = length_f * (1.0 + 1e-9) + 1e-12 + eps
+        if (
+            math.hypot(wp.east - before.east, wp.north - before.north) > far
+            and math.hypot(wp.east - sample.east, wp.north - sample.north) > far
+        ):
+            return False
+        dt = Fraction(dt_ns, 10**9)
         length = (Fraction(before.v) + Fraction(before.v_err)) * dt + Fraction(
             self.params.A
         ) * dt * dt / 2

@@ -223,7 +223,8 @@ class DecisionLogProcess:
         return the seq. Never blocks on I/O. Past ``queue_limit`` waiting records (or
         once the log failed) the record is dropped and counted; a gap record follows."""
         spec = self._topics.get(topic)
-        refuse_record(self._directory, topic, spec is not None, spec and spec[1], record)
+        if spec is None or type(record) is not spec[1]:  # refuse_record says which
+            refuse_record(self._directory, topic, spec is not None, spec and spec[1], record)
         assert spec is not None  # refuse_record raised otherwise
         data = msgspec.json.encode(record)
         with self._lock:

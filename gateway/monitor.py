@@ -13,6 +13,7 @@ only if every point of the box satisfies the formula.
 
 from __future__ import annotations
 
+import math
 import operator
 import sys
 from collections.abc import Mapping
@@ -138,6 +139,10 @@ def _margin_dict(compiled: _Compiled, values: tuple[float, ...]) -> dict[str, fl
     """Margins by comparison name, as JSON can carry them: an infinite margin (extreme
     but finite inputs) as the largest float of its sign, a NaN one left out (JSON has no
     NaN: msgspec would write null, which the record's float type cannot read back)."""
+    # Every margin finite (their sum is then finite, or it overflowed: the loop below
+    # decides then): each is its own value, clamping changes none.
+    if math.isfinite(sum(values)):
+        return dict(zip(compiled.comparison_names, values, strict=True))
     margins: dict[str, float] = {}
     for name, value in zip(compiled.comparison_names, values, strict=True):
         if value != value:
