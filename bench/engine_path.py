@@ -99,6 +99,20 @@ listen = ["tcp/127.0.0.1:1"]
         import cProfile
 
         profiler = cProfile.Profile()
+    import gc
+
+    collections = [0, 0, 0]
+    gc_ns = [0, 0, 0]
+    started = [0]
+
+    def on_gc(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            started[0] = time.perf_counter_ns()
+        else:
+            collections[info["generation"]] += 1
+            gc_ns[info["generation"]] += time.perf_counter_ns() - started[0]
+
+    gc.callbacks.append(on_gc)
     cpu0 = time.process_time_ns()
     for i in range(setpoints + 200):
         if i == 200:  # warm-up done
@@ -106,6 +120,8 @@ listen = ["tcp/127.0.0.1:1"]
             decode_ns.clear()
             total_ns.clear()
             commands.clear()
+            collections[:] = [0, 0, 0]
+            gc_ns[:] = [0, 0, 0]
             cpu0 = time.process_time_ns()
             if profiler is not None:
                 profiler.enable()
@@ -141,6 +157,7 @@ listen = ["tcp/127.0.0.1:1"]
         clock[0] += 1_000_000
         clock[1] += 1_000_000
     cpu = time.process_time_ns() - cpu0
+    gc.callbacks.remove(on_gc)
     if profiler is not None:
         profiler.disable()
         import pstats
@@ -158,6 +175,8 @@ listen = ["tcp/127.0.0.1:1"]
         "commands": len(commands),
         "reasons": dict(engine.counters.rejected),
         "plant_failures": engine.counters.plant_failures,
+        "gc_collections": collections,
+        "gc_ms": [round(ns / 1e6, 2) for ns in gc_ns],
     }
 
 
@@ -186,8 +205,14 @@ def main(argv: list[str] | None = None) -> int:
             if tree is not None:
                 env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
             out = subprocess.run(
-                [sys.executable, "-m", "bench.engine_path", "--child"]
-                + ["--setpoints", str(args.setpoints)],
+                [
+                    sys.executable,
+                    "-m",
+                    "bench.engine_path",
+                    "--child",
+                    "--setpoints",
+                    str(args.setpoints),
+                ],
                 cwd=ROOT,
                 env=env,
                 capture_output=True,

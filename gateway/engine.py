@@ -141,14 +141,15 @@ def aged_box(relative: RelativeBox, params: ModelParams, age_s: float, kappa: fl
     age. Every step rounds up, so the box holds the real-valued bound."""
     if age_s <= 0.0:
         return msgspec.structs.replace(relative, age_s=0.0, kappa=kappa)
-    v_high = up(relative.v + relative.dv)
-    driven = up(up(v_high * age_s) + up(up(0.5 * params.A * age_s) * age_s))
-    distance = up(up(abs(relative.x) + abs(relative.y)) + up(2.0 * relative.dxy))
-    moved = up(driven + up(up(distance * kappa) * driven))
+    nx, inf = math.nextafter, math.inf  # up(x) = nextafter(x, inf), without the call
+    v_high = nx(relative.v + relative.dv, inf)
+    driven = nx(nx(v_high * age_s, inf) + nx(nx(0.5 * params.A * age_s, inf) * age_s, inf), inf)
+    distance = nx(nx(abs(relative.x) + abs(relative.y), inf) + nx(2.0 * relative.dxy, inf), inf)
+    moved = nx(driven + nx(nx(distance * kappa, inf) * driven, inf), inf)
     return msgspec.structs.replace(
         relative,
-        dxy=up(relative.dxy + moved),
-        dv=up(relative.dv + up(max(params.A, params.B) * age_s)),
+        dxy=nx(relative.dxy + moved, inf),
+        dv=nx(relative.dv + nx(max(params.A, params.B) * age_s, inf), inf),
         age_s=age_s,
         kappa=kappa,
     )
@@ -266,7 +267,7 @@ class StateOutcome:
     decision: DecisionOutcome | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class _InForce:
     """The decision in force, which the plant monitor checks states against."""
 

@@ -317,17 +317,19 @@ def box_bounds(compiled: _Compiled, params: ModelParams, boxes: Mapping[str, Box
     """lo, hi of every input of ``compiled`` in its order: parameters as points, the
     rest from ``boxes`` (a missing one is a KeyError naming it)."""
     bounds: list[float] = []
+    append = bounds.append
+    get = boxes.get
     for name in compiled.inputs:
         if name in _PARAMETERS:
             value = getattr(params, name)
-            bounds.append(value)
-            bounds.append(value)
+            append(value)
+            append(value)
         else:
-            box = boxes.get(name)
+            box = get(name)
             if box is None:
                 raise KeyError(f"box input {name!r} missing")
-            bounds.append(box[0])
-            bounds.append(box[1])
+            append(box[0])
+            append(box[1])
     return bounds
 
 
