@@ -52,6 +52,7 @@ import bisect
 import hashlib
 import itertools
 import math
+import operator
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -93,6 +94,8 @@ FRAME_REL_ERROR = 2.0**-48
 FRAME_ABS_ERROR = 2.2250738585072014e-308
 # Policy "project" aims this far (relative) inside the boundary; see _projected.
 PROJECTION_MARGIN = 1e-9
+_NOT_PREDICTED = object()
+"""``Engine._predicted``'s memo: no entry (None is an answer: not available)."""
 SPLIT_DEPTH = 3
 """When the predicted box is inconclusive, the uncertain actuation time is halved up to
 this many times (at most 2^3 boxes, 15 checks in all) before the setpoint is rejected."""
@@ -354,6 +357,13 @@ class Engine:
         # The last relative box (sample, waypoint, plan -> box): at 1000 Hz about ten
         # setpoints are checked on each 100 Hz sample, each with its own aged_box.
         self._relative_memo: tuple[StateSample, str, Plan, RelativeBox] | None = None
+        # _predicted's memo: (what it holds for, {split: boxes}); the version moves with
+        # every change to the decisions in force and to the sensed state.
+        self._predicted_version = 0
+        self._predicted_memo: tuple[
+            tuple[_Sensed, RelativeBox, Clock, bool, int] | None,
+            dict[tuple[int, int], list[RelativeBox] | None],
+        ] = (None, {})
         self.counters = Counters()
         self._T_ns = round(self.params.T * 1e9)
         self._watchdog_ns = round((self.params.T - config.watchdog_guard_s) * 1e9)
@@ -755,10 +765,46 @@ class Engine:
                 points.append(decided + act)
         points.sort()
         stretches: list[tuple[float, tuple[float, float, float, float]]] = []
+        # ``_hull`` of each stretch, inline: the newest decision made by its end found
+        # by a pointer that only moves on (the ends increase; bisection where the times
+        # are not in order), then the same walk back, in the same order.
+        T_ns = self._T_ns
+        n = len(times)
+        in_order = all(itertools.starmap(operator.le, itertools.pairwise(times)))
+        newest = bisect.bisect_right(times, points[0]) - 1
         for begin, end in itertools.pairwise(points):
             if end <= begin:
                 continue
-            hull = self._hull(window, times, begin, end)
+            if in_order:
+                while newest + 1 < n and times[newest + 1] <= end:
+                    newest += 1
+            else:
+                newest = bisect.bisect_right(times, end) - 1
+            index = newest
+            later_ns = times[index + 1] + act if index + 1 < n else None
+            k_lo = a_lo = math.inf
+            k_hi = a_hi = -math.inf
+            hull = None
+            while index >= 0:
+                decided = times[index]
+                until = end if later_ns is None or later_ns > end else later_ns
+                if until > decided + T_ns:
+                    break
+                decision = window[index]
+                k, a = decision.k, decision.a
+                if k < k_lo:
+                    k_lo = k
+                if k > k_hi:
+                    k_hi = k
+                if a < a_lo:
+                    a_lo = a
+                if a > a_hi:
+                    a_hi = a
+                if decided + act <= begin:
+                    hull = (k_lo, k_hi, a_lo, a_hi)
+                    break
+                later_ns = decided + act
+                index -= 1
             if hull is None:
                 return None
             if stretches and stretches[-1][1] == hull:
@@ -777,6 +823,32 @@ class Engine:
         return Piece(0.0, (t1 - t0) / 1e9, *hull)
 
     def _predicted(
+        self, sensed: _Sensed, base: RelativeBox, now: Clock, split: tuple[int, int] = (1, 1)
+    ) -> list[RelativeBox] | None:
+        """``_predict``, remembered for the decision being made: its check, its split
+        parts and its fallback (the box, the speed bounds, the steering's parts) ask for
+        the same predictions. A pure function of the sample (and whether it departed),
+        the base box, the clock reading and the decisions in force, which ``_command``
+        and ``on_state`` change (``_predicted_version``); the lists are never modified."""
+        at = (sensed, base, now, sensed.departed, self._predicted_version)
+        memo = self._predicted_memo
+        if not (
+            memo[0] is not None
+            and memo[0][0] is sensed
+            and memo[0][1] is base
+            and memo[0][2] == now
+            and memo[0][3] == at[3]
+            and memo[0][4] == at[4]
+        ):
+            memo = self._predicted_memo = (at, {})
+        found = memo[1].get(split, _NOT_PREDICTED)
+        if found is not _NOT_PREDICTED:
+            return found  # type: ignore[return-value]
+        boxes = self._predict(sensed, base, now, split)
+        memo[1][split] = boxes
+        return boxes
+
+    def _predict(
         self, sensed: _Sensed, base: RelativeBox, now: Clock, split: tuple[int, int] = (1, 1)
     ) -> list[RelativeBox] | None:
         """The boxes holding the state at actuation, predicted along the decisions in
@@ -1221,6 +1293,7 @@ class Engine:
         in_force = _InForce(self._seq, waypoint, k, a, now.mono_ns, source == "accepted", v_high)
         self._in_force = in_force
         decisions = self._decisions
+        self._predicted_version += 1
         decisions.append(in_force)
         while len(decisions) > 1 and decisions[1].decided_mono_ns <= horizon:
             decisions.popleft()

@@ -1,0 +1,214 @@
+"""The engine's shortcuts decide exactly as the plain computations they replace.
+
+Each shortcut (gateway/engine.py, gateway/monitor.py) is compared, on random inputs
+that include the awkward cases (equal and unordered decision times, signed zeros,
+expired decisions, non-finite margins), with a plain reference written here: the
+per-stretch ``_hull`` for ``_pieces``, a fresh ``_predict`` for the memo of
+``_predicted``, the clamping loop for ``_margin_dict``, the rational test alone for
+``_passed_through``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import random
+import sys
+from fractions import Fraction
+from typing import Any
+
+import pytest
+from roverguard.gateway import monitor
+from roverguard.gateway.engine import Clock, Engine, _InForce, _Sensed
+from roverguard.gateway.predict import Piece
+from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.messages import Setpoint, StateSample
+from roverguard.schemas.plan import Waypoint
+from test_predict import MONO0, MS, PARAMS, PLAN, WALL0
+
+
+def engine_config() -> EngineConfig:
+    return EngineConfig(vehicle="rover1", params=PARAMS)
+
+
+def reference_pieces(
+    engine: Any, window: list[_InForce], times: list[int], t0: int, t1: int
+) -> list[Piece] | None:
+    """``Engine._pieces`` as it was: ``_hull`` called on every stretch."""
+    act = engine._actuation_ns
+    points = [t0, t1]
+    for decided in times:
+        if t0 < decided < t1:
+            points.append(decided)
+        if t0 < decided + act < t1:
+            points.append(decided + act)
+    points.sort()
+    stretches: list[tuple[int, tuple[float, float, float, float]]] = []
+    for begin, end in itertools.pairwise(points):
+        if end <= begin:
+            continue
+        hull = Engine._hull(engine, window, times, begin, end)
+        if hull is None:
+            return None
+        if stretches and stretches[-1][1] == hull:
+            stretches[-1] = (stretches[-1][0] + (end - begin), hull)
+        else:
+            stretches.append((end - begin, hull))
+    return [Piece(ns / 1e9, ns / 1e9, *hull) for ns, hull in stretches]
+
+
+class _Times:
+    """What ``_pieces`` and ``_hull`` read of the engine."""
+
+    def __init__(self, act: int, period: int) -> None:
+        self._actuation_ns = act
+        self._T_ns = period
+
+
+def _exact(pieces: list[Piece] | None) -> list[tuple[str, ...]] | None:
+    return None if pieces is None else [tuple(map(repr, p)) for p in pieces]
+
+
+def test_pieces_equal_the_per_stretch_hulls() -> None:
+    rng = random.Random(12)
+    found = {"none": 0, "some": 0}
+    for _ in range(3000):
+        times_of = _Times(rng.choice([0, 1, 3, 5 * MS]), rng.choice([7, 50, 100 * MS]))
+        t = rng.randint(0, 20)
+        times: list[int] = []
+        for _ in range(rng.randint(0, 12)):
+            t += rng.choice([0, 1, 2, 3, MS, 4 * MS, 60 * MS])
+            times.append(t)
+        if rng.random() < 0.1:
+            rng.shuffle(times)
+        values = [0.0, -0.0, 1.0, -1.5, 0.25, 2.0**-40]
+        window = [
+            _InForce(i, "w", rng.choice(values), rng.choice(values), at)
+            for i, at in enumerate(times)
+        ]
+        t0 = rng.randint(-5, (times[-1] if times else 10) + 10)
+        t1 = t0 + rng.choice([0, 1, 2, 5, MS, 10 * MS, 100 * MS])
+        expected = reference_pieces(times_of, window, times, t0, t1)
+        got = Engine._pieces(times_of, window, times, t0, t1)  # type: ignore[arg-type]
+        assert _exact(got) == _exact(expected), (times, t0, t1)
+        found["none" if expected is None else "some"] += 1
+    assert min(found.values()) > 300  # both outcomes were exercised
+
+
+def _engine_with_history(rng: random.Random, stall_ms: int) -> tuple[Engine, Clock]:
+    """An engine after a drive at 1 kHz with states at 100 Hz, then ``stall_ms`` with
+    no state (its decisions fall back once the state is stale)."""
+
+    engine = Engine(engine_config(), PLAN)
+    mono, wall, seq = MONO0, WALL0, 0
+    for cycle in range(12):
+        sample = StateSample(
+            vehicle="rover1",
+            seq=cycle + 1,
+            stamp_ns=wall - 300_000,
+            east=20.0 + 0.02 * cycle,
+            north=0.0,
+            psi=0.0,
+            v=2.0,
+        )
+        engine.on_state(sample, Clock(mono, wall))
+        for _ in range(10 + (stall_ms if cycle == 11 else 0)):
+            seq += 1
+            k = rng.choice([0.0, seq * 2.0**-40, 0.01, -0.01])
+            setpoint = Setpoint(
+                vehicle="rover1", seq=seq, stamp_ns=wall - 200_000, waypoint="b", k=k, a=0.1
+            )
+            assert engine.on_setpoint(setpoint, Clock(mono, wall)).record.seq > 0
+            mono += MS
+            wall += MS
+    return engine, Clock(mono, wall)
+
+
+@pytest.mark.parametrize("stall_ms", [0, 30, 70])
+def test_the_prediction_memo_answers_as_a_fresh_prediction(stall_ms: int) -> None:
+    engine, now = _engine_with_history(random.Random(stall_ms), stall_ms)
+    sensed = engine._sensed
+    assert sensed is not None
+    base = engine._relative(sensed.sample, engine.current_waypoint)
+    for split in [(1, 1), (2, 1), (1, 2), (4, 2), (1, 1)]:
+        assert engine._predicted(sensed, base, now, split) == engine._predict(
+            sensed, base, now, split
+        )
+    # A new decision, a later clock, a departed sample: not the remembered answer.
+    before = engine._predicted(sensed, base, now)
+    later = Clock(now.mono_ns + MS, now.wall_ns + MS)
+    assert engine._predicted(sensed, base, later) == engine._predict(sensed, base, later)
+    engine._command(now, "fallback", "brake-stale", "b", 0.5, -1.5, 2.0)
+    assert engine._predicted(sensed, base, now) == engine._predict(sensed, base, now)
+    departed = _Sensed(sensed.sample, sensed.received, departed=True)
+    assert engine._predicted(departed, base, now) is None
+    assert before is not None  # the decisions in force hold the prediction
+
+
+def test_margin_dict_equals_the_clamping_loop() -> None:
+    rng = random.Random(3)
+    names = monitor.CTRL.comparison_names
+    specials = [math.inf, -math.inf, math.nan, sys.float_info.max, -0.0, 0.0, 1e308]
+    for _ in range(2000):
+        values = tuple(
+            rng.choice(specials) if rng.random() < 0.05 else rng.uniform(-1e3, 1e3) for _ in names
+        )
+        expected: dict[str, float] = {}
+        for name, value in zip(names, values, strict=True):
+            if value != value:
+                continue
+            expected[name] = max(-sys.float_info.max, min(sys.float_info.max, value))
+        got = monitor._margin_dict(monitor.CTRL, values)
+        assert list(got) == list(expected)
+        assert [repr(v) for v in got.values()] == [repr(v) for v in expected.values()]
+
+
+def _passed_through_exactly(
+    engine: Engine, wp: Waypoint, previous: _Sensed, sample: StateSample, now: Clock
+) -> bool:
+    """``_passed_through`` without its float screen: the rational test alone."""
+    before = previous.sample
+    dt_ns = sample.stamp_ns - before.stamp_ns + before.stamp_err_ns + sample.stamp_err_ns
+    if dt_ns <= 0:
+        return False
+    dt = Fraction(dt_ns, 10**9)
+    eps = engine.params.eps
+    length = (Fraction(before.v) + Fraction(before.v_err)) * dt + Fraction(
+        engine.params.A
+    ) * dt * dt / 2
+    near = float(length) + eps
+    if (
+        math.hypot(wp.east - before.east, wp.north - before.north) > near
+        and math.hypot(wp.east - sample.east, wp.north - sample.north) > near
+    ):
+        return False
+    return Engine._passed_through(engine, wp, previous, sample, now)
+
+
+def test_passed_through_screens_only_what_the_exact_test_rejects() -> None:
+    rng = random.Random(5)
+    engine = Engine(engine_config(), PLAN)
+    wp = PLAN.waypoint("b")
+    now = Clock(MONO0, WALL0)
+    outcomes = {True: 0, False: 0}
+    for _ in range(3000):
+        dt_ns = rng.choice([1, 1000, 10 * MS, 100 * MS, 10**9])
+        v = rng.choice([0.0, 1e-300, 0.5, 2.0, 30.0])
+        east = wp.east - rng.uniform(-3.0, 3.0) * rng.choice([1.0, 0.5, 10.0])
+        before = StateSample(
+            vehicle="rover1", seq=1, stamp_ns=WALL0 - dt_ns, east=east, north=0.0, psi=0.0, v=v
+        )
+        after = StateSample(
+            vehicle="rover1",
+            seq=2,
+            stamp_ns=WALL0,
+            east=east + v * dt_ns / 1e9 * rng.uniform(0.0, 1.2),
+            north=rng.uniform(-1.5, 1.5),
+            psi=0.0,
+            v=v,
+        )
+        previous = _Sensed(before, Clock(MONO0 - dt_ns, WALL0 - dt_ns))
+        expected = _passed_through_exactly(engine, wp, previous, after, now)
+        assert engine._passed_through(wp, previous, after, now) == expected
+        outcomes[expected] += 1
+    assert min(outcomes.values()) > 100
