@@ -9,10 +9,12 @@ setpoint every 1 ms (received 0.2 ms after its stamp, as on the loopback), a sta
 every 10 ms (received 0.3 ms after it was measured) -- the rover driving the first
 straight of sim/worlds/rect.toml at 2 m/s, a = 0.1 m/s^2, as bench.gateway sends.
 A sink encodes each command (msgpack, as the Zenoh bridge does). Per setpoint, timed
-apart: decoding the setpoint (msgpack), ``Engine.on_setpoint``, and the whole
-``Gateway.on_setpoint`` (engine, command sent, record built and handed to the log, the
-setpoint's record); and the process's CPU over the run. ``--profile``: cProfile of one
-run of this tree instead.
+apart (medians): decoding the setpoint (msgpack), ``Engine.on_setpoint``, from before the
+decoding to the command encoded in the sink (``to_send``: the latency path), and the
+whole ``Gateway.on_setpoint`` (engine, command sent, record built and handed to the
+log, the setpoint's record); the process's CPU over the run (the log process's own
+work not included) and its garbage collections. ``--profile``: cProfile of one run of
+this tree instead.
 """
 
 from __future__ import annotations
@@ -70,10 +72,12 @@ listen = ["tcp/127.0.0.1:1"]
     gateway._clock = now  # type: ignore[method-assign]
     encoder = msgspec.msgpack.Encoder()
     commands: list[int] = []
+    command_at: list[int] = [0]
 
     class Sink:
         def send_command(self, command: Command) -> None:
             commands.append(len(encoder.encode(command)))
+            command_at[0] = time.perf_counter_ns()
 
         def send_decision(self, record: Any) -> None:
             pass
@@ -92,6 +96,7 @@ listen = ["tcp/127.0.0.1:1"]
     engine.on_setpoint = timed  # type: ignore[method-assign]
     decode_ns: list[int] = []
     total_ns: list[int] = []
+    to_send_ns: list[int] = []
     rejected = 0
     t_start = clock[1]
     profiler = None
@@ -119,6 +124,7 @@ listen = ["tcp/127.0.0.1:1"]
             inner.clear()
             decode_ns.clear()
             total_ns.clear()
+            to_send_ns.clear()
             commands.clear()
             collections[:] = [0, 0, 0]
             gc_ns[:] = [0, 0, 0]
@@ -154,6 +160,7 @@ listen = ["tcp/127.0.0.1:1"]
         t2 = time.perf_counter_ns()
         decode_ns.append(t1 - t0)
         total_ns.append(t2 - t1)
+        to_send_ns.append(command_at[0] - t0)
         clock[0] += 1_000_000
         clock[1] += 1_000_000
     cpu = time.process_time_ns() - cpu0
@@ -169,6 +176,7 @@ listen = ["tcp/127.0.0.1:1"]
     return {
         "engine": statistics.median(inner),
         "gateway": statistics.median(total_ns),
+        "to_send": statistics.median(to_send_ns),
         "decode": statistics.median(decode_ns),
         "cpu_per_setpoint": cpu / setpoints,
         "rejected": rejected,
@@ -225,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, results in runs.items():
         line = "  ".join(
             f"{key} {statistics.median(r[key] for r in results) / 1e3:7.1f}"
-            for key in ("engine", "gateway", "decode", "cpu_per_setpoint")
+            for key in ("engine", "to_send", "gateway", "decode", "cpu_per_setpoint")
         )
         print(f"{name:5} {line}  rejected {[r['rejected'] for r in results]}")
     return 0
