@@ -43,7 +43,7 @@ def reference_pieces(
         if t0 < decided + act < t1:
             points.append(decided + act)
     points.sort()
-    stretches: list[tuple[int, tuple[float, float, float, float]]] = []
+    stretches: list[tuple[int, tuple[float, float, float, float, float]]] = []
     for begin, end in itertools.pairwise(points):
         if end <= begin:
             continue
@@ -83,7 +83,14 @@ def test_pieces_equal_the_per_stretch_hulls() -> None:
             rng.shuffle(times)
         values = [0.0, -0.0, 1.0, -1.5, 0.25, 2.0**-40]
         window = [
-            _InForce(i, "w", rng.choice(values), rng.choice(values), at)
+            _InForce(
+                i,
+                "w",
+                rng.choice(values),
+                rng.choice(values),
+                at,
+                turn_rate_error=rng.choice([0.0, 0.0, 0.5, 2.0**-30]),
+            )
             for i, at in enumerate(times)
         ]
         t0 = rng.randint(-5, (times[-1] if times else 10) + 10)
