@@ -428,6 +428,8 @@ class Engine:
         # _predicted's memo: (what it holds for, {split: boxes}); the version moves with
         # every change to the decisions in force and to the sensed state.
         self._predicted_version = 0
+        self._window_memo: tuple[int, int, list[_InForce], list[int]] | None = None
+        self._yaw_rate_memo: tuple[int, _Sensed | None, Clock, float, YawRateInputs] | None = None
         self._predicted_memo: tuple[
             tuple[_Sensed, RelativeBox, Clock, bool, int] | None,
             dict[tuple[int, int], list[RelativeBox] | None],
@@ -756,8 +758,13 @@ class Engine:
         kappa = curvature_bound(self._k_history, now.mono_ns - age_ns, self.params.eps)
         slack = 0.0
         if self._yaw_rate:
-            window, _ = self._window(now.mono_ns - age_ns)
-            rate = max((d.turn_rate_error for d in window), default=0.0)
+            # The largest turn-rate error over ``_window(since)``, walked in place.
+            since, act, rate = now.mono_ns - age_ns, self._actuation_ns, 0.0
+            for decision in reversed(self._decisions):
+                if decision.turn_rate_error > rate:
+                    rate = decision.turn_rate_error
+                if decision.decided_mono_ns + act <= since:
+                    break
             slack = up(rate * (age_ns / 1e9))
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
 
@@ -765,7 +772,23 @@ class Engine:
     def _yaw_rate_inputs(self, a: float, now: Clock) -> YawRateInputs:
         """``YawRateInputs`` for a decision with acceleration ``a`` made now: the largest
         |a_i - a| over the decisions in force since its sample's measurement (A + B
-        where the history does not reach back)."""
+        where the history does not reach back). Remembered for the decision being made
+        (its Ann check and its command ask with the same a)."""
+        sensed = self._sensed
+        memo = self._yaw_rate_memo
+        if (
+            memo is not None
+            and memo[0] == self._predicted_version
+            and memo[1] is sensed
+            and memo[2] == now
+            and memo[3] == a
+        ):
+            return memo[4]
+        inputs = self._yaw_rate_inputs_now(a, now)
+        self._yaw_rate_memo = (self._predicted_version, sensed, now, a, inputs)
+        return inputs
+
+    def _yaw_rate_inputs_now(self, a: float, now: Clock) -> YawRateInputs:
         sensed = self._sensed
         params = self.params
         hold = self.config.yaw_rate_hold_s
@@ -830,7 +853,13 @@ class Engine:
     def _window(self, since_ns: int) -> tuple[list[_InForce], list[int]]:
         """The decisions that may be in force from ``since_ns`` on (the newest made by
         then, within the actuation bound, and every later one), oldest first, with
-        their decision times (for bisection)."""
+        their decision times (for bisection). Remembered for the last ``since_ns`` until
+        the decisions change (``_predicted_version``): a decision asks for the same
+        window several times (its yaw-rate inputs, its command, its prediction); the
+        lists are never modified."""
+        memo = self._window_memo
+        if memo is not None and memo[0] == self._predicted_version and memo[1] == since_ns:
+            return memo[2], memo[3]
         act = self._actuation_ns
         window: list[_InForce] = []
         for decision in reversed(self._decisions):
@@ -838,7 +867,9 @@ class Engine:
             if decision.decided_mono_ns + act <= since_ns:
                 break
         window.reverse()
-        return window, [d.decided_mono_ns for d in window]
+        times = [d.decided_mono_ns for d in window]
+        self._window_memo = (self._predicted_version, since_ns, window, times)
+        return window, times
 
     def _hull(
         self, window: list[_InForce], times: list[int], t0: float, t1: float

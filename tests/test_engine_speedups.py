@@ -219,3 +219,19 @@ def test_passed_through_screens_only_what_the_exact_test_rejects() -> None:
         assert engine._passed_through(wp, previous, after, now) == expected
         outcomes[expected] += 1
     assert min(outcomes.values()) > 100
+
+
+def test_the_window_and_yaw_rate_memos_answer_as_fresh_computations() -> None:
+    engine, now = _engine_with_history(random.Random(9), 20)
+    engine._yaw_rate = True  # as EngineConfig(steering="yaw-rate") sets it
+    for since in (now.mono_ns - 30 * MS, now.mono_ns - 5 * MS, now.mono_ns - 30 * MS):
+        window, times = engine._window(since)
+        engine._window_memo = None
+        assert (window, times) == engine._window(since)
+    for a in (0.1, -1.5, 0.1):
+        assert engine._yaw_rate_inputs(a, now) == engine._yaw_rate_inputs_now(a, now)
+    before = engine._yaw_rate_inputs(0.1, now)
+    engine._command(now, "fallback", "brake-stale", "b", 0.5, 0.1, 2.0)  # a new decision
+    assert engine._yaw_rate_inputs(0.1, now) == engine._yaw_rate_inputs_now(0.1, now)
+    assert engine._window(now.mono_ns - 5 * MS)[0][-1].k == 0.5
+    assert before.hold_s == engine.config.yaw_rate_hold_s
