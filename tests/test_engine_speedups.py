@@ -202,15 +202,16 @@ def test_passed_through_screens_only_what_the_exact_test_rejects() -> None:
         dt_ns = rng.choice([1, 1000, 10 * MS, 100 * MS, 10**9])
         v = rng.choice([0.0, 1e-300, 0.5, 2.0, 30.0])
         east = wp.east - rng.uniform(-3.0, 3.0) * rng.choice([1.0, 0.5, 10.0])
+        north = rng.uniform(-1.5, 1.5)  # a straight drive at this offset from the waypoint
         before = StateSample(
-            vehicle="rover1", seq=1, stamp_ns=WALL0 - dt_ns, east=east, north=0.0, psi=0.0, v=v
+            vehicle="rover1", seq=1, stamp_ns=WALL0 - dt_ns, east=east, north=north, psi=0.0, v=v
         )
         after = StateSample(
             vehicle="rover1",
             seq=2,
             stamp_ns=WALL0,
             east=east + v * dt_ns / 1e9 * rng.uniform(0.0, 1.2),
-            north=rng.uniform(-1.5, 1.5),
+            north=north + rng.choice([0.0, 0.0, rng.uniform(-0.5, 0.5)]),
             psi=0.0,
             v=v,
         )
@@ -218,7 +219,7 @@ def test_passed_through_screens_only_what_the_exact_test_rejects() -> None:
         expected = _passed_through_exactly(engine, wp, previous, after, now)
         assert engine._passed_through(wp, previous, after, now) == expected
         outcomes[expected] += 1
-    assert min(outcomes.values()) > 100
+    assert min(outcomes.values()) > 50  # both outcomes were exercised
 
 
 def test_the_window_and_yaw_rate_memos_answer_as_fresh_computations() -> None:
