@@ -103,12 +103,12 @@ PROJECTION_MARGIN = 1e-9
 _NOT_PREDICTED = object()
 """``Engine._predicted``'s memo: no entry (None is an answer: not available)."""
 SPLIT_DEPTH = 3
+"""When the predicted box is inconclusive, the uncertain actuation time is halved up to
+this many times (at most 2^3 boxes, 15 checks in all) before the setpoint is rejected."""
 MONITOR_REASONS = frozenset({"monitor", "annulus-drift", "execution-limit"})
 """The first reasons of a setpoint the controller monitor rejected: the model's formula,
 Ann narrowed by a yaw-rate actuator's drift, or the vehicle's execution limits (rule 7a)
 (what counts as a ctrl-monitor failure)."""
-"""When the predicted box is inconclusive, the uncertain actuation time is halved up to
-this many times (at most 2^3 boxes, 15 checks in all) before the setpoint is rejected."""
 PROJECTION_TRIES = 8
 """Box checks a projected acceleration gets, each halfway closer to the middle of the
 admitted interval, before the policy brakes instead."""
