@@ -90,6 +90,18 @@ target for 3 s. Accepted setpoints are re-encoded this way too, never forwarded 
 received. A command's first frame echoes the time_boot_ms of the setpoint it answers
 (so the vehicle side can correlate); every other frame carries the bridge's clock.
 
+Autopilot profiles (issue 14; adapters/autopilot_profile.py, ``[mavlink] autopilot``):
+the autopilot's HEARTBEAT must be the configured autopilot's (default ``ardupilot-rover``:
+ArduPilot, a ground rover); for ArduPilot the bridge reads the parameters that bound
+execution (PARAM_REQUEST_READ by name, again every ``param_retry_s`` while any is
+missing; every PARAM_VALUE the autopilot sends later, as after a ground station's
+PARAM_SET, is read too) and hands their limits to the gateway (``on_vehicle_limits``,
+optional on the port: engine rule 7a). While the profile refuses -- no HEARTBEAT, the
+wrong autopilot, parameters unknown, ATC_DECEL_MAX below B, WP_SPEED below
+``wp_speed`` -- every setpoint goes to the gateway as malformed, "not guarding: <why>"
+(the fallback brakes; the log keeps why), and a refusal that ends guarding is said at
+once, without waiting for a setpoint. ``generic`` checks nothing.
+
 Speed cap (issue 12, A.3): the bridge caps at ``wp_speed`` (ArduPilot's WP_SPEED), so
 the engine must check commands with the same cap: ``check_speed_cap`` says why not;
 the bridge refuses to be built when the engine has a cap that differs, and reports
@@ -119,6 +131,7 @@ import msgspec
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters import px4_mavlink
+from roverguard.adapters.autopilot_profile import ProfileGate
 from roverguard.adapters.base import GatewayPort
 from roverguard.adapters.mavlink_mapping import (
     MOTION_MESSAGES,
@@ -629,6 +642,12 @@ class MavlinkBridge:
         self._speed_cap_error = check_speed_cap(engine.speed_cap_mps, config.wp_speed)
         if engine.speed_cap_mps > 0.0 and self._speed_cap_error is not None:
             raise MavlinkError(self._speed_cap_error)
+        # The autopilot profile (adapters/autopilot_profile.py): HEARTBEAT and parameter
+        # checks; while it refuses, setpoints go to the gateway as malformed (brake).
+        self._profile = ProfileGate(config.autopilot, engine.params, config.wp_speed)
+        self._guarding = False  # the profile last allowed guarding (a refusal is announced)
+        self._next_param_request_ns = 0
+        self._param_retry_ns = round(config.param_retry_s * 1e9)
         self._setpoint_seq = 0
         # (seq of the Setpoint being decided, its message's time_boot_ms) while
         # port.on_setpoint runs: the command answering it echoes that time_boot_ms.
@@ -984,6 +1003,9 @@ class MavlinkBridge:
             )
         if self._px4_refusal is not None:
             notes.append(self._px4_refusal)
+        refusal = self._profile.refusal
+        if refusal is not None:
+            notes.append(f"not guarding: {refusal}")
         with self._counters_lock:
             return MavlinkStatus(
                 controller=self._controller_counters.snapshot(),
@@ -998,6 +1020,9 @@ class MavlinkBridge:
                 notes=notes,
                 vehicle_link=phase,
                 vehicle_link_phase_s=phase_s,
+                autopilot_profile=self.config.autopilot,
+                refusal=refusal,
+                vehicle_params=dict(self._profile.values),
             )
 
     def report(self) -> dict[str, object]:
@@ -1086,7 +1111,15 @@ class MavlinkBridge:
             self._send_heartbeat()
         if now >= self._next_timesync_ns:
             self._send_timesync(now)
-        wake = min(self._next_heartbeat_ns, self._next_timesync_ns, now + timeout_ns, link_wake)
+        if now >= self._next_param_request_ns:
+            self._request_parameters(now)
+        wake = min(
+            self._next_heartbeat_ns,
+            self._next_timesync_ns,
+            self._next_param_request_ns,
+            now + timeout_ns,
+            link_wake,
+        )
         if self._in_force is not None:
             resend_at = self._last_actuation_ns + self._resend_ns
             if now >= resend_at:
@@ -1174,6 +1207,12 @@ class MavlinkBridge:
             self._vehicle_custom_mode = int(msg.custom_mode)
             self._vehicle_type = int(msg.type)
             self._check_px4_refusal()
+            if self._profile.on_heartbeat(int(msg.autopilot), int(msg.type)):
+                self._next_param_request_ns = 0  # ask for the parameters at once
+                self._profile_changed(msg)
+        elif name == "PARAM_VALUE":
+            if self._profile.on_param_value(str(msg.param_id), float(msg.param_value)):
+                self._profile_changed(msg)
         elif name == "ATTITUDE":
             if self.config.state_source == "local_position_ned":
                 for pairing in self._pairer.on_attitude(int(msg.time_boot_ms), float(msg.yaw)):
@@ -1384,6 +1423,34 @@ class MavlinkBridge:
         self.hold_requests += 1
         self._count(self._vehicle_counters, "hold_requests")
 
+    def _request_parameters(self, now: int) -> None:
+        """PARAM_REQUEST_READ (by name) for each parameter the profile still needs, then
+        again every ``param_retry_s`` while any is missing. Receive thread."""
+        self._next_param_request_ns = now + self._param_retry_ns
+        target = self._vehicle_system_id
+        if target is None or self._gateway_mav is None:
+            return
+        for name in self._profile.parameters_to_request():
+            msg = mavlink2.MAVLink_param_request_read_message(
+                target, self.config.vehicle_component_id, name.encode(), -1
+            )
+            with self._vehicle_lock:
+                self._gateway_mav.send(msg)
+            self._count(self._vehicle_counters, "param_requests")
+
+    def _profile_changed(self, msg: Any) -> None:
+        """The profile's verdict changed (a HEARTBEAT or a parameter): the engine gets
+        the vehicle's execution limits (None while refused), and a refusal that ends
+        guarding is said at once as a malformed setpoint -- the fallback brakes now, and
+        the log keeps why. Receive thread."""
+        hook = getattr(self._port, "on_vehicle_limits", None)
+        if hook is not None and self._profile.reads_parameters:
+            hook(self._profile.limits)
+        refusal = self._profile.refusal
+        if refusal is not None and self._guarding:
+            self._malformed(f"not guarding: {refusal}", msg)
+        self._guarding = refusal is None
+
     def _send_heartbeat(self) -> None:
         self._next_heartbeat_ns = self._mono() + round(self.config.heartbeat_period_s * 1e9)
         msg = mavlink2.MAVLink_heartbeat_message(
@@ -1465,6 +1532,12 @@ class MavlinkBridge:
         port = self._port
         assert port is not None
         counters = self._controller_counters
+        refusal = self._profile.refusal
+        # A PX4 rover's own refusal (adapters/px4_mavlink.py, in _map) says more.
+        if refusal is not None and self._px4_refusal is None:
+            self._count_each(counters, "setpoints", "rejected")
+            self._malformed(f"not guarding: {refusal}", msg)
+            return
         try:
             setpoint = self._map(msg, port, received_ns)
         except MavlinkError as error:

@@ -25,6 +25,9 @@ Rules, in the order they are applied to a setpoint (any failure rejects it):
    actuation bound) along the decisions in force (``_predicted``, gateway/predict.py),
    split into parts where inconclusive; or, with no decision certainly in force at the
    measurement or a sample that failed the plant monitor, ``aged_box``  -> ``monitor``
+7a. the vehicle's execution limits would change it (turn-rate cap and slew, lateral
+   acceleration, speed ramp: ``execution_violation``, gateway/execution_limits.py, at the
+   box's highest speed over the cycle)                          -> ``execution-limit``
 8. else: accepted, forwarded as executed (``accepted``, or ``accepted-capped``).
 
 A rejected setpoint is replaced by the fallback (policy ``brake``: docs/model.md
@@ -52,6 +55,7 @@ import bisect
 import hashlib
 import itertools
 import math
+import operator
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -67,6 +71,7 @@ from roverguard.gateway.admissible import (
     nearest_in,
 )
 from roverguard.gateway.arith import up
+from roverguard.gateway.execution_limits import execution_violation, tightest
 from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.model import fallback_acceleration, steering_curvature
 from roverguard.gateway.monitor import (
@@ -82,6 +87,7 @@ from roverguard.gateway.monitor import (
 from roverguard.gateway.plan import Plan
 from roverguard.gateway.predict import Enclosure, Piece, advance_all, widen
 from roverguard.schemas.config import EngineConfig
+from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams, RelativeWaypoint, Verdict
 from roverguard.schemas.plan import Waypoint
@@ -94,12 +100,15 @@ FRAME_REL_ERROR = 2.0**-48
 FRAME_ABS_ERROR = 2.2250738585072014e-308
 # Policy "project" aims this far (relative) inside the boundary; see _projected.
 PROJECTION_MARGIN = 1e-9
+_NOT_PREDICTED = object()
+"""``Engine._predicted``'s memo: no entry (None is an answer: not available)."""
 SPLIT_DEPTH = 3
-MONITOR_REASONS = frozenset({"monitor", "annulus-drift"})
-"""The first reasons of a setpoint the controller monitor rejected: the model's formula,
-or Ann narrowed by a yaw-rate actuator's drift (what counts as a ctrl-monitor failure)."""
 """When the predicted box is inconclusive, the uncertain actuation time is halved up to
 this many times (at most 2^3 boxes, 15 checks in all) before the setpoint is rejected."""
+MONITOR_REASONS = frozenset({"monitor", "annulus-drift", "execution-limit"})
+"""The first reasons of a setpoint the controller monitor rejected: the model's formula,
+Ann narrowed by a yaw-rate actuator's drift, or the vehicle's execution limits (rule 7a)
+(what counts as a ctrl-monitor failure)."""
 PROJECTION_TRIES = 8
 """Box checks a projected acceleration gets, each halfway closer to the middle of the
 admitted interval, before the policy brakes instead."""
@@ -149,16 +158,17 @@ def aged_box(
     by at most turn_slack S. Every step rounds up, so the box holds the real-valued bound."""
     if age_s <= 0.0:
         return msgspec.structs.replace(relative, age_s=0.0, kappa=kappa)
-    v_high = up(relative.v + relative.dv)
-    driven = up(up(v_high * age_s) + up(up(0.5 * params.A * age_s) * age_s))
-    distance = up(up(abs(relative.x) + abs(relative.y)) + up(2.0 * relative.dxy))
-    moved = up(driven + up(up(distance * kappa) * driven))
+    nx, inf = math.nextafter, math.inf  # up(x) = nextafter(x, inf), without the call
+    v_high = nx(relative.v + relative.dv, inf)
+    driven = nx(nx(v_high * age_s, inf) + nx(nx(0.5 * params.A * age_s, inf) * age_s, inf), inf)
+    distance = nx(nx(abs(relative.x) + abs(relative.y), inf) + nx(2.0 * relative.dxy, inf), inf)
+    moved = nx(driven + nx(nx(distance * kappa, inf) * driven, inf), inf)
     if turn_slack > 0.0:
-        moved = up(moved + up(up(distance + driven) * turn_slack))
+        moved = nx(moved + nx(nx(distance + driven, inf) * turn_slack, inf), inf)
     return msgspec.structs.replace(
         relative,
-        dxy=up(relative.dxy + moved),
-        dv=up(relative.dv + up(max(params.A, params.B) * age_s)),
+        dxy=nx(relative.dxy + moved, inf),
+        dv=nx(relative.dv + nx(max(params.A, params.B) * age_s, inf), inf),
         age_s=age_s,
         kappa=kappa,
     )
@@ -331,7 +341,7 @@ class StateOutcome:
     decision: DecisionOutcome | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class _InForce:
     """The decision in force, which the plant monitor checks states against."""
 
@@ -417,10 +427,20 @@ class Engine:
         self._skew_ns = round(config.max_clock_skew_s * 1e9)
         self._actuation_ns = round(config.actuation_bound_s * 1e9)
         self._speed_cap = config.speed_cap_mps
+        self._execution_limits = config.execution_limits
         self._yaw_rate = config.steering == "yaw-rate"
         # The last relative box (sample, waypoint, plan -> box): at 1000 Hz about ten
         # setpoints are checked on each 100 Hz sample, each with its own aged_box.
         self._relative_memo: tuple[StateSample, str, Plan, RelativeBox] | None = None
+        # _predicted's memo: (what it holds for, {split: boxes}); the version moves with
+        # every change to the decisions in force and to the sensed state.
+        self._predicted_version = 0
+        self._window_memo: tuple[int, int, list[_InForce], list[int]] | None = None
+        self._yaw_rate_memo: tuple[int, _Sensed | None, Clock, float, YawRateInputs] | None = None
+        self._predicted_memo: tuple[
+            tuple[_Sensed, RelativeBox, Clock, bool, int] | None,
+            dict[tuple[int, int], list[RelativeBox] | None],
+        ] = (None, {})
         self.counters = Counters()
         self._T_ns = round(self.params.T * 1e9)
         self._watchdog_ns = round((self.params.T - config.watchdog_guard_s) * 1e9)
@@ -545,6 +565,31 @@ class Engine:
         )
         return StateOutcome(record, advanced=advanced_to is not None, decision=decision)
 
+    def set_vehicle_limits(self, limits: ExecutionLimits | None) -> None:
+        """The execution limits the vehicle reports (rule 7a): from now on the tighter of
+        these and the configured ones are checked; None: the configured ones only."""
+        self._execution_limits = tightest(self.config.execution_limits, limits)
+
+    def _execution_violation(
+        self, k: float, a: float, relative: RelativeBox, now: Clock
+    ) -> str | None:
+        """Rule 7a for (k, a) on ``relative`` after the decision in force. The vehicle
+        may be driving the yaw rate of the decision in force, or -- none yet, or it may
+        have expired by the time this one takes effect (the actuator then stops: yaw
+        rate 0) -- none: the slew is checked from each."""
+        limits = self._execution_limits
+        if limits is None:
+            return None
+        v_high = up(relative.v + relative.dv)
+        T = self.params.T
+        in_force = self._in_force
+        if in_force is not None:
+            why = execution_violation(limits, k, a, v_high, in_force.k, T)
+            live = now.mono_ns + self._actuation_ns < in_force.decided_mono_ns + self._T_ns
+            if why is not None or live:
+                return why
+        return execution_violation(limits, k, a, v_high, 0.0, T)
+
     def _in_force_at(self, mono_ns: int) -> _InForce | None:
         """The decision in force at ``mono_ns``: the newest made by then."""
         for decision in reversed(self._decisions):
@@ -598,6 +643,11 @@ class Engine:
                 setpoint=setpoint,
                 relative=relative,
                 verdict=check,
+            )
+        violation = self._execution_violation(setpoint.k, a, relative, now)
+        if violation is not None:
+            return self._reject(
+                now, kind="setpoint", reasons=("execution-limit", violation), setpoint=setpoint
             )
         if setpoint.waypoint != self._current:
             self._named_successor = setpoint.waypoint
@@ -745,8 +795,13 @@ class Engine:
         kappa = curvature_bound(self._k_history, now.mono_ns - age_ns, self.params.eps)
         slack = 0.0
         if self._yaw_rate:
-            window, _ = self._window(now.mono_ns - age_ns)
-            rate = max((d.turn_rate_error for d in window), default=0.0)
+            # The largest turn-rate error over ``_window(since)``, walked in place.
+            since, act, rate = now.mono_ns - age_ns, self._actuation_ns, 0.0
+            for decision in reversed(self._decisions):
+                if decision.turn_rate_error > rate:
+                    rate = decision.turn_rate_error
+                if decision.decided_mono_ns + act <= since:
+                    break
             slack = up(rate * (age_ns / 1e9))
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
 
@@ -754,7 +809,23 @@ class Engine:
     def _yaw_rate_inputs(self, a: float, now: Clock) -> YawRateInputs:
         """``YawRateInputs`` for a decision with acceleration ``a`` made now: the largest
         |a_i - a| over the decisions in force since its sample's measurement (A + B
-        where the history does not reach back)."""
+        where the history does not reach back). Remembered for the decision being made
+        (its Ann check and its command ask with the same a)."""
+        sensed = self._sensed
+        memo = self._yaw_rate_memo
+        if (
+            memo is not None
+            and memo[0] == self._predicted_version
+            and memo[1] is sensed
+            and memo[2] == now
+            and memo[3] == a
+        ):
+            return memo[4]
+        inputs = self._yaw_rate_inputs_now(a, now)
+        self._yaw_rate_memo = (self._predicted_version, sensed, now, a, inputs)
+        return inputs
+
+    def _yaw_rate_inputs_now(self, a: float, now: Clock) -> YawRateInputs:
         sensed = self._sensed
         params = self.params
         hold = self.config.yaw_rate_hold_s
@@ -819,7 +890,13 @@ class Engine:
     def _window(self, since_ns: int) -> tuple[list[_InForce], list[int]]:
         """The decisions that may be in force from ``since_ns`` on (the newest made by
         then, within the actuation bound, and every later one), oldest first, with
-        their decision times (for bisection)."""
+        their decision times (for bisection). Remembered for the last ``since_ns`` until
+        the decisions change (``_predicted_version``): a decision asks for the same
+        window several times (its yaw-rate inputs, its command, its prediction); the
+        lists are never modified."""
+        memo = self._window_memo
+        if memo is not None and memo[0] == self._predicted_version and memo[1] == since_ns:
+            return memo[2], memo[3]
         act = self._actuation_ns
         window: list[_InForce] = []
         for decision in reversed(self._decisions):
@@ -827,7 +904,9 @@ class Engine:
             if decision.decided_mono_ns + act <= since_ns:
                 break
         window.reverse()
-        return window, [d.decided_mono_ns for d in window]
+        times = [d.decided_mono_ns for d in window]
+        self._window_memo = (self._predicted_version, since_ns, window, times)
+        return window, times
 
     def _hull(
         self, window: list[_InForce], times: list[int], t0: float, t1: float
@@ -883,10 +962,49 @@ class Engine:
                 points.append(decided + act)
         points.sort()
         stretches: list[tuple[float, tuple[float, float, float, float, float]]] = []
+        # ``_hull`` of each stretch, inline: the newest decision made by its end found
+        # by a pointer that only moves on (the ends increase; bisection where the times
+        # are not in order), then the same walk back, in the same order.
+        T_ns = self._T_ns
+        n = len(times)
+        in_order = all(itertools.starmap(operator.le, itertools.pairwise(times)))
+        newest = bisect.bisect_right(times, points[0]) - 1
         for begin, end in itertools.pairwise(points):
             if end <= begin:
                 continue
-            hull = self._hull(window, times, begin, end)
+            if in_order:
+                while newest + 1 < n and times[newest + 1] <= end:
+                    newest += 1
+            else:
+                newest = bisect.bisect_right(times, end) - 1
+            index = newest
+            later_ns = times[index + 1] + act if index + 1 < n else None
+            k_lo = a_lo = math.inf
+            k_hi = a_hi = -math.inf
+            turn = 0.0
+            hull = None
+            while index >= 0:
+                decided = times[index]
+                until = end if later_ns is None or later_ns > end else later_ns
+                if until > decided + T_ns:
+                    break
+                decision = window[index]
+                k, a = decision.k, decision.a
+                if k < k_lo:
+                    k_lo = k
+                if k > k_hi:
+                    k_hi = k
+                if a < a_lo:
+                    a_lo = a
+                if a > a_hi:
+                    a_hi = a
+                if decision.turn_rate_error > turn:
+                    turn = decision.turn_rate_error
+                if decided + act <= begin:
+                    hull = (k_lo, k_hi, a_lo, a_hi, turn)
+                    break
+                later_ns = decided + act
+                index -= 1
             if hull is None:
                 return None
             if stretches and stretches[-1][1] == hull:
@@ -905,6 +1023,32 @@ class Engine:
         return Piece(0.0, (t1 - t0) / 1e9, *hull)
 
     def _predicted(
+        self, sensed: _Sensed, base: RelativeBox, now: Clock, split: tuple[int, int] = (1, 1)
+    ) -> list[RelativeBox] | None:
+        """``_predict``, remembered for the decision being made: its check, its split
+        parts and its fallback (the box, the speed bounds, the steering's parts) ask for
+        the same predictions. A pure function of the sample (and whether it departed),
+        the base box, the clock reading and the decisions in force, which ``_command``
+        and ``on_state`` change (``_predicted_version``); the lists are never modified."""
+        at = (sensed, base, now, sensed.departed, self._predicted_version)
+        memo = self._predicted_memo
+        if not (
+            memo[0] is not None
+            and memo[0][0] is sensed
+            and memo[0][1] is base
+            and memo[0][2] == now
+            and memo[0][3] == at[3]
+            and memo[0][4] == at[4]
+        ):
+            memo = self._predicted_memo = (at, {})
+        found = memo[1].get(split, _NOT_PREDICTED)
+        if found is not _NOT_PREDICTED:
+            return found  # type: ignore[return-value]
+        boxes = self._predict(sensed, base, now, split)
+        memo[1][split] = boxes
+        return boxes
+
+    def _predict(
         self, sensed: _Sensed, base: RelativeBox, now: Clock, split: tuple[int, int] = (1, 1)
     ) -> list[RelativeBox] | None:
         """The boxes holding the state at actuation, predicted along the decisions in
@@ -1080,8 +1224,20 @@ class Engine:
         dt_ns = sample.stamp_ns - before.stamp_ns + before.stamp_err_ns + sample.stamp_err_ns
         if dt_ns <= 0:
             return False
-        dt = Fraction(dt_ns, 10**9)
         eps = self.params.eps
+        # The same test first on a float bound at least as large as ``near`` below
+        # (relative slack far above the few roundings, absolute slack above any
+        # subnormal's): far from the ball by it is far by ``near`` too, without the
+        # rationals. A non-finite bound compares False and goes on to the exact test.
+        dt_f = dt_ns / 1e9
+        length_f = (before.v + before.v_err) * dt_f + self.params.A * dt_f * dt_f / 2
+        far = length_f * (1.0 + 1e-9) + 1e-12 + eps
+        if (
+            math.hypot(wp.east - before.east, wp.north - before.north) > far
+            and math.hypot(wp.east - sample.east, wp.north - sample.north) > far
+        ):
+            return False
+        dt = Fraction(dt_ns, 10**9)
         length = (Fraction(before.v) + Fraction(before.v_err)) * dt + Fraction(
             self.params.A
         ) * dt * dt / 2
@@ -1185,6 +1341,10 @@ class Engine:
                 (relative,), setpoint.k, projected[0], now
             ):
                 projected = None
+            if projected is not None and (
+                self._execution_violation(setpoint.k, projected[0], relative, now) is not None
+            ):
+                projected = None  # the vehicle would not execute it as checked: brake
             if projected is not None:
                 a, verdict = projected
                 command = self._command(
@@ -1223,7 +1383,13 @@ class Engine:
         v_low = v_box(relative)[0]
         a = fallback_acceleration(v_high, params.B, params.T)
         k_star = steering_curvature(relative.x, relative.y)
-        steer_parts = self._steering_keeps_ann(relative, k_star, sensed, target, now, a)
+        # Steer toward the waypoint only on an arc the vehicle executes (rule 7a); else
+        # hold the last accepted k, which was checked against the same limits.
+        steer_parts = (
+            self._steering_keeps_ann(relative, k_star, sensed, target, now, a)
+            if self._execution_violation(k_star, a, relative, now) is None
+            else None
+        )
         if steer_parts is not None:
             k, why = k_star, "brake-steer"
         else:
@@ -1364,6 +1530,7 @@ class Engine:
         )
         self._in_force = in_force
         decisions = self._decisions
+        self._predicted_version += 1
         decisions.append(in_force)
         while len(decisions) > 1 and decisions[1].decided_mono_ns <= horizon:
             decisions.popleft()

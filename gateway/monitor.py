@@ -13,6 +13,7 @@ only if every point of the box satisfies the formula.
 
 from __future__ import annotations
 
+import math
 import operator
 import sys
 from collections.abc import Mapping
@@ -147,6 +148,10 @@ def _margin_dict(compiled: _Compiled, values: tuple[float, ...]) -> dict[str, fl
     """Margins by comparison name, as JSON can carry them: an infinite margin (extreme
     but finite inputs) as the largest float of its sign, a NaN one left out (JSON has no
     NaN: msgspec would write null, which the record's float type cannot read back)."""
+    # Every margin finite (their sum is then finite, or it overflowed: the loop below
+    # decides then): each is its own value, clamping changes none.
+    if math.isfinite(sum(values)):
+        return dict(zip(compiled.comparison_names, values, strict=True))
     margins: dict[str, float] = {}
     for name, value in zip(compiled.comparison_names, values, strict=True):
         if value != value:
@@ -333,17 +338,19 @@ def box_bounds(compiled: _Compiled, params: ModelParams, boxes: Mapping[str, Box
     """lo, hi of every input of ``compiled`` in its order: parameters as points, the
     rest from ``boxes`` (a missing one is a KeyError naming it)."""
     bounds: list[float] = []
+    append = bounds.append
+    get = boxes.get
     for name in compiled.inputs:
         if name in _PARAMETERS:
             value = getattr(params, name)
-            bounds.append(value)
-            bounds.append(value)
+            append(value)
+            append(value)
         else:
-            box = boxes.get(name)
+            box = get(name)
             if box is None:
                 raise KeyError(f"box input {name!r} missing")
-            bounds.append(box[0])
-            bounds.append(box[1])
+            append(box[0])
+            append(box[1])
     return bounds
 
 

@@ -40,6 +40,21 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     controller: str
     vehicle: str
     enabled: bool = True
+    # The autopilot the vehicle link must lead to (adapters/autopilot_profile.py), checked
+    # against its HEARTBEAT; a mismatch refuses to guard (every setpoint is replaced by
+    # the fallback, which brakes, and the reason is logged). "ardupilot-rover": ArduPilot
+    # Rover; the parameters that bound execution (WP_SPEED, ATC_STR_RAT_MAX,
+    # ATC_STR_ACC_MAX, ATC_TURN_MAX_G, ATC_ACCEL_MAX, ATC_DECEL_MAX; GUID_TIMEOUT where
+    # present) are read at start and on change, and guarding waits for them and
+    # refuses while the vehicle cannot realise the model. "px4-rover": a PX4 rover, not
+    # guarded over MAVLink (adapters/px4_mavlink.py: it steers to the velocity's bearing
+    # and never reads the yaw rate): OFFBOARD is blocked, setpoints fail closed, the
+    # rover is held -- under any profile once the HEARTBEAT names a PX4 rover.
+    # "generic": no check -- outside the verified reading (the vehicle may not execute
+    # what was checked).
+    autopilot: AutopilotProfile = "ardupilot-rover"
+    # Parameters not yet known are asked for again this often (PARAM_REQUEST_READ), s.
+    param_retry_s: PositiveSeconds = 0.5
     # Speed that SET_ATTITUDE_TARGET thrust +-1 stands for (ArduPilot Rover WP_SPEED), m/s.
     wp_speed: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
     # Baud rate of a serial link (either side).
@@ -131,11 +146,6 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # STATUSTEXT to the ground station (guarding starts / stops, a fallback begins /
     # ends, something is blocked): at most one per kind this often, s.
     statustext_interval_s: PositiveSeconds = 1.0
-    # Which autopilot the vehicle link has: "ardupilot-rover", "px4-rover" or "generic"
-    # (told by the vehicle's HEARTBEAT). A PX4 rover is not guarded over MAVLink
-    # (adapters/px4_mavlink.py: it steers to the velocity's bearing and never reads the
-    # yaw rate): OFFBOARD is blocked, setpoints fail closed, the rover is held.
-    autopilot: AutopilotProfile = "generic"
 
     def __post_init__(self) -> None:
         for name in ("controller", "vehicle"):
@@ -211,6 +221,8 @@ class LinkCounters(msgspec.Struct, frozen=True):
     # Vehicle link: DO_SET_MODE Hold sent to a PX4 rover in OFFBOARD that the bridge
     # does not guard (adapters/px4_mavlink.py).
     hold_requests: int = 0
+    # Vehicle link: PARAM_REQUEST_READs the autopilot profile sent.
+    param_requests: int = 0
 
 
 class MavlinkStatus(msgspec.Struct, frozen=True):
@@ -240,3 +252,8 @@ class MavlinkStatus(msgspec.Struct, frozen=True):
     # on a state read on the new link); how long it has been in that phase, s.
     vehicle_link: Literal["up", "lost", "resuming"] = "up"
     vehicle_link_phase_s: float | None = None
+    # The autopilot profile ([mavlink] autopilot) and why it refuses to guard now (None:
+    # it guards); the vehicle's parameters it has read, by ArduPilot's names.
+    autopilot_profile: str = "generic"
+    refusal: str | None = None
+    vehicle_params: dict[str, float] = msgspec.field(default_factory=dict)
