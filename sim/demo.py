@@ -230,7 +230,12 @@ def scaled_params(time_scale: float) -> ModelParams:
 
 
 def _config_text(
-    plan_file: Path, log_dir: Path, vehicle: str, time_scale: float, transport_section: str
+    plan_file: Path,
+    log_dir: Path,
+    vehicle: str,
+    time_scale: float,
+    transport_section: str,
+    engine_extra: str = "",
 ) -> str:
     p = scaled_params(time_scale)
     c = time_scale
@@ -247,7 +252,7 @@ max_state_age_s = {p.T}
 # state's stamp_err_ns, not in this bound.)
 max_clock_skew_s = 0.001
 watchdog_guard_s = {0.01 / c}
-[engine.params]
+{engine_extra}[engine.params]
 A = {p.A}
 B = {p.B}
 T = {p.T}
@@ -643,7 +648,11 @@ def mavlink_processes(setup: MavlinkSetup, config: Path) -> list[tuple[str, list
     params = scaled_params(c)
     config.parent.mkdir(parents=True, exist_ok=True)
     section = _mavlink_section(setup.controller_port, setup.vehicle_port, setup.wp_speed, c)
-    config.write_text(_config_text(setup.plan_file, setup.log_dir, setup.vehicle, c, section))
+    # The emulator's loop runs at 50 c Hz and the bridge re-sends at each state it
+    # sends: one yaw rate is held at most two loops (docs/model.md "The command as
+    # executed").
+    hold = f"yaw_rate_hold_s = {0.04 / c}\n"
+    config.write_text(_config_text(setup.plan_file, setup.log_dir, setup.vehicle, c, section, hold))
     python = sys.executable
     model = [
         "--A", str(params.A), "--B", str(params.B), "--T", str(params.T), "--eps", str(params.eps),
