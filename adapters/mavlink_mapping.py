@@ -1,6 +1,6 @@
 """MAVLink <-> model mapping: pure functions, no I/O (the bridge and the emulator use them).
 
-Frames and signs (gateway/frames.py): MAVLink's local frame is NED, its yaw is clockwise
+Frames and signs (monitor/frames.py): MAVLink's local frame is NED, its yaw is clockwise
 from north and its yaw rates are clockwise-positive (z down); the model's heading psi is
 counter-clockwise from east and k > 0 turns left, psi_dot = k v (docs/model.md "Plant"). So
 psi_dot = -r for a MAVLink yaw rate r, and a clockwise (right) turn is k < 0.
@@ -81,7 +81,7 @@ from collections import deque
 from collections.abc import Collection, Sequence
 from typing import NamedTuple, Protocol
 
-from roverguard.gateway.frames import (
+from roverguard.monitor.frames import (
     Pose,
     ned_to_enu_pose,
     wrap_pi,

@@ -28,7 +28,7 @@ controller brakes -- counted ``expired_stops``. If the gateway stops sending, PX
 offboard-loss failsafe takes over after COM_OF_LOSS_T (set COM_OBL_RC_ACT = Hold).
 
 In (the state): VehicleOdometry from ``output_prefix`` as a StateSample. Pose in NED
-(or FRD) with the FRD body quaternion -> ENU as gateway/frames.py does for MAVLink;
+(or FRD) with the FRD body quaternion -> ENU as monitor/frames.py does for MAVLink;
 forward speed from the body-frame velocity, or the world velocity projected on the
 heading. Its stamp is ``timestamp_sample`` (the estimate's measurement time, PX4 boot
 time) on the gateway's clock by ``OneWayClock``.
@@ -69,7 +69,7 @@ from roverguard.adapters.mavlink_mapping import (
 )
 from roverguard.adapters.ros_wire import Attachment, RosTypes, RosWireError, gid_of, topic_key
 from roverguard.adapters.zenoh_bridge import open_session
-from roverguard.gateway.frames import Pose, ned_to_enu_pose
+from roverguard.monitor.frames import Pose, ned_to_enu_pose
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, StateSample
 from roverguard.schemas.px4_zenoh import Px4ZenohConfig

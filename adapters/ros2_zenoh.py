@@ -97,7 +97,7 @@ from roverguard.adapters.base import GatewayPort
 from roverguard.adapters.mavlink_mapping import MavlinkError, Sensed, profile_speed
 from roverguard.adapters.mavlink_mapping import intent as model_intent
 from roverguard.adapters.zenoh_bridge import MAX_MESSAGE_BYTES, open_session
-from roverguard.gateway.frames import wrap_pi, yaw_rate_from_curvature
+from roverguard.monitor.frames import wrap_pi, yaw_rate_from_curvature
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams

@@ -35,14 +35,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from roverguard.gateway.audit import (
-    _decode_files,
-    audit,
-    check_ctrl_rows,
-    group_runs,
-    relative_bounds,
-)
-from roverguard.gateway.monitor import CTRL, check_batch
+from roverguard.audit.reading import _decode_files, group_runs
+from roverguard.audit.reverify import check_ctrl_rows, relative_bounds
+from roverguard.audit.run import audit
+from roverguard.monitor.checks import CTRL, check_batch
 
 from bench import simcases
 from bench.cases import realistic_ctrl_cases

@@ -23,7 +23,7 @@ Measured per fault (docs/model.md: T = 0.1 s; the watchdog tick is 0.002 s):
 * unsafe: commands the actuator received that are accepted but whose decision does
   not re-verify with the exact (rational) controller monitor on its recorded inputs,
   or that neither the log nor the gateway's decision stream accounts for; plus what
-  ``roverguard.gateway.audit`` calls unsound accepts and command mismatches.
+  ``roverguard.audit`` calls unsound accepts and command mismatches.
 * fallback: the worst time from a fault's injection to the first fallback command the
   actuator received after it (for kill -9 of the gateway: to the actuator's own brake,
   the ``valid_until_ns`` of the last command it got), raw, as measured here.
@@ -57,11 +57,12 @@ from typing import Any
 import msgspec
 import zenoh
 from roverguard.adapters.zenoh_bridge import keys, session_config
-from roverguard.gateway.decision_log import is_torn, open_log, recover
-from roverguard.gateway.evaluate import compile_exact
-from roverguard.gateway.frames import Pose
-from roverguard.gateway.model import CTRL_MONITOR
+from roverguard.decisionlog.reading import is_torn, open_log
+from roverguard.decisionlog.recover import recover
 from roverguard.gateway.plan import Plan, load_plan
+from roverguard.monitor.evaluate import compile_exact
+from roverguard.monitor.frames import Pose
+from roverguard.monitor.model import CTRL_MONITOR
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.records import DecisionRecord, StateRecord
@@ -1290,7 +1291,7 @@ def analyse(rig: Rig, fault: Fault, injections: list[Injection]) -> FaultResult:
                 elif entry.topic == "/gap":
                     result.lost_records += entry.envelope.record.count
         if files:
-            from roverguard.gateway.audit import audit
+            from roverguard.audit.run import audit
 
             report = audit(files, workers=1)
             for rr in report.runs:

@@ -60,8 +60,6 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import msgspec
 from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.evaluate import compile_exact
-from roverguard.gateway.model import CTRL_MONITOR, PLANT_MONITOR
 from roverguard.gateway.plan import PlanError, plan_from_bytes
 from roverguard.gateway.runtime import (
     DECISION_TOPIC,
@@ -70,6 +68,8 @@ from roverguard.gateway.runtime import (
     STATE_TOPIC,
     Gateway,
 )
+from roverguard.monitor.evaluate import compile_exact
+from roverguard.monitor.model import CTRL_MONITOR, PLANT_MONITOR
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.log import record_kind
 from roverguard.schemas.messages import Setpoint, StateSample

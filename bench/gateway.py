@@ -146,11 +146,11 @@ def process_tree(pid: int) -> list[int]:
 
 def process_role(pid: int, root: int) -> str:
     """A short name for a process of a setup: ``main`` (the one started), ``log`` (the
-    gateway's log process, roverguard.gateway.log_process), else ``child <comm>``."""
+    gateway's log process, roverguard.decisionlog.process), else ``child <comm>``."""
     if pid == root:
         return "main"
     with contextlib.suppress(OSError):
-        if b"roverguard.gateway.log_process" in Path(f"/proc/{pid}/cmdline").read_bytes():
+        if b"roverguard.decisionlog.process" in Path(f"/proc/{pid}/cmdline").read_bytes():
             return "log"
         return "child " + Path(f"/proc/{pid}/comm").read_text().strip()
     return f"child {pid}"

@@ -29,13 +29,13 @@ import textwrap
 import time
 from pathlib import Path
 
+from roverguard.decisionlog.process import DecisionLogProcess
 from roverguard.gateway.engine import Engine
-from roverguard.gateway.frames import relative_waypoint
 from roverguard.gateway.live_view import LiveView
-from roverguard.gateway.log_process import DecisionLogProcess
-from roverguard.gateway.model import steering_curvature
 from roverguard.gateway.plan import load_plan
 from roverguard.gateway.runtime import Gateway
+from roverguard.monitor.frames import relative_waypoint
+from roverguard.monitor.model import steering_curvature
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.log import SceneSource
 from roverguard.schemas.messages import Setpoint, StateSample

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import msgspec
-from roverguard.gateway.decision_log import DecisionLogWriter
+from roverguard.decisionlog.writer import DecisionLogWriter
 
 
 class Decision(msgspec.Struct, frozen=True):

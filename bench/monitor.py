@@ -7,7 +7,7 @@ the engine's whole ``on_setpoint``; then the evaluators on synthetic inputs.
    (bench/simcases.py: four scenarios, the paper's rates and unaligned ones): each
    monitored decision's ``relative`` box -- aged or predicted along the decisions in
    force, as the engine checked it -- and, for a split box, its ``relative_parts``.
-   Timed per call, interleaved case by case: ``ctrl_box_check`` (gateway/monitor.py,
+   Timed per call, interleaved case by case: ``ctrl_box_check`` (monitor/checks.py,
    the engine's check) on the box, and the point check ``check_ctrl`` at the box's
    centre (what the earlier figure timed). Split parts are timed as the engine runs
    them: every part of the box, one call each.
@@ -33,15 +33,15 @@ from collections import defaultdict
 from collections.abc import Callable
 
 from roverguard.gateway.engine import Clock, DecisionOutcome, Engine, v_box, xy_boxes
-from roverguard.gateway.evaluate import compile_exact
-from roverguard.gateway.model import CTRL_MONITOR
-from roverguard.gateway.monitor import (
+from roverguard.monitor.checks import (
     CTRL,
     check_batch,
     check_ctrl,
     ctrl_box_check,
     exact_fallback_count,
 )
+from roverguard.monitor.evaluate import compile_exact
+from roverguard.monitor.model import CTRL_MONITOR
 from roverguard.schemas.messages import Setpoint
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 from roverguard.schemas.records import RelativeBox

@@ -177,7 +177,7 @@ def write_log(run: SimRun, directory: Path) -> tuple[list[Path], int, int]:
     (the in-process MCAP writer, the config and plan attached and logged as the
     service does): the log the gateway would have written. (paths, setpoints accepted
     in the replay, accepted in the run): equal when the replay is faithful."""
-    from roverguard.gateway.decision_log import DecisionLogWriter
+    from roverguard.decisionlog.writer import DecisionLogWriter
     from roverguard.gateway.runtime import Gateway, register_log_topics
     from roverguard.gateway.service import plan_record
 

@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from roverguard.gateway.decision_log import log_files, open_log
+from roverguard.decisionlog.reading import log_files, open_log
 from roverguard.schemas.records import DecisionRecord
 from roverguard.sim.worlds import world_path
 

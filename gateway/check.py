@@ -11,8 +11,8 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import msgspec
-from roverguard.gateway.admissible import admissible_accelerations, project
-from roverguard.gateway.monitor import check_ctrl, check_plant
+from roverguard.monitor.admissible import admissible_accelerations, project
+from roverguard.monitor.checks import check_ctrl, check_plant
 from roverguard.schemas.check import CheckError, CheckLine, CheckReply, CtrlCheck
 
 _decoder = msgspec.json.Decoder(CheckLine)

@@ -385,8 +385,8 @@ def recover(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="output file")] = None,
 ) -> None:
     """Rewrite a torn decision log into a valid one holding every complete record."""
-    from roverguard.gateway.decision_log import DecisionLogError
-    from roverguard.gateway.decision_log import recover as recover_log
+    from roverguard.decisionlog.chain import DecisionLogError
+    from roverguard.decisionlog.recover import recover as recover_log
 
     target = out or file.with_suffix(".recovered.mcap")
     try:
@@ -418,7 +418,8 @@ def verify(
     """Check a decision log's hash chain: exit 1 at the first broken link. Then say how
     each run ends: closed (its end record is last) or not (the gateway crashed or was
     killed, or the log was cut short: the chain alone cannot tell those apart)."""
-    from roverguard.gateway.decision_log import DecisionLogError, verify_runs
+    from roverguard.decisionlog.chain import DecisionLogError
+    from roverguard.decisionlog.reading import verify_runs
     from roverguard.gateway.service import ConfigError, read_key
 
     try:
@@ -464,7 +465,7 @@ def audit(
     that does not match its /plan record, a broken chain, a gap, or a missing or torn
     file (and on a breach of T with --strict); 2 for invalid input (no such file, a bad
     key file, an unwritable --plot path)."""
-    from roverguard.gateway.audit import audit_command
+    from roverguard.audit.run import audit_command
     from roverguard.gateway.service import ConfigError, read_key
 
     if not 1 <= workers <= 256:
@@ -477,7 +478,7 @@ def audit(
         typer.echo(f"roverguard audit: {error}", err=True)
         raise typer.Exit(2) from None
     if summary:
-        from roverguard.gateway.audit import summary_report
+        from roverguard.audit.run import summary_report
 
         raise typer.Exit(summary_report([Path(p) for p in paths], strict, key, workers))
     raise typer.Exit(audit_command([Path(p) for p in paths], json_out, strict, plot, key, workers))

@@ -22,7 +22,7 @@ Rules, in the order they are applied to a setpoint (any failure rejects it):
    of every state the rover may be in when the command takes effect, toward the plan's
    CURRENT waypoint (a named successor is only a branch hint): the sample's frame box,
    aged by its worst-case age (receipt, or stamp + skew bound + stamp error; plus the
-   actuation bound) along the decisions in force (``_predicted``, gateway/predict.py),
+   actuation bound) along the decisions in force (``_predicted``, monitor/predict.py),
    split into parts where inconclusive; or, with no decision certainly in force at the
    measurement or a sample that failed the plant monitor, ``aged_box``  -> ``monitor``
 7a. the vehicle's execution limits would change it (turn-rate cap and slew, lateral
@@ -63,18 +63,17 @@ from fractions import Fraction
 from typing import Literal, NamedTuple, Protocol
 
 import msgspec
-from roverguard.gateway.admissible import (
+from roverguard.gateway.execution_limits import execution_violation, tightest
+from roverguard.gateway.plan import Plan
+from roverguard.monitor.admissible import (
     Budget,
     BudgetExhausted,
     admissible_accelerations,
     intersect,
     nearest_in,
 )
-from roverguard.gateway.arith import up
-from roverguard.gateway.execution_limits import execution_violation, tightest
-from roverguard.gateway.frames import relative_waypoint
-from roverguard.gateway.model import fallback_acceleration, steering_curvature
-from roverguard.gateway.monitor import (
+from roverguard.monitor.arith import up
+from roverguard.monitor.checks import (
     Box,
     BoxCheck,
     check_annulus_box,
@@ -84,8 +83,9 @@ from roverguard.gateway.monitor import (
     check_plant_box,
     ctrl_box_check,
 )
-from roverguard.gateway.plan import Plan
-from roverguard.gateway.predict import Enclosure, Piece, advance_all, widen
+from roverguard.monitor.frames import relative_waypoint
+from roverguard.monitor.model import fallback_acceleration, steering_curvature
+from roverguard.monitor.predict import Enclosure, Piece, advance_all, widen
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
@@ -114,7 +114,7 @@ PROJECTION_TRIES = 8
 admitted interval, before the policy brakes instead."""
 PROJECTION_EVALUATIONS = 160
 """Monitor evaluations the search for a projected acceleration may make (both speeds
-together; gateway/admissible.py, Budget) before the policy brakes instead: it decides
+together; monitor/admissible.py, Budget) before the policy brakes instead: it decides
 under the gateway's lock, and the box it checks is aged only to the decision's start."""
 
 
@@ -877,7 +877,7 @@ class Engine:
             reduced = math.nextafter(reduced, -math.inf)
         return min(a, reduced), True
 
-    # -- prediction along the decisions in force (gateway/predict.py) -------------------
+    # -- prediction along the decisions in force (monitor/predict.py) -------------------
     def _ages(self, sensed: _Sensed, now: Clock) -> tuple[int, int]:
         """(youngest, oldest) age the sample can have now, ns: measured before its
         receipt, and at its stamp within the skew bound and the stamp's own error."""
@@ -1052,7 +1052,7 @@ class Engine:
         self, sensed: _Sensed, base: RelativeBox, now: Clock, split: tuple[int, int] = (1, 1)
     ) -> list[RelativeBox] | None:
         """The boxes holding the state at actuation, predicted along the decisions in
-        force (gateway/predict.py). Two times are uncertain: the measurement (within
+        force (monitor/predict.py). Two times are uncertain: the measurement (within
         [now - oldest, now - youngest] age) and the actuation (within [now, now +
         bound]); ``split`` cuts each into that many parts, one box per pair. None when
         the prediction is not available (no decision certainly in force at the
@@ -1460,7 +1460,7 @@ class Engine:
         proposed k, on the whole box the setpoint was checked on (sensing error and the
         state's age included). Go depends on the position only through d = |(x, y)|inf,
         so the admitted accelerations are found at the box's nearest corner, at its
-        lowest and its highest speed (gateway/admissible.py); the nearest a both admit
+        lowest and its highest speed (monitor/admissible.py); the nearest a both admit
         is then checked on the whole box by the sound monitor, and moved toward the
         middle of its interval while the box check is inconclusive. None: brake."""
         k = setpoint.k

@@ -6,10 +6,10 @@ after the command is out and the record handed to the log. A feed holding
 ``queue_limit`` records drops the new one and counts it (``LiveFeed.dropped``), so a
 slow or stalled view makes the view miss frames, never a decision wait. The view's own
 thread (``LiveView``) drains every feed each ``POLL_S``, builds the scene
-(gateway/scene.py) and publishes it; the foxglove-sdk server sends from its own
+(decisionlog/scene.py) and publishes it; the foxglove-sdk server sends from its own
 (Rust) threads.
 
-Channels per vehicle (``/<vehicle>/...``): the scene channels of gateway/scene.py
+Channels per vehicle (``/<vehicle>/...``): the scene channels of decisionlog/scene.py
 (``scene``, ``annulus``, ``markers``, ``rover``, ``tf``, ``pose``, ``plot``), and the
 records as logged: ``decision``, ``state`` (JSON, the records' JSON Schemas), and
 ``status`` (the gateway's ``Status`` with the view's own counters, every
@@ -28,9 +28,9 @@ import time
 from typing import TYPE_CHECKING, Any
 
 import msgspec
-from roverguard.gateway.decision_log import envelope_schema
+from roverguard.decisionlog.chain import envelope_schema
+from roverguard.decisionlog.scene import SCHEMAS, SceneBuilder
 from roverguard.gateway.plan import Plan
-from roverguard.gateway.scene import SCHEMAS, SceneBuilder
 from roverguard.schemas.messages import Status
 from roverguard.schemas.records import DecisionRecord, StateRecord
 

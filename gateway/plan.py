@@ -42,7 +42,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 import msgspec
-from roverguard.gateway.frames import Pose, heading_difference, relative_waypoint, wrap_pi
+from roverguard.monitor.frames import Pose, heading_difference, relative_waypoint, wrap_pi
 from roverguard.schemas.plan import ArcSegment, LineSegment, PlanFile, Waypoint
 
 MAX_PIECE_TURN = math.pi / 2.0  # rad; the longest piece an arc is split into (rule 3)

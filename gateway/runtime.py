@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import msgspec
 from roverguard.adapters.base import CommandSink
-from roverguard.gateway.decision_log import DecisionLog, DecisionLogError
+from roverguard.decisionlog.chain import DecisionLog, DecisionLogError
 from roverguard.gateway.engine import Clock, DecisionOutcome, Engine
 from roverguard.gateway.plan import Plan
 from roverguard.schemas.execution import ExecutionLimits

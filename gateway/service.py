@@ -39,9 +39,10 @@ from typing import TYPE_CHECKING, Any
 
 import msgspec
 from roverguard.adapters.base import Adapter
-from roverguard.gateway.decision_log import DecisionLog, DecisionLogError, DecisionLogWriter
+from roverguard.decisionlog.chain import DecisionLog, DecisionLogError
+from roverguard.decisionlog.process import DecisionLogProcess
+from roverguard.decisionlog.writer import DecisionLogWriter
 from roverguard.gateway.engine import Engine, EngineError, config_hash
-from roverguard.gateway.log_process import DecisionLogProcess
 from roverguard.gateway.plan import Plan, PlanError, load_plan, plan_from_bytes
 from roverguard.gateway.runtime import Gateway, register_log_topics
 from roverguard.schemas.config import GatewayConfig

@@ -53,7 +53,7 @@ class EngineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # box), "count" (only counted, as the paper's simulation did).
     on_plant_failure: PlantFailurePolicy = "fallback"
     # Motion beyond the model that the prediction along the decisions in force allows
-    # for (gateway/predict.py): the position may drift this many m per second of
+    # for (monitor/predict.py): the position may drift this many m per second of
     # prediction, the speed this many m/s per second. The plant monitor watches the
     # model itself; this covers the small lag and slip it would not flag.
     model_deviation_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3)] = 0.5
@@ -115,7 +115,7 @@ class LogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     queue_limit: Annotated[int, msgspec.Meta(ge=16, le=10_000_000)] = 65536
     # Write the log from a separate process (true) or a thread of the gateway (false).
     # The process keeps the hash chain, MCAP framing and compression off the GIL that
-    # the decision path needs (gateway/log_process.py).
+    # the decision path needs (decisionlog/process.py).
     process: bool = True
 
 

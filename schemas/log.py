@@ -208,14 +208,14 @@ def topic_vehicle(topic: str) -> str | None:
 
 
 DERIVED_CHANNEL_KEY = "roverguard.derived"
-"""MCAP channel metadata key of a derived channel (the Foxglove scene, gateway/scene.py):
+"""MCAP channel metadata key of a derived channel (the Foxglove scene, decisionlog/scene.py):
 plain JSON messages outside the hash chain, views of chained records that verify, the
 audit and ``open_log`` skip. Hiding a chained record by relabelling its channel derived
 cannot pass unnoticed: its seq would be missing from the chain, which verify reports."""
 
 
 class SceneSource(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    """What a log writer needs to add the Foxglove scene of a run (gateway/scene.py)
+    """What a log writer needs to add the Foxglove scene of a run (decisionlog/scene.py)
     beside its records: the vehicle, the model's eps, and which attachment is the plan
     (its file name, and "toml" or "json")."""
 

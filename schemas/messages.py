@@ -95,7 +95,7 @@ class Command(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     gateway host, and ``valid_until_wall_ns`` on the wall clock): the model assumes a
     new decision at least every T. It must apply a command only if its ``seq`` is
     newer than the one it holds: the gateway's box for the next decision assumes the
-    decisions take effect in the order they were made (gateway/predict.py).
+    decisions take effect in the order they were made (monitor/predict.py).
     """
 
     vehicle: VehicleId

@@ -41,7 +41,7 @@ class RelativeBox(msgspec.Struct, frozen=True):
     kappa: float = 0.0
     # How the box was aged: "aged" (any motion the plant allows, docs/model.md Plant with
     # any k up to kappa and any a in [-B, A]) or "predicted" (along the decisions in
-    # force since the measurement, gateway/predict.py).
+    # force since the measurement, monitor/predict.py).
     rule: str = "aged"
     # Which part of the uncertain times a predicted box covers: (i, of n) of the
     # measurement time and (j, of m) of the actuation time; (0, 1, 0, 1) is all of it.

@@ -35,9 +35,9 @@ import random
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
-from roverguard.gateway.frames import relative_waypoint, wrap_pi, wrap_two_pi
-from roverguard.gateway.model import steering_curvature
 from roverguard.gateway.plan import Plan, Segment
+from roverguard.monitor.frames import relative_waypoint, wrap_pi, wrap_two_pi
+from roverguard.monitor.model import steering_curvature
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
 

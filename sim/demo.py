@@ -367,7 +367,7 @@ class LogStats:
 def log_stats(paths: list[Path]) -> LogStats:
     """Count a world's logs: decisions, monitor rejections and their failed clauses,
     plant checks; the commands in decision order (for the judge)."""
-    from roverguard.gateway.decision_log import open_log
+    from roverguard.decisionlog.reading import open_log
 
     stats = LogStats()
     types: dict[str, type[msgspec.Struct]] = {
@@ -1353,7 +1353,9 @@ def audit_verdicts(paths: list[Path]) -> dict[str, Verdict]:
     if not paths:
         return {}
     try:
-        from roverguard.gateway.audit import FAILING_KINDS, AuditError, audit
+        from roverguard.audit.reading import AuditError
+        from roverguard.audit.run import audit
+        from roverguard.schemas.audit import FAILING_KINDS
     except ImportError:
         return {}
     try:

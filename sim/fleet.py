@@ -15,7 +15,7 @@ the same feed as ``roverguard fleet status``) and collects every rover's ground 
 ``roverguard.sim.ground_truth.judge`` (docs/model.md "Theorems": a goal ball entered
 with v outside [vl, vh] under an accepted command, or an exit from the annulus of the
 accepted command in force, is a safety violation), then the fleet's logs are audited in
-parallel (``roverguard.gateway.audit.audit``, one worker process per log up to
+parallel (``roverguard.audit.audit``, one worker process per log up to
 ``workers``) with a per-vehicle summary.
 
 Every process is stopped by its pid when the demo ends, on an error and on Ctrl-C
@@ -370,7 +370,7 @@ def fleet_summary(fleet: list[Rover], time_scale: float, endpoint: str, violatio
 
 def audit_fleet(log_dir: Path, workers: int) -> tuple[list[str], bool]:
     """The fleet's logs audited in parallel: one line per vehicle and the total."""
-    from roverguard.gateway.audit import summary_lines
+    from roverguard.audit.run import summary_lines
 
     paths = sorted(log_dir.glob("*.mcap"))
     lines = summary_lines(paths, workers=workers)

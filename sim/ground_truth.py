@@ -30,7 +30,7 @@ Two actuators, neither of which assumes the model's behaviour:
 The judge (``judge``) replays the plan's true progress on the true trajectory and counts
 goal balls entered with v outside [vl, vh] and exits from the annulus (Ann) of the
 command in force. It does not share code with ``gateway/engine.py`` or
-``gateway/model.py``: Ann and the goal-ball test are written here from docs/model.md.
+``monitor/model.py``: Ann and the goal-ball test are written here from docs/model.md.
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 import msgspec
-from roverguard.gateway.frames import Pose
 from roverguard.gateway.plan import Plan
+from roverguard.monitor.frames import Pose
 from roverguard.schemas.messages import Command
 from roverguard.schemas.model import ModelParams
 

@@ -92,8 +92,8 @@ from roverguard.adapters.mavlink_mapping import (
     MavlinkError,
     body_velocity,
 )
-from roverguard.gateway.frames import Pose, enu_to_ned_pose, wrap_pi
 from roverguard.gateway.plan import load_plan
+from roverguard.monitor.frames import Pose, enu_to_ned_pose, wrap_pi
 from roverguard.schemas.model import ModelParams
 
 MAV_TYPE_GROUND_ROVER = 10

@@ -67,8 +67,8 @@ from roverguard.adapters.px4_zenoh import (
 )
 from roverguard.adapters.ros_wire import RosWireError, gid_of
 from roverguard.adapters.zenoh_bridge import session_config
-from roverguard.gateway.frames import Pose, enu_to_ned_pose, wrap_pi
 from roverguard.gateway.plan import load_plan
+from roverguard.monitor.frames import Pose, enu_to_ned_pose, wrap_pi
 from roverguard.schemas.messages import StateSample
 from roverguard.schemas.px4_zenoh import Px4ZenohConfig
 from roverguard.sim.mavlink_vehicle import EmulatorTruth, _udp_sink

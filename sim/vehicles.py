@@ -35,8 +35,8 @@ import random
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
-from roverguard.gateway.frames import Pose, wrap_pi
 from roverguard.gateway.plan import pose_along
+from roverguard.monitor.frames import Pose, wrap_pi
 from roverguard.schemas.messages import Command, StateSample
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.ground_truth import (

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from roverguard.gateway.admissible import admissible_accelerations, project
-from roverguard.gateway.monitor import check_go
+from roverguard.monitor.admissible import admissible_accelerations, project
+from roverguard.monitor.checks import check_go
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 
 SEED = 20190303

@@ -19,22 +19,19 @@ import pytest
 from mcap.records import DataEnd, Header, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
-from roverguard.gateway.audit import (
-    audit,
-    audit_command,
-    check_ctrl_rows,
-    compile_rows,
-    relative_bounds,
-)
+from roverguard.audit.interval import compile_rows
+from roverguard.audit.reverify import check_ctrl_rows, relative_bounds
+from roverguard.audit.run import audit, audit_command
+from roverguard.decisionlog.reading import open_log, verify_chain
+from roverguard.decisionlog.writer import DecisionLogWriter
 from roverguard.gateway.cli import app
-from roverguard.gateway.decision_log import DecisionLogWriter, open_log, verify_chain
 from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.frames import relative_waypoint
-from roverguard.gateway.model import CTRL_MONITOR, steering_curvature
-from roverguard.gateway.monitor import CTRL, check_batch, check_ctrl_box
 from roverguard.gateway.plan import load_plan, plan_from_bytes
 from roverguard.gateway.runtime import DECISION_TOPIC, PLAN_TOPIC, Gateway, register_log_topics
 from roverguard.gateway.service import plan_record
+from roverguard.monitor.checks import CTRL, check_batch, check_ctrl_box
+from roverguard.monitor.frames import relative_waypoint
+from roverguard.monitor.model import CTRL_MONITOR, steering_curvature
 from roverguard.schemas.audit import AuditReport, audit_json_schema
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.log import record_kind
@@ -317,7 +314,7 @@ def test_fast_filter_is_sound_against_an_independent_exact_reading() -> None:
     from fractions import Fraction
 
     from kyx import compile_formula, parse
-    from roverguard.gateway.audit_kyx import KYX_FILE, ctrl_monitor
+    from roverguard.audit.kyx import KYX_FILE, ctrl_monitor
 
     formula, order = compile_formula(parse(KYX_FILE.read_text()))
     params = {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}
@@ -562,7 +559,7 @@ def test_gap_is_reported(tmp_path: Path) -> None:
 def test_a_log_cut_at_its_end_is_reported_not_closed(clean_log: Path, tmp_path: Path) -> None:
     """Without its end record a run's chain still verifies (a truncation leaves no hole):
     the audit says the run was not closed, which a crash or kill -9 also leaves."""
-    from roverguard.gateway.decision_log import open_log
+    from roverguard.decisionlog.reading import open_log
     from roverguard.schemas.log import END_TOPIC
 
     entries = list(open_log(clean_log))
@@ -804,7 +801,7 @@ def test_unwritable_plot_path_exits_2_before_the_audit(
 
 
 def test_plot_check_leaves_no_file(clean_log: Path, tmp_path: Path) -> None:
-    from roverguard.gateway.audit import check_plot_target
+    from roverguard.audit.run import check_plot_target
 
     target = tmp_path / "p.png"
     check_plot_target(target)

@@ -19,10 +19,10 @@ from pathlib import Path
 import msgspec
 import pytest
 from roverguard.gateway import engine as engine_module
-from roverguard.gateway import monitor as monitor_module
 from roverguard.gateway.engine import Engine
-from roverguard.gateway.expr import And, Cmp, Formula, Or
-from roverguard.gateway.model import CTRL_MONITOR
+from roverguard.monitor import checks as monitor_module
+from roverguard.monitor.expr import And, Cmp, Formula, Or
+from roverguard.monitor.model import CTRL_MONITOR
 from roverguard.schemas.audit import RunReport
 from roverguard.schemas.messages import Command
 from test_audit import copy_mcap, run_audit, simulate
@@ -41,12 +41,12 @@ def test_the_audit_imports_nothing_of_the_engine_runtime_or_model(tmp_path: Path
     (log,) = simulate(tmp_path / "log", steps=40)
     code = (
         "import sys\n"
-        "from roverguard.gateway.audit import audit\n"
+        "from roverguard.audit.run import audit\n"
         f"report = audit([{str(log)!r}])\n"
-        "audited = ('engine', 'runtime', 'model', 'monitor', 'evaluate', 'admissible', 'arith',"
+        "audited = ('engine', 'runtime', 'model', 'monitor', 'evaluate', 'admissible', 'arith', 'checks',"
         " 'expr')\n"
         "loaded = sorted(m for m in sys.modules if m.rsplit('.', 1)[-1] in audited"
-        " and m.startswith('roverguard.gateway'))\n"
+        " and m.startswith(('roverguard.monitor.', 'roverguard.gateway.')))\n"
         "print(report.exit_code, loaded)\n"
     )
     out = subprocess.run(
@@ -340,7 +340,7 @@ def _crossing_log(directory: Path, north: float, gap_ms: float = 55.0) -> Path:
     after C: no sample in its ball, the chord through it (``north`` = 0) or beside it.
     ``gap_ms``: the time between the last two samples; the watchdog decides (it brakes on
     the stale state) every T meanwhile."""
-    from roverguard.gateway.decision_log import DecisionLogWriter
+    from roverguard.decisionlog.writer import DecisionLogWriter
     from roverguard.gateway.plan import plan_from_bytes
     from roverguard.gateway.runtime import Gateway, register_log_topics
     from roverguard.gateway.service import plan_record

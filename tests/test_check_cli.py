@@ -12,9 +12,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from roverguard.gateway.check import CheckStats, check_line, run_check
-from roverguard.gateway.evaluate import compile_exact
-from roverguard.gateway.model import CTRL_MONITOR
-from roverguard.gateway.monitor import check_go
+from roverguard.monitor.checks import check_go
+from roverguard.monitor.evaluate import compile_exact
+from roverguard.monitor.model import CTRL_MONITOR
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "deploy" / "examples" / "check.jsonl"

@@ -20,17 +20,10 @@ from mcap.reader import make_reader
 from mcap.records import DataEnd, Header, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
-from roverguard.gateway.decision_log import (
-    DecisionLogError,
-    DecisionLogWriter,
-    RunEnd,
-    chain_link,
-    is_torn,
-    open_log,
-    recover,
-    verify_chain,
-    verify_runs,
-)
+from roverguard.decisionlog.chain import DecisionLogError, chain_link
+from roverguard.decisionlog.reading import RunEnd, is_torn, open_log, verify_chain, verify_runs
+from roverguard.decisionlog.recover import recover
+from roverguard.decisionlog.writer import DecisionLogWriter
 from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, META_LOG, START_TOPIC, GapRecord
 
 
@@ -394,7 +387,7 @@ CHILD = textwrap.dedent(
     """
     import sys, time, msgspec
     from pathlib import Path
-    from roverguard.gateway.decision_log import DecisionLogWriter
+    from roverguard.decisionlog.writer import DecisionLogWriter
 
     class Decision(msgspec.Struct, frozen=True):
         t: float
@@ -691,7 +684,7 @@ def test_a_swapped_attachment_fails_verification(tmp_path: Path) -> None:
 def test_a_log_without_a_start_record_reads_as_metadata_not_chained(tmp_path: Path) -> None:
     """A log written before start records existed: its chain starts with the caller's
     first record at seq 0. It still verifies and reads; its metadata is not chained."""
-    from roverguard.gateway.decision_log import genesis_link
+    from roverguard.decisionlog.chain import genesis_link
 
     path = tmp_path / "old.mcap"
     run_id = "old-run"

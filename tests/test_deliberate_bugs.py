@@ -6,7 +6,7 @@ check of the suite is run on the real code (it must pass) and under the bug (it 
 fail). Every check judges against an oracle that does not share the code it checks:
 
 - docs/model.md's controller monitor written out below in exact rationals (``fractions``),
-  not compiled from ``gateway/model.py``'s trees;
+  not compiled from ``monitor/model.py``'s trees;
 - docs/model.md's plant in closed form (the true state a decision is executed at);
 - docs/model.md's fallback a = max(-B, -v/T), stepped to the nearest float that keeps
   v + a T >= 0 exactly (as ``fallback_acceleration``'s docstring states);
@@ -43,14 +43,14 @@ import msgspec
 import numpy as np
 import pytest
 import roverguard.adapters.mavlink_mapping as mavlink_mapping
-import roverguard.gateway.arith as arith
 import roverguard.gateway.engine as engine_module
-import roverguard.gateway.model as model
-import roverguard.gateway.monitor as monitor
-import roverguard.gateway.predict as predict
-from roverguard.gateway.expr import And, Cmp, Formula, Monitor, Or
-from roverguard.gateway.frames import Pose
-from roverguard.gateway.monitor import check_ctrl
+import roverguard.monitor.arith as arith
+import roverguard.monitor.checks as monitor
+import roverguard.monitor.model as model
+import roverguard.monitor.predict as predict
+from roverguard.monitor.checks import check_ctrl
+from roverguard.monitor.expr import And, Cmp, Formula, Monitor, Or
+from roverguard.monitor.frames import Pose
 from roverguard.schemas.messages import Command, StateSample
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 from roverguard.sim.ground_truth import ContractActuator
@@ -62,7 +62,7 @@ from test_monitor import _ctrl_case
 
 def model_md_ctrl(values: dict[str, float]) -> bool:
     """docs/model.md "Controller monitor" (Feas and Go, v >= 0) in exact rationals, written
-    from docs/model.md's text (not from gateway/model.py's trees)."""
+    from docs/model.md's text (not from monitor/model.py's trees)."""
     x, y, v, k, a = (Q(values[n]) for n in ("x", "y", "v", "k", "a"))
     vl, vh, A, B, T, eps = (Q(values[n]) for n in ("vl", "vh", "A", "B", "T", "eps"))
     f = (1 + abs(k) * eps) ** 2
@@ -361,7 +361,7 @@ def _identity_step(value: Any, _direction: Any = None) -> Any:
 def no_outward_rounding(m: pytest.MonkeyPatch) -> None:
     """arith.up / down return their input, everywhere they are bound; the compiled
     interval evaluators' ``_dn`` / ``_nx`` (math.nextafter bound into their namespace
-    by gateway/evaluate.py) too; the vectorised one's np.nextafter."""
+    by monitor/evaluate.py) too; the vectorised one's np.nextafter."""
     for module in (arith, engine_module, predict):
         for name in ("up", "down"):
             if hasattr(module, name):

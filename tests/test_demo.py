@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from roverguard.gateway.decision_log import verify_chain
+from roverguard.decisionlog.reading import verify_chain
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 

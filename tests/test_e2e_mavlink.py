@@ -32,8 +32,9 @@ from pathlib import Path
 import msgspec
 import pytest
 from netutil import process_env, wait_for
-from roverguard.gateway.audit import audit
-from roverguard.gateway.decision_log import DecisionLogError, recover
+from roverguard.audit.run import audit
+from roverguard.decisionlog.chain import DecisionLogError
+from roverguard.decisionlog.recover import recover
 from roverguard.gateway.plan import Plan, load_plan
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.demo import LogStats, MavlinkSetup, log_stats, mavlink_processes, wp_speed_for

@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 
 import pytest
-from roverguard.gateway.admissible import intersect, nearest_in
 from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.model import steering_curvature
-from roverguard.gateway.monitor import check_ctrl, check_ctrl_box
+from roverguard.monitor.admissible import intersect, nearest_in
+from roverguard.monitor.checks import check_ctrl, check_ctrl_box
+from roverguard.monitor.model import steering_curvature
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
@@ -328,7 +328,7 @@ def test_repeated_or_old_state_does_not_look_fresh() -> None:
 def test_plant_monitor_point_clauses_are_decided_exactly_on_boxes() -> None:
     """PM.brake reads only v, a, t and T: with those exact it is decided exactly even
     though x and y are boxes (no false plant failures at standstill)."""
-    from roverguard.gateway.monitor import check_plant_box
+    from roverguard.monitor.checks import check_plant_box
 
     boxes = {"x": (84.8, 84.80000001), "y": (-1e-9, 1e-9), "v": (0.0, 0.0), "k": (0.0, 0.0),
              "a": (0.0, 0.0), "vl": (0.0, 0.0), "vh": (18.0, 18.0), "t": (0.015, 0.015)}  # fmt: skip
@@ -413,7 +413,7 @@ def test_projection_search_is_bounded_and_brakes_when_spent(
     """The projection runs under the decision lock: its search makes at most
     PROJECTION_EVALUATIONS monitor evaluations (found in review: a controller could pick
     setpoints whose search took 260 evaluations, 22 ms), and a spent budget brakes."""
-    import roverguard.gateway.admissible as admissible
+    import roverguard.monitor.admissible as admissible
     from roverguard.gateway.engine import PROJECTION_EVALUATIONS
     from roverguard.schemas.records import RelativeBox
 

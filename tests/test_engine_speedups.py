@@ -1,6 +1,6 @@
 """The engine's shortcuts decide exactly as the plain computations they replace.
 
-Each shortcut (gateway/engine.py, gateway/monitor.py) is compared, on random inputs
+Each shortcut (gateway/engine.py, monitor/checks.py) is compared, on random inputs
 that include the awkward cases (equal and unordered decision times, signed zeros,
 expired decisions, non-finite margins), with a plain reference written here: the
 per-stretch ``_hull`` for ``_pieces``, a fresh ``_predict`` for the memo of
@@ -18,9 +18,9 @@ from fractions import Fraction
 from typing import Any
 
 import pytest
-from roverguard.gateway import monitor
 from roverguard.gateway.engine import Clock, Engine, _InForce, _Sensed
-from roverguard.gateway.predict import Piece
+from roverguard.monitor import checks as monitor
+from roverguard.monitor.predict import Piece
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.plan import Waypoint

@@ -27,11 +27,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pytest
-from roverguard.gateway.admissible import admissible_accelerations
-from roverguard.gateway.arith import FALSE_I, TRUE_I
-from roverguard.gateway.evaluate import compile_interval, compile_numpy
-from roverguard.gateway.model import GOAL_BALL, INVARIANT, PLANT_MONITOR, SAFE_ARRIVAL
-from roverguard.gateway.monitor import (
+from roverguard.monitor.admissible import admissible_accelerations
+from roverguard.monitor.arith import FALSE_I, TRUE_I
+from roverguard.monitor.checks import (
     J,
     check_ctrl,
     check_invariant,
@@ -39,6 +37,9 @@ from roverguard.gateway.monitor import (
     check_plant_box,
     evaluate_boxes,
 )
+from roverguard.monitor.evaluate import compile_interval
+from roverguard.monitor.evaluate_numpy import compile_numpy
+from roverguard.monitor.model import GOAL_BALL, INVARIANT, PLANT_MONITOR, SAFE_ARRIVAL
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 
 Array = npt.NDArray[np.float64]

@@ -23,7 +23,7 @@ import pytest
 from netutil import free_port, wait_for
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.adapters.zenoh_fleet import FleetWatcher, open_router, vehicle_of_key
-from roverguard.gateway.audit import audit
+from roverguard.audit.run import audit
 from roverguard.gateway.cli import app
 from roverguard.gateway.fleet_status import plain_lines, show
 from roverguard.sim import fleet as fleet_module

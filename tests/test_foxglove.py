@@ -29,9 +29,10 @@ from mcap.records import Channel, DataEnd, Header, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 from netutil import free_port, process_env
+from roverguard.audit.run import audit
+from roverguard.decisionlog.reading import open_log, verify_chain
+from roverguard.decisionlog.writer import DecisionLogWriter
 from roverguard.gateway import runtime
-from roverguard.gateway.audit import audit
-from roverguard.gateway.decision_log import DecisionLogWriter, open_log, verify_chain
 from roverguard.schemas.log import DERIVED_CHANNEL_KEY, SceneSource, record_kind
 
 websockets = pytest.importorskip("websockets.sync.client")
@@ -295,7 +296,7 @@ def test_the_demo_streams_live_to_a_foxglove_client_and_logs_scenes(tmp_path: Pa
 
 
 def test_the_shipped_layout_is_the_generated_one_and_names_real_channels() -> None:
-    from roverguard.gateway.scene import SCENE_TOPICS, foxglove_layout
+    from roverguard.decisionlog.scene import SCENE_TOPICS, foxglove_layout
     from roverguard.sim.demo import DEMO_WORLDS
 
     vehicles = [f"rover-{world}" for world in DEMO_WORLDS]
@@ -331,7 +332,7 @@ def test_a_gateway_config_with_a_foxglove_section_serves_the_live_view(tmp_path:
 def test_a_torn_log_with_the_scene_recovers_and_verifies(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from roverguard.gateway.decision_log import recover
+    from roverguard.decisionlog.recover import recover
 
     (path,) = scene_simulation(tmp_path, monkeypatch)
     torn = tmp_path / "torn.mcap"

@@ -1,4 +1,4 @@
-"""Frames and sign conventions (roverguard.gateway.frames)."""
+"""Frames and sign conventions (roverguard.monitor.frames)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import math
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from roverguard.gateway.frames import (
+from roverguard.gateway.plan import pose_along
+from roverguard.monitor.frames import (
     Pose,
     curvature_from_yaw_rate,
     enu_to_ned_pose,
@@ -20,7 +21,6 @@ from roverguard.gateway.frames import (
     yaw_rate_from_curvature,
     yaw_rate_ned_to_ccw,
 )
-from roverguard.gateway.plan import pose_along
 
 coordinates = st.floats(min_value=-1e4, max_value=1e4, allow_nan=False)
 angles = st.floats(min_value=-20.0, max_value=20.0, allow_nan=False)

@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 from netutil import free_port, wait_for
-from roverguard.gateway.decision_log import is_torn, open_log, recover, verify_chain, verify_runs
+from roverguard.decisionlog.reading import is_torn, open_log, verify_chain, verify_runs
+from roverguard.decisionlog.recover import recover
 from roverguard.schemas.messages import Command
 from roverguard.schemas.records import DecisionRecord
 from test_zenoh_gateway import Client, write_config

@@ -9,8 +9,8 @@ import math
 
 import msgspec
 import pytest
-from roverguard.gateway.frames import Pose
 from roverguard.gateway.plan import Plan, plan_from_dict
+from roverguard.monitor.frames import Pose
 from roverguard.schemas.messages import Command
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.ground_truth import (

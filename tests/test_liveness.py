@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from roverguard.gateway.monitor import check_ctrl, check_go, check_invariant
+from roverguard.monitor.checks import check_ctrl, check_go, check_invariant
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 
 SEED = 20190202

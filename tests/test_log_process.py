@@ -1,4 +1,4 @@
-"""The decision log written by its own process (gateway/log_process.py): the same files
+"""The decision log written by its own process (decisionlog/process.py): the same files
 as the writer thread's, drops named in gap records, a dead log process a sticky failure."""
 
 from __future__ import annotations
@@ -14,14 +14,9 @@ import msgspec
 import pytest
 from mcap.reader import make_reader
 from netutil import wait_for
-from roverguard.gateway.decision_log import (
-    DecisionLogError,
-    envelope_schema,
-    open_log,
-    verify_chain,
-    verify_runs,
-)
-from roverguard.gateway.log_process import _CLOSE, _FRAME, FEED_INTERVAL_S, DecisionLogProcess
+from roverguard.decisionlog.chain import DecisionLogError, envelope_schema
+from roverguard.decisionlog.process import _CLOSE, _FRAME, FEED_INTERVAL_S, DecisionLogProcess
+from roverguard.decisionlog.reading import open_log, verify_chain, verify_runs
 from roverguard.gateway.runtime import LOG_TOPICS, REJECTED_TOPIC, register_log_topics
 from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, START_TOPIC, GapRecord
 from roverguard.schemas.records import RejectedInputRecord
@@ -32,7 +27,7 @@ if str(ROOT) not in sys.path:
 
 from bench import alive  # noqa: E402
 
-# The close frame a gateway sends last (gateway/log_process.py): the end record takes seq 3.
+# The close frame a gateway sends last (decisionlog/process.py): the end record takes seq 3.
 _CLOSE_FRAME = _FRAME.pack(_CLOSE, 0, 0, 4, 0)
 
 
@@ -195,7 +190,7 @@ def test_the_log_process_ends_the_run_only_when_its_gateway_closed_it(
     (the gateway was killed) leaves a complete file that is not closed."""
     from datetime import UTC, datetime
 
-    from roverguard.gateway import log_process
+    from roverguard.decisionlog import process as log_process
 
     init = log_process._Init(
         directory=str(tmp_path),
@@ -224,7 +219,7 @@ def test_the_log_process_ends_the_run_only_when_its_gateway_closed_it(
         seq = i + 1  # seq 0: the start record, which the log process writes itself
         stream += log_process._FRAME.pack(log_process._RECORD, 0, len(record), seq, i) + record
     proc = subprocess.Popen(
-        [sys.executable, "-m", "roverguard.gateway.log_process"],
+        [sys.executable, "-m", "roverguard.decisionlog.process"],
         stdin=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
     )

@@ -10,7 +10,7 @@ service.build with its decision log), on 127.0.0.1 with free ports picked at run
 - MAVProxy (``pip install mavproxy``) as a router between the gateway's vehicle link and
   the vehicle emulator, with a scripted pymavlink offboard client, both links signed.
 
-Each test: the run completes, the log audits clean (roverguard.gateway.audit), every
+Each test: the run completes, the log audits clean (roverguard.audit), every
 setpoint that violates the monitor was answered by the fallback, and every setpoint the
 vehicle got came from the gateway within the model's curvature bound. Every process a
 test starts is stopped by the test (by pid, in a finally).
@@ -34,8 +34,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_bridge import MavlinkBridge
 from roverguard.adapters.mavlink_mapping import profile_speed
-from roverguard.gateway.audit import audit
-from roverguard.gateway.decision_log import open_log
+from roverguard.audit.run import audit
+from roverguard.decisionlog.reading import open_log
 from roverguard.gateway.service import Service, build
 from roverguard.schemas.messages import Command
 from roverguard.schemas.records import DecisionRecord

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from kyx import compile_formula, parse, symbols
-from roverguard.gateway.admissible import breakpoints
-from roverguard.gateway.monitor import check_ctrl
+from roverguard.monitor.admissible import breakpoints
+from roverguard.monitor.checks import check_ctrl
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 
 KYX_FILE = Path(__file__).parent / "data" / "ctrl_monitor.kyx.txt"

@@ -13,10 +13,8 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from roverguard.gateway.arith import Uncertain
-from roverguard.gateway.evaluate import compile_exact, exact_env, exact_term
-from roverguard.gateway.model import CTRL_MONITOR, PLANT_MONITOR, fallback_acceleration
-from roverguard.gateway.monitor import (
+from roverguard.monitor.arith import Uncertain
+from roverguard.monitor.checks import (
     CTRL,
     PLANT,
     check_batch,
@@ -25,6 +23,8 @@ from roverguard.gateway.monitor import (
     check_plant,
     exact_fallback_count,
 )
+from roverguard.monitor.evaluate import compile_exact, exact_env, exact_term
+from roverguard.monitor.model import CTRL_MONITOR, PLANT_MONITOR, fallback_acceleration
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 
 EXACT_CTRL = compile_exact(CTRL_MONITOR)
@@ -299,7 +299,7 @@ def test_margins_of_extreme_inputs_survive_json(k: float, a: float) -> None:
     (msgspec writes null, which a float field cannot read back: found in review, a log
     that open_log refused). They are clamped to the largest float, or left out."""
     import msgspec
-    from roverguard.gateway.monitor import check_ctrl
+    from roverguard.monitor.checks import check_ctrl
     from roverguard.schemas.model import Verdict
 
     params = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)

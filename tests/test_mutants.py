@@ -30,8 +30,10 @@ from roverguard.adapters.mavlink_mapping import (
     profile_speed,
     quaternion_yaw,
 )
-from roverguard.gateway import arith
-from roverguard.gateway.arith import (
+from roverguard.gateway.engine import Clock, Engine
+from roverguard.gateway.plan import plan_from_dict
+from roverguard.monitor import arith
+from roverguard.monitor.arith import (
     FALSE_I,
     TRUE_I,
     UNKNOWN_I,
@@ -41,16 +43,14 @@ from roverguard.gateway.arith import (
     fraction_to_float_up,
     up,
 )
-from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.frames import curvature_from_yaw_rate
-from roverguard.gateway.model import fallback_acceleration, steering_curvature
-from roverguard.gateway.plan import plan_from_dict
-from roverguard.gateway.predict import Enclosure, Piece, advance, widen
+from roverguard.monitor.frames import curvature_from_yaw_rate
+from roverguard.monitor.model import fallback_acceleration, steering_curvature
+from roverguard.monitor.predict import Enclosure, Piece, advance, widen
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
 
-# -- gateway/arith.py (docs/model.md, "Arithmetic") ----------------------------------------
+# -- monitor/arith.py (docs/model.md, "Arithmetic") ----------------------------------------
 
 
 def test_up_and_down_step_one_ulp_outward() -> None:
@@ -140,7 +140,7 @@ def test_three_valued_truth_is_a_kleene_lattice() -> None:
             bool(u)
 
 
-# -- gateway/frames.py ------------------------------------------------------------------
+# -- monitor/frames.py ------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -159,7 +159,7 @@ def test_curvature_undefined_without_forward_speed(speed: float) -> None:
         curvature_from_yaw_rate(0.1, speed)
 
 
-# -- gateway/model.py: the fallback and the steering arc (docs/model.md, "Fallback") --------
+# -- monitor/model.py: the fallback and the steering arc (docs/model.md, "Fallback") --------
 
 
 def _smallest_float_at_least(value: Fraction) -> float:
@@ -548,7 +548,7 @@ def test_the_project_policy_is_read_by_value() -> None:
     assert out.command is not None and out.command.a < 3.5
 
 
-# -- gateway/predict.py: the enclosure along the decisions in force --------------------
+# -- monitor/predict.py: the enclosure along the decisions in force --------------------
 
 
 def _arc_truth(x: float, y: float, k: float, s: float) -> tuple[float, float]:

@@ -9,8 +9,9 @@ from fractions import Fraction
 
 import msgspec
 import pytest
-from roverguard.gateway.admissible import Budget, BudgetExhausted, intersect, nearest_in
-from roverguard.gateway.expr import (
+from roverguard.gateway.plan import plan_from_dict
+from roverguard.monitor.admissible import Budget, BudgetExhausted, intersect, nearest_in
+from roverguard.monitor.expr import (
     Clause,
     Monitor,
     Var,
@@ -25,14 +26,13 @@ from roverguard.gateway.expr import (
     sq,
     variables,
 )
-from roverguard.gateway.plan import plan_from_dict
 from roverguard.schemas.messages import Setpoint, StateSample
 from test_execution_rules import MS, PARAMS, Rig, plan_scd
 
 x, y = Var("x"), Var("y")
 
 
-# -- gateway/expr.py: infix rendering ------------------------------------------------------
+# -- monitor/expr.py: infix rendering ------------------------------------------------------
 @pytest.mark.parametrize(
     ("term", "text"),
     [
@@ -54,7 +54,7 @@ def test_render_formula_joins_and_or() -> None:
     assert render_formula(formula) == "((x <= 1 and y < x) or y <= (x)^2)"
 
 
-# -- gateway/admissible.py: intervals ------------------------------------------------------
+# -- monitor/admissible.py: intervals ------------------------------------------------------
 @pytest.mark.parametrize(
     ("intervals", "a", "expected"),
     [

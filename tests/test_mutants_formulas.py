@@ -5,7 +5,7 @@ nothing derives the plant monitor PM, the loop invariant J, the goal ball or the
 arrival from an independent source, so a mutant of those formula trees (or of the
 expression trees and evaluators under them) survived every test. Here each formula is
 written again, straight from docs/model.md's text, as plain Python on exact rationals
-(``fractions``), sharing nothing with ``gateway/model.py``, ``expr.py`` or ``evaluate.py``,
+(``fractions``), sharing nothing with ``monitor/model.py``, ``expr.py`` or ``evaluate.py``,
 and compared clause by clause with:
 
 * the exact evaluator of the model's trees (``compile_exact``), and
@@ -27,19 +27,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from roverguard.gateway.evaluate import compile_exact
-from roverguard.gateway.model import (
-    ANNULUS,
-    ANNULUS_DRIFT,
-    CTRL_MONITOR,
-    FEAS,
-    GO,
-    GOAL_BALL,
-    INVARIANT,
-    PLANT_MONITOR,
-    SAFE_ARRIVAL,
-)
-from roverguard.gateway.monitor import (
+from roverguard.monitor.checks import (
     CTRL,
     PLANT,
     J,
@@ -52,6 +40,18 @@ from roverguard.gateway.monitor import (
     check_invariant,
     check_plant,
     check_plant_box,
+)
+from roverguard.monitor.evaluate import compile_exact
+from roverguard.monitor.model import (
+    ANNULUS,
+    ANNULUS_DRIFT,
+    CTRL_MONITOR,
+    FEAS,
+    GO,
+    GOAL_BALL,
+    INVARIANT,
+    PLANT_MONITOR,
+    SAFE_ARRIVAL,
 )
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 

@@ -24,7 +24,8 @@ from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
-from roverguard.gateway.decision_log import DecisionLogWriter, verify_chain, verify_runs
+from roverguard.decisionlog.reading import verify_chain, verify_runs
+from roverguard.decisionlog.writer import DecisionLogWriter
 from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, START_TOPIC
 
 PREFIX = b"roverguard/decision-log/1\x00"  # schemas/log.py: CHAIN_PERSON_PREFIX
@@ -112,7 +113,7 @@ def test_a_wrong_or_missing_key_breaks_the_chain_at_seq_0(tmp_path: Path) -> Non
 
 @pytest.mark.parametrize("length", [0, 65])
 def test_a_key_outside_1_to_64_bytes_is_refused(tmp_path: Path, length: int) -> None:
-    from roverguard.gateway.decision_log import DecisionLogError
+    from roverguard.decisionlog.chain import DecisionLogError
 
     with pytest.raises(DecisionLogError, match="1-64 bytes"):
         DecisionLogWriter(tmp_path, stem="run", hmac_key=b"x" * length)
@@ -128,7 +129,7 @@ def test_a_closed_run_reports_its_end_and_its_chained_metadata(tmp_path: Path) -
 
 
 def test_note_dropped_and_gap_record_count_inclusive_ranges() -> None:
-    from roverguard.gateway.decision_log import gap_record, note_dropped
+    from roverguard.decisionlog.chain import gap_record, note_dropped
 
     gaps: list[list[int]] = []
     for seq in (3, 4, 5, 9, 11, 12):

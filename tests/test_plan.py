@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from roverguard.gateway.frames import heading_difference, relative_waypoint
 from roverguard.gateway.plan import (
     ArcBand,
     LineBand,
@@ -23,6 +22,7 @@ from roverguard.gateway.plan import (
     speed_conflicts,
     tangent_breaks,
 )
+from roverguard.monitor.frames import heading_difference, relative_waypoint
 from roverguard.sim.worlds import WORLD_NAMES, world_path
 
 # The paper's reference settings (docs/model.md "Reference settings").

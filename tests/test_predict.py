@@ -1,5 +1,5 @@
 """The box a decision is checked on holds the state the rover is in when the decision
-takes effect (gateway/predict.py, gateway/engine.py ``_predicted``).
+takes effect (monitor/predict.py, gateway/engine.py ``_predicted``).
 
 An independent truth: the model's plant (docs/model.md "Plant", closed-form arcs, braking
 stopping at v = 0) executing the engine's own commands, each taking effect after a
@@ -224,7 +224,7 @@ def test_the_predicted_box_holds_the_true_state_at_actuation(
 def test_the_truth_check_can_fail() -> None:
     """The same harness with the box narrowed (the engine's deviation bound dropped):
     it must find boxes that miss the truth, or the property above says nothing."""
-    import roverguard.gateway.predict as predict
+    import roverguard.monitor.predict as predict
 
     original = predict.advance
 

@@ -32,9 +32,9 @@ from roverguard.adapters.px4_zenoh import (
 from roverguard.adapters.ros_wire import RosTypes
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.adapters.zenoh_security import router_config
-from roverguard.gateway.decision_log import open_log
-from roverguard.gateway.frames import relative_waypoint
+from roverguard.decisionlog.reading import open_log
 from roverguard.gateway.service import ConfigError, build, load_config
+from roverguard.monitor.frames import relative_waypoint
 from roverguard.schemas.messages import Setpoint
 from roverguard.schemas.px4_zenoh import Px4ZenohConfig
 from roverguard.schemas.records import DecisionRecord

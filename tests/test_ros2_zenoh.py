@@ -30,7 +30,7 @@ from roverguard.adapters.ros2_zenoh import (
     velocity_of,
     velocity_setpoint,
 )
-from roverguard.gateway.decision_log import open_log
+from roverguard.decisionlog.reading import open_log
 from roverguard.schemas.messages import Command
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.records import DecisionRecord

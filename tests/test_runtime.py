@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
-from roverguard.gateway.decision_log import DecisionLogWriter
+from roverguard.decisionlog.writer import DecisionLogWriter
 from roverguard.gateway.engine import Clock, Engine
 from roverguard.gateway.runtime import Gateway, register_log_topics
 from roverguard.schemas.config import EngineConfig

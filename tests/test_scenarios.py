@@ -30,8 +30,8 @@ import msgspec
 import pytest
 from roverguard.adapters.mavlink_mapping import actuation_setpoint
 from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.frames import Pose, relative_waypoint
 from roverguard.gateway.plan import Plan, load_plan, plan_from_dict
+from roverguard.monitor.frames import Pose, relative_waypoint
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample

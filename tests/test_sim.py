@@ -5,9 +5,9 @@ from __future__ import annotations
 import math
 
 import pytest
-from roverguard.gateway.frames import Pose
-from roverguard.gateway.monitor import check_ctrl
 from roverguard.gateway.plan import load_plan, pose_along
+from roverguard.monitor.checks import check_ctrl
+from roverguard.monitor.frames import Pose
 from roverguard.schemas.messages import Command
 from roverguard.schemas.model import RelativeWaypoint
 from roverguard.schemas.records import DecisionRecord

@@ -116,7 +116,7 @@ def test_the_box_follows_the_decision_in_force() -> None:
     """A decision on a sample 20 ms old is checked where the decision in force (k = 0,
     a = 0.5, accepted on the fresh sample) has taken the robot: 20 to 21 ms further
     on (the actuation bound is 1 ms), not on a box grown by everything the plant
-    allows (gateway/predict.py)."""
+    allows (monitor/predict.py)."""
     rig = Rig()
     rig.state(0.0, 0.0, v=2.0)
     assert rig.setpoint(k=0.0, a=0.5).record.outcome == "accepted"

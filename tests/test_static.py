@@ -1,4 +1,4 @@
-"""ruff and mypy (strict on the trusted core, gateway/ and schemas/) as part of the suite.
+"""ruff and mypy (strict on the core, the gateway, the log, the audit and the schemas) as part of the suite.
 
 mypy cannot follow setuptools' editable-install finder, so the check runs on a shadow
 tree: a temporary ``roverguard/`` whose sub-packages are symlinks to the repository's
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("gateway", "adapters", "schemas", "sim", "deploy")
+PACKAGES = ("monitor", "gateway", "decisionlog", "audit", "adapters", "schemas", "sim", "deploy")
 
 
 def _tool(name: str) -> list[str]:
@@ -55,7 +55,13 @@ def test_mypy_strict_on_core(tmp_path: Path) -> None:
             str(tmp_path / ".mypy_cache"),
             "--explicit-package-bases",
             "-p",
+            "roverguard.monitor",
+            "-p",
             "roverguard.gateway",
+            "-p",
+            "roverguard.decisionlog",
+            "-p",
+            "roverguard.audit",
             "-p",
             "roverguard.schemas",
         ],

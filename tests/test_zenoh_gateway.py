@@ -9,7 +9,7 @@ from pathlib import Path
 import msgspec
 import pytest
 from netutil import client_session, free_port, wait_for
-from roverguard.gateway.decision_log import LogEntry, open_log
+from roverguard.decisionlog.reading import LogEntry, open_log
 from roverguard.gateway.service import build
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.records import DecisionRecord, SetpointRecord

@@ -1,8 +1,8 @@
 """The runtime monitors: sound verdicts for controller decisions and sensed states.
 
 docs/model.md, "Controller monitor", "Plant monitor", "Loop invariant J". The formulas are in
-:mod:`roverguard.gateway.model`; this module runs them through the sound evaluator of
-:mod:`roverguard.gateway.evaluate` and turns the clause states into a
+:mod:`roverguard.monitor.model`; this module runs them through the sound evaluator of
+:mod:`roverguard.monitor.evaluate` and turns the clause states into a
 :class:`~roverguard.schemas.model.Verdict`.
 
 Point inputs (plain floats) get the verdict of the real-valued formula: the interval
@@ -22,19 +22,18 @@ from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
-from roverguard.gateway.arith import TRUE_I, UNKNOWN_I
-from roverguard.gateway.evaluate import (
+from roverguard.monitor.arith import TRUE_I, UNKNOWN_I
+from roverguard.monitor.evaluate import (
     CompiledExact,
     CompiledFloat,
     CompiledMonitor,
-    CompiledNumpy,
     compile_exact,
     compile_float,
     compile_interval,
-    compile_numpy,
 )
-from roverguard.gateway.expr import Monitor
-from roverguard.gateway.model import (
+from roverguard.monitor.evaluate_numpy import CompiledNumpy, compile_numpy
+from roverguard.monitor.expr import Monitor
+from roverguard.monitor.model import (
     ANNULUS,
     ANNULUS_DRIFT,
     CTRL_MONITOR,

@@ -7,7 +7,7 @@ arithmetic, which we do not need: here every quantity is in SI units.
 
 Units: x, y, eps in m; v, vl, vh in m/s; a, A, B in m/s^2; k in 1/m; t, T in s.
 
-Every formula below is an expression tree (:mod:`roverguard.gateway.expr`); the exact,
+Every formula below is an expression tree (:mod:`roverguard.monitor.expr`); the exact,
 interval, vectorised and naive evaluators all compile these trees, so this file is the
 only place where the mathematics is written. Each clause names the docs/model.md section and
 the .kyx definition it mirrors, numbered like the .kyx file's comments.
@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from fractions import Fraction
 
-from roverguard.gateway.expr import (
+from roverguard.monitor.expr import (
     Clause,
     Formula,
     Monitor,
@@ -129,7 +129,7 @@ def stopping_margin_lower(horizon: Term, w: Term) -> Formula:
 
 def _prefixed(prefix: str, formula: Formula) -> Formula:
     """The same formula with its comparison names under ``prefix`` (e.g. ``Go.upper.dist``)."""
-    from roverguard.gateway.expr import And, Cmp, Or
+    from roverguard.monitor.expr import And, Cmp, Or
 
     if isinstance(formula, Cmp):
         return Cmp(f"{prefix}.{formula.name}", formula.op, formula.lhs, formula.rhs)

@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from roverguard.gateway.arith import up
+from roverguard.monitor.arith import up
 
 # The rounding of the nominal transform (a handful of correctly rounded operations and
 # sin/cos within 1 ulp): a relative 2^-40 of |c| + s covers it with a wide margin.

@@ -7,7 +7,7 @@ of an interval), each or-ed with a linear test. The admissible set is therefore 
 of intervals whose ends lie among a few closed-form breakpoints.
 
 The breakpoints are computed in floats (they only guide the search); membership is
-always decided by the sound monitor (:func:`roverguard.gateway.monitor.check_go`):
+always decided by the sound monitor (:func:`roverguard.monitor.checks.check_go`):
 each elementary piece between breakpoints is sampled at its midpoint, and each end of a
 returned interval is moved inward, one float at a time, until the monitor accepts it.
 So every value returned, the ends and :func:`project`'s answer, passes the monitor.
@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from roverguard.gateway.monitor import check_go
+from roverguard.monitor.checks import check_go
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 
 Interval = tuple[float, float]

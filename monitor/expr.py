@@ -1,7 +1,7 @@
 """Expression trees: the one representation of the model's formulas.
 
-Every formula of docs/model.md is built once, in :mod:`roverguard.gateway.model`, out of the
-nodes below. The evaluators in :mod:`roverguard.gateway.evaluate` (exact rationals,
+Every formula of docs/model.md is built once, in :mod:`roverguard.monitor.model`, out of the
+nodes below. The evaluators in :mod:`roverguard.monitor.evaluate` (exact rationals,
 outward-rounded intervals, numpy batches, and the unsound naive floats kept for the
 benchmark) all compile these same trees, so no evaluator can drift from the model.
 

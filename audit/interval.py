@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from roverguard.gateway.audit_kyx import INPUTS, KyxMonitor, Node
+from roverguard.audit.kyx import INPUTS, KyxMonitor, Node
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

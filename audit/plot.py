@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from roverguard.gateway.audit import PlotData
+    from roverguard.audit.reading import PlotData
 
 _COLOURS = ("tab:green", "tab:orange", "black")
 _LABELS = ("accepted", "fallback", "unsound accept / bad command")

@@ -2,7 +2,7 @@
 
 One ``SceneBuilder`` per vehicle turns the records the gateway logs (its plan, each
 decision, each state) into Foxglove messages, for the live view (gateway/live_view.py)
-and for the MCAP log (gateway/decision_log.py, channels outside the hash chain: they
+and for the MCAP log (decisionlog/, channels outside the hash chain: they
 are views of chained records, and the audit never reads them). Topics, all under the
 vehicle's namespace ``/<vehicle>/``:
 

@@ -1,21 +1,6 @@
-"""Evaluators of the model's expression trees (docs/model.md, "Arithmetic").
-
-All of them compile the trees of :mod:`roverguard.gateway.model`; none restates a formula.
-
-- :func:`compile_exact`: rationals (``fractions.Fraction``), every float input converted
-  exactly, ``abs`` and ``max`` exact. The reference (:func:`exact_term` walks the same
-  tree directly, one term at a time).
-- :func:`compile_interval`: straight-line Python generated from the tree, interval
-  arithmetic on floats with every bound rounded outward, three-valued comparisons. Where
-  a comparison is unknown and the inputs are points, that one comparison is decided by
-  the exact evaluator (the filtered-exact-predicate technique): the verdict is then that
-  of the real-valued formula. For boxes, unknown stays unknown and counts as failed.
-- :func:`compile_float`: the same tree in plain round-to-nearest floats. Unsound; kept for
-  margins (which are for people, never used to decide) and for the benchmark.
-- :func:`compile_numpy`: the interval evaluator over numpy arrays, for audits of whole
-  logs; unknown rows are decided exactly one by one.
-
-Generated code is built once per monitor at import time and cached.
+"""Evaluators of the model's expression trees (docs/model.md, "Arithmetic" and
+"How roverguard evaluates it"): exact rationals, sound intervals with an exact
+fallback, and naive floats. The numpy batch evaluator is in ``evaluate_numpy``.
 """
 
 from __future__ import annotations
@@ -26,11 +11,12 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import TYPE_CHECKING, Any
 
-from roverguard.gateway.arith import FALSE_I, INF, NINF, TRUE_I, UNKNOWN_I
-from roverguard.gateway.expr import And, Cmp, Const, Formula, Monitor, Op, Term, Var, variables
+from roverguard.monitor.arith import FALSE_I, INF, NINF, TRUE_I, UNKNOWN_I
+from roverguard.monitor.expr import And, Cmp, Const, Formula, Monitor, Op, Term, Var, variables
 
 if TYPE_CHECKING:
-    import numpy.typing as npt
+    pass
+
 
 # -- exact ------------------------------------------------------------------------------
 
@@ -446,157 +432,6 @@ def compile_float(monitor: Monitor) -> CompiledFloat:
 
 
 # -- numpy batches ----------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CompiledNumpy:
-    """The interval evaluator over arrays. ``function(columns)`` takes a dict of float64
-    arrays (lo == hi: points) per input and returns ``(clause_states, comparison_states)``
-    as int8 arrays of shape (n_clauses, n) and (n_comparisons, n), before exact
-    resolution; :func:`roverguard.gateway.monitor.check_batch` resolves the unknowns."""
-
-    monitor: Monitor
-    comparisons: tuple[Cmp, ...]
-    function: Callable[[dict[str, npt.NDArray[Any]]], tuple[Any, Any]]
-    source: str
-
-
-def compile_numpy(monitor: Monitor) -> CompiledNumpy:
-    import numpy as np
-
-    prog = _Program(monitor)
-    cmps, _index = _collect(monitor)
-
-    def term(t: Term) -> tuple[str, str]:
-        key = node_key(t)
-        found = prog.names.get(key)
-        if found is not None:
-            return f"{found}l", f"{found}h"
-        if isinstance(t, Var):
-            prog.lines.append(f"{t.name}_l = {t.name}_h = cols[{t.name!r}]")
-            prog.names[key] = f"{t.name}_"
-            return f"{t.name}_l", f"{t.name}_h"
-        name = prog.fresh()
-        l, h = f"{name}l", f"{name}h"
-        if isinstance(t, Const):
-            prog.lines.append(f"{l} = {h} = {float(t.value)!r}")
-        else:
-            assert isinstance(t, Op)
-            args = [term(arg) for arg in t.args]
-            (al, ah) = args[0]
-            (bl, bh) = args[1] if len(args) > 1 else ("", "")
-            op = t.op
-            if op == "+":
-                prog.lines.append(f"{l} = dn({al} + {bl}); {h} = nx({ah} + {bh})")
-            elif op == "-":
-                prog.lines.append(f"{l} = dn({al} - {bh}); {h} = nx({ah} - {bl})")
-            elif op == "*":
-                prog.lines.append(f"{l}, {h} = mul({al}, {ah}, {bl}, {bh})")
-            elif op == "/":
-                prog.lines.append(f"{l}, {h} = div({al}, {ah}, {bl}, {bh})")
-            elif op == "neg":
-                prog.lines.append(f"{l} = -{ah}; {h} = -{al}")
-            elif op == "sq":
-                prog.lines.append(f"{l}, {h} = square({al}, {ah})")
-            elif op == "abs":
-                prog.lines.append(f"{l}, {h} = absolute({al}, {ah})")
-            elif op == "max":
-                prog.lines.append(f"{l} = np.maximum({al}, {bl}); {h} = np.maximum({ah}, {bh})")
-            else:  # pragma: no cover
-                raise AssertionError(op)
-        prog.names[key] = name
-        return l, h
-
-    lines: list[str] = []
-    for i, cmp in enumerate(cmps):
-        ll, lh = term(cmp.lhs)
-        rl, rh = term(cmp.rhs)
-        if cmp.op == "<=":
-            true_test, false_test = f"{lh} <= {rl}", f"{ll} > {rh}"
-        else:
-            true_test, false_test = f"{lh} < {rl}", f"{ll} >= {rh}"
-        prog.lines.append(
-            f"s{i} = np.where({true_test}, {TRUE_I}, np.where({false_test}, {FALSE_I}, {UNKNOWN_I}))"
-            ".astype(np.int8)"
-        )
-    lines.extend(prog.lines)
-    lines.append(f"return np.stack([{', '.join(f's{i}' for i in range(len(cmps)))}])")
-    source = "\n".join(
-        ["def evaluate(cols):"] + ["    " + line for line in "\n".join(lines).split("\n")]
-    )
-    namespace: dict[str, Any] = {"np": np, **_numpy_ops()}
-    exec(compile(source, f"<numpy {monitor.name}>", "exec"), namespace)
-    raw = namespace["evaluate"]
-    clause_parts = [_clause_reducer(clause.formula, _index) for clause in monitor.clauses]
-
-    def evaluate(cols: dict[str, Any]) -> tuple[Any, Any]:
-        states = raw(cols)
-        clauses = np.stack([reduce(states) for reduce in clause_parts])
-        return clauses, states
-
-    return CompiledNumpy(monitor, tuple(cmps), evaluate, source)
-
-
-def _clause_reducer(formula: Formula, index: dict[int, int]) -> Callable[[Any], Any]:
-    import numpy as np
-
-    if isinstance(formula, Cmp):
-        i = index[id(formula)]
-        return lambda states: states[i]
-    parts = [_clause_reducer(part, index) for part in formula.parts]
-    combine = np.minimum if isinstance(formula, And) else np.maximum
-
-    def reduce(states: Any) -> Any:
-        result = parts[0](states)
-        for part in parts[1:]:
-            result = combine(result, part(states))
-        return result
-
-    return reduce
-
-
-def _numpy_ops() -> dict[str, Callable[..., Any]]:
-    import numpy as np
-
-    def dn(value: Any) -> Any:
-        return np.nextafter(value, -np.inf)
-
-    def nx(value: Any) -> Any:
-        return np.nextafter(value, np.inf)
-
-    def mul(al: Any, ah: Any, bl: Any, bh: Any) -> Any:
-        with np.errstate(invalid="ignore", over="ignore"):
-            p = np.stack(np.broadcast_arrays(al * bl, al * bh, ah * bl, ah * bh))
-        nan = np.isnan(p)
-        lo = np.where(nan, -np.inf, p).min(axis=0)
-        hi = np.where(nan, np.inf, p).max(axis=0)
-        return dn(lo), nx(hi)
-
-    def div(al: Any, ah: Any, bl: Any, bh: Any) -> Any:
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            p = np.stack(np.broadcast_arrays(al / bl, al / bh, ah / bl, ah / bh))
-        nan = np.isnan(p)
-        lo = np.where(nan, -np.inf, p).min(axis=0)
-        hi = np.where(nan, np.inf, p).max(axis=0)
-        straddles = (np.asarray(bl) <= 0.0) & (np.asarray(bh) >= 0.0)
-        return np.where(straddles, -np.inf, dn(lo)), np.where(straddles, np.inf, nx(hi))
-
-    def square(al: Any, ah: Any) -> Any:
-        with np.errstate(over="ignore"):
-            l2, h2 = al * al, ah * ah
-        lo = np.where(al >= 0.0, l2, np.where(ah <= 0.0, h2, 0.0))
-        hi = np.maximum(l2, h2)
-        return np.maximum(dn(lo), 0.0), nx(hi)
-
-    def absolute(al: Any, ah: Any) -> Any:
-        lo = np.where(al >= 0.0, al, np.where(ah <= 0.0, -ah, 0.0))
-        hi = np.maximum(np.abs(al), np.abs(ah))
-        return lo, hi
-
-    return {"dn": dn, "nx": nx, "mul": mul, "div": div, "square": square, "absolute": absolute}
-
-
-# -- exact, compiled ----------------------------------------------------------------------
 
 
 @dataclass(frozen=True)

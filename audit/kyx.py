@@ -1,7 +1,7 @@
 """The audit's controller monitor, read from KeYmaera X's own ModelPlex output.
 
 The audit must not share the audited code's mistakes, so its monitor is not
-:mod:`roverguard.gateway.model`'s transcription of docs/model.md: it is the controller monitor
+:mod:`roverguard.monitor.model`'s transcription of docs/model.md: it is the controller monitor
 KeYmaera X derived from the verified model (``data/ctrl_monitor.kyx.txt``, a copy of
 ``/work/shared/modelplex/ctrl_monitor.kyx.txt``; docs/model.md "Controller monitor"), parsed
 here by a parser of its own and rewritten into the gateway's frame and SI units as the

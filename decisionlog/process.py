@@ -12,7 +12,7 @@ decisions:
 * A feeder thread hands the batch to the log process through a pipe every 5 ms
   (``os.write`` releases the GIL). Records that would wait beyond ``queue_limit`` are
   dropped, counted and named in a gap record, exactly as the writer thread does.
-* The log process (``python -m roverguard.gateway.log_process``) runs a
+* The log process (``python -m roverguard.decisionlog.process``) runs a
   ``DecisionLogWriter`` on what it reads: the same files, chain, flush and fsync
   periods, rotation. It reports its counters as JSON lines on its stdout every flush.
 
@@ -43,13 +43,12 @@ from typing import IO
 
 import msgspec
 from mcap.writer import CompressionType
-from roverguard.gateway.decision_log import (
+from roverguard.decisionlog.chain import (
     DEFAULT_CHUNK_BYTES,
     DEFAULT_FLUSH_INTERVAL_S,
     DEFAULT_FSYNC_INTERVAL_S,
     DEFAULT_QUEUE_LIMIT,
     DecisionLogError,
-    DecisionLogWriter,
     envelope_schema,
     frozen_struct_type,
     gap_record,
@@ -57,6 +56,7 @@ from roverguard.gateway.decision_log import (
     refuse_other_type,
     refuse_record,
 )
+from roverguard.decisionlog.writer import DecisionLogWriter
 from roverguard.schemas.log import GAP_TOPIC, GapRecord, LogCounters, SceneSource
 
 __all__ = ["DecisionLogProcess", "main"]
@@ -158,7 +158,7 @@ class DecisionLogProcess:
             scene=scene,
         )
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "roverguard.gateway.log_process"],
+            [sys.executable, "-m", "roverguard.decisionlog.process"],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             close_fds=True,

@@ -213,7 +213,7 @@ def contains(
 #
 # docs/model.md "Plant" between the measurement and the actuation: the commands in force,
 # each taking effect up to the actuation bound after its decision; arcs of constant k
-# and a, braking stopping at v = 0. The engine (gateway/predict.py) encloses the relative
+# and a, braking stopping at v = 0. The engine (monitor/predict.py) encloses the relative
 # waypoint after each stretch ("piece") of known or bounded duration; this is the same
 # bound, written again from its statement:
 #   the length driven s in [s_lo, s_hi]; nominal arc (k_n, s_n) at the middles;
