@@ -196,6 +196,25 @@ def check_ctrl(
     return _verdict(CTRL, clauses, margin_values)
 
 
+def _point_inputs(
+    compiled: _Compiled, params: ModelParams, waypoint: RelativeWaypoint, **state: float
+) -> tuple[float, ...]:
+    """The inputs of ``compiled`` in its order: the waypoint's x, y, vl, vh, the
+    parameters, and ``state`` (v, k, a, t as the monitor needs them)."""
+    known = {
+        "x": waypoint.x,
+        "y": waypoint.y,
+        "vl": waypoint.vl,
+        "vh": waypoint.vh,
+        "A": params.A,
+        "B": params.B,
+        "T": params.T,
+        "eps": params.eps,
+        **state,
+    }
+    return tuple(known[name] for name in compiled.inputs)
+
+
 def check_plant(
     params: ModelParams,
     v: float,
@@ -207,76 +226,25 @@ def check_plant(
     margins: bool = False,
 ) -> Verdict:
     """Plant monitor PM: the sensed state against the decision in force, t after it."""
-    values = (
-        waypoint.x,
-        waypoint.y,
-        v,
-        k,
-        a,
-        waypoint.vl,
-        waypoint.vh,
-        params.A,
-        params.B,
-        params.T,
-        params.eps,
-        t,
-    )
+    values = _point_inputs(PLANT, params, waypoint, v=v, k=k, a=a, t=t)
     return evaluate_points(PLANT, values, margins=margins)
 
 
 def check_feasible(params: ModelParams, waypoint: RelativeWaypoint, k: float) -> Verdict:
     """Feas alone (a-independent): Ann, x > 0 and the speed window."""
-    values = (
-        waypoint.x,
-        waypoint.y,
-        0.0,
-        k,
-        0.0,
-        waypoint.vl,
-        waypoint.vh,
-        params.A,
-        params.B,
-        params.T,
-        params.eps,
-    )
-    return evaluate_points(FEASIBLE, values)
+    return evaluate_points(FEASIBLE, _point_inputs(FEASIBLE, params, waypoint, v=0.0, k=k, a=0.0))
 
 
 def check_go(
     params: ModelParams, v: float, waypoint: RelativeWaypoint, k: float, a: float
 ) -> Verdict:
     """Go alone: the conditions on the acceleration (.kyx admissibleAcc)."""
-    values = (
-        waypoint.x,
-        waypoint.y,
-        v,
-        k,
-        a,
-        waypoint.vl,
-        waypoint.vh,
-        params.A,
-        params.B,
-        params.T,
-        params.eps,
-    )
-    return evaluate_points(GO_ONLY, values)
+    return evaluate_points(GO_ONLY, _point_inputs(GO_ONLY, params, waypoint, v=v, k=k, a=a))
 
 
 def check_invariant(params: ModelParams, v: float, waypoint: RelativeWaypoint, k: float) -> Verdict:
     """Loop invariant J (docs/model.md): holds before every decision of a safe run."""
-    values = (
-        waypoint.x,
-        waypoint.y,
-        v,
-        k,
-        waypoint.vl,
-        waypoint.vh,
-        params.A,
-        params.B,
-        params.T,
-        params.eps,
-    )
-    return evaluate_points(J, values)
+    return evaluate_points(J, _point_inputs(J, params, waypoint, v=v, k=k))
 
 
 def check_annulus_box(eps: float, x: Box, y: Box, k: float) -> Verdict:

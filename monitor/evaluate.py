@@ -125,6 +125,44 @@ def _collect(monitor: Monitor) -> tuple[list[Cmp], dict[int, int]]:
     return cmps, index
 
 
+def interval_tests(op: str, ll: str, lh: str, rl: str, rh: str) -> tuple[str, str]:
+    """The tests that make a comparison of [ll, lh] with [rl, rh] certainly true and
+    certainly false (op "<=" or "<"); neither holds: unknown."""
+    if op == "<=":
+        return f"{lh} <= {rl}", f"{ll} > {rh}"
+    return f"{lh} < {rl}", f"{ll} >= {rh}"
+
+
+def _compiled(source: str, kind: str, monitor: Monitor, namespace: dict[str, Any]) -> Any:
+    """The function ``evaluate`` that ``source`` defines, compiled in ``namespace``."""
+    exec(compile(source, f"<{kind} {monitor.name}>", "exec"), namespace)
+    return namespace["evaluate"]
+
+
+def _boolean_point_function(
+    monitor: Monitor,
+    cmps: Sequence[Cmp],
+    index: dict[int, int],
+    body: list[str],
+    extra_return: str,
+    kind: str,
+    namespace: dict[str, Any],
+) -> tuple[str, Any]:
+    """The source and function ``evaluate(<input>_ ...)`` of a point evaluator whose
+    comparisons ``s<i>`` are booleans: it returns the clause truths, the comparison
+    results and ``extra_return`` (the float evaluator's margins)."""
+    clause_codes = [
+        _formula_code(clause.formula, index).replace("min(", "_all(").replace("max(", "_any(")
+        for clause in monitor.clauses
+    ]
+    states = ", ".join(f"s{i}" for i in range(len(cmps)))
+    body = [*body, f"return ({', '.join(clause_codes)},), ({states},),{extra_return}"]
+    params = ", ".join(f"{name}_" for name in monitor.inputs)
+    source = "\n".join([f"def evaluate({params}):"] + ["    " + line for line in body])
+    namespace = {**namespace, "_all": lambda *p: all(p), "_any": lambda *p: any(p)}
+    return source, _compiled(source, kind, monitor, namespace)
+
+
 # -- interval code ----------------------------------------------------------------------
 
 _MUL = """\
@@ -287,12 +325,9 @@ def compile_interval(monitor: Monitor) -> CompiledMonitor:
     # The inputs are passed on to the exact resolver only in the rare unknown case.
     bounds_tuple = "(" + "".join(f"{name}_l, {name}_h, " for name in monitor.inputs) + ")"
     for i, cmp in enumerate(cmps):
-        ll, lh = _interval_term(prog, cmp.lhs)
-        rl, rh = _interval_term(prog, cmp.rhs)
-        if cmp.op == "<=":
-            true_test, false_test = f"{lh} <= {rl}", f"{ll} > {rh}"
-        else:
-            true_test, false_test = f"{lh} < {rl}", f"{ll} >= {rh}"
+        true_test, false_test = interval_tests(
+            cmp.op, *_interval_term(prog, cmp.lhs), *_interval_term(prog, cmp.rhs)
+        )
         # NaN never passes either test, so it reaches the exact evaluator (points) or
         # stays unknown (boxes): it cannot produce a certain answer.
         prog.lines.append(
@@ -352,6 +387,25 @@ def _any_point(lo: float, hi: float) -> float:
     return 0.0
 
 
+def _plain_op(op: str, args: list[str], *, divide: str, maximum: str) -> str:
+    """The expression of one operation over named arguments in a number type's own
+    arithmetic (the float and the exact generators; the interval one rounds outward
+    itself): ``divide`` and ``maximum`` are format strings over the arguments."""
+    if op in ("+", "-", "*"):
+        return f"{args[0]} {op} {args[1]}"
+    if op == "/":
+        return divide.format(*args)
+    if op == "neg":
+        return f"-{args[0]}"
+    if op == "sq":
+        return f"{args[0]} * {args[0]}"
+    if op == "abs":
+        return f"abs({args[0]})"
+    if op == "max":
+        return maximum.format(*args)
+    raise AssertionError(op)  # pragma: no cover
+
+
 # -- naive floats -------------------------------------------------------------------------
 
 
@@ -369,22 +423,14 @@ def _float_term(prog: _Program, term: Term) -> str:
     else:
         assert isinstance(term, Op)
         args = [_float_term(prog, arg) for arg in term.args]
-        op = term.op
-        if op in ("+", "-", "*", "/"):
-            expr = f"{args[0]} {op} {args[1]}"
-            if op == "/":
-                expr = f"({args[0]} / {args[1]} if {args[1]} != 0.0 else math.nan)"
-            prog.lines.append(f"{name} = {expr}")
-        elif op == "neg":
-            prog.lines.append(f"{name} = -{args[0]}")
-        elif op == "sq":
-            prog.lines.append(f"{name} = {args[0]} * {args[0]}")
-        elif op == "abs":
-            prog.lines.append(f"{name} = abs({args[0]})")
-        elif op == "max":
-            prog.lines.append(f"{name} = {args[0]} if {args[0]} > {args[1]} else {args[1]}")
-        else:  # pragma: no cover
-            raise AssertionError(op)
+        # Round to nearest; x / 0 is NaN rather than an exception (margins only).
+        expr = _plain_op(
+            term.op,
+            args,
+            divide="({0} / {1} if {1} != 0.0 else math.nan)",
+            maximum="{0} if {0} > {1} else {1}",
+        )
+        prog.lines.append(f"{name} = {expr}")
     prog.names[key] = name
     return name
 
@@ -412,23 +458,10 @@ def compile_float(monitor: Monitor) -> CompiledFloat:
         prog.lines.append(f"s{i} = {lhs} {cmp.op} {rhs}")
         margins.append(f"{rhs} - {lhs}")
     body.extend(prog.lines)
-    clause_codes = [
-        _formula_code(clause.formula, index).replace("min(", "_all(").replace("max(", "_any(")
-        for clause in monitor.clauses
-    ]
-    body.append(
-        f"return ({', '.join(clause_codes)},), ({', '.join(f's{i}' for i in range(len(cmps)))},),"
-        f" ({', '.join(margins)},)"
+    source, function = _boolean_point_function(
+        monitor, cmps, index, body, f" ({', '.join(margins)},)", "float", {"math": math}
     )
-    params = ", ".join(f"{name}_" for name in monitor.inputs)
-    source = "\n".join([f"def evaluate({params}):"] + ["    " + line for line in body])
-    namespace: dict[str, Any] = {
-        "math": math,
-        "_all": lambda *parts: all(parts),
-        "_any": lambda *parts: any(parts),
-    }
-    exec(compile(source, f"<float {monitor.name}>", "exec"), namespace)
-    return CompiledFloat(monitor, tuple(cmps), namespace["evaluate"], source)
+    return CompiledFloat(monitor, tuple(cmps), function, source)
 
 
 # -- numpy batches ----------------------------------------------------------------------
@@ -468,37 +501,15 @@ def compile_exact(monitor: Monitor) -> CompiledExact:
         else:
             assert isinstance(t, Op)
             args = [term(arg) for arg in t.args]
-            op = t.op
-            if op in ("+", "-", "*", "/"):
-                prog.lines.append(f"{name} = {args[0]} {op} {args[1]}")
-            elif op == "neg":
-                prog.lines.append(f"{name} = -{args[0]}")
-            elif op == "sq":
-                prog.lines.append(f"{name} = {args[0]} * {args[0]}")
-            elif op == "abs":
-                prog.lines.append(f"{name} = abs({args[0]})")
-            elif op == "max":
-                prog.lines.append(f"{name} = max({args[0]}, {args[1]})")
-            else:  # pragma: no cover
-                raise AssertionError(op)
+            expr = _plain_op(t.op, args, divide="{0} / {1}", maximum="max({0}, {1})")
+            prog.lines.append(f"{name} = {expr}")
         prog.names[key] = name
         return name
 
     for i, cmp in enumerate(cmps):
         lhs, rhs = term(cmp.lhs), term(cmp.rhs)
         prog.lines.append(f"s{i} = {lhs} {cmp.op} {rhs}")
-    clause_codes = [
-        _formula_code(clause.formula, index).replace("min(", "_all(").replace("max(", "_any(")
-        for clause in monitor.clauses
-    ]
-    states = ", ".join(f"s{i}" for i in range(len(cmps)))
-    body = [*prog.lines, f"return ({', '.join(clause_codes)},), ({states},)"]
-    params = ", ".join(f"{name}_" for name in monitor.inputs)
-    source = "\n".join([f"def evaluate({params}):"] + ["    " + line for line in body])
-    namespace: dict[str, Any] = {
-        "_F": Fraction,
-        "_all": lambda *parts: all(parts),
-        "_any": lambda *parts: any(parts),
-    }
-    exec(compile(source, f"<exact {monitor.name}>", "exec"), namespace)
-    return CompiledExact(monitor, tuple(cmps), namespace["evaluate"], source)
+    source, function = _boolean_point_function(
+        monitor, cmps, index, list(prog.lines), "", "exact", {"_F": Fraction}
+    )
+    return CompiledExact(monitor, tuple(cmps), function, source)

@@ -13,7 +13,7 @@ from roverguard.monitor.expr import And, Cmp, Const, Formula, Monitor, Op, Term,
 
 if TYPE_CHECKING:
     import numpy.typing as npt
-from roverguard.monitor.evaluate import _collect, _Program, node_key
+from roverguard.monitor.evaluate import _collect, _Program, interval_tests, node_key
 
 
 @dataclass(frozen=True)
@@ -77,12 +77,7 @@ def compile_numpy(monitor: Monitor) -> CompiledNumpy:
 
     lines: list[str] = []
     for i, cmp in enumerate(cmps):
-        ll, lh = term(cmp.lhs)
-        rl, rh = term(cmp.rhs)
-        if cmp.op == "<=":
-            true_test, false_test = f"{lh} <= {rl}", f"{ll} > {rh}"
-        else:
-            true_test, false_test = f"{lh} < {rl}", f"{ll} >= {rh}"
+        true_test, false_test = interval_tests(cmp.op, *term(cmp.lhs), *term(cmp.rhs))
         prog.lines.append(
             f"s{i} = np.where({true_test}, {TRUE_I}, np.where({false_test}, {FALSE_I}, {UNKNOWN_I}))"
             ".astype(np.int8)"

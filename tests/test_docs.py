@@ -45,3 +45,38 @@ def test_no_reference_points_outside_the_repository() -> None:
         and re.search(r"(?<!docs/)MODEL\.md", path.read_text(errors="replace"))
     ]
     assert not outside, outside
+
+
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading."""
+    text = re.sub(r"[^\w\- ]", "", heading.strip().lower())
+    return text.replace(" ", "-")
+
+
+def _anchors(path: Path) -> set[str]:
+    return {
+        _slug(line.lstrip("#"))
+        for line in path.read_text().splitlines()
+        if re.match(r"#{1,6} ", line)
+    }
+
+
+def test_every_relative_link_in_the_documentation_resolves() -> None:
+    """README.md, ARCHITECTURE.md and docs/*.md: each relative link names a file of the
+    repository, and each #anchor a heading of the file it points into."""
+    pages = [ROOT / "README.md", ROOT / "ARCHITECTURE.md", *sorted((ROOT / "docs").glob("*.md"))]
+    broken: list[str] = []
+    for page in pages:
+        for target in LINK.findall(page.read_text()):
+            if re.match(r"[a-z]+:", target):
+                continue  # a URL
+            path_part, _, anchor = target.partition("#")
+            into = page if not path_part else (page.parent / path_part).resolve()
+            if not into.exists():
+                broken.append(f"{page.relative_to(ROOT)}: {target} (no such file)")
+            elif anchor and into.suffix == ".md" and anchor not in _anchors(into):
+                broken.append(f"{page.relative_to(ROOT)}: {target} (no such heading)")
+    assert not broken, "\n".join(broken)
