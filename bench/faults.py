@@ -63,6 +63,7 @@ from roverguard.gateway.plan import Plan, load_plan
 from roverguard.monitor.evaluate import compile_exact
 from roverguard.monitor.frames import Pose
 from roverguard.monitor.model import CTRL_MONITOR
+from roverguard.schemas.log import GAP_TOPIC
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.records import DecisionRecord, StateRecord
@@ -1288,7 +1289,7 @@ def analyse(rig: Rig, fault: Fault, injections: list[Injection]) -> FaultResult:
                         state_rej[record.rejected] += 1
                     elif record.plant is not None and not record.plant.ok:
                         plant_failures += 1
-                elif entry.topic == "/gap":
+                elif entry.topic == GAP_TOPIC:
                     result.lost_records += entry.envelope.record.count
         if files:
             from roverguard.audit.run import audit
