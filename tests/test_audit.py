@@ -16,9 +16,8 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-from mcap.records import DataEnd, Header, Message
-from mcap.stream_reader import StreamReader
-from mcap.writer import Writer
+from mcap.records import Message
+from mcaputil import rewrite_mcap
 from roverguard.audit.interval import compile_rows
 from roverguard.audit.reverify import check_ctrl_rows, relative_bounds
 from roverguard.audit.run import audit, audit_command
@@ -178,34 +177,16 @@ def run_audit(paths: list[Path] | Path, **kwargs: object) -> AuditReport:
 def copy_mcap(src: Path, dst: Path, edit: object = None, attachment: object = None) -> None:
     """Rewrite a log with mcap's Writer; ``edit(seq, data) -> data | None`` per message,
     ``attachment(name, data) -> data`` per attachment."""
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        writer = Writer(fout)
-        for record in StreamReader(fin).records:
-            if isinstance(record, Header):
-                writer.start(record.profile, record.library)
-            elif isinstance(record, DataEnd):
-                break
-            elif type(record).__name__ == "Schema":
-                writer.register_schema(record.name, record.encoding, record.data)
-            elif type(record).__name__ == "Channel":
-                writer.register_channel(record.topic, record.message_encoding, record.schema_id)
-            elif type(record).__name__ == "Metadata":
-                writer.add_metadata(record.name, record.metadata)
-            elif type(record).__name__ == "Attachment":
-                data = record.data
-                if attachment is not None:
-                    data = attachment(record.name, data)  # type: ignore[operator]
-                writer.add_attachment(
-                    record.create_time, record.log_time, record.name, record.media_type, data
-                )
-            elif isinstance(record, Message):
-                data = record.data
-                if edit is not None:
-                    data = edit(json.loads(data)["seq"], data)  # type: ignore[operator]
-                    if data is None:
-                        continue
-                writer.add_message(record.channel_id, record.log_time, data, record.publish_time)
-        writer.finish()
+
+    def message(record: Message) -> bytes | None:
+        return edit(json.loads(record.data)["seq"], record.data)  # type: ignore[operator,no-any-return]
+
+    rewrite_mcap(
+        src,
+        dst,
+        message=None if edit is None else message,
+        attachment=attachment,  # type: ignore[arg-type]
+    )
 
 
 @pytest.fixture(scope="module")

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
+from mcaputil import rewrite_mcap
 from roverguard.gateway import engine as engine_module
 from roverguard.gateway.engine import Engine
 from roverguard.monitor import checks as monitor_module
@@ -289,40 +290,17 @@ def test_params_not_the_chained_configs_are_flagged(tmp_path: Path) -> None:
 def test_a_rewritten_config_fails_the_audit(tmp_path: Path) -> None:
     """Deleting max_state_age_s from the logged config: the chain breaks at the start
     record (the config is chained), so the audit fails."""
-    from mcap.records import DataEnd, Header, Message
-    from mcap.stream_reader import StreamReader
-    from mcap.writer import Writer
-
     (log,) = simulate(tmp_path / "c", steps=30)
     out = tmp_path / "rewritten.mcap"
-    with open(log, "rb") as fin, open(out, "wb") as fout:
-        writer = Writer(fout)
-        for record in StreamReader(fin).records:
-            kind = type(record).__name__
-            if isinstance(record, Header):
-                writer.start(record.profile, record.library)
-            elif isinstance(record, DataEnd):
-                break
-            elif kind == "Schema":
-                writer.register_schema(record.name, record.encoding, record.data)
-            elif kind == "Channel":
-                writer.register_channel(record.topic, record.message_encoding, record.schema_id)
-            elif kind == "Metadata":
-                metadata = dict(record.metadata)
-                if "config" in metadata:
-                    config = json.loads(metadata["config"])
-                    del config["engine"]["max_state_age_s"]
-                    metadata["config"] = json.dumps(config)
-                writer.add_metadata(record.name, metadata)
-            elif kind == "Attachment":
-                writer.add_attachment(
-                    record.create_time, record.log_time, record.name, record.media_type, record.data
-                )
-            elif isinstance(record, Message):
-                writer.add_message(
-                    record.channel_id, record.log_time, record.data, record.publish_time
-                )
-        writer.finish()
+
+    def delete_max_state_age(name: str, metadata: dict[str, str]) -> dict[str, str]:
+        if "config" in metadata:
+            config = json.loads(metadata["config"])
+            del config["engine"]["max_state_age_s"]
+            metadata["config"] = json.dumps(config)
+        return metadata
+
+    rewrite_mcap(log, out, metadata=delete_max_state_age)
     run = run_audit(out).runs[0]
     assert run.chain.status == "broken" and "metadata not as chained" in (run.chain.reason or "")
     assert not run.ok

@@ -17,9 +17,9 @@ import msgspec
 import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import DataEnd, Header, Message
-from mcap.stream_reader import StreamReader
+from mcap.records import Message
 from mcap.writer import CompressionType, Writer
+from mcaputil import rewrite_mcap
 from roverguard.decisionlog.chain import DecisionLogError, chain_link
 from roverguard.decisionlog.reading import RunEnd, is_torn, open_log, verify_chain, verify_runs
 from roverguard.decisionlog.recover import recover
@@ -79,46 +79,30 @@ def copy_mcap(
     """Rewrite a log with mcap's Writer, optionally altering or dropping one message, or
     appending a /tick record correctly chained after the last one (an unkeyed chain)."""
     last: tuple[int, bytes, int] | None = None  # seq, link, log_time of the last message
-    tick_channel: int | None = None
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        writer = Writer(fout)
-        for record in StreamReader(fin).records:
-            if isinstance(record, Header):
-                writer.start(record.profile, record.library)
-            elif isinstance(record, DataEnd):
-                break
-            elif type(record).__name__ == "Schema":
-                writer.register_schema(record.name, record.encoding, record.data)
-            elif type(record).__name__ == "Channel":
-                channel_id = writer.register_channel(
-                    record.topic, record.message_encoding, record.schema_id
-                )
-                if record.topic == "/tick":
-                    tick_channel = channel_id
-            elif type(record).__name__ == "Metadata":
-                writer.add_metadata(record.name, record.metadata)
-            elif type(record).__name__ == "Attachment":
-                writer.add_attachment(
-                    record.create_time, record.log_time, record.name, record.media_type, record.data
-                )
-            elif isinstance(record, Message):
-                seq = json.loads(record.data)["seq"]
-                data = record.data
-                if seq == drop_seq:
-                    continue
-                if seq == alter_seq:
-                    data = data.replace(b'"v":', b'"v":1', 1)  # v=0.5 becomes v=10.5
-                    assert data != record.data
-                writer.add_message(record.channel_id, record.log_time, data, record.publish_time)
-                envelope = json.loads(data)
-                last = (envelope["seq"], bytes.fromhex(envelope["link"]), record.log_time)
+
+    def message(record: Message) -> bytes | None:
+        nonlocal last
+        seq = json.loads(record.data)["seq"]
+        data = record.data
+        if seq == drop_seq:
+            return None
+        if seq == alter_seq:
+            data = data.replace(b'"v":', b'"v":1', 1)  # v=0.5 becomes v=10.5
+            assert data != record.data
+        envelope = json.loads(data)
+        last = (envelope["seq"], bytes.fromhex(envelope["link"]), record.log_time)
+        return data
+
+    def finish(writer: Writer, channels: dict[str, int]) -> None:
         if append_tick:
+            tick_channel = channels.get("/tick")
             assert last is not None and tick_channel is not None
             seq, time_ns, raw = last[0] + 1, last[2] + 1, b'{"n":99}'
             link = chain_link(last[1], seq, time_ns, "/tick", raw, b"")
             frame = b'{"seq":%d,"link":"%s","record":%s}' % (seq, link.hex().encode(), raw)
             writer.add_message(tick_channel, time_ns, frame, time_ns)
-        writer.finish()
+
+    rewrite_mcap(src, dst, message=message, finish=finish)
 
 
 def test_round_trip_through_make_reader(tmp_path: Path) -> None:
@@ -581,35 +565,12 @@ def test_closing_never_rotates_in_an_empty_last_file(tmp_path: Path) -> None:
 def _rewrite_metadata(src: Path, dst: Path, edit: object, attachment: object = None) -> None:
     """A copy of ``src`` with its run metadata passed through ``edit(dict) -> dict`` and
     its attachments through ``attachment(name, data) -> data`` (messages unchanged)."""
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        writer = Writer(fout)
-        for record in StreamReader(fin).records:
-            kind = type(record).__name__
-            if isinstance(record, Header):
-                writer.start(record.profile, record.library)
-            elif isinstance(record, DataEnd):
-                break
-            elif kind == "Schema":
-                writer.register_schema(record.name, record.encoding, record.data)
-            elif kind == "Channel":
-                writer.register_channel(record.topic, record.message_encoding, record.schema_id)
-            elif kind == "Metadata":
-                metadata = dict(record.metadata)
-                if record.name == "roverguard.run":
-                    metadata = edit(metadata)  # type: ignore[operator]
-                writer.add_metadata(record.name, metadata)
-            elif kind == "Attachment":
-                data = record.data
-                if attachment is not None:
-                    data = attachment(record.name, data)  # type: ignore[operator]
-                writer.add_attachment(
-                    record.create_time, record.log_time, record.name, record.media_type, data
-                )
-            elif isinstance(record, Message):
-                writer.add_message(
-                    record.channel_id, record.log_time, record.data, record.publish_time
-                )
-        writer.finish()
+    rewrite_mcap(
+        src,
+        dst,
+        metadata=lambda name, entries: edit(entries) if name == "roverguard.run" else entries,  # type: ignore[operator]
+        attachment=attachment,  # type: ignore[arg-type]
+    )
 
 
 CONFIG = {

@@ -25,9 +25,8 @@ from pathlib import Path
 import pytest
 import test_audit
 from mcap.reader import make_reader
-from mcap.records import Channel, DataEnd, Header, Message
-from mcap.stream_reader import StreamReader
-from mcap.writer import Writer
+from mcap.records import Channel
+from mcaputil import rewrite_mcap
 from netutil import free_port, process_env
 from roverguard.audit.run import audit
 from roverguard.decisionlog.reading import open_log, verify_chain
@@ -132,33 +131,14 @@ def test_a_record_channel_marked_derived_is_a_chain_break(
     the audit: verify refuses it."""
     (path,) = scene_simulation(tmp_path, monkeypatch)
     forged = tmp_path / "forged.mcap"
-    with path.open("rb") as fin, forged.open("wb") as fout:
-        writer = Writer(fout)
-        for record in StreamReader(fin).records:
-            if isinstance(record, Header):
-                writer.start(record.profile, record.library)
-            elif isinstance(record, DataEnd):
-                break
-            elif type(record).__name__ == "Schema":
-                writer.register_schema(record.name, record.encoding, record.data)
-            elif isinstance(record, Channel):
-                metadata = dict(record.metadata)
-                if record_kind(record.topic) == "/decision":
-                    metadata[DERIVED_CHANNEL_KEY] = "scene"
-                writer.register_channel(
-                    record.topic, record.message_encoding, record.schema_id, metadata
-                )
-            elif type(record).__name__ == "Metadata":
-                writer.add_metadata(record.name, record.metadata)
-            elif type(record).__name__ == "Attachment":
-                writer.add_attachment(
-                    record.log_time, record.create_time, record.name, record.media_type, record.data
-                )
-            elif isinstance(record, Message):
-                writer.add_message(
-                    record.channel_id, record.log_time, record.data, record.publish_time
-                )
-        writer.finish()
+
+    def relabel_decisions(record: Channel) -> dict[str, str]:
+        metadata = dict(record.metadata)
+        if record_kind(record.topic) == "/decision":
+            metadata[DERIVED_CHANNEL_KEY] = "scene"
+        return metadata
+
+    rewrite_mcap(path, forged, channel_metadata=relabel_decisions)
     broken = verify_chain(forged)
     assert broken is not None and "marked derived" in broken.reason
 
