@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 import time
 import tomllib
 from collections.abc import Callable
@@ -48,3 +49,17 @@ def process_env(directory: Path) -> dict[str, str]:
     path = env.get("PYTHONPATH", "")
     env["PYTHONPATH"] = os.pathsep.join(p for p in (path, str(info.parent)) if p)
     return env
+
+
+def gateway_argv(config: Path, *extra: str) -> list[str]:
+    """The command line of a quiet gateway process on ``config`` (``extra`` options after)."""
+    return [
+        sys.executable,
+        "-m",
+        "roverguard.gateway.cli",
+        "gateway",
+        "--config",
+        str(config),
+        "--quiet",
+        *extra,
+    ]

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from netutil import gateway_argv
 from roverguard.gateway.cli import app
 from typer.testing import CliRunner
 
@@ -169,19 +170,7 @@ def run_example(
     err = (tmp_path / "gateway.err").open("w")
     try:
         gateway = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "roverguard.gateway.cli",
-                "gateway",
-                "--config",
-                str(config),
-                "--quiet",
-                "--duration",
-                str(seconds),
-                "--log-dir",
-                str(tmp_path / "logs"),
-            ],
+            gateway_argv(config, "--duration", str(seconds), "--log-dir", str(tmp_path / "logs")),
             stdout=subprocess.DEVNULL,
             stderr=err,
             env=env,

@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from gatewaytoml import engine_toml
 from netutil import free_port, wait_for
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.adapters.zenoh_fleet import FleetWatcher, open_router, vehicle_of_key
@@ -42,14 +43,7 @@ def gateway_config(tmp_path: Path, vehicle: str, endpoint: str) -> Path:
     config.write_text(
         f"""
 plan = "{PLAN}"
-[engine]
-vehicle = "{vehicle}"
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
-[log]
+{engine_toml(vehicle)}[log]
 directory = "{tmp_path / "logs"}"
 stem = "{vehicle}"
 {gateway_section(endpoint)}"""

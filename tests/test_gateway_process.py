@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
-from netutil import free_port, wait_for
+from netutil import free_port, gateway_argv, wait_for
 from roverguard.decisionlog.reading import is_torn, open_log, verify_chain, verify_runs
 from roverguard.decisionlog.recover import recover
 from roverguard.schemas.messages import Command
@@ -35,15 +35,7 @@ pytestmark = [pytest.mark.network, pytest.mark.slow]
 def start_gateway(config: Path) -> subprocess.Popen[bytes]:
     # A session of its own, so a test can kill the gateway and its log process together.
     return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "roverguard.gateway.cli",
-            "gateway",
-            "--config",
-            str(config),
-            "--quiet",
-        ],
+        gateway_argv(config),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         start_new_session=True,

@@ -16,6 +16,7 @@ from types import SimpleNamespace
 import msgspec
 import pytest
 import zenoh
+from gatewaytoml import engine_toml
 from netutil import free_port, wait_for
 from roverguard.adapters.mavlink_mapping import MavlinkError
 from roverguard.adapters.px4_zenoh import (
@@ -230,23 +231,16 @@ k = 0.025
 """
 
 
+STALENESS_LIMITS = "max_setpoint_age_s = 0.2\nmax_clock_skew_s = 0.02\nmax_state_age_s = 0.2\n"
+
+
 def write_config(tmp_path: Path, controller_port: int, px4_port: int) -> Path:
     (tmp_path / "plan.toml").write_text(PLAN)
     config = tmp_path / "gateway.toml"
     config.write_text(
         f"""
 plan = "plan.toml"
-[engine]
-vehicle = "rover1"
-max_setpoint_age_s = 0.2
-max_clock_skew_s = 0.02
-max_state_age_s = 0.2
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
-[log]
+{engine_toml(extra=STALENESS_LIMITS)}[log]
 directory = "{tmp_path / "logs"}"
 [zenoh]
 mode = "router"

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import math
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
 import zenoh
-from netutil import client_session, free_port, wait_for
+from gatewaytoml import engine_toml
+from netutil import client_session, free_port, gateway_argv, wait_for
 from roverguard.adapters import ros_wire as rw
 from roverguard.adapters.ros2_zenoh import (
     ODOMETRY,
@@ -196,14 +196,7 @@ def write_config(tmp_path: Path, port: int) -> Path:
         f"""
 plan = "{PLAN}"
 status_interval_s = 0.5
-[engine]
-vehicle = "rover1"
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
-[log]
+{engine_toml()}[log]
 directory = "{tmp_path / "logs"}"
 process = false
 [ros2]
@@ -307,15 +300,7 @@ class RosPeer:
 def test_gateway_guards_cmd_vel_over_rmw_zenoh(tmp_path: Path) -> None:
     port = free_port()
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "roverguard.gateway.cli",
-            "gateway",
-            "--config",
-            str(write_config(tmp_path, port)),
-            "--quiet",
-        ],
+        gateway_argv(write_config(tmp_path, port)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )

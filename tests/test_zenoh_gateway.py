@@ -8,6 +8,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
+from gatewaytoml import engine_toml
 from netutil import client_session, free_port, wait_for
 from roverguard.decisionlog.reading import LogEntry, open_log
 from roverguard.gateway.service import build
@@ -24,14 +25,7 @@ def write_config(tmp_path: Path, port: int, encoding: str = "msgpack") -> Path:
     config.write_text(
         f"""
 plan = "{PLAN}"
-[engine]
-vehicle = "rover1"
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
-[log]
+{engine_toml()}[log]
 directory = "{tmp_path / "logs"}"
 [zenoh]
 listen = ["tcp/127.0.0.1:{port}"]

@@ -21,6 +21,7 @@ from pathlib import Path
 import msgspec
 import pytest
 import zenoh
+from gatewaytoml import engine_toml
 from netutil import free_port, wait_for
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.adapters.zenoh_security import (
@@ -502,23 +503,16 @@ def test_acl_is_default_deny_and_router_json5_matches_it(tmp_path: Path) -> None
 
 
 def test_gateway_toml_accepts_the_security_fields() -> None:
-    toml = b"""
+    toml = f"""
 plan = "plan.toml"
-[engine]
-vehicle = "rover1"
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
-[zenoh]
+{engine_toml()}[zenoh]
 mode = "client"
 connect = ["tls/router.local:7447"]
 usrpwd_file = "/etc/roverguard/zenoh/gateway.usrpwd"
 tls_root_ca_file = "/etc/roverguard/zenoh/ca.pem"
 tls_cert_file = "/etc/roverguard/zenoh/gateway.pem"
 tls_key_file = "/etc/roverguard/zenoh/gateway.key"
-"""
+""".encode()
     config = msgspec.toml.decode(toml, type=GatewayConfig)
     assert config.zenoh is not None
     assert config.zenoh.tls_verify_name is True
