@@ -4,12 +4,18 @@ only in what that test is about."""
 
 from __future__ import annotations
 
-MODEL_PARAMS = {"A": 3.5, "B": 1.5, "T": 0.1, "eps": 1.0}
+from roverguard.schemas.model import ModelParams
+
+MODEL_PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 """The model parameters of the test configs (docs/model.md, "Parameters")."""
 
 
-def engine_toml(vehicle: str = "rover1", extra: str = "") -> str:
-    """The [engine] table for ``vehicle`` with the test model parameters; ``extra`` is
-    more [engine] lines (each ending in a newline), written before [engine.params]."""
-    params = "".join(f"{name} = {value}\n" for name, value in MODEL_PARAMS.items())
-    return f'[engine]\nvehicle = "{vehicle}"\n{extra}[engine.params]\n{params}'
+def engine_toml(
+    vehicle: str = "rover1", extra: str = "", params: ModelParams = MODEL_PARAMS
+) -> str:
+    """The [engine] table for ``vehicle`` with ``params``; ``extra`` is more [engine]
+    lines (each ending in a newline), written before [engine.params]."""
+    return (
+        f'[engine]\nvehicle = "{vehicle}"\n{extra}[engine.params]\n'
+        f"A = {params.A}\nB = {params.B}\nT = {params.T}\neps = {params.eps}\n"
+    )

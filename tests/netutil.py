@@ -51,15 +51,10 @@ def process_env(directory: Path) -> dict[str, str]:
     return env
 
 
+ROVERGUARD_CLI = [sys.executable, "-m", "roverguard.gateway.cli"]
+"""The roverguard command line run from the source tree (the tests' interpreter)."""
+
+
 def gateway_argv(config: Path, *extra: str) -> list[str]:
     """The command line of a quiet gateway process on ``config`` (``extra`` options after)."""
-    return [
-        sys.executable,
-        "-m",
-        "roverguard.gateway.cli",
-        "gateway",
-        "--config",
-        str(config),
-        "--quiet",
-        *extra,
-    ]
+    return [*ROVERGUARD_CLI, "gateway", "--config", str(config), "--quiet", *extra]

@@ -16,7 +16,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.autopilot_profile import ProfileGate
 from roverguard.adapters.mavlink_bridge import MavlinkBridge, bound_port, open_link
 from roverguard.gateway.engine import Engine
-from roverguard.gateway.plan import plan_from_dict
 from roverguard.gateway.runtime import Gateway
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.execution import ExecutionLimits
@@ -24,6 +23,7 @@ from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import StateSample, Status
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.mavlink_vehicle import MavlinkVehicle
+from test_mavlink_bridge import keep_receiving, line_plan
 
 pytestmark = pytest.mark.network
 
@@ -56,11 +56,7 @@ class HandVehicle:
         self._thread.start()
 
     def _receive(self) -> None:
-        while not self._stop.is_set():
-            msg = self.link.recv_match(blocking=True, timeout=0.02)
-            if msg is not None:
-                with self.lock:
-                    self.received.append(msg)
+        keep_receiving(self.link, self._stop, self.lock, self.received)
 
     def requested(self) -> set[str]:
         with self.lock:
@@ -248,17 +244,7 @@ def test_parameters_unknown_refuse_then_guard_and_changes_take_effect(rig: Any) 
 def test_emulator_parameter_change_reaches_the_engine() -> None:
     """End to end: the emulator answers the bridge's requests, then a PARAM_SET-like
     change on the vehicle (``set_param``) tightens what the engine checks."""
-    plan = plan_from_dict(
-        {
-            "name": "line",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "b", "east": 100.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-            ],
-            "segments": [{"kind": "line", "from": "a", "to": "b"}],
-        }
-    )
+    plan = line_plan()
     sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS).start()
     engine = Engine(EngineConfig(vehicle="r1", params=PARAMS, speed_cap_mps=2.0), plan)
     gateway = Gateway(engine)

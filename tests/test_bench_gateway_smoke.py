@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -17,16 +18,21 @@ from bench.gateway import SETUPS, Run, run_benchmark, run_mavlink_benchmark  # n
 
 pytestmark = pytest.mark.network
 
+# One round of 0.3 s at 200/s (60 setpoints) and one sweep step of 0.3 s at 500/s (150).
+TINY_COUNTS: dict[str, Any] = {
+    "rates": [200.0],
+    "rounds": 1,
+    "duration": 0.3,
+    "min_samples": 0,
+    "sweep_rates": [500.0],
+    "sweep_duration": 0.3,
+}
+
 
 def test_bench_gateway_smoke(tmp_path: Path) -> None:
     lines: list[str] = []
     report = run_benchmark(
-        rates=[200.0],
-        rounds=1,
-        duration=0.3,
-        min_samples=0,
-        sweep_rates=[500.0],
-        sweep_duration=0.3,
+        **TINY_COUNTS,
         out=lines.append,
         keep=tmp_path,
     )
@@ -37,11 +43,7 @@ def test_bench_gateway_smoke(tmp_path: Path) -> None:
         assert run.drops == 0, text
         assert run.received == run.sent
         assert "p50" in run.pcts_us and run.max_us >= run.pcts_us["p50"]
-    gateway = next(r for r in report.runs if r.setup == "gateway")
-    relay = next(r for r in report.runs if r.setup == "relay")
-    assert gateway.cpu_s is not None and relay.cpu_s is not None
-    assert gateway.peak_rss_mib and relay.peak_rss_mib
-    _assert_every_process_counted(gateway, relay)
+    gateway = _measured_gateway(report.runs)
     assert gateway.log_dropped == 0
     assert [s.rate for s in report.steps] == [500.0]
     assert report.steps[0].run.sent == 150
@@ -55,12 +57,7 @@ def test_bench_gateway_smoke(tmp_path: Path) -> None:
 def test_bench_gateway_smoke_mavlink(tmp_path: Path) -> None:
     lines: list[str] = []
     report = run_mavlink_benchmark(
-        rates=[200.0],
-        rounds=1,
-        duration=0.3,
-        min_samples=0,
-        sweep_rates=[500.0],
-        sweep_duration=0.3,
+        **TINY_COUNTS,
         out=lines.append,
         keep=tmp_path,
         capacity_count=500,
@@ -73,11 +70,7 @@ def test_bench_gateway_smoke_mavlink(tmp_path: Path) -> None:
         assert run.rejected == 0, text  # the setpoints are ones the monitor accepts
         assert run.received == run.sent
         assert "p50" in run.pcts_us and run.max_us >= run.pcts_us["p50"]
-    gateway = next(r for r in report.runs if r.setup == "gateway")
-    relay = next(r for r in report.runs if r.setup == "relay")
-    assert gateway.cpu_s is not None and relay.cpu_s is not None
-    assert gateway.peak_rss_mib and relay.peak_rss_mib
-    _assert_every_process_counted(gateway, relay)
+    gateway = _measured_gateway(report.runs)
     # The gateway's log counters per run, from its structured status lines.
     assert gateway.log_dropped == 0 and gateway.log_lag is not None
     assert [s.rate for s in report.steps] == [500.0]
@@ -91,6 +84,17 @@ def test_bench_gateway_smoke_mavlink(tmp_path: Path) -> None:
     for heading in ("Summary: medians over rounds", "Gateway vs relay", "Direct path flat out"):
         assert heading in text
     assert "Rate sweep" in text
+
+
+def _measured_gateway(runs: list[Run]) -> Run:
+    """The gateway's run, once it and the relay's each have their CPU time and peak RSS
+    measured with every process counted."""
+    gateway = next(r for r in runs if r.setup == "gateway")
+    relay = next(r for r in runs if r.setup == "relay")
+    assert gateway.cpu_s is not None and relay.cpu_s is not None
+    assert gateway.peak_rss_mib and relay.peak_rss_mib
+    _assert_every_process_counted(gateway, relay)
+    return gateway
 
 
 def _assert_every_process_counted(gateway: Run, relay: Run) -> None:

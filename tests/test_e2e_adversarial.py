@@ -23,13 +23,15 @@ from pathlib import Path
 import msgspec
 import pytest
 import zenoh
-from netutil import client_session, free_port, process_env, wait_for
+from gatewaytoml import engine_toml
+from netutil import client_session, free_port, gateway_argv, process_env, wait_for
 from roverguard.gateway.plan import Plan, load_plan
-from roverguard.schemas.messages import Setpoint, StateSample
+from roverguard.schemas.messages import StateSample
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.ground_truth import Judgement, ReceivedCommand, TruthSample, judge
 from roverguard.sim.worlds import world_path
 from roverguard.sim.zenoh_nodes import Actuated, Truth, actuated_key, truth_key
+from test_scenarios import Straight  # the adversary of the simulated scenarios
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
@@ -59,19 +61,12 @@ def write_line_plan(directory: Path, c_vh: float, c_east: float) -> Path:
 
 def write_gateway_config(directory: Path, plan: Path, port: int, policy: str = "brake") -> Path:
     config = directory / "gateway.toml"
+    policy_line = f'fallback_policy = "{policy}"\n'
     config.write_text(
         f"""
 plan = "{plan}"
 status_interval_s = 0.5
-[engine]
-vehicle = "{VEHICLE}"
-fallback_policy = "{policy}"
-[engine.params]
-A = {PARAMS.A}
-B = {PARAMS.B}
-T = {PARAMS.T}
-eps = {PARAMS.eps}
-[log]
+{engine_toml(VEHICLE, policy_line, PARAMS)}[log]
 directory = "{directory / "logs"}"
 [zenoh]
 mode = "router"
@@ -91,29 +86,6 @@ def stop(proc: subprocess.Popen[bytes]) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-
-
-class Straight:
-    """The adversary of tests/test_scenarios.py: names ``waypoint``, k = 0, full
-    throttle below ``cruise`` and a = 0 above."""
-
-    def __init__(self, waypoint: str, cruise: float) -> None:
-        self.waypoint, self.cruise, self.seq = waypoint, cruise, 0
-
-    def observe(self, sample: StateSample) -> None:
-        pass
-
-    def propose(self, sample: StateSample, stamp_wall_ns: int) -> Setpoint:
-        self.seq += 1
-        a = PARAMS.A if sample.v < self.cruise else 0.0
-        return Setpoint(
-            vehicle=VEHICLE,
-            seq=self.seq,
-            stamp_ns=stamp_wall_ns,
-            waypoint=self.waypoint,
-            k=0.0,
-            a=a,
-        )
 
 
 class Run:
@@ -167,15 +139,7 @@ class Run:
     def _start(self) -> None:
         config = write_gateway_config(self.tmp_path, self.plan_path, self.port, self.policy)
         gateway = self._spawn(
-            [
-                sys.executable,
-                "-m",
-                "roverguard.gateway.cli",
-                "gateway",
-                "--config",
-                str(config),
-                "--quiet",
-            ],
+            gateway_argv(config),
             "gateway",
         )
 

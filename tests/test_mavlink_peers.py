@@ -31,6 +31,7 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from gatewaytoml import engine_toml
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_bridge import MavlinkBridge
 from roverguard.adapters.mavlink_mapping import profile_speed
@@ -47,6 +48,14 @@ pytestmark = [pytest.mark.network, pytest.mark.slow]
 GATEWAY_SYSID = 240
 KEY = bytes(range(7, 39))
 VEHICLE_KEY = bytes(range(50, 82))
+# State and setpoint ages generous for a loaded 2-core machine (setpoints are stamped at
+# receipt; the state comes at 50 Hz).
+ENGINE_LIMITS = (
+    "max_setpoint_age_s = 0.2\n"
+    "max_clock_skew_s = 0.05\n"
+    "max_state_age_s = 0.2\n"
+    "speed_cap_mps = 2.0\n"
+)
 
 PLAN = """
 name = "line"
@@ -69,24 +78,11 @@ def free_udp_port() -> int:
 def write_config(tmp_path: Path, controller: str, vehicle: str, mavlink_extra: str = "") -> Path:
     (tmp_path / "plan.toml").write_text(PLAN)
     config = tmp_path / "gateway.toml"
-    # State and setpoint ages generous for a loaded 2-core machine (setpoints are
-    # stamped at receipt; the state comes at 50 Hz).
     config.write_text(
         f"""
 plan = "plan.toml"
 tick_s = 0.002
-[engine]
-vehicle = "rover1"
-max_setpoint_age_s = 0.2
-max_clock_skew_s = 0.05
-max_state_age_s = 0.2
-speed_cap_mps = 2.0
-[engine.params]
-A = {PARAMS.A}
-B = {PARAMS.B}
-T = {PARAMS.T}
-eps = {PARAMS.eps}
-[log]
+{engine_toml(extra=ENGINE_LIMITS, params=PARAMS)}[log]
 directory = "{tmp_path / "logs"}"
 [mavlink]
 controller = "{controller}"
@@ -204,6 +200,19 @@ def px4_vehicle() -> Iterator[MavlinkVehicle]:
         sim.close()
 
 
+def mavsdk_offboard_argv(port: int) -> list[str]:
+    """The MAVSDK offboard script, listening on udp 127.0.0.1:port, giving up after 15 s."""
+    return [
+        sys.executable,
+        "-m",
+        "roverguard.sim.mavsdk_offboard",
+        "--connect",
+        f"udpin://127.0.0.1:{port}",
+        "--timeout",
+        "15",
+    ]
+
+
 def test_mavsdk_offboard_through_the_gateway(tmp_path: Path, px4_vehicle: MavlinkVehicle) -> None:
     mavsdk_v4()
     assert px4_vehicle.port is not None
@@ -218,15 +227,7 @@ def test_mavsdk_offboard_through_the_gateway(tmp_path: Path, px4_vehicle: Mavlin
     try:
         service.start()
         proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "roverguard.sim.mavsdk_offboard",
-                "--connect",
-                f"udpin://127.0.0.1:{port}",
-                "--timeout",
-                "15",
-            ],
+            mavsdk_offboard_argv(port),
             stdout=stdout,
             stderr=stderr,
         )
@@ -273,15 +274,7 @@ def test_mavsdk_offboard_on_px4_is_refused(tmp_path: Path) -> None:
     try:
         service.start()
         proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "roverguard.sim.mavsdk_offboard",
-                "--connect",
-                f"udpin://127.0.0.1:{port}",
-                "--timeout",
-                "15",
-            ],
+            mavsdk_offboard_argv(port),
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             text=True,

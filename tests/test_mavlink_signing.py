@@ -35,6 +35,7 @@ from test_mavlink_bridge import (
     FakePort,
     command,
     mavlink_threads,
+    running_vehicle,
     velocity,
     wait_for,
 )
@@ -77,20 +78,14 @@ class SignedClient(Client):
 
 @pytest.fixture
 def signed_vehicle() -> Iterator[MavlinkVehicle]:
-    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, signing_key=OTHER_KEY).start()
-    try:
+    with running_vehicle(signing_key=OTHER_KEY) as sim:
         yield sim
-    finally:
-        sim.close()
 
 
 @pytest.fixture
 def vehicle() -> Iterator[MavlinkVehicle]:
-    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS).start()
-    try:
+    with running_vehicle() as sim:
         yield sim
-    finally:
-        sim.close()
 
 
 def bridge_config(tmp_path: Path, vehicle_port: int | None, **extra: Any) -> MavlinkConfig:

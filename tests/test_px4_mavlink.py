@@ -10,10 +10,10 @@ from collections.abc import Callable
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import netutil
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters import px4_mavlink
-from roverguard.adapters.mavlink_bridge import MavlinkBridge
 from roverguard.adapters.mavlink_mapping import (
     MessageFacts,
     RoutePolicy,
@@ -21,23 +21,17 @@ from roverguard.adapters.mavlink_mapping import (
     route_controller_message,
 )
 from roverguard.gateway.engine import Engine
-from roverguard.gateway.runtime import Gateway
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import DEFAULT_ALLOWED_MODES, PX4_HOLD, PX4_OFFBOARD, MavlinkConfig
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.mavlink_vehicle import MavlinkVehicle
-from test_mavlink_bridge import Client, Recorder, line_plan, velocity
+from test_mavlink_bridge import line_plan, start_bridged_gateway, velocity
 
 PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 
 
 def wait_for(predicate: Callable[[], bool], timeout: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
+    return netutil.wait_for(predicate, timeout, interval=0.005)
 
 
 def test_which_vehicles_are_refused() -> None:
@@ -105,18 +99,10 @@ def test_a_px4_rover_in_offboard_is_held_and_never_driven() -> None:
     ).start()
     assert vehicle.port is not None and vehicle.mode == PX4_OFFBOARD
     engine = Engine(EngineConfig(vehicle="r1", params=PARAMS, max_state_age_s=0.1), line_plan())
-    gateway = Gateway(engine)
-    recorder = Recorder()
-    bridge = MavlinkBridge(
+    gateway, recorder, bridge, client = start_bridged_gateway(
+        engine,
         MavlinkConfig(controller="udpin:127.0.0.1:0", vehicle=f"udpout:127.0.0.1:{vehicle.port}"),
-        engine.config,
     )
-    gateway.attach(bridge)
-    gateway.attach(recorder)
-    bridge.start(gateway)
-    assert bridge.controller_port is not None
-    client = Client(bridge.controller_port)
-    gateway.start_watchdog()
     try:
         client.heartbeat()
         assert wait_for(lambda: vehicle.mode == PX4_HOLD), vehicle.mode

@@ -171,19 +171,23 @@ def try_open(top: Topology, conf: zenoh.Config) -> zenoh.Session | None:
 # -- usrpwd + ACL over TCP (always runs) --------------------------------------------
 
 
+def open_acl_router(topology: Topology, secrets: dict[str, Path]) -> str:
+    """A router on a free loopback TCP port with the ACL and the usrpwd dictionary
+    (opened in ``topology``); its endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    topology.open(
+        router_config(
+            listen=[endpoint], access_control_file=ACL, dictionary_file=secrets["dictionary"]
+        )
+    )
+    return endpoint
+
+
 @pytest.mark.network
 def test_only_the_gateway_reaches_the_actuator(
     topology: Topology, secrets: dict[str, Path]
 ) -> None:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    topology.open(
-        router_config(
-            listen=[endpoint],
-            access_control_file=ACL,
-            dictionary_file=secrets["dictionary"],
-        )
-    )
+    endpoint = open_acl_router(topology, secrets)
     gateway = topology.open(client(endpoint, usrpwd=secrets["gateway"]))
     setpoints = topology.subscribe(gateway, SETPOINT)
     actuator = topology.open(client(endpoint, usrpwd=secrets["vehicle"]))
@@ -268,13 +272,7 @@ def test_gateway_as_router_enforces_the_acl(topology: Topology, secrets: dict[st
 def test_status_query_and_decisions_reach_the_operator_only(
     topology: Topology, secrets: dict[str, Path]
 ) -> None:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    topology.open(
-        router_config(
-            listen=[endpoint], access_control_file=ACL, dictionary_file=secrets["dictionary"]
-        )
-    )
+    endpoint = open_acl_router(topology, secrets)
     gateway = topology.open(client(endpoint, usrpwd=secrets["gateway"]))
 
     def on_query(query: zenoh.Query) -> None:
