@@ -266,25 +266,13 @@ def check_the_vehicle_turns_as_asked() -> None:
     accepts (k = -0.05 keeps the waypoint 6 m ahead on its annulus). The gateway must
     check k < 0 and the true vehicle must turn right (its ENU heading falls), at about
     k times the distance driven."""
-    from roverguard.adapters.mavlink_bridge import MavlinkBridge
+    from plans import line_ab
     from roverguard.gateway.engine import Engine
-    from roverguard.gateway.plan import plan_from_dict
-    from roverguard.gateway.runtime import Gateway
     from roverguard.schemas.config import EngineConfig
     from roverguard.sim.mavlink_vehicle import MavlinkVehicle
-    from test_mavlink_bridge import Client, Recorder, config, velocity, wait_for
+    from test_mavlink_bridge import config, start_bridged_gateway, velocity, wait_for
 
-    plan = plan_from_dict(
-        {
-            "name": "short",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "b", "east": 6.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-            ],
-            "segments": [{"kind": "line", "from": "a", "to": "b"}],
-        }
-    )
+    plan = line_ab("short", 6.0, 5.0)
     sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, armed=True).start()
     engine = Engine(
         EngineConfig(
@@ -297,16 +285,8 @@ def check_the_vehicle_turns_as_asked() -> None:
         ),
         plan,
     )
-    gateway = Gateway(engine)
-    recorder = Recorder()
     assert sim.port is not None
-    bridge = MavlinkBridge(config(sim.port), engine.config)
-    gateway.attach(bridge)
-    gateway.attach(recorder)
-    bridge.start(gateway)
-    assert bridge.controller_port is not None
-    client = Client(bridge.controller_port)
-    gateway.start_watchdog()
+    gateway, recorder, bridge, client = start_bridged_gateway(engine, config(sim.port))
     rate_cw = 0.05
     try:
         client.heartbeat()

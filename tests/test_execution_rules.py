@@ -11,6 +11,7 @@ import threading
 import time
 
 import pytest
+from plans import line_ab
 from roverguard.gateway.engine import Clock, Engine, EngineError
 from roverguard.gateway.plan import plan_from_dict
 from roverguard.gateway.runtime import Gateway
@@ -232,17 +233,7 @@ def test_a_setpoint_past_the_actuators_speed_cap_is_checked_and_sent_as_capped()
     with pytest.raises(EngineError, match=r"vl = 8\.0 m/s, above the actuator's speed cap"):
         Engine(
             EngineConfig(vehicle="r1", params=PARAMS, speed_cap_mps=5.0),
-            plan_from_dict(
-                {
-                    "name": "fast",
-                    "start": "a",
-                    "waypoints": [
-                        {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-                        {"id": "b", "east": 90.0, "north": 0.0, "vl": 8.0, "vh": 18.0},
-                    ],
-                    "segments": [{"kind": "line", "from": "a", "to": "b"}],
-                }
-            ),
+            line_ab("fast", 90.0, 18.0, b_vl=8.0),
         )
 
 

@@ -12,6 +12,7 @@ from typing import Any
 
 import msgspec
 import pytest
+from commands import make_command
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -351,25 +352,12 @@ def test_bug_mavlink_yaw_rate_overflows_float32() -> None:
     harness = fuzz.MavlinkHarness(random.Random(1))
     bridge, m = harness.bridge, harness.m
     now = bridge._mono()
-    from roverguard.schemas.messages import Command
-
-    bridge.send_command(
-        Command(
-            vehicle=fuzz.VEHICLE,
-            seq=1,
-            decision_seq=1,
-            source="fallback",
-            reason="brake-steer",
-            waypoint="w1",
-            k=2.0,
-            a=-1.0,
-            v_target=0.0,
-            v_basis=1.0,
-            decided_ns=now,
-            valid_until_ns=now + 10**8,
-            valid_until_wall_ns=10**18,
-        )
-    )
+    brake_steer = make_command(
+        vehicle=fuzz.VEHICLE, source="fallback", reason="brake-steer", waypoint="w1",
+        k=2.0, a=-1.0, v_basis=1.0, decided_ns=now, valid_until_ns=now + 10**8,
+        valid_until_wall_ns=10**18,
+    )  # fmt: skip
+    bridge.send_command(brake_steer)
     before = len(harness.to_vehicle)
     huge = 3.4028234663852886e38
     msg = m.MAVLink_local_position_ned_message(harness.vehicle_boot_ms(), 0, 0, 0, huge, huge, 0)

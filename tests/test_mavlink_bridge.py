@@ -11,15 +11,18 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import netutil
 import pytest
+from commands import make_command
+from plans import line_ab
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_bridge import MavlinkBridge, open_link
 from roverguard.gateway.engine import Engine
-from roverguard.gateway.plan import plan_from_dict
 from roverguard.gateway.runtime import Gateway
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import MavlinkConfig
@@ -39,12 +42,7 @@ MASK_POSITION = 3580
 
 
 def wait_for(predicate: Callable[[], bool], timeout: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
+    return netutil.wait_for(predicate, timeout, interval=0.005)
 
 
 def velocity(vx: float, yaw_rate: float = 0.0, target: int = 1) -> Any:
@@ -57,6 +55,18 @@ def position(north: float, east: float) -> Any:
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, 1, MASK_POSITION, north, east, 0, 0, 0, 0, 0, 0, 0, 0, 0
     )
+
+
+def keep_receiving(
+    link: Any, stop: threading.Event, lock: threading.Lock, received: list[Any]
+) -> None:
+    """Append every message ``link`` receives to ``received`` (under ``lock``) until
+    ``stop`` is set."""
+    while not stop.is_set():
+        msg = link.recv_match(blocking=True, timeout=0.02)
+        if msg is not None:
+            with lock:
+                received.append(msg)
 
 
 class Client:
@@ -85,11 +95,7 @@ class Client:
         self.send(mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
 
     def _receive(self) -> None:
-        while not self._stop.is_set():
-            msg = self.link.recv_match(blocking=True, timeout=0.02)
-            if msg is not None:
-                with self.lock:
-                    self.received.append(msg)
+        keep_receiving(self.link, self._stop, self.lock, self.received)
 
     def _send(self) -> None:
         next_ns = time.monotonic_ns()
@@ -137,17 +143,25 @@ class Recorder:
 
 
 def line_plan() -> Any:
-    return plan_from_dict(
-        {
-            "name": "line",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "b", "east": 100.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-            ],
-            "segments": [{"kind": "line", "from": "a", "to": "b"}],
-        }
-    )
+    return line_ab("line", 100.0, 5.0)
+
+
+def start_bridged_gateway(
+    engine: Engine, mavlink: MavlinkConfig
+) -> tuple[Gateway, Recorder, MavlinkBridge, Client]:
+    """A gateway on ``engine`` with a recorder and a MAVLink bridge on ``mavlink``
+    attached, the bridge started, the watchdog running, and a client on the bridge's
+    controller port (the caller stops them)."""
+    gateway = Gateway(engine)
+    recorder = Recorder()
+    bridge = MavlinkBridge(mavlink, engine.config)
+    gateway.attach(bridge)
+    gateway.attach(recorder)
+    bridge.start(gateway)
+    assert bridge.controller_port is not None
+    client = Client(bridge.controller_port)
+    gateway.start_watchdog()
+    return gateway, recorder, bridge, client
 
 
 def config(vehicle_port: int, **extra: Any) -> MavlinkConfig:
@@ -160,28 +174,28 @@ def mavlink_threads() -> list[threading.Thread]:
     return [t for t in threading.enumerate() if t.name.startswith("roverguard-mavlink")]
 
 
-@pytest.fixture
-def vehicle() -> Iterator[MavlinkVehicle]:
-    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS).start()
+@contextmanager
+def running_vehicle(**options: Any) -> Iterator[MavlinkVehicle]:
+    """The vehicle emulator (``options`` to MavlinkVehicle) on a free 127.0.0.1 UDP port,
+    closed on leaving."""
+    sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, **options).start()
     try:
         yield sim
     finally:
         sim.close()
 
 
+@pytest.fixture
+def vehicle() -> Iterator[MavlinkVehicle]:
+    with running_vehicle() as sim:
+        yield sim
+
+
 # -- the full loop: emulator <-> bridge <-> gateway (engine, watchdog) <-> client ---------
 def test_bridge_end_to_end_with_the_gateway(vehicle: MavlinkVehicle) -> None:
     engine = Engine(EngineConfig(vehicle="r1", params=PARAMS, max_state_age_s=0.1), line_plan())
-    gateway = Gateway(engine)
-    recorder = Recorder()
     assert vehicle.port is not None
-    bridge = MavlinkBridge(config(vehicle.port), engine.config)
-    gateway.attach(bridge)
-    gateway.attach(recorder)
-    bridge.start(gateway)
-    assert bridge.controller_port is not None
-    client = Client(bridge.controller_port)
-    gateway.start_watchdog()
+    gateway, recorder, bridge, client = start_bridged_gateway(engine, config(vehicle.port))
     try:
         client.heartbeat()
         # Vehicle -> controller: the vehicle's HEARTBEAT reaches the client.
@@ -484,21 +498,11 @@ def test_vehicle_holds_a_guided_target_then_stops() -> None:
 def command(
     k: float, a: float, v_target: float, *, v_basis: float = 0.0, decided_ns: int = 0
 ) -> Command:
-    return Command(
-        vehicle="r1",
-        seq=1,
-        decision_seq=1,
-        source="fallback",
-        reason="test",
-        waypoint="b",
-        k=k,
-        a=a,
-        v_target=v_target,
-        decided_ns=decided_ns,
-        valid_until_ns=decided_ns + round(PARAMS.T * 1e9) if decided_ns else 0,
-        valid_until_wall_ns=0,
-        v_basis=v_basis,
-    )
+    valid_until_ns = decided_ns + round(PARAMS.T * 1e9) if decided_ns else 0
+    return make_command(
+        source="fallback", k=k, a=a, v_target=v_target, v_basis=v_basis,
+        decided_ns=decided_ns, valid_until_ns=valid_until_ns,
+    )  # fmt: skip
 
 
 def test_emulator_runs_as_a_module() -> None:

@@ -20,6 +20,7 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from commands import make_command
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_bridge import (
     MavlinkBridge,
@@ -169,21 +170,12 @@ class Rig:
 def command(
     now_ns: int, *, k: float = 0.0, a: float = 0.0, v_basis: float = 0.0, source: str = "accepted"
 ) -> Command:
-    return Command(
-        vehicle="r1",
-        seq=1,
-        decision_seq=1,
+    return make_command(
         source=source,  # type: ignore[arg-type]
-        reason="test",
-        waypoint="b",
-        k=k,
-        a=a,
-        v_target=max(0.0, v_basis + a * PARAMS.T),
-        decided_ns=now_ns,
-        valid_until_ns=now_ns + T_NS,
+        k=k, a=a, v_target=max(0.0, v_basis + a * PARAMS.T), v_basis=v_basis,
+        decided_ns=now_ns, valid_until_ns=now_ns + T_NS,
         valid_until_wall_ns=now_ns + T_NS + WALL_MINUS_MONO_NS,
-        v_basis=v_basis,
-    )
+    )  # fmt: skip
 
 
 # -- A.1 / A.2: the command in force, as executed -------------------------------------------
@@ -230,20 +222,7 @@ def test_a_command_without_its_profile_keeps_the_old_meaning() -> None:
     """A command from an engine that predates the contract (v_basis left 0) is read as
     the profile through v_target at decided + T."""
     now = 10**12
-    old = Command(
-        vehicle="r1",
-        seq=1,
-        decision_seq=1,
-        source="accepted",
-        reason="",
-        waypoint="b",
-        k=0.0,
-        a=0.0,
-        v_target=1.0,
-        decided_ns=now,
-        valid_until_ns=now + T_NS,
-        valid_until_wall_ns=0,
-    )
+    old = make_command(reason="", v_target=1.0, decided_ns=now, valid_until_ns=now + T_NS)
     assert profile_speed(old, now + 30 * MS, PARAMS.T) == pytest.approx(1.0)
     stopped_blind = command(now, a=-1.5, v_basis=0.0, source="fallback")
     assert profile_speed(stopped_blind, now, PARAMS.T) == 0.0

@@ -10,6 +10,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import msgspec
 import pytest
+from commands import make_command
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_mapping import (
     MASK_ATTITUDE_YAW_RATE_THRUST,
@@ -227,20 +228,7 @@ def test_attitude_target_heading_mode_uses_the_quaternion() -> None:
 
 # -- commands out ------------------------------------------------------------------------
 def command(k: float, a: float, v_target: float) -> Command:
-    return Command(
-        vehicle="r1",
-        seq=1,
-        decision_seq=1,
-        source="accepted",
-        reason="accepted",
-        waypoint="b",
-        k=k,
-        a=a,
-        v_target=v_target,
-        decided_ns=0,
-        valid_until_ns=0,
-        valid_until_wall_ns=0,
-    )
+    return make_command(reason="accepted", k=k, a=a, v_target=v_target)
 
 
 def test_command_goes_out_as_body_velocity_with_clockwise_yaw_rate() -> None:

@@ -15,6 +15,7 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from commands import make_command
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_mapping import (
     MASK_VELOCITY,
@@ -248,21 +249,10 @@ def _target(mask: int, vx: float, vy: float, *, frame: int, yaw_rate: float = 0.
 
 
 def _command(*, k: float = 0.0, a: float = 0.0, v_basis: float, v_target: float) -> Command:
-    return Command(
-        vehicle="r1",
-        seq=1,
-        decision_seq=1,
-        source="accepted",
-        reason="test",
-        waypoint="b",
-        k=k,
-        a=a,
-        v_target=v_target,
-        decided_ns=10**12,
-        valid_until_ns=10**12 + T_NS,
-        valid_until_wall_ns=0,
-        v_basis=v_basis,
-    )
+    return make_command(
+        k=k, a=a, v_target=v_target, v_basis=v_basis,
+        decided_ns=10**12, valid_until_ns=10**12 + T_NS,
+    )  # fmt: skip
 
 
 def _quaternion(yaw: float, pitch: float, roll: float) -> list[float]:

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from plans import line_ab
 from roverguard.gateway.plan import (
     ArcBand,
     LineBand,
@@ -490,17 +491,7 @@ def test_speed_conflicts_find_impossible_braking_and_acceleration() -> None:
 
 
 def test_speed_conflict_from_rest_at_the_start() -> None:
-    plan = plan_from_dict(
-        {
-            "name": "launch",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 12.0, "vh": 20.0},
-                {"id": "b", "east": 10.0, "north": 0.0, "vl": 12.0, "vh": 20.0},
-            ],
-            "segments": [{"kind": "line", "from": "a", "to": "b"}],
-        }
-    )
+    plan = line_ab("launch", 10.0, 20.0, a_vl=12.0, b_vl=12.0)
     assert [(c.from_id, c.to_id, c.bound) for c in speed_conflicts(plan, A, B, EPS)] == [
         ("", "b", "lower")
     ]

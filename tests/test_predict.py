@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from plans import line_ab
 from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.plan import plan_from_dict
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
@@ -29,17 +29,7 @@ PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 MS = 1_000_000
 MONO0 = 10_000 * MS
 WALL0 = 1_800_000_000 * 10**9
-PLAN = plan_from_dict(
-    {
-        "name": "long",
-        "start": "a",
-        "waypoints": [
-            {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 30.0},
-            {"id": "b", "east": 400.0, "north": 0.0, "vl": 0.0, "vh": 30.0},
-        ],
-        "segments": [{"kind": "line", "from": "a", "to": "b"}],
-    }
-)
+PLAN = line_ab("long", 400.0, 30.0)
 
 
 @dataclass

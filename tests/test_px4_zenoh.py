@@ -16,6 +16,7 @@ from types import SimpleNamespace
 import msgspec
 import pytest
 import zenoh
+from commands import make_command
 from gatewaytoml import engine_toml
 from netutil import free_port, wait_for
 from roverguard.adapters.mavlink_mapping import MavlinkError
@@ -361,27 +362,15 @@ def test_adapter_sends_the_profile_and_stops_after_expiry() -> None:
     """The stream's setpoint for a command: v(t + lead) and -k v_sensed; after its
     validity speed 0, yaw rate 0 (no sockets: the adapter's pure part)."""
     from roverguard.schemas.config import EngineConfig
-    from roverguard.schemas.messages import Command
     from roverguard.schemas.model import ModelParams
 
     engine = EngineConfig(vehicle="rover1", params=ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0))
     adapter = Px4ZenohAdapter(Px4ZenohConfig(command_lead_s=0.0), engine, session=SimpleNamespace())  # type: ignore[arg-type]
     decided = 1_000_000_000
-    command = Command(
-        vehicle="rover1",
-        seq=1,
-        decision_seq=1,
-        source="accepted",
-        reason="",
-        waypoint="b",
-        k=0.1,
-        a=1.0,
-        v_target=2.1,
-        decided_ns=decided,
-        valid_until_ns=decided + 100_000_000,
-        valid_until_wall_ns=0,
-        v_basis=2.0,
-    )
+    command = make_command(
+        vehicle="rover1", reason="", k=0.1, a=1.0, v_target=2.1, v_basis=2.0,
+        decided_ns=decided, valid_until_ns=decided + 100_000_000,
+    )  # fmt: skip
     adapter._in_force = command
     adapter._v_sensed = 2.0
     speed, rate_cw, expired = adapter.setpoint_now(decided + 50_000_000)

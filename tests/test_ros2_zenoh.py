@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from commands import make_command
 from gatewaytoml import engine_toml
 from netutil import client_session, free_port, gateway_argv, wait_for
 from roverguard.adapters import ros_wire as rw
@@ -31,7 +32,6 @@ from roverguard.adapters.ros2_zenoh import (
     velocity_setpoint,
 )
 from roverguard.decisionlog.reading import open_log
-from roverguard.schemas.messages import Command
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.records import DecisionRecord
 from roverguard.schemas.ros2 import Ros2Config
@@ -141,21 +141,12 @@ def test_quaternion_yaw_is_counter_clockwise_from_x() -> None:
 
 
 def command(k: float, a: float, v_basis: float, decided: int = 10**9, source: str = "accepted"):
-    return Command(
-        vehicle="r",
-        seq=1,
-        decision_seq=1,
+    return make_command(
         source=source,  # type: ignore[arg-type]
-        reason="",
-        waypoint="w",
-        k=k,
-        a=a,
-        v_target=max(0.0, v_basis + a * PARAMS.T),
-        decided_ns=decided,
-        valid_until_ns=decided + 100_000_000,
-        valid_until_wall_ns=decided + 100_000_000,
-        v_basis=v_basis,
-    )
+        vehicle="r", reason="", waypoint="w", k=k, a=a,
+        v_target=max(0.0, v_basis + a * PARAMS.T), v_basis=v_basis, decided_ns=decided,
+        valid_until_ns=decided + 100_000_000, valid_until_wall_ns=decided + 100_000_000,
+    )  # fmt: skip
 
 
 def test_executed_velocity_follows_the_profile_at_the_checked_curvature() -> None:
@@ -565,21 +556,11 @@ def test_adapter_maps_stamped_commands_and_resends_the_command_in_force() -> Non
         # The command in force: re-sent (no odometry comes now) with angular/linear = k,
         # then stops once it expires.
         now = time.monotonic_ns()
-        cmd = Command(
-            vehicle="rover1",
-            seq=1,
-            decision_seq=1,
-            source="fallback",
-            reason="test",
-            waypoint="s_mid",
-            k=0.5,
-            a=-1.0,
-            v_target=1.8,
-            decided_ns=now,
-            valid_until_ns=now + 300_000_000,
+        cmd = make_command(
+            vehicle="rover1", source="fallback", waypoint="s_mid", k=0.5, a=-1.0, v_target=1.8,
+            v_basis=2.0, decided_ns=now, valid_until_ns=now + 300_000_000,
             valid_until_wall_ns=time.time_ns() + 300_000_000,
-            v_basis=2.0,
-        )
+        )  # fmt: skip
         bridge.send_command(cmd)
         assert wait_for(lambda: bridge.report()["expired_stops"] >= 2, timeout=10)
         with lock:

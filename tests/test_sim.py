@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from commands import make_command
 from roverguard.gateway.plan import load_plan, pose_along
 from roverguard.monitor.checks import check_ctrl
 from roverguard.monitor.frames import Pose
@@ -33,20 +34,10 @@ def settings_for(world: str) -> RunSettings:
 
 
 def command(k: float, a: float, decided_ns: int, valid_for_ns: int = 100_000_000) -> Command:
-    return Command(
-        vehicle="rover1",
-        seq=1,
-        decision_seq=1,
-        source="accepted",
-        reason="accepted",
-        waypoint="w",
-        k=k,
-        a=a,
-        v_target=0.0,
-        decided_ns=decided_ns,
-        valid_until_ns=decided_ns + valid_for_ns,
-        valid_until_wall_ns=decided_ns + valid_for_ns,
-    )
+    return make_command(
+        vehicle="rover1", reason="accepted", waypoint="w", k=k, a=a, decided_ns=decided_ns,
+        valid_until_ns=decided_ns + valid_for_ns, valid_until_wall_ns=decided_ns + valid_for_ns,
+    )  # fmt: skip
 
 
 # --- vehicles ------------------------------------------------------------------------
