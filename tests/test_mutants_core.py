@@ -278,3 +278,26 @@ def test_after_a_plant_failure_the_prediction_is_withheld(policy: str, accepted:
     assert (out.record.outcome == "accepted") is accepted, out.record.reasons
     assert out.record.relative is not None
     assert (out.record.relative.rule == "predicted") is accepted
+
+
+def test_a_stale_state_brake_starts_from_the_predicted_lowest_speed() -> None:
+    """Engine._speed_bounds: a brake on a stale state starts its profile from the lowest
+    speed the prediction allows and bounds it by the highest (predicted v + dv), never
+    less (mutant: v / dv, which with a wide speed box put the brake's start far below
+    every speed the rover may have). Sensed 5 m/s +- 2 under a decision of a = 0, then
+    the state goes stale: the rover is between 3 m/s and 7 m/s, less what the model's
+    deviation allowance takes over the age."""
+    from test_execution_rules import Rig, plan_scd
+
+    rig = Rig(plan_scd(vh_c=45.0))
+    rig.state(10.0, 5.0, v_err=2.0)
+    assert rig.setpoint("C", k=0.0, a=0.0).command is not None
+    rig.advance(20)
+    rig.state(10.1, 5.0, v_err=2.0)  # measured under the decision in force
+    assert rig.setpoint("C", k=0.0, a=0.0).record.outcome == "accepted"
+    rig.advance(60)  # the state is older than max_state_age_s (0.05 s)
+    outcome = rig.setpoint("C", k=0.0, a=0.0)
+    command = outcome.command
+    assert command.reason == "brake-stale", outcome.record.reasons
+    lowest_true = 5.0 - 2.0 - 1.0 * 0.1  # sensed minus error minus 0.1 s of deviation
+    assert lowest_true <= command.v_basis <= 5.0 - 2.0
