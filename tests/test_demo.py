@@ -12,6 +12,17 @@ from roverguard.decisionlog.reading import verify_chain
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
+def run_demo(cwd: Path, options: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
+    """``roverguard demo OPTIONS --quiet`` run in ``cwd``, its output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "roverguard.gateway.cli", "demo", *options, "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+    )
+
+
 def table_rows(stdout: str, world: str) -> list[list[str]]:
     """The cells of ``world``'s rows in the summary's tables, in order: the guarantee
     (world, audit, overspeed, annulus exits, lap), then the driving (world, decisions,
@@ -26,14 +37,7 @@ def table_rows(stdout: str, world: str) -> list[list[str]]:
 def test_demo_smoke(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     # A relative --out, as in the Quick start (run from tmp_path).
-    result = subprocess.run(
-        [sys.executable, "-m", "roverguard.gateway.cli", "demo", "--out", "demo",
-         "--worlds", "rect", "--budget", "8", "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-    )  # fmt: skip
+    result = run_demo(tmp_path, ["--out", "demo", "--worlds", "rect", "--budget", "8"], 120)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "safety violations: 0" in result.stdout
     logs = sorted((out / "logs").glob("*.mcap"))
@@ -50,14 +54,8 @@ def test_demo_mavlink_smoke(tmp_path: Path) -> None:
     judged by the theorem (docs/model.md "Theorems": no goal ball entered outside [vl, vh],
     no annulus exit under an accepted command) and the log audited PASS."""
     out = tmp_path / "demo"
-    result = subprocess.run(
-        [sys.executable, "-m", "roverguard.gateway.cli", "demo", "--transport", "mavlink",
-         "--out", str(out), "--worlds", "rect", "--budget", "12", "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=40,
-        cwd=tmp_path,
-    )  # fmt: skip
+    options = ["--transport", "mavlink", "--out", str(out), "--worlds", "rect", "--budget", "12"]
+    result = run_demo(tmp_path, options, 40)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "over MAVLink" in result.stdout
     assert "safety violations: 0" in result.stdout, result.stdout

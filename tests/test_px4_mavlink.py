@@ -34,6 +34,18 @@ def wait_for(predicate: Callable[[], bool], timeout: float = 5.0) -> bool:
     return netutil.wait_for(predicate, timeout, interval=0.005)
 
 
+def do_set_mode_facts(params: tuple[float, ...]) -> MessageFacts:
+    """A controller's (245/190) MAV_CMD_DO_SET_MODE (176) to the vehicle, with ``params``."""
+    return MessageFacts(
+        name="COMMAND_LONG",
+        src_system=245,
+        src_component=190,
+        target_system=1,
+        command=176,
+        params=params,
+    )
+
+
 def test_which_vehicles_are_refused() -> None:
     refusal = px4_mavlink.px4_rover_refusal
     assert refusal("px4-rover", None, None) == px4_mavlink.REFUSAL  # from the start
@@ -68,23 +80,9 @@ def test_offboard_is_not_an_allowed_mode_when_refused() -> None:
         custom_mode=PX4_OFFBOARD,
     )
     assert route_controller_message(set_mode, policy).verdict is Verdict.BLOCK
-    do_set_mode = MessageFacts(
-        name="COMMAND_LONG",
-        src_system=245,
-        src_component=190,
-        target_system=1,
-        command=176,
-        params=(1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # MAVSDK's offboard start
-    )
+    do_set_mode = do_set_mode_facts((1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # MAVSDK's offboard start
     assert route_controller_message(do_set_mode, policy).verdict is Verdict.BLOCK
-    hold = MessageFacts(
-        name="COMMAND_LONG",
-        src_system=245,
-        src_component=190,
-        target_system=1,
-        command=176,
-        params=(1.0, 4.0, 3.0, 0.0, 0.0, 0.0, 0.0),
-    )
+    hold = do_set_mode_facts((1.0, 4.0, 3.0, 0.0, 0.0, 0.0, 0.0))
     assert route_controller_message(hold, policy).verdict is Verdict.RELAY
     assert px4_mavlink.in_px4_offboard(PX4_OFFBOARD) and not px4_mavlink.in_px4_offboard(PX4_HOLD)
 
