@@ -3,12 +3,14 @@ Writer, letting a test change one kind of record on the way (a forged or damaged
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from mcap.records import Channel, DataEnd, Header, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
+from roverguard.decisionlog.reading import open_log
+from roverguard.schemas.records import DecisionRecord
 
 MessageEdit = Callable[[Message], bytes | None]
 """The message's new data, or None to drop it."""
@@ -81,3 +83,13 @@ def rewrite_mcap(
         if finish is not None:
             finish(writer, channels)
         writer.finish()
+
+
+def logged_decisions(paths: Iterable[Path]) -> list[DecisionRecord]:
+    """Every /decision record in the log files ``paths``, in order."""
+    return [
+        e.envelope.record
+        for path in paths
+        for e in open_log(path, {"/decision": DecisionRecord})
+        if e.kind == "/decision"
+    ]

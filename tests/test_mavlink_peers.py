@@ -32,11 +32,11 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
 from gatewaytoml import engine_toml
+from mcaputil import logged_decisions
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_bridge import MavlinkBridge
 from roverguard.adapters.mavlink_mapping import profile_speed
 from roverguard.audit.run import audit
-from roverguard.decisionlog.reading import open_log
 from roverguard.gateway.service import Service, build
 from roverguard.schemas.messages import Command
 from roverguard.schemas.records import DecisionRecord
@@ -116,12 +116,7 @@ def check_log(tmp_path: Path, vehicle: MavlinkVehicle) -> list[DecisionRecord]:
     assert paths, "no decision log"
     report = audit(paths)
     assert report.exit_code == 0, report
-    decisions = [
-        e.envelope.record
-        for path in paths
-        for e in open_log(path, {"/decision": DecisionRecord})
-        if e.kind == "/decision"
-    ]
+    decisions = logged_decisions(paths)
     setpoints = [d for d in decisions if d.kind == "setpoint" and d.setpoint is not None]
     unsafe = [d for d in setpoints if abs(d.setpoint.k) * PARAMS.eps > 1.0]  # type: ignore[union-attr]
     assert unsafe, "the unsafe setpoints never reached the gateway"
@@ -290,12 +285,7 @@ def test_mavsdk_offboard_on_px4_is_refused(tmp_path: Path) -> None:
             stop(proc)
         service.close()
         sim.close()
-    decisions = [
-        e.envelope.record
-        for path in sorted((tmp_path / "logs").glob("*.mcap"))
-        for e in open_log(path, {"/decision": DecisionRecord})
-        if e.kind == "/decision"
-    ]
+    decisions = logged_decisions(sorted((tmp_path / "logs").glob("*.mcap")))
     assert all(d.outcome != "accepted" for d in decisions)
 
 

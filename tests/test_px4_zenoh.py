@@ -18,6 +18,7 @@ import pytest
 import zenoh
 from commands import make_command
 from gatewaytoml import engine_toml
+from mcaputil import logged_decisions
 from netutil import free_port, wait_for
 from roverguard.adapters.mavlink_mapping import MavlinkError
 from roverguard.adapters.px4_zenoh import (
@@ -34,12 +35,10 @@ from roverguard.adapters.px4_zenoh import (
 from roverguard.adapters.ros_wire import RosTypes
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.adapters.zenoh_security import router_config
-from roverguard.decisionlog.reading import open_log
 from roverguard.gateway.service import ConfigError, build, load_config
 from roverguard.monitor.frames import relative_waypoint
 from roverguard.schemas.messages import Setpoint
 from roverguard.schemas.px4_zenoh import Px4ZenohConfig
-from roverguard.schemas.records import DecisionRecord
 from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, Px4ZenohVehicle
 from test_zenoh_security import Topology, assert_denied, client, deliver, secrets  # noqa: F401
 
@@ -348,12 +347,7 @@ def test_gateway_drives_the_px4_emulator_over_zenoh(tmp_path: Path) -> None:
     # The gateway is gone: PX4 loses the offboard signal and holds.
     assert wait_for(lambda: vehicle.mode == "hold", timeout=5.0)
     vehicle.close()
-    decisions = [
-        e.envelope.record
-        for path in sorted((tmp_path / "logs").glob("*.mcap"))
-        for e in open_log(path, {"/decision": DecisionRecord})
-        if e.kind == "/decision"
-    ]
+    decisions = logged_decisions(sorted((tmp_path / "logs").glob("*.mcap")))
     assert any(d.outcome == "accepted" for d in decisions)
     assert any(d.outcome == "rejected" and "monitor" in d.reasons for d in decisions)
 
