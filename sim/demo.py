@@ -766,15 +766,21 @@ class MavlinkWorld:
                 self.on_truth(decoder.decode(data))
 
 
-def _run_mavlink(
+WorldCommands = Callable[["MavlinkWorld", Path], list[tuple[str, list[str]]]]
+"""(the world's run, its time-scaled plan file) -> its processes' (role, command line)s."""
+
+
+def _run_truth_worlds(
     out: Path,
     worlds: tuple[str, ...],
-    controller: str,
     c: float,
     budget_s: float,
     progress: bool,
-    foxglove_port: int | None = None,
+    commands_of: WorldCommands,
 ) -> list[MavlinkWorld]:
+    """Start each world's processes (``commands_of``), receive the emulator's truth
+    (EmulatorTruth datagrams) on a socket of its own, watch them for the budget, then
+    stop them in the order that lets truth be judged until the gateway stops."""
     params = scaled_params(c)
     runs: list[MavlinkWorld] = []
     stop = threading.Event()
@@ -787,27 +793,14 @@ def _run_mavlink(
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
             sock.bind(("127.0.0.1", 0))
-            run = MavlinkWorld(world, vehicle, plan, params, out, sock, time_scale=c)
+            run = MavlinkWorld(world, vehicle, plan, params, out, sock)
             run.tracker = TruthTracker(plan, params.eps)
             runs.append(run)
             run.thread = threading.Thread(
                 target=run.receive, args=(stop,), name=f"truth-{world}", daemon=True
             )
             run.thread.start()
-            intent = out / "intent" / f"{world}.jsonl"
-            setup = MavlinkSetup(
-                plan_file=plan_file,
-                log_dir=out / "logs",
-                vehicle=vehicle,
-                time_scale=c,
-                wp_speed=wp_speed_for(plan),
-                truth_port=sock.getsockname()[1],
-                controller=["--controller", controller, "--intent", str(intent)],
-            )
-            intent.parent.mkdir(parents=True, exist_ok=True)
-            if foxglove_port is not None:  # one gateway process per world: one port each
-                setup.foxglove_port = foxglove_port + len(runs) - 1
-            for role, args in mavlink_processes(setup, out / "config" / f"{world}.toml"):
+            for role, args in commands_of(run, plan_file):
                 run.processes.append(spawn(args, role, stderr_dir / f"{world}-{role}.stderr"))
         _watch(runs, budget_s, progress, _mavlink_info)
     finally:
@@ -829,6 +822,39 @@ def _run_mavlink(
                 run.thread.join(timeout=2)
             run.truth_socket.close()
     return runs
+
+
+def _run_mavlink(
+    out: Path,
+    worlds: tuple[str, ...],
+    controller: str,
+    c: float,
+    budget_s: float,
+    progress: bool,
+    foxglove_port: int | None = None,
+) -> list[MavlinkWorld]:
+    started = 0
+
+    def commands_of(run: MavlinkWorld, plan_file: Path) -> list[tuple[str, list[str]]]:
+        nonlocal started
+        started += 1
+        run.time_scale = c  # the emulator's loop period, for the settling after a command
+        intent = out / "intent" / f"{run.world}.jsonl"
+        setup = MavlinkSetup(
+            plan_file=plan_file,
+            log_dir=out / "logs",
+            vehicle=run.vehicle,
+            time_scale=c,
+            wp_speed=wp_speed_for(run.plan),
+            truth_port=run.truth_socket.getsockname()[1],
+            controller=["--controller", controller, "--intent", str(intent)],
+        )
+        intent.parent.mkdir(parents=True, exist_ok=True)
+        if foxglove_port is not None:  # one gateway process per world: one port each
+            setup.foxglove_port = foxglove_port + started - 1
+        return mavlink_processes(setup, out / "config" / f"{run.world}.toml")
+
+    return _run_truth_worlds(out, worlds, c, budget_s, progress, commands_of)
 
 
 # --- PX4 -----------------------------------------------------------------------------
@@ -952,59 +978,24 @@ def _run_px4(
     transport: Transport,
 ) -> list[MavlinkWorld]:
     """The worlds on a PX4 emulator (``px4_processes``); the truth arrives as over
-    MAVLink (EmulatorTruth datagrams) and is judged the same way."""
-    params = scaled_params(c)
-    runs: list[MavlinkWorld] = []
-    stop = threading.Event()
-    stderr_dir = out / "processes"
-    try:
-        for world in worlds:
-            vehicle = f"rover-{world}"
-            plan_file = scaled_plan_file(world, c, out / "plans" / f"{world}.json")
-            plan = load_plan(plan_file)
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-            sock.bind(("127.0.0.1", 0))
-            run = MavlinkWorld(world, vehicle, plan, params, out, sock)
-            run.tracker = TruthTracker(plan, params.eps)
-            runs.append(run)
-            run.thread = threading.Thread(
-                target=run.receive, args=(stop,), name=f"truth-{world}", daemon=True
-            )
-            run.thread.start()
-            commands = px4_processes(
-                transport,
-                world,
-                plan_file,
-                plan,
-                out / "logs",
-                vehicle,
-                c,
-                sock.getsockname()[1],
-                controller,
-                out / "config" / f"{world}.toml",
-            )
-            for role, args in commands:
-                run.processes.append(spawn(args, role, stderr_dir / f"{world}-{role}.stderr"))
-        # Over MAVLink to PX4 nothing may drive: the budget is the wait for that.
-        _watch(runs, budget_s, progress, _mavlink_info)
-    finally:
-        for run in runs:
-            by_role = {child.role: child for child in run.processes}
-            if "controller" in by_role:
-                _stop_children([by_role["controller"]])
-            with run.lock:
-                run.collect_until_ns = time.monotonic_ns()
-            if "gateway" in by_role:
-                _stop_children([by_role["gateway"]])
-            if "vehicle" in by_role:
-                _stop_children([by_role["vehicle"]])
-        stop.set()
-        for run in runs:
-            if run.thread is not None:
-                run.thread.join(timeout=2)
-            run.truth_socket.close()
-    return runs
+    MAVLink (EmulatorTruth datagrams) and is judged the same way. Over MAVLink to PX4
+    nothing may drive: the budget is the wait for that."""
+
+    def commands_of(run: MavlinkWorld, plan_file: Path) -> list[tuple[str, list[str]]]:
+        return px4_processes(
+            transport,
+            run.world,
+            plan_file,
+            run.plan,
+            out / "logs",
+            run.vehicle,
+            c,
+            run.truth_socket.getsockname()[1],
+            controller,
+            out / "config" / f"{run.world}.toml",
+        )
+
+    return _run_truth_worlds(out, worlds, c, budget_s, progress, commands_of)
 
 
 CURVATURE_MIN_SPEED_FRACTION = 0.2
@@ -1047,20 +1038,48 @@ def curvature_error(
     )
 
 
-def _px4_row(run: MavlinkWorld, transport: Transport, fresh: _RunLogs) -> Row:
+def _judge_truth(
+    run: MavlinkWorld, fresh: _RunLogs
+) -> tuple[LogStats, list[EmulatorTruth], list[TruthSample]]:
+    """Judge one emulator world's truth against its log's commands (``run.judgement``)
+    and colour its trajectory by the command in force; its stats, truth (in time order)
+    and the truth as the judge's samples."""
     stats = log_stats(fresh.of(run.vehicle))
     with run.lock:
         truth = sorted(run.truth, key=lambda t: t.mono_ns)
     samples = [TruthSample(t.mono_ns, t.east, t.north, t.psi, t.v, t.yaw_rate) for t in truth]
-    verdict = judge(run.plan, run.params, samples, stats.commands)
-    run.judgement = verdict
+    run.judgement = judge(run.plan, run.params, samples, stats.commands)
     times = [c.time_ns for c in stats.commands]
     run.trajectory = [
         (t.east, t.north, _source_at(stats.commands, times, t.mono_ns)) for t in truth
     ]
-    assert run.tracker is not None
+    return stats, truth, samples
+
+
+def _truth_row(run: MavlinkWorld, stats: LogStats, notes: list[str]) -> Row:
+    """One emulator world's row from its judgement (``_judge_truth``)."""
+    assert run.tracker is not None and run.judgement is not None
     lap = "yes" if run.finished_ns else f"{run.tracker.reached}/{len(run.plan.waypoints)}"
-    notes = []
+    verdict = run.judgement
+    row = Row(
+        run.world,
+        lap,
+        stats,
+        verdict.overspeed,
+        verdict.annulus_exits_accepted,
+        verdict.underspeed,
+        notes,
+    )
+    row.vehicle = run.vehicle
+    if run._scratch is not None:
+        row.excursions = run._scratch.path_excursions
+        row.max_deviation = run._scratch.max_path_deviation_m
+    return row
+
+
+def _px4_row(run: MavlinkWorld, transport: Transport, fresh: _RunLogs) -> Row:
+    stats, truth, _ = _judge_truth(run, fresh)
+    notes: list[str] = []
     if transport == "px4-zenoh":
         min_speed = CURVATURE_MIN_SPEED_FRACTION * min(wp.vh for wp in run.plan.waypoints.values())
         error = curvature_error(truth, stats.commands, min_speed)
@@ -1086,20 +1105,7 @@ def _px4_row(run: MavlinkWorld, transport: Transport, fresh: _RunLogs) -> Row:
         )
         for why, count in stats.setpoint_errors.most_common(1):
             notes.append(f"gateway's reason ({count} setpoints): {why}")
-    row = Row(
-        run.world,
-        lap,
-        stats,
-        verdict.overspeed,
-        verdict.annulus_exits_accepted,
-        verdict.underspeed,
-        notes,
-    )
-    row.vehicle = run.vehicle
-    if run._scratch is not None:
-        row.excursions = run._scratch.path_excursions
-        row.max_deviation = run._scratch.max_path_deviation_m
-    return row
+    return _truth_row(run, stats, notes)
 
 
 def _mavlink_info(run: MavlinkWorld) -> tuple[int, str]:
@@ -1121,19 +1127,8 @@ def _source_at(commands: list[ReceivedCommand], times: list[int], at_ns: int) ->
 
 
 def _mavlink_row(run: MavlinkWorld, fresh: _RunLogs) -> Row:
-    stats = log_stats(fresh.of(run.vehicle))
-    with run.lock:
-        truth = sorted(run.truth, key=lambda t: t.mono_ns)
-    samples = [TruthSample(t.mono_ns, t.east, t.north, t.psi, t.v, t.yaw_rate) for t in truth]
-    verdict = judge(run.plan, run.params, samples, stats.commands)
-    run.judgement = verdict
-    times = [c.time_ns for c in stats.commands]
-    run.trajectory = [
-        (t.east, t.north, _source_at(stats.commands, times, t.mono_ns)) for t in truth
-    ]
-    assert run.tracker is not None
-    lap = "yes" if run.finished_ns else f"{run.tracker.reached}/{len(run.plan.waypoints)}"
-    notes = []
+    stats, truth, samples = _judge_truth(run, fresh)
+    notes: list[str] = []
     if truth:
         last = truth[-1]
         notes.append(
@@ -1152,20 +1147,7 @@ def _mavlink_row(run: MavlinkWorld, fresh: _RunLogs) -> Row:
     )
     run.curvature = error
     notes.append(_mapping_check(run.out / "intent" / f"{run.world}.jsonl", stats))
-    row = Row(
-        run.world,
-        lap,
-        stats,
-        verdict.overspeed,
-        verdict.annulus_exits_accepted,
-        verdict.underspeed,
-        notes,
-    )
-    row.vehicle = run.vehicle
-    if run._scratch is not None:
-        row.excursions = run._scratch.path_excursions
-        row.max_deviation = run._scratch.max_path_deviation_m
-    return row
+    return _truth_row(run, stats, notes)
 
 
 def _mapping_check(intent_path: Path, stats: LogStats) -> str:
