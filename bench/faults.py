@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import heapq
 import math
 import os
@@ -215,17 +216,22 @@ class Actuator:
             return
         with self.lock:
             self.received.append(Received(now, self.epoch, command))
-            self._advance(now)
-            if self._vehicle_epoch != self.epoch:
-                truth = self.vehicle.truth()
-                self.vehicle = ContractActuator(
-                    Pose(truth.east, truth.north, truth.psi),
-                    PARAMS,
-                    start_ns=truth.time_ns,
-                    start_v=truth.v,
-                )
-                self._vehicle_epoch = self.epoch
-            self.vehicle.receive(command)
+            self._drive(now, command)
+
+    def _drive(self, now: int, command: Command) -> None:
+        """The contract vehicle executes ``command`` from ``now`` (under the lock); a new
+        gateway epoch starts a new vehicle where the old one stands."""
+        self._advance(now)
+        if self._vehicle_epoch != self.epoch:
+            truth = self.vehicle.truth()
+            self.vehicle = ContractActuator(
+                Pose(truth.east, truth.north, truth.psi),
+                PARAMS,
+                start_ns=truth.time_ns,
+                start_v=truth.v,
+            )
+            self._vehicle_epoch = self.epoch
+        self.vehicle.receive(command)
 
     def _advance(self, now: int) -> None:
         """The truth to ``now`` (under the lock), recorded for the judge."""
@@ -561,14 +567,8 @@ class MavlinkSide(Actuator):
         self.emulator = emulator
         super().__init__(port, plan)
 
-    def _on_command(self, sample: zenoh.Sample) -> None:
-        now = time.monotonic_ns()
-        try:
-            command = self._cdec.decode(sample.payload.to_bytes())
-        except msgspec.DecodeError:
-            return
-        with self.lock:
-            self.received.append(Received(now, self.epoch, command))
+    def _drive(self, now: int, command: Command) -> None:
+        """The emulator drives (over MAVLink): the command is only recorded."""
 
     def _sense_loop(self) -> None:
         telemetry_off = False
@@ -934,6 +934,37 @@ def _hold(seconds: float) -> None:
     time.sleep(seconds)
 
 
+def _pulse(
+    scale: float,
+    before_s: float,
+    during_s: float,
+    inject: Callable[[], None],
+    restore: Callable[[], None],
+    expects_fallback: bool = True,
+    note: str = "",
+) -> Injection:
+    """One fault ``before_s`` (scaled) from now: ``inject`` it, hold it ``during_s``
+    (scaled), ``restore``; the fault ends once restored."""
+    _hold(before_s * scale)
+    inj = Injection(time.monotonic_ns(), expects_fallback=expects_fallback, note=note)
+    inject()
+    _hold(during_s * scale)
+    restore()
+    inj.end_ns = time.monotonic_ns()
+    return inj
+
+
+def _setter(target: object, name: str, value: object) -> Callable[[], None]:
+    """A call that sets ``target.name = value`` (a fault's start or its end)."""
+    return lambda: setattr(target, name, value)
+
+
+def _waypoint_now(act: Actuator) -> str | None:
+    """The gateway's current waypoint (a replacement controller's seed), if it answers."""
+    status = act.status()
+    return status and status.current_waypoint
+
+
 def f_controller_kill(rig: Rig, scale: float) -> list[Injection]:
     """kill -9 of the controller process; the fault ends when a replacement runs. The
     replacement is the harness's PD1 seeded with the gateway's current waypoint: a
@@ -941,18 +972,16 @@ def f_controller_kill(rig: Rig, scale: float) -> list[Injection]:
     the findings: PlanFollower asks for the segment start -> start)."""
     proc, act = rig.controller_proc, rig.actuator
     assert proc is not None and act is not None
-    _hold(0.8 * scale)
-    inj = Injection(time.monotonic_ns())
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=10)
-    rig.controller_proc = None
-    _hold(0.4 * scale)
-    status = act.status()
-    rig.controller = HarnessController(
-        rig.port, rig.plan, seed_target=status and status.current_waypoint
-    )
-    inj.end_ns = time.monotonic_ns()
-    return [inj]
+
+    def kill() -> None:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        rig.controller_proc = None
+
+    def replace() -> None:
+        rig.controller = HarnessController(rig.port, rig.plan, seed_target=_waypoint_now(act))
+
+    return [_pulse(scale, 0.8, 0.4, kill, replace)]
 
 
 def f_mavlink_controller_kill(rig: Rig, scale: float) -> list[Injection]:
@@ -960,17 +989,16 @@ def f_mavlink_controller_kill(rig: Rig, scale: float) -> list[Injection]:
     starts 0.4 s later on a new port, seeded with the gateway's current waypoint."""
     act, ctl = rig.actuator, rig.controller
     assert act is not None and ctl is not None
-    _hold(0.8 * scale)
-    inj = Injection(time.monotonic_ns())
-    ctl.close()
-    rig.controller = None
-    _hold(0.4 * scale)
-    status = act.status()
-    rig.controller = MavlinkController(
-        rig.controller_port, rig.plan, seed_target=status and status.current_waypoint
-    )
-    inj.end_ns = time.monotonic_ns()
-    return [inj]
+
+    def kill() -> None:
+        ctl.close()
+        rig.controller = None  # nothing sends until the replacement
+
+    def replace() -> None:
+        seed = _waypoint_now(act)
+        rig.controller = MavlinkController(rig.controller_port, rig.plan, seed_target=seed)
+
+    return [_pulse(scale, 0.8, 0.4, kill, replace)]
 
 
 def f_mavlink_gateway_kill(rig: Rig, scale: float) -> list[Injection]:
@@ -1009,86 +1037,70 @@ def f_mavlink_gateway_kill(rig: Rig, scale: float) -> list[Injection]:
 def f_controller_stall(rig: Rig, scale: float) -> list[Injection]:
     proc = rig.controller_proc
     assert proc is not None
-    out = []
-    for _ in range(3):
-        _hold(0.5 * scale)
-        inj = Injection(time.monotonic_ns())
-        os.kill(proc.pid, signal.SIGSTOP)
-        _hold(0.4 * scale)
-        os.kill(proc.pid, signal.SIGCONT)
-        inj.end_ns = time.monotonic_ns()
-        out.append(inj)
-    return out
+    stall = functools.partial(os.kill, proc.pid, signal.SIGSTOP)
+    resume = functools.partial(os.kill, proc.pid, signal.SIGCONT)
+    return [_pulse(scale, 0.5, 0.4, stall, resume) for _ in range(3)]
+
+
+def _switched(
+    part: Callable[[Rig], object | None],
+    attribute: str,
+    mode: str,
+    seconds: float,
+    times: int,
+    expects: bool,
+) -> Scenario:
+    """``times`` faults of ``seconds``: ``attribute`` of the rig's ``part`` set to
+    ``mode``, then back to "normal"."""
+
+    def scenario(rig: Rig, scale: float) -> list[Injection]:
+        target = part(rig)
+        assert target is not None
+        on, off = _setter(target, attribute, mode), _setter(target, attribute, "normal")
+        return [_pulse(scale, 0.5, seconds, on, off, expects) for _ in range(times)]
+
+    return scenario
 
 
 def _controller_mode(mode: str, seconds: float, times: int, expects: bool) -> Scenario:
-    def scenario(rig: Rig, scale: float) -> list[Injection]:
-        ctl = rig.controller
-        assert ctl is not None
-        out = []
-        for _ in range(times):
-            _hold(0.5 * scale)
-            inj = Injection(time.monotonic_ns(), expects_fallback=expects)
-            ctl.mode = mode
-            _hold(seconds * scale)
-            ctl.mode = "normal"
-            inj.end_ns = time.monotonic_ns()
-            out.append(inj)
-        return out
-
-    return scenario
+    return _switched(lambda rig: rig.controller, "mode", mode, seconds, times, expects)
 
 
 def _sensing_mode(mode: str, seconds: float, times: int, expects: bool) -> Scenario:
-    def scenario(rig: Rig, scale: float) -> list[Injection]:
-        act = rig.actuator
-        assert act is not None
-        out = []
-        for _ in range(times):
-            _hold(0.5 * scale)
-            inj = Injection(time.monotonic_ns(), expects_fallback=expects)
-            act.sensing = mode
-            _hold(seconds * scale)
-            act.sensing = "normal"
-            inj.end_ns = time.monotonic_ns()
-            out.append(inj)
-        return out
-
-    return scenario
+    return _switched(lambda rig: rig.actuator, "sensing", mode, seconds, times, expects)
 
 
 def f_teleport(rig: Rig, scale: float) -> list[Injection]:
     act = rig.actuator
     assert act is not None
-    out = []
-    for jump in (3.0, -3.0):
-        _hold(0.5 * scale)
-        inj = Injection(time.monotonic_ns(), expects_fallback=False, note=f"{jump:+g} m north")
-        act.offset_north = jump
-        _hold(0.3 * scale)
-        act.offset_north = 0.0
-        inj.end_ns = time.monotonic_ns()
-        out.append(inj)
-    return out
+    back = _setter(act, "offset_north", 0.0)
+    return [
+        _pulse(
+            scale, 0.5, 0.3, _setter(act, "offset_north", jump), back, False, f"{jump:+g} m north"
+        )
+        for jump in (3.0, -3.0)
+    ]
 
 
 def _clock_jump(sign: int) -> Scenario:
     def scenario(rig: Rig, scale: float) -> list[Injection]:
         act, ctl = rig.actuator, rig.controller
         assert act is not None and ctl is not None
-        out = []
-        for who in ("controller", "sensing"):
-            _hold(0.6 * scale)
-            inj = Injection(time.monotonic_ns(), note=f"{who} {sign:+d} s")
-            if who == "controller":
-                ctl.stamp_offset_ns = sign * S
-            else:
-                act.stamp_offset_ns = sign * S
-            _hold(0.4 * scale)
+
+        def back() -> None:
             ctl.stamp_offset_ns = act.stamp_offset_ns = 0
-            inj.end_ns = time.monotonic_ns()
-            out.append(inj)
-        return out
+
+        return [
+            _pulse(
+                scale,
+                0.6,
+                0.4,
+                _setter(who, "stamp_offset_ns", sign * S),
+                back,
+                note=f"{name} {sign:+d} s",
+            )
+            for name, who in (("controller", ctl), ("sensing", act))
+        ]
 
     return scenario
 
@@ -1096,16 +1108,7 @@ def _clock_jump(sign: int) -> Scenario:
 def f_link_cut(rig: Rig, scale: float) -> list[Injection]:
     ctl = rig.controller
     assert ctl is not None
-    out = []
-    for _ in range(2):
-        _hold(0.5 * scale)
-        inj = Injection(time.monotonic_ns())
-        ctl.cut()
-        _hold(0.5 * scale)
-        ctl.restore()
-        inj.end_ns = time.monotonic_ns()
-        out.append(inj)
-    return out
+    return [_pulse(scale, 0.5, 0.5, ctl.cut, ctl.restore) for _ in range(2)]
 
 
 def f_disk_full(rig: Rig, scale: float) -> list[Injection]:
