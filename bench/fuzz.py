@@ -51,6 +51,7 @@ import tempfile
 import time
 import tomllib
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -1260,6 +1261,57 @@ class ZenohHarness(Harness):
             "a": a if rng.random() < 0.9 else round(a),
         }
 
+    def expected(
+        self, data: bytes, validate: Callable[[Any], dict[str, Any]]
+    ) -> tuple[Tracker, dict[str, Any] | None, str]:
+        """Our own reading of ``data``: its duplicate keys, the message a well-formed
+        input must decode to (None where malformed) and why it is malformed."""
+        tracker = Tracker()
+        try:
+            raw = (msgpack_untyped if self.encoding == "msgpack" else json_untyped)(data, tracker)
+            return tracker, validate(raw), ""
+        except Bad as error:
+            return tracker, None, str(error)
+
+    def records_of(self, handler: Callable[[Any], None], data: bytes, key: str) -> list[Any]:
+        """The log's records that the bridge's ``handler`` writes for ``data`` on ``key``."""
+        before = len(self.log.records)
+        handler(FakeSample(data, key))
+        return self.log.records[before:]
+
+    @staticmethod
+    def count_decoding(
+        decoded: bool,
+        expected: dict[str, Any] | None,
+        why: str,
+        tracker: Tracker,
+        error: str,
+        data: bytes,
+        stats: Stats,
+    ) -> None:
+        """Findings where the bridge's decode and ours disagree (``error``: the bridge's)."""
+        if decoded and expected is None:
+            stats.mf_decoded += 1
+            stats.finding("mf-decoded", why, data, malformed_tag(why))
+        if not decoded and expected is not None:
+            if tracker.duplicates:  # msgspec checks every occurrence, we the last
+                stats.notes["duplicate keys rejected (an earlier value was bad)"] += 1
+            else:
+                stats.wf_rejected += 1
+                stats.finding("wf-rejected", error, data)
+
+    @staticmethod
+    def count_accepted(
+        expected: dict[str, Any] | None, why: str, data: bytes, stats: Stats
+    ) -> bool:
+        """Count an accepted input; False (a finding) where it was malformed."""
+        stats.accepted += 1
+        if expected is None:
+            stats.malformed_accepted += 1
+            stats.finding("malformed-accepted", why, data, malformed_tag(why))
+            return False
+        return True
+
     def step(self) -> None:
         # Rule 4a: the next valid stamp is newer than the newest the engine screened.
         self.last_stamp = max(self.last_stamp, self.engine._newest_setpoint_ns or 0)
@@ -1278,17 +1330,8 @@ class SetpointHarness(ZenohHarness):
         return mix(self.rng, self.valid_setpoint(), self.encode)
 
     def run(self, data: bytes, stats: Stats) -> None:
-        tracker = Tracker()
-        try:
-            raw = (msgpack_untyped if self.encoding == "msgpack" else json_untyped)(data, tracker)
-            expected: dict[str, Any] | None = validate_setpoint(raw)
-            why = ""
-        except Bad as error:
-            expected, why = None, str(error)
-        log = self.log
-        before = len(log.records)
-        self.bridge._on_setpoint(FakeSample(data, "roverguard/rover1/setpoint"))  # type: ignore[arg-type]
-        new = log.records[before:]
+        tracker, expected, why = self.expected(data, validate_setpoint)
+        new = self.records_of(self.bridge._on_setpoint, data, "roverguard/rover1/setpoint")
         decisions = [r for t, r in new if t == DECISION_TOPIC]
         if len(decisions) != 1 or len(new) != 2 or sum(t == SETPOINT_TOPIC for t, _ in new) != 1:
             stats.record_errors += 1
@@ -1296,15 +1339,7 @@ class SetpointHarness(ZenohHarness):
             return
         rec = decisions[0]
         decoded = rec.kind == "setpoint"
-        if decoded and expected is None:
-            stats.mf_decoded += 1
-            stats.finding("mf-decoded", why, data, malformed_tag(why))
-        if not decoded and expected is not None:
-            if tracker.duplicates:  # msgspec checks every occurrence, we the last
-                stats.notes["duplicate keys rejected (an earlier value was bad)"] += 1
-            else:
-                stats.wf_rejected += 1
-                stats.finding("wf-rejected", str(rec.setpoint_error), data)
+        self.count_decoding(decoded, expected, why, tracker, str(rec.setpoint_error), data, stats)
         if tracker.duplicates and decoded:
             stats.notes["duplicate keys decoded (last wins)"] += 1
         if rec.outcome != "accepted":
@@ -1314,12 +1349,8 @@ class SetpointHarness(ZenohHarness):
                 stats.record_errors += 1
                 stats.finding("empty-reason", repr(rec.reasons), data)
             return
-        stats.accepted += 1
-        if expected is None:
-            stats.malformed_accepted += 1
-            stats.finding("malformed-accepted", why, data, malformed_tag(why))
-            return
-        self.check_accepted(rec, expected, data, stats)
+        if self.count_accepted(expected, why, data, stats):
+            self.check_accepted(rec, expected, data, stats)
 
     def check_accepted(self, rec: Any, expected: dict[str, Any], data: bytes, stats: Stats) -> None:
         sp, rel, p, st = rec.setpoint, rec.relative, rec.params, rec.state
@@ -1397,17 +1428,8 @@ class StateHarness(ZenohHarness):
         return mix(self.rng, state, self.encode)
 
     def run(self, data: bytes, stats: Stats) -> None:
-        tracker = Tracker()
-        try:
-            raw = (msgpack_untyped if self.encoding == "msgpack" else json_untyped)(data, tracker)
-            expected: dict[str, Any] | None = validate_state(raw)
-            why = ""
-        except Bad as error:
-            expected, why = None, str(error)
-        log = self.log
-        before = len(log.records)
-        self.bridge._on_state(FakeSample(data, "roverguard/rover1/state"))  # type: ignore[arg-type]
-        new = log.records[before:]
+        tracker, expected, why = self.expected(data, validate_state)
+        new = self.records_of(self.bridge._on_state, data, "roverguard/rover1/state")
         # One record; or, when the plant monitor failed a checked decision, the state's
         # record and the fallback decided for it (on_plant_failure = "fallback").
         reaction = (
@@ -1425,15 +1447,9 @@ class StateHarness(ZenohHarness):
             return
         topic, rec = new[0]
         decoded = topic == STATE_TOPIC
-        if decoded and expected is None:
-            stats.mf_decoded += 1
-            stats.finding("mf-decoded", why, data, malformed_tag(why))
-        if not decoded and expected is not None:
-            if tracker.duplicates:
-                stats.notes["duplicate keys rejected (an earlier value was bad)"] += 1
-            else:
-                stats.wf_rejected += 1
-                stats.finding("wf-rejected", rec.error, data)
+        self.count_decoding(
+            decoded, expected, why, tracker, rec.error if not decoded else "", data, stats
+        )
         if not decoded or rec.rejected is not None:
             stats.rejected += 1
             reason = rec.error if not decoded else rec.rejected
@@ -1442,10 +1458,7 @@ class StateHarness(ZenohHarness):
                 stats.record_errors += 1
                 stats.finding("empty-reason", repr(reason), data)
             return
-        stats.accepted += 1
-        if expected is None:
-            stats.malformed_accepted += 1
-            stats.finding("malformed-accepted", why, data, malformed_tag(why))
+        if not self.count_accepted(expected, why, data, stats):
             return
         self.state = expected
         if rec.plant is not None and rec.plant.ok:
@@ -1949,22 +1962,33 @@ class MavlinkHarness(Harness):
             else:
                 self.controller_message(msg, data, stats)
 
-    def vehicle_message(self, msg: Any, data: bytes, stats: Stats) -> None:
-        before, before_sent = len(self.log.records), len(self.to_vehicle)
-        in_force = self.bridge._in_force
+    def handled(
+        self, handler: Callable[[Any], None], side: str, msg: Any, data: bytes, stats: Stats
+    ) -> tuple[int, int, list[Any], list[bytes]] | None:
+        """``msg`` through the bridge's ``handler`` for the ``side``: the monotonic time
+        before and after, the records written and the frames sent to the vehicle; None
+        (a crash finding) where the handler raised."""
+        before_records, before_sent = len(self.log.records), len(self.to_vehicle)
         t0 = time.monotonic_ns()
         try:
-            self.bridge._on_vehicle_message(msg)
+            handler(msg)
         except Exception as error:
             stats.crashes += 1
-            stats.finding("crash", f"vehicle side {error!r}", data, type(error).__name__)
-            return
+            stats.finding("crash", f"{side} side {error!r}", data, type(error).__name__)
+            return None
         t1 = time.monotonic_ns()
-        new = self.log.records[before:]
+        return t0, t1, self.log.records[before_records:], self.to_vehicle[before_sent:]
+
+    def vehicle_message(self, msg: Any, data: bytes, stats: Stats) -> None:
+        in_force = self.bridge._in_force
+        handled = self.handled(self.bridge._on_vehicle_message, "vehicle", msg, data, stats)
+        if handled is None:
+            return
+        t0, t1, new, sent = handled
         # A state read re-sends the command in force (or, after a plant-monitor
         # reaction in on_state, the new one): each frame as one of them executes now.
         commands = [c for c in (in_force, self.bridge._in_force) if c is not None]
-        why = self.frames_problem(self.to_vehicle[before_sent:], commands, t0, t1, None)
+        why = self.frames_problem(sent, commands, t0, t1, None)
         if why:
             stats.other += 1
             stats.finding("sent-wrong", f"vehicle {msg.get_type()}: {why}", data)
@@ -1981,19 +2005,12 @@ class MavlinkHarness(Harness):
             stats.reasons[f"vehicle {msg.get_type()}"] += 1
 
     def controller_message(self, msg: Any, data: bytes, stats: Stats) -> None:
-        before_records, before_relay = len(self.log.records), len(self.to_vehicle)
-        t0 = time.monotonic_ns()
-        try:
-            self.bridge._on_controller_message(msg)
-        except Exception as error:
-            stats.crashes += 1
-            stats.finding("crash", f"controller side {error!r}", data, type(error).__name__)
+        handled = self.handled(self.bridge._on_controller_message, "controller", msg, data, stats)
+        if handled is None:
             return
-        t1 = time.monotonic_ns()
-        new = self.log.records[before_records:]
+        t0, t1, new, sent = handled
         decisions = [r for t, r in new if t == DECISION_TOPIC]
         rejected = [r for t, r in new if t == REJECTED_TOPIC]
-        sent = self.to_vehicle[before_relay:]
         name = msg.get_type()
         if len(decisions) + len(rejected) + (1 if not new and sent else 0) != 1:
             stats.record_errors += 1
