@@ -39,12 +39,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
 import threading
 import time
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -61,6 +59,7 @@ from roverguard.gateway.plan import load_plan
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.controllers import make_controller
+from roverguard.sim.lifecycle import sensed_state, stop_on_signals
 
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
@@ -124,26 +123,7 @@ class Telemetry:
         except MavlinkError:  # a non-finite field: not a state
             return None
         self.seq += 1
-        return StateSample(
-            vehicle=self.vehicle_id,
-            seq=self.seq,
-            stamp_ns=time.time_ns(),
-            east=pose.east,
-            north=pose.north,
-            psi=pose.psi,
-            v=v,
-        )
-
-
-def _stop_event() -> threading.Event:
-    stop = threading.Event()
-
-    def handler(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-    return stop
+        return sensed_state(self.vehicle_id, self.seq, pose, v)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -157,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     link = open_link(args.connect, source_system=GCS_SYSTEM_ID, source_component=GCS_COMPONENT_ID)
     mav = link.mav
     send_lock = threading.Lock()
-    stop = _stop_event()
+    stop = stop_on_signals()
     telemetry = Telemetry(args.vehicle)
     latest: list[StateSample] = []
     armed = threading.Event()

@@ -66,15 +66,13 @@ import argparse
 import contextlib
 import math
 import os
-import signal
 import socket
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from types import FrameType
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Self
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -95,6 +93,7 @@ from roverguard.adapters.mavlink_mapping import (
 from roverguard.gateway.plan import load_plan
 from roverguard.monitor.frames import Pose, enu_to_ned_pose, wrap_pi
 from roverguard.schemas.model import ModelParams
+from roverguard.sim.lifecycle import stop_on_signals
 
 MAV_TYPE_GROUND_ROVER = 10
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -193,6 +192,60 @@ class EmulatorTruth(msgspec.Struct, frozen=True, array_like=True):
     telemetry_dropped: int  # state messages withheld by the telemetry gap
 
 
+def drive(pose: Pose, v0: float, v1: float, rate_ccw: float, dt: float) -> Pose:
+    """The pose after ``dt`` seconds from ``pose``: the speed ramps linearly from ``v0``
+    to ``v1``, the turn rate is ``rate_ccw`` (rad/s); midpoint steps of 1 ms."""
+    steps = max(1, math.ceil(dt / INTEGRATION_STEP_S))
+    h = dt / steps
+    east, north, psi = pose
+    for i in range(steps):
+        v_mid = v0 + (v1 - v0) * (i + 0.5) / steps
+        psi_mid = psi + rate_ccw * h / 2.0
+        east += v_mid * math.cos(psi_mid) * h
+        north += v_mid * math.sin(psi_mid) * h
+        psi += rate_ccw * h
+    return Pose(east, north, wrap_pi(psi))
+
+
+def emulator_truth(now: int, pose: Pose, v: float, **rest: Any) -> EmulatorTruth:
+    """The truth at ``now`` of a vehicle at ``pose`` driving ``v`` (``rest``: the
+    other EmulatorTruth fields)."""
+    return EmulatorTruth(mono_ns=now, east=pose.east, north=pose.north, psi=pose.psi, v=v, **rest)
+
+
+class EmulatorLoop:
+    """An emulator's control loop (``run``, until ``_stop`` is set) on a thread of its
+    own (``start``, ``_join``), or in the foreground until SIGTERM / SIGINT (``serve``)."""
+
+    thread_name = "emulator"
+    _stop: threading.Event
+    _thread: threading.Thread | None
+
+    def run(self) -> None:
+        raise NotImplementedError
+
+    def start(self) -> Self:
+        self._thread = threading.Thread(target=self.run, name=self.thread_name, daemon=True)
+        self._thread.start()
+        return self
+
+    def _join(self) -> None:
+        """Stop the loop and wait for its thread (if it was started)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def serve(self, banner: str, release: Callable[[], None]) -> int:
+        """Run the loop in the foreground until SIGTERM / SIGINT, then ``release``."""
+        stop_on_signals(self._stop)
+        print(banner, flush=True)
+        try:
+            self.run()
+        finally:
+            release()
+        return 0
+
+
 BIND_TOLERANCE = 1e-9
 """rad/s: a limit that changes the turn rate by less than this did not bind."""
 
@@ -210,7 +263,7 @@ class ReceivedSetpoint:
     signed: bool = False  # carried a valid MAVLink 2 signature (a vehicle with a key)
 
 
-class MavlinkVehicle:
+class MavlinkVehicle(EmulatorLoop):
     """The emulated flight controller (see the module docstring)."""
 
     def __init__(
@@ -308,15 +361,10 @@ class MavlinkVehicle:
         self.telemetry_dropped = 0
 
     # -- life cycle ------------------------------------------------------------------------
-    def start(self) -> MavlinkVehicle:
-        self._thread = threading.Thread(target=self.run, name="mavlink-vehicle", daemon=True)
-        self._thread.start()
-        return self
+    thread_name = "mavlink-vehicle"
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        self._join()
         self.link.close()
 
     def run(self) -> None:
@@ -380,12 +428,10 @@ class MavlinkVehicle:
     def _truth(self, now: int) -> EmulatorTruth:
         """The true state after the loop at ``now``. Under the lock."""
         guided = self._target_ns is not None and self._guided_active(now)
-        return EmulatorTruth(
-            mono_ns=now,
-            east=self.pose.east,
-            north=self.pose.north,
-            psi=self.pose.psi,
-            v=self.v,
+        return emulator_truth(
+            now,
+            self.pose,
+            self.v,
             yaw_rate=self.yaw_rate_ccw,
             guided=guided,
             target_speed=self._target_speed if guided else 0.0,
@@ -482,18 +528,9 @@ class MavlinkVehicle:
         controller); midpoint steps of 1 ms."""
         if dt <= 0.0:
             return
-        v0, v1 = self.v, max(0.0, self._desired_speed)
+        v1 = max(0.0, self._desired_speed)
         rate = -self._desired_rate_cw
-        steps = max(1, math.ceil(dt / INTEGRATION_STEP_S))
-        h = dt / steps
-        east, north, psi = self.pose
-        for i in range(steps):
-            v_mid = v0 + (v1 - v0) * (i + 0.5) / steps
-            psi_mid = psi + rate * h / 2.0
-            east += v_mid * math.cos(psi_mid) * h
-            north += v_mid * math.sin(psi_mid) * h
-            psi += rate * h
-        self.pose = Pose(east, north, wrap_pi(psi))
+        self.pose = drive(self.pose, self.v, v1, rate, dt)
         self.v = v1
         self.yaw_rate_ccw = rate
 
@@ -844,18 +881,8 @@ def main(argv: list[str] | None = None) -> int:
         truth_sink=None if args.truth_udp is None else _udp_sink(args.truth_udp),
         telemetry_gap=gap,
     )
-
-    def stop(_signum: int, _frame: FrameType | None) -> None:
-        vehicle._stop.set()
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    print(f"mavlink vehicle on udp {args.host}:{vehicle.port} ({args.autopilot})", flush=True)
-    try:
-        vehicle.run()
-    finally:
-        vehicle.link.close()
-    return 0
+    banner = f"mavlink vehicle on udp {args.host}:{vehicle.port} ({args.autopilot})"
+    return vehicle.serve(banner, vehicle.link.close)
 
 
 if __name__ == "__main__":

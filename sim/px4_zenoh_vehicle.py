@@ -45,13 +45,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import struct
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from types import FrameType
 from typing import Any
 
 import msgspec
@@ -69,12 +67,17 @@ from roverguard.adapters.ros_wire import RosWireError, gid_of
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.gateway.plan import load_plan
 from roverguard.monitor.frames import Pose, enu_to_ned_pose, wrap_pi
-from roverguard.schemas.messages import StateSample
 from roverguard.schemas.px4_zenoh import Px4ZenohConfig
-from roverguard.sim.mavlink_vehicle import EmulatorTruth, _udp_sink
+from roverguard.sim.lifecycle import sensed_state
+from roverguard.sim.mavlink_vehicle import (
+    EmulatorLoop,
+    EmulatorTruth,
+    _udp_sink,
+    drive,
+    emulator_truth,
+)
 
 CDR_SAFETY_MARGIN = 24  # uorb_subscriber.hpp: the size bound's slack
-INTEGRATION_STEP_S = 0.001
 TRACE_LENGTH = 200_000
 BIND_TOLERANCE = 1e-9
 # uORB message sizes (o_size, the C structs with their padding) the subscriber's bound
@@ -102,7 +105,7 @@ class Px4RoverParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     COM_OBL_RC_ACT: int = 5  # 5 = Hold (the only action emulated)
 
 
-class Px4ZenohVehicle:
+class Px4ZenohVehicle(EmulatorLoop):
     """The emulated PX4 rover (see the module docstring)."""
 
     def __init__(
@@ -173,15 +176,10 @@ class Px4ZenohVehicle:
         self._state_seq = 0
 
     # -- life cycle ------------------------------------------------------------------------
-    def start(self) -> Px4ZenohVehicle:
-        self._thread = threading.Thread(target=self.run, name="px4-zenoh-vehicle", daemon=True)
-        self._thread.start()
-        return self
+    thread_name = "px4-zenoh-vehicle"
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        self._join()
         for entity in [*self._subscribers, self._odometry_pub, self._sensed_pub]:
             if entity is not None:
                 entity.undeclare()
@@ -304,28 +302,15 @@ class Px4ZenohVehicle:
         desired one; midpoint steps of 1 ms."""
         if dt <= 0.0:
             return
-        v0, v1 = self.v, self._desired_speed
-        rate_ccw = -self._desired_rate
-        steps = max(1, math.ceil(dt / INTEGRATION_STEP_S))
-        h = dt / steps
-        east, north, psi = self.pose
-        for i in range(steps):
-            v_mid = v0 + (v1 - v0) * (i + 0.5) / steps
-            psi_mid = psi + rate_ccw * h / 2.0
-            east += v_mid * math.cos(psi_mid) * h
-            north += v_mid * math.sin(psi_mid) * h
-            psi += rate_ccw * h
-        self.pose = Pose(east, north, wrap_pi(psi))
-        self.v = v1
+        self.pose = drive(self.pose, self.v, self._desired_speed, -self._desired_rate, dt)
+        self.v = self._desired_speed
         self.yaw_rate_cw = self._desired_rate
 
     def _truth(self, now: int) -> EmulatorTruth:
-        return EmulatorTruth(
-            mono_ns=now,
-            east=self.pose.east,
-            north=self.pose.north,
-            psi=self.pose.psi,
-            v=self.v,
+        return emulator_truth(
+            now,
+            self.pose,
+            self.v,
             yaw_rate=-self.yaw_rate_cw,
             guided=self.mode == "offboard",
             target_speed=self._speed_sp if self.mode == "offboard" else 0.0,
@@ -365,15 +350,7 @@ class Px4ZenohVehicle:
         self._odometry_pub.put(payload, attachment=attachment)
         if self._sensed_pub is not None:
             self._state_seq += 1
-            state = StateSample(
-                vehicle=self.vehicle_id,
-                seq=self._state_seq,
-                stamp_ns=time.time_ns(),
-                east=pose.east,
-                north=pose.north,
-                psi=pose.psi,
-                v=v,
-            )
+            state = sensed_state(self.vehicle_id, self._state_seq, pose, v)
             self._sensed_pub.put(self._sensed_encoder.encode(state))
 
 
@@ -425,18 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         sensed_key=args.sensed_key,
         vehicle_id=args.vehicle,
     )
-
-    def stop(_signum: int, _frame: FrameType | None) -> None:
-        vehicle._stop.set()
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    print(f"px4 zenoh vehicle on {args.listen}", flush=True)
-    try:
-        vehicle.run()
-    finally:
-        vehicle.session.close()  # type: ignore[no-untyped-call]
-    return 0
+    return vehicle.serve(f"px4 zenoh vehicle on {args.listen}", vehicle.session.close)
 
 
 if __name__ == "__main__":

@@ -25,12 +25,10 @@ limits x c is the paper's setting, dilated: every guarantee carries over unchang
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
 from collections import deque
-from types import FrameType
 
 import msgspec
 import zenoh
@@ -40,6 +38,7 @@ from roverguard.schemas.messages import Command, StateSample
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.controllers import make_controller
 from roverguard.sim.ground_truth import ContractSettings
+from roverguard.sim.lifecycle import stop_on_signals
 from roverguard.sim.vehicles import VEHICLE_KINDS, make_vehicle
 
 
@@ -56,17 +55,6 @@ class Truth(msgspec.Struct, frozen=True):
 
 def truth_key(vehicle: str) -> str:
     return f"sim/{vehicle}/truth"
-
-
-def _stop_event() -> threading.Event:
-    stop = threading.Event()
-
-    def handler(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-    return stop
 
 
 def _params(args: argparse.Namespace) -> ModelParams:
@@ -113,7 +101,7 @@ def run_vehicle(args: argparse.Namespace) -> int:
     decoder = msgspec.msgpack.Decoder(Command)
     encoder = msgspec.msgpack.Encoder()
     lock = threading.Lock()
-    stop = _stop_event()
+    stop = stop_on_signals()
     first_command_ns: list[int] = []
     actuated: list[Actuated] = []
 
@@ -200,7 +188,7 @@ def run_controller(args: argparse.Namespace) -> int:
     encoder = msgspec.msgpack.Encoder()
     latest: list[StateSample] = []
     lock = threading.Lock()
-    stop = _stop_event()
+    stop = stop_on_signals()
 
     def on_state(sample: zenoh.Sample) -> None:
         try:
