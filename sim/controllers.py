@@ -277,9 +277,11 @@ def pd_steering(gains: Gains, sample: StateSample, segment: Segment) -> float:
     return segment.k + correction / max(sample.v, PD_MIN_SPEED)
 
 
-class PD(PlanFollower):
-    """PD steering clipped into the admissible band, bang-bang throttle around
-    vl + speed_fraction (vh - vl) of the target waypoint (PD1 slowest)."""
+class _Tracking(PlanFollower):
+    """A follower that steers by the PD tracking law (``gains``) and throttles
+    bang-bang around vl + speed_fraction (vh - vl) of the target waypoint."""
+
+    default_name = ""
 
     def __init__(
         self,
@@ -288,44 +290,45 @@ class PD(PlanFollower):
         *,
         speed_fraction: float,
         gains: Gains | None = None,
-        name: str = "PD",
+        name: str | None = None,
         vehicle_id: str = "rover1",
     ) -> None:
         super().__init__(plan, params, vehicle_id=vehicle_id)
         if not 0.0 <= speed_fraction <= 1.0:
             raise ValueError(f"speed_fraction must be in [0, 1], got {speed_fraction}")
-        self.name = name
+        self.name = self.default_name if name is None else name
         self.speed_fraction = speed_fraction
         self.gains = gains or paper_gains(plan)
+
+    def throttle(self, sample: StateSample, situation: Situation) -> float:
+        v_target = situation.vl + self.speed_fraction * (situation.vh - situation.vl)
+        return self.bang_bang_throttle(sample.v, v_target)
+
+
+class PD(_Tracking):
+    """PD steering clipped into the admissible band, bang-bang throttle around
+    vl + speed_fraction (vh - vl) of the target waypoint (PD1 slowest)."""
+
+    default_name = "PD"
 
     def decide(self, sample: StateSample, situation: Situation) -> tuple[float, float]:
         eps = self.params.eps
         band = annulus_band(situation.x, situation.y, eps, PD_BAND_MARGIN)
         k = _clip(pd_steering(self.gains, sample, situation.segment), band, CURVATURE_SAFETY / eps)
-        v_target = situation.vl + self.speed_fraction * (situation.vh - situation.vl)
-        return k, self.bang_bang_throttle(sample.v, v_target)
+        return k, self.throttle(sample, situation)
 
 
-class BangBang(PlanFollower):
+class BangBang(_Tracking):
     """Full left or full right: the edge of the admissible band (at most the full lock)
     on the side the PD tracking error asks for; bang-bang throttle like PD1."""
 
-    def __init__(
-        self,
-        plan: Plan,
-        params: ModelParams,
-        *,
-        speed_fraction: float,
-        gains: Gains | None = None,
-        full_lock: float = BANG_BANG_FULL_LOCK,
-        name: str = "BB",
-        vehicle_id: str = "rover1",
-    ) -> None:
-        super().__init__(plan, params, vehicle_id=vehicle_id)
-        self.name = name
-        self.speed_fraction = speed_fraction
-        self.gains = gains or paper_gains(plan)
-        self.full_lock = min(full_lock, CURVATURE_SAFETY / params.eps)
+    default_name = "BB"
+    full_lock_max = BANG_BANG_FULL_LOCK
+
+    @property
+    def full_lock(self) -> float:
+        """The full lock, at most what the annulus admits (CURVATURE_SAFETY / eps)."""
+        return min(self.full_lock_max, CURVATURE_SAFETY / self.params.eps)
 
     def decide(self, sample: StateSample, situation: Situation) -> tuple[float, float]:
         band = annulus_band(situation.x, situation.y, self.params.eps, BANG_BANG_BAND_MARGIN)
@@ -335,8 +338,7 @@ class BangBang(PlanFollower):
         else:
             k = band[1] if wanted >= situation.segment.k else band[0]
         k = min(max(k, -self.full_lock), self.full_lock)
-        v_target = situation.vl + self.speed_fraction * (situation.vh - situation.vl)
-        return k, self.bang_bang_throttle(sample.v, v_target)
+        return k, self.throttle(sample, situation)
 
 
 class Liveness(PlanFollower):
