@@ -95,6 +95,22 @@ class _CommandInForce:
     source: Actuation
 
 
+class _Commanded:
+    """A simulated vehicle's clock and the command it holds (until its expiry)."""
+
+    _time_ns: int
+    _command: _CommandInForce | None
+
+    @property
+    def time_ns(self) -> int:
+        return self._time_ns
+
+    def apply(self, command: Command) -> None:
+        self._command = _CommandInForce(
+            command.k, command.a, command.valid_until_ns, command.source
+        )
+
+
 def _sample(
     vehicle_id: str,
     seq: int,
@@ -119,7 +135,7 @@ def _sample(
     )
 
 
-class IdealDubins:
+class IdealDubins(_Commanded):
     """The model's plant, ideal Dubins (docs/model.md "Plant"), in closed form.
 
     Between two events (a command, its expiry, the vehicle stopping) k and a are
@@ -141,15 +157,6 @@ class IdealDubins:
         self._v = 0.0
         self._time_ns = start_ns
         self._command: _CommandInForce | None = None
-
-    @property
-    def time_ns(self) -> int:
-        return self._time_ns
-
-    def apply(self, command: Command) -> None:
-        self._command = _CommandInForce(
-            command.k, command.a, command.valid_until_ns, command.source
-        )
 
     def _actuation(self) -> tuple[float, float, Actuation]:
         """(k, a, source) used at the current instant."""
@@ -229,7 +236,7 @@ class BicycleParams:
     reported_error_sigmas: float = 0.0
 
 
-class KinematicBicycle:
+class KinematicBicycle(_Commanded):
     """A kinematic bicycle with lagged, noisy actuators and noisy sensors.
 
     Each physics step of dt = 1 / ``physics_rate_hz`` (the command in force is read at
@@ -278,15 +285,6 @@ class KinematicBicycle:
         self._throttle_gain = 1.0 - math.exp(-self._dt / self.bicycle.throttle_lag)
         self._command: _CommandInForce | None = None
         self._actuation_now: Actuation = "idle"
-
-    @property
-    def time_ns(self) -> int:
-        return self._time_ns
-
-    def apply(self, command: Command) -> None:
-        self._command = _CommandInForce(
-            command.k, command.a, command.valid_until_ns, command.source
-        )
 
     def _targets(self, at_ns: int) -> tuple[float, float, Actuation]:
         command = self._command
