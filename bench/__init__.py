@@ -9,6 +9,13 @@ import numpy as np
 GATEWAY_CMD = (sys.executable, "-m", "roverguard.gateway.cli", "gateway")
 """The gateway process as an operator starts it (add ``--config FILE --quiet``)."""
 
+PARAMS_TOML = """[engine.params]
+A = 3.5
+B = 1.5
+T = 0.1
+eps = 1.0"""
+"""The benchmarks' model parameters (the paper's), as a gateway config's section."""
+
 PCTS = (50.0, 90.0, 99.0, 99.9)
 MIN_SAMPLES = {50.0: 1, 90.0: 10, 99.0: 1000, 99.9: 10000}
 """Fewest samples a percentile is reported from: with fewer than 10 / (1 - p) samples

@@ -30,6 +30,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench import PARAMS_TOML
+
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "sim" / "worlds" / "rect.toml"
 
@@ -48,11 +50,7 @@ def child(setpoints: int, profile: bool) -> dict[str, Any]:
 plan = "{PLAN}"
 [engine]
 vehicle = "rover1"
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
+{PARAMS_TOML}
 [log]
 enabled = true
 process = true

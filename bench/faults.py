@@ -76,6 +76,7 @@ from roverguard.sim.ground_truth import (
     TruthSample,
     judge,
 )
+from roverguard.sim.ports import free_port, free_udp_port
 
 from bench import GATEWAY_CMD
 
@@ -117,20 +118,6 @@ def exact_ctrl_ok(record: DecisionRecord) -> bool:
     }  # fmt: skip
     truths, _ = _EXACT[0].function(*(Fraction(values[n]) for n in CTRL_MONITOR.inputs))
     return all(truths)
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def endpoint(port: int) -> str:

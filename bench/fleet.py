@@ -53,20 +53,14 @@ import zenoh
 from roverguard.adapters.zenoh_bridge import keys, session_config
 from roverguard.adapters.zenoh_fleet import FleetWatcher
 from roverguard.schemas.messages import Command, Setpoint, StateSample
+from roverguard.sim.ports import free_port
 
-from bench import GATEWAY_CMD, percentiles
+from bench import GATEWAY_CMD, PARAMS_TOML, percentiles
 from bench.gateway import PLAN, TreeUsage, set_timer_slack, stop_process
 
 PREFIX = "roverguard"
 GRACE_S = 1.0
 SPIN_NS = 80_000
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def machine_ticks() -> tuple[int, int]:
@@ -88,11 +82,7 @@ plan = "{PLAN}"
 status_interval_s = 1.0
 [engine]
 vehicle = "{vehicle}"
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
+{PARAMS_TOML}
 [log]
 directory = "{directory / "logs"}"
 stem = "{vehicle}"

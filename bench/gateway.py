@@ -73,8 +73,17 @@ import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.zenoh_bridge import keys, session_config
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
+from roverguard.sim.ports import free_port, free_udp_port
 
-from bench import GATEWAY_CMD, MIN_SAMPLES, PCTS, children, pct_label, percentiles
+from bench import (
+    GATEWAY_CMD,
+    MIN_SAMPLES,
+    PARAMS_TOML,
+    PCTS,
+    children,
+    pct_label,
+    percentiles,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "sim" / "worlds" / "rect.toml"
@@ -112,13 +121,6 @@ PYMAVLINK_VERSION = version("pymavlink")
 
 
 # -- processes and /proc --------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
 def cpu_seconds(pid: int) -> float:
     """utime + stime of the whole process (all threads), in seconds."""
     text = Path(f"/proc/{pid}/stat").read_text()
@@ -216,11 +218,7 @@ plan = "{PLAN}"
 [engine]
 vehicle = "{VEHICLE}"
 {engine}
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
+{PARAMS_TOML}
 [log]
 enabled = {str(log_on).lower()}
 process = {str(not log_thread).lower()}
@@ -957,13 +955,6 @@ MAV_WP_SPEED = 18.0
 # fallback brakes with another curvature (toward the waypoint, or the last accepted).
 MAV_RATE_PER_SEQ = 2.0**-39
 HEARTBEAT_PERIOD_NS = 1_000_000_000
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def udp_socket(rcvbuf: int | None = None) -> socket.socket:

@@ -39,6 +39,7 @@ from roverguard.monitor.model import steering_curvature
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.log import SceneSource
 from roverguard.schemas.messages import Setpoint, StateSample
+from roverguard.sim.ports import free_port
 from roverguard.sim.runner import PAPER_PARAMS
 from roverguard.sim.worlds import world_path
 
@@ -160,15 +161,6 @@ def drive(gateway: Gateway, rover: Rover, seconds: float, rate: float) -> list[f
         if delay > 0:
             time.sleep(delay)
     return latencies
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def main() -> None:

@@ -28,18 +28,10 @@ from pathlib import Path
 
 from roverguard.decisionlog.reading import log_files, open_log
 from roverguard.schemas.records import DecisionRecord
+from roverguard.sim.ports import free_port
 from roverguard.sim.worlds import world_path
 
-from bench import children
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
+from bench import PARAMS_TOML, children
 
 
 def rss_kib(pid: int) -> int:
@@ -76,11 +68,7 @@ def main() -> None:
 plan = "{plan}"
 [engine]
 vehicle = "rover1"
-[engine.params]
-A = 3.5
-B = 1.5
-T = 0.1
-eps = 1.0
+{PARAMS_TOML}
 [log]
 directory = "{work / "logs"}"
 rotate_mib = 64

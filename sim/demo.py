@@ -82,6 +82,7 @@ from roverguard.sim.ground_truth import (
 )
 from roverguard.sim.ground_truth import curvature_error as executed_curvature
 from roverguard.sim.mavlink_vehicle import EmulatorTruth
+from roverguard.sim.ports import free_port, free_udp_port
 from roverguard.sim.runner import PAPER_PARAMS, DecisionCircle, RunResult, TruthTracker
 from roverguard.sim.worlds import world_path
 from roverguard.sim.zenoh_nodes import Truth, truth_key
@@ -96,15 +97,6 @@ DEMO_WORLDS = ("rect", "turns", "clover")
 # How much of a failed process's stderr the demo reports.
 STDERR_TAIL_LINES = 12
 STDERR_TAIL_BYTES = 4096
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def scaled_plan_file(world: str, time_scale: float, out: Path) -> Path:
@@ -646,13 +638,6 @@ def _zenoh_row(run: WorldRun, fresh: _RunLogs) -> Row:
 
 
 # --- over MAVLink --------------------------------------------------------------------
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 @dataclass
