@@ -69,6 +69,7 @@ from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.records import DecisionRecord, StateRecord
 from roverguard.sim.controllers import make_controller
+from roverguard.sim.demo import params_and_log_toml
 from roverguard.sim.ground_truth import (
     ContractActuator,
     Judgement,
@@ -606,15 +607,7 @@ status_interval_s = 0.5
 tick_s = {TICK_S}
 [engine]
 vehicle = "{VEHICLE}"
-{engine_extra}[engine.params]
-A = {PARAMS.A}
-B = {PARAMS.B}
-T = {PARAMS.T}
-eps = {PARAMS.eps}
-[log]
-directory = "{log_dir}"
-stem = "{VEHICLE}"
-[zenoh]
+{engine_extra}{params_and_log_toml(PARAMS, log_dir, VEHICLE)}[zenoh]
 mode = "router"
 listen = ["{endpoint(port)}"]
 {mavlink_section}"""

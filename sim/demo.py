@@ -226,6 +226,20 @@ def scaled_params(time_scale: float) -> ModelParams:
     return ModelParams(A=p.A * c * c, B=p.B * c * c, T=p.T / c, eps=p.eps)
 
 
+def params_and_log_toml(params: ModelParams, log_dir: Path, stem: str) -> str:
+    """A gateway config's ``[engine.params]`` (the model's constants) and ``[log]``
+    (its directory and file stem) sections."""
+    return f"""[engine.params]
+A = {params.A}
+B = {params.B}
+T = {params.T}
+eps = {params.eps}
+[log]
+directory = "{log_dir}"
+stem = "{stem}"
+"""
+
+
 def _config_text(
     plan_file: Path,
     log_dir: Path,
@@ -249,15 +263,7 @@ max_state_age_s = {p.T}
 # state's stamp_err_ns, not in this bound.)
 max_clock_skew_s = 0.001
 watchdog_guard_s = {0.01 / c}
-{engine_extra}[engine.params]
-A = {p.A}
-B = {p.B}
-T = {p.T}
-eps = {p.eps}
-[log]
-directory = "{log_dir}"
-stem = "{vehicle}"
-{transport_section}"""
+{engine_extra}{params_and_log_toml(p, log_dir, vehicle)}{transport_section}"""
 
 
 def _zenoh_section(port: int) -> str:
