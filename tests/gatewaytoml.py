@@ -7,7 +7,7 @@ from __future__ import annotations
 from roverguard.schemas.model import ModelParams
 
 MODEL_PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
-"""The model parameters of the test configs (docs/model.md, "Parameters")."""
+"""The model parameters of the test configs (docs/model.md, "Reference settings")."""
 
 
 def engine_toml(
