@@ -48,7 +48,6 @@ from roverguard.sim.demo import (
     Child,
     _config_text,
     _stop_children,
-    free_port,
     log_stats,
     scaled_params,
     scaled_plan_file,
@@ -56,6 +55,7 @@ from roverguard.sim.demo import (
     world_logs,
 )
 from roverguard.sim.ground_truth import Judgement, ReceivedCommand, TruthSample, judge
+from roverguard.sim.ports import free_port
 from roverguard.sim.zenoh_nodes import Actuated, Truth
 
 PREFIX = "roverguard"
