@@ -11,8 +11,18 @@ from __future__ import annotations
 
 from typing import Protocol
 
+from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.records import DecisionRecord
+
+
+def resend_interval_ns(engine: EngineConfig) -> int:
+    """How often a bridge re-sends the command in force when no state came to re-send it:
+    at least every T/2, and often enough that the actuator holds one yaw rate (this
+    re-send plus its own loop) no longer than ``yaw_rate_hold_s``, the hold the engine's
+    drift bound allows for (docs/model.md "The command as executed")."""
+    half_period = round(engine.params.T * 1e9) // 2
+    return max(1, min(half_period, round(engine.yaw_rate_hold_s * 1e9) // 2))
 
 
 class GatewayPort(Protocol):

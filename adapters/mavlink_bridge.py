@@ -132,7 +132,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters import px4_mavlink
 from roverguard.adapters.autopilot_profile import ProfileGate
-from roverguard.adapters.base import GatewayPort
+from roverguard.adapters.base import GatewayPort, resend_interval_ns
 from roverguard.adapters.mavlink_mapping import (
     MOTION_MESSAGES,
     SETPOINT_MESSAGES,
@@ -633,11 +633,7 @@ class MavlinkBridge:
         self._v_sensed: float | None = None  # the speed last read from the vehicle
         self._v_sensed_ns: int | None = None  # when it was measured (our mono clock)
         self._period_s = engine.params.T
-        # At least every T/2, and often enough that one yaw rate is held (this re-send
-        # plus the autopilot's loop) no longer than the engine allows for.
-        self._resend_ns = max(
-            1, min(round(engine.params.T * 1e9) // 2, round(engine.yaw_rate_hold_s * 1e9) // 2)
-        )
+        self._resend_ns = resend_interval_ns(engine)
         self._lead_ns = round(config.command_lead_s * 1e9)
         self._speed_cap_error = check_speed_cap(engine.speed_cap_mps, config.wp_speed)
         if engine.speed_cap_mps > 0.0 and self._speed_cap_error is not None:

@@ -61,8 +61,8 @@ Commands (gateway -> base driver): the execution contract
 ---------------------------------------------------------
 Every command (accepted or fallback) becomes the command in force (schemas/messages.py
 Command) and is published on ``safe_topic`` at once, then re-sent at each odometry
-sample and, when odometry is late, at least every T/2 (as adapters/mavlink_bridge.py
-does): ``linear.x`` = the profile v(t) = max(0, v_basis + a (t - decided)) at t = now +
+sample and, when odometry is late, at least every T/2 and every ``yaw_rate_hold_s`` / 2
+(``resend_interval_ns``, as adapters/mavlink_bridge.py does): ``linear.x`` = the profile v(t) = max(0, v_basis + a (t - decided)) at t = now +
 ``command_lead_s`` (at most the engine's speed cap, when it has one), ``angular.z`` = k
 times that same speed. So every published Twist has angular.z / linear.x = k exactly: a
 base driver that tracks wheel speeds (diff_drive_controller turns (v, w) into left and
@@ -93,7 +93,7 @@ from typing import Any, NamedTuple
 import msgspec
 import zenoh
 from roverguard.adapters import ros_wire
-from roverguard.adapters.base import GatewayPort
+from roverguard.adapters.base import GatewayPort, resend_interval_ns
 from roverguard.adapters.mavlink_mapping import MavlinkError, Sensed, profile_speed
 from roverguard.adapters.mavlink_mapping import intent as model_intent
 from roverguard.adapters.zenoh_bridge import MAX_MESSAGE_BYTES, open_session
@@ -323,7 +323,9 @@ class Ros2Bridge:
         self._actuation_lock = threading.Lock()
         self._in_force: Command | None = None
         self._last_actuation_ns = 0
-        self._resend_ns = max(1, round(engine.params.T * 1e9) // 2)
+        # The base driver holds each Twist: re-sent as often as the engine's yaw-rate
+        # hold assumes (the service checks a ROS 2 base as a yaw-rate actuator).
+        self._resend_ns = resend_interval_ns(engine)
         self._lead_ns = round(config.command_lead_s * 1e9)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -556,7 +558,7 @@ class Ros2Bridge:
     # -- out -------------------------------------------------------------------------
     def send_command(self, command: Command) -> None:
         """The command (accepted or fallback) becomes the one in force and goes out at
-        once; re-sent at each odometry sample and at least every T/2 (``_actuate``)."""
+        once; re-sent at each odometry sample and at least every ``resend_interval_ns`` (``_actuate``)."""
         with self._actuation_lock:
             self._in_force = command
             self._publish_now(self._mono())
@@ -614,7 +616,7 @@ class Ros2Bridge:
         """Decisions are not published over ROS 2 (the decision log has them)."""
 
     def _run(self) -> None:
-        """The re-send timer: the command in force at least every T/2 when odometry is
+        """The re-send timer: the command in force at least every ``resend_interval_ns`` when odometry is
         late."""
         while not self._stop.is_set():
             with self._actuation_lock:
