@@ -19,6 +19,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 
+from roverguard.audit.reading import _Sample
+from roverguard.schemas.plan import Waypoint
+
 FRAME_REL_ERROR = 2.0**-49
 """Bound of this module's frame transform error relative to |d_east| + |d_north|: two
 rounded subtractions (2^-53 each), cos and sin within 8 ulps of [0.5, 1) (2^-50), two
@@ -63,6 +66,44 @@ class ImpliedBox:
     kappa: float
 
 
+@dataclass(frozen=True)
+class LoggedInputs:
+    """What the log says of one decision's box: the plan's waypoint, the state sample
+    (pose, speed, sensing errors, stamp and its error), its receipt and the decision's
+    clocks (ns), and the run's bounds on clock skew and actuation delay (ns)."""
+
+    waypoint: Waypoint
+    sample: _Sample
+    received_mono_ns: int
+    decided_mono_ns: int
+    decided_wall_ns: int
+    max_clock_skew_ns: int
+    actuation_bound_ns: int
+
+    def measured_ns(self) -> int:
+        """How long before the decision the sample may have been measured, in ns
+        (docs/model.md "Frame and variables": a sensor clock ahead by up to the skew bound
+        makes its stamp look younger; the stamp has its own error)."""
+        return max(
+            self.decided_mono_ns - self.received_mono_ns,
+            self.decided_wall_ns
+            - self.sample.stamp_ns
+            + self.max_clock_skew_ns
+            + self.sample.stamp_err_ns,
+            0,
+        )
+
+    def measurement_ns(self) -> int:
+        """The earliest monotonic time the sample may have been measured at (the start of
+        the window whose curvatures :func:`curvature_in_force` bounds)."""
+        return self.decided_mono_ns - self.measured_ns()
+
+    def frame_box(self) -> tuple[float, float, float]:
+        """:func:`frame_box` of the waypoint relative to the sample's pose."""
+        s = self.sample
+        return frame_box(self.waypoint.east, self.waypoint.north, s.east, s.north, s.psi, s.pos_err)
+
+
 def curvature_in_force(
     times_ns: Sequence[int], curvatures: Sequence[float], since_ns: int, before: int, eps: float
 ) -> float:
@@ -94,27 +135,7 @@ def frame_box(
     return x, y, _up(frame + pos_err)
 
 
-def implied_box(
-    *,
-    wp_east: float,
-    wp_north: float,
-    east: float,
-    north: float,
-    psi: float,
-    v: float,
-    pos_err: float,
-    v_err: float,
-    stamp_ns: int,
-    stamp_err_ns: int,
-    received_mono_ns: int,
-    decided_mono_ns: int,
-    decided_wall_ns: int,
-    A: float,
-    B: float,
-    max_clock_skew_ns: int,
-    actuation_bound_ns: int,
-    kappa: float,
-) -> ImpliedBox:
+def implied_box(inputs: LoggedInputs, *, A: float, B: float, kappa: float) -> ImpliedBox:
     """The box the decision must be checked on (see the module docstring). The rule:
 
     1. Frame (docs/model.md "Frame and variables"): the waypoint relative to the sensed pose,
@@ -133,18 +154,13 @@ def implied_box(
        distance) in each coordinate; the speed changes by at most max(A, B) age.
     Every step rounds up, so the real-valued set is inside the box.
     """
-    x, y, dxy = frame_box(wp_east, wp_north, east, north, psi, pos_err)
-    dv = v_err
-
-    measured_ns = max(
-        decided_mono_ns - received_mono_ns,
-        decided_wall_ns - stamp_ns + max_clock_skew_ns + stamp_err_ns,
-        0,
-    )
-    age_ns = measured_ns + actuation_bound_ns
+    x, y, dxy = inputs.frame_box()
+    v = inputs.sample.v
+    dv = inputs.sample.v_err
+    age_ns = inputs.measured_ns() + inputs.actuation_bound_ns
     if age_ns > 0:
         age_s = _up(age_ns / 1e9)
-        v_high = _up(v + v_err)
+        v_high = _up(v + inputs.sample.v_err)
         driven = _up(_up(v_high * age_s) + _up(_up(0.5 * A * age_s) * age_s))
         distance = _up(_up(abs(x) + abs(y)) + _up(2.0 * dxy))
         moved = _up(driven + _up(_up(distance * kappa) * driven))
@@ -165,25 +181,6 @@ def implied_box(
         age_ns=age_ns,
         kappa=kappa,
     )
-
-
-def measurement_ns(
-    *,
-    stamp_ns: int,
-    stamp_err_ns: int,
-    received_mono_ns: int,
-    decided_mono_ns: int,
-    decided_wall_ns: int,
-    max_clock_skew_ns: int,
-) -> int:
-    """The earliest monotonic time the sample may have been measured at (the start of
-    the window whose curvatures :func:`curvature_in_force` bounds)."""
-    measured = max(
-        decided_mono_ns - received_mono_ns,
-        decided_wall_ns - stamp_ns + max_clock_skew_ns + stamp_err_ns,
-        0,
-    )
-    return decided_mono_ns - measured
 
 
 def contains(
@@ -340,23 +337,9 @@ def _exact_stretch(
 
 
 def predicted_part(
+    inputs: LoggedInputs,
     *,
-    wp_east: float,
-    wp_north: float,
-    east: float,
-    north: float,
-    psi: float,
-    v: float,
-    pos_err: float,
-    v_err: float,
-    stamp_ns: int,
-    stamp_err_ns: int,
-    received_mono_ns: int,
-    decided_mono_ns: int,
-    decided_wall_ns: int,
     T: float,
-    max_clock_skew_ns: int,
-    actuation_bound_ns: int,
     deviation_mps: float,
     deviation_mps2: float,
     history: Sequence[Command],
@@ -367,12 +350,15 @@ def predicted_part(
     (its own frame transform and sensing error, as :func:`implied_box`) carried along
     ``history`` (the commands made before this decision, in time order). None when the
     rule cannot apply (no command certainly in force at the measurement)."""
-    x0, y0, r0 = frame_box(wp_east, wp_north, east, north, psi, pos_err)
+    x0, y0, r0 = inputs.frame_box()
+    v, v_err = inputs.sample.v, inputs.sample.v_err
     v0_lo = max(0.0, _down(v - v_err)) if v_err > 0.0 else v
     v0_hi = _up(v + v_err) if v_err > 0.0 else v
-    slack = max_clock_skew_ns + stamp_err_ns
-    received_age = decided_mono_ns - received_mono_ns
-    stamp_age = decided_wall_ns - stamp_ns
+    slack = inputs.max_clock_skew_ns + inputs.sample.stamp_err_ns
+    decided_mono_ns = inputs.decided_mono_ns
+    actuation_bound_ns = inputs.actuation_bound_ns
+    received_age = decided_mono_ns - inputs.received_mono_ns
+    stamp_age = inputs.decided_wall_ns - inputs.sample.stamp_ns
     youngest = max(0, received_age, stamp_age - slack)
     oldest = max(0, received_age, stamp_age + slack)
     i, n, j, m = split

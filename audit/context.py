@@ -11,9 +11,9 @@ import msgspec
 from roverguard.audit.box import Command as PlantCommand
 from roverguard.audit.box import (
     ImpliedBox,
+    LoggedInputs,
     curvature_in_force,
     implied_box,
-    measurement_ns,
     predicted_part,
     seconds_to_ns,
 )
@@ -102,39 +102,23 @@ def _contexts(
                     wp = None
                 if wp is not None:
                     ctx.waypoint_known = True
-                    since = measurement_ns(
-                        stamp_ns=sample.stamp_ns,
-                        stamp_err_ns=sample.stamp_err_ns,
-                        received_mono_ns=d.state_received_mono_ns,
-                        decided_mono_ns=d.decided_mono_ns,
-                        decided_wall_ns=d.decided_wall_ns,
-                        max_clock_skew_ns=skew_ns,
-                    )
-                    kappa = curvature_in_force(times, curvatures, since, len(times), d.params.eps)
-                    # What the sample and the decision's clocks say, for either rule.
-                    inputs = dict(
-                        wp_east=wp.east,
-                        wp_north=wp.north,
-                        east=sample.east,
-                        north=sample.north,
-                        psi=sample.psi,
-                        v=sample.v,
-                        pos_err=sample.pos_err,
-                        v_err=sample.v_err,
-                        stamp_ns=sample.stamp_ns,
-                        stamp_err_ns=sample.stamp_err_ns,
+                    inputs = LoggedInputs(
+                        waypoint=wp,
+                        sample=sample,
                         received_mono_ns=d.state_received_mono_ns,
                         decided_mono_ns=d.decided_mono_ns,
                         decided_wall_ns=d.decided_wall_ns,
                         max_clock_skew_ns=skew_ns,
                         actuation_bound_ns=actuation_ns,
                     )
+                    since = inputs.measurement_ns()
+                    kappa = curvature_in_force(times, curvatures, since, len(times), d.params.eps)
                     logged = d.relative
                     rebuilt: list[ImpliedBox | None] = []
                     if logged is not None and logged.rule == "predicted" and config is not None:
                         rebuilt = [
                             predicted_part(
-                                **inputs,
+                                inputs,
                                 T=d.params.T,
                                 deviation_mps=config.model_deviation_mps,
                                 deviation_mps2=config.model_deviation_mps2,
@@ -148,12 +132,7 @@ def _contexts(
                         ctx.box = ctx.boxes[0]
                     else:
                         ctx.unfounded = bool(rebuilt)
-                        ctx.box = implied_box(
-                            **inputs,
-                            A=d.params.A,
-                            B=d.params.B,
-                            kappa=kappa,
-                        )
+                        ctx.box = implied_box(inputs, A=d.params.A, B=d.params.B, kappa=kappa)
         out.append(ctx)
         cmd = d.command
         if cmd is not None:
