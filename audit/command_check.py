@@ -91,26 +91,24 @@ def _check_commands(
             mismatch(
                 i, d, "decided_ns", f"{cmd.decided_ns}, the decision was at {d.decided_mono_ns}"
             )
-        if cmd.valid_until_ns is not None and not (
-            d.decided_mono_ns < cmd.valid_until_ns <= d.decided_mono_ns + t_ns
-        ):
-            mismatch(
-                i,
-                d,
+        # Each clock's valid_until: after the decision, by at most T on that clock.
+        for field_name, valid_until, decided, why in (
+            (
                 "valid_until_ns",
-                f"{cmd.valid_until_ns} is not within T = {t_ns} ns after the decision "
-                f"({d.decided_mono_ns}): the actuator would use it past the next decision due",
-            )
-        if cmd.valid_until_wall_ns is not None and not (
-            d.decided_wall_ns < cmd.valid_until_wall_ns <= d.decided_wall_ns + t_ns
+                cmd.valid_until_ns,
+                d.decided_mono_ns,
+                ": the actuator would use it past the next decision due",
+            ),
+            ("valid_until_wall_ns", cmd.valid_until_wall_ns, d.decided_wall_ns, ""),
         ):
-            mismatch(
-                i,
-                d,
-                "valid_until_wall_ns",
-                f"{cmd.valid_until_wall_ns} is not within T = {t_ns} ns after the decision "
-                f"({d.decided_wall_ns})",
-            )
+            if valid_until is not None and not (decided < valid_until <= decided + t_ns):
+                mismatch(
+                    i,
+                    d,
+                    field_name,
+                    f"{valid_until} is not within T = {t_ns} ns after the decision "
+                    f"({decided}){why}",
+                )
         if ctx.current is not None and cmd.waypoint != ctx.current:
             findings.add(
                 "progress",

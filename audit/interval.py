@@ -359,6 +359,19 @@ class _Gen:
             return self.exact_bounds(f"maximum({al}, {bl})", f"maximum({al}, {bl})", nonneg)
         return self.exact_bounds(f"maximum({al}, {bl})", f"maximum({ah}, {bh})", nonneg)
 
+    def _by_constant(self, a: _Arr, op: str, constant: float) -> _Arr:
+        """``a * constant`` or ``a / constant`` (``op``) for a nonzero constant: monotone
+        in ``a``, increasing for a positive constant, so each bound is one rounded
+        operation on one bound of ``a`` (a product or quotient of a zero is exactly 0)."""
+        c = self.lit(constant)
+        if a.point:
+            return self.rounded_point(
+                f"{a.lo} {op} {c}", a.nonneg and constant > 0, zero_exact=f"{a.lo} == 0.0"
+            )
+        if constant > 0:
+            return self.bounds(f"{a.lo} {op} {c}", f"{a.hi} {op} {c}", a.nonneg)
+        return self.bounds(f"{a.hi} {op} {c}", f"{a.lo} {op} {c}")
+
     def _mul(self, a: _Val, b: _Val) -> _Val:
         if isinstance(b, _Interval) and not isinstance(a, _Interval):
             a, b = b, a  # constant first
@@ -369,14 +382,7 @@ class _Gen:
             if a.exact == 1:
                 return b  # exact: no rounding
             if a.point:
-                c = self.lit(a.lo)
-                if b.point:
-                    return self.rounded_point(
-                        f"{c} * {b.lo}", b.nonneg and a.lo > 0, zero_exact=f"{b.lo} == 0.0"
-                    )
-                if a.lo > 0:
-                    return self.bounds(f"{b.lo} * {c}", f"{b.hi} * {c}", b.nonneg)
-                return self.bounds(f"{b.hi} * {c}", f"{b.lo} * {c}")
+                return self._by_constant(b, "*", a.lo)
         if a.point and b.point:
             (al, _), (bl, _) = self._bnd(a), self._bnd(b)
             return self.rounded_point(
@@ -418,14 +424,7 @@ class _Gen:
             if b.lo <= 0.0 <= b.hi:
                 return _Interval(-math.inf, math.inf, None)
             if b.point:
-                c = self.lit(b.lo)
-                if a.point:
-                    return self.rounded_point(
-                        f"{a.lo} / {c}", a.nonneg and b.lo > 0, zero_exact=f"{a.lo} == 0.0"
-                    )
-                if b.lo > 0:
-                    return self.bounds(f"{a.lo} / {c}", f"{a.hi} / {c}", a.nonneg)
-                return self.bounds(f"{a.hi} / {c}", f"{a.lo} / {c}")
+                return self._by_constant(a, "/", b.lo)
         # General quotient; a divisor interval containing 0 gives (-inf, inf).
         (al, ah), (bl, bh) = self._bnd(a), self._bnd(b)
         p = [self.fresh() for _ in range(4)]

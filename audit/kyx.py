@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import cache
@@ -106,19 +107,27 @@ class _Parser:
         self.pos += 1
         return token
 
+    def _joined(self, symbol: str, tag: str, operand: Callable[[], Node]) -> Node:
+        """``operand (symbol operand)*``: the operand alone, else ``(tag, *operands)``."""
+        parts = [operand()]
+        while self.peek() == symbol:
+            self.take(symbol)
+            parts.append(operand())
+        return parts[0] if len(parts) == 1 else (tag, *parts)
+
+    def _left_associative(self, symbols: tuple[str, str], operand: Callable[[], Node]) -> Node:
+        """``operand (op operand)*`` for ``op`` in ``symbols``, grouped from the left."""
+        node = operand()
+        while self.peek() in symbols:
+            op = self.take()[1]
+            node = (op, node, operand())
+        return node
+
     def formula(self) -> Node:
-        parts = [self.conjunction()]
-        while self.peek() == "|":
-            self.take("|")
-            parts.append(self.conjunction())
-        return parts[0] if len(parts) == 1 else ("or", *parts)
+        return self._joined("|", "or", self.conjunction)
 
     def conjunction(self) -> Node:
-        parts = [self.negation()]
-        while self.peek() == "&":
-            self.take("&")
-            parts.append(self.negation())
-        return parts[0] if len(parts) == 1 else ("and", *parts)
+        return self._joined("&", "and", self.negation)
 
     def negation(self) -> Node:
         if self.peek() == "!":
@@ -145,18 +154,10 @@ class _Parser:
         raise KyxError(f"expected a comparison or '(' at token {self.pos}")
 
     def term(self) -> Node:
-        node = self.product()
-        while self.peek() in ("+", "-"):
-            op = self.take()[1]
-            node = (op, node, self.product())
-        return node
+        return self._left_associative(("+", "-"), self.product)
 
     def product(self) -> Node:
-        node = self.unary()
-        while self.peek() in ("*", "/"):
-            op = self.take()[1]
-            node = (op, node, self.unary())
-        return node
+        return self._left_associative(("*", "/"), self.unary)
 
     def unary(self) -> Node:
         if self.peek() == "-":

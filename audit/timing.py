@@ -35,20 +35,14 @@ def _timing(
             f"more than T = {d.params.T} s (the model assumes a decision at least every T)",
             d.seq,
         )
-    for j in map(int, np.flatnonzero(dm < 0)):
-        findings.add(
-            "clock",
-            file,
-            f"monotonic clock went backwards before decision {decisions[j + 1].seq}",
-            decisions[j + 1].seq,
-        )
-    for j in map(int, np.flatnonzero(dw < 0)):
-        findings.add(
-            "clock",
-            file,
-            f"wall clock went backwards by {-dw[j] / 1e9:.4f} s before decision {decisions[j + 1].seq}",
-            decisions[j + 1].seq,
-        )
+    # Either clock stepping back between two decisions (the wall clock: by how much).
+    for clock, steps, by_how_much in (("monotonic", dm, False), ("wall", dw, True)):
+        for j in map(int, np.flatnonzero(steps < 0)):
+            amount = f" by {-steps[j] / 1e9:.4f} s" if by_how_much else ""
+            seq = decisions[j + 1].seq
+            findings.add(
+                "clock", file, f"{clock} clock went backwards{amount} before decision {seq}", seq
+            )
     disagree = np.abs(dw - dm)
     bad = np.flatnonzero(disagree > CLOCK_DISAGREEMENT_S * 1e9)
     for j in map(int, bad):
