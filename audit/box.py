@@ -66,6 +66,24 @@ class ImpliedBox:
     kappa: float
 
 
+def _square(
+    x: float,
+    y: float,
+    dxy: float,
+    v: float,
+    dv: float,
+    v_lo: float,
+    v_hi: float,
+    *,
+    age_ns: int,
+    kappa: float,
+) -> ImpliedBox:
+    """The box of centre (x, y) and half-width ``dxy`` in both coordinates (bounds
+    rounded outward), and the speed's centre, half-width and bounds as given."""
+    x_lo, x_hi, y_lo, y_hi = _down(x - dxy), _up(x + dxy), _down(y - dxy), _up(y + dxy)
+    return ImpliedBox(x, y, v, dxy, dv, x_lo, x_hi, y_lo, y_hi, v_lo, v_hi, age_ns, kappa)
+
+
 @dataclass(frozen=True)
 class LoggedInputs:
     """What the log says of one decision's box: the plan's waypoint, the state sample
@@ -166,21 +184,9 @@ def implied_box(inputs: LoggedInputs, *, A: float, B: float, kappa: float) -> Im
         moved = _up(driven + _up(_up(distance * kappa) * driven))
         dxy = _up(dxy + moved)
         dv = _up(dv + _up(max(A, B) * age_s))
-    return ImpliedBox(
-        x=x,
-        y=y,
-        v=v,
-        dxy=dxy,
-        dv=dv,
-        x_lo=_down(x - dxy),
-        x_hi=_up(x + dxy),
-        y_lo=_down(y - dxy),
-        y_hi=_up(y + dxy),
-        v_lo=max(0.0, _down(v - dv)) if dv > 0.0 else v,
-        v_hi=_up(v + dv) if dv > 0.0 else v,
-        age_ns=age_ns,
-        kappa=kappa,
-    )
+    v_lo = max(0.0, _down(v - dv)) if dv > 0.0 else v
+    v_hi = _up(v + dv) if dv > 0.0 else v
+    return _square(x, y, dxy, v, dv, v_lo, v_hi, age_ns=age_ns, kappa=kappa)
 
 
 def contains(
@@ -395,18 +401,4 @@ def predicted_part(
     v_hi = _up(v_hi + _up(deviation_mps2 * horizon))
     v_mid = 0.5 * v_lo + 0.5 * v_hi
     dv = _up(0.5 * v_hi - 0.5 * v_lo) if v_hi > v_lo else 0.0
-    return ImpliedBox(
-        x=x,
-        y=y,
-        v=v_mid,
-        dxy=r,
-        dv=dv,
-        x_lo=_down(x - r),
-        x_hi=_up(x + r),
-        y_lo=_down(y - r),
-        y_hi=_up(y + r),
-        v_lo=v_lo,
-        v_hi=v_hi,
-        age_ns=oldest + actuation_bound_ns,
-        kappa=0.0,
-    )
+    return _square(x, y, r, v_mid, dv, v_lo, v_hi, age_ns=oldest + actuation_bound_ns, kappa=0.0)

@@ -169,6 +169,13 @@ class _Gen:
     def up(self, name: str) -> None:
         self.emit(f"nextafter({name}, INF, out={name})")
 
+    def _pair(self, name: str, nonneg: bool) -> _Arr:
+        """The temporaries ``<name>l``, ``<name>h`` as bounds; a nonnegative quantity's
+        lower bound is floored at 0 (rounding down must not make it negative)."""
+        if nonneg:
+            self.emit(f"maximum({name}l, 0.0, out={name}l)")
+        return _Arr(f"{name}l", f"{name}h", nonneg)
+
     def rounded_point(self, expr: str, nonneg: bool = False, zero_exact: str = "") -> _Arr:
         """[dn(p), nx(p)] around one rounded-to-nearest result p. ``zero_exact``: a
         condition under which p is exact (a sum that rounds to 0 is exactly 0; a product
@@ -182,9 +189,7 @@ class _Gen:
             self.emit(f"{name}h = where({name}z, {name}h, nextafter({name}h, INF))")
         else:
             self.up(f"{name}h")
-        if nonneg:
-            self.emit(f"maximum({name}l, 0.0, out={name}l)")
-        return _Arr(f"{name}l", f"{name}h", nonneg)
+        return self._pair(name, nonneg)
 
     def bounds(self, lo_expr: str, hi_expr: str, nonneg: bool = False) -> _Arr:
         """[dn(lo), nx(hi)] for freshly computed (temporary) bound expressions."""
@@ -193,9 +198,7 @@ class _Gen:
         self.emit(f"{name}h = {hi_expr}")
         self.down(f"{name}l")
         self.up(f"{name}h")
-        if nonneg:
-            self.emit(f"maximum({name}l, 0.0, out={name}l)")
-        return _Arr(f"{name}l", f"{name}h", nonneg)
+        return self._pair(name, nonneg)
 
     def exact_bounds(self, lo_expr: str, hi_expr: str, nonneg: bool = False) -> _Arr:
         """Bounds computed without rounding (negation, abs, max): no widening needed."""

@@ -129,11 +129,15 @@ class _Parser:
     def conjunction(self) -> Node:
         return self._joined("&", "and", self.negation)
 
+    def _prefixed(self, symbol: str, tag: str, otherwise: Callable[[], Node]) -> Node:
+        """``symbol`` applied to what follows (``(tag, operand)``, nesting), else ``otherwise``."""
+        if self.peek() == symbol:
+            self.take(symbol)
+            return (tag, self._prefixed(symbol, tag, otherwise))
+        return otherwise()
+
     def negation(self) -> Node:
-        if self.peek() == "!":
-            self.take("!")
-            return ("not", self.negation())
-        return self.atom()
+        return self._prefixed("!", "not", self.atom)
 
     def atom(self) -> Node:
         # A "(" may open a term (of a comparison) or a formula: try the comparison first.
@@ -160,10 +164,7 @@ class _Parser:
         return self._left_associative(("*", "/"), self.unary)
 
     def unary(self) -> Node:
-        if self.peek() == "-":
-            self.take("-")
-            return ("neg", self.unary())
-        return self.power()
+        return self._prefixed("-", "neg", self.power)
 
     def power(self) -> Node:
         base = self.primary()
