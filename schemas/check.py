@@ -8,14 +8,12 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import msgspec
-from roverguard.schemas.model import ModelParams, RelativeWaypoint, _require_finite
+from roverguard.schemas.model import FiniteInput, ModelParams, RelativeWaypoint
 
 Speed = Annotated[float, msgspec.Meta(ge=0.0, description="forward speed, m/s, >= 0")]
 
 
-class CtrlCheck(
-    msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="kind", tag="ctrl"
-):
+class CtrlCheck(FiniteInput, tag_field="kind", tag="ctrl"):
     """A controller decision to check: Feas and Go at speed v (docs/model.md)."""
 
     params: ModelParams
@@ -24,13 +22,8 @@ class CtrlCheck(
     k: Annotated[float, msgspec.Meta(description="curvature, 1/m, > 0 turns left")]
     a: Annotated[float, msgspec.Meta(description="acceleration, m/s^2")]
 
-    def __post_init__(self) -> None:
-        _require_finite(self, ("v", "k", "a"))
 
-
-class PlantCheck(
-    msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="kind", tag="plant"
-):
+class PlantCheck(FiniteInput, tag_field="kind", tag="plant"):
     """A sensed state to check against the decision in force, t after it (docs/model.md, PM)."""
 
     params: ModelParams
@@ -39,9 +32,6 @@ class PlantCheck(
     k: float
     a: float
     t: Annotated[float, msgspec.Meta(description="time since the decision, s")]
-
-    def __post_init__(self) -> None:
-        _require_finite(self, ("v", "k", "a", "t"))
 
 
 CheckLine = CtrlCheck | PlantCheck

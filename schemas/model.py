@@ -16,14 +16,18 @@ Positive = Annotated[float, msgspec.Meta(gt=0.0, description="finite, > 0")]
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0, description="finite, >= 0")]
 
 
-def _require_finite(struct: msgspec.Struct, names: tuple[str, ...]) -> None:
-    for name in names:
-        value = getattr(struct, name)
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ValueError(f"`{name}` must be a finite number, got {value!r}")
+class FiniteInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An input struct whose float fields must all be finite (the bounds of ``Positive``
+    and the like let an infinity through)."""
+
+    def __post_init__(self) -> None:
+        for name in self.__struct_fields__:
+            value = getattr(self, name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"`{name}` must be a finite number, got {value!r}")
 
 
-class ModelParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+class ModelParams(FiniteInput):
     """A, B, T, eps: the model's constants (docs/model.md, "Frame and variables")."""
 
     A: Annotated[Positive, msgspec.Meta(description="maximum acceleration, m/s^2")]
@@ -31,20 +35,14 @@ class ModelParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     T: Annotated[Positive, msgspec.Meta(description="longest time between decisions, s")]
     eps: Annotated[Positive, msgspec.Meta(description="path width and goal radius, m")]
 
-    def __post_init__(self) -> None:
-        _require_finite(self, ("A", "B", "T", "eps"))
 
-
-class RelativeWaypoint(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+class RelativeWaypoint(FiniteInput):
     """A waypoint in the robot frame (+x ahead, +y left) with its arrival speed window."""
 
     x: Annotated[float, msgspec.Meta(description="ahead of the robot, m")]
     y: Annotated[float, msgspec.Meta(description="left of the robot, m")]
     vl: Annotated[float, msgspec.Meta(description="lowest arrival speed, m/s")]
     vh: Annotated[float, msgspec.Meta(description="highest arrival speed, m/s")]
-
-    def __post_init__(self) -> None:
-        _require_finite(self, ("x", "y", "vl", "vh"))
 
 
 class Verdict(msgspec.Struct, frozen=True, omit_defaults=True):

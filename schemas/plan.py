@@ -80,15 +80,10 @@ class Waypoint(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_def
             )
 
 
-class LineSegment(
-    msgspec.Struct,
-    frozen=True,
-    forbid_unknown_fields=True,
-    omit_defaults=True,
-    tag_field="kind",
-    tag="line",
+class _Segment(
+    msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True, tag_field="kind"
 ):
-    """A straight segment (k = 0) from one waypoint to another."""
+    """What every segment has: the waypoints it goes from and to (``kind`` names the shape)."""
 
     from_: WaypointId = msgspec.field(name="from")
     to: WaypointId
@@ -98,25 +93,19 @@ class LineSegment(
             raise ValueError(f"segment from {self.from_!r} to itself")
 
 
-class ArcSegment(
-    msgspec.Struct,
-    frozen=True,
-    forbid_unknown_fields=True,
-    omit_defaults=True,
-    tag_field="kind",
-    tag="arc",
-):
+class LineSegment(_Segment, tag="line"):
+    """A straight segment (k = 0) from one waypoint to another."""
+
+
+class ArcSegment(_Segment, tag="arc"):
     """A circular arc of signed curvature ``k`` (1/m, > 0 turns left) from one waypoint
     to another; ``large`` picks the arc longer than half a circle."""
 
-    from_: WaypointId = msgspec.field(name="from")
-    to: WaypointId
     k: Curvature  # 1/m
     large: bool = False
 
     def __post_init__(self) -> None:
-        if self.from_ == self.to:
-            raise ValueError(f"segment from {self.from_!r} to itself")
+        super().__post_init__()
         if self.k == 0.0:
             raise ValueError('an arc needs k != 0; write kind = "line" for a straight segment')
         if abs(self.k) < MIN_ARC_CURVATURE:
