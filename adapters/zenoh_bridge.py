@@ -222,25 +222,30 @@ class ZenohBridge:
         head = payload.to_bytes()[:OVERSIZED_LOG_BYTES]
         return f"at {sample.key_expr}: payload of {size} bytes exceeds {limit}", head
 
+    def _decoded(self, sample: zenoh.Sample, struct_type: type[Any]) -> tuple[Any, bytes, str]:
+        """(the untrusted payload decoded as ``struct_type``, its bytes, ""), or (None,
+        the bytes or their head for the log, why) for an oversized or undecodable one
+        (counted as malformed)."""
+        payload = sample.payload  # each read of the attribute makes a new object
+        oversized = self._oversized(sample, payload, MAX_MESSAGE_BYTES)
+        if oversized is not None:
+            self.counters["malformed"] += 1
+            return None, oversized[1], oversized[0]
+        raw = payload.to_bytes()
+        try:
+            return self.codec.decode(raw, struct_type), raw, ""
+        except (msgspec.ValidationError, msgspec.DecodeError) as error:
+            self.counters["malformed"] += 1
+            return None, raw, f"at {sample.key_expr}: {error}"
+
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         port = self._port
         if port is None:
             return
         self.counters["setpoints"] += 1
-        payload = sample.payload  # each read of the attribute makes a new object
-        oversized = self._oversized(sample, payload, MAX_MESSAGE_BYTES)
-        if oversized is not None:
-            self.counters["malformed"] += 1
-            port.on_malformed_setpoint(oversized[0], transport=self.name, raw=oversized[1])
-            return
-        raw = payload.to_bytes()
-        try:
-            setpoint = self.codec.decode(raw, Setpoint)
-        except (msgspec.ValidationError, msgspec.DecodeError) as error:
-            self.counters["malformed"] += 1
-            port.on_malformed_setpoint(
-                f"at {sample.key_expr}: {error}", transport=self.name, raw=raw
-            )
+        setpoint, raw, error = self._decoded(sample, Setpoint)
+        if error:
+            port.on_malformed_setpoint(error, transport=self.name, raw=raw)
             return
         port.on_setpoint(setpoint, transport=self.name, raw=raw)
 
@@ -249,20 +254,9 @@ class ZenohBridge:
         if port is None:
             return
         self.counters["states"] += 1
-        payload = sample.payload
-        oversized = self._oversized(sample, payload, MAX_MESSAGE_BYTES)
-        if oversized is not None:
-            self.counters["malformed"] += 1
-            port.on_rejected_input("state", oversized[0], transport=self.name, raw=oversized[1])
-            return
-        raw = payload.to_bytes()
-        try:
-            state = self.codec.decode(raw, StateSample)
-        except (msgspec.ValidationError, msgspec.DecodeError) as error:
-            self.counters["malformed"] += 1
-            port.on_rejected_input(
-                "state", f"at {sample.key_expr}: {error}", transport=self.name, raw=raw
-            )
+        state, raw, error = self._decoded(sample, StateSample)
+        if error:
+            port.on_rejected_input("state", error, transport=self.name, raw=raw)
             return
         port.on_state(state, transport=self.name)
 

@@ -213,20 +213,14 @@ def _uses_tls(endpoints: Iterable[str]) -> bool:
     return any(endpoint.startswith(_TLS_SCHEMES) for endpoint in endpoints)
 
 
-def _assemble(
-    *,
-    mode: str,
-    connect: Sequence[str],
-    listen: Sequence[str],
-    multicast_scouting: bool,
-    config_file: PathLike,
-    base_dir: PathLike | None,
-) -> zenoh.Config:
-    """``config_file`` (or an empty config) with ``session_config``'s settings on top.
+def _assemble(session: ZenohConfig, base_dir: PathLike | None) -> zenoh.Config:
+    """``session.config_file`` (or an empty config) with ``session_config``'s settings
+    of ``session`` (mode, endpoints, scouting) on top.
 
     Mode and scouting always come from ``session_config``; endpoints only when given,
     so that a file's endpoints stand when ours are empty.
     """
+    config_file, connect, listen = session.config_file, session.connect, session.listen
     if config_file:
         source = str(_existing(config_file, "config_file", base_dir))
         conf = zenoh.Config.from_file(source)
@@ -234,10 +228,10 @@ def _assemble(
     else:
         conf = zenoh.Config()
     ours = session_config(
-        mode=mode,
+        mode=session.mode,
         connect=list(connect),
         listen=list(listen),
-        multicast_scouting=multicast_scouting,
+        multicast_scouting=session.multicast_scouting,
     )
     keys = ["mode", "scouting/multicast/enabled", "scouting/gossip/enabled"]
     if connect:
@@ -268,14 +262,7 @@ def build_config(config: ZenohConfig, *, base_dir: PathLike | None = None) -> ze
     folder), else the working directory. Raises ``SecurityConfigError`` on a missing,
     unsafe or inconsistent setting, before any socket is opened.
     """
-    conf = _assemble(
-        mode=config.mode,
-        connect=config.connect,
-        listen=config.listen,
-        multicast_scouting=config.multicast_scouting,
-        config_file=config.config_file,
-        base_dir=base_dir,
-    )
+    conf = _assemble(config, base_dir)
     if config.usrpwd_file and config.mode == "router":
         apply_dictionary(conf, config.usrpwd_file, base_dir)  # the accepted identities
     elif config.usrpwd_file:
@@ -320,14 +307,8 @@ def router_config(
     (``require_client_cert``: mutual TLS) and the allowed link ``protocols``.
     Scouting and gossip are always off.
     """
-    conf = _assemble(
-        mode="router",
-        connect=(),
-        listen=listen,
-        multicast_scouting=False,
-        config_file=config_file,
-        base_dir=base_dir,
-    )
+    router = ZenohConfig(mode="router", listen=list(listen), config_file=str(config_file))
+    conf = _assemble(router, base_dir)
     if dictionary_file:
         apply_dictionary(conf, dictionary_file, base_dir)
     if tls_root_ca_file:
