@@ -527,14 +527,8 @@ class Ros2Bridge:
             state = StateSample(
                 vehicle=self._vehicle,
                 seq=self._state_seq,
-                stamp_ns=odom.stamp_ns,
-                east=odom.east,
-                north=odom.north,
-                psi=odom.psi,
-                v=odom.v,
-                pos_err=odom.pos_err,
-                v_err=odom.v_err,
                 stamp_err_ns=min(MAX_STAMP_ERR_NS, round(self.config.odom_stamp_err_s * 1e9)),
+                **odom._asdict(),  # the pose, speed, their error bounds and the stamp
             )
         except (Ros2Error, ros_wire.RosWireError, msgspec.ValidationError, ValueError) as error:
             self._count("rejected_states")
