@@ -461,6 +461,19 @@ class DemoResult:
     audit_ok: bool = False  # the audit of those logs passed for every world
 
 
+@dataclass(frozen=True)
+class _Demo:
+    """What each transport's run takes: the output folder, the worlds, the controller,
+    the time scale ``c``, the budget of each world (s) and whether to show progress."""
+
+    out: Path
+    worlds: tuple[str, ...]
+    controller: str
+    c: float
+    budget_s: float
+    progress: bool
+
+
 def run_demo(
     out: Path,
     *,
@@ -481,9 +494,10 @@ def run_demo(
     # counts and audits only its own (the old ones stay, untouched).
     earlier = set((out / "logs").glob("*.mcap"))
     fresh = _RunLogs(out / "logs", frozenset(earlier))
+    demo = _Demo(out, worlds, controller, time_scale, budget_s, progress)
     runs: Sequence[WorldRun | MavlinkWorld]
     if transport in ("px4-zenoh", "px4-mavlink"):
-        runs_p = _run_px4(out, worlds, controller, time_scale, budget_s, progress, transport)
+        runs_p = _run_px4(demo, transport)
         rows = [_px4_row(run, transport, fresh) for run in runs_p]
         failures = [
             m for run in runs_p for child in run.processes if (m := child.failure(run.world))
@@ -505,9 +519,7 @@ def run_demo(
             raise ValueError(
                 "over MAVLink the vehicle is the ArduPilot Rover emulator (--vehicle ideal)"
             )
-        runs_m = _run_mavlink(
-            out, worlds, controller, time_scale, budget_s, progress, foxglove_port
-        )
+        runs_m = _run_mavlink(demo, foxglove_port)
         rows = [_mavlink_row(run, fresh) for run in runs_m]
         failures = [
             m for run in runs_m for child in run.processes if (m := child.failure(run.world))
@@ -516,9 +528,7 @@ def run_demo(
         label = "MAVLink"
     else:
         with _shared_live_view(foxglove_port) as view:
-            runs_z = _run_zenoh(
-                out, worlds, controller, vehicle_kind, time_scale, budget_s, progress, view
-            )
+            runs_z = _run_zenoh(demo, vehicle_kind, view)
         rows = [_zenoh_row(run, fresh) for run in runs_z]
         failures = [
             m for run in runs_z for child in run.processes if (m := child.failure(run.world))
@@ -552,22 +562,14 @@ def _stop_children(children: list[Child]) -> None:
             child.process.wait()
 
 
-def _run_zenoh(
-    out: Path,
-    worlds: tuple[str, ...],
-    controller: str,
-    vehicle_kind: str,
-    c: float,
-    budget_s: float,
-    progress: bool,
-    view: LiveView | None = None,
-) -> list[WorldRun]:
+def _run_zenoh(demo: _Demo, vehicle_kind: str, view: LiveView | None = None) -> list[WorldRun]:
+    out, c, controller = demo.out, demo.c, demo.controller
     params = scaled_params(c)
     runs: list[WorldRun] = []
     sessions: list[zenoh.Session] = []
     decoder = msgspec.msgpack.Decoder(Truth)
     try:
-        for world in worlds:
+        for world in demo.worlds:
             vehicle = f"rover-{world}"
             plan_file = scaled_plan_file(world, c, out / "plans" / f"{world}.json")
             port = free_port()
@@ -615,7 +617,7 @@ def _run_zenoh(
         started = time.monotonic_ns()
         for run in runs:
             run.started_ns = started
-        _watch(runs, budget_s, progress, _zenoh_info)
+        _watch(runs, demo.budget_s, demo.progress, _zenoh_info)
     finally:
         for run in runs:
             _stop_children(run.processes)
@@ -761,23 +763,17 @@ WorldCommands = Callable[["MavlinkWorld", Path], list[tuple[str, list[str]]]]
 """(the world's run, its time-scaled plan file) -> its processes' (role, command line)s."""
 
 
-def _run_truth_worlds(
-    out: Path,
-    worlds: tuple[str, ...],
-    c: float,
-    budget_s: float,
-    progress: bool,
-    commands_of: WorldCommands,
-) -> list[MavlinkWorld]:
+def _run_truth_worlds(demo: _Demo, commands_of: WorldCommands) -> list[MavlinkWorld]:
     """Start each world's processes (``commands_of``), receive the emulator's truth
     (EmulatorTruth datagrams) on a socket of its own, watch them for the budget, then
     stop them in the order that lets truth be judged until the gateway stops."""
+    out, c = demo.out, demo.c
     params = scaled_params(c)
     runs: list[MavlinkWorld] = []
     stop = threading.Event()
     stderr_dir = out / "processes"
     try:
-        for world in worlds:
+        for world in demo.worlds:
             vehicle = f"rover-{world}"
             plan_file = scaled_plan_file(world, c, out / "plans" / f"{world}.json")
             plan = load_plan(plan_file)
@@ -793,7 +789,7 @@ def _run_truth_worlds(
             run.thread.start()
             for role, args in commands_of(run, plan_file):
                 run.processes.append(spawn(args, role, stderr_dir / f"{world}-{role}.stderr"))
-        _watch(runs, budget_s, progress, _mavlink_info)
+        _watch(runs, demo.budget_s, demo.progress, _mavlink_info)
     finally:
         for run in runs:
             by_role = {child.role: child for child in run.processes}
@@ -815,15 +811,8 @@ def _run_truth_worlds(
     return runs
 
 
-def _run_mavlink(
-    out: Path,
-    worlds: tuple[str, ...],
-    controller: str,
-    c: float,
-    budget_s: float,
-    progress: bool,
-    foxglove_port: int | None = None,
-) -> list[MavlinkWorld]:
+def _run_mavlink(demo: _Demo, foxglove_port: int | None = None) -> list[MavlinkWorld]:
+    out, c = demo.out, demo.c
     started = 0
 
     def commands_of(run: MavlinkWorld, plan_file: Path) -> list[tuple[str, list[str]]]:
@@ -838,14 +827,14 @@ def _run_mavlink(
             time_scale=c,
             wp_speed=wp_speed_for(run.plan),
             truth_port=run.truth_socket.getsockname()[1],
-            controller=["--controller", controller, "--intent", str(intent)],
+            controller=["--controller", demo.controller, "--intent", str(intent)],
         )
         intent.parent.mkdir(parents=True, exist_ok=True)
         if foxglove_port is not None:  # one gateway process per world: one port each
             setup.foxglove_port = foxglove_port + started - 1
         return mavlink_processes(setup, out / "config" / f"{run.world}.toml")
 
-    return _run_truth_worlds(out, worlds, c, budget_s, progress, commands_of)
+    return _run_truth_worlds(demo, commands_of)
 
 
 # --- PX4 -----------------------------------------------------------------------------
@@ -959,15 +948,7 @@ def px4_processes(
     return [("vehicle", emulator), ("gateway", gateway), ("controller", pd)]
 
 
-def _run_px4(
-    out: Path,
-    worlds: tuple[str, ...],
-    controller: str,
-    c: float,
-    budget_s: float,
-    progress: bool,
-    transport: Transport,
-) -> list[MavlinkWorld]:
+def _run_px4(demo: _Demo, transport: Transport) -> list[MavlinkWorld]:
     """The worlds on a PX4 emulator (``px4_processes``); the truth arrives as over
     MAVLink (EmulatorTruth datagrams) and is judged the same way. Over MAVLink to PX4
     nothing may drive: the budget is the wait for that."""
@@ -978,15 +959,15 @@ def _run_px4(
             run.world,
             plan_file,
             run.plan,
-            out / "logs",
+            demo.out / "logs",
             run.vehicle,
-            c,
+            demo.c,
             run.truth_socket.getsockname()[1],
-            controller,
-            out / "config" / f"{run.world}.toml",
+            demo.controller,
+            demo.out / "config" / f"{run.world}.toml",
         )
 
-    return _run_truth_worlds(out, worlds, c, budget_s, progress, commands_of)
+    return _run_truth_worlds(demo, commands_of)
 
 
 CURVATURE_MIN_SPEED_FRACTION = 0.2
