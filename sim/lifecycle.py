@@ -1,8 +1,9 @@
-"""What the simulator's processes share: stopping on SIGTERM / SIGINT, and the
-StateSample a simulated sensor reports."""
+"""What the simulator's processes share: stopping on SIGTERM / SIGINT, the
+StateSample a simulated sensor reports, and the option that injects a sensing gap."""
 
 from __future__ import annotations
 
+import argparse
 import signal
 import threading
 import time
@@ -35,4 +36,12 @@ def sensed_state(vehicle: str, seq: int, pose: Pose, v: float) -> StateSample:
         north=pose.north,
         psi=pose.psi,
         v=v,
+    )
+
+
+def add_gap_option(parser: argparse.ArgumentParser, flag: str, help_text: str) -> None:
+    """``flag START DURATION`` (seconds, ``None`` when not given): the window in which
+    a simulated sensor or link stays silent (``help_text`` says what and from when)."""
+    parser.add_argument(
+        flag, type=float, nargs=2, metavar=("START", "DURATION"), default=None, help=help_text
     )

@@ -93,7 +93,7 @@ from roverguard.adapters.mavlink_mapping import (
 from roverguard.gateway.plan import load_plan
 from roverguard.monitor.frames import Pose, enu_to_ned_pose, wrap_pi
 from roverguard.schemas.model import ModelParams
-from roverguard.sim.lifecycle import stop_on_signals
+from roverguard.sim.lifecycle import add_gap_option, stop_on_signals
 
 MAV_TYPE_GROUND_ROVER = 10
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -855,13 +855,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--truth-udp", default=None, metavar="HOST:PORT", help="send ground truth there"
     )
-    parser.add_argument(
+    add_gap_option(
+        parser,
         "--telemetry-gap",
-        type=float,
-        nargs=2,
-        metavar=("START", "DURATION"),
-        default=None,
-        help="no ATTITUDE / LOCAL_POSITION_NED for DURATION s from START s after the "
+        "no ATTITUDE / LOCAL_POSITION_NED for DURATION s from START s after the "
         "first guided target",
     )
     args = parser.parse_args(argv)

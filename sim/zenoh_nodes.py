@@ -38,7 +38,7 @@ from roverguard.schemas.messages import Command, StateSample
 from roverguard.schemas.model import ModelParams
 from roverguard.sim.controllers import make_controller
 from roverguard.sim.ground_truth import ContractSettings
-from roverguard.sim.lifecycle import stop_on_signals
+from roverguard.sim.lifecycle import add_gap_option, stop_on_signals
 from roverguard.sim.vehicles import VEHICLE_KINDS, make_vehicle
 
 
@@ -266,13 +266,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--state-delay-s", type=float, default=0.0, help="states are published this late"
     )
-    p.add_argument(
-        "--sensing-gap",
-        type=float,
-        nargs=2,
-        metavar=("START", "DURATION"),
-        default=None,
-        help="no states for DURATION s from START s after the first command",
+    add_gap_option(
+        p, "--sensing-gap", "no states for DURATION s from START s after the first command"
     )
     return p
 
