@@ -432,23 +432,12 @@ def main() -> int:
         return 2
     try:
         init = msgspec.msgpack.decode(body, type=_Init)
-        writer = DecisionLogWriter(
-            Path(init.directory),
-            stem=init.stem,
-            rotate_bytes=init.rotate_bytes,
-            rotate_seconds=init.rotate_seconds,
-            metadata=init.metadata,
-            attachments=init.attachments,
-            hmac_key=init.hmac_key,
-            flush_interval_s=init.flush_interval_s,
-            fsync_interval_s=init.fsync_interval_s,
-            chunk_bytes=init.chunk_bytes,
-            compression=CompressionType[init.compression],
-            library=init.library,
-            run_id=init.run_id,
-            started=datetime.fromisoformat(init.started_utc),
-            scene=init.scene,
-        )
+        # The writer's own keyword arguments, but for these three, which travel as text.
+        options = msgspec.structs.asdict(init)
+        directory = Path(options.pop("directory"))
+        options["compression"] = CompressionType[options["compression"]]
+        options["started"] = datetime.fromisoformat(options.pop("started_utc"))
+        writer = DecisionLogWriter(directory, **options)
     except (
         DecisionLogError,
         msgspec.DecodeError,
