@@ -13,7 +13,7 @@ from roverguard.schemas.model import FiniteInput, ModelParams, RelativeWaypoint
 Speed = Annotated[float, msgspec.Meta(ge=0.0, description="forward speed, m/s, >= 0")]
 
 
-class CtrlCheck(FiniteInput, tag_field="kind", tag="ctrl"):
+class CtrlCheck(FiniteInput, frozen=True, tag_field="kind", tag="ctrl"):
     """A controller decision to check: Feas and Go at speed v (docs/model.md)."""
 
     params: ModelParams
@@ -23,7 +23,7 @@ class CtrlCheck(FiniteInput, tag_field="kind", tag="ctrl"):
     a: Annotated[float, msgspec.Meta(description="acceleration, m/s^2")]
 
 
-class PlantCheck(FiniteInput, tag_field="kind", tag="plant"):
+class PlantCheck(FiniteInput, frozen=True, tag_field="kind", tag="plant"):
     """A sensed state to check against the decision in force, t after it (docs/model.md, PM)."""
 
     params: ModelParams

@@ -27,7 +27,7 @@ class FiniteInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                 raise ValueError(f"`{name}` must be a finite number, got {value!r}")
 
 
-class ModelParams(FiniteInput):
+class ModelParams(FiniteInput, frozen=True):
     """A, B, T, eps: the model's constants (docs/model.md, "Frame and variables")."""
 
     A: Annotated[Positive, msgspec.Meta(description="maximum acceleration, m/s^2")]
@@ -36,7 +36,7 @@ class ModelParams(FiniteInput):
     eps: Annotated[Positive, msgspec.Meta(description="path width and goal radius, m")]
 
 
-class RelativeWaypoint(FiniteInput):
+class RelativeWaypoint(FiniteInput, frozen=True):
     """A waypoint in the robot frame (+x ahead, +y left) with its arrival speed window."""
 
     x: Annotated[float, msgspec.Meta(description="ahead of the robot, m")]

@@ -93,11 +93,11 @@ class _Segment(
             raise ValueError(f"segment from {self.from_!r} to itself")
 
 
-class LineSegment(_Segment, tag="line"):
+class LineSegment(_Segment, frozen=True, tag="line"):
     """A straight segment (k = 0) from one waypoint to another."""
 
 
-class ArcSegment(_Segment, tag="arc"):
+class ArcSegment(_Segment, frozen=True, tag="arc"):
     """A circular arc of signed curvature ``k`` (1/m, > 0 turns left) from one waypoint
     to another; ``large`` picks the arc longer than half a circle."""
 
