@@ -145,17 +145,18 @@ def render_csv(rows: Sequence[Row]) -> str:
 
 
 def study_main(
-    worlds: Sequence[str] = WORLD_NAMES,
-    controllers: Sequence[str] = PAPER_CONTROLLERS,
-    seeds: Sequence[int] = DEFAULT_SEEDS,
-    vehicle: str = "bicycle",
+    worlds: Sequence[str],
+    controllers: Sequence[str],
+    seeds: Sequence[int],
+    vehicle: str,
     *,
-    processes: int = 2,
+    processes: int,
     csv_path: Path | None = None,
     markdown_path: Path | None = None,
 ) -> str:
-    """Run the study, write the CSV and Markdown files if paths are given, and return
-    the Markdown table followed by the total wall time (for ``roverguard sim study``)."""
+    """Run the study (:func:`run_study`), write the CSV and Markdown files if paths are
+    given, and return the Markdown table followed by the total wall time (for
+    ``roverguard sim study``)."""
     started = time.perf_counter()
     rows = run_study(worlds, controllers, seeds, vehicle, processes=processes)
     markdown = render_markdown(rows)
@@ -168,4 +169,4 @@ def study_main(
 
 
 if __name__ == "__main__":
-    print(study_main())
+    print(study_main(WORLD_NAMES, PAPER_CONTROLLERS, DEFAULT_SEEDS, "bicycle", processes=2))
