@@ -97,9 +97,14 @@ class _SceneChannels:
     of chained records; the audit reads only the records). A failure here never
     touches the records: the scene stops and ``error`` says why."""
 
-    def __init__(self, builder: Any) -> None:
+    def __init__(self, builder: Any, max_hz: float = 20.0) -> None:
         self.builder = builder
         self.error = ""
+        # Drawn at most every this many ns of log time (a decision: unless its outcome
+        # differs from the last drawn); the records themselves are all written.
+        self._gap_ns = round(1e9 / max_hz) if max_hz > 0 else 0
+        self._drawn_ns: dict[str, int] = {}
+        self._drawn_outcome = ""
         from roverguard.decisionlog.scene import SCHEMAS
 
         self._schemas = SCHEMAS
@@ -124,7 +129,7 @@ class _SceneChannels:
             )
         except PlanError as error:
             raise DecisionLogError(f"scene: {error}") from None
-        return cls(SceneBuilder(source.vehicle, source.eps, plan))
+        return cls(SceneBuilder(source.vehicle, source.eps, plan), source.max_hz)
 
     def _channel(self, opened: _OpenFile, topic: str, schema_name: str) -> int:
         channel = opened.derived.get(topic)
@@ -167,12 +172,20 @@ class _SceneChannels:
             return 0
         from roverguard.schemas.records import DecisionRecord, PlanRecord, StateRecord
 
+        drawn = self._drawn_ns.get(kind)
+        due = drawn is None or log_time_ns - drawn >= self._gap_ns
         try:
             if kind == "/decision":
-                messages = self.builder.decision(
-                    msgspec.json.decode(data, type=DecisionRecord), log_time_ns
-                )
+                record = msgspec.json.decode(data, type=DecisionRecord)
+                if not due and record.outcome == self._drawn_outcome:
+                    return 0
+                self._drawn_outcome = record.outcome
+                self._drawn_ns[kind] = log_time_ns
+                messages = self.builder.decision(record, log_time_ns)
             elif kind == "/state":
+                if not due:
+                    return 0
+                self._drawn_ns[kind] = log_time_ns
                 messages = self.builder.state(
                     msgspec.json.decode(data, type=StateRecord), log_time_ns
                 )

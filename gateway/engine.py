@@ -355,6 +355,8 @@ class _InForce:
     v_high: float = math.inf
     # A yaw-rate actuator's largest |omega - k v| under it, rad/s (0: it drives k).
     turn_rate_error: float = 0.0
+    # The run of one motion it belongs to (Engine._runs), numbered as made; 0: not known.
+    run: int = 0
 
 
 @dataclass
@@ -416,6 +418,10 @@ class Engine:
         # The decisions themselves over the same horizon: which one was in force when a
         # state was measured (the plant monitor), and the speed they allow (_speed_high).
         self._decisions: deque[_InForce] = deque()
+        # Their decision times, for bisection while they are in order (a clock that went
+        # back makes ``_window`` walk them instead, until those decisions are dropped).
+        self._decision_times: deque[int] = deque()
+        self._decisions_out_of_order = 0
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
         )
@@ -436,6 +442,9 @@ class Engine:
         # every change to the decisions in force and to the sensed state.
         self._predicted_version = 0
         self._window_memo: tuple[int, int, list[_InForce], list[int]] | None = None
+        self._runs_memo: (
+            tuple[list[_InForce], tuple[list[int], list[int], list[_InForce], list[int]]] | None
+        ) = None
         self._yaw_rate_memo: tuple[int, _Sensed | None, Clock, float, YawRateInputs] | None = None
         self._predicted_memo: tuple[
             tuple[_Sensed, RelativeBox, Clock, bool, int] | None,
@@ -795,13 +804,9 @@ class Engine:
         kappa = curvature_bound(self._k_history, now.mono_ns - age_ns, self.params.eps)
         slack = 0.0
         if self._yaw_rate:
-            # The largest turn-rate error over ``_window(since)``, walked in place.
-            since, act, rate = now.mono_ns - age_ns, self._actuation_ns, 0.0
-            for decision in reversed(self._decisions):
-                if decision.turn_rate_error > rate:
-                    rate = decision.turn_rate_error
-                if decision.decided_mono_ns + act <= since:
-                    break
+            # The largest turn-rate error over the decisions in force since then.
+            window, _ = self._window(now.mono_ns - age_ns)
+            rate = max(0.0, *map(_TURN_RATE_ERROR, window)) if window else 0.0
             slack = up(rate * (age_ns / 1e9))
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
 
@@ -835,7 +840,9 @@ class Engine:
         since = now.mono_ns - oldest
         window, _ = self._window(since)
         if window and window[0].decided_mono_ns + self._actuation_ns <= since:
-            a_change = max(abs(d.a - a) for d in window)
+            # |a_i - a| is largest at the extreme a_i (rounding is monotone).
+            accels = list(map(_ACCEL, window))
+            a_change = max(abs(max(accels) - a), abs(min(accels) - a))
         else:
             a_change = params.A + params.B
         sample = sensed.sample
@@ -898,13 +905,20 @@ class Engine:
         if memo is not None and memo[0] == self._predicted_version and memo[1] == since_ns:
             return memo[2], memo[3]
         act = self._actuation_ns
-        window: list[_InForce] = []
-        for decision in reversed(self._decisions):
-            window.append(decision)
-            if decision.decided_mono_ns + act <= since_ns:
-                break
-        window.reverse()
-        times = [d.decided_mono_ns for d in window]
+        decisions = self._decisions
+        if not self._decisions_out_of_order:
+            # In order, the newest made by ``since_ns`` less the bound is the oldest kept.
+            start = max(0, bisect.bisect_right(self._decision_times, since_ns - act) - 1)
+            window = list(itertools.islice(decisions, start, None))
+            times = list(itertools.islice(self._decision_times, start, None))
+        else:
+            window = []
+            for decision in reversed(decisions):
+                window.append(decision)
+                if decision.decided_mono_ns + act <= since_ns:
+                    break
+            window.reverse()
+            times = [d.decided_mono_ns for d in window]
         self._window_memo = (self._predicted_version, since_ns, window, times)
         return window, times
 
@@ -946,6 +960,67 @@ class Engine:
             index -= 1
         return None
 
+    def _runs(
+        self, window: list[_InForce], times: list[int]
+    ) -> tuple[list[int], list[int], list[_InForce], list[int]]:
+        """The window (in decision-time order) as runs of consecutive decisions with the
+        same motion (k, a and turn-rate error, signs included), each made within T less
+        the actuation bound of the one before: (first decision times, last decision
+        times, one decision of each run). Within such a run no decision can expire
+        before the next takes effect, and which of them is in force changes no hull, so
+        ``_pieces`` walks runs instead of decisions (a stale fallback re-sends the same
+        brake every setpoint: at 1 kHz ~100 decisions are one run). A stretch that ends
+        at a decision time counts that decision as possibly in force, so the switch time
+        before each run's first decision stays a point (``edges``: the latest decision
+        time, or one plus the actuation bound, before it). Remembered for the window
+        (``_window`` never modifies its lists)."""
+        memo = self._runs_memo
+        if memo is not None and memo[0] is window:
+            return memo[1]
+        reach = self._T_ns - self._actuation_ns
+        firsts: list[int] = []
+        lasts: list[int] = []
+        motions: list[_InForce] = []
+        previous: _InForce | None = None
+        numbers = list(map(_RUN, window))
+        unnumbered = window
+        if 0 not in numbers:  # all numbered by ``_command``: one step a run
+            unnumbered = []
+            index = 0
+            for _, members in itertools.groupby(numbers):
+                count = len(list(members))
+                firsts.append(times[index])
+                lasts.append(times[index + count - 1])
+                motions.append(window[index])
+                index += count
+        for decision, decided in zip(unnumbered, times[: len(unnumbered)], strict=True):
+            if previous is not None and (
+                decision.run == previous.run != 0  # numbered by ``_command``, as below
+                or (
+                    decided <= lasts[-1] + reach
+                    and (decision.run == 0 or previous.run == 0)
+                    and _same_motion(previous, decision)
+                )
+            ):
+                lasts[-1] = decided
+            else:
+                firsts.append(decided)
+                lasts.append(decided)
+                motions.append(decision)
+            previous = decision
+        act = self._actuation_ns
+        edges: list[int] = []
+        for first in firsts[1:]:
+            before = bisect.bisect_left(times, first) - 1
+            settled = bisect.bisect_left(times, first - act) - 1
+            if before >= 0:
+                edges.append(times[before])
+            if settled >= 0:
+                edges.append(times[settled] + act)
+        runs = (firsts, lasts, motions, edges)
+        self._runs_memo = (window, runs)
+        return runs
+
     def _pieces(
         self, window: list[_InForce], times: list[int], t0: float, t1: float
     ) -> list[Piece] | None:
@@ -954,41 +1029,50 @@ class Engine:
         consecutive pieces with the same curvatures and accelerations as one (the same
         motions: a controller that holds its decision adds no pieces)."""
         act = self._actuation_ns
+        T_ns = self._T_ns
+        if all(itertools.starmap(operator.le, itertools.pairwise(times))):
+            # Runs of one motion switch nothing inside them (``_runs``): only a run's
+            # first decision is a switch time, and a run expires with its last.
+            firsts, lasts, motions, edges = self._runs(window, times)
+            in_order = True
+        else:  # unordered decision times: every decision on its own, by bisection
+            firsts, lasts, motions, edges = times, times, window, []
+            in_order = False
         points = [t0, t1]
-        for decided in times:
+        for decided in firsts:
             if t0 < decided < t1:
                 points.append(decided)
             if t0 < decided + act < t1:
                 points.append(decided + act)
+        for edge in edges:
+            if t0 < edge < t1:
+                points.append(edge)
         points.sort()
         stretches: list[tuple[float, tuple[float, float, float, float, float]]] = []
-        # ``_hull`` of each stretch, inline: the newest decision made by its end found
-        # by a pointer that only moves on (the ends increase; bisection where the times
-        # are not in order), then the same walk back, in the same order.
-        T_ns = self._T_ns
-        n = len(times)
-        in_order = all(itertools.starmap(operator.le, itertools.pairwise(times)))
-        newest = bisect.bisect_right(times, points[0]) - 1
+        # ``_hull`` of each stretch, inline: the newest run begun by its end found by a
+        # pointer that only moves on (the ends increase; bisection where the times are
+        # not in order), then the same walk back, in the same order.
+        n = len(firsts)
+        newest = bisect.bisect_right(firsts, points[0]) - 1
         for begin, end in itertools.pairwise(points):
             if end <= begin:
                 continue
             if in_order:
-                while newest + 1 < n and times[newest + 1] <= end:
+                while newest + 1 < n and firsts[newest + 1] <= end:
                     newest += 1
             else:
-                newest = bisect.bisect_right(times, end) - 1
+                newest = bisect.bisect_right(firsts, end) - 1
             index = newest
-            later_ns = times[index + 1] + act if index + 1 < n else None
+            later_ns = firsts[index + 1] + act if index + 1 < n else None
             k_lo = a_lo = math.inf
             k_hi = a_hi = -math.inf
             turn = 0.0
             hull = None
             while index >= 0:
-                decided = times[index]
                 until = end if later_ns is None or later_ns > end else later_ns
-                if until > decided + T_ns:
+                if until > lasts[index] + T_ns:
                     break
-                decision = window[index]
+                decision = motions[index]
                 k, a = decision.k, decision.a
                 if k < k_lo:
                     k_lo = k
@@ -1000,6 +1084,7 @@ class Engine:
                     a_hi = a
                 if decision.turn_rate_error > turn:
                     turn = decision.turn_rate_error
+                decided = firsts[index]
                 if decided + act <= begin:
                     hull = (k_lo, k_hi, a_lo, a_hi, turn)
                     break
@@ -1528,12 +1613,30 @@ class Engine:
         in_force = _InForce(
             self._seq, waypoint, k, a, now.mono_ns, source == "accepted", v_high, turn_rate_error
         )
-        self._in_force = in_force
         decisions = self._decisions
+        decision_times = self._decision_times
+        previous = decisions[-1] if decisions else None
+        if (
+            previous is not None
+            and previous.run != 0
+            and now.mono_ns <= previous.decided_mono_ns + self._T_ns - self._actuation_ns
+            and _same_motion(previous, in_force)
+        ):
+            in_force.run = previous.run  # one run of one motion (_runs)
+        else:
+            in_force.run = self._seq
+        self._in_force = in_force
         self._predicted_version += 1
+        if previous is not None and now.mono_ns < previous.decided_mono_ns:
+            # Out of order until ``previous`` is dropped (the len(decisions)th popleft).
+            self._decisions_out_of_order = max(self._decisions_out_of_order, len(decisions))
         decisions.append(in_force)
+        decision_times.append(now.mono_ns)
         while len(decisions) > 1 and decisions[1].decided_mono_ns <= horizon:
             decisions.popleft()
+            decision_times.popleft()
+            if self._decisions_out_of_order:
+                self._decisions_out_of_order -= 1
         self.counters.decisions += 1
         return Command(
             vehicle=self.config.vehicle,
@@ -1594,6 +1697,23 @@ class Engine:
             command=command,
             fallback_verdict=fallback_verdict,
         )
+
+
+_ACCEL = operator.attrgetter("a")
+_TURN_RATE_ERROR = operator.attrgetter("turn_rate_error")
+_RUN = operator.attrgetter("run")
+
+
+def _same_motion(one: _InForce, other: _InForce) -> bool:
+    """Whether two decisions drive the same motion: k, a (signs of zero included: the
+    hull keeps the one it meets first) and the turn-rate error."""
+    return (
+        one.k == other.k
+        and one.a == other.a
+        and one.turn_rate_error == other.turn_rate_error
+        and math.copysign(1.0, one.k) == math.copysign(1.0, other.k)
+        and math.copysign(1.0, one.a) == math.copysign(1.0, other.a)
+    )
 
 
 def _check_plan_against_cap(plan: Plan, cap: float) -> None:

@@ -329,7 +329,10 @@ def build(
                     eps=config.engine.params.eps,
                     plan_attachment=plan_path.name,
                     plan_format="json" if plan_path.suffix.lower() == ".json" else "toml",
-                ),
+                    max_hz=config.log.scene_hz,
+                )
+                if config.log.scene_hz > 0
+                else None,
                 queue_limit=config.log.queue_limit,
             )
         except OSError as error:  # e.g. the directory is a file, or not writable

@@ -117,6 +117,11 @@ class LogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # The process keeps the hash chain, MCAP framing and compression off the GIL that
     # the decision path needs (decisionlog/process.py).
     process: bool = True
+    # The Foxglove scene written beside the records (derived channels, views of them):
+    # at most this many drawings a second each of the decisions and of the states, and
+    # always a decision whose outcome differs from the last drawn (at 1 kHz, drawing
+    # every decision's annulus was most of the log's cost). 0: no scene in the log.
+    scene_hz: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e4)] = 20.0
 
 
 class FoxgloveConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

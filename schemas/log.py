@@ -223,3 +223,5 @@ class SceneSource(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_on
     eps: float
     plan_attachment: str
     plan_format: str = "toml"
+    # Drawings a second, at most, of decisions and of states (LogConfig.scene_hz).
+    max_hz: float = 20.0

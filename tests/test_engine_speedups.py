@@ -3,13 +3,15 @@
 Each shortcut (gateway/engine.py, monitor/checks.py) is compared, on random inputs
 that include the awkward cases (equal and unordered decision times, signed zeros,
 expired decisions, non-finite margins), with a plain reference written here: the
-per-stretch ``_hull`` for ``_pieces``, a fresh ``_predict`` for the memo of
+per-stretch ``_hull`` over every decision for ``_pieces`` (which walks runs of one
+motion), a fresh ``_predict`` for the memo of
 ``_predicted``, the clamping loop for ``_margin_dict``, the rational test alone for
 ``_passed_through``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import random
@@ -60,13 +62,36 @@ def reference_pieces(
 class _Times:
     """What ``_pieces`` and ``_hull`` read of the engine."""
 
+    _runs = Engine._runs
+
     def __init__(self, act: int, period: int) -> None:
         self._actuation_ns = act
         self._T_ns = period
+        self._runs_memo = None
 
 
 def _exact(pieces: list[Piece] | None) -> list[tuple[str, ...]] | None:
     return None if pieces is None else [tuple(map(repr, p)) for p in pieces]
+
+
+def _numbered(window: list[_InForce], times_of: _Times) -> list[_InForce]:
+    """The window with its runs numbered as ``Engine._command`` numbers them (the same
+    motion, made within T less the actuation bound of the one before)."""
+    reach = times_of._T_ns - times_of._actuation_ns
+    numbered: list[_InForce] = []
+    for i, decision in enumerate(window):
+        run = i + 1
+        if numbered:
+            previous = numbered[-1]
+            same = (repr(previous.k), repr(previous.a), previous.turn_rate_error) == (
+                repr(decision.k),
+                repr(decision.a),
+                decision.turn_rate_error,
+            )
+            if same and decision.decided_mono_ns <= previous.decided_mono_ns + reach:
+                run = previous.run
+        numbered.append(dataclasses.replace(decision, run=run))
+    return numbered
 
 
 def test_pieces_equal_the_per_stretch_hulls() -> None:
@@ -82,22 +107,32 @@ def test_pieces_equal_the_per_stretch_hulls() -> None:
         if rng.random() < 0.1:
             rng.shuffle(times)
         values = [0.0, -0.0, 1.0, -1.5, 0.25, 2.0**-40]
-        window = [
-            _InForce(
-                i,
-                "w",
-                rng.choice(values),
-                rng.choice(values),
-                at,
-                turn_rate_error=rng.choice([0.0, 0.0, 0.5, 2.0**-30]),
+        window: list[_InForce] = []
+        for i, at in enumerate(times):
+            if window and rng.random() < 0.6:  # runs of one motion (a re-sent brake)
+                same = window[-1]
+                window.append(
+                    _InForce(i, "w", same.k, same.a, at, False, math.inf, same.turn_rate_error)
+                )
+                continue
+            window.append(
+                _InForce(
+                    i,
+                    "w",
+                    rng.choice(values),
+                    rng.choice(values),
+                    at,
+                    turn_rate_error=rng.choice([0.0, 0.0, 0.5, 2.0**-30]),
+                )
             )
-            for i, at in enumerate(times)
-        ]
         t0 = rng.randint(-5, (times[-1] if times else 10) + 10)
         t1 = t0 + rng.choice([0, 1, 2, 5, MS, 10 * MS, 100 * MS])
         expected = reference_pieces(times_of, window, times, t0, t1)
         got = Engine._pieces(times_of, window, times, t0, t1)  # type: ignore[arg-type]
         assert _exact(got) == _exact(expected), (times, t0, t1)
+        numbered = _numbered(window, times_of)
+        got = Engine._pieces(times_of, numbered, times, t0, t1)  # type: ignore[arg-type]
+        assert _exact(got) == _exact(expected), ("numbered", times, t0, t1)
         found["none" if expected is None else "some"] += 1
     assert min(found.values()) > 300  # both outcomes were exercised
 
@@ -229,6 +264,17 @@ def test_the_window_and_yaw_rate_memos_answer_as_fresh_computations() -> None:
         window, times = engine._window(since)
         engine._window_memo = None
         assert (window, times) == engine._window(since)
+        engine._window_memo = None
+        engine._decisions_out_of_order = 1  # the walk a clock that went back falls back to
+        assert (window, times) == engine._window(since)
+        engine._decisions_out_of_order = 0
+    for since in range(now.mono_ns - 40 * MS, now.mono_ns + MS, MS // 3):  # bisect vs walk
+        engine._window_memo = None
+        bisected = engine._window(since)
+        engine._window_memo = None
+        engine._decisions_out_of_order = 1
+        assert bisected == engine._window(since)
+        engine._decisions_out_of_order = 0
     for a in (0.1, -1.5, 0.1):
         assert engine._yaw_rate_inputs(a, now) == engine._yaw_rate_inputs_now(a, now)
     before = engine._yaw_rate_inputs(0.1, now)

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import struct
 import subprocess
@@ -78,12 +79,15 @@ def test_a_log_with_the_old_topic_names_still_verifies_and_audits(
     assert {"/decision", "/state"} <= kinds
 
 
-def scene_simulation(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> list[Path]:
+def scene_simulation(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, max_hz: float = 1e4
+) -> list[Path]:
     scene = SceneSource(
         vehicle="r1",
         eps=test_audit.PARAMS.eps,
         plan_attachment=test_audit.PLAN.name,
         plan_format="toml",
+        max_hz=max_hz,
     )
     monkeypatch.setattr(test_audit, "DecisionLogWriter", partial(DecisionLogWriter, scene=scene))
     return test_audit.simulate(tmp_path / "new", steps=150)
@@ -122,6 +126,33 @@ def test_the_scene_is_beside_the_records_and_outside_the_chain(
     assert set(pose) == {"x", "y", "z"}  # type: ignore[arg-type]
     plot = seen["/r1/plot"][0]
     assert {"v", "vl", "vh", "k", "a", "accepted"} <= set(plot)
+
+
+def test_the_scene_is_drawn_at_most_max_hz_but_every_change_of_outcome(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """At 1 kHz drawing every decision's annulus was most of the log's cost: the scene
+    is thinned to ``max_hz`` drawings a second, but a decision whose outcome differs
+    from the last drawn one is always drawn (a brief fallback stays visible)."""
+    paths = scene_simulation(tmp_path, monkeypatch, max_hz=5.0)
+    assert verify_chain(paths) is None
+    decisions = [e for e in open_log(paths[0]) if e.kind == "/decision"]
+    drawn_colours = []
+    times = []
+    with paths[0].open("rb") as stream:
+        for _schema, channel, message in make_reader(stream).iter_messages():
+            if channel.topic == "/r1/annulus":
+                times.append(message.log_time)
+                entity = json.loads(message.data)["entities"][0]
+                drawn_colours.append(entity["lines"][0]["color"]["r"] > 0.5)  # red: fallback
+    outcomes = [e.envelope.record["outcome"] for e in decisions]
+    changes = sum(1 for a, b in itertools.pairwise(outcomes) if a != b)
+    assert 0 < len(times) < len(decisions)  # thinned, not gone
+    span_s = (times[-1] - times[0]) / 1e9
+    assert len(times) <= span_s * 5.0 + changes + 2
+    # Each drawn colour change is a real change of outcome, and none is lost.
+    drawn_changes = sum(1 for a, b in itertools.pairwise(drawn_colours) if a != b)
+    assert drawn_changes == changes > 0
 
 
 def test_a_record_channel_marked_derived_is_a_chain_break(
