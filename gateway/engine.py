@@ -633,22 +633,18 @@ class Engine:
             if split is not None:
                 parts, check = tuple(split[0]), split[1]
         verdict = check.verdict
+        failed = None
         if not verdict.ok:
-            return self._reject(
-                now,
-                kind="setpoint",
-                reasons=("monitor",),
-                setpoint=setpoint,
-                relative=relative,
-                verdict=check,
-            )
-        if not self._drift_keeps_ann(parts or (relative,), setpoint.k, a, now):
+            failed = "monitor"
+        elif not self._drift_keeps_ann(parts or (relative,), setpoint.k, a, now):
             # The model accepts it, but the yaw rate the actuator holds would not drive
             # it: its drift leaves Ann's band within the cycle.
+            failed = "annulus-drift"
+        if failed is not None:
             return self._reject(
                 now,
                 kind="setpoint",
-                reasons=("annulus-drift",),
+                reasons=(failed,),
                 setpoint=setpoint,
                 relative=relative,
                 verdict=check,
@@ -930,35 +926,8 @@ class Engine:
         is made. None when the history does not reach back to a decision certainly in
         force at t0, or one of them may have expired (its valid_until passed: the
         actuator then brakes on its own, which is not a decision)."""
-        act = self._actuation_ns
-        T_ns = self._T_ns
-        index = bisect.bisect_right(times, t1) - 1  # the newest made by t1
-        later_ns = times[index + 1] + act if index + 1 < len(times) else None
-        k_lo = a_lo = math.inf
-        k_hi = a_hi = -math.inf
-        turn = 0.0
-        while index >= 0:
-            decision = window[index]
-            decided = decision.decided_mono_ns
-            until = t1 if later_ns is None or later_ns > t1 else later_ns
-            if until > decided + T_ns:
-                return None
-            k, a = decision.k, decision.a
-            if k < k_lo:
-                k_lo = k
-            if k > k_hi:
-                k_hi = k
-            if a < a_lo:
-                a_lo = a
-            if a > a_hi:
-                a_hi = a
-            if decision.turn_rate_error > turn:
-                turn = decision.turn_rate_error
-            if decided + act <= t0:
-                return k_lo, k_hi, a_lo, a_hi, turn  # certainly in force at t0: none older is
-            later_ns = decided + act
-            index -= 1
-        return None
+        newest = bisect.bisect_right(times, t1) - 1  # the newest made by t1
+        return _hull_walk(times, times, window, newest, t0, t1, self._actuation_ns, self._T_ns)
 
     def _runs(
         self, window: list[_InForce], times: list[int]
@@ -1049,9 +1018,9 @@ class Engine:
                 points.append(edge)
         points.sort()
         stretches: list[tuple[float, tuple[float, float, float, float, float]]] = []
-        # ``_hull`` of each stretch, inline: the newest run begun by its end found by a
+        # ``_hull_walk`` of each stretch from the newest run begun by its end, found by a
         # pointer that only moves on (the ends increase; bisection where the times are
-        # not in order), then the same walk back, in the same order.
+        # not in order).
         n = len(firsts)
         newest = bisect.bisect_right(firsts, points[0]) - 1
         for begin, end in itertools.pairwise(points):
@@ -1062,34 +1031,7 @@ class Engine:
                     newest += 1
             else:
                 newest = bisect.bisect_right(firsts, end) - 1
-            index = newest
-            later_ns = firsts[index + 1] + act if index + 1 < n else None
-            k_lo = a_lo = math.inf
-            k_hi = a_hi = -math.inf
-            turn = 0.0
-            hull = None
-            while index >= 0:
-                until = end if later_ns is None or later_ns > end else later_ns
-                if until > lasts[index] + T_ns:
-                    break
-                decision = motions[index]
-                k, a = decision.k, decision.a
-                if k < k_lo:
-                    k_lo = k
-                if k > k_hi:
-                    k_hi = k
-                if a < a_lo:
-                    a_lo = a
-                if a > a_hi:
-                    a_hi = a
-                if decision.turn_rate_error > turn:
-                    turn = decision.turn_rate_error
-                decided = firsts[index]
-                if decided + act <= begin:
-                    hull = (k_lo, k_hi, a_lo, a_hi, turn)
-                    break
-                later_ns = decided + act
-                index -= 1
+            hull = _hull_walk(firsts, lasts, motions, newest, begin, end, act, T_ns)
             if hull is None:
                 return None
             if stretches and stretches[-1][1] == hull:
@@ -1316,22 +1258,14 @@ class Engine:
         # rationals. A non-finite bound compares False and goes on to the exact test.
         dt_f = dt_ns / 1e9
         length_f = (before.v + before.v_err) * dt_f + self.params.A * dt_f * dt_f / 2
-        far = length_f * (1.0 + 1e-9) + 1e-12 + eps
-        if (
-            math.hypot(wp.east - before.east, wp.north - before.north) > far
-            and math.hypot(wp.east - sample.east, wp.north - sample.north) > far
-        ):
+        if _both_far(wp, before, sample, length_f * (1.0 + 1e-9) + 1e-12 + eps):
             return False
         dt = Fraction(dt_ns, 10**9)
         length = (Fraction(before.v) + Fraction(before.v_err)) * dt + Fraction(
             self.params.A
         ) * dt * dt / 2
         # Far from the ball on both sides: nothing to check (the common case).
-        near = float(length) + eps
-        if (
-            math.hypot(wp.east - before.east, wp.north - before.north) > near
-            and math.hypot(wp.east - sample.east, wp.north - sample.north) > near
-        ):
+        if _both_far(wp, before, sample, float(length) + eps):
             return False
         since = now.mono_ns - self._ages(previous, now)[1]
         kappa = Fraction(curvature_bound(self._k_history, since, eps))
@@ -1697,6 +1631,57 @@ class Engine:
             command=command,
             fallback_verdict=fallback_verdict,
         )
+
+
+def _both_far(wp: Waypoint, before: StateSample, after: StateSample, distance: float) -> bool:
+    """Whether both sensed positions are farther than ``distance`` from the waypoint."""
+    return (
+        math.hypot(wp.east - before.east, wp.north - before.north) > distance
+        and math.hypot(wp.east - after.east, wp.north - after.north) > distance
+    )
+
+
+def _hull_walk(
+    firsts: Sequence[int],
+    lasts: Sequence[int],
+    motions: Sequence[_InForce],
+    newest: int,
+    begin: float,
+    end: float,
+    act: int,
+    T_ns: int,
+) -> tuple[float, float, float, float, float] | None:
+    """``Engine._hull`` over [begin, end] on runs of one motion (``Engine._runs``; a
+    decision on its own is a run whose first and last times are its own): from the
+    newest run begun by ``end`` back to one certainly in force at ``begin``, in that
+    order. None when none is, or one may have expired before the next took effect."""
+    index = newest
+    later_ns = firsts[index + 1] + act if index + 1 < len(firsts) else None
+    k_lo = a_lo = math.inf
+    k_hi = a_hi = -math.inf
+    turn = 0.0
+    while index >= 0:
+        until = end if later_ns is None or later_ns > end else later_ns
+        if until > lasts[index] + T_ns:
+            return None
+        decision = motions[index]
+        k, a = decision.k, decision.a
+        if k < k_lo:
+            k_lo = k
+        if k > k_hi:
+            k_hi = k
+        if a < a_lo:
+            a_lo = a
+        if a > a_hi:
+            a_hi = a
+        if decision.turn_rate_error > turn:
+            turn = decision.turn_rate_error
+        decided = firsts[index]
+        if decided + act <= begin:
+            return k_lo, k_hi, a_lo, a_hi, turn  # certainly in force at begin: none older is
+        later_ns = decided + act
+        index -= 1
+    return None
 
 
 _ACCEL = operator.attrgetter("a")

@@ -20,7 +20,7 @@ from fractions import Fraction
 from typing import Any
 
 import pytest
-from roverguard.gateway.engine import Clock, Engine, _InForce, _Sensed
+from roverguard.gateway.engine import Clock, Engine, _both_far, _InForce, _Sensed
 from roverguard.monitor import checks as monitor
 from roverguard.monitor.predict import Piece
 from roverguard.schemas.config import EngineConfig
@@ -218,11 +218,7 @@ def _passed_through_exactly(
     length = (Fraction(before.v) + Fraction(before.v_err)) * dt + Fraction(
         engine.params.A
     ) * dt * dt / 2
-    near = float(length) + eps
-    if (
-        math.hypot(wp.east - before.east, wp.north - before.north) > near
-        and math.hypot(wp.east - sample.east, wp.north - sample.north) > near
-    ):
+    if _both_far(wp, before, sample, float(length) + eps):
         return False
     return Engine._passed_through(engine, wp, previous, sample, now)
 
