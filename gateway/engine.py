@@ -85,7 +85,7 @@ from roverguard.monitor.checks import (
 )
 from roverguard.monitor.frames import relative_waypoint
 from roverguard.monitor.model import fallback_acceleration, steering_curvature
-from roverguard.monitor.predict import Enclosure, Piece, advance_all, widen
+from roverguard.monitor.predict import Enclosure, Piece, advance_all, merge_stretches, widen
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
@@ -1017,28 +1017,28 @@ class Engine:
             if t0 < edge < t1:
                 points.append(edge)
         points.sort()
-        stretches: list[tuple[float, tuple[float, float, float, float, float]]] = []
-        # ``_hull_walk`` of each stretch from the newest run begun by its end, found by a
-        # pointer that only moves on (the ends increase; bisection where the times are
-        # not in order).
         n = len(firsts)
         newest = bisect.bisect_right(firsts, points[0]) - 1
-        for begin, end in itertools.pairwise(points):
-            if end <= begin:
-                continue
-            if in_order:
-                while newest + 1 < n and firsts[newest + 1] <= end:
-                    newest += 1
-            else:
-                newest = bisect.bisect_right(firsts, end) - 1
-            hull = _hull_walk(firsts, lasts, motions, newest, begin, end, act, T_ns)
-            if hull is None:
-                return None
-            if stretches and stretches[-1][1] == hull:
-                stretches[-1] = (stretches[-1][0] + (end - begin), hull)
-            else:
-                stretches.append((end - begin, hull))
-        return [Piece(ns / 1e9, ns / 1e9, *hull) for ns, hull in stretches]
+
+        def stretches() -> Iterator[tuple[float, tuple[float, float, float, float, float] | None]]:
+            # ``_hull_walk`` of each stretch from the newest run begun by its end, found
+            # by a pointer that only moves on (the ends increase; bisection where the
+            # times are not in order).
+            nonlocal newest
+            for begin, end in itertools.pairwise(points):
+                if end <= begin:
+                    continue
+                if in_order:
+                    while newest + 1 < n and firsts[newest + 1] <= end:
+                        newest += 1
+                else:
+                    newest = bisect.bisect_right(firsts, end) - 1
+                yield end - begin, _hull_walk(firsts, lasts, motions, newest, begin, end, act, T_ns)
+
+        merged = merge_stretches(stretches())
+        if merged is None:
+            return None
+        return [Piece(ns / 1e9, ns / 1e9, *hull) for ns, hull in merged]
 
     def _optional_piece(
         self, window: list[_InForce], times: list[int], t0: float, t1: float

@@ -38,7 +38,8 @@ the whole enclosure is inconclusive.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from collections.abc import Iterable
+from typing import NamedTuple, TypeVar
 
 from roverguard.monitor.arith import up
 
@@ -46,6 +47,8 @@ from roverguard.monitor.arith import up
 # sin/cos within 1 ulp): a relative 2^-40 of |c| + s covers it with a wide margin.
 TRANSFORM_REL_ERROR = 2.0**-40
 TRANSFORM_ABS_ERROR = 1e-300
+
+H = TypeVar("H")
 
 
 class Piece(NamedTuple):
@@ -150,6 +153,24 @@ def advance(box: Enclosure, piece: Piece) -> Enclosure:
     rounding = (abs(bx) + abs(by) + abs(px) + abs(py)) * TRANSFORM_REL_ERROR
     r = (box.r * turn + deviation + rounding) * INFLATE + TRANSFORM_ABS_ERROR
     return Enclosure(x=x, y=y, r=r, v_lo=v_lo, v_hi=v_hi)
+
+
+def merge_stretches(
+    stretches: Iterable[tuple[float, H | None]],
+) -> list[tuple[float, H]] | None:
+    """Consecutive stretches under the same decisions' hull as one (the same motions: a
+    controller that holds its decision adds no pieces), durations summed (integer ns:
+    exactly);
+    None at the first stretch without a hull (read no further)."""
+    merged: list[tuple[float, H]] = []
+    for ns, hull in stretches:
+        if hull is None:
+            return None
+        if merged and merged[-1][1] == hull:
+            merged[-1] = (merged[-1][0] + ns, hull)
+        else:
+            merged.append((ns, hull))
+    return merged
 
 
 def advance_all(box: Enclosure, pieces: list[Piece]) -> Enclosure:

@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 from roverguard.gateway.engine import Clock, Engine, _both_far, _InForce, _Sensed
 from roverguard.monitor import checks as monitor
-from roverguard.monitor.predict import Piece
+from roverguard.monitor.predict import Piece, merge_stretches
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.plan import Waypoint
@@ -45,18 +45,12 @@ def reference_pieces(
         if t0 < decided + act < t1:
             points.append(decided + act)
     points.sort()
-    stretches: list[tuple[int, tuple[float, float, float, float, float]]] = []
-    for begin, end in itertools.pairwise(points):
-        if end <= begin:
-            continue
-        hull = Engine._hull(engine, window, times, begin, end)
-        if hull is None:
-            return None
-        if stretches and stretches[-1][1] == hull:
-            stretches[-1] = (stretches[-1][0] + (end - begin), hull)
-        else:
-            stretches.append((end - begin, hull))
-    return [Piece(ns / 1e9, ns / 1e9, *hull) for ns, hull in stretches]
+    merged = merge_stretches(
+        (end - begin, Engine._hull(engine, window, times, begin, end))
+        for begin, end in itertools.pairwise(points)
+        if end > begin
+    )
+    return None if merged is None else [Piece(ns / 1e9, ns / 1e9, *hull) for ns, hull in merged]
 
 
 class _Times:

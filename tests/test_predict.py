@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from plans import line_ab
 from roverguard.gateway.engine import Clock, Engine
+from roverguard.monitor.predict import merge_stretches
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
@@ -241,3 +243,21 @@ def _fold(step, box, pieces):  # type: ignore[no-untyped-def]
     for piece in pieces:
         box = step(box, piece)
     return box
+
+
+def test_merge_stretches_sums_runs_of_one_hull_and_stops_at_a_missing_one() -> None:
+    h1, h2 = (0.0, 0.5, -1.5, 0.1, 0.0), (0.5, 0.5, 0.1, 0.1, 0.0)
+    assert merge_stretches([(1, h1), (2, h1), (3, h2), (4, h1)]) == [(3, h1), (3, h2), (4, h1)]
+    assert merge_stretches([]) == []
+    read: list[int] = []
+
+    def stretches() -> Iterator[tuple[float, tuple[float, ...] | None]]:
+        for ns, hull in [(1, h1), (2, None), (3, h2)]:
+            read.append(ns)
+            yield ns, hull
+
+    assert merge_stretches(stretches()) is None
+    assert read == [1, 2]  # nothing read past the stretch without a hull
+    # Equal hulls merge (0.0 == -0.0) and keep the later one's values, as they always did.
+    (merged,) = merge_stretches([(1, (0.0,)), (1, (-0.0,))]) or [None]
+    assert merged is not None and merged[0] == 2 and repr(merged[1][0]) == "-0.0"
