@@ -18,6 +18,7 @@ import operator
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
+from fractions import Fraction
 from typing import NamedTuple
 
 import numpy as np
@@ -252,12 +253,45 @@ def check_annulus_box(eps: float, x: Box, y: Box, k: float) -> Verdict:
     return evaluate_boxes(ANN, (x, y, (k, k), (eps, eps)))
 
 
+SCREEN_SLACK = 1e-9
+"""The float screen's relative slack: far above the ~10 roundings (2^-53 each) of its
+few operations, so a screen that passes is a real-valued pass."""
+
+
+def annulus_drift_screen(
+    eps: float, x: float, y: float, half_width: float, k: float, drift: float
+) -> bool:
+    """A float filter in front of ANNULUS_DRIFT's sound evaluation (true only when the
+    real-valued clause holds on the whole box; false decides nothing). With the box
+    centre c = (x, y) and half-width r, g(c + d) = g(c) + dx k (2 cx + dx) / 2 + dy (k (2
+    cy + dy) / 2 - 1) (model.py ``on_annulus_with_drift``), so |g| <= |g(c)| + r (|k|
+    (|cx| + r) + |k cy - 1|) on the box; the sum is checked against eps less a relative
+    ``SCREEN_SLACK`` of every magnitude involved (and 1e-300 for underflow); isAnnulus
+    |k| eps <= 1 by the float product (exactly where it rounds to 1). A non-finite value
+    compares false."""
+    if not (half_width >= 0.0 and drift >= 0.0):
+        return False
+    ak = abs(k)
+    product = ak * eps
+    if not product <= 1.0:  # below 1 as a float is below 1 as a real; NaN compares false
+        return False
+    if product == 1.0 and Fraction(ak) * Fraction(eps) > 1:  # |k| eps = 1: decide exactly
+        return False
+    squares = x * x + y * y
+    g = k * (squares - eps * eps) / 2 - y
+    slope = half_width * (ak * (abs(x) + half_width) + abs(k * y - 1.0))
+    size = ak * (squares + eps * eps) / 2 + (ak + 1.0) * abs(y) + 1.0 + slope + drift
+    return abs(g) + slope + drift + size * SCREEN_SLACK + 1e-300 < eps
+
+
 def check_annulus_drift_box(
     eps: float, x: float, y: float, half_width: float, k: float, drift: float
 ) -> Verdict:
     """Ann with the band narrowed by ``drift`` (model.py ANNULUS_DRIFT) over the box of
     waypoints within ``half_width`` of (x, y) in the max norm: does a yaw-rate actuator
     steering k keep every point on it on the annulus for the cycle?"""
+    if annulus_drift_screen(eps, x, y, half_width, k, drift):
+        return _ACCEPTED
     offset = (-half_width, half_width)
     return evaluate_boxes(
         ANN_DRIFT, ((x, x), (y, y), offset, offset, (k, k), (drift, drift), (eps, eps))
