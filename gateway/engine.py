@@ -927,7 +927,28 @@ class Engine:
         force at t0, or one of them may have expired (its valid_until passed: the
         actuator then brakes on its own, which is not a decision)."""
         newest = bisect.bisect_right(times, t1) - 1  # the newest made by t1
-        return _hull_walk(times, times, window, newest, t0, t1, self._actuation_ns, self._T_ns)
+        act, T_ns = self._actuation_ns, self._T_ns
+        if newest < 8 or not all(itertools.starmap(operator.le, itertools.pairwise(times))):
+            return _hull_walk(times, times, window, newest, t0, t1, act, T_ns)
+        # The same walk's answer by slices (times in order): the oldest it reaches is the
+        # newest made by t0 less the bound; none of the decisions from there on may have
+        # expired before the next took effect (or t1); the hull keeps, among equal
+        # values, the newest's, as the walk does.
+        oldest = bisect.bisect_right(times, t0 - act) - 1
+        if oldest < 0:
+            return None
+        if t1 > times[newest] + T_ns:  # the next one takes effect after t1
+            return None
+        span = times[oldest : newest + 1]
+        if any(
+            min(t1, later + act) > earlier + T_ns for earlier, later in itertools.pairwise(span)
+        ):
+            return None
+        motions = window[newest : oldest - 1 if oldest > 0 else None : -1]
+        ks = list(map(_K, motions))
+        accels = list(map(_ACCEL, motions))
+        turn = max(0.0, *map(_TURN_RATE_ERROR, motions))
+        return min(ks), max(ks), min(accels), max(accels), turn
 
     def _runs(
         self, window: list[_InForce], times: list[int]
@@ -1040,6 +1061,22 @@ class Engine:
             return None
         return [Piece(ns / 1e9, ns / 1e9, *hull) for ns, hull in merged]
 
+    def _stretch(
+        self, window: list[_InForce], times: list[int], t0: float, t1: float, coarse: bool
+    ) -> list[Piece] | None:
+        """``_pieces`` over [t0, t1], or (``coarse``) one piece of the hull of every
+        decision possibly in force in it, for the whole known duration: any motion under
+        them has its k and a in that hull at every moment (monitor/predict.py)."""
+        if not coarse:
+            return self._pieces(window, times, t0, t1)
+        if t1 <= t0:
+            return []
+        hull = self._hull(window, times, t0, t1)
+        if hull is None:
+            return None
+        duration = (t1 - t0) / 1e9
+        return [Piece(duration, duration, *hull)]
+
     def _optional_piece(
         self, window: list[_InForce], times: list[int], t0: float, t1: float
     ) -> Piece | None:
@@ -1092,6 +1129,10 @@ class Engine:
         act = self._actuation_ns
         n_measured, n_actuated = split
         window, times = self._window(measured_lo)
+        # Many motions since the measurement (a fast controller on an old state, a
+        # backlog after a stall): each stretch is one piece of their hull, sound and
+        # wider, at a cost that no longer grows with the number of decisions.
+        coarse = len(set(map(_RUN, window))) > MAX_EXACT_RUNS
         v_low, v_high = v_box(base)
         start = Enclosure(base.x, base.y, base.dxy, v_low, v_high)
         kappa = 0.0
@@ -1100,7 +1141,7 @@ class Engine:
             lo = measured_lo + (measured_hi - measured_lo) * i // n_measured
             hi = measured_lo + (measured_hi - measured_lo) * (i + 1) // n_measured
             pieces = [] if hi <= lo else [self._optional_piece(window, times, lo, hi)]
-            exact = self._pieces(window, times, hi, now.mono_ns)
+            exact = self._stretch(window, times, hi, now.mono_ns, coarse)
             if exact is None or None in pieces:
                 return None
             pieces.extend(exact)
@@ -1116,7 +1157,7 @@ class Engine:
         for j in range(n_actuated):
             lo = now.mono_ns + act * j // n_actuated
             hi = now.mono_ns + act * (j + 1) // n_actuated
-            tail = self._pieces(window, times, now.mono_ns, lo) if lo > now.mono_ns else []
+            tail = self._stretch(window, times, now.mono_ns, lo, coarse) if lo > now.mono_ns else []
             if tail is None:
                 return None
             if hi > lo:
@@ -1684,6 +1725,11 @@ def _hull_walk(
     return None
 
 
+MAX_EXACT_RUNS = 16
+"""Runs of one motion since a measurement beyond which the prediction walks their hull
+as one piece per stretch (``Engine._stretch``)."""
+
+_K = operator.attrgetter("k")
 _ACCEL = operator.attrgetter("a")
 _TURN_RATE_ERROR = operator.attrgetter("turn_rate_error")
 _RUN = operator.attrgetter("run")

@@ -11,6 +11,7 @@ motion), a fresh ``_predict`` for the memo of
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import itertools
 import math
@@ -20,7 +21,7 @@ from fractions import Fraction
 from typing import Any
 
 import pytest
-from roverguard.gateway.engine import Clock, Engine, _both_far, _InForce, _Sensed
+from roverguard.gateway.engine import Clock, Engine, _both_far, _hull_walk, _InForce, _Sensed
 from roverguard.monitor import checks as monitor
 from roverguard.monitor.predict import Piece, merge_stretches
 from roverguard.schemas.config import EngineConfig
@@ -66,6 +67,44 @@ class _Times:
 
 def _exact(pieces: list[Piece] | None) -> list[tuple[str, ...]] | None:
     return None if pieces is None else [tuple(map(repr, p)) for p in pieces]
+
+
+def test_hull_by_slices_equals_the_walk() -> None:
+    """``Engine._hull`` on ordered windows of 8 or more decisions answers by slices; the
+    per-decision walk (``_hull_walk``) is the reference."""
+    rng = random.Random(21)
+    found = {"none": 0, "some": 0}
+    for _ in range(3000):
+        times_of = _Times(rng.choice([0, 1, 3, 5 * MS]), rng.choice([7, 50, 100 * MS]))
+        t = rng.randint(0, 20)
+        times: list[int] = []
+        for _ in range(rng.randint(9, 40)):
+            t += rng.choice([0, 1, 2, MS, MS, MS, 4 * MS, 60 * MS])
+            times.append(t)
+        values = [0.0, -0.0, 1.0, -1.5, 0.25, 2.0**-40]
+        window = [
+            _InForce(
+                i,
+                "w",
+                rng.choice(values),
+                rng.choice(values),
+                at,
+                False,
+                math.inf,
+                rng.choice([0.0, 0.5, 2.0**-30]),
+            )
+            for i, at in enumerate(times)
+        ]
+        t0 = rng.randint(times[0] - 5, times[-1] + 10)
+        t1 = t0 + rng.choice([0, 1, 2, MS, 10 * MS, 100 * MS])
+        newest = bisect.bisect_right(times, t1) - 1
+        act, period = times_of._actuation_ns, times_of._T_ns
+        expected = _hull_walk(times, times, window, newest, t0, t1, act, period)
+        got = Engine._hull(times_of, window, times, t0, t1)  # type: ignore[arg-type]
+        exact = None if got is None else tuple(map(repr, got))
+        assert exact == (None if expected is None else tuple(map(repr, expected))), (t0, t1)
+        found["none" if expected is None else "some"] += 1
+    assert min(found.values()) > 300
 
 
 def _numbered(window: list[_InForce], times_of: _Times) -> list[_InForce]:

@@ -213,6 +213,41 @@ def test_the_predicted_box_holds_the_true_state_at_actuation(
     assert held == checked, f"{checked - held} of {checked} predicted boxes missed the truth"
 
 
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    skew_ms=st.sampled_from([0.0, 5.0, 20.0]),
+    act_ms=st.sampled_from([1.0, 5.0]),
+)
+def test_the_coarse_prediction_holds_the_true_state_too(
+    seed: int, skew_ms: float, act_ms: float
+) -> None:
+    """With every stretch one piece of its decisions' hull (``Engine._stretch``, as past
+    MAX_EXACT_RUNS motions), the boxes are wider and still hold the truth."""
+    import roverguard.gateway.engine as engine_module
+
+    original = engine_module.MAX_EXACT_RUNS
+    engine_module.MAX_EXACT_RUNS = 0
+    try:
+        checked, held = run_case(seed, skew_ms, act_ms)
+    finally:
+        engine_module.MAX_EXACT_RUNS = original
+    assert held == checked, f"{checked - held} of {checked} coarse boxes missed the truth"
+
+
+def test_the_coarse_prediction_is_used() -> None:
+    """The coarse stretches do produce predicted boxes (the property above is not
+    vacuous)."""
+    import roverguard.gateway.engine as engine_module
+
+    original = engine_module.MAX_EXACT_RUNS
+    engine_module.MAX_EXACT_RUNS = 0
+    try:
+        assert sum(run_case(seed, 5.0, 5.0)[0] for seed in range(5)) > 20
+    finally:
+        engine_module.MAX_EXACT_RUNS = original
+
+
 def test_the_truth_check_can_fail() -> None:
     """The same harness with the box narrowed (the engine's deviation bound dropped):
     it must find boxes that miss the truth, or the property above says nothing."""
