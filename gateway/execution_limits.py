@@ -30,6 +30,7 @@ from collections.abc import Mapping
 
 from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.model import ModelParams
+from roverguard.schemas.px4_zenoh import Px4RoverLimitParams
 
 GRAVITY_MSS = 9.80665  # ArduPilot's AP_Math definitions.h
 STEER_SPEED_MIN_MPS = 1.0  # AR_ATTCONTROL_STEER_SPEED_MIN
@@ -193,5 +194,106 @@ def unrealisable(limits: ExecutionLimits, params: ModelParams) -> str | None:
             f"the vehicle decelerates at most {decel:g} m/s^2 (ATC_DECEL_MAX, or ATC_ACCEL_MAX"
             f" when it is 0) but the model brakes at B = {params.B:g} m/s^2: set ATC_DECEL_MAX"
             f" >= {params.B:g} or lower B"
+        )
+    return None
+
+
+# --- PX4 rovers -----------------------------------------------------------------------
+#
+# What a PX4 differential rover does with the speed + yaw-rate setpoints the PX4 Zenoh
+# adapter streams (adapters/px4_zenoh.py), read from PX4-Autopilot's source:
+#
+# - src/modules/rover_differential/DifferentialRateControl/DifferentialRateControl.cpp
+#   @011a4138: a yaw-rate setpoint of magnitude <= RO_YAW_RATE_TH (deg/s) is driven as 0;
+#   the rest goes to RoverControl::rateControl with RO_YAW_ACCEL_LIM and RO_YAW_DECEL_LIM
+#   (deg/s^2, converted with M_DEG_TO_RAD_F).
+# - src/lib/rover_control/RoverControl.cpp@09e70b00, ``rateControl``: the adjusted
+#   setpoint is slewed at RO_YAW_ACCEL_LIM while |setpoint| >= |measured yaw rate| and at
+#   RO_YAW_DECEL_LIM otherwise, each only when > FLT_EPSILON (else taken at once);
+#   ``speedControl``: the same for the speed with RO_ACCEL_LIM / RO_DECEL_LIM (m/s^2;
+#   no deceleration limit: only magnitudes are compared, so it is not slowed).
+# - src/modules/rover_differential/DifferentialSpeedControl/DifferentialSpeedControl.cpp
+#   @0471c22e: the speed setpoint is clamped to +-RO_SPEED_LIM (m/s), and its sanity
+#   check refuses RO_SPEED_LIM < FLT_EPSILON (the rover then does not drive).
+# - src/modules/rover_differential/DifferentialAttControl/DifferentialAttControl.cpp
+#   @0c61e96f: the attitude loop's rate setpoints are clamped to RO_YAW_RATE_LIM (deg/s),
+#   whose sanity check refuses RO_YAW_RATE_LIM < FLT_EPSILON. The rate controller read
+#   above does not clamp a rate setpoint arriving from outside; the gateway checks the
+#   cap anyway (the parameter's documented meaning, "used to cap yaw rate setpoints",
+#   rovercontrol_params.yaml@245be21f; checking more is sound).
+# - src/lib/rover_control/rovercontrol_params.yaml@245be21f: the units above; -1
+#   disables RO_YAW_ACCEL_LIM, RO_YAW_DECEL_LIM, RO_ACCEL_LIM, RO_DECEL_LIM.
+#
+# Not captured by ExecutionLimits: DifferentialSpeedControl lowers the speed when the
+# wheel-speed difference the yaw rate needs saturates the motors (|speed| / RO_MAX_THR_SPEED
+# > 1 - |normalized speed difference|). With the speed and yaw-rate loops' outputs inside
+# [-1, 1] this is a matter of the rover's tuning (RO_MAX_THR_SPEED, RD_WHEEL_TRACK); the
+# plant monitor watches the executed motion.
+
+PX4_FLT_EPSILON = 1.1920929e-07  # FLT_EPSILON: PX4's "configured" test for a limit
+
+PX4_LIMIT_PARAMETERS = (
+    "RO_YAW_RATE_LIM",
+    "RO_YAW_ACCEL_LIM",
+    "RO_YAW_DECEL_LIM",
+    "RO_YAW_RATE_TH",
+    "RO_SPEED_LIM",
+    "RO_ACCEL_LIM",
+    "RO_DECEL_LIM",
+)
+"""The PX4 rover parameters the gateway must be told (``[px4_zenoh.params]``)."""
+
+
+def _px4_limit(value: float) -> float:
+    """A PX4 slew limit as ExecutionLimits holds it: PX4 applies it only when it is
+    above FLT_EPSILON (-1 disables it); 0 here means no limit."""
+    return value if value > PX4_FLT_EPSILON else 0.0
+
+
+def px4_rover_limits(params: Px4RoverLimitParams) -> ExecutionLimits:
+    """A PX4 differential rover's execution limits from its parameters (PX4's units:
+    the comment above). The yaw-rate slew is one limit in ExecutionLimits, so the tighter
+    of RO_YAW_ACCEL_LIM and RO_YAW_DECEL_LIM is checked both ways (rejecting more is
+    sound). PX4 has no lateral-acceleration limit. RO_SPEED_LIM is not an ExecutionLimits
+    field: it is the engine's ``speed_cap_mps`` (gateway/service.py)."""
+    return ExecutionLimits(
+        turn_rate_max_rad_s=math.radians(_px4_limit(params.RO_YAW_RATE_LIM)),
+        turn_accel_max_rad_s2=math.radians(
+            _tighter(_px4_limit(params.RO_YAW_ACCEL_LIM), _px4_limit(params.RO_YAW_DECEL_LIM))
+        ),
+        accel_max_mps2=_px4_limit(params.RO_ACCEL_LIM),
+        decel_max_mps2=_px4_limit(params.RO_DECEL_LIM),
+    )
+
+
+def px4_unrealisable(params: Px4RoverLimitParams, model: ModelParams) -> str | None:
+    """Why a PX4 differential rover with ``params`` cannot realise the model as the
+    gateway checks it, or None (each reason names the parameter and what to set):
+
+    1. RO_YAW_RATE_LIM or RO_SPEED_LIM not above FLT_EPSILON: PX4's sanity checks fail
+       and its controllers do not run as read;
+    2. RO_YAW_RATE_TH > 0: a yaw rate |k| v at most that is driven as 0, a straight line
+       where an arc was checked (the checked k is not executed at low speeds or for
+       gentle curves);
+    3. RO_DECEL_LIM in (0, B): the rover slows by less than the fallback's B per second
+       and stops later than the monitor assumed (``unrealisable``)."""
+    for name in ("RO_YAW_RATE_LIM", "RO_SPEED_LIM"):
+        value = getattr(params, name)
+        if value <= PX4_FLT_EPSILON:
+            return (
+                f"{name} = {value:g}: PX4's rover controllers refuse to run with it not "
+                f"above 0; set it to the vehicle's value"
+            )
+    if params.RO_YAW_RATE_TH > 0.0:
+        return (
+            f"RO_YAW_RATE_TH = {params.RO_YAW_RATE_TH:g} deg/s: PX4 drives yaw-rate "
+            f"setpoints up to it as 0 (straight where the checked curvature turns); set "
+            f"RO_YAW_RATE_TH = 0 on the vehicle and here"
+        )
+    decel = _px4_limit(params.RO_DECEL_LIM)
+    if 0.0 < decel < model.B:
+        return (
+            f"RO_DECEL_LIM = {decel:g} m/s^2 but the model brakes at B = {model.B:g} m/s^2: "
+            f"set RO_DECEL_LIM >= {model.B:g} (or -1) or lower B"
         )
     return None

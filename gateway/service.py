@@ -169,6 +169,7 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
         config = msgspec.structs.replace(
             config, engine=msgspec.structs.replace(config.engine, steering="yaw-rate")
         )
+        config = _with_px4_limits(config, config_path)
     mavlink = config.mavlink
     if mavlink is None or not mavlink.enabled:
         return config
@@ -186,6 +187,51 @@ def _with_actuator_cap(config: GatewayConfig, config_path: Path) -> GatewayConfi
     if error is not None:
         raise ConfigError(f"config {config_path}: at `$.mavlink.wp_speed`: {error}")
     return config
+
+
+def _with_px4_limits(config: GatewayConfig, config_path: Path) -> GatewayConfig:
+    """The engine checks what a PX4 rover executes (rule 7a): the execution limits of
+    the ``[px4_zenoh.params]`` the operator states (PX4's Zenoh link carries no
+    parameters, so nothing else can tell the gateway), tightened with any configured
+    ``engine.execution_limits``, and RO_SPEED_LIM as the engine's ``speed_cap_mps``
+    (PX4 clamps every speed setpoint to it). Missing parameters, a rover that cannot
+    realise the model (gateway/execution_limits.py ``px4_unrealisable``) or an engine
+    cap above RO_SPEED_LIM refuse to start: the gateway is never silently unguarded."""
+    from roverguard.gateway.execution_limits import (
+        PX4_LIMIT_PARAMETERS,
+        px4_rover_limits,
+        px4_unrealisable,
+        tightest,
+    )
+
+    px4 = config.px4_zenoh
+    assert px4 is not None
+    where = f"config {config_path}: at `$.px4_zenoh.params`"
+    params = px4.params
+    if params is None:
+        raise ConfigError(
+            f"{where}: missing: PX4's parameters cannot be read over its Zenoh link, so "
+            f"state the vehicle's {', '.join(PX4_LIMIT_PARAMETERS)} (PX4's names and "
+            'units, docs/autopilots.md "PX4"); without them the gateway cannot check '
+            "what the rover executes"
+        )
+    why = px4_unrealisable(params, config.engine.params)
+    if why is not None:
+        raise ConfigError(f"{where}: the rover cannot realise the model: {why}")
+    engine = config.engine
+    cap = engine.speed_cap_mps
+    if cap > params.RO_SPEED_LIM:
+        raise ConfigError(
+            f"config {config_path}: at `$.engine.speed_cap_mps`: {cap} m/s is above "
+            f"the rover's RO_SPEED_LIM ({params.RO_SPEED_LIM} m/s), which PX4 clamps every "
+            f"speed to: set `engine.speed_cap_mps` <= {params.RO_SPEED_LIM} (or 0)"
+        )
+    engine = msgspec.structs.replace(
+        engine,
+        execution_limits=tightest(engine.execution_limits, px4_rover_limits(params)),
+        speed_cap_mps=cap if cap > 0.0 else params.RO_SPEED_LIM,
+    )
+    return msgspec.structs.replace(config, engine=engine)
 
 
 @dataclass

@@ -21,6 +21,40 @@ def _px4_session() -> ZenohConfig:
     return ZenohConfig(mode="client")
 
 
+class Px4RoverLimitParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """``[px4_zenoh.params]``: the PX4 parameters that bound what a differential rover
+    executes from the gateway's speed + yaw-rate setpoints, by PX4's names and in PX4's
+    units, as set on the vehicle (PX4-Autopilot ``src/lib/rover_control/
+    rovercontrol_params.yaml``; gateway/execution_limits.py ``px4_rover_limits`` says how
+    each is executed). PX4's Zenoh link carries no parameter protocol, so the operator
+    states them here; every one is required (no default can stand for a vehicle's
+    tuning), and a value PX4 treats as "disabled" (-1) is written as such."""
+
+    # Yaw-rate cap, deg/s (> 0: PX4's rate-control sanity check refuses 0).
+    RO_YAW_RATE_LIM: float
+    # How fast the magnitude of the yaw-rate setpoint may grow, deg/s^2 (-1: no limit).
+    RO_YAW_ACCEL_LIM: float
+    # How fast the magnitude of the yaw-rate setpoint may shrink, deg/s^2 (-1: no limit).
+    RO_YAW_DECEL_LIM: float
+    # Yaw-rate setpoints of at most this magnitude are driven as 0, deg/s (PX4's default
+    # is 3; the gateway needs 0: see docs/autopilots.md).
+    RO_YAW_RATE_TH: float
+    # Speed setpoints are clamped to +-this, m/s (> 0: PX4's speed-control sanity check).
+    RO_SPEED_LIM: float
+    # Speed ramp up, m/s^2 (-1: no limit).
+    RO_ACCEL_LIM: float
+    # Speed ramp down, m/s^2 (-1: no limit; below the model's B the gateway refuses).
+    RO_DECEL_LIM: float
+
+    def __post_init__(self) -> None:
+        for name in self.__struct_fields__:
+            value = getattr(self, name)
+            if not math.isfinite(value):
+                raise ValueError(
+                    f"px4_zenoh.params: `{name}` must be a finite number, got {value!r}"
+                )
+
+
 class Px4ZenohConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The gateway as PX4's offboard commander over PX4's own Zenoh link (PX4 v1.17's
     ``zenoh`` module: uORB topics as rmw_zenoh keys, CDR payloads).
@@ -64,6 +98,10 @@ class Px4ZenohConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # Position and speed sensing error bounds written into each state (half-widths).
     pos_err_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e6)] = 0.0
     v_err_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e4)] = 0.0
+    # The vehicle's PX4 parameters that bound execution (its own table): required by the
+    # gateway, which refuses to start without them (nothing else can tell it what PX4
+    # will execute); None only for tools that use the wire format alone.
+    params: Px4RoverLimitParams | None = None
 
     def __post_init__(self) -> None:
         for name in ("input_prefix", "output_prefix"):

@@ -872,14 +872,21 @@ def px4_params(params: ModelParams, plan: Plan, time_scale: float) -> dict[str, 
     }
 
 
-def _px4_zenoh_section(controller_port: int, px4_port: int, c: float) -> str:
+def _px4_zenoh_section(
+    controller_port: int, px4_port: int, c: float, rover: dict[str, float]
+) -> str:
+    """The gateway's side of PX4's link, told the emulator's own ``rover`` parameters
+    (``[px4_zenoh.params]``: the gateway checks what the emulator executes)."""
+    from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, params_section
+
+    stated = params_section(Px4RoverParams(**rover).stated())
     return f"""[zenoh]
 mode = "router"
 listen = ["tcp/127.0.0.1:{controller_port}"]
 [px4_zenoh]
 stream_hz = {50.0 * c}
 command_lead_s = {0.01 / c}
-[px4_zenoh.session]
+{stated}[px4_zenoh.session]
 mode = "client"
 connect = ["tcp/127.0.0.1:{px4_port}"]
 """
@@ -917,13 +924,10 @@ def px4_processes(
     ]  # fmt: skip
     if transport == "px4-zenoh":
         controller_port, px4_port = free_port(), free_port()
-        config.write_text(
-            _config_text(
-                plan_file, log_dir, vehicle, c, _px4_zenoh_section(controller_port, px4_port, c)
-            )
-        )
-        sensed = f"sim/{vehicle}/sensed"
         rover = px4_params(params, plan, c)
+        section = _px4_zenoh_section(controller_port, px4_port, c, rover)
+        config.write_text(_config_text(plan_file, log_dir, vehicle, c, section))
+        sensed = f"sim/{vehicle}/sensed"
         emulator = [
             python, "-m", "roverguard.sim.px4_zenoh_vehicle",
             "--listen", f"tcp/127.0.0.1:{px4_port}", "--plan", str(plan_file),

@@ -67,7 +67,7 @@ from roverguard.adapters.ros_wire import RosWireError, gid_of
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.gateway.plan import load_plan
 from roverguard.monitor.frames import Pose, enu_to_ned_pose, wrap_pi
-from roverguard.schemas.px4_zenoh import Px4ZenohConfig
+from roverguard.schemas.px4_zenoh import Px4RoverLimitParams, Px4ZenohConfig
 from roverguard.sim.lifecycle import sensed_state
 from roverguard.sim.mavlink_vehicle import (
     EmulatorLoop,
@@ -103,6 +103,18 @@ class Px4RoverParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     RO_YAW_P: float = 5.0  # 1/s, heading error to yaw rate
     COM_OF_LOSS_T: float = 1.0  # s: offboard signal older than this is lost
     COM_OBL_RC_ACT: int = 5  # 5 = Hold (the only action emulated)
+
+    def stated(self) -> Px4RoverLimitParams:
+        """The limit parameters as the operator states them to the gateway
+        (``[px4_zenoh.params]``): the emulator's own values."""
+        fields = Px4RoverLimitParams.__struct_fields__
+        return Px4RoverLimitParams(**{name: getattr(self, name) for name in fields})
+
+
+def params_section(params: Px4RoverLimitParams) -> str:
+    """``params`` as the gateway config's ``[px4_zenoh.params]`` table (TOML)."""
+    lines = [f"{name} = {float(getattr(params, name))!r}\n" for name in params.__struct_fields__]
+    return "[px4_zenoh.params]\n" + "".join(lines)
 
 
 class Px4ZenohVehicle(EmulatorLoop):

@@ -234,7 +234,7 @@ def test_gateway_help_lists_every_config_field() -> None:
     from roverguard.schemas.execution import ExecutionLimits
     from roverguard.schemas.mavlink import MavlinkConfig
     from roverguard.schemas.model import ModelParams
-    from roverguard.schemas.px4_zenoh import Px4ZenohConfig
+    from roverguard.schemas.px4_zenoh import Px4RoverLimitParams, Px4ZenohConfig
     from roverguard.schemas.ros2 import Ros2Config
     from roverguard.schemas.zenoh import ZenohConfig
 
@@ -249,6 +249,7 @@ def test_gateway_help_lists_every_config_field() -> None:
         MavlinkConfig,
         Ros2Config,
         Px4ZenohConfig,
+        Px4RoverLimitParams,
         FoxgloveConfig,
     }
     result = runner.invoke(app, ["gateway", "--help"])

@@ -39,7 +39,7 @@ from roverguard.gateway.service import ConfigError, build, load_config
 from roverguard.monitor.frames import relative_waypoint
 from roverguard.schemas.messages import Setpoint
 from roverguard.schemas.px4_zenoh import Px4ZenohConfig
-from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, Px4ZenohVehicle
+from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, Px4ZenohVehicle, params_section
 from test_zenoh_security import Topology, assert_denied, client, deliver, secrets  # noqa: F401
 
 HEADER = b"\x00\x01\x00\x00"
@@ -232,6 +232,11 @@ k = 0.025
 
 
 STALENESS_LIMITS = "max_setpoint_age_s = 0.2\nmax_clock_skew_s = 0.02\nmax_state_age_s = 0.2\n"
+EMULATED_ROVER = Px4RoverParams(
+    RO_SPEED_LIM=5.0, RO_ACCEL_LIM=3.5, RO_DECEL_LIM=1.5, COM_OF_LOSS_T=0.5
+)
+"""The emulator's parameters in the drive test; the gateway is told the same."""
+PX4_PARAMS = params_section(EMULATED_ROVER.stated())
 
 
 def write_config(tmp_path: Path, controller_port: int, px4_port: int) -> Path:
@@ -247,7 +252,7 @@ mode = "router"
 listen = ["tcp/127.0.0.1:{controller_port}"]
 [px4_zenoh]
 stream_hz = 50
-[px4_zenoh.session]
+{PX4_PARAMS}[px4_zenoh.session]
 mode = "client"
 connect = ["tcp/127.0.0.1:{px4_port}"]
 """
@@ -272,9 +277,7 @@ def test_gateway_drives_the_px4_emulator_over_zenoh(tmp_path: Path) -> None:
     controller_port, px4_port = free_port(), free_port()
     vehicle = Px4ZenohVehicle(
         listen=[f"tcp/127.0.0.1:{px4_port}"],
-        rover=Px4RoverParams(
-            RO_SPEED_LIM=5.0, RO_ACCEL_LIM=3.5, RO_DECEL_LIM=1.5, COM_OF_LOSS_T=0.5
-        ),
+        rover=EMULATED_ROVER,
         sensed_key="sim/rover1/sensed",
     ).start()
     service = build(write_config(tmp_path, controller_port, px4_port))
