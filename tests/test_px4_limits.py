@@ -1,0 +1,263 @@
+"""PX4 rovers' execution limits (issue 14): ``[px4_zenoh.params]`` in PX4's units ->
+ExecutionLimits (gateway/execution_limits.py ``px4_rover_limits``), the start-up refusals,
+rule 7a in the engine, and the PX4 emulator driving only what was checked."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import pytest
+import zenoh
+from gatewaytoml import engine_toml
+from mcaputil import logged_decisions
+from netutil import free_port, wait_for
+from roverguard.adapters.zenoh_bridge import session_config
+from roverguard.gateway.execution_limits import px4_rover_limits, px4_unrealisable
+from roverguard.gateway.service import ConfigError, build, check
+from roverguard.monitor.frames import relative_waypoint
+from roverguard.schemas.execution import ExecutionLimits
+from roverguard.schemas.messages import Setpoint
+from roverguard.schemas.model import ModelParams
+from roverguard.schemas.px4_zenoh import Px4RoverLimitParams
+from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, Px4ZenohVehicle, params_section
+from test_engine import Rig
+
+MODEL = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
+STATED = Px4RoverLimitParams(
+    RO_YAW_RATE_LIM=90.0,
+    RO_YAW_ACCEL_LIM=-1.0,
+    RO_YAW_DECEL_LIM=-1.0,
+    RO_YAW_RATE_TH=0.0,
+    RO_SPEED_LIM=5.0,
+    RO_ACCEL_LIM=3.5,
+    RO_DECEL_LIM=1.5,
+)
+
+
+def test_px4_units_degrees_and_minus_one_disables() -> None:
+    assert px4_rover_limits(STATED) == ExecutionLimits(
+        turn_rate_max_rad_s=math.pi / 2, accel_max_mps2=3.5, decel_max_mps2=1.5
+    )
+    slewed = msgspec.structs.replace(
+        STATED, RO_YAW_ACCEL_LIM=180.0, RO_YAW_DECEL_LIM=90.0, RO_ACCEL_LIM=-1.0
+    )
+    limits = px4_rover_limits(slewed)
+    # One slew limit both ways: the tighter of the two (deg/s^2 -> rad/s^2).
+    assert limits.turn_accel_max_rad_s2 == pytest.approx(math.pi / 2)
+    assert limits.accel_max_mps2 == 0.0  # -1: no limit
+    only_decel = msgspec.structs.replace(STATED, RO_YAW_DECEL_LIM=45.0)
+    assert px4_rover_limits(only_decel).turn_accel_max_rad_s2 == pytest.approx(math.pi / 4)
+    assert px4_rover_limits(STATED).lateral_accel_max_mps2 == 0.0  # PX4 has none
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ({"RO_YAW_RATE_LIM": 0.0}, "RO_YAW_RATE_LIM = 0"),
+        ({"RO_SPEED_LIM": -1.0}, "RO_SPEED_LIM = -1"),
+        ({"RO_YAW_RATE_TH": 3.0}, "RO_YAW_RATE_TH = 3 deg/s"),
+        ({"RO_DECEL_LIM": 1.0}, "RO_DECEL_LIM = 1 m/s^2 but the model brakes at B = 1.5"),
+    ],
+)
+def test_unrealisable_px4_parameters(change: dict[str, float], needle: str) -> None:
+    assert px4_unrealisable(STATED, MODEL) is None
+    assert px4_unrealisable(msgspec.structs.replace(STATED, RO_DECEL_LIM=-1.0), MODEL) is None
+    why = px4_unrealisable(msgspec.structs.replace(STATED, **change), MODEL)
+    assert why is not None and needle in why, why
+
+
+def test_every_px4_parameter_is_required_and_finite() -> None:
+    fields = msgspec.to_builtins(STATED)
+    del fields["RO_YAW_RATE_TH"]
+    with pytest.raises(msgspec.ValidationError, match="RO_YAW_RATE_TH"):
+        msgspec.convert(fields, Px4RoverLimitParams)
+    with pytest.raises(msgspec.ValidationError, match="RO_ACCEL_LIM"):
+        msgspec.convert(
+            {**msgspec.to_builtins(STATED), "RO_ACCEL_LIM": math.nan}, Px4RoverLimitParams
+        )
+
+
+def test_engine_rejects_a_yaw_rate_above_ro_yaw_rate_lim() -> None:
+    """RO_YAW_RATE_LIM = 0.3 deg/s (0.00524 rad/s): k = 0.002 at 2 m/s (0.004 rad/s)
+    passes, k = 0.004 (0.008 rad/s) is rejected by rule 7a (both are monitor-safe)."""
+    low = px4_rover_limits(msgspec.structs.replace(STATED, RO_YAW_RATE_LIM=0.3))
+    rig = Rig(execution_limits=low)
+    rig.state(0.0, 0.0, v=2.0)
+    assert rig.setpoint(k=0.002, a=0.0).record.outcome == "accepted"
+    rig.advance(10)
+    rig.state(0.02, 0.0, v=2.0)
+    out = rig.setpoint(k=0.004, a=0.0)
+    assert out.record.outcome == "rejected"
+    assert out.record.reasons[0] == "execution-limit"
+    assert out.record.reasons[1].startswith("execution-limit turn-rate")
+    # Without the PX4 limits the same command passes: the rejection is rule 7a's.
+    free = Rig()
+    free.state(0.0, 0.0, v=2.0)
+    assert free.setpoint(k=0.004, a=0.0).record.outcome == "accepted"
+
+
+# -- the gateway config -------------------------------------------------------------------
+PLAN = """
+name = "line"
+start = "a"
+[[waypoints]]
+id = "a"
+east = 0.0
+north = 0.0
+vl = 0.0
+vh = 5.0
+[[waypoints]]
+id = "b"
+east = 40.0
+north = 40.0
+vl = 0.0
+vh = 5.0
+[[segments]]
+kind = "arc"
+from = "a"
+to = "b"
+k = 0.025
+"""
+STALENESS_LIMITS = "max_setpoint_age_s = 0.2\nmax_clock_skew_s = 0.02\nmax_state_age_s = 0.2\n"
+
+
+def write_config(
+    tmp_path: Path, controller_port: int, px4_port: int, params: str, engine_extra: str = ""
+) -> Path:
+    (tmp_path / "plan.toml").write_text(PLAN)
+    config = tmp_path / "gateway.toml"
+    config.write_text(
+        f"""
+plan = "plan.toml"
+{engine_toml(extra=STALENESS_LIMITS + engine_extra)}[log]
+directory = "{tmp_path / "logs"}"
+[zenoh]
+mode = "router"
+listen = ["tcp/127.0.0.1:{controller_port}"]
+[px4_zenoh]
+stream_hz = 50
+{params}[px4_zenoh.session]
+mode = "client"
+connect = ["tcp/127.0.0.1:{px4_port}"]
+"""
+    )
+    return config
+
+
+def test_the_gateway_refuses_to_start_unless_told_realisable_px4_parameters(
+    tmp_path: Path,
+) -> None:
+    ports = (free_port(), free_port())
+    stated = params_section(STATED)
+    assert "ok" in check(write_config(tmp_path, *ports, stated))
+    with pytest.raises(ConfigError, match=r"`\$\.px4_zenoh\.params`: missing: .*RO_YAW_RATE_LIM"):
+        check(write_config(tmp_path, *ports, ""))
+    threshold = params_section(msgspec.structs.replace(STATED, RO_YAW_RATE_TH=3.0))
+    with pytest.raises(ConfigError, match="cannot realise the model: RO_YAW_RATE_TH = 3"):
+        check(write_config(tmp_path, *ports, threshold))
+    with pytest.raises(ConfigError, match=r"`\$\.engine\.speed_cap_mps`: 6.0 m/s is above"):
+        check(write_config(tmp_path, *ports, stated, engine_extra="speed_cap_mps = 6.0\n"))
+    with pytest.raises(
+        ConfigError, match=r"unknown field `RO_ACCEL_MAX` - at `\$\.px4_zenoh\.params`"
+    ):
+        check(write_config(tmp_path, *ports, stated.replace("RO_ACCEL_LIM", "RO_ACCEL_MAX")))
+
+
+# -- the emulator drives only what was checked -------------------------------------------
+LOW_RATE_LIM_DEG_S = 4.0
+"""0.0698 rad/s: on the plan's arc (k ~ 0.025 1/m) reached at about 2.8 m/s."""
+
+
+@pytest.mark.network
+def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
+    tmp_path: Path,
+) -> None:
+    """The controller follows the arc and speeds up to 3.5 m/s; with RO_YAW_RATE_LIM =
+    4 deg/s the arc's yaw rate k v passes the cap near 2.8 m/s. The gateway rejects
+    those commands (execution-limit), so the emulator never has to clip a yaw rate: what
+    it drives under an accepted command is the checked curvature."""
+    rover = Px4RoverParams(
+        RO_SPEED_LIM=5.0,
+        RO_ACCEL_LIM=3.5,
+        RO_DECEL_LIM=1.5,
+        RO_YAW_RATE_LIM=LOW_RATE_LIM_DEG_S,
+        COM_OF_LOSS_T=0.5,
+    )
+    controller_port, px4_port = free_port(), free_port()
+    vehicle = Px4ZenohVehicle(
+        listen=[f"tcp/127.0.0.1:{px4_port}"], rover=rover, sensed_key="sim/rover1/sensed"
+    ).start()
+    config = write_config(tmp_path, controller_port, px4_port, params_section(rover.stated()))
+    service = build(config)
+    session: zenoh.Session | None = None
+    stop = threading.Event()
+    thread: threading.Thread | None = None
+    try:
+        limits = service.gateway.engine.config.execution_limits
+        assert limits is not None
+        assert limits.turn_rate_max_rad_s == pytest.approx(math.radians(LOW_RATE_LIM_DEG_S))
+        assert service.gateway.engine.config.speed_cap_mps == 5.0  # RO_SPEED_LIM
+        service.start()
+        assert wait_for(lambda: service.gateway.latest_state() is not None, timeout=10.0)
+        session = zenoh.open(
+            session_config(mode="peer", connect=[f"tcp/127.0.0.1:{controller_port}"])
+        )
+        publisher = session.declare_publisher("roverguard/rover1/setpoint")
+        encoder = msgspec.msgpack.Encoder()
+        seq = [0]
+
+        def arc_curvature() -> float:
+            state = service.gateway.latest_state()
+            assert state is not None
+            x, y = relative_waypoint(state.east, state.north, state.psi, 40.0, 40.0)
+            return 2.0 * y / (x * x + y * y)
+
+        def stream() -> None:
+            while not stop.is_set():
+                seq[0] += 1
+                setpoint = Setpoint(
+                    vehicle="rover1",
+                    seq=seq[0],
+                    stamp_ns=time.time_ns(),
+                    waypoint="b",
+                    k=arc_curvature(),
+                    a=1.0 if vehicle.snapshot()[1] < 3.5 else 0.0,
+                )
+                publisher.put(encoder.encode(setpoint))
+                stop.wait(0.05)
+
+        thread = threading.Thread(target=stream, daemon=True)
+        thread.start()
+        assert wait_for(
+            lambda: service.gateway.engine.counters.rejected.get("execution-limit", 0) >= 3,
+            timeout=20.0,
+        ), (service.gateway.engine.counters.rejected, vehicle.snapshot())
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join(timeout=2.0)
+        if session is not None:
+            session.close()  # type: ignore[no-untyped-call]
+        service.close()
+        vehicle.close()
+    cap = math.radians(LOW_RATE_LIM_DEG_S)
+    with vehicle._lock:
+        trace = list(vehicle.trace)
+        binds = dict(vehicle.binds)
+    # The vehicle drove (the arc's yaw rate came close to the cap) and never had to cut
+    # a yaw rate: every rate it was sent is one the gateway checked.
+    assert max(abs(rate) for _, _, _, rate in trace) > 0.5 * cap
+    assert binds["rate"] == 0, binds
+    decisions = logged_decisions(sorted((tmp_path / "logs").glob("*.mcap")))
+    turn_rate = [
+        d
+        for d in decisions
+        if d.outcome == "rejected"
+        and any(r.startswith("execution-limit turn-rate") for r in d.reasons)
+    ]
+    assert turn_rate, [d.reasons for d in decisions if d.outcome == "rejected"][:5]
+    assert any(d.outcome == "accepted" for d in decisions)
