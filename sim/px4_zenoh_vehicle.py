@@ -15,8 +15,11 @@ here the emulator's own session is the router (``mode="router"``, listening on
 loopback; scouting off) that the gateway connects to.
 
 Execution (PX4-Autopilot ``src/modules/rover_differential``: ``RoverDifferential``
-runs every 10 ms; ``DifferentialRateControl::updateRateControl``; ``Px4RoverParams``
-holds the parameters by PX4's names):
+runs every 10 ms; ``DifferentialRateControl::updateRateControl``@011a4138,
+``DifferentialSpeedControl``@0471c22e, ``src/lib/rover_control/RoverControl.cpp``
+``rateControl`` / ``speedControl``@09e70b00; gateway/execution_limits.py cites them
+line by line; ``Px4RoverParams`` holds the parameters by PX4's names, ``stated()`` the
+ones the gateway is told in ``[px4_zenoh.params]``):
 
 - offboard: entered when the first OffboardControlMode with ``velocity`` arrives (as if
   the operator switched to OFFBOARD once the signal was there); left for good when the
@@ -290,7 +293,8 @@ class Px4ZenohVehicle(EmulatorLoop):
     def _rate_toward(self, target_cw: float, dt: float) -> float:
         rover = self.rover
         rate = target_cw
-        if abs(rate) < math.radians(rover.RO_YAW_RATE_TH):
+        # DifferentialRateControl.cpp@011a4138: |setpoint| > RO_YAW_RATE_TH is kept.
+        if abs(rate) <= math.radians(rover.RO_YAW_RATE_TH):
             if rate != 0.0:
                 self.binds["threshold"] += 1
             rate = 0.0
