@@ -27,7 +27,7 @@ from roverguard.schemas.log import (
     GapRecord,
     record_kind,
 )
-from roverguard.schemas.records import PlanRecord, RelativeBox
+from roverguard.schemas.records import ExecutionLimitsRecord, PlanRecord, RelativeBox
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -40,6 +40,7 @@ R = TypeVar("R")
 DECISION_TOPIC = "/decision"  # roverguard.gateway.runtime.DECISION_TOPIC
 STATE_TOPIC = "/state"  # roverguard.gateway.runtime.STATE_TOPIC
 PLAN_TOPIC = "/plan"
+EXECUTION_LIMITS_TOPIC = "/execution_limits"  # roverguard.gateway.runtime's
 CLOCK_DISAGREEMENT_S = 0.05
 """Wall and monotonic time between two decisions may differ by this much (NTP slews
 stay far below it; a step of the wall clock does not) before it is reported."""
@@ -140,6 +141,7 @@ _DECODE_DECISION = msgspec.json.Decoder(_Env[_Decision])
 _DECODE_STATE = msgspec.json.Decoder(_Env[_State])
 _DECODE_GAP = msgspec.json.Decoder(_Env[GapRecord])
 _DECODE_PLAN = msgspec.json.Decoder(_Env[PlanRecord])
+_DECODE_LIMITS = msgspec.json.Decoder(_Env[ExecutionLimitsRecord])
 _DECODE_SEQ = msgspec.json.Decoder(_SeqOnly)
 
 
@@ -248,6 +250,8 @@ class _Decoded:
     decision_log_seqs: list[int] = field(default_factory=list)  # the envelope seq of each
     state_log_seqs: list[int] = field(default_factory=list)  # the envelope seq of each
     plans: list[tuple[int, PlanRecord]] = field(default_factory=list)  # (envelope seq, record)
+    # (envelope seq, record) of each /execution_limits record (audit/execution.py)
+    execution_limits: list[tuple[int, ExecutionLimitsRecord]] = field(default_factory=list)
     seqs: list[int] = field(default_factory=list)
     attachments: list[tuple[str, str, bytes]] = field(default_factory=list)  # (file, name, data)
     errors: list[tuple[str, str]] = field(default_factory=list)  # (file, message)
@@ -295,6 +299,10 @@ def _decode_files(files: Sequence[_FileMeta]) -> _Decoded:
                                 env_p = _DECODE_PLAN.decode(data)
                                 out.plans.append((env_p.seq, env_p.record))
                                 seq = env_p.seq
+                            elif topic == EXECUTION_LIMITS_TOPIC:
+                                env_x = _DECODE_LIMITS.decode(data)
+                                out.execution_limits.append((env_x.seq, env_x.record))
+                                seq = env_x.seq
                             else:
                                 seq = _DECODE_SEQ.decode(data).seq
                         except (msgspec.DecodeError, msgspec.ValidationError) as exc:

@@ -14,6 +14,7 @@ import msgspec
 import numpy as np
 from roverguard.audit.command_check import _check_commands, _check_params
 from roverguard.audit.context import _contexts, _run_config
+from roverguard.audit.execution import _check_execution
 from roverguard.audit.integrity import _chain_report, _gap_report
 from roverguard.audit.plans import _plans_of, _replay_progress, _report_unavailable, _resolve_plans
 from roverguard.audit.reading import (
@@ -87,6 +88,7 @@ def audit_run(
     commands, bad_commands = _check_commands(
         decisions, contexts, plans, config, reverified.projected_ok, findings, first
     )
+    _check_execution(decisions, log_seqs, decoded.execution_limits, config, findings, first)
     timing, fallback_time = _timing(decisions, findings, first)
 
     states = decoded.states

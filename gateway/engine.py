@@ -570,6 +570,11 @@ class Engine:
         these and the configured ones are checked; None: the configured ones only."""
         self._execution_limits = tightest(self.config.execution_limits, limits)
 
+    @property
+    def execution_limits(self) -> ExecutionLimits | None:
+        """The limits rule 7a checks now (configured, tightened by the vehicle's)."""
+        return self._execution_limits
+
     def _execution_violation(
         self, k: float, a: float, relative: RelativeBox, now: Clock
     ) -> str | None:

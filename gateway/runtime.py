@@ -25,6 +25,7 @@ from roverguard.schemas.log import vehicle_topic
 from roverguard.schemas.messages import Setpoint, StateSample, Status
 from roverguard.schemas.records import (
     DecisionRecord,
+    ExecutionLimitsRecord,
     PlanRecord,
     RejectedInputRecord,
     SetpointRecord,
@@ -41,6 +42,8 @@ STATE_TOPIC = "/state"
 SETPOINT_TOPIC = "/setpoint"
 PLAN_TOPIC = "/plan"
 REJECTED_TOPIC = "/rejected"
+EXECUTION_LIMITS_TOPIC = "/execution_limits"
+"""Registered on its first record (only a vehicle that reports limits writes one)."""
 
 LOG_TOPICS: dict[str, type[msgspec.Struct]] = {
     DECISION_TOPIC: DecisionRecord,
@@ -81,6 +84,10 @@ class LogTopics:
     @property
     def rejected(self) -> str:
         return self.topic(REJECTED_TOPIC)
+
+    @property
+    def execution_limits(self) -> str:
+        return self.topic(EXECUTION_LIMITS_TOPIC)
 
     def types(self) -> dict[str, type[msgspec.Struct]]:
         """Topic -> record type, for ``open_log`` and ``register``."""
@@ -125,6 +132,7 @@ class Gateway:
         self.engine = engine
         self.log = log
         self.topics = LogTopics(engine.config.vehicle)
+        self._limits_topic = False  # /<vehicle>/execution_limits registered
         if log is not None:
             register_log_topics(log, engine.config.vehicle)
         self.live: LiveFeed | None = None
@@ -218,6 +226,21 @@ class Gateway:
         of them and the configured ones from the next decision on (rule 7a)."""
         with self._lock:
             self.engine.set_vehicle_limits(limits)
+            # Logged under the same lock as the decisions: every decision after this
+            # record in the log was checked against ``in_force`` (the audit re-checks).
+            log = self._open_log()
+            if log is not None:
+                now = self._clock()
+                if not self._limits_topic:
+                    log.register(self.topics.execution_limits, ExecutionLimitsRecord)
+                    self._limits_topic = True
+                record = ExecutionLimitsRecord(
+                    changed_mono_ns=now.mono_ns,
+                    changed_wall_ns=now.wall_ns,
+                    reported=limits,
+                    in_force=self.engine.execution_limits,
+                )
+                log.write(self.topics.execution_limits, record, now.wall_ns)
 
     def latest_state(self) -> StateSample | None:
         return self._latest_state

@@ -168,7 +168,7 @@ class LogCounters(msgspec.Struct, frozen=True, kw_only=True):
 
 # --- topic names -------------------------------------------------------------------
 
-RECORD_KINDS = ("decision", "state", "setpoint", "plan", "rejected")
+RECORD_KINDS = ("decision", "state", "setpoint", "plan", "rejected", "execution_limits")
 """The gateway's record topics. Since issue 15 each is namespaced by the vehicle,
 ``/<vehicle>/<kind>`` (a fleet's merged logs do not collide); logs written before carry
 ``/<kind>``. Readers accept both (``record_kind``)."""

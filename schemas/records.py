@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Literal
 
 import msgspec
+from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams, Verdict
 
@@ -132,3 +133,22 @@ class RejectedInputRecord(msgspec.Struct, frozen=True, kw_only=True):
     channel: str
     error: str
     raw: str | None = None
+
+
+class ExecutionLimitsRecord(msgspec.Struct, frozen=True, kw_only=True):
+    """The execution limits rule 7a checks from this record on (``/<vehicle>/
+    execution_limits``; gateway/execution_limits.py): written when they change at run
+    time (an ArduPilot Rover's parameters read or changed, ``set_vehicle_limits``). The
+    limits at the start are the chained config's ``engine.execution_limits`` (a PX4
+    rover's ``[px4_zenoh.params]`` folded in). The audit re-checks every accepted
+    command against the limits in force at its decision: the latest of these records
+    before it in the log, else the config's."""
+
+    changed_mono_ns: int
+    changed_wall_ns: int
+    # What changed them: "vehicle" (the limits a transport read from the vehicle).
+    source: Literal["vehicle"] = "vehicle"
+    # What the vehicle reported (None: nothing, or the report was withdrawn).
+    reported: ExecutionLimits | None = None
+    # What the engine checks from now on: the tighter of the configured and the reported.
+    in_force: ExecutionLimits | None = None
