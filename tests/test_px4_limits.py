@@ -173,13 +173,17 @@ LOW_RATE_LIM_DEG_S = 4.0
 
 
 @pytest.mark.network
+@pytest.mark.parametrize("told_deg_s", [LOW_RATE_LIM_DEG_S, 90.0], ids=["told", "told-looser"])
 def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
-    tmp_path: Path,
+    tmp_path: Path, told_deg_s: float
 ) -> None:
     """The controller follows the arc and speeds up to 3.5 m/s; with RO_YAW_RATE_LIM =
-    4 deg/s the arc's yaw rate k v passes the cap near 2.8 m/s. The gateway rejects
-    those commands (execution-limit), so the emulator never has to clip a yaw rate: what
-    it drives under an accepted command is the checked curvature."""
+    4 deg/s the arc's yaw rate k v passes the cap near 2.8 m/s. Told the vehicle's
+    value, the gateway rejects those commands (execution-limit), so the emulator never
+    has to clip a yaw rate: what it drives under an accepted command is the checked
+    curvature. Told a looser one (90 deg/s: a wrong config), the gateway lets them
+    through and the emulator clips: the check, not luck, kept the curvature."""
+    told = told_deg_s == LOW_RATE_LIM_DEG_S
     rover = Px4RoverParams(
         RO_SPEED_LIM=5.0,
         RO_ACCEL_LIM=3.5,
@@ -191,7 +195,8 @@ def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
     vehicle = Px4ZenohVehicle(
         listen=[f"tcp/127.0.0.1:{px4_port}"], rover=rover, sensed_key="sim/rover1/sensed"
     ).start()
-    config = write_config(tmp_path, controller_port, px4_port, params_section(rover.stated()))
+    stated = msgspec.structs.replace(rover.stated(), RO_YAW_RATE_LIM=told_deg_s)
+    config = write_config(tmp_path, controller_port, px4_port, params_section(stated))
     service = build(config)
     session: zenoh.Session | None = None
     stop = threading.Event()
@@ -199,7 +204,7 @@ def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
     try:
         limits = service.gateway.engine.config.execution_limits
         assert limits is not None
-        assert limits.turn_rate_max_rad_s == pytest.approx(math.radians(LOW_RATE_LIM_DEG_S))
+        assert limits.turn_rate_max_rad_s == pytest.approx(math.radians(told_deg_s))
         assert service.gateway.engine.config.speed_cap_mps == 5.0  # RO_SPEED_LIM
         service.start()
         assert wait_for(lambda: service.gateway.latest_state() is not None, timeout=10.0)
@@ -232,10 +237,13 @@ def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
 
         thread = threading.Thread(target=stream, daemon=True)
         thread.start()
-        assert wait_for(
-            lambda: service.gateway.engine.counters.rejected.get("execution-limit", 0) >= 3,
-            timeout=20.0,
-        ), (service.gateway.engine.counters.rejected, vehicle.snapshot())
+        if told:
+            assert wait_for(
+                lambda: service.gateway.engine.counters.rejected.get("execution-limit", 0) >= 3,
+                timeout=20.0,
+            ), (service.gateway.engine.counters.rejected, vehicle.snapshot())
+        else:
+            assert wait_for(lambda: vehicle.binds["rate"] >= 3, timeout=20.0), vehicle.binds
     finally:
         stop.set()
         if thread is not None:
@@ -248,11 +256,15 @@ def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
     with vehicle._lock:
         trace = list(vehicle.trace)
         binds = dict(vehicle.binds)
-    # The vehicle drove (the arc's yaw rate came close to the cap) and never had to cut
-    # a yaw rate: every rate it was sent is one the gateway checked.
+    # The vehicle drove (the arc's yaw rate came close to the cap).
     assert max(abs(rate) for _, _, _, rate in trace) > 0.5 * cap
-    assert binds["rate"] == 0, binds
     decisions = logged_decisions(sorted((tmp_path / "logs").glob("*.mcap")))
+    assert any(d.outcome == "accepted" for d in decisions)
+    if not told:
+        assert service.gateway.engine.counters.rejected.get("execution-limit", 0) == 0
+        return
+    # It never had to cut a yaw rate: every rate it was sent is one the gateway checked.
+    assert binds["rate"] == 0, binds
     turn_rate = [
         d
         for d in decisions
@@ -260,4 +272,3 @@ def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
         and any(r.startswith("execution-limit turn-rate") for r in d.reasons)
     ]
     assert turn_rate, [d.reasons for d in decisions if d.outcome == "rejected"][:5]
-    assert any(d.outcome == "accepted" for d in decisions)
