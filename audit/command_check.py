@@ -292,9 +292,12 @@ def _check_commands(
                     i, d, "k", f"brake-hold k={cmd.k!r}, the last accepted k is {ctx.last_k!r}"
                 )
         elif reason == "brake-steer":
+            # The arc through the centre of the audit's box, or of the engine's logged box
+            # (a box the reverification holds to contain the audit's: input-mismatch
+            # otherwise), for a decision with a setpoint or without (a tick, the shutdown).
             k_stars = {steering_curvature(box.x, box.y)}
-            if logged is not None:
-                k_stars.add(steering_curvature(logged.x, logged.y))
+            if d.relative is not None:
+                k_stars.add(steering_curvature(d.relative.x, d.relative.y))
             if cmd.k not in k_stars or box.x <= 0.0:
                 mismatch(
                     i,

@@ -394,3 +394,30 @@ def test_an_engine_that_claims_a_crossing_it_did_not_make_is_caught(
     monkeypatch.setattr(Engine, "_passed_through", lambda self, wp, previous, sample, now: True)
     beside = run_audit([_crossing_log(tmp_path / "beside", 1.1)]).runs[0]
     assert beside.progress_departures >= 1
+
+
+def test_a_setpointless_brake_steer_is_checked_on_the_engines_box_or_the_audits(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A fallback without a setpoint (a tick, the shutdown) steers on the box the engine
+    logged (a prediction the audit rebuilds to within rounding, and checks to contain
+    its own): the arc through either centre passes, any other k is a mismatch."""
+    original = Engine._command
+    steered = [0]
+
+    def off(
+        self: Engine, now: object, source: str, reason: str, *rest: object, **kw: object
+    ) -> Command:
+        sent = original(self, now, source, reason, *rest, **kw)  # type: ignore[arg-type]
+        if reason == "brake-steer" and sent.setpoint_seq is None:
+            steered[0] += 1
+            return msgspec.structs.replace(sent, k=sent.k * 1.001 + 1e-6)
+        return sent
+
+    clean = run_audit(simulate(tmp_path / "clean", steps=80)).runs[0]
+    assert clean.ok, clean.findings
+    monkeypatch.setattr(Engine, "_command", off)
+    run = run_audit(simulate(tmp_path / "off", steps=80)).runs[0]
+    assert steered[0] >= 1
+    assert run.commands.by_field.get("k", 0) >= steered[0], run.findings_total
+    assert not run.ok
