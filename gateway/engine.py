@@ -78,6 +78,7 @@ from roverguard.monitor.checks import (
     BoxCheck,
     check_annulus_box,
     check_annulus_drift_box,
+    check_ctrl,
     check_ctrl_box,
     check_feasible,
     check_plant_box,
@@ -85,7 +86,14 @@ from roverguard.monitor.checks import (
 )
 from roverguard.monitor.frames import relative_waypoint
 from roverguard.monitor.model import fallback_acceleration, steering_curvature
-from roverguard.monitor.predict import Enclosure, Piece, advance_all, merge_stretches, widen
+from roverguard.monitor.predict import (
+    Enclosure,
+    Piece,
+    advance_all,
+    drive,
+    merge_stretches,
+    widen,
+)
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
@@ -442,6 +450,9 @@ class Engine:
         # every change to the decisions in force and to the sensed state.
         self._predicted_version = 0
         self._window_memo: tuple[int, int, list[_InForce], list[int]] | None = None
+        self._may_be_memo: (
+            tuple[tuple[int, _Sensed, str, Clock], tuple[float, float, float] | None] | None
+        ) = None
         self._runs_memo: (
             tuple[list[_InForce], tuple[list[int], list[int], list[_InForce], list[int]]] | None
         ) = None
@@ -633,7 +644,11 @@ class Engine:
                 a, capped = self._as_executed(relative, setpoint.a)
                 check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
         parts: tuple[RelativeBox, ...] = ()
-        if not check.ok and relative.rule == "predicted":
+        if (
+            not check.ok
+            and relative.rule == "predicted"
+            and not self._fails_where_it_may_be(sensed, target, now, setpoint.k, a)
+        ):
             split = self._split_check(sensed, target, now, setpoint.k, a)
             if split is not None:
                 parts, check = tuple(split[0]), split[1]
@@ -1206,6 +1221,58 @@ class Engine:
             if parts is None:
                 return
             yield parts
+
+    def _may_be(
+        self, sensed: _Sensed, waypoint_id: str, now: Clock
+    ) -> tuple[float, float, float] | None:
+        """A state the rover may really be in now (docs/model.md, Plant), as (x, y, v)
+        of the waypoint: the sample as sensed, measured at its youngest age, driven along
+        the decisions in force each taking effect as it was made, at its own k and a (no
+        turn error, no deviation: all within what the prediction allows), in floats.
+        None where a decision may have expired on the way (the actuator braked)."""
+        memo = self._may_be_memo
+        key = (self._predicted_version, sensed, waypoint_id, now)
+        if memo is not None and memo[0] == key:
+            return memo[1]
+        base = self._relative(sensed.sample, waypoint_id)
+        measured = now.mono_ns - self._ages(sensed, now)[0]
+        window, times = self._window(measured)
+        first = bisect.bisect_right(times, measured) - 1
+        point: tuple[float, float, float] | None = None
+        if first >= 0 and not self._decisions_out_of_order:
+            x, y, v = base.x, base.y, base.v
+            since, current = measured, window[first]
+            expired = False
+            for decision, decided in zip(window[first + 1 :], times[first + 1 :], strict=True):
+                if decided > now.mono_ns:
+                    break
+                expired |= decided > current.decided_mono_ns + self._T_ns
+                x, y, v = drive(x, y, v, current.k, current.a, (decided - since) / 1e9)
+                since, current = decided, decision
+            expired |= now.mono_ns > current.decided_mono_ns + self._T_ns
+            x, y, v = drive(x, y, v, current.k, current.a, (now.mono_ns - since) / 1e9)
+            if not expired:  # an expired one: the actuator braked on its own, not modelled
+                point = (x, y, v)
+        self._may_be_memo = (key, point)
+        return point
+
+    def _fails_where_it_may_be(
+        self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float
+    ) -> bool:
+        """Whether the controller monitor, on the real numbers, rejects (k, a) at a state
+        the rover may be in (``_may_be``; its float arcs err by far less than the
+        prediction's margins): then a part of any split of the predicted box holds that
+        state and fails, so splitting (milliseconds) cannot accept."""
+        point = self._may_be(sensed, waypoint_id, now)
+        if point is None:
+            return False
+        x, y, v = point
+        wp = self.plan.waypoint(waypoint_id)
+        try:
+            waypoint = RelativeWaypoint(x=x, y=y, vl=wp.vl, vh=wp.vh)
+        except (ValueError, msgspec.ValidationError):
+            return False
+        return not check_ctrl(self.params, v, waypoint, k, a).ok
 
     def _split_check(
         self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float

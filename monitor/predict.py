@@ -118,6 +118,19 @@ def _arc_displacement(k: float, s: float) -> tuple[float, float, float]:
     return px, py, th
 
 
+def drive(
+    x: float, y: float, v: float, k: float, a: float, tau: float
+) -> tuple[float, float, float]:
+    """The relative waypoint and the speed after the plant's arc (docs/model.md, Plant)
+    of curvature k at acceleration a for tau seconds from speed v, braking stopping at
+    v = 0: one motion, in floats (no enclosure; ``advance`` bounds every motion)."""
+    s = distance_driven(v, a, tau)
+    px, py, th = _arc_displacement(k, s)
+    cos_th, sin_th = math.cos(th), math.sin(th)
+    dx, dy = x - px, y - py
+    return cos_th * dx + sin_th * dy, -sin_th * dx + cos_th * dy, max(0.0, v + a * tau)
+
+
 INFLATE = 1.0 + 2.0**-40
 """The bounds below are sums and products of a few dozen non-negative floats: each
 rounding errs by at most 2^-53 relative, so inflating the rounded total by 2^-40 (and

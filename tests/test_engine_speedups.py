@@ -311,3 +311,27 @@ def test_the_window_and_yaw_rate_memos_answer_as_fresh_computations() -> None:
     assert engine._yaw_rate_inputs(0.1, now) == engine._yaw_rate_inputs_now(0.1, now)
     assert engine._window(now.mono_ns - 5 * MS)[0][-1].k == 0.5
     assert before.hold_s == engine.config.yaw_rate_hold_s
+
+
+def test_a_proposal_that_fails_where_the_rover_may_be_fails_every_split() -> None:
+    """``_fails_where_it_may_be`` skips the split check (milliseconds) only when that
+    check could not accept: every split it would try has a part that fails."""
+    rng = random.Random(17)
+    found = {"skipped": 0, "split": 0}
+    for trial in range(40):
+        engine, now = _engine_with_history(random.Random(trial), rng.choice([0, 5, 20, 40]))
+        sensed = engine._sensed
+        assert sensed is not None
+        target = engine.current_waypoint
+        relative = engine._decision_relative(sensed, target, now)
+        if relative.rule != "predicted":
+            continue
+        for _ in range(25):
+            k = rng.choice([0.0, rng.uniform(-0.05, 0.05), rng.uniform(-0.6, 0.6)])
+            a = rng.uniform(-engine.params.B, engine.params.A)
+            if engine._fails_where_it_may_be(sensed, target, now, k, a):
+                found["skipped"] += 1
+                assert engine._split_check(sensed, target, now, k, a) is None, (trial, k, a)
+            else:
+                found["split"] += 1
+    assert min(found.values()) > 50, found
