@@ -78,6 +78,7 @@ from roverguard.monitor.checks import (
     BoxCheck,
     check_annulus_box,
     check_annulus_drift_box,
+    check_ctrl,
     check_ctrl_box,
     check_feasible,
     check_plant_box,
@@ -85,7 +86,14 @@ from roverguard.monitor.checks import (
 )
 from roverguard.monitor.frames import relative_waypoint
 from roverguard.monitor.model import fallback_acceleration, steering_curvature
-from roverguard.monitor.predict import Enclosure, Piece, advance_all, merge_stretches, widen
+from roverguard.monitor.predict import (
+    Enclosure,
+    Piece,
+    advance_all,
+    drive,
+    merge_stretches,
+    widen,
+)
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.execution import ExecutionLimits
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
@@ -442,6 +450,9 @@ class Engine:
         # every change to the decisions in force and to the sensed state.
         self._predicted_version = 0
         self._window_memo: tuple[int, int, list[_InForce], list[int]] | None = None
+        self._may_be_memo: (
+            tuple[tuple[int, _Sensed, str, Clock], tuple[float, float, float] | None] | None
+        ) = None
         self._runs_memo: (
             tuple[list[_InForce], tuple[list[int], list[int], list[_InForce], list[int]]] | None
         ) = None
@@ -579,6 +590,11 @@ class Engine:
         these and the configured ones are checked; None: the configured ones only."""
         self._execution_limits = tightest(self.config.execution_limits, limits)
 
+    @property
+    def execution_limits(self) -> ExecutionLimits | None:
+        """The limits rule 7a checks now (configured, tightened by the vehicle's)."""
+        return self._execution_limits
+
     def _execution_violation(
         self, k: float, a: float, relative: RelativeBox, now: Clock
     ) -> str | None:
@@ -628,7 +644,11 @@ class Engine:
                 a, capped = self._as_executed(relative, setpoint.a)
                 check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
         parts: tuple[RelativeBox, ...] = ()
-        if not check.ok and relative.rule == "predicted":
+        if (
+            not check.ok
+            and relative.rule == "predicted"
+            and not self._fails_where_it_may_be(sensed, target, now, setpoint.k, a)
+        ):
             split = self._split_check(sensed, target, now, setpoint.k, a)
             if split is not None:
                 parts, check = tuple(split[0]), split[1]
@@ -927,7 +947,28 @@ class Engine:
         force at t0, or one of them may have expired (its valid_until passed: the
         actuator then brakes on its own, which is not a decision)."""
         newest = bisect.bisect_right(times, t1) - 1  # the newest made by t1
-        return _hull_walk(times, times, window, newest, t0, t1, self._actuation_ns, self._T_ns)
+        act, T_ns = self._actuation_ns, self._T_ns
+        if newest < 8 or not all(itertools.starmap(operator.le, itertools.pairwise(times))):
+            return _hull_walk(times, times, window, newest, t0, t1, act, T_ns)
+        # The same walk's answer by slices (times in order): the oldest it reaches is the
+        # newest made by t0 less the bound; none of the decisions from there on may have
+        # expired before the next took effect (or t1); the hull keeps, among equal
+        # values, the newest's, as the walk does.
+        oldest = bisect.bisect_right(times, t0 - act) - 1
+        if oldest < 0:
+            return None
+        if t1 > times[newest] + T_ns:  # the next one takes effect after t1
+            return None
+        span = times[oldest : newest + 1]
+        if any(
+            min(t1, later + act) > earlier + T_ns for earlier, later in itertools.pairwise(span)
+        ):
+            return None
+        motions = window[newest : oldest - 1 if oldest > 0 else None : -1]
+        ks = list(map(_K, motions))
+        accels = list(map(_ACCEL, motions))
+        turn = max(0.0, *map(_TURN_RATE_ERROR, motions))
+        return min(ks), max(ks), min(accels), max(accels), turn
 
     def _runs(
         self, window: list[_InForce], times: list[int]
@@ -1040,6 +1081,22 @@ class Engine:
             return None
         return [Piece(ns / 1e9, ns / 1e9, *hull) for ns, hull in merged]
 
+    def _stretch(
+        self, window: list[_InForce], times: list[int], t0: float, t1: float, coarse: bool
+    ) -> list[Piece] | None:
+        """``_pieces`` over [t0, t1], or (``coarse``) one piece of the hull of every
+        decision possibly in force in it, for the whole known duration: any motion under
+        them has its k and a in that hull at every moment (monitor/predict.py)."""
+        if not coarse:
+            return self._pieces(window, times, t0, t1)
+        if t1 <= t0:
+            return []
+        hull = self._hull(window, times, t0, t1)
+        if hull is None:
+            return None
+        duration = (t1 - t0) / 1e9
+        return [Piece(duration, duration, *hull)]
+
     def _optional_piece(
         self, window: list[_InForce], times: list[int], t0: float, t1: float
     ) -> Piece | None:
@@ -1092,6 +1149,10 @@ class Engine:
         act = self._actuation_ns
         n_measured, n_actuated = split
         window, times = self._window(measured_lo)
+        # Many motions since the measurement (a fast controller on an old state, a
+        # backlog after a stall): each stretch is one piece of their hull, sound and
+        # wider, at a cost that no longer grows with the number of decisions.
+        coarse = len(set(map(_RUN, window))) > MAX_EXACT_RUNS
         v_low, v_high = v_box(base)
         start = Enclosure(base.x, base.y, base.dxy, v_low, v_high)
         kappa = 0.0
@@ -1100,7 +1161,7 @@ class Engine:
             lo = measured_lo + (measured_hi - measured_lo) * i // n_measured
             hi = measured_lo + (measured_hi - measured_lo) * (i + 1) // n_measured
             pieces = [] if hi <= lo else [self._optional_piece(window, times, lo, hi)]
-            exact = self._pieces(window, times, hi, now.mono_ns)
+            exact = self._stretch(window, times, hi, now.mono_ns, coarse)
             if exact is None or None in pieces:
                 return None
             pieces.extend(exact)
@@ -1116,7 +1177,7 @@ class Engine:
         for j in range(n_actuated):
             lo = now.mono_ns + act * j // n_actuated
             hi = now.mono_ns + act * (j + 1) // n_actuated
-            tail = self._pieces(window, times, now.mono_ns, lo) if lo > now.mono_ns else []
+            tail = self._stretch(window, times, now.mono_ns, lo, coarse) if lo > now.mono_ns else []
             if tail is None:
                 return None
             if hi > lo:
@@ -1160,6 +1221,58 @@ class Engine:
             if parts is None:
                 return
             yield parts
+
+    def _may_be(
+        self, sensed: _Sensed, waypoint_id: str, now: Clock
+    ) -> tuple[float, float, float] | None:
+        """A state the rover may really be in now (docs/model.md, Plant), as (x, y, v)
+        of the waypoint: the sample as sensed, measured at its youngest age, driven along
+        the decisions in force each taking effect as it was made, at its own k and a (no
+        turn error, no deviation: all within what the prediction allows), in floats.
+        None where a decision may have expired on the way (the actuator braked)."""
+        memo = self._may_be_memo
+        key = (self._predicted_version, sensed, waypoint_id, now)
+        if memo is not None and memo[0] == key:
+            return memo[1]
+        base = self._relative(sensed.sample, waypoint_id)
+        measured = now.mono_ns - self._ages(sensed, now)[0]
+        window, times = self._window(measured)
+        first = bisect.bisect_right(times, measured) - 1
+        point: tuple[float, float, float] | None = None
+        if first >= 0 and not self._decisions_out_of_order:
+            x, y, v = base.x, base.y, base.v
+            since, current = measured, window[first]
+            expired = False
+            for decision, decided in zip(window[first + 1 :], times[first + 1 :], strict=True):
+                if decided > now.mono_ns:
+                    break
+                expired |= decided > current.decided_mono_ns + self._T_ns
+                x, y, v = drive(x, y, v, current.k, current.a, (decided - since) / 1e9)
+                since, current = decided, decision
+            expired |= now.mono_ns > current.decided_mono_ns + self._T_ns
+            x, y, v = drive(x, y, v, current.k, current.a, (now.mono_ns - since) / 1e9)
+            if not expired:  # an expired one: the actuator braked on its own, not modelled
+                point = (x, y, v)
+        self._may_be_memo = (key, point)
+        return point
+
+    def _fails_where_it_may_be(
+        self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float
+    ) -> bool:
+        """Whether the controller monitor, on the real numbers, rejects (k, a) at a state
+        the rover may be in (``_may_be``; its float arcs err by far less than the
+        prediction's margins): then a part of any split of the predicted box holds that
+        state and fails, so splitting (milliseconds) cannot accept."""
+        point = self._may_be(sensed, waypoint_id, now)
+        if point is None:
+            return False
+        x, y, v = point
+        wp = self.plan.waypoint(waypoint_id)
+        try:
+            waypoint = RelativeWaypoint(x=x, y=y, vl=wp.vl, vh=wp.vh)
+        except (ValueError, msgspec.ValidationError):
+            return False
+        return not check_ctrl(self.params, v, waypoint, k, a).ok
 
     def _split_check(
         self, sensed: _Sensed, waypoint_id: str, now: Clock, k: float, a: float
@@ -1684,6 +1797,11 @@ def _hull_walk(
     return None
 
 
+MAX_EXACT_RUNS = 16
+"""Runs of one motion since a measurement beyond which the prediction walks their hull
+as one piece per stretch (``Engine._stretch``)."""
+
+_K = operator.attrgetter("k")
 _ACCEL = operator.attrgetter("a")
 _TURN_RATE_ERROR = operator.attrgetter("turn_rate_error")
 _RUN = operator.attrgetter("run")
