@@ -1554,6 +1554,12 @@ class Engine:
             return ()
         if relative.rule != "predicted" or relative.x <= 0:
             return None
+        point = self._may_be(sensed, waypoint_id, now)
+        if (
+            point is not None
+            and not check_annulus_box(eps, (point[0], point[0]), (point[1], point[1]), k).ok
+        ):
+            return None  # off Ann where the rover may be: a part of every split is too
         for parts in self._splits(sensed, waypoint_id, now):
             if all(
                 part.x > 0 and check_annulus_box(eps, *xy_boxes(part), k).ok for part in parts

@@ -317,7 +317,7 @@ def test_a_proposal_that_fails_where_the_rover_may_be_fails_every_split() -> Non
     """``_fails_where_it_may_be`` skips the split check (milliseconds) only when that
     check could not accept: every split it would try has a part that fails."""
     rng = random.Random(17)
-    found = {"skipped": 0, "split": 0}
+    found = {"skipped": 0, "split": 0, "steers": 0, "holds": 0}
     for trial in range(40):
         engine, now = _engine_with_history(random.Random(trial), rng.choice([0, 5, 20, 40]))
         sensed = engine._sensed
@@ -334,4 +334,13 @@ def test_a_proposal_that_fails_where_the_rover_may_be_fails_every_split() -> Non
                 assert engine._split_check(sensed, target, now, k, a) is None, (trial, k, a)
             else:
                 found["split"] += 1
-    assert min(found.values()) > 50, found
+            # The fallback's steering: the same shortcut (Ann where the rover may be)
+            # never changes whether it steers, nor the parts it steers on.
+            quick = engine._steering_keeps_ann(relative, k, sensed, target, now, a)
+            may_be = engine._may_be
+            engine._may_be = lambda *args: None  # type: ignore[method-assign]
+            slow = engine._steering_keeps_ann(relative, k, sensed, target, now, a)
+            engine._may_be = may_be  # type: ignore[method-assign]
+            assert quick == slow, (trial, k, a)
+            found["steers" if slow is not None else "holds"] += 1
+    assert min(found.values()) > 20, found
