@@ -879,7 +879,7 @@ def _px4_zenoh_section(
     (``[px4_zenoh.params]``: the gateway checks what the emulator executes)."""
     from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, params_section
 
-    stated = params_section(Px4RoverParams(**rover).stated())
+    stated = params_section(msgspec.convert(rover, Px4RoverParams).stated())
     return f"""[zenoh]
 mode = "router"
 listen = ["tcp/127.0.0.1:{controller_port}"]

@@ -197,7 +197,7 @@ class Px4ZenohVehicle(EmulatorLoop):
         self._join()
         for entity in [*self._subscribers, self._odometry_pub, self._sensed_pub]:
             if entity is not None:
-                entity.undeclare()
+                entity.undeclare()  # type: ignore[no-untyped-call]
         self.session.close()  # type: ignore[no-untyped-call]
 
     def run(self) -> None:
