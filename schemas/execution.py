@@ -14,16 +14,16 @@ Schema evolution: fields are only added, with defaults, never renamed or retyped
 
 from __future__ import annotations
 
-import math
 from typing import Annotated
 
 import msgspec
+from roverguard.schemas.model import FiniteInput
 
 Limit = Annotated[float, msgspec.Meta(ge=0.0, description="0 = no limit")]
 Floor = Annotated[float, msgspec.Meta(ge=0.0, description="0 = none")]
 
 
-class ExecutionLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+class ExecutionLimits(FiniteInput, frozen=True):
     """The vehicle's execution limits; 0 in a field means the vehicle has no such limit.
 
     ``turn_rate_max_rad_s``: |yaw rate| cap (ArduPilot ATC_STR_RAT_MAX, deg/s there).
@@ -33,6 +33,8 @@ class ExecutionLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     AR_ATTCONTROL_STEER_SPEED_MIN = 1 m/s), but never below ``turn_rate_floor_rad_s``
     (ArduPilot: 1 deg/s). ``accel_max_mps2`` / ``decel_max_mps2``: the speed ramp
     (ATC_ACCEL_MAX / ATC_DECEL_MAX)."""
+
+    finite_context = "execution limits: "
 
     # |yaw rate| cap, rad/s (ArduPilot: radians(ATC_STR_RAT_MAX)).
     turn_rate_max_rad_s: Limit = 0.0
@@ -48,11 +50,3 @@ class ExecutionLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     accel_max_mps2: Limit = 0.0
     # Speed ramp down, m/s^2 (ATC_DECEL_MAX; 0 there = ATC_ACCEL_MAX).
     decel_max_mps2: Limit = 0.0
-
-    def __post_init__(self) -> None:
-        for name in self.__struct_fields__:
-            value = getattr(self, name)
-            if not math.isfinite(value):
-                raise ValueError(
-                    f"execution limits: `{name}` must be a finite number, got {value!r}"
-                )

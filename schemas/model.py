@@ -8,7 +8,7 @@ fields (a typo is an error, not a silently ignored setting).
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import msgspec
 
@@ -20,11 +20,16 @@ class FiniteInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """An input struct whose float fields must all be finite (the bounds of ``Positive``
     and the like let an infinity through)."""
 
+    # What an error names before the field (a config section: "execution limits: ").
+    finite_context: ClassVar[str] = ""
+
     def __post_init__(self) -> None:
         for name in self.__struct_fields__:
             value = getattr(self, name)
             if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"`{name}` must be a finite number, got {value!r}")
+                raise ValueError(
+                    f"{self.finite_context}`{name}` must be a finite number, got {value!r}"
+                )
 
 
 class ModelParams(FiniteInput, frozen=True):

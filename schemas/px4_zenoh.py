@@ -11,6 +11,7 @@ import re
 from typing import Annotated
 
 import msgspec
+from roverguard.schemas.model import FiniteInput
 from roverguard.schemas.zenoh import ZenohConfig
 
 # A topic prefix as PX4 writes its topics: "/" then names of letters, digits, "_".
@@ -21,7 +22,7 @@ def _px4_session() -> ZenohConfig:
     return ZenohConfig(mode="client")
 
 
-class Px4RoverLimitParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+class Px4RoverLimitParams(FiniteInput, frozen=True):
     """``[px4_zenoh.params]``: the PX4 parameters that bound what a differential rover
     executes from the gateway's speed + yaw-rate setpoints, by PX4's names and in PX4's
     units, as set on the vehicle (PX4-Autopilot ``src/lib/rover_control/
@@ -29,6 +30,8 @@ class Px4RoverLimitParams(msgspec.Struct, frozen=True, forbid_unknown_fields=Tru
     each is executed). PX4's Zenoh link carries no parameter protocol, so the operator
     states them here; every one is required (no default can stand for a vehicle's
     tuning), and a value PX4 treats as "disabled" (-1) is written as such."""
+
+    finite_context = "px4_zenoh.params: "
 
     # Yaw-rate cap, deg/s (> 0: PX4's rate-control sanity check refuses 0).
     RO_YAW_RATE_LIM: float
@@ -45,14 +48,6 @@ class Px4RoverLimitParams(msgspec.Struct, frozen=True, forbid_unknown_fields=Tru
     RO_ACCEL_LIM: float
     # Speed ramp down, m/s^2 (-1: no limit; below the model's B the gateway refuses).
     RO_DECEL_LIM: float
-
-    def __post_init__(self) -> None:
-        for name in self.__struct_fields__:
-            value = getattr(self, name)
-            if not math.isfinite(value):
-                raise ValueError(
-                    f"px4_zenoh.params: `{name}` must be a finite number, got {value!r}"
-                )
 
 
 class Px4ZenohConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
