@@ -1,10 +1,16 @@
-"""A small recursive-descent parser for KeYmaera X arithmetic formulas, evaluated exactly.
+"""An independent reader of KeYmaera X arithmetic formulas, evaluated exactly.
 
 Only what ModelPlex monitors use: ``|`` (lowest), ``&``, ``!``, comparisons ``< <= = != >=
 >``, terms with ``+ -`` (left associative), ``* /`` (left associative), unary minus,
 ``^`` (right associative, binds tighter than unary minus: ``-x^2`` is ``-(x^2)``),
 parentheses, ``/* comments */``, ``abs(...)``, ``min(...)``, ``max(...)``, numbers, variables and constants
 written ``name()``. Precedence is KeYmaera X's: ``&`` binds tighter than ``|``.
+
+It is written on purpose unlike the audit's reader (``audit/kyx.py``, a recursive descent
+with one method a precedence level), so that the two cannot share a slip: here one
+precedence-climbing loop reads formulas and terms alike from a table of binding powers,
+and a separate pass checks the sorts (a comparison joins two terms, a junctor two
+formulas), which is where ``1 < (2 | 3)`` is refused.
 
 The parse is a tree of tuples; :func:`compile_formula` turns it into a Python function of
 the formula's symbols (constants named without ``()``) that evaluates it exactly when
@@ -21,14 +27,25 @@ from typing import Any
 
 Node = tuple[Any, ...]
 
-_TOKEN = re.compile(
-    r"\s*(?:(?P<num>\d+(?:\.\d+)?)|(?P<name>[A-Za-z_][A-Za-z0-9_]*)"
-    r"|(?P<op><=|>=|!=|<|>|=|&|\||!|\+|-|\*|/|\^|\(|\)|,))"
+_LEXEME = re.compile(
+    r"(?P<num>\d+(?:\.\d+)?)|(?P<name>[A-Za-z_][A-Za-z0-9_]*)"
+    r"|(?P<op><=|>=|!=|[<>=&|!+\-*/^(),])|(?P<space>\s+)|(?P<bad>.)",
+    re.DOTALL,
 )
 _COMMENT = re.compile(r"/\*.*?\*/", re.DOTALL)
-_COMPARISONS = ("<=", ">=", "!=", "<", ">", "=")
-_FUNCTIONS = ("abs", "min", "max")
+
+# Binding powers of the infix operators, (left, right), from the loosest level up. A right
+# power above the left makes an operator left associative, one below it right associative.
+_TERM, _FORMULA = "term", "formula"
+_COMPARISONS = ("<", "<=", "=", "!=", ">=", ">")
+_LEVELS = (("|",), ("&",), _COMPARISONS, ("+", "-"), ("*", "/"))
+_INFIX = {op: (10 * rank, 10 * rank + 1) for rank, ops in enumerate(_LEVELS, 1) for op in ops}
+_INFIX["^"] = (70, 60)  # the exponent is read like a negated operand: x^-1, x^2^3 = x^(2^3)
+# Prefix operators: the node they make and the binding power of their operand (``!`` takes
+# a comparison but not a conjunction, ``-`` a power but not a product).
+_PREFIX: dict[str, tuple[str, int]] = {"!": ("not", 30), "-": ("neg", 60)}
 _JUNCTOR = {"&": "and", "|": "or"}
+_ARITY = {"abs": (1, 1), "min": (2, 99), "max": (2, 99)}
 
 
 class KyxSyntaxError(ValueError):
@@ -38,130 +55,105 @@ class KyxSyntaxError(ValueError):
 def tokenize(text: str) -> list[tuple[str, str]]:
     """(kind, text) pairs: kind is ``num``, ``name`` or ``op``."""
     tokens: list[tuple[str, str]] = []
-    pos = 0
-    text = _COMMENT.sub(" ", text).rstrip()
-    while pos < len(text):
-        match = _TOKEN.match(text, pos)
-        if match is None or match.end() == pos:
-            raise KyxSyntaxError(f"unexpected character at {pos}: {text[pos : pos + 20]!r}")
-        kind = match.lastgroup
-        assert kind is not None
-        tokens.append((kind, match.group(kind)))
-        pos = match.end()
+    for found in _LEXEME.finditer(_COMMENT.sub(" ", text)):
+        kind = found.lastgroup
+        if kind == "bad":
+            rest = found.string[found.start() : found.start() + 20]
+            raise KyxSyntaxError(f"unexpected character at {found.start()}: {rest!r}")
+        if kind != "space":
+            assert kind is not None
+            tokens.append((kind, found.group()))
     return tokens
 
 
-class _Parser:
-    def __init__(self, tokens: list[tuple[str, str]], *, or_binds_tighter: bool = False) -> None:
+class _Reader:
+    """Precedence climbing over a token list; the tree carries no sorts yet."""
+
+    def __init__(self, tokens: list[tuple[str, str]], infix: dict[str, tuple[int, int]]):
         self.tokens = tokens
-        self.pos = 0
-        # The wrong precedence, only to show that the agreement test would notice it.
-        self.outer, self.inner = ("&", "|") if or_binds_tighter else ("|", "&")
+        self.at = 0
+        self.infix = infix
 
-    def peek(self) -> str | None:
-        return self.tokens[self.pos][1] if self.pos < len(self.tokens) else None
+    def _next_text(self) -> str | None:
+        return self.tokens[self.at][1] if self.at < len(self.tokens) else None
 
-    def take(self, expected: str | None = None) -> tuple[str, str]:
-        if self.pos >= len(self.tokens):
-            raise KyxSyntaxError(f"unexpected end of input, expected {expected or 'more'}")
-        token = self.tokens[self.pos]
-        if expected is not None and token[1] != expected:
-            raise KyxSyntaxError(f"expected {expected!r} at token {self.pos}, got {token[1]!r}")
-        self.pos += 1
-        return token
+    def _advance(self, wanted: str | None = None) -> tuple[str, str]:
+        if self.at == len(self.tokens):
+            raise KyxSyntaxError(f"unexpected end of input, expected {wanted or 'more'}")
+        kind, text = self.tokens[self.at]
+        if wanted is not None and text != wanted:
+            raise KyxSyntaxError(f"expected {wanted!r} at token {self.at}, got {text!r}")
+        self.at += 1
+        return kind, text
 
-    # formulas: or < and < not < atom
-    def formula(self) -> Node:
-        parts = [self.conjunction()]
-        while self.peek() == self.outer:
-            self.take(self.outer)
-            parts.append(self.conjunction())
-        return parts[0] if len(parts) == 1 else (_JUNCTOR[self.outer], *parts)
+    def expression(self, min_power: int = 0) -> Node:
+        left = self._leading()
+        while (op := self._next_text()) in self.infix:
+            left_power, right_power = self.infix[op]
+            if left_power < min_power:
+                break
+            self._advance()
+            right = self.expression(right_power)
+            if op in _JUNCTOR:
+                left = (_JUNCTOR[op], left, right)
+            elif op in _COMPARISONS:
+                left = ("cmp", op, left, right)
+            else:
+                left = (op, left, right)
+        return left
 
-    def conjunction(self) -> Node:
-        parts = [self.negation()]
-        while self.peek() == self.inner:
-            self.take(self.inner)
-            parts.append(self.negation())
-        return parts[0] if len(parts) == 1 else (_JUNCTOR[self.inner], *parts)
-
-    def negation(self) -> Node:
-        if self.peek() == "!":
-            self.take("!")
-            return ("not", self.negation())
-        return self.atom()
-
-    def atom(self) -> Node:
-        # A "(" may open a term (of a comparison) or a formula: try the comparison first.
-        start = self.pos
-        try:
-            lhs = self.term()
-            op = self.peek()
-            if op in _COMPARISONS:
-                self.take()
-                return ("cmp", op, lhs, self.term())
-        except KyxSyntaxError:
-            pass
-        self.pos = start
-        if self.peek() == "(":
-            self.take("(")
-            inner = self.formula()
-            self.take(")")
-            return inner
-        raise KyxSyntaxError(f"expected a comparison or '(' at token {self.pos}")
-
-    # terms: + - < * / < unary minus < ^ < primary
-    def term(self) -> Node:
-        node = self.product()
-        while self.peek() in ("+", "-"):
-            op = self.take()[1]
-            node = (op, node, self.product())
-        return node
-
-    def product(self) -> Node:
-        node = self.unary()
-        while self.peek() in ("*", "/"):
-            op = self.take()[1]
-            node = (op, node, self.unary())
-        return node
-
-    def unary(self) -> Node:
-        if self.peek() == "-":
-            self.take("-")
-            return ("neg", self.unary())
-        return self.power()
-
-    def power(self) -> Node:
-        base = self.primary()
-        if self.peek() == "^":
-            self.take("^")
-            return ("^", base, self.unary())
-        return base
-
-    def primary(self) -> Node:
-        kind, text = self.take()
+    def _leading(self) -> Node:
+        kind, text = self._advance()
+        if text in _PREFIX:
+            node_kind, power = _PREFIX[text]
+            return (node_kind, self.expression(power))
+        if text == "(":
+            inside = self.expression()
+            self._advance(")")
+            return ("group", inside)
+        if kind == "name":
+            return self._named(text)
         if kind == "num":
             return ("num", Fraction(text))
-        if kind == "name":
-            if self.peek() == "(":
-                self.take("(")
-                if text in _FUNCTIONS:
-                    args = [self.term()]
-                    while self.peek() == ",":
-                        self.take(",")
-                        args.append(self.term())
-                    self.take(")")
-                    if (text == "abs") != (len(args) == 1):
-                        raise KyxSyntaxError(f"wrong arity for {text}")
-                    return ("call", text, *args)
-                self.take(")")
-                return ("const", text)
-            return ("var", text)
-        if text == "(":
-            inner = self.term()
-            self.take(")")
-            return inner
-        raise KyxSyntaxError(f"unexpected token {text!r} at {self.pos - 1}")
+        raise KyxSyntaxError(f"unexpected token {text!r} at {self.at - 1}")
+
+    def _named(self, name: str) -> Node:
+        if self._next_text() != "(":
+            return ("var", name)
+        self._advance("(")
+        if name not in _ARITY:
+            self._advance(")")
+            return ("const", name)
+        args = [self.expression()]
+        while self._next_text() == ",":
+            self._advance(",")
+            args.append(self.expression())
+        self._advance(")")
+        fewest, most = _ARITY[name]
+        if not fewest <= len(args) <= most:
+            raise KyxSyntaxError(f"wrong arity for {name}: {len(args)} arguments")
+        return ("call", name, *args)
+
+
+def _checked(node: Node, want: str) -> Node:
+    """The tree with groups dissolved, after checking that it has sort ``want``."""
+    kind = node[0]
+    if kind == "group":
+        return _checked(node[1], want)
+    if kind in ("num", "var", "const"):
+        have, children, sort = _TERM, (), _TERM
+    elif kind == "call":
+        have, children, sort = _TERM, node[2:], _TERM
+    elif kind == "cmp":
+        have, children, sort = _FORMULA, node[2:], _TERM
+    elif kind in ("and", "or", "not"):
+        have, children, sort = _FORMULA, node[1:], _FORMULA
+    else:  # arithmetic: + - * / ^ neg
+        have, children, sort = _TERM, node[1:], _TERM
+    if have != want:
+        raise KyxSyntaxError(f"a {have} stands where a {want} belongs: {kind!r}")
+    head = node[: len(node) - len(children)]
+    return (*head, *(_checked(child, sort) for child in children))
 
 
 def parse(text: str, *, or_binds_tighter: bool = False) -> Node:
@@ -169,61 +161,67 @@ def parse(text: str, *, or_binds_tighter: bool = False) -> Node:
 
     ``or_binds_tighter`` swaps the precedence of ``&`` and ``|`` (wrong for KeYmaera X;
     exists so a test can show that the precedence matters)."""
-    parser = _Parser(tokenize(text), or_binds_tighter=or_binds_tighter)
-    tree = parser.formula()
-    if parser.pos != len(parser.tokens):
-        raise KyxSyntaxError(f"trailing input at token {parser.pos}: {parser.peek()!r}")
-    return tree
+    infix = dict(_INFIX)
+    if or_binds_tighter:
+        infix["&"], infix["|"] = _INFIX["|"], _INFIX["&"]
+    reader = _Reader(tokenize(text), infix)
+    tree = reader.expression()
+    if reader.at != len(reader.tokens):
+        raise KyxSyntaxError(f"trailing input at token {reader.at}: {reader._next_text()!r}")
+    return _checked(tree, _FORMULA)
+
+
+def _leaves(tree: Node) -> list[Node]:
+    stack, found = [tree], []
+    while stack:
+        node = stack.pop()
+        if node[0] in ("var", "const"):
+            found.append(node)
+        stack.extend(child for child in node[1:] if isinstance(child, tuple))
+    return found
 
 
 def symbols(tree: Node) -> tuple[set[str], set[str]]:
     """(variables, constants) occurring in the tree."""
-    variables: set[str] = set()
-    constants: set[str] = set()
-
-    def walk(node: Node) -> None:
-        if node[0] == "var":
-            variables.add(node[1])
-        elif node[0] == "const":
-            constants.add(node[1])
-        else:
-            for child in node[1:]:
-                if isinstance(child, tuple):
-                    walk(child)
-
-    walk(tree)
-    return variables, constants
+    leaves = _leaves(tree)
+    return (
+        {name for kind, name in leaves if kind == "var"},
+        {name for kind, name in leaves if kind == "const"},
+    )
 
 
-def _code(node: Node, names: dict[str, str]) -> str:
+# How each node kind is written in Python: (before, between the children, after). Division
+# wraps its left side in Fraction because int / int would be a float.
+_PYTHON: dict[str, tuple[str, str, str]] = {
+    "+": ("(", " + ", ")"),
+    "-": ("(", " - ", ")"),
+    "*": ("(", " * ", ")"),
+    "/": ("(_F(", ") / ", ")"),
+    "^": ("(", " ** ", ")"),
+    "neg": ("(-", "", ")"),
+    "and": ("(", " and ", ")"),
+    "or": ("(", " or ", ")"),
+    "not": ("(not ", "", ")"),
+}
+_PY_COMPARISON = {"=": "==", "!=": "!=", "<": "<", "<=": "<=", ">": ">", ">=": ">="}
+
+
+def _python(node: Node, names: dict[str, str]) -> str:
     kind = node[0]
     if kind == "num":
         value: Fraction = node[1]
         return (
-            str(value.numerator)
-            if value.denominator == 1
-            else f"_F({value.numerator}, {value.denominator})"
+            str(value) if value.denominator == 1 else f"_F({value.numerator}, {value.denominator})"
         )
     if kind in ("var", "const"):
         return names[node[1]]
-    if kind in ("+", "-", "*"):
-        return f"({_code(node[1], names)} {kind} {_code(node[2], names)})"
-    if kind == "/":  # int / int would be a float: divide as Fractions
-        return f"(_F({_code(node[1], names)}) / {_code(node[2], names)})"
-    if kind == "^":
-        return f"({_code(node[1], names)} ** {_code(node[2], names)})"
-    if kind == "neg":
-        return f"(-{_code(node[1], names)})"
-    if kind == "call":
-        return f"{node[1]}({', '.join(_code(arg, names) for arg in node[2:])})"
     if kind == "cmp":
-        op = {"=": "==", "<=": "<=", ">=": ">=", "<": "<", ">": ">", "!=": "!="}[node[1]]
-        return f"({_code(node[2], names)} {op} {_code(node[3], names)})"
-    if kind in ("and", "or"):
-        return "(" + f" {kind} ".join(_code(part, names) for part in node[1:]) + ")"
-    if kind == "not":
-        return f"(not {_code(node[1], names)})"
-    raise AssertionError(kind)
+        before, between, after, children = "(", f" {_PY_COMPARISON[node[1]]} ", ")", node[2:]
+    elif kind == "call":
+        before, between, after, children = f"{node[1]}(", ", ", ")", node[2:]
+    else:
+        (before, between, after), children = _PYTHON[kind], node[1:]
+    return before + between.join(_python(child, names) for child in children) + after
 
 
 def compile_formula(tree: Node) -> tuple[Callable[..., bool], tuple[str, ...]]:
@@ -231,8 +229,8 @@ def compile_formula(tree: Node) -> tuple[Callable[..., bool], tuple[str, ...]]:
     variables, constants = symbols(tree)
     order = tuple(sorted(variables | constants))
     names = {symbol: f"s_{symbol}" for symbol in order}
-    params = ", ".join(names[symbol] for symbol in order)
-    source = f"def formula({params}):\n    return {_code(tree, names)}\n"
+    source = f"def formula({', '.join(names.values())}):\n    return {_python(tree, names)}\n"
     namespace: dict[str, Any] = {"_F": Fraction}
     exec(compile(source, "<kyx formula>", "exec"), namespace)
-    return namespace["formula"], order
+    function: Callable[..., bool] = namespace["formula"]
+    return function, order
