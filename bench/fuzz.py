@@ -102,23 +102,10 @@ KNOWN_BUGS: dict[str, str] = {
 # Fixtures: the model's constants, a plan with a branch, an engine config.
 VEHICLE = "rover1"
 PARAMS = ModelParams(A=1.0, B=2.0, T=0.1, eps=0.5)
-PLAN_DICT: dict[str, Any] = {
-    "name": "fuzz",
-    "start": "s",
-    "waypoints": [
-        {"id": "s", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-        {"id": "w1", "east": 30.0, "north": 0.0, "vl": 0.0, "vh": 4.0},
-        {"id": "w2", "east": 60.0, "north": 0.0, "vl": 0.5, "vh": 4.0},
-        {"id": "w3", "east": 45.0, "north": 6.0, "vl": 0.0, "vh": 3.0},
-    ],
-    "segments": [
-        {"kind": "line", "from": "s", "to": "w1"},
-        {"kind": "line", "from": "w1", "to": "w2"},
-        {"kind": "arc", "from": "w1", "to": "w3", "k": 0.05},
-        {"kind": "line", "from": "w2", "to": "s"},
-        {"kind": "arc", "from": "w3", "to": "s", "k": -0.02, "large": True},
-    ],
-}
+PLANS_DIR = Path(__file__).parent / "plans"
+"""The fixture plans, as the plan files they stand for: ``fuzz.toml`` (with a branch and
+arcs, the one the gateway paths drive) and the extra ones the plan paths mutate too."""
+PLAN_DICT: dict[str, Any] = tomllib.loads((PLANS_DIR / "fuzz.toml").read_text())
 PLAN = plan_from_bytes(json.dumps(PLAN_DICT).encode(), "json", "fuzz fixture")
 PLAN_WAYPOINTS = {w["id"]: w for w in PLAN_DICT["waypoints"]}
 PLAN_SUCCESSORS: dict[str, list[str]] = {}
@@ -126,32 +113,7 @@ for _s in PLAN_DICT["segments"]:
     PLAN_SUCCESSORS.setdefault(_s["from"], []).append(_s["to"])
 
 EXTRA_PLANS: list[dict[str, Any]] = [
-    {
-        "name": "square",
-        "start": "a",
-        "schema_version": 1,
-        "waypoints": [
-            {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 2.0},
-            {"id": "b", "east": 10.0, "north": 0.0, "vl": 0.0, "vh": 1.5},
-            {"id": "c", "east": 10.0, "north": 10.0, "vl": 0.0, "vh": 1.5},
-            {"id": "d", "east": 0.0, "north": 10.0, "vl": 0.2, "vh": 1.5},
-        ],
-        "segments": [
-            {"kind": "line", "from": "a", "to": "b"},
-            {"kind": "arc", "from": "b", "to": "c", "k": 0.1, "large": False},
-            {"kind": "line", "from": "c", "to": "d"},
-            {"kind": "line", "from": "d", "to": "a"},
-        ],
-    },
-    {
-        "name": "half circle",
-        "start": "p",
-        "waypoints": [
-            {"id": "p", "east": -5.0, "north": 0.0, "vl": 0.0, "vh": 3.0},
-            {"id": "q", "east": 5.0, "north": 0.0, "vl": 0.0, "vh": 3.0},
-        ],
-        "segments": [{"kind": "arc", "from": "p", "to": "q", "k": -0.2}],
-    },
+    tomllib.loads((PLANS_DIR / f"{name}.toml").read_text()) for name in ("square", "half_circle")
 ]
 
 CONFIG_DICT: dict[str, Any] = {

@@ -11,7 +11,7 @@ import threading
 import time
 
 import pytest
-from plans import line_ab
+from plans import line_ab, plan_data
 from roverguard.gateway.engine import Clock, Engine, EngineError
 from roverguard.gateway.plan import plan_from_dict
 from roverguard.gateway.runtime import Gateway
@@ -30,20 +30,10 @@ def plan_scd(vh_c: float = 3.0) -> object:
 
 
 def plan_scd_data(vh_c: float = 3.0) -> dict[str, object]:
-    return dict(
-        {
-            "name": "scd",
-            "start": "S",
-            "waypoints": [
-                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-                {"id": "C", "east": 60.0, "north": 0.0, "vl": 0.0, "vh": vh_c},
-                {"id": "D", "east": 200.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "S", "to": "C"},
-                {"kind": "line", "from": "C", "to": "D"},
-            ],
-        }
+    return plan_data(
+        "scd",
+        [("S", 0.0, 0.0, 0.0, 18.0), ("C", 60.0, 0.0, 0.0, vh_c), ("D", 200.0, 0.0, 0.0, 18.0)],
+        [("S", "C"), ("C", "D")],
     )
 
 

@@ -9,7 +9,8 @@ import math
 
 import msgspec
 import pytest
-from roverguard.gateway.plan import Plan, plan_from_dict
+from plans import make_plan
+from roverguard.gateway.plan import Plan
 from roverguard.monitor.frames import Pose
 from roverguard.schemas.messages import Command
 from roverguard.schemas.model import ModelParams
@@ -186,20 +187,10 @@ def test_the_yaw_rate_does_not_follow_the_speed_so_the_curvature_drifts() -> Non
 
 
 def straight_plan(vh_c: float = 3.0) -> Plan:
-    return plan_from_dict(
-        {
-            "name": "straight",
-            "start": "S",
-            "waypoints": [
-                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "C", "east": 20.0, "north": 0.0, "vl": 1.0, "vh": vh_c},
-                {"id": "D", "east": 60.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "S", "to": "C"},
-                {"kind": "line", "from": "C", "to": "D"},
-            ],
-        }
+    return make_plan(
+        "straight",
+        [("S", 0.0, 0.0, 0.0, 5.0), ("C", 20.0, 0.0, 1.0, vh_c), ("D", 60.0, 0.0, 0.0, 18.0)],
+        [("S", "C"), ("C", "D")],
     )
 
 
@@ -283,16 +274,8 @@ def test_judge_passes_a_circle_driven_exactly_and_checks_the_curvature_in_force(
     # A waypoint 1/k to the left and ahead on the circle of k = 0.05: Ann holds along
     # the circle for k, and fails for a different k.
     k = 0.05
-    plan = plan_from_dict(
-        {
-            "name": "arc",
-            "start": "S",
-            "waypoints": [
-                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "C", "east": 20.0, "north": 20.0, "vl": 0.0, "vh": 5.0},
-            ],
-            "segments": [{"kind": "arc", "from": "S", "to": "C", "k": k}],
-        }
+    plan = make_plan(
+        "arc", [("S", 0.0, 0.0, 0.0, 5.0), ("C", 20.0, 20.0, 0.0, 5.0)], [("S", "C", k)]
     )
     start = plan.start_pose
     truth = []
@@ -330,22 +313,15 @@ def test_annulus_value_is_model_ann() -> None:
 
 
 def test_judge_follows_the_named_successor_at_a_branch() -> None:
-    plan = plan_from_dict(
-        {
-            "name": "branch",
-            "start": "S",
-            "waypoints": [
-                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "C", "east": 20.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "L", "east": 40.0, "north": 0.0, "vl": 0.0, "vh": 1.0},
-                {"id": "R", "east": 40.0, "north": -0.5, "vl": 0.0, "vh": 18.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "S", "to": "C"},
-                {"kind": "line", "from": "C", "to": "L"},
-                {"kind": "line", "from": "C", "to": "R"},
-            ],
-        }
+    plan = make_plan(
+        "branch",
+        [
+            ("S", 0.0, 0.0, 0.0, 5.0),
+            ("C", 20.0, 0.0, 0.0, 5.0),
+            ("L", 40.0, 0.0, 0.0, 1.0),
+            ("R", 40.0, -0.5, 0.0, 18.0),
+        ],
+        [("S", "C"), ("C", "L"), ("C", "R")],
     )
     truth = line_truth(4.0)
     first = judge(plan, PARAMS, truth, accepted_for(truth))

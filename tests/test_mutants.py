@@ -16,6 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
 from commands import make_command
+from plans import make_plan
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_mapping import (
     MASK_VELOCITY,
@@ -32,7 +33,6 @@ from roverguard.adapters.mavlink_mapping import (
     quaternion_yaw,
 )
 from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.plan import plan_from_dict
 from roverguard.monitor import arith
 from roverguard.monitor.arith import (
     FALSE_I,
@@ -372,20 +372,10 @@ MS = 1_000_000
 
 
 def _plan(eps_wp: float = 60.0, vh_c: float = 18.0) -> Any:
-    return plan_from_dict(
-        {
-            "name": "line",
-            "start": "S",
-            "waypoints": [
-                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-                {"id": "C", "east": eps_wp, "north": 0.0, "vl": 0.0, "vh": vh_c},
-                {"id": "D", "east": 200.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "S", "to": "C"},
-                {"kind": "line", "from": "C", "to": "D"},
-            ],
-        }
+    return make_plan(
+        "line",
+        [("S", 0.0, 0.0, 0.0, 18.0), ("C", eps_wp, 0.0, 0.0, vh_c), ("D", 200.0, 0.0, 0.0, 18.0)],
+        [("S", "C"), ("C", "D")],
     )
 
 

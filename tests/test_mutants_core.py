@@ -9,7 +9,7 @@ from fractions import Fraction
 
 import msgspec
 import pytest
-from roverguard.gateway.plan import plan_from_dict
+from plans import make_plan
 from roverguard.monitor.admissible import Budget, BudgetExhausted, intersect, nearest_in
 from roverguard.monitor.expr import (
     Clause,
@@ -139,22 +139,15 @@ def test_a_state_of_any_other_vehicle_is_refused() -> None:
 def test_a_setpoint_naming_a_waypoint_off_the_plan_is_refused_whatever_its_name() -> None:
     """Z -> M -> Y -> A: at M (successor Y) a setpoint naming A, which sorts below M,
     is out of plan, as one naming Z, which sorts above it."""
-    plan = plan_from_dict(
-        {
-            "name": "names",
-            "start": "Z",
-            "waypoints": [
-                {"id": "Z", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-                {"id": "M", "east": 60.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-                {"id": "Y", "east": 120.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-                {"id": "A", "east": 180.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "Z", "to": "M"},
-                {"kind": "line", "from": "M", "to": "Y"},
-                {"kind": "line", "from": "Y", "to": "A"},
-            ],
-        }
+    plan = make_plan(
+        "names",
+        [
+            ("Z", 0.0, 0.0, 0.0, 18.0),
+            ("M", 60.0, 0.0, 0.0, 18.0),
+            ("Y", 120.0, 0.0, 0.0, 18.0),
+            ("A", 180.0, 0.0, 0.0, 18.0),
+        ],
+        [("Z", "M"), ("M", "Y"), ("Y", "A")],
     )
     for name, reason in (("A", "out-of-plan"), ("Z", "out-of-plan")):
         rig = Rig(plan)

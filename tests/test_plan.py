@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from plans import line_ab
+from plans import line_ab, make_plan, plan_data
 from roverguard.gateway.plan import (
     ArcBand,
     LineBand,
@@ -51,20 +51,11 @@ def write_toml(path: Path, data: dict[str, Any]) -> Path:
 
 def triangle() -> dict[str, Any]:
     """A small valid plan: a -> b -> c -> a, with integer coordinates."""
-    return {
-        "name": "triangle",
-        "start": "a",
-        "waypoints": [
-            {"id": "a", "east": 0, "north": 0, "vl": 0, "vh": 5},
-            {"id": "b", "east": 10, "north": 0, "vl": 1, "vh": 5},
-            {"id": "c", "east": 10, "north": 10, "vl": 0, "vh": 4},
-        ],
-        "segments": [
-            {"kind": "line", "from": "a", "to": "b"},
-            {"kind": "line", "from": "b", "to": "c"},
-            {"kind": "line", "from": "c", "to": "a"},
-        ],
-    }
+    return plan_data(
+        "triangle",
+        [("a", 0, 0, 0, 5), ("b", 10, 0, 1, 5), ("c", 10, 10, 0, 4)],
+        [("a", "b"), ("b", "c"), ("c", "a")],
+    )
 
 
 def load_error(tmp_path: Path, data: dict[str, Any], name: str = "bad.toml") -> str:
@@ -267,24 +258,15 @@ def test_from_bytes_and_dict_name_their_source() -> None:
 
 def branching_plan() -> Plan:
     """a -> b, then b branches to c (left loop) or d (right loop), both back to a."""
-    return plan_from_dict(
-        {
-            "name": "branch",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "b", "east": 20.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "c", "east": 20.0, "north": 20.0, "vl": 0.0, "vh": 3.0},
-                {"id": "d", "east": 20.0, "north": -20.0, "vl": 0.0, "vh": 3.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "a", "to": "b"},
-                {"kind": "arc", "from": "b", "to": "c", "k": 0.1, "large": True},
-                {"kind": "arc", "from": "b", "to": "d", "k": -0.1, "large": True},
-                {"kind": "line", "from": "c", "to": "a"},
-                {"kind": "line", "from": "d", "to": "a"},
-            ],
-        }
+    return make_plan(
+        "branch",
+        [
+            ("a", 0.0, 0.0, 0.0, 5.0),
+            ("b", 20.0, 0.0, 0.0, 5.0),
+            ("c", 20.0, 20.0, 0.0, 3.0),
+            ("d", 20.0, -20.0, 0.0, 3.0),
+        ],
+        [("a", "b"), ("b", "c", 0.1, True), ("b", "d", -0.1, True), ("c", "a"), ("d", "a")],
     )
 
 
@@ -331,19 +313,10 @@ def test_start_needs_a_leaving_segment(tmp_path: Path) -> None:
 def three_quarter_circle() -> Plan:
     """a at the origin heading east; a 270-degree left arc of radius 10 around (0, 10)
     to b at (-10, 10); a line back to a."""
-    return plan_from_dict(
-        {
-            "name": "270",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 9.0},
-                {"id": "b", "east": -10.0, "north": 10.0, "vl": 1.0, "vh": 4.0},
-            ],
-            "segments": [
-                {"kind": "arc", "from": "a", "to": "b", "k": 0.1, "large": True},
-                {"kind": "line", "from": "b", "to": "a"},
-            ],
-        }
+    return make_plan(
+        "270",
+        [("a", 0.0, 0.0, 0.0, 9.0), ("b", -10.0, 10.0, 1.0, 4.0)],
+        [("a", "b", 0.1, True), ("b", "a")],
     )
 
 
@@ -394,16 +367,10 @@ def test_unsplit_arc_with_goal_behind_would_fail_x() -> None:
 
 def test_quarter_circle_is_not_split_and_just_over_is() -> None:
     def arc_plan(end_east: float, end_north: float, large: bool) -> Plan:
-        return plan_from_dict(
-            {
-                "name": "q",
-                "start": "a",
-                "waypoints": [
-                    {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 9.0},
-                    {"id": "b", "east": end_east, "north": end_north, "vl": 0.0, "vh": 9.0},
-                ],
-                "segments": [{"kind": "arc", "from": "a", "to": "b", "k": 0.1, "large": large}],
-            }
+        return make_plan(
+            "q",
+            [("a", 0.0, 0.0, 0.0, 9.0), ("b", end_east, end_north, 0.0, 9.0)],
+            [("a", "b", 0.1, large)],
         )
 
     assert arc_plan(10.0, 10.0, False).segment_count == 1
@@ -465,20 +432,10 @@ def test_check_limits_names_narrow_limits(tmp_path: Path) -> None:
 
 
 def test_speed_conflicts_find_impossible_braking_and_acceleration() -> None:
-    plan = plan_from_dict(
-        {
-            "name": "brake",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 30.0},
-                {"id": "b", "east": 20.0, "north": 0.0, "vl": 10.0, "vh": 12.0},
-                {"id": "c", "east": 200.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "a", "to": "b"},
-                {"kind": "line", "from": "b", "to": "c"},
-            ],
-        }
+    plan = make_plan(
+        "brake",
+        [("a", 0.0, 0.0, 0.0, 30.0), ("b", 20.0, 0.0, 10.0, 12.0), ("c", 200.0, 0.0, 0.0, 5.0)],
+        [("a", "b"), ("b", "c")],
     )
     found = {(c.from_id, c.to_id, c.bound) for c in speed_conflicts(plan, A, B, EPS)}
     # a -> b: braking 30 -> 12 m/s needs 109 m of the 19 m; accelerating 0 -> 10 needs

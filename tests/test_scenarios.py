@@ -28,9 +28,10 @@ from typing import Literal, Protocol
 
 import msgspec
 import pytest
+from plans import make_plan
 from roverguard.adapters.mavlink_mapping import actuation_setpoint
 from roverguard.gateway.engine import Clock, Engine
-from roverguard.gateway.plan import Plan, load_plan, plan_from_dict
+from roverguard.gateway.plan import Plan, load_plan
 from roverguard.monitor.frames import Pose, relative_waypoint
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import MavlinkConfig
@@ -328,20 +329,14 @@ class Follow:
 
 def line_plan(c_vh: float, c_east: float = 60.0) -> Plan:
     """S -> C (vh ``c_vh``) -> D (vh 18), straight along east."""
-    return plan_from_dict(
-        {
-            "name": "line",
-            "start": "S",
-            "waypoints": [
-                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "C", "east": c_east, "north": 0.0, "vl": 0.0, "vh": c_vh},
-                {"id": "D", "east": c_east + 140.0, "north": 0.0, "vl": 0.0, "vh": 18.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "S", "to": "C"},
-                {"kind": "line", "from": "C", "to": "D"},
-            ],
-        }
+    return make_plan(
+        "line",
+        [
+            ("S", 0.0, 0.0, 0.0, 5.0),
+            ("C", c_east, 0.0, 0.0, c_vh),
+            ("D", c_east + 140.0, 0.0, 0.0, 18.0),
+        ],
+        [("S", "C"), ("C", "D")],
     )
 
 
@@ -453,20 +448,10 @@ def test_late_state_delivery(actuator: ActuatorKind) -> None:
 
 def arc_plan() -> Plan:
     """A quarter circle of radius 20 m to the left, then a line."""
-    return plan_from_dict(
-        {
-            "name": "arc",
-            "start": "S",
-            "waypoints": [
-                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 10.0},
-                {"id": "C", "east": 20.0, "north": 20.0, "vl": 0.0, "vh": 10.0},
-                {"id": "D", "east": 20.0, "north": 100.0, "vl": 0.0, "vh": 10.0},
-            ],
-            "segments": [
-                {"kind": "arc", "from": "S", "to": "C", "k": 0.05},
-                {"kind": "line", "from": "C", "to": "D"},
-            ],
-        }
+    return make_plan(
+        "arc",
+        [("S", 0.0, 0.0, 0.0, 10.0), ("C", 20.0, 20.0, 0.0, 10.0), ("D", 20.0, 100.0, 0.0, 10.0)],
+        [("S", "C", 0.05), ("C", "D")],
     )
 
 
@@ -525,17 +510,7 @@ def test_the_drift_margin_rejects_what_a_held_yaw_rate_drives_out_of_the_band() 
     # < 0, which moves g out through -eps.
     g = -(eps - 0.001)
     y = (1.0 - math.sqrt(1.0 - k * (k * (x * x - eps * eps) - 2.0 * g))) / k
-    plan = plan_from_dict(
-        {
-            "name": "drift",
-            "start": "S",
-            "waypoints": [
-                {"id": "S", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 20.0},
-                {"id": "C", "east": x, "north": y, "vl": 0.0, "vh": 20.0},
-            ],
-            "segments": [{"kind": "line", "from": "S", "to": "C"}],
-        }
-    )
+    plan = make_plan("drift", [("S", 0.0, 0.0, 0.0, 20.0), ("C", x, y, 0.0, 20.0)], [("S", "C")])
     sample = StateSample(
         vehicle=VEHICLE, seq=1, stamp_ns=WALL0, east=0.0, north=0.0, psi=0.0, v=5.0
     )
