@@ -42,6 +42,7 @@ import inspect
 import json
 import math
 import multiprocessing
+import operator
 import os
 import random
 import re
@@ -252,6 +253,17 @@ class Stats:
         examples = self.findings.setdefault(signature, [])
         if len(examples) < 3:
             examples.append(f"{detail} | input={_show(data)}")
+
+    def rejection(
+        self, reason: str, data: bytes, *, reasoned: bool = True, evidence: str = ""
+    ) -> None:
+        """One input rejected for ``reason``; unless ``reasoned`` (its record or reply says
+        why), also a record error and an ``empty-reason`` finding with ``evidence``."""
+        self.rejected += 1
+        self.reasons[reason] += 1
+        if not reasoned:
+            self.record_errors += 1
+            self.finding("empty-reason", evidence, data)
 
     def merge(self, other: Stats) -> None:
         for name in [
@@ -734,15 +746,17 @@ def an_int(v: Any, where: str, lo: int, hi: int = INT64_MAX) -> int:
     return v
 
 
-def a_float(
-    v: Any,
-    where: str,
-    *,
-    gt: float | None = None,
-    ge: float | None = None,
-    le: float | None = None,
-    lt: float | None = None,
-) -> float:
+# a_float's bounds: the keyword, how it reads in an error, and the test it makes.
+_FLOAT_BOUNDS: dict[str, tuple[str, Callable[[float, float], bool]]] = {
+    "gt": (">", operator.gt),
+    "ge": (">=", operator.ge),
+    "le": ("<=", operator.le),
+    "lt": ("<", operator.lt),
+}
+
+
+def a_float(v: Any, where: str, **bounds: float) -> float:
+    """``v`` as a finite float that keeps ``bounds`` (keywords ``gt ge le lt``)."""
     if type(v) not in (int, float):
         raise Bad(f"{where}: expected a number, got {type(v).__name__}")
     try:
@@ -751,14 +765,10 @@ def a_float(
         raise Bad(f"{where}: integer too large for a float") from None
     if not math.isfinite(x):
         raise Bad(f"{where}: not finite ({x})")
-    if gt is not None and not x > gt:
-        raise Bad(f"{where}: {x} not > {gt}")
-    if ge is not None and not x >= ge:
-        raise Bad(f"{where}: {x} not >= {ge}")
-    if le is not None and not x <= le:
-        raise Bad(f"{where}: {x} not <= {le}")
-    if lt is not None and not x < lt:
-        raise Bad(f"{where}: {x} not < {lt}")
+    for keyword, bound in bounds.items():
+        symbol, holds = _FLOAT_BOUNDS[keyword]
+        if not holds(x, bound):
+            raise Bad(f"{where}: {x} not {symbol} {bound}")
     return x
 
 
@@ -1151,12 +1161,14 @@ class ZenohHarness(Harness):
     """A real Gateway + Engine behind the Zenoh bridge's decode, fake clock and log."""
 
     epoch_length = 200
+    channel = ""  # the Zenoh channel the subclass feeds: its path is "{channel}-{encoding}"
 
     def __init__(self, rng: random.Random, encoding: str) -> None:
         super().__init__(rng)
         from roverguard.adapters.zenoh_bridge import ZenohBridge
         from roverguard.schemas.zenoh import ZenohConfig
 
+        self.path = f"{self.channel}-{encoding}"
         self.encoding = encoding
         self.bridge = ZenohBridge(ZenohConfig(encoding=encoding), VEHICLE)  # type: ignore[arg-type]
         self.encode = encode_msgpack if encoding == "msgpack" else (lambda o: encode_json(o, rng))
@@ -1283,9 +1295,7 @@ class ZenohHarness(Harness):
 
 
 class SetpointHarness(ZenohHarness):
-    def __init__(self, rng: random.Random, encoding: str) -> None:
-        super().__init__(rng, encoding)
-        self.path = f"setpoint-{encoding}"
+    channel = "setpoint"
 
     def generate(self) -> bytes:
         self.step()
@@ -1305,11 +1315,14 @@ class SetpointHarness(ZenohHarness):
         if tracker.duplicates and decoded:
             stats.notes["duplicate keys decoded (last wins)"] += 1
         if rec.outcome != "accepted":
-            stats.rejected += 1
-            stats.reasons[rec.reasons[0] if rec.reasons else ""] += 1
-            if not rec.reasons or not all(rec.reasons) or (not decoded and not rec.setpoint_error):
-                stats.record_errors += 1
-                stats.finding("empty-reason", repr(rec.reasons), data)
+            stats.rejection(
+                rec.reasons[0] if rec.reasons else "",
+                data,
+                reasoned=bool(rec.reasons)
+                and all(rec.reasons)
+                and (decoded or bool(rec.setpoint_error)),
+                evidence=repr(rec.reasons),
+            )
             return
         if self.count_accepted(expected, why, data, stats):
             self.check_accepted(rec, expected, data, stats)
@@ -1373,9 +1386,7 @@ class SetpointHarness(ZenohHarness):
 
 
 class StateHarness(ZenohHarness):
-    def __init__(self, rng: random.Random, encoding: str) -> None:
-        super().__init__(rng, encoding)
-        self.path = f"state-{encoding}"
+    channel = "state"
 
     def generate(self) -> bytes:
         self.step()
@@ -1413,12 +1424,13 @@ class StateHarness(ZenohHarness):
             decoded, expected, why, tracker, rec.error if not decoded else "", data, stats
         )
         if not decoded or rec.rejected is not None:
-            stats.rejected += 1
             reason = rec.error if not decoded else rec.rejected
-            stats.reasons["undecodable" if not decoded else reason] += 1
-            if not reason:
-                stats.record_errors += 1
-                stats.finding("empty-reason", repr(reason), data)
+            stats.rejection(
+                "undecodable" if not decoded else reason,
+                data,
+                reasoned=bool(reason),
+                evidence=repr(reason),
+            )
             return
         if not self.count_accepted(expected, why, data, stats):
             return
@@ -1468,11 +1480,7 @@ class PlanHarness(Harness):
         try:
             plan = plan_from_bytes(data, self.format)  # type: ignore[arg-type]
         except PlanError as error:
-            stats.rejected += 1
-            stats.reasons[_plan_reason(str(error))] += 1
-            if not str(error):
-                stats.record_errors += 1
-                stats.finding("empty-reason", "", data)
+            stats.rejection(_plan_reason(str(error)), data, reasoned=bool(str(error)))
             if expected is not None:
                 if tracker.duplicates:
                     stats.notes["duplicate keys rejected (an earlier value was bad)"] += 1
@@ -1538,11 +1546,7 @@ class ConfigHarness(Harness):
         try:
             config = load_config(self.file)
         except ConfigError as error:
-            stats.rejected += 1
-            stats.reasons[_plan_reason(str(error))] += 1
-            if not str(error):
-                stats.record_errors += 1
-                stats.finding("empty-reason", "", data)
+            stats.rejection(_plan_reason(str(error)), data, reasoned=bool(str(error)))
             if expected:
                 stats.wf_rejected += 1
                 stats.finding("wf-rejected", str(error)[:200], data)
@@ -1605,11 +1609,9 @@ class CheckHarness(Harness):
         admissible = self.rng.random() < 0.2
         reply = check_line(data, admissible=admissible)
         if isinstance(reply, CheckError):
-            stats.rejected += 1
-            stats.reasons["malformed"] += 1
-            if not reply.error or reply.ok:
-                stats.record_errors += 1
-                stats.finding("empty-reason", repr(reply), data)
+            stats.rejection(
+                "malformed", data, reasoned=bool(reply.error) and not reply.ok, evidence=repr(reply)
+            )
             if expected is not None:
                 if tracker.duplicates:
                     stats.notes["duplicate keys rejected (an earlier value was bad)"] += 1
@@ -1637,11 +1639,12 @@ class CheckHarness(Harness):
                 stats.unsound_accepted += 1
                 stats.finding("unsound-accepted", "ok but the exact formula is false", data)
         else:
-            stats.rejected += 1
-            stats.reasons["monitor"] += 1
-            if not reply.failed:
-                stats.record_errors += 1
-                stats.finding("empty-reason", "not ok with no failed clause", data)
+            stats.rejection(
+                "monitor",
+                data,
+                reasoned=bool(reply.failed),
+                evidence="not ok with no failed clause",
+            )
             if exact:
                 stats.other += 1
                 stats.finding("exact-mismatch", f"rejected but exact holds: {reply.failed}", data)
@@ -1684,31 +1687,16 @@ class MavlinkHarness(Harness):
     WP_SPEED = 5.0  # the plan's highest vh: the cap rarely binds, accepted ones exist
     # Written out here on purpose, not imported from the bridge: the oracle's own list of
     # what may pass unchecked, so a message added to the bridge's relay list is a finding.
-    HARMLESS = frozenset(
-        [
-            "HEARTBEAT",
-            "PING",
-            "TIMESYNC",
-            "SYSTEM_TIME",
-            "PARAM_REQUEST_READ",
-            "PARAM_REQUEST_LIST",
-            "PARAM_EXT_REQUEST_READ",
-            "PARAM_EXT_REQUEST_LIST",
-            "REQUEST_DATA_STREAM",
-            "MISSION_REQUEST_LIST",
-            "MISSION_REQUEST",
-            "MISSION_REQUEST_INT",
-            "MISSION_ACK",
-            "LOG_REQUEST_LIST",
-            "LOG_REQUEST_DATA",
-            "LOG_REQUEST_END",
-            "AUTOPILOT_VERSION_REQUEST",
-            "COMMAND_ACK",
-            "COMMAND_CANCEL",
-            "STATUSTEXT",
-            "RADIO_STATUS",
-        ]
-    )
+    # fmt: off
+    HARMLESS = frozenset([
+        "HEARTBEAT", "PING", "TIMESYNC", "SYSTEM_TIME", "RADIO_STATUS", "STATUSTEXT",
+        "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST",
+        "PARAM_EXT_REQUEST_READ", "PARAM_EXT_REQUEST_LIST",
+        "REQUEST_DATA_STREAM", "AUTOPILOT_VERSION_REQUEST", "COMMAND_ACK", "COMMAND_CANCEL",
+        "MISSION_REQUEST_LIST", "MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK",
+        "LOG_REQUEST_LIST", "LOG_REQUEST_DATA", "LOG_REQUEST_END",
+    ])
+    # fmt: on
     SAFE_COMMANDS = frozenset({400, 185, 410, 510, 511, 512, 519, 520, 528})
     MODES = frozenset({4, 15, 6 << 16})
 
@@ -1911,12 +1899,10 @@ class MavlinkHarness(Harness):
             if not isinstance(error, (OSError, ValueError)):
                 stats.crashes += 1
                 stats.finding("crash", f"parser {error!r}", data, type(error).__name__)
-            stats.rejected += 1
-            stats.reasons["unparsable"] += 1
+            stats.rejection("unparsable", data)
             return
         if not messages:
-            stats.rejected += 1
-            stats.reasons["incomplete frame"] += 1
+            stats.rejection("incomplete frame", data)
             return
         for msg in messages:
             if side == b"V":
@@ -1963,8 +1949,7 @@ class MavlinkHarness(Harness):
                         stats.malformed_accepted += 1
                         stats.finding("malformed-accepted", f"state {s}", data)
         else:
-            stats.rejected += 1
-            stats.reasons[f"vehicle {msg.get_type()}"] += 1
+            stats.rejection(f"vehicle {msg.get_type()}", data)
 
     def controller_message(self, msg: Any, data: bytes, stats: Stats) -> None:
         handled = self.handled(self.bridge._on_controller_message, "controller", msg, data, stats)
