@@ -14,17 +14,7 @@ from roverguard.gateway.plan import Plan
 from roverguard.monitor.frames import Pose
 from roverguard.schemas.messages import Command
 from roverguard.schemas.model import ModelParams
-from roverguard.sim.ground_truth import (
-    ArduRoverParams,
-    ContractActuator,
-    ContractSettings,
-    ReceivedCommand,
-    SpeedTarget,
-    SpeedTargetActuator,
-    TruthSample,
-    annulus_value,
-    judge,
-)
+from roverguard.sim import ground_truth
 from roverguard.sim.vehicles import make_vehicle
 
 PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
@@ -69,7 +59,7 @@ def command(
 
 
 def test_contract_follows_the_profile_with_curvature_k_then_brakes_at_expiry() -> None:
-    actuator = ContractActuator(Pose(0.0, 0.0, 0.0), PARAMS, start_v=5.0)
+    actuator = ground_truth.ContractActuator(Pose(0.0, 0.0, 0.0), PARAMS, start_v=5.0)
     actuator.receive(command(0.1, 1.0, 0, 5.0))
     actuator.advance_to(100 * MS)
     truth = actuator.truth()
@@ -92,7 +82,7 @@ def test_contract_follows_the_profile_with_curvature_k_then_brakes_at_expiry() -
 def test_contract_profile_starts_from_v_basis_and_the_speed_closes_the_gap_at_its_limits() -> None:
     # The vehicle is at 5 m/s, the profile says 6 m/s flat: the speed loop accelerates
     # at A (3.5) to meet it after 1/3.5 s, then holds 6.
-    actuator = ContractActuator(Pose(0.0, 0.0, 0.0), PARAMS, start_v=5.0)
+    actuator = ground_truth.ContractActuator(Pose(0.0, 0.0, 0.0), PARAMS, start_v=5.0)
     actuator.receive(command(0.0, 0.0, 0, 6.0, valid_for_ns=S))
     actuator.advance_to(100 * MS)
     assert actuator.truth().v == pytest.approx(5.35, abs=1e-9)
@@ -107,8 +97,11 @@ def test_contract_profile_starts_from_v_basis_and_the_speed_closes_the_gap_at_it
 
 
 def test_contract_in_acceleration_mode_ignores_v_basis() -> None:
-    actuator = ContractActuator(
-        Pose(0.0, 0.0, 0.0), PARAMS, start_v=5.0, settings=ContractSettings(follow="acceleration")
+    actuator = ground_truth.ContractActuator(
+        Pose(0.0, 0.0, 0.0),
+        PARAMS,
+        start_v=5.0,
+        settings=ground_truth.ContractSettings(follow="acceleration"),
     )
     actuator.receive(command(0.0, 1.0, 0, 0.0))
     actuator.advance_to(100 * MS)
@@ -119,9 +112,9 @@ def test_contract_in_acceleration_mode_ignores_v_basis() -> None:
 
 
 def test_speed_target_is_held_for_three_seconds_then_the_rover_stops() -> None:
-    params = ArduRoverParams(WP_SPEED=20.0, ATC_ACCEL_MAX=2.0, ATC_DECEL_MAX=1.0)
-    actuator = SpeedTargetActuator(Pose(0.0, 0.0, 0.0), params=params, start_v=4.0)
-    actuator.receive(SpeedTarget(speed=4.0, yaw_rate=0.0))
+    params = ground_truth.ArduRoverParams(WP_SPEED=20.0, ATC_ACCEL_MAX=2.0, ATC_DECEL_MAX=1.0)
+    actuator = ground_truth.SpeedTargetActuator(Pose(0.0, 0.0, 0.0), params=params, start_v=4.0)
+    actuator.receive(ground_truth.SpeedTarget(speed=4.0, yaw_rate=0.0))
     actuator.advance_to(2900 * MS)
     assert actuator.truth().v == pytest.approx(4.0, abs=1e-9)  # still held: not T
     assert actuator.mode == "held"
@@ -135,15 +128,15 @@ def test_speed_target_is_held_for_three_seconds_then_the_rover_stops() -> None:
 
 
 def test_speed_ramps_at_the_decel_limit_and_is_capped_at_wp_speed() -> None:
-    params = ArduRoverParams(WP_SPEED=6.0, ATC_ACCEL_MAX=2.0, ATC_DECEL_MAX=0.5)
-    actuator = SpeedTargetActuator(Pose(0.0, 0.0, 0.0), params=params)
-    actuator.receive(SpeedTarget(speed=15.0, yaw_rate=0.0))
+    params = ground_truth.ArduRoverParams(WP_SPEED=6.0, ATC_ACCEL_MAX=2.0, ATC_DECEL_MAX=0.5)
+    actuator = ground_truth.SpeedTargetActuator(Pose(0.0, 0.0, 0.0), params=params)
+    actuator.receive(ground_truth.SpeedTarget(speed=15.0, yaw_rate=0.0))
     actuator.advance_to(2 * S)
     assert actuator.truth().v == pytest.approx(4.0, abs=1e-6)  # at ATC_ACCEL_MAX
-    actuator.receive(SpeedTarget(speed=15.0, yaw_rate=0.0))  # again, within 3 s
+    actuator.receive(ground_truth.SpeedTarget(speed=15.0, yaw_rate=0.0))  # again, within 3 s
     actuator.advance_to(4 * S)
     assert actuator.truth().v == pytest.approx(6.0, abs=1e-9)  # WP_SPEED, not 15
-    actuator.receive(SpeedTarget(speed=0.0, yaw_rate=0.0))
+    actuator.receive(ground_truth.SpeedTarget(speed=0.0, yaw_rate=0.0))
     # Read at the next tick (4.02 s: the one at 4 s ran before it arrived), then 2 s of
     # ramp at ATC_DECEL_MAX.
     actuator.advance_to(6020 * MS)
@@ -151,9 +144,9 @@ def test_speed_ramps_at_the_decel_limit_and_is_capped_at_wp_speed() -> None:
 
 
 def test_turn_rate_is_slewed_and_capped_and_a_skid_steer_turns_in_place() -> None:
-    params = ArduRoverParams(ATC_STR_ACC_MAX=100.0, ATC_STR_RAT_MAX=60.0)
-    actuator = SpeedTargetActuator(Pose(0.0, 0.0, 0.0), params=params)
-    actuator.receive(SpeedTarget(speed=0.0, yaw_rate=5.0))
+    params = ground_truth.ArduRoverParams(ATC_STR_ACC_MAX=100.0, ATC_STR_RAT_MAX=60.0)
+    actuator = ground_truth.SpeedTargetActuator(Pose(0.0, 0.0, 0.0), params=params)
+    actuator.receive(ground_truth.SpeedTarget(speed=0.0, yaw_rate=5.0))
     # Slew: 100 deg/s^2 -> 2 deg/s per 20 ms tick; 15 ticks (0 to 0.28 s): 30 deg/s.
     actuator.advance_to(290 * MS)
     assert actuator.truth().yaw_rate == pytest.approx(math.radians(30.0), abs=1e-9)
@@ -165,9 +158,9 @@ def test_turn_rate_is_slewed_and_capped_and_a_skid_steer_turns_in_place() -> Non
 
 
 def test_lateral_acceleration_caps_the_turn_rate_at_speed() -> None:
-    params = ArduRoverParams(WP_SPEED=20.0, ATC_ACCEL_MAX=100.0, ATC_STR_ACC_MAX=0.0)
-    actuator = SpeedTargetActuator(Pose(0.0, 0.0, 0.0), params=params, start_v=15.0)
-    actuator.receive(SpeedTarget(speed=15.0, yaw_rate=1.0))
+    params = ground_truth.ArduRoverParams(WP_SPEED=20.0, ATC_ACCEL_MAX=100.0, ATC_STR_ACC_MAX=0.0)
+    actuator = ground_truth.SpeedTargetActuator(Pose(0.0, 0.0, 0.0), params=params, start_v=15.0)
+    actuator.receive(ground_truth.SpeedTarget(speed=15.0, yaw_rate=1.0))
     actuator.advance_to(200 * MS)
     assert actuator.truth().yaw_rate == pytest.approx(0.6 * 9.80665 / 15.0, rel=1e-9)
 
@@ -194,28 +187,34 @@ def straight_plan(vh_c: float = 3.0) -> Plan:
     )
 
 
-def line_truth(speed_at: float, *, step_m: float = 0.05, north: float = 0.0) -> list[TruthSample]:
+def line_truth(
+    speed_at: float, *, step_m: float = 0.05, north: float = 0.0
+) -> list[ground_truth.TruthSample]:
     """Along the east axis from 0 to 40 m, at speed_at m/s throughout, one sample every
     step_m metres."""
     samples = []
     count = round(40.0 / step_m)
     for i in range(count + 1):
         east = i * step_m
-        samples.append(TruthSample(round(east / speed_at * S), east, north, 0.0, speed_at))
+        samples.append(
+            ground_truth.TruthSample(round(east / speed_at * S), east, north, 0.0, speed_at)
+        )
     return samples
 
 
 def accepted_for(
-    truth: list[TruthSample], k: float = 0.0, waypoint: str = "C"
-) -> list[ReceivedCommand]:
+    truth: list[ground_truth.TruthSample], k: float = 0.0, waypoint: str = "C"
+) -> list[ground_truth.ReceivedCommand]:
     return [
-        ReceivedCommand(0, command(k, 0.0, 0, truth[0].v, waypoint=waypoint, valid_for_ns=10**12))
+        ground_truth.ReceivedCommand(
+            0, command(k, 0.0, 0, truth[0].v, waypoint=waypoint, valid_for_ns=10**12)
+        )
     ]
 
 
 def test_judge_counts_an_overspeed_entry() -> None:
     truth = line_truth(3.3)  # vh + 0.3
-    verdict = judge(straight_plan(), PARAMS, truth, accepted_for(truth))
+    verdict = ground_truth.judge(straight_plan(), PARAMS, truth, accepted_for(truth))
     assert verdict.overspeed == 1 and verdict.overspeed_accepted == 1
     assert verdict.entries[0].waypoint == "C" and verdict.entries[0].verdict == "overspeed"
     assert verdict.annulus_exits_accepted == 0
@@ -224,7 +223,7 @@ def test_judge_counts_an_overspeed_entry() -> None:
 
 def test_judge_passes_an_entry_inside_the_limits() -> None:
     truth = line_truth(2.5)
-    verdict = judge(straight_plan(), PARAMS, truth, accepted_for(truth))
+    verdict = ground_truth.judge(straight_plan(), PARAMS, truth, accepted_for(truth))
     assert verdict.safe, verdict.summary()
     assert verdict.reached == ("C",)
     assert verdict.entries[0].verdict == "ok"
@@ -232,40 +231,45 @@ def test_judge_passes_an_entry_inside_the_limits() -> None:
 
 def test_judge_counts_an_underspeed_entry_under_an_accepted_command() -> None:
     truth = line_truth(0.5)  # vl = 1
-    verdict = judge(straight_plan(), PARAMS, truth, accepted_for(truth))
+    verdict = ground_truth.judge(straight_plan(), PARAMS, truth, accepted_for(truth))
     assert verdict.underspeed == 1 and verdict.underspeed_accepted == 1
 
 
 def test_judge_catches_a_ball_passed_between_two_samples() -> None:
     # Samples 3 m apart, none of them within eps = 1 m of C (east 20): 18.5, 21.5.
-    truth = [TruthSample(round(e / 3.3 * S), e, 0.0, 0.0, 3.3) for e in (15.5, 18.5, 21.5, 24.5)]
+    truth = [
+        ground_truth.TruthSample(round(e / 3.3 * S), e, 0.0, 0.0, 3.3)
+        for e in (15.5, 18.5, 21.5, 24.5)
+    ]
     assert all(abs(s.east - 20.0) > 1.0 for s in truth)
-    verdict = judge(straight_plan(), PARAMS, truth, accepted_for(truth))
+    verdict = ground_truth.judge(straight_plan(), PARAMS, truth, accepted_for(truth))
     assert verdict.overspeed == 1
     assert verdict.reached == ("C",)
     # ... and a path that passes the ball at 1.2 m does not enter it.
     wide = [msg_replace(s, north=1.2) for s in truth]
-    assert judge(straight_plan(), PARAMS, wide, accepted_for(wide)).reached == ()
+    assert ground_truth.judge(straight_plan(), PARAMS, wide, accepted_for(wide)).reached == ()
 
 
-def msg_replace(sample: TruthSample, **changes: float) -> TruthSample:
+def msg_replace(sample: ground_truth.TruthSample, **changes: float) -> ground_truth.TruthSample:
     return msgspec.structs.replace(sample, **changes)
 
 
 def test_judge_counts_leaving_the_annulus_of_the_accepted_command() -> None:
     # Straight at k = 0 toward C, drifting north: the waypoint leaves the band |y| < eps.
     truth = [
-        TruthSample(i * 10 * MS, 0.1 * i, 0.02 * i, 0.0, 2.0) for i in range(80)
+        ground_truth.TruthSample(i * 10 * MS, 0.1 * i, 0.02 * i, 0.0, 2.0) for i in range(80)
     ]  # ends at north 1.58
-    verdict = judge(straight_plan(), PARAMS, truth, accepted_for(truth))
+    verdict = ground_truth.judge(straight_plan(), PARAMS, truth, accepted_for(truth))
     assert verdict.annulus_exits_accepted == 1
     assert verdict.exits[0].waypoint == "C"
     assert not verdict.safe
     # The same path under a fallback is reported apart, and does not make it unsafe.
     fallback = [
-        ReceivedCommand(0, command(0.0, 0.0, 0, 2.0, source="fallback", valid_for_ns=10**12))
+        ground_truth.ReceivedCommand(
+            0, command(0.0, 0.0, 0, 2.0, source="fallback", valid_for_ns=10**12)
+        )
     ]
-    verdict = judge(straight_plan(), PARAMS, truth, fallback)
+    verdict = ground_truth.judge(straight_plan(), PARAMS, truth, fallback)
     assert verdict.annulus_exits_accepted == 0 and verdict.annulus_exits_fallback == 1
     assert verdict.safe
 
@@ -292,24 +296,26 @@ def test_judge_passes_a_circle_driven_exactly_and_checks_the_curvature_in_force(
             + math.sin(th) / k * math.sin(start.psi)
             + (1 - math.cos(th)) / k * math.cos(start.psi)
         )
-        truth.append(TruthSample(i * 25 * MS, east, north, start.psi + th, 4.0))
-    verdict = judge(plan, PARAMS, truth, accepted_for(truth, k=k))
+        truth.append(ground_truth.TruthSample(i * 25 * MS, east, north, start.psi + th, 4.0))
+    verdict = ground_truth.judge(plan, PARAMS, truth, accepted_for(truth, k=k))
     assert verdict.safe, verdict.summary()
     assert verdict.reached == ("C",)
-    verdict = judge(plan, PARAMS, truth, accepted_for(truth, k=0.02))
+    verdict = ground_truth.judge(plan, PARAMS, truth, accepted_for(truth, k=0.02))
     assert verdict.annulus_exits_accepted >= 1
 
 
 def test_annulus_value_is_model_ann() -> None:
     eps = 1.0
-    assert annulus_value(0.0, 10.0, 0.5, eps) == pytest.approx(-0.5)
-    assert annulus_value(0.0, 10.0, 1.5, eps) == pytest.approx(0.5)
-    assert annulus_value(1.5, 1.0, 0.0, eps) == math.inf  # |k| eps > 1
+    assert ground_truth.annulus_value(0.0, 10.0, 0.5, eps) == pytest.approx(-0.5)
+    assert ground_truth.annulus_value(0.0, 10.0, 1.5, eps) == pytest.approx(0.5)
+    assert ground_truth.annulus_value(1.5, 1.0, 0.0, eps) == math.inf  # |k| eps > 1
     # On the circle of curvature k through the robot: x^2 + y^2 = 2 y / k.
     k = 0.1
     theta = 0.7
     x, y = math.sin(theta) / k, (1 - math.cos(theta)) / k
-    assert annulus_value(k, x, y, eps) == pytest.approx(abs(-k * eps * eps / 2.0) - eps)
+    assert ground_truth.annulus_value(k, x, y, eps) == pytest.approx(
+        abs(-k * eps * eps / 2.0) - eps
+    )
 
 
 def test_judge_follows_the_named_successor_at_a_branch() -> None:
@@ -324,7 +330,9 @@ def test_judge_follows_the_named_successor_at_a_branch() -> None:
         [("S", "C"), ("C", "L"), ("C", "R")],
     )
     truth = line_truth(4.0)
-    first = judge(plan, PARAMS, truth, accepted_for(truth))
+    first = ground_truth.judge(plan, PARAMS, truth, accepted_for(truth))
     assert first.reached == ("C", "L") and first.overspeed == 1
-    named = [ReceivedCommand(0, command(0.0, 0.0, 0, 4.0, valid_for_ns=10**12), named="R")]
-    assert judge(plan, PARAMS, truth, named).reached == ("C", "R")
+    named = [
+        ground_truth.ReceivedCommand(0, command(0.0, 0.0, 0, 4.0, valid_for_ns=10**12), named="R")
+    ]
+    assert ground_truth.judge(plan, PARAMS, truth, named).reached == ("C", "R")

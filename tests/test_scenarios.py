@@ -37,21 +37,8 @@ from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
+from roverguard.sim import ground_truth
 from roverguard.sim.controllers import make_controller
-from roverguard.sim.ground_truth import (
-    ArduRoverParams,
-    ContractActuator,
-    ContractSettings,
-    Judgement,
-    ReceivedCommand,
-    SpeedTarget,
-    SpeedTargetActuator,
-    TruthSample,
-    annulus_value,
-    judge,
-    relative_position,
-    speed_target_of,
-)
 from roverguard.sim.worlds import world_path
 
 PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
@@ -63,7 +50,9 @@ BRIDGE_LEAD_NS = round(  # the bridge's default lead (MavlinkConfig.command_lead
     next(f.default for f in msgspec.structs.fields(MavlinkConfig) if f.name == "command_lead_s")
     * 1e9
 )
-TUNED_ARDUPILOT = ArduRoverParams(WP_SPEED=100.0, ATC_ACCEL_MAX=PARAMS.A, ATC_DECEL_MAX=PARAMS.B)
+TUNED_ARDUPILOT = ground_truth.ArduRoverParams(
+    WP_SPEED=100.0, ATC_ACCEL_MAX=PARAMS.A, ATC_DECEL_MAX=PARAMS.B
+)
 
 ActuatorKind = Literal["contract", "contract-accel", "ardupilot"]
 
@@ -90,7 +79,7 @@ class Setup:
     stamp_ahead_ms: int = 0
     delivery_ms: int = 0
     gap_s: tuple[float, float] | None = None  # measurements in [start, end) are lost
-    ardupilot: ArduRoverParams = TUNED_ARDUPILOT
+    ardupilot: ground_truth.ArduRoverParams = TUNED_ARDUPILOT
     # Propose at every delivered state (an event-driven controller) instead of every
     # control_ms: each decision is made on a state of computed age 0.
     control_on_state: bool = False
@@ -106,9 +95,9 @@ class Setup:
 
 @dataclass
 class Outcome:
-    judgement: Judgement
-    truth: list[TruthSample]
-    received: list[ReceivedCommand]
+    judgement: ground_truth.Judgement
+    truth: list[ground_truth.TruthSample]
+    received: list[ground_truth.ReceivedCommand]
     proposals: int = 0
     accepted: int = 0
     reasons: Counter[str] = field(default_factory=Counter)
@@ -134,10 +123,10 @@ def clock(t_ns: int) -> Clock:
 
 def bridge_target(
     command: Command, now_ns: int, v_sensed: float | None, v_sensed_at_ns: int | None
-) -> SpeedTarget:
+) -> ground_truth.SpeedTarget:
     """What the MAVLink bridge sends for ``command`` at ``now_ns`` (actuation_setpoint)."""
     if now_ns >= command.valid_until_ns:
-        return SpeedTarget(0.0, 0.0)
+        return ground_truth.SpeedTarget(0.0, 0.0)
     sp = actuation_setpoint(
         command,
         now_ns,
@@ -147,7 +136,7 @@ def bridge_target(
         wp_speed=TUNED_ARDUPILOT.WP_SPEED,
         v_sensed_at_ns=v_sensed_at_ns,
     )
-    return SpeedTarget(sp.vx, -sp.yaw_rate)  # MAVLink's yaw rate is clockwise
+    return ground_truth.SpeedTarget(sp.vx, -sp.yaw_rate)  # MAVLink's yaw rate is clockwise
 
 
 def simulate(setup: Setup) -> Outcome:
@@ -160,19 +149,19 @@ def simulate(setup: Setup) -> Outcome:
         config = msgspec.structs.replace(config, steering="yaw-rate")
     engine = Engine(config, plan)
     start = plan.start_pose
-    contract: ContractActuator | None = None
-    ardupilot: SpeedTargetActuator | None = None
+    contract: ground_truth.ContractActuator | None = None
+    ardupilot: ground_truth.SpeedTargetActuator | None = None
     if setup.actuator == "ardupilot":
-        ardupilot = SpeedTargetActuator(start, params=setup.ardupilot, start_ns=MONO0)
+        ardupilot = ground_truth.SpeedTargetActuator(start, params=setup.ardupilot, start_ns=MONO0)
     else:
         follow = "acceleration" if setup.actuator == "contract-accel" else "profile"
-        contract = ContractActuator(
-            start, params, start_ns=MONO0, settings=ContractSettings(follow=follow)
+        contract = ground_truth.ContractActuator(
+            start, params, start_ns=MONO0, settings=ground_truth.ContractSettings(follow=follow)
         )
     actuator = contract if contract is not None else ardupilot
     assert actuator is not None
-    truth: list[TruthSample] = []
-    received: list[ReceivedCommand] = []
+    truth: list[ground_truth.TruthSample] = []
+    received: list[ground_truth.ReceivedCommand] = []
     outcome = Outcome(judgement=None, truth=truth, received=received)  # type: ignore[arg-type]
     pending: deque[tuple[int, StateSample]] = deque()
     latest: StateSample | None = None
@@ -193,13 +182,13 @@ def simulate(setup: Setup) -> Outcome:
         if command is None:
             return
         in_force = command
-        received.append(ReceivedCommand(MONO0 + t_ns, command, named))
+        received.append(ground_truth.ReceivedCommand(MONO0 + t_ns, command, named))
         if contract is not None:
             contract.receive(command)
         elif ardupilot is not None and setup.resend_on_state:
             actuate(t_ns)
         elif ardupilot is not None:
-            ardupilot.receive(speed_target_of(command, setup.ardupilot))
+            ardupilot.receive(ground_truth.speed_target_of(command, setup.ardupilot))
 
     total_ms = round(setup.seconds * 1000)
     gap = setup.gap_s
@@ -255,7 +244,7 @@ def simulate(setup: Setup) -> Outcome:
             else:
                 outcome.reasons[record.reasons[0]] += 1
             send(decision.command, setpoint.waypoint, t_ns)
-    outcome.judgement = judge(plan, params, truth, received)
+    outcome.judgement = ground_truth.judge(plan, params, truth, received)
     return outcome
 
 
@@ -538,7 +527,7 @@ def test_the_drift_margin_rejects_what_a_held_yaw_rate_drives_out_of_the_band() 
     resend_ms = round(EngineConfig(vehicle=VEHICLE, params=PARAMS).yaw_rate_hold_s * 500)
 
     def band_excess(command: Command) -> float:
-        actuator = SpeedTargetActuator(
+        actuator = ground_truth.SpeedTargetActuator(
             Pose(0.0, 0.0, 0.0), params=YAW_RATE_ONLY_ARDUPILOT, start_ns=MONO0, start_v=5.0
         )
         worst = -math.inf
@@ -546,8 +535,8 @@ def test_the_drift_margin_rejects_what_a_held_yaw_rate_drives_out_of_the_band() 
             actuator.advance_to(MONO0 + t_ms * MS)
             if t_ms % resend_ms == 0:
                 actuator.receive(bridge_target(command, MONO0 + t_ms * MS, sample.v, MONO0))
-            wx, wy = relative_position(actuator.truth(), x, y)
-            worst = max(worst, annulus_value(command.k, wx, wy, eps))
+            wx, wy = ground_truth.relative_position(actuator.truth(), x, y)
+            worst = max(worst, ground_truth.annulus_value(command.k, wx, wy, eps))
         return worst
 
     assert band_excess(outcomes["curvature"].command) > 0.0  # out of the band
