@@ -5,6 +5,8 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -77,150 +79,39 @@ def test_valid_plan_loads_with_integer_numbers(tmp_path: Path) -> None:
     assert plan.successors("a") == ("b",)
 
 
-DELETE = object()  # an edit's value: delete the key
-APPEND = object()  # an edit's last key: append the value to the list
+PLAN_ERRORS = tomllib.loads((Path(__file__).parent / "data" / "plan_errors.toml").read_text())
 
 
-def edited(edits: tuple[tuple[tuple[Any, ...], Any], ...]) -> dict[str, Any]:
-    """:func:`triangle` with ``edits`` made in order, each (keys down to the field, value)."""
+def _parent_and_key(data: dict[str, Any], path: str) -> tuple[Any, Any]:
+    """The container a path such as ``waypoints[2].vh`` ends in, and its last key."""
+    keys: list[Any] = [
+        int(part) if part.isdigit() else part for part in re.findall(r"[^.\[\]]+", path)
+    ]
+    container: Any = data
+    for key in keys[:-1]:
+        container = container[key]
+    return container, keys[-1]
+
+
+def edited(case: dict[str, Any]) -> dict[str, Any]:
+    """:func:`triangle` with the case's edits (tests/data/plan_errors.toml says how)."""
     data = triangle()
-    for (*parents, last), value in edits:
-        container = data
-        for key in parents:
-            container = container[key]
-        if value is DELETE:
-            del container[last]
-        elif last is APPEND:
-            container.append(value)
-        else:
-            container[last] = value
+    for path, value in case.get("set", {}).items():
+        container, key = _parent_and_key(data, path)
+        container[key] = value
+    for path in case.get("delete", []):
+        container, key = _parent_and_key(data, path)
+        del container[key]
+    for path, value in case.get("append", {}).items():
+        container, key = _parent_and_key(data, path)
+        container[key].append(value)
     return data
 
 
-def error_case(
-    case_id: str, *edits: tuple[tuple[Any, ...], Any], file: str = "bad.toml", error: str
-) -> Any:
-    return pytest.param(edits, file, error, id=case_id)
-
-
-# Each: the triangle with one mistake, and the whole error it must give (file, field, reason).
-PLAN_ERRORS = [
-    error_case(
-        "bad_type",
-        (("waypoints", 2, "vh"), "fast"),
-        file="rect.toml",
-        error="plan rect.toml: at $.waypoints[2].vh: Expected `float`, got `str`",
-    ),
-    error_case(
-        "missing_field",
-        (("waypoints", 1, "north"), DELETE),
-        error="plan bad.toml: at $.waypoints[1]: Object missing required field `north`",
-    ),
-    error_case(
-        "unknown_field",
-        (("segments", 0, "speed"), 3.0),
-        error="plan bad.toml: at $.segments[0]: Object contains unknown field `speed`",
-    ),
-    error_case(
-        "unknown_top_level_field",
-        (("author",), "me"),
-        error="plan bad.toml: at $: Object contains unknown field `author`",
-    ),
-    error_case(
-        "unknown_waypoint_reference",
-        (("segments", 1, "to"), "q"),
-        file="x.toml",
-        error="plan x.toml: at $.segments[1].to: segment 1 refers to unknown waypoint 'q'",
-    ),
-    error_case(
-        "unknown_start",
-        (("start",), "z"),
-        error="plan bad.toml: at $.start: unknown waypoint 'z'",
-    ),
-    *(
-        error_case(
-            f"vl_not_below_vh-{vl}",
-            (("waypoints", 1, "vl"), vl),
-            error=f"plan bad.toml: at $.waypoints[1]: speed limit of waypoint 'b' needs "
-            f"vl < vh, got vl={float(vl)} vh=5.0",
-        )
-        for vl in (5, 6)
-    ),
-    error_case(
-        "negative_speed",
-        (("waypoints", 0, "vl"), -1),
-        error="plan bad.toml: at $.waypoints[0].vl: Expected `float` >= 0.0",
-    ),
-    *(
-        error_case(
-            f"non_finite_number-{bad}",
-            (("waypoints", 1, "east"), bad),
-            error=f"plan bad.toml: at $.waypoints[1].east: not a finite number ({bad})",
-        )
-        for bad in (math.nan, math.inf, -math.inf)
-    ),
-    error_case(
-        "duplicate_ids",
-        (("waypoints", 2, "id"), "a"),
-        error="plan bad.toml: at $.waypoints[2].id: duplicate waypoint id 'a' "
-        "(first at $.waypoints[0])",
-    ),
-    error_case(
-        "duplicate_segment",
-        (("segments", APPEND), {"kind": "line", "from": "b", "to": "c"}),
-        error="plan bad.toml: at $.segments[3]: duplicate segment 'b' -> 'c' "
-        "(first at $.segments[1])",
-    ),
-    error_case(
-        "unreachable_waypoint",
-        (("waypoints", APPEND), {"id": "far", "east": 50, "north": 50, "vl": 0, "vh": 5}),
-        error="plan bad.toml: at $.waypoints[3]: waypoint 'far' is not reachable from start 'a'",
-    ),
-    error_case(
-        "bad_kind",
-        (("segments", 0, "kind"), "spline"),
-        error="plan bad.toml: at $.segments[0].kind: Invalid value 'spline'",
-    ),
-    error_case(
-        "missing_kind",
-        (("segments", 0, "kind"), DELETE),
-        error="plan bad.toml: at $.segments[0]: Object missing required field `kind`",
-    ),
-    error_case(
-        "arc_with_zero_curvature",
-        (("segments", 0), {"kind": "arc", "from": "a", "to": "b", "k": 0.0}),
-        error='plan bad.toml: at $.segments[0]: an arc needs k != 0; write kind = "line" for a '
-        "straight segment",
-    ),
-    error_case(
-        "arc_too_tight_for_its_chord",
-        (("segments", 0), {"kind": "arc", "from": "a", "to": "b", "k": 0.5}),
-        error="plan bad.toml: at $.segments[0]: arc with k = 0.5 1/m (radius 2.0 m) cannot join "
-        "points 10.0 m apart: the chord is longer than the diameter",
-    ),
-    error_case(
-        "self_loop",
-        (("segments", 0, "to"), "a"),
-        error="plan bad.toml: at $.segments[0]: segment from 'a' to itself",
-    ),
-    error_case(
-        "coincident_points",
-        (("waypoints", 1, "east"), 0),
-        error="plan bad.toml: at $.segments[0]: waypoints 'a' and 'b' coincide",
-    ),
-    error_case(
-        "start_needs_a_leaving_segment",
-        (("start",), "c"),
-        (("segments", 2), DELETE),
-        error="plan bad.toml: at $.start: start waypoint 'c' has no segment leaving it",
-    ),
-]
-
-
-@pytest.mark.parametrize(("edits", "file", "error"), PLAN_ERRORS)
-def test_plan_error(tmp_path: Path, edits: Any, file: str, error: str) -> None:
+@pytest.mark.parametrize("case", PLAN_ERRORS["case"], ids=lambda case: case["id"])
+def test_plan_error(tmp_path: Path, case: dict[str, Any]) -> None:
     """A plan file with one mistake is refused with its file, the field and the reason."""
-    assert load_error(tmp_path, edited(edits), file) == error
+    assert load_error(tmp_path, edited(case), case.get("file", "bad.toml")) == case["error"]
 
 
 def test_json_plan_and_json_errors(tmp_path: Path) -> None:
