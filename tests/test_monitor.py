@@ -200,17 +200,14 @@ def test_naive_float_unsound_on_the_annulus_edge() -> None:
     assert found > 10
 
 
+def point_box(**point: float) -> dict[str, tuple[float, float]]:
+    """The box of zero width at ``point`` (check_ctrl_box's inputs x y v k a vl vh)."""
+    return {name: (value, value) for name, value in point.items()}
+
+
 def test_box_accepts_only_if_every_point_does() -> None:
     params = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
-    point = {
-        "x": (12.0, 12.0),
-        "y": (0.5, 0.5),
-        "v": (4.0, 4.0),
-        "k": (0.01, 0.01),
-        "a": (0.5, 0.5),
-        "vl": (2.0, 2.0),
-        "vh": (6.0, 6.0),
-    }
+    point = point_box(x=12.0, y=0.5, v=4.0, k=0.01, a=0.5, vl=2.0, vh=6.0)
     assert check_ctrl_box(params, point).ok
     small = dict(point, x=(11.9, 12.1), v=(3.9, 4.1))
     assert check_ctrl_box(params, small).ok
@@ -227,15 +224,7 @@ def test_box_accepts_only_if_every_point_does() -> None:
 
 def test_box_straddling_a_boundary_is_undecided() -> None:
     params = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
-    boxes = {
-        "x": (12.0, 12.0),
-        "y": (0.5, 0.5),
-        "v": (0.0, 1.0),
-        "k": (0.01, 0.01),
-        "a": (-1.5, -1.5),
-        "vl": (0.0, 0.0),
-        "vh": (6.0, 6.0),
-    }
+    boxes = dict(point_box(x=12.0, y=0.5, k=0.01, a=-1.5, vl=0.0, vh=6.0), v=(0.0, 1.0))
     verdict = check_ctrl_box(params, boxes)
     assert not verdict.ok
     assert "Go.brake" in verdict.undecided

@@ -217,25 +217,16 @@ def test_liveliness_tokens_of_design_md() -> None:
     string = rw.Endpoint("/chatter", "std_msgs/msg/String", TYPES.type_hash("std_msgs/msg/String"))
     node = rw.Entity(2, "aac3178e146ba6f1fc6e6a4085e77f21", 0, 0, rw.EntityKind.NODE, "listener")
     assert node.token() == DESIGN_LISTENER_NODE
-    sub = rw.Entity(
-        2,
-        "aac3178e146ba6f1fc6e6a4085e77f21",
-        0,
-        10,
-        rw.EntityKind.SUBSCRIPTION,
-        "listener",
-        endpoint=rw.Endpoint(string.topic, string.typename, string.type_hash, rw.Qos(depth=10)),
-    )
+
+    def chatter(zid: str, kind: rw.EntityKind, node_name: str, depth: int) -> rw.Entity:
+        """Entity 10 of node 0 in domain 2: ``/chatter`` with a queue of ``depth``."""
+        qos = rw.Qos(depth=depth)
+        endpoint = rw.Endpoint(string.topic, string.typename, string.type_hash, qos)
+        return rw.Entity(2, zid, 0, 10, kind, node_name, endpoint=endpoint)
+
+    sub = chatter("aac3178e146ba6f1fc6e6a4085e77f21", rw.EntityKind.SUBSCRIPTION, "listener", 10)
     assert sub.token() == DESIGN_LISTENER_SUB
-    pub = rw.Entity(
-        2,
-        "8b20917502ee955ac4476e0266340d5c",
-        0,
-        10,
-        rw.EntityKind.PUBLISHER,
-        "talker",
-        endpoint=rw.Endpoint(string.topic, string.typename, string.type_hash, rw.Qos(depth=7)),
-    )
+    pub = chatter("8b20917502ee955ac4476e0266340d5c", rw.EntityKind.PUBLISHER, "talker", 7)
     assert pub.token() == DESIGN_TALKER_PUB
     best_effort = rw.Qos(reliability=rw.Reliability.BEST_EFFORT, depth=1)
     assert best_effort.to_keyexpr() == "2::,1:,:,:,,"
