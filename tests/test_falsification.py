@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pytest
+from modelparams import OTHER_ROVERS, PAPER
 from roverguard.monitor.admissible import admissible_accelerations
 from roverguard.monitor.arith import FALSE_I, TRUE_I
 from roverguard.monitor.checks import (
@@ -55,9 +56,8 @@ GOAL_I = compile_interval(GOAL_BALL)
 SAFE_I = compile_interval(SAFE_ARRIVAL)
 
 PARAM_SETS = (
-    ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0),  # the paper's simulation
-    ModelParams(A=1.0, B=4.0, T=0.25, eps=0.5),
-    ModelParams(A=5.0, B=5.0, T=0.05, eps=2.0),
+    PAPER,
+    *OTHER_ROVERS,
     ModelParams(A=0.7, B=0.3, T=0.5, eps=0.2),
     ModelParams(A=2.5, B=2.0, T=0.02, eps=0.05),
 )
@@ -239,7 +239,7 @@ def wrong_rotation_plant(s: Samples, t: Array) -> tuple[Array, Array, Array]:
 
 @dataclass
 class Report:
-    decisions: int = 0
+    decisions: int  # how many (state, decision) pairs were driven
     end_states: int = 0
     box_checks: int = 0
     in_goal_ball: int = 0

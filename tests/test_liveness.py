@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from modelparams import OTHER_ROVERS, PAPER
 from roverguard.monitor.checks import check_ctrl, check_go, check_invariant
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 
@@ -22,9 +23,8 @@ RUNS = 300
 SUBSTEPS = 16
 MAX_CYCLES = 20_000
 PARAM_SETS = (
-    ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0),
-    ModelParams(A=1.0, B=4.0, T=0.25, eps=0.5),
-    ModelParams(A=5.0, B=5.0, T=0.05, eps=2.0),
+    PAPER,
+    *OTHER_ROVERS,
     ModelParams(A=0.7, B=0.3, T=0.5, eps=0.3),
 )
 
