@@ -31,13 +31,14 @@ from bench import alive  # noqa: E402
 _CLOSE_FRAME = _FRAME.pack(_CLOSE, 0, 0, 4, 0)
 
 
-def rejected(i: int) -> RejectedInputRecord:
+def rejected(i: int, error: str | None = None) -> RejectedInputRecord:
+    """Record ``i`` (stamped i ns), its error ``error`` or ``record {i}``."""
     return RejectedInputRecord(
         received_mono_ns=i,
         received_wall_ns=i,
         transport="test",
         channel="controller",
-        error=f"record {i}",
+        error=f"record {i}" if error is None else error,
         raw=None,
     )
 
@@ -102,15 +103,7 @@ def test_a_stalled_log_process_drops_into_a_gap_record(tmp_path: Path) -> None:
     os.kill(log.pid, signal.SIGSTOP)
     try:
         for i in range(2000):
-            record = RejectedInputRecord(
-                received_mono_ns=i,
-                received_wall_ns=i,
-                transport="t",
-                channel="c",
-                error=big,
-                raw=None,
-            )
-            log.write(REJECTED_TOPIC, record, time.time_ns())
+            log.write(REJECTED_TOPIC, rejected(i, big), time.time_ns())
             if i % 50 == 0:
                 time.sleep(FEED_INTERVAL_S)
         assert log.counters().dropped > 0
