@@ -65,7 +65,10 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from importlib.metadata import version
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypedDict
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 import msgspec
 import numpy as np
@@ -729,19 +732,39 @@ def sweep(
 
 
 # -- the whole benchmark ------------------------------------------------------------
+class Schedule(TypedDict):
+    """What a benchmark measures (the command line's ``--rates`` to ``--sweep-duration``):
+    ``rounds`` rounds of every setup at each of ``rates`` for ``duration`` s (at least
+    ``min_samples`` setpoints a run), then the gateway alone at each of ``sweep_rates``
+    for ``sweep_duration`` s."""
+
+    rates: Sequence[float]
+    rounds: int
+    duration: float
+    min_samples: int
+    sweep_rates: Sequence[float]
+    sweep_duration: float
+
+
 def interleaved_rounds(
     ctl: Controller,
     made: Mapping[str, Setup],
-    order: Sequence[str],
-    rates: Sequence[float],
-    rounds: int,
-    duration: float,
-    min_samples: int,
+    setups: Sequence[str],
+    schedule: Schedule,
     out: Callable[[str], None],
+    legend: str,
 ) -> list[Run]:
     """Every setup at every rate, in rounds, the setups' order rotated each round so
     that none always runs first; each gateway compared to the relay of its own round.
-    Prints the runs, then the summary and the targets; returns the runs."""
+    Prints ``legend`` (what a run's line says) and the runs, then the summary and the
+    targets; returns the runs."""
+    rates, duration, min_samples = schedule["rates"], schedule["duration"], schedule["min_samples"]
+    rounds = schedule["rounds"]
+    order = [s for s in ALL_SETUPS if s in setups]
+    if order and rates and rounds:
+        out("")
+        out(legend + " " + CPU_NOTE)
+        out(HEADER)
     runs: list[Run] = []
     for round_no in range(1, rounds + 1):
         for rate in rates:
@@ -824,32 +847,52 @@ def wait_ready_line(proc: subprocess.Popen[str], what: str, timeout: float = 30.
         raise RuntimeError(f"{what} did not start (exit code {proc.poll()})")
 
 
+def _start(keep: Path | None) -> Path:
+    """Ready this process to measure (timer slack, GIL switches every 100 us so that the
+    threads receiving answers run promptly); the benchmark's folder (``keep`` or a new
+    temporary one)."""
+    set_timer_slack()
+    sys.setswitchinterval(1e-4)
+    return Path(tempfile.mkdtemp(prefix="roverguard-bench-")) if keep is None else keep
+
+
+def _gateways_wanted(setups: Sequence[str], schedule: Schedule) -> list[str]:
+    """The gateway setups to start: those asked for, and the gateway if it is swept."""
+    return [g for g in GATEWAYS if g in setups or (g == "gateway" and schedule["sweep_rates"])]
+
+
+def _count_gaps_and_lossless(
+    report: Report, tmp: Path, procs: Mapping[str, subprocess.Popen[Any]]
+) -> None:
+    """The gateway log's gap records (if a gateway ran) and the highest lossless rate."""
+    if "gateway" in procs:
+        with contextlib.suppress(Exception):
+            report.gap_records = count_gap_records(tmp / "logs")
+    report.max_lossless_hz = highest_lossless(report.steps)
+
+
+def _finish(keep: Path | None, tmp: Path) -> None:
+    if keep is None:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def run_benchmark(
     *,
-    rates: Sequence[float],
-    rounds: int,
-    duration: float,
-    min_samples: int,
-    sweep_rates: Sequence[float],
-    sweep_duration: float,
     setups: Sequence[str] = SETUPS,
     out: Callable[[str], None] = print,
     keep: Path | None = None,
+    **schedule: Unpack[Schedule],
 ) -> Report:
-    set_timer_slack()
-    sys.setswitchinterval(1e-4)  # callbacks on Zenoh threads get the GIL promptly
-    tmp = Path(tempfile.mkdtemp(prefix="roverguard-bench-")) if keep is None else keep
+    tmp = _start(keep)
+    report = Report([], [], None, None, {})
     procs: dict[str, subprocess.Popen[Any]] = {}
     sessions: list[zenoh.Session] = []
     made: dict[str, Setup] = {}
-    runs: list[Run] = []
-    steps: list[Step] = []
-    codes: dict[str, int | None] = {}
-    gaps: int | None = None
     ctl = Controller()
     try:
-        wanted = [g for g in GATEWAYS if g in setups or (g == "gateway" and sweep_rates)]
-        for name in wanted:
+        for name in _gateways_wanted(setups, schedule):
             port = free_port()
             procs[name] = start_gateway(tmp, name, write_config(tmp, port, name=name))
             wait_listening(port, procs[name])
@@ -886,18 +929,16 @@ def run_benchmark(
         pids = ", ".join(f"{n} pid {p.pid}" for n, p in procs.items())
         out(f"Zenoh on 127.0.0.1, scouting and gossip off; {pids}; files in {tmp}")
 
-        order = [s for s in ALL_SETUPS if s in setups]
-        if order and rates and rounds:
-            out("")
-            out(
-                "Per run: one-way latency in us (receipt - send, same monotonic clock); "
-                "drops = unanswered setpoints; rej = fallback answers; late = sends more "
-                "than a period past their deadline. " + CPU_NOTE
+        legend = (
+            "Per run: one-way latency in us (receipt - send, same monotonic clock); "
+            "drops = unanswered setpoints; rej = fallback answers; late = sends more "
+            "than a period past their deadline."
+        )
+        report.runs = interleaved_rounds(ctl, made, setups, schedule, out, legend)
+        if schedule["sweep_rates"]:
+            report.steps = sweep(
+                ctl, made["gateway"], schedule["sweep_rates"], schedule["sweep_duration"], out
             )
-            out(HEADER)
-        runs = interleaved_rounds(ctl, made, order, rates, rounds, duration, min_samples, out)
-        if sweep_rates:
-            steps = sweep(ctl, made["gateway"], sweep_rates, sweep_duration, out)
     finally:
         for setup in made.values():
             setup.close()
@@ -905,23 +946,17 @@ def run_benchmark(
             with contextlib.suppress(Exception):
                 session.close()  # type: ignore[no-untyped-call]
         for name, proc in procs.items():
-            codes[name] = stop_process(proc)
-    if "gateway" in procs:
-        with contextlib.suppress(Exception):
-            gaps = count_gap_records(tmp / "logs")
-    max_ok = highest_lossless(steps)
-    if steps:
+            report.exit_codes[name] = stop_process(proc)
+    _count_gaps_and_lossless(report, tmp, procs)
+    if report.steps:
         out("")
         out(
-            f"Highest swept rate without loss: {fmt(max_ok, 0)} Hz "
-            f"(gap records in the gateway's log: {fmt(gaps, 0)}; "
-            f"exit codes {', '.join(f'{n} {c}' for n, c in codes.items())})"
+            f"Highest swept rate without loss: {fmt(report.max_lossless_hz, 0)} Hz "
+            f"(gap records in the gateway's log: {fmt(report.gap_records, 0)}; "
+            f"exit codes {', '.join(f'{n} {c}' for n, c in report.exit_codes.items())})"
         )
-    if keep is None:
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)
-    return Report(runs, steps, max_ok, gaps, codes)
+    _finish(keep, tmp)
+    return report
 
 
 # -- MAVLink (--transport mavlink) ------------------------------------------------------
@@ -1314,36 +1349,24 @@ def wait_event(event: threading.Event, proc: subprocess.Popen[Any], what: str) -
 
 def run_mavlink_benchmark(
     *,
-    rates: Sequence[float],
-    rounds: int,
-    duration: float,
-    min_samples: int,
-    sweep_rates: Sequence[float],
-    sweep_duration: float,
     setups: Sequence[str] = SETUPS,
     out: Callable[[str], None] = print,
     keep: Path | None = None,
     capacity_count: int = 20000,
+    **schedule: Unpack[Schedule],
 ) -> Report:
     """As ``run_benchmark``, over MAVLink (UDP on 127.0.0.1): the gateway process with
     its MAVLink bridge (log on), ``bench.relay`` in MAVLink mode, or nothing."""
     unknown = set(setups) - set(ALL_SETUPS)
     if unknown:
         raise ValueError(f"unknown setups {sorted(unknown)}")
-    set_timer_slack()
-    sys.setswitchinterval(1e-4)  # the receive threads get the GIL promptly
-    tmp = Path(tempfile.mkdtemp(prefix="roverguard-bench-")) if keep is None else keep
+    tmp = _start(keep)
+    report = Report([], [], None, None, {})
     procs: dict[str, subprocess.Popen[Any]] = {}
     made: dict[str, MavSetup] = {}
-    runs: list[Run] = []
-    steps: list[Step] = []
-    codes: dict[str, int | None] = {}
-    gaps: int | None = None
-    capacity: Capacity | None = None
     ctl = MavController()
     try:
-        wanted = [g for g in GATEWAYS if g in setups or (g == "gateway" and sweep_rates)]
-        for name in wanted:
+        for name in _gateways_wanted(setups, schedule):
             setup = MavSetup(name, None, with_states=True, err_path=tmp / f"{name}.err")
             port = free_udp_port()
             config = write_mavlink_config(tmp, port, setup.vehicle_port, name=name)
@@ -1382,29 +1405,15 @@ def run_mavlink_benchmark(
             f"MAVLink 2 over UDP on 127.0.0.1 (pymavlink {PYMAVLINK_VERSION}); {pids}; "
             f"bench vehicle-socket SO_RCVBUF {rcvbuf}; files in {tmp}"
         )
-        order = [s for s in ALL_SETUPS if s in setups]
-        if order and rates and rounds:
-            out("")
-            out(
-                "Per run: one-way latency in us (receipt at the bench's vehicle socket - "
-                "send at its controller socket, same monotonic clock, matched by "
-                "time_boot_ms); drops = setpoints with no answer; rej = answers that "
-                "brake (fallbacks); late = sends more than a period past their deadline. "
-                + CPU_NOTE
-            )
-            out(HEADER)
-        runs = interleaved_rounds(
-            ctl,
-            made,  # type: ignore[arg-type]
-            order,
-            rates,
-            rounds,
-            duration,
-            min_samples,
-            out,
+        legend = (
+            "Per run: one-way latency in us (receipt at the bench's vehicle socket - "
+            "send at its controller socket, same monotonic clock, matched by "
+            "time_boot_ms); drops = setpoints with no answer; rej = answers that "
+            "brake (fallbacks); late = sends more than a period past their deadline."
         )
+        report.runs = interleaved_rounds(ctl, made, setups, schedule, out, legend)  # type: ignore[arg-type]
         if "direct" in made and capacity_count > 1:
-            capacity = direct_capacity(ctl, made["direct"], capacity_count)
+            report.capacity = capacity = direct_capacity(ctl, made["direct"], capacity_count)
             out("")
             out(
                 f"Direct path flat out ({capacity.sent} setpoints back to back from this "
@@ -1414,21 +1423,25 @@ def run_mavlink_benchmark(
                 "pymavlink in this process: pack "
                 f"{capacity.pack_us:.1f} us/msg, parse {capacity.parse_hz:.0f} msg/s"
             )
-        if sweep_rates:
-            steps = sweep(ctl, made["gateway"], sweep_rates, sweep_duration, out)  # type: ignore[arg-type]
+        if schedule["sweep_rates"]:
+            report.steps = sweep(
+                ctl,
+                made["gateway"],  # type: ignore[arg-type]
+                schedule["sweep_rates"],
+                schedule["sweep_duration"],
+                out,
+            )
     finally:
         for setup in made.values():
             setup.close()
         for name, proc in procs.items():
-            codes[name] = stop_process(proc)
+            report.exit_codes[name] = stop_process(proc)
     final = gateway_stop_status(tmp / "gateway.err") if "gateway" in procs else None
-    if "gateway" in procs:
-        with contextlib.suppress(Exception):
-            gaps = count_gap_records(tmp / "logs")
-    max_ok = highest_lossless(steps)
+    report.gateway_final = final
+    _count_gaps_and_lossless(report, tmp, procs)
     out("")
-    if steps:
-        out(f"Highest swept rate without loss: {fmt(max_ok, 0)} Hz")
+    if report.steps:
+        out(f"Highest swept rate without loss: {fmt(report.max_lossless_hz, 0)} Hz")
     if final is not None:
         out(
             f"Gateway at exit: {final.get('decisions')} decisions, {final.get('accepted')} "
@@ -1436,16 +1449,10 @@ def run_mavlink_benchmark(
             f"{final.get('log_dropped')} (whole-run totals)"
         )
     out(
-        f"Gap records in the gateway's log: {fmt(gaps, 0)}; exit codes "
-        f"{', '.join(f'{n} {c}' for n, c in codes.items())}"
+        f"Gap records in the gateway's log: {fmt(report.gap_records, 0)}; exit codes "
+        f"{', '.join(f'{n} {c}' for n, c in report.exit_codes.items())}"
     )
-    if keep is None:
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)
-    report = Report(runs, steps, max_ok, gaps, codes)
-    report.capacity = capacity
-    report.gateway_final = final
+    _finish(keep, tmp)
     return report
 
 
