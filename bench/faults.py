@@ -68,15 +68,9 @@ from roverguard.schemas.log import GAP_TOPIC
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.records import DecisionRecord, StateRecord
+from roverguard.sim import ground_truth
 from roverguard.sim.controllers import make_controller
 from roverguard.sim.demo import params_and_log_toml
-from roverguard.sim.ground_truth import (
-    ContractActuator,
-    Judgement,
-    ReceivedCommand,
-    TruthSample,
-    judge,
-)
 from roverguard.sim.ports import free_port, free_udp_port
 
 from bench import GATEWAY_CMD
@@ -167,9 +161,11 @@ class Actuator:
         # actuator executes it, its speed loop at the model's limits, its own brake at
         # valid_until. One per gateway run: a restarted gateway numbers its commands
         # from 1 again, and the contract applies only newer ones.
-        self.vehicle = ContractActuator(plan.start_pose, PARAMS, start_ns=time.monotonic_ns())
+        self.vehicle = ground_truth.ContractActuator(
+            plan.start_pose, PARAMS, start_ns=time.monotonic_ns()
+        )
         self._vehicle_epoch = 0
-        self.truth: list[TruthSample] = [self.vehicle.truth()]
+        self.truth: list[ground_truth.TruthSample] = [self.vehicle.truth()]
         self.received: list[Received] = []
         self.decisions: dict[tuple[int, int], DecisionRecord] = {}
         self.epoch = 0
@@ -212,7 +208,7 @@ class Actuator:
         self._advance(now)
         if self._vehicle_epoch != self.epoch:
             truth = self.vehicle.truth()
-            self.vehicle = ContractActuator(
+            self.vehicle = ground_truth.ContractActuator(
                 Pose(truth.east, truth.north, truth.psi),
                 PARAMS,
                 start_ns=truth.time_ns,
@@ -285,7 +281,7 @@ class Actuator:
                 with contextlib.suppress(Exception):
                     self._pub.put(self._enc.encode(item))
 
-    def truth_samples(self) -> list[TruthSample]:
+    def truth_samples(self) -> list[ground_truth.TruthSample]:
         with self.lock:
             return sorted(self.truth, key=lambda t: t.time_ns)
 
@@ -568,9 +564,9 @@ class MavlinkSide(Actuator):
                 else:
                     del self.emulator._telemetry
 
-    def truth_samples(self) -> list[TruthSample]:
+    def truth_samples(self) -> list[ground_truth.TruthSample]:
         return [
-            TruthSample(t, pose.east, pose.north, pose.psi, v, rate)
+            ground_truth.TruthSample(t, pose.east, pose.north, pose.psi, v, rate)
             for t, pose, v, rate in self.emulator.history()
         ]
 
@@ -876,7 +872,7 @@ class FaultResult:
     # Ground truth (sim/ground_truth.py): the judge on the true trajectory; unsafe on
     # it = goal balls entered with v outside [vl, vh] (any source; underspeed under an
     # accepted command) + annulus exits under accepted commands.
-    judgement: Judgement | None = None
+    judgement: ground_truth.Judgement | None = None
     truth_unsafe: int = -1  # -1: not judged
     truth_samples: int = 0
 
@@ -1168,6 +1164,7 @@ FAULTS: tuple[Fault, ...] = (
           restart=True),
 )  # fmt: skip
 
+
 MAVLINK_FAULTS: tuple[Fault, ...] = (
     Fault("ctrl-kill@mavlink", "offboard program dies (link closed), a new one 0.4 s later",
           f_mavlink_controller_kill, transport="mavlink"),
@@ -1304,10 +1301,11 @@ def analyse(rig: Rig, fault: Fault, injections: list[Injection]) -> FaultResult:
     # Ground truth: the theorem on the true trajectory (sim/ground_truth.py judge).
     truth = act.truth_samples()
     commands = sorted(
-        (ReceivedCommand(r.mono_ns, r.command) for r in received), key=lambda c: c.time_ns
+        (ground_truth.ReceivedCommand(r.mono_ns, r.command) for r in received),
+        key=lambda c: c.time_ns,
     )
     if truth:
-        judgement = judge(rig.plan, PARAMS, truth, commands)
+        judgement = ground_truth.judge(rig.plan, PARAMS, truth, commands)
         result.judgement = judgement
         result.truth_unsafe = (
             judgement.overspeed + judgement.underspeed_accepted + judgement.annulus_exits_accepted
