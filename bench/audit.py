@@ -200,9 +200,8 @@ def main(argv: list[str] | None = None) -> None:
         "--synthetic-steps", type=int, default=15_000, help="the earlier synthetic log (0: skip)"
     )
     args = parser.parse_args(argv)
-    start = time.perf_counter()
-    runs = simcases.collect_all()
-    print(f"sim runs collected in {time.perf_counter() - start:.1f} s\n")
+    runs = simcases.collect_all_timed()
+    print()
     verify_section(runs, args.rows, args.rounds)
     end_to_end(runs, args.rounds)
     if args.synthetic_steps > 0:

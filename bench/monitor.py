@@ -54,16 +54,13 @@ Box = tuple[float, float]
 
 
 def engine_boxes(relative: RelativeBox, k: float, a: float) -> dict[str, Box]:
-    """The monitor's input boxes as the engine builds them (Engine._ctrl_boxes)."""
+    """The monitor's input boxes as the engine builds them (Engine._ctrl_boxes): the
+    position and speed boxes of the relative state, the decision and the limits exact.
+    engine_checks shows that they are the engine's: its verdicts on them are the run's."""
     x_box, y_box = xy_boxes(relative)
-    return {
-        "x": x_box,
-        "y": y_box,
-        "v": v_box(relative),
-        "k": (k, k),
-        "a": (a, a),
-        "vl": (relative.vl, relative.vl),
-        "vh": (relative.vh, relative.vh),
+    exact = {"k": k, "a": a, "vl": relative.vl, "vh": relative.vh}
+    return {"x": x_box, "y": y_box, "v": v_box(relative)} | {
+        name: (value, value) for name, value in exact.items()
     }
 
 
@@ -286,9 +283,7 @@ def main(argv: list[str] | None = None) -> None:
         "--fallback-n", type=int, default=1_000_000, help="random checks for the fallback share"
     )
     args = parser.parse_args(argv)
-    start = time.perf_counter()
-    runs = simcases.collect_all()
-    print(f"sim runs collected in {time.perf_counter() - start:.1f} s")
+    runs = simcases.collect_all_timed()
     engine_checks(runs, args.rounds)
     engine_calls(runs, args.rounds)
     if args.synthetic > 0:

@@ -19,8 +19,9 @@ and ones that are often rejected (PD3, overspeed).
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -60,11 +61,14 @@ class Event:
 
 @dataclass
 class SimRun:
+    """One sim scenario (world, controller, settings) as the engine saw it: its calls in
+    order, and every decision it recorded."""
+
     world: str
     controller: str
     settings: str
-    events: list[Event] = field(default_factory=list)
-    decisions: list[DecisionRecord] = field(default_factory=list)
+    events: list[Event]
+    decisions: list[DecisionRecord]
 
     @property
     def label(self) -> str:
@@ -83,7 +87,7 @@ class SimRun:
 
 def collect(world: str, controller: str, settings: str, *, seed: int = 0) -> SimRun:
     """One run of the scenario, its engine calls and decisions recorded."""
-    run = SimRun(world, controller, settings)
+    run = SimRun(world, controller, settings, events=[], decisions=[])
 
     def on_state(record: StateRecord) -> None:
         clock = Clock(record.received_mono_ns, record.received_wall_ns)
@@ -113,6 +117,14 @@ def collect_all(
     scenarios: tuple[tuple[str, str, str], ...] = SCENARIOS, *, seed: int = 0
 ) -> list[SimRun]:
     return [collect(w, c, s, seed=seed) for w, c, s in scenarios]
+
+
+def collect_all_timed() -> list[SimRun]:
+    """:func:`collect_all`, printing how long the sim runs took."""
+    start = time.perf_counter()
+    runs = collect_all()
+    print(f"sim runs collected in {time.perf_counter() - start:.1f} s")
+    return runs
 
 
 def checked_boxes(runs: list[SimRun]) -> Iterator[tuple[DecisionRecord, float]]:
