@@ -28,13 +28,15 @@ from roverguard.schemas.log import END_TOPIC, GAP_TOPIC, META_LOG, START_TOPIC, 
 
 
 class Verdict(msgspec.Struct, frozen=True):
+    """A decision-like record for the writer: numbers and a string."""
+
     v: float
     w: float
     clause: str
 
 
-class Tick(msgspec.Struct, frozen=True):
-    n: int
+# A second record type, on a topic of its own.
+Tick = msgspec.defstruct("Tick", [("n", int)], frozen=True)
 
 
 def make_writer(tmp_path: Path, **kwargs: object) -> DecisionLogWriter:

@@ -43,6 +43,11 @@ class Truth:
     k: float = 0.0
     a: float = 0.0
 
+    def measured(self, seq: int, stamp_ns: int) -> StateSample:
+        """What an exact sensor reports now: the pose and the speed, stamped ``stamp_ns``."""
+        pose = {name: getattr(self, name) for name in ("east", "north", "psi", "v")}
+        return StateSample(vehicle="r1", seq=seq, stamp_ns=stamp_ns, **pose)
+
     def advance(self, dt: float) -> None:
         v, a, k = self.v, self.a, self.k
         if a < 0.0 and v + a * dt < 0.0:
@@ -141,16 +146,7 @@ def run_case(seed: int, skew_ms: float, act_ms: float, steps: int = 60) -> tuple
         if measured > t_ns:
             step_truth_to(measured)
             seq += 1
-            stamp = WALL0 + measured + sensor_offset_ns
-            sample = StateSample(
-                vehicle="r1",
-                seq=seq,
-                stamp_ns=stamp,
-                east=truth.east,
-                north=truth.north,
-                psi=truth.psi,
-                v=truth.v,
-            )
+            sample = truth.measured(seq, WALL0 + measured + sensor_offset_ns)
             deliveries.append((measured + round(rng.uniform(0.0, 8.0) * MS), sample))
         step_truth_to(now_ns)
         for due in sorted([d for d in deliveries if d[0] <= now_ns], key=lambda d: d[0]):
