@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from netutil import gateway_argv
+from netutil import free_port, gateway_argv, stop
 from roverguard.gateway.cli import app
 from typer.testing import CliRunner
 
@@ -141,25 +141,6 @@ def test_bad_configs_give_one_line_and_exit_2(tmp_path: Path) -> None:
 
 
 # -- the runnable examples -----------------------------------------------------------------
-def free_port(kind: int) -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, kind) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-def stop(proc: subprocess.Popen[Any]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5.0)
-
-
 def run_example(
     tmp_path: Path, config: Path, others: list[list[str]], seconds: float
 ) -> dict[str, Any]:

@@ -12,8 +12,6 @@ about 10-15 s of wall time.
 from __future__ import annotations
 
 import contextlib
-import os
-import signal
 import subprocess
 import sys
 import threading
@@ -24,7 +22,7 @@ import msgspec
 import pytest
 import zenoh
 from gatewaytoml import engine_toml
-from netutil import client_session, free_port, gateway_argv, process_env, wait_for
+from netutil import client_session, free_port, gateway_argv, process_env, stop, wait_for
 from roverguard.gateway.plan import Plan, load_plan
 from roverguard.schemas.messages import StateSample
 from roverguard.schemas.model import ModelParams
@@ -74,18 +72,6 @@ listen = ["tcp/127.0.0.1:{port}"]
 """
     )
     return config
-
-
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    """SIGTERM, then SIGKILL: by pid, always reaped."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 class Run:

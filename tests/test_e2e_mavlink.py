@@ -20,7 +20,6 @@ emulator holds its last target at most GUID_TIMEOUT, then stops); an honest cont
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import socket
 import subprocess
@@ -31,7 +30,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from netutil import process_env, wait_for
+from netutil import process_env, stop, wait_for
 from roverguard.audit.run import audit
 from roverguard.decisionlog.chain import DecisionLogError
 from roverguard.decisionlog.recover import recover
@@ -49,18 +48,6 @@ PARAMS = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)  # the demo's at time scale 1
 VEHICLE = "rover1"
 GUID_TIMEOUT_S = 3.0  # ArduPilot's; the demo's emulator at time scale 1
 LOOP_S = 0.02  # SCHED_LOOP_RATE 50 Hz at time scale 1
-
-
-def stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGTERM) -> None:
-    """Signal a process this test started (by pid), then SIGKILL; always reaped."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(proc.pid, sig)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 class MavRun:

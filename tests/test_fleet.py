@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 from gatewaytoml import engine_toml
-from netutil import free_port, wait_for
+from netutil import free_port, stop, wait_for
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.adapters.zenoh_fleet import FleetWatcher, open_router, vehicle_of_key
 from roverguard.audit.run import audit
@@ -59,16 +59,6 @@ def listening(port: int) -> bool:
         return False
 
 
-def stop(process: subprocess.Popen[bytes]) -> None:
-    if process.poll() is None:
-        process.terminate()
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
-
 @pytest.fixture(scope="module")
 def three_gateways(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, list[str]]]:
     """A router process and three sidecar gateway processes, clients of it."""
@@ -94,8 +84,8 @@ def three_gateways(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[s
         yield endpoint, vehicles
     finally:
         for process in gateways:
-            stop(process)
-        stop(router)
+            stop(process, timeout=15)
+        stop(router, timeout=15)
 
 
 def test_fleet_status_once_reads_every_gateway_through_the_router(

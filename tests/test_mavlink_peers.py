@@ -33,6 +33,7 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from gatewaytoml import engine_toml
 from mcaputil import logged_decisions
+from netutil import stop
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from roverguard.adapters.mavlink_bridge import MavlinkBridge
 from roverguard.adapters.mavlink_mapping import profile_speed
@@ -96,17 +97,6 @@ max_attitude_age_s = 0.2
 
 def bridge_of(service: Service) -> MavlinkBridge:
     return next(a for a in service.adapters if isinstance(a, MavlinkBridge))
-
-
-def stop(proc: subprocess.Popen[Any]) -> None:
-    """Stop a process this test started, by pid: SIGTERM, then SIGKILL."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5.0)
 
 
 def check_log(tmp_path: Path, vehicle: MavlinkVehicle) -> list[DecisionRecord]:
