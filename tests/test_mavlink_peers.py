@@ -13,11 +13,12 @@ service.build with its decision log), on 127.0.0.1 with free ports picked at run
 Each test: the run completes, the log audits clean (roverguard.audit), every
 setpoint that violates the monitor was answered by the fallback, and every setpoint the
 vehicle got came from the gateway within the model's curvature bound. Every process a
-test starts is stopped by the test (by pid, in a finally).
+test starts is stopped by the test (by pid, as its ExitStack unwinds).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -203,19 +204,18 @@ def test_mavsdk_offboard_through_the_gateway(tmp_path: Path, px4_vehicle: Mavlin
     assert px4_vehicle.port is not None
     port = free_udp_port()
     # MAVSDK listens (udpin, as for PX4 SITL on 14540); the gateway sends to it.
-    service = build(
-        write_config(tmp_path, f"udpout:127.0.0.1:{port}", f"udpout:127.0.0.1:{px4_vehicle.port}")
-    )
-    stdout = (tmp_path / "mavsdk.out").open("w")
-    stderr = (tmp_path / "mavsdk.err").open("w")
-    proc: subprocess.Popen[Any] | None = None
-    try:
-        service.start()
-        proc = subprocess.Popen(
-            mavsdk_offboard_argv(port),
-            stdout=stdout,
-            stderr=stderr,
+    with contextlib.ExitStack() as cleanup:
+        service = build(
+            write_config(
+                tmp_path, f"udpout:127.0.0.1:{port}", f"udpout:127.0.0.1:{px4_vehicle.port}"
+            )
         )
+        cleanup.callback(service.close)
+        stdout = cleanup.enter_context((tmp_path / "mavsdk.out").open("w"))
+        stderr = cleanup.enter_context((tmp_path / "mavsdk.err").open("w"))
+        service.start()
+        proc = subprocess.Popen(mavsdk_offboard_argv(port), stdout=stdout, stderr=stderr)
+        cleanup.callback(stop, proc)
         try:
             code = proc.wait(timeout=45.0)
         except subprocess.TimeoutExpired:
@@ -233,12 +233,6 @@ def test_mavsdk_offboard_through_the_gateway(tmp_path: Path, px4_vehicle: Mavlin
         status = bridge_of(service).status()
         assert status.controller.mapped > 50 and status.controller.blocked == 0, status
         assert status.vehicle.relayed > 100
-    finally:
-        if proc is not None:
-            stop(proc)
-        service.close()
-        stdout.close()
-        stderr.close()
     decisions = check_log(tmp_path, px4_vehicle)
     # MAVSDK's own requests (AUTOPILOT_VERSION, HOME_POSITION, message intervals, the
     # mode changes) went through untouched: nothing it sent was blocked.
@@ -252,29 +246,23 @@ def test_mavsdk_offboard_on_px4_is_refused(tmp_path: Path) -> None:
     sim = MavlinkVehicle("udpin:127.0.0.1:0", params=PARAMS, autopilot="px4", mode=PX4_HOLD).start()
     assert sim.port is not None
     port = free_udp_port()
-    service = build(
-        write_config(tmp_path, f"udpout:127.0.0.1:{port}", f"udpout:127.0.0.1:{sim.port}")
-    )
-    proc: subprocess.Popen[Any] | None = None
-    try:
+    with contextlib.ExitStack() as cleanup:
+        cleanup.callback(sim.close)
+        service = build(
+            write_config(tmp_path, f"udpout:127.0.0.1:{port}", f"udpout:127.0.0.1:{sim.port}")
+        )
+        cleanup.callback(service.close)
         service.start()
         proc = subprocess.Popen(
-            mavsdk_offboard_argv(port),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
+            mavsdk_offboard_argv(port), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
         )
+        cleanup.callback(stop, proc)
         out, _ = proc.communicate(timeout=45.0)
         events = [json.loads(line) for line in out.splitlines()]
         assert proc.returncode == 1, events
         assert "COMMAND_DENIED" in events[-1].get("error", ""), events
         assert sim.mode == PX4_HOLD and sim.snapshot()[1] == 0.0
         assert any("bearing" in note for note in bridge_of(service).status().notes)
-    finally:
-        if proc is not None:
-            stop(proc)
-        service.close()
-        sim.close()
     decisions = logged_decisions(sorted((tmp_path / "logs").glob("*.mcap")))
     assert all(d.outcome != "accepted" for d in decisions)
 
@@ -303,11 +291,11 @@ def test_mavproxy_router_between_gateway_and_vehicle(tmp_path: Path) -> None:
         f'vehicle_signing_key_file = "{tmp_path / "vehicle.key"}"\n'
         f"controller_system_ids = [{CLIENT_SYSID}]\n",
     )
-    service = build(config)
-    log = (tmp_path / "mavproxy.log").open("w")
-    proc: subprocess.Popen[Any] | None = None
-    client: Client | None = None
-    try:
+    with contextlib.ExitStack() as cleanup:
+        cleanup.callback(sim.close)
+        service = build(config)
+        cleanup.callback(service.close)
+        log = cleanup.enter_context((tmp_path / "mavproxy.log").open("w"))
         # MAVProxy: master = the vehicle, out = the gateway's vehicle link (which sends
         # first). Headless: --daemon, no state files, no extra modules.
         proc = subprocess.Popen(
@@ -326,10 +314,12 @@ def test_mavproxy_router_between_gateway_and_vehicle(tmp_path: Path) -> None:
             stdin=subprocess.DEVNULL,
             cwd=tmp_path,
         )
+        cleanup.callback(stop, proc)
         service.start()
         bridge = bridge_of(service)
         assert bridge.controller_port is not None
         client = Client(bridge.controller_port)
+        cleanup.callback(client.close)
         client.link.setup_signing(KEY, sign_outgoing=True, link_id=4)
         client.heartbeat()
         # Through MAVProxy: the vehicle's signed frames reach the gateway, which learns
@@ -357,14 +347,6 @@ def test_mavproxy_router_between_gateway_and_vehicle(tmp_path: Path) -> None:
         assert status.vehicle.bad_signature == 0 and status.vehicle.states > 50, status
         # Every setpoint reached the vehicle signed with the vehicle key.
         assert all(s.signed for s in sim.setpoints())
-    finally:
-        if client is not None:
-            client.close()
-        if proc is not None:
-            stop(proc)
-        service.close()
-        sim.close()
-        log.close()
     decisions = check_log(tmp_path, sim)
     # The turn's direction as the controller sent it: yaw_rate = +2 rad/s is clockwise in
     # MAVLink (common.xml), a right turn, so the gateway checked k = -2 / 1 m/s (k > 0
