@@ -171,28 +171,39 @@ def try_open(top: Topology, conf: zenoh.Config) -> zenoh.Session | None:
 # -- usrpwd + ACL over TCP (always runs) --------------------------------------------
 
 
-def open_acl_router(topology: Topology, secrets: dict[str, Path]) -> str:
-    """A router on a free loopback TCP port with the ACL and the usrpwd dictionary
-    (opened in ``topology``); its endpoint."""
+@dataclass
+class AclNetwork:
+    """A router with the ACL and the usrpwd dictionary, in the test's topology."""
+
+    topology: Topology
+    secrets: dict[str, Path]
+    endpoint: str
+
+    def join(self, role: str) -> zenoh.Session:
+        """A client session of the router with ``role``'s credentials."""
+        return self.topology.open(client(self.endpoint, usrpwd=self.secrets[role]))
+
+
+@pytest.fixture
+def acl(topology: Topology, secrets: dict[str, Path]) -> AclNetwork:
+    """The ACL router on a free loopback TCP port."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     topology.open(
         router_config(
             listen=[endpoint], access_control_file=ACL, dictionary_file=secrets["dictionary"]
         )
     )
-    return endpoint
+    return AclNetwork(topology, secrets, endpoint)
 
 
 @pytest.mark.network
-def test_only_the_gateway_reaches_the_actuator(
-    topology: Topology, secrets: dict[str, Path]
-) -> None:
-    endpoint = open_acl_router(topology, secrets)
-    gateway = topology.open(client(endpoint, usrpwd=secrets["gateway"]))
+def test_only_the_gateway_reaches_the_actuator(topology: Topology, acl: AclNetwork) -> None:
+    endpoint = acl.endpoint
+    gateway = acl.join("gateway")
     setpoints = topology.subscribe(gateway, SETPOINT)
-    actuator = topology.open(client(endpoint, usrpwd=secrets["vehicle"]))
+    actuator = acl.join("vehicle")
     commands = topology.subscribe(actuator, COMMAND)
-    controller = topology.open(client(endpoint, usrpwd=secrets["controller"]))
+    controller = acl.join("controller")
 
     # (4) positive control: the gateway's command reaches the actuator.
     assert deliver(gateway, COMMAND, commands, "command"), "gateway command not delivered"
@@ -204,13 +215,13 @@ def test_only_the_gateway_reaches_the_actuator(
 
     # (1) no credentials, or a wrong password: refused at the handshake, or at least
     # nothing it puts reaches the actuator.
-    for conf in (client(endpoint), client(endpoint, usrpwd=secrets["forged"])):
+    for conf in (client(endpoint), client(endpoint, usrpwd=acl.secrets["forged"])):
         rogue = try_open(topology, conf)
         if rogue is not None:
             assert_denied(lambda p, r=rogue: r.put(COMMAND, p), legit, commands)  # type: ignore[misc]
 
     # (2) the controller's own credentials: may put setpoints, not commands.
-    rogue = topology.open(client(endpoint, usrpwd=secrets["controller"]))
+    rogue = acl.join("controller")
     assert_denied(lambda p: rogue.put(COMMAND, p), legit, commands)
     # ... nor state (trusted sensing), nor plan (the operator's) at the gateway.
     for key in ("roverguard/rover1/state", "roverguard/rover1/plan"):
@@ -269,19 +280,16 @@ def test_gateway_as_router_enforces_the_acl(topology: Topology, secrets: dict[st
 
 
 @pytest.mark.network
-def test_status_query_and_decisions_reach_the_operator_only(
-    topology: Topology, secrets: dict[str, Path]
-) -> None:
-    endpoint = open_acl_router(topology, secrets)
-    gateway = topology.open(client(endpoint, usrpwd=secrets["gateway"]))
+def test_status_query_and_decisions_reach_the_operator_only(acl: AclNetwork) -> None:
+    gateway = acl.join("gateway")
 
     def on_query(query: zenoh.Query) -> None:
         query.reply("roverguard/rover1/status", b"ok")
 
     queryable = gateway.declare_queryable("roverguard/rover1/status", on_query)
     try:
-        operator = topology.open(client(endpoint, usrpwd=secrets["operator"]))
-        decisions = topology.subscribe(operator, "roverguard/rover1/decision")
+        operator = acl.join("operator")
+        decisions = acl.topology.subscribe(operator, "roverguard/rover1/decision")
         assert deliver(gateway, "roverguard/rover1/decision", decisions, "decision")
 
         def replies(session: zenoh.Session) -> list[bytes]:
@@ -292,7 +300,7 @@ def test_status_query_and_decisions_reach_the_operator_only(
             ]
 
         assert wait_for(lambda: replies(operator) == [b"ok"], timeout=5.0)
-        controller = topology.open(client(endpoint, usrpwd=secrets["controller"]))
+        controller = acl.join("controller")
         assert replies(controller) == []
     finally:
         queryable.undeclare()  # type: ignore[no-untyped-call]
