@@ -31,7 +31,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from types import FrameType
+from typing import Any
 
 from roverguard.adapters.zenoh_bridge import ZenohBridge
 from roverguard.schemas.messages import Command, Setpoint, StateSample, Status
@@ -100,23 +102,30 @@ class Relay:
         return ""
 
     def status(self) -> Status:
+        relayed = self.relayed  # every setpoint passes: each is a decision, accepted
         return Status(
-            vehicle=self.vehicle,
-            healthy=True,
-            state="relay",
-            decisions=self.relayed,
-            accepted=self.relayed,
-            fallbacks=0,
-            rejected_setpoints=0,
-            malformed=self.malformed,
-            plant_failures=0,
-            current_waypoint="",
-            waypoints_reached=0,
-            config_hash="",
-        )
+            vehicle=self.vehicle, healthy=True, state="relay", decisions=relayed,
+            accepted=relayed, fallbacks=0, rejected_setpoints=0, malformed=self.malformed,
+            plant_failures=0, current_waypoint="", waypoints_reached=0, config_hash="",
+        )  # fmt: skip
 
     def close(self) -> None:
         self.bridge.close()
+
+
+def _frames(link: Any, stop: threading.Event, *, quiet_errors: bool) -> Iterator[Any]:
+    """The frames ``link`` receives until ``stop`` is set. A link error ends them once
+    ``stop`` is set (the link was closed under the reader) or if ``quiet_errors``;
+    otherwise it is raised."""
+    while not stop.is_set():
+        try:
+            msg = link.recv_match(blocking=True, timeout=0.05)
+        except (OSError, ValueError):
+            if stop.is_set() or quiet_errors:
+                return
+            raise
+        if msg is not None:
+            yield msg
 
 
 class MavlinkRelay:
@@ -136,20 +145,11 @@ class MavlinkRelay:
     def run(self, stop: threading.Event) -> None:
         back = threading.Thread(target=self._run_back, args=(stop,), daemon=True)
         back.start()
-        link_in, link_out = self.link_in, self.link_out
         try:
-            while not stop.is_set():
-                try:
-                    msg = link_in.recv_match(blocking=True, timeout=0.05)
-                except (OSError, ValueError):
-                    if stop.is_set():
-                        break
-                    raise
-                if msg is None:
-                    continue
+            for msg in _frames(self.link_in, stop, quiet_errors=False):
                 if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                     with self._out_lock:
-                        link_out.write(msg.get_msgbuf())
+                        self.link_out.write(msg.get_msgbuf())
                     self.relayed += 1
                 else:
                     self.dropped += 1
@@ -158,16 +158,11 @@ class MavlinkRelay:
             back.join(timeout=2.0)
 
     def _run_back(self, stop: threading.Event) -> None:
-        link_in, link_out = self.link_in, self.link_out
-        while not stop.is_set():
-            try:
-                msg = link_out.recv_match(blocking=True, timeout=0.05)
-            except (OSError, ValueError):
-                return
-            if msg is None or msg.get_type() == "BAD_DATA":
+        for msg in _frames(self.link_out, stop, quiet_errors=True):
+            if msg.get_type() == "BAD_DATA":
                 continue
             with self._in_lock:
-                link_in.write(msg.get_msgbuf())
+                self.link_in.write(msg.get_msgbuf())
             self.relayed_back += 1
 
     def close(self) -> None:

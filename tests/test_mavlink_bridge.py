@@ -362,19 +362,10 @@ class FakePort:
 
     def status(self) -> Status:
         return Status(
-            vehicle="r1",
-            healthy=True,
-            state="running",
-            decisions=0,
-            accepted=0,
-            fallbacks=0,
-            rejected_setpoints=0,
-            malformed=0,
-            plant_failures=0,
-            current_waypoint="b",
-            waypoints_reached=0,
-            config_hash="",
-        )
+            vehicle="r1", healthy=True, state="running", decisions=0, accepted=0, fallbacks=0,
+            rejected_setpoints=0, malformed=0, plant_failures=0, current_waypoint="b",
+            waypoints_reached=0, config_hash="",
+        )  # fmt: skip
 
 
 def test_bridge_maps_blocks_and_filters(vehicle: MavlinkVehicle) -> None:
