@@ -19,7 +19,6 @@ emulator holds its last target at most GUID_TIMEOUT, then stops); an honest cont
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import socket
 import subprocess
@@ -28,7 +27,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import msgspec
 import pytest
 from netutil import process_env, stop, wait_for
 from roverguard.audit.run import audit
@@ -36,7 +34,14 @@ from roverguard.decisionlog.chain import DecisionLogError
 from roverguard.decisionlog.recover import recover
 from roverguard.gateway.plan import Plan, load_plan
 from roverguard.schemas.model import ModelParams
-from roverguard.sim.demo import LogStats, MavlinkSetup, log_stats, mavlink_processes, wp_speed_for
+from roverguard.sim.demo import (
+    LogStats,
+    MavlinkSetup,
+    MavlinkWorld,
+    log_stats,
+    mavlink_processes,
+    wp_speed_for,
+)
 from roverguard.sim.ground_truth import Judgement, TruthSample, judge
 from roverguard.sim.mavlink_vehicle import EmulatorTruth
 from roverguard.sim.worlds import world_path
@@ -75,12 +80,21 @@ class MavRun:
             controller=controller,
             emulator=list(emulator),
         )
-        self.truth: list[EmulatorTruth] = []
-        self.lock = threading.Lock()
+        # The demo's own truth collector (no progress tracker): every sample until
+        # collect_until_ns, once set, is kept.
+        self.collector = MavlinkWorld(
+            world=plan_path.stem,
+            vehicle=VEHICLE,
+            plan=self.plan,
+            params=PARAMS,
+            out=tmp_path,
+            truth_socket=self.sock,
+        )
         self.stop_event = threading.Event()
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
-        self.collect_until_ns: int | None = None
-        self.thread = threading.Thread(target=self._receive, name="truth", daemon=True)
+        self.thread = threading.Thread(
+            target=self.collector.receive, args=(self.stop_event,), name="truth", daemon=True
+        )
 
     def __enter__(self) -> MavRun:
         try:
@@ -96,26 +110,10 @@ class MavRun:
             raise
         return self
 
-    def _receive(self) -> None:
-        decoder = msgspec.msgpack.Decoder(EmulatorTruth)
-        self.sock.settimeout(0.1)
-        while not self.stop_event.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            with contextlib.suppress(msgspec.DecodeError):
-                truth = decoder.decode(data)
-                with self.lock:
-                    if self.collect_until_ns is None or truth.mono_ns <= self.collect_until_ns:
-                        self.truth.append(truth)
-
     # -- queries on the truth -----------------------------------------------------------
     def samples(self) -> list[EmulatorTruth]:
-        with self.lock:
-            return sorted(self.truth, key=lambda t: t.mono_ns)
+        with self.collector.lock:
+            return sorted(self.collector.truth, key=lambda t: t.mono_ns)
 
     def first_target_ns(self) -> int | None:
         """When the emulator's first guided target arrived (its telemetry gap counts
@@ -168,9 +166,9 @@ class MavRun:
         gateway is told to stop."""
         if "controller" in self.processes:
             stop(self.processes["controller"])
-        with self.lock:
-            if self.collect_until_ns is None:
-                self.collect_until_ns = time.monotonic_ns()
+        with self.collector.lock:
+            if self.collector.collect_until_ns is None:
+                self.collector.collect_until_ns = time.monotonic_ns()
         for role in ("gateway", "vehicle"):
             if role in self.processes:
                 stop(self.processes[role])
