@@ -15,8 +15,11 @@ here the emulator's own session is the router (``mode="router"``, listening on
 loopback; scouting off) that the gateway connects to.
 
 Execution (PX4-Autopilot ``src/modules/rover_differential``: ``RoverDifferential``
-runs every 10 ms; ``DifferentialRateControl::updateRateControl``; ``Px4RoverParams``
-holds the parameters by PX4's names):
+runs every 10 ms; ``DifferentialRateControl::updateRateControl``@011a4138,
+``DifferentialSpeedControl``@0471c22e, ``src/lib/rover_control/RoverControl.cpp``
+``rateControl`` / ``speedControl``@09e70b00; gateway/execution_limits.py cites them
+line by line; ``Px4RoverParams`` holds the parameters by PX4's names, ``stated()`` the
+ones the gateway is told in ``[px4_zenoh.params]``):
 
 - offboard: entered when the first OffboardControlMode with ``velocity`` arrives (as if
   the operator switched to OFFBOARD once the signal was there); left for good when the
@@ -67,7 +70,7 @@ from roverguard.adapters.ros_wire import RosWireError, gid_of
 from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.gateway.plan import load_plan
 from roverguard.monitor.frames import Pose, enu_to_ned_pose, wrap_pi
-from roverguard.schemas.px4_zenoh import Px4ZenohConfig
+from roverguard.schemas.px4_zenoh import Px4RoverLimitParams, Px4ZenohConfig
 from roverguard.sim.lifecycle import sensed_state
 from roverguard.sim.mavlink_vehicle import (
     EmulatorLoop,
@@ -103,6 +106,18 @@ class Px4RoverParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     RO_YAW_P: float = 5.0  # 1/s, heading error to yaw rate
     COM_OF_LOSS_T: float = 1.0  # s: offboard signal older than this is lost
     COM_OBL_RC_ACT: int = 5  # 5 = Hold (the only action emulated)
+
+    def stated(self) -> Px4RoverLimitParams:
+        """The limit parameters as the operator states them to the gateway
+        (``[px4_zenoh.params]``): the emulator's own values."""
+        fields = Px4RoverLimitParams.__struct_fields__
+        return Px4RoverLimitParams(**{name: getattr(self, name) for name in fields})
+
+
+def params_section(params: Px4RoverLimitParams) -> str:
+    """``params`` as the gateway config's ``[px4_zenoh.params]`` table (TOML)."""
+    lines = [f"{name} = {float(getattr(params, name))!r}\n" for name in params.__struct_fields__]
+    return "[px4_zenoh.params]\n" + "".join(lines)
 
 
 class Px4ZenohVehicle(EmulatorLoop):
@@ -278,7 +293,8 @@ class Px4ZenohVehicle(EmulatorLoop):
     def _rate_toward(self, target_cw: float, dt: float) -> float:
         rover = self.rover
         rate = target_cw
-        if abs(rate) < math.radians(rover.RO_YAW_RATE_TH):
+        # DifferentialRateControl.cpp@011a4138: |setpoint| > RO_YAW_RATE_TH is kept.
+        if abs(rate) <= math.radians(rover.RO_YAW_RATE_TH):
             if rate != 0.0:
                 self.binds["threshold"] += 1
             rate = 0.0

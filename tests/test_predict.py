@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from plans import line_ab
 from roverguard.gateway.engine import Clock, Engine
+from roverguard.monitor.predict import merge_stretches
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
 from roverguard.schemas.model import ModelParams
@@ -207,6 +209,41 @@ def test_the_predicted_box_holds_the_true_state_at_actuation(
     assert held == checked, f"{checked - held} of {checked} predicted boxes missed the truth"
 
 
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    skew_ms=st.sampled_from([0.0, 5.0, 20.0]),
+    act_ms=st.sampled_from([1.0, 5.0]),
+)
+def test_the_coarse_prediction_holds_the_true_state_too(
+    seed: int, skew_ms: float, act_ms: float
+) -> None:
+    """With every stretch one piece of its decisions' hull (``Engine._stretch``, as past
+    MAX_EXACT_RUNS motions), the boxes are wider and still hold the truth."""
+    import roverguard.gateway.engine as engine_module
+
+    original = engine_module.MAX_EXACT_RUNS
+    engine_module.MAX_EXACT_RUNS = 0
+    try:
+        checked, held = run_case(seed, skew_ms, act_ms)
+    finally:
+        engine_module.MAX_EXACT_RUNS = original
+    assert held == checked, f"{checked - held} of {checked} coarse boxes missed the truth"
+
+
+def test_the_coarse_prediction_is_used() -> None:
+    """The coarse stretches do produce predicted boxes (the property above is not
+    vacuous)."""
+    import roverguard.gateway.engine as engine_module
+
+    original = engine_module.MAX_EXACT_RUNS
+    engine_module.MAX_EXACT_RUNS = 0
+    try:
+        assert sum(run_case(seed, 5.0, 5.0)[0] for seed in range(5)) > 20
+    finally:
+        engine_module.MAX_EXACT_RUNS = original
+
+
 def test_the_truth_check_can_fail() -> None:
     """The same harness with the box narrowed (the engine's deviation bound dropped):
     it must find boxes that miss the truth, or the property above says nothing."""
@@ -237,3 +274,21 @@ def _fold(step, box, pieces):  # type: ignore[no-untyped-def]
     for piece in pieces:
         box = step(box, piece)
     return box
+
+
+def test_merge_stretches_sums_runs_of_one_hull_and_stops_at_a_missing_one() -> None:
+    h1, h2 = (0.0, 0.5, -1.5, 0.1, 0.0), (0.5, 0.5, 0.1, 0.1, 0.0)
+    assert merge_stretches([(1, h1), (2, h1), (3, h2), (4, h1)]) == [(3, h1), (3, h2), (4, h1)]
+    assert merge_stretches([]) == []
+    read: list[int] = []
+
+    def stretches() -> Iterator[tuple[float, tuple[float, ...] | None]]:
+        for ns, hull in [(1, h1), (2, None), (3, h2)]:
+            read.append(ns)
+            yield ns, hull
+
+    assert merge_stretches(stretches()) is None
+    assert read == [1, 2]  # nothing read past the stretch without a hull
+    # Equal hulls merge (0.0 == -0.0) and keep the later one's values, as they always did.
+    (merged,) = merge_stretches([(1, (0.0,)), (1, (-0.0,))]) or [None]
+    assert merged is not None and merged[0] == 2 and repr(merged[1][0]) == "-0.0"
