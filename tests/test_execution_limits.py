@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from roverguard.gateway.engine import DecisionOutcome
 from roverguard.gateway.execution_limits import (
     GRAVITY_MSS,
     ardupilot_limits,
@@ -117,18 +118,25 @@ def test_tightest_never_loosens() -> None:
     assert tightest(None, None) is None
 
 
-def test_engine_rejects_what_the_vehicle_would_not_turn_and_logs_why() -> None:
-    rig = Rig()
-    rig.state(0.0, 0.0, v=2.0)
-    assert rig.setpoint(k=0.004, a=0.0).record.outcome == "accepted"
-    # The vehicle now reports a turn-rate cap of 0.005 rad/s: k = 0.004 at 2 m/s is 0.008.
-    rig.engine.set_vehicle_limits(ExecutionLimits(turn_rate_max_rad_s=0.005))
+def rejected_for_its_turn_rate(rig: Rig) -> DecisionOutcome:
+    """10 ms and 2 cm on at 2 m/s, k = 0.004 (0.008 rad/s), a monitor-safe turn: the
+    engine's decision, after checking that rule 7a's turn-rate limit rejected it."""
     rig.advance(10)
     rig.state(0.02, 0.0, v=2.0)
     out = rig.setpoint(k=0.004, a=0.0)
     assert out.record.outcome == "rejected"
     assert out.record.reasons[0] == "execution-limit"
     assert out.record.reasons[1].startswith("execution-limit turn-rate")
+    return out
+
+
+def test_engine_rejects_what_the_vehicle_would_not_turn_and_logs_why() -> None:
+    rig = Rig()
+    rig.state(0.0, 0.0, v=2.0)
+    assert rig.setpoint(k=0.004, a=0.0).record.outcome == "accepted"
+    # The vehicle now reports a turn-rate cap of 0.005 rad/s: k = 0.004 at 2 m/s is 0.008.
+    rig.engine.set_vehicle_limits(ExecutionLimits(turn_rate_max_rad_s=0.005))
+    out = rejected_for_its_turn_rate(rig)
     assert rig.engine.counters.rejected["execution-limit"] == 1
     cmd = out.command
     assert cmd is not None and cmd.source == "fallback"

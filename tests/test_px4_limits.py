@@ -5,26 +5,22 @@ rule 7a in the engine, and the PX4 emulator driving only what was checked."""
 from __future__ import annotations
 
 import math
-import threading
-import time
 from pathlib import Path
 
 import msgspec
 import pytest
-import zenoh
-from gatewaytoml import engine_toml
+from arcstream import ArcStream
+from gatewaytoml import px4_gateway_config
 from mcaputil import logged_decisions
 from netutil import free_port, wait_for
-from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.gateway.execution_limits import px4_rover_limits, px4_unrealisable
 from roverguard.gateway.service import ConfigError, build, check
-from roverguard.monitor.frames import relative_waypoint
 from roverguard.schemas.execution import ExecutionLimits
-from roverguard.schemas.messages import Setpoint
 from roverguard.schemas.model import ModelParams
 from roverguard.schemas.px4_zenoh import Px4RoverLimitParams
 from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, Px4ZenohVehicle, params_section
 from test_engine import Rig
+from test_execution_limits import rejected_for_its_turn_rate
 
 MODEL = ModelParams(A=3.5, B=1.5, T=0.1, eps=1.0)
 STATED = Px4RoverLimitParams(
@@ -88,12 +84,7 @@ def test_engine_rejects_a_yaw_rate_above_ro_yaw_rate_lim() -> None:
     rig = Rig(execution_limits=low)
     rig.state(0.0, 0.0, v=2.0)
     assert rig.setpoint(k=0.002, a=0.0).record.outcome == "accepted"
-    rig.advance(10)
-    rig.state(0.02, 0.0, v=2.0)
-    out = rig.setpoint(k=0.004, a=0.0)
-    assert out.record.outcome == "rejected"
-    assert out.record.reasons[0] == "execution-limit"
-    assert out.record.reasons[1].startswith("execution-limit turn-rate")
+    rejected_for_its_turn_rate(rig)
     # Without the PX4 limits the same command passes: the rejection is rule 7a's.
     free = Rig()
     free.state(0.0, 0.0, v=2.0)
@@ -101,70 +92,23 @@ def test_engine_rejects_a_yaw_rate_above_ro_yaw_rate_lim() -> None:
 
 
 # -- the gateway config -------------------------------------------------------------------
-PLAN = """
-name = "line"
-start = "a"
-[[waypoints]]
-id = "a"
-east = 0.0
-north = 0.0
-vl = 0.0
-vh = 5.0
-[[waypoints]]
-id = "b"
-east = 40.0
-north = 40.0
-vl = 0.0
-vh = 5.0
-[[segments]]
-kind = "arc"
-from = "a"
-to = "b"
-k = 0.025
-"""
-STALENESS_LIMITS = "max_setpoint_age_s = 0.2\nmax_clock_skew_s = 0.02\nmax_state_age_s = 0.2\n"
-
-
-def write_config(
-    tmp_path: Path, controller_port: int, px4_port: int, params: str, engine_extra: str = ""
-) -> Path:
-    (tmp_path / "plan.toml").write_text(PLAN)
-    config = tmp_path / "gateway.toml"
-    config.write_text(
-        f"""
-plan = "plan.toml"
-{engine_toml(extra=STALENESS_LIMITS + engine_extra)}[log]
-directory = "{tmp_path / "logs"}"
-[zenoh]
-mode = "router"
-listen = ["tcp/127.0.0.1:{controller_port}"]
-[px4_zenoh]
-stream_hz = 50
-{params}[px4_zenoh.session]
-mode = "client"
-connect = ["tcp/127.0.0.1:{px4_port}"]
-"""
-    )
-    return config
-
-
 def test_the_gateway_refuses_to_start_unless_told_realisable_px4_parameters(
     tmp_path: Path,
 ) -> None:
     ports = (free_port(), free_port())
     stated = params_section(STATED)
-    assert "ok" in check(write_config(tmp_path, *ports, stated))
+    assert "ok" in check(px4_gateway_config(tmp_path, *ports, stated))
     with pytest.raises(ConfigError, match=r"`\$\.px4_zenoh\.params`: missing: .*RO_YAW_RATE_LIM"):
-        check(write_config(tmp_path, *ports, ""))
+        check(px4_gateway_config(tmp_path, *ports, ""))
     threshold = params_section(msgspec.structs.replace(STATED, RO_YAW_RATE_TH=3.0))
     with pytest.raises(ConfigError, match="cannot realise the model: RO_YAW_RATE_TH = 3"):
-        check(write_config(tmp_path, *ports, threshold))
+        check(px4_gateway_config(tmp_path, *ports, threshold))
     with pytest.raises(ConfigError, match=r"`\$\.engine\.speed_cap_mps`: 6.0 m/s is above"):
-        check(write_config(tmp_path, *ports, stated, engine_extra="speed_cap_mps = 6.0\n"))
+        check(px4_gateway_config(tmp_path, *ports, stated, engine_extra="speed_cap_mps = 6.0\n"))
     with pytest.raises(
         ConfigError, match=r"unknown field `RO_ACCEL_MAX` - at `\$\.px4_zenoh\.params`"
     ):
-        check(write_config(tmp_path, *ports, stated.replace("RO_ACCEL_LIM", "RO_ACCEL_MAX")))
+        check(px4_gateway_config(tmp_path, *ports, stated.replace("RO_ACCEL_LIM", "RO_ACCEL_MAX")))
 
 
 # -- the emulator drives only what was checked -------------------------------------------
@@ -196,11 +140,9 @@ def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
         listen=[f"tcp/127.0.0.1:{px4_port}"], rover=rover, sensed_key="sim/rover1/sensed"
     ).start()
     stated = msgspec.structs.replace(rover.stated(), RO_YAW_RATE_LIM=told_deg_s)
-    config = write_config(tmp_path, controller_port, px4_port, params_section(stated))
+    config = px4_gateway_config(tmp_path, controller_port, px4_port, params_section(stated))
     service = build(config)
-    session: zenoh.Session | None = None
-    stop = threading.Event()
-    thread: threading.Thread | None = None
+    controller: ArcStream | None = None
     try:
         limits = service.gateway.engine.config.execution_limits
         assert limits is not None
@@ -208,35 +150,7 @@ def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
         assert service.gateway.engine.config.speed_cap_mps == 5.0  # RO_SPEED_LIM
         service.start()
         assert wait_for(lambda: service.gateway.latest_state() is not None, timeout=10.0)
-        session = zenoh.open(
-            session_config(mode="peer", connect=[f"tcp/127.0.0.1:{controller_port}"])
-        )
-        publisher = session.declare_publisher("roverguard/rover1/setpoint")
-        encoder = msgspec.msgpack.Encoder()
-        seq = [0]
-
-        def arc_curvature() -> float:
-            state = service.gateway.latest_state()
-            assert state is not None
-            x, y = relative_waypoint(state.east, state.north, state.psi, 40.0, 40.0)
-            return 2.0 * y / (x * x + y * y)
-
-        def stream() -> None:
-            while not stop.is_set():
-                seq[0] += 1
-                setpoint = Setpoint(
-                    vehicle="rover1",
-                    seq=seq[0],
-                    stamp_ns=time.time_ns(),
-                    waypoint="b",
-                    k=arc_curvature(),
-                    a=1.0 if vehicle.snapshot()[1] < 3.5 else 0.0,
-                )
-                publisher.put(encoder.encode(setpoint))
-                stop.wait(0.05)
-
-        thread = threading.Thread(target=stream, daemon=True)
-        thread.start()
+        controller = ArcStream(service, controller_port, lambda: vehicle.snapshot()[1], 3.5)
         if told:
             assert wait_for(
                 lambda: service.gateway.engine.counters.rejected.get("execution-limit", 0) >= 3,
@@ -245,11 +159,8 @@ def test_emulator_with_a_low_yaw_rate_limit_drives_the_checked_curvature(
         else:
             assert wait_for(lambda: vehicle.binds["rate"] >= 3, timeout=20.0), vehicle.binds
     finally:
-        stop.set()
-        if thread is not None:
-            thread.join(timeout=2.0)
-        if session is not None:
-            session.close()  # type: ignore[no-untyped-call]
+        if controller is not None:
+            controller.close()
         service.close()
         vehicle.close()
     cap = math.radians(LOW_RATE_LIM_DEG_S)

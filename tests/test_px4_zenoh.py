@@ -8,16 +8,15 @@ from __future__ import annotations
 import math
 import random
 import struct
-import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import msgspec
 import pytest
-import zenoh
+from arcstream import ArcStream
 from commands import make_command
-from gatewaytoml import engine_toml
+from gatewaytoml import px4_gateway_config
 from mcaputil import logged_decisions
 from netutil import free_port, wait_for
 from roverguard.adapters.mavlink_mapping import MavlinkError
@@ -33,11 +32,8 @@ from roverguard.adapters.px4_zenoh import (
     state_from_vehicle_odometry,
 )
 from roverguard.adapters.ros_wire import RosTypes
-from roverguard.adapters.zenoh_bridge import session_config
 from roverguard.adapters.zenoh_security import router_config
 from roverguard.gateway.service import ConfigError, build, load_config
-from roverguard.monitor.frames import relative_waypoint
-from roverguard.schemas.messages import Setpoint
 from roverguard.schemas.px4_zenoh import Px4ZenohConfig
 from roverguard.sim.px4_zenoh_vehicle import Px4RoverParams, Px4ZenohVehicle, params_section
 from test_zenoh_security import Topology, assert_denied, client, deliver, secrets  # noqa: F401
@@ -208,30 +204,6 @@ def test_px4_zenoh_config_checks() -> None:
 
 
 # -- the gateway driving the PX4 emulator ------------------------------------------------
-PLAN = """
-name = "line"
-start = "a"
-[[waypoints]]
-id = "a"
-east = 0.0
-north = 0.0
-vl = 0.0
-vh = 5.0
-[[waypoints]]
-id = "b"
-east = 40.0
-north = 40.0
-vl = 0.0
-vh = 5.0
-[[segments]]
-kind = "arc"
-from = "a"
-to = "b"
-k = 0.025
-"""
-
-
-STALENESS_LIMITS = "max_setpoint_age_s = 0.2\nmax_clock_skew_s = 0.02\nmax_state_age_s = 0.2\n"
 EMULATED_ROVER = Px4RoverParams(
     RO_SPEED_LIM=5.0, RO_ACCEL_LIM=3.5, RO_DECEL_LIM=1.5, COM_OF_LOSS_T=0.5
 )
@@ -240,24 +212,7 @@ PX4_PARAMS = params_section(EMULATED_ROVER.stated())
 
 
 def write_config(tmp_path: Path, controller_port: int, px4_port: int) -> Path:
-    (tmp_path / "plan.toml").write_text(PLAN)
-    config = tmp_path / "gateway.toml"
-    config.write_text(
-        f"""
-plan = "plan.toml"
-{engine_toml(extra=STALENESS_LIMITS)}[log]
-directory = "{tmp_path / "logs"}"
-[zenoh]
-mode = "router"
-listen = ["tcp/127.0.0.1:{controller_port}"]
-[px4_zenoh]
-stream_hz = 50
-{PX4_PARAMS}[px4_zenoh.session]
-mode = "client"
-connect = ["tcp/127.0.0.1:{px4_port}"]
-"""
-    )
-    return config
+    return px4_gateway_config(tmp_path, controller_port, px4_port, PX4_PARAMS)
 
 
 def test_px4_zenoh_section_needs_a_controller_side(tmp_path: Path) -> None:
@@ -281,46 +236,12 @@ def test_gateway_drives_the_px4_emulator_over_zenoh(tmp_path: Path) -> None:
         sensed_key="sim/rover1/sensed",
     ).start()
     service = build(write_config(tmp_path, controller_port, px4_port))
-    session: zenoh.Session | None = None
-    stop = threading.Event()
+    controller: ArcStream | None = None
     try:
         service.start()
         adapter = next(a for a in service.adapters if isinstance(a, Px4ZenohAdapter))
         assert wait_for(lambda: service.gateway.latest_state() is not None, timeout=10.0)
-        session = zenoh.open(
-            session_config(mode="peer", connect=[f"tcp/127.0.0.1:{controller_port}"])
-        )
-        publisher = session.declare_publisher("roverguard/rover1/setpoint")
-        encoder = msgspec.msgpack.Encoder()
-        tight: list[float] = []  # a curvature to propose instead of the arc's
-        seq = [0]
-
-        def arc_curvature() -> float:
-            """The arc from the latest state through waypoint b (docs/model.md)."""
-            state = service.gateway.latest_state()
-            assert state is not None
-            x, y = relative_waypoint(state.east, state.north, state.psi, 40.0, 40.0)
-            return 2.0 * y / (x * x + y * y)
-
-        def stream() -> None:
-            while not stop.is_set():
-                seq[0] += 1
-                publisher.put(
-                    encoder.encode(
-                        Setpoint(
-                            vehicle="rover1",
-                            seq=seq[0],
-                            stamp_ns=time.time_ns(),
-                            waypoint="b",
-                            k=tight[0] if tight else arc_curvature(),
-                            a=1.0 if vehicle.snapshot()[1] < 2.0 else 0.0,
-                        )
-                    )
-                )
-                stop.wait(0.05)
-
-        thread = threading.Thread(target=stream, daemon=True)
-        thread.start()
+        controller = ArcStream(service, controller_port, lambda: vehicle.snapshot()[1], 2.0)
         assert wait_for(lambda: vehicle.snapshot()[1] > 1.5, timeout=15.0), vehicle.snapshot()
         assert vehicle.mode == "offboard"
         # The stream reaches PX4 at >= 30 Hz (stream_hz 50): count over one second.
@@ -333,19 +254,17 @@ def test_gateway_drives_the_px4_emulator_over_zenoh(tmp_path: Path) -> None:
             _, _, v, rate_ccw = vehicle.trace[-1]
         assert rate_ccw / v == pytest.approx(0.025, rel=0.1), (v, rate_ccw)
         # Too tight a turn (|k| eps > 1): replaced by the fallback.
-        tight.append(3.0)
+        controller.tight = 3.0
         assert wait_for(lambda: service.gateway.status().rejected_setpoints >= 5, timeout=5.0)
         # Silence from the controller: the watchdog's fallback brakes the rover to 0.
-        stop.set()
-        thread.join(timeout=2.0)
+        controller.stop()
         assert wait_for(lambda: vehicle.snapshot()[1] == 0.0, timeout=10.0), vehicle.snapshot()
         assert adapter.command_state() in ("in_force", "expired")
         report = adapter.report()
         assert report["states"] > 50 and report["rejected"] == 0, report
     finally:
-        stop.set()
-        if session is not None:
-            session.close()  # type: ignore[no-untyped-call]
+        if controller is not None:
+            controller.close()
         service.close()
     # The gateway is gone: PX4 loses the offboard signal and holds.
     assert wait_for(lambda: vehicle.mode == "hold", timeout=5.0)
