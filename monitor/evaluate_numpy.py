@@ -29,6 +29,19 @@ class CompiledNumpy:
     source: str
 
 
+_OP_LINES: dict[str, str] = {
+    # Each node's [lo, hi] from its arguments' (a, b), every bound rounded outward.
+    "+": "{l} = dn({al} + {bl}); {h} = nx({ah} + {bh})",
+    "-": "{l} = dn({al} - {bh}); {h} = nx({ah} - {bl})",
+    "*": "{l}, {h} = mul({al}, {ah}, {bl}, {bh})",
+    "/": "{l}, {h} = div({al}, {ah}, {bl}, {bh})",
+    "neg": "{l} = -{ah}; {h} = -{al}",
+    "sq": "{l}, {h} = square({al}, {ah})",
+    "abs": "{l}, {h} = absolute({al}, {ah})",
+    "max": "{l} = np.maximum({al}, {bl}); {h} = np.maximum({ah}, {bh})",
+}
+
+
 def compile_numpy(monitor: Monitor) -> CompiledNumpy:
     import numpy as np
 
@@ -53,25 +66,10 @@ def compile_numpy(monitor: Monitor) -> CompiledNumpy:
             args = [term(arg) for arg in t.args]
             (al, ah) = args[0]
             (bl, bh) = args[1] if len(args) > 1 else ("", "")
-            op = t.op
-            if op == "+":
-                prog.lines.append(f"{l} = dn({al} + {bl}); {h} = nx({ah} + {bh})")
-            elif op == "-":
-                prog.lines.append(f"{l} = dn({al} - {bh}); {h} = nx({ah} - {bl})")
-            elif op == "*":
-                prog.lines.append(f"{l}, {h} = mul({al}, {ah}, {bl}, {bh})")
-            elif op == "/":
-                prog.lines.append(f"{l}, {h} = div({al}, {ah}, {bl}, {bh})")
-            elif op == "neg":
-                prog.lines.append(f"{l} = -{ah}; {h} = -{al}")
-            elif op == "sq":
-                prog.lines.append(f"{l}, {h} = square({al}, {ah})")
-            elif op == "abs":
-                prog.lines.append(f"{l}, {h} = absolute({al}, {ah})")
-            elif op == "max":
-                prog.lines.append(f"{l} = np.maximum({al}, {bl}); {h} = np.maximum({ah}, {bh})")
-            else:  # pragma: no cover
-                raise AssertionError(op)
+            template = _OP_LINES.get(t.op)
+            if template is None:  # pragma: no cover
+                raise AssertionError(t.op)
+            prog.lines.append(template.format(l=l, h=h, al=al, ah=ah, bl=bl, bh=bh))
         prog.names[key] = name
         return l, h
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from fractions import Fraction
+from typing import Literal
 
 from roverguard.monitor.expr import (
     Clause,
@@ -111,19 +112,14 @@ def cycle_distance(horizon: Term, accel: Term) -> Term:
     return v * horizon + accel * sq(horizon) / 2
 
 
-def stopping_margin_upper(horizon: Term, w: Term) -> Formula:
-    """f (v h + a h^2/2 + (w^2 - vh^2) / (2 B)) + eps <= d: after driving h at a, braking
-    at B from w still gets under vh before the goal ball (docs/model.md, Go and PM)."""
-    return (annulus_factor() * (cycle_distance(horizon, a) + (sq(w) - sq(vh)) / (2 * B)) + eps).le(
-        goal_distance(), "upper.dist"
-    )
-
-
-def stopping_margin_lower(horizon: Term, w: Term) -> Formula:
-    """f (v h + a h^2/2 + (vl^2 - w^2) / (2 A)) + eps <= d: after driving h at a,
-    accelerating at A from w still reaches vl before the goal ball (docs/model.md, Go, PM)."""
-    return (annulus_factor() * (cycle_distance(horizon, a) + (sq(vl) - sq(w)) / (2 * A)) + eps).le(
-        goal_distance(), "lower.dist"
+def stopping_margin(horizon: Term, w: Term, bound: Literal["upper", "lower"]) -> Formula:
+    """f (v h + a h^2/2 + change) + eps <= d (docs/model.md, Go and PM): after driving h
+    at a, there is room before the goal ball to get from w back inside the speed limit:
+    ``upper``, change = (w^2 - vh^2) / (2 B), braking at B under vh; ``lower``, change =
+    (vl^2 - w^2) / (2 A), accelerating at A up to vl."""
+    change = (sq(w) - sq(vh)) / (2 * B) if bound == "upper" else (sq(vl) - sq(w)) / (2 * A)
+    return (annulus_factor() * (cycle_distance(horizon, a) + change) + eps).le(
+        goal_distance(), f"{bound}.dist"
     )
 
 
@@ -140,6 +136,8 @@ def _prefixed(prefix: str, formula: Formula) -> Formula:
 # -- controller monitor (docs/model.md, "Controller monitor"; .kyx admissibleAcc) -------------
 def _go_clauses() -> tuple[Clause, ...]:
     w = v + a * T  # speed at the end of the cycle
+    under_vh = all_of(v.le(vh, "Go.upper.v<=vh"), w.le(vh, "Go.upper.w<=vh"))
+    over_vl = all_of(vl.le(v, "Go.lower.vl<=v"), vl.le(w, "Go.lower.vl<=w"))
     return (
         Clause(
             "Go.range",
@@ -153,18 +151,12 @@ def _go_clauses() -> tuple[Clause, ...]:
         ),
         Clause(
             "Go.upper",
-            any_of(
-                all_of(v.le(vh, "Go.upper.v<=vh"), w.le(vh, "Go.upper.w<=vh")),
-                _prefixed("Go", stopping_margin_upper(T, w)),
-            ),
+            any_of(under_vh, _prefixed("Go", stopping_margin(T, w, "upper"))),
             "(3) chosen acceleration is safe for the speed upper bound vh",
         ),
         Clause(
             "Go.lower",
-            any_of(
-                all_of(vl.le(v, "Go.lower.vl<=v"), vl.le(w, "Go.lower.vl<=w")),
-                _prefixed("Go", stopping_margin_lower(T, w)),
-            ),
+            any_of(over_vl, _prefixed("Go", stopping_margin(T, w, "lower"))),
             "(4) chosen acceleration is safe for the speed lower bound vl",
         ),
     )
@@ -204,6 +196,15 @@ GO = Monitor(name="go", inputs=CTRL_INPUTS, clauses=_go_clauses())
 def _plant_clauses() -> tuple[Clause, ...]:
     tau = T - t  # time left in the cycle
     w = v + a * tau  # speed at the end of the cycle
+    # Within the limit for the rest of the cycle: speeding up, its end speed; slowing, now.
+    under_vh = (
+        all_of(a.ge(0, "PM.upper.a>=0"), w.le(vh, "PM.upper.w<=vh")),
+        all_of(a.le(0, "PM.upper.a<=0"), v.le(vh, "PM.upper.v<=vh")),
+    )
+    over_vl = (
+        all_of(a.ge(0, "PM.lower.a>=0"), v.ge(vl, "PM.lower.v>=vl")),
+        all_of(a.le(0, "PM.lower.a<=0"), w.ge(vl, "PM.lower.w>=vl")),
+    )
     return (
         Clause("PM.speed", v.ge(0, "PM.speed"), "speed never negative"),
         Clause(
@@ -215,20 +216,12 @@ def _plant_clauses() -> tuple[Clause, ...]:
         Clause("PM.brake", w.ge(0, "PM.brake"), "braking does not stop before the cycle ends"),
         Clause(
             "PM.upper",
-            any_of(
-                all_of(a.ge(0, "PM.upper.a>=0"), w.le(vh, "PM.upper.w<=vh")),
-                all_of(a.le(0, "PM.upper.a<=0"), v.le(vh, "PM.upper.v<=vh")),
-                _prefixed("PM", stopping_margin_upper(tau, w)),
-            ),
+            any_of(*under_vh, _prefixed("PM", stopping_margin(tau, w, "upper"))),
             "speed upper bound still controllable over the time left",
         ),
         Clause(
             "PM.lower",
-            any_of(
-                all_of(a.ge(0, "PM.lower.a>=0"), v.ge(vl, "PM.lower.v>=vl")),
-                all_of(a.le(0, "PM.lower.a<=0"), w.ge(vl, "PM.lower.w>=vl")),
-                _prefixed("PM", stopping_margin_lower(tau, w)),
-            ),
+            any_of(*over_vl, _prefixed("PM", stopping_margin(tau, w, "lower"))),
             "speed lower bound still controllable over the time left",
         ),
     )
