@@ -13,6 +13,7 @@ far it was from its boundary.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Literal, Union
@@ -26,31 +27,28 @@ def _term(value: TermLike) -> Term:
     return Const(Fraction(value))
 
 
+def _operator(op: OpName, *, reflected: bool = False) -> Callable[[Term, TermLike], Term]:
+    """The method that builds ``Op(op, (term, other))``, or ``(other, term)`` reflected."""
+
+    def build(self: Term, other: TermLike) -> Term:
+        return Op(op, (_term(other), self) if reflected else (self, _term(other)))
+
+    return build
+
+
 class Term:
     """A real-valued expression. Operators build new nodes; nothing is evaluated here."""
 
     __slots__ = ()
 
-    def __add__(self, other: TermLike) -> Term:
-        return Op("+", (self, _term(other)))
-
-    def __radd__(self, other: TermLike) -> Term:
-        return Op("+", (_term(other), self))
-
-    def __sub__(self, other: TermLike) -> Term:
-        return Op("-", (self, _term(other)))
-
-    def __rsub__(self, other: TermLike) -> Term:
-        return Op("-", (_term(other), self))
-
-    def __mul__(self, other: TermLike) -> Term:
-        return Op("*", (self, _term(other)))
-
-    def __rmul__(self, other: TermLike) -> Term:
-        return Op("*", (_term(other), self))
-
-    def __truediv__(self, other: TermLike) -> Term:
-        return Op("/", (self, _term(other)))
+    # ``term OP other`` and ``other OP term`` (an int on the left), in that order.
+    __add__ = _operator("+")
+    __radd__ = _operator("+", reflected=True)
+    __sub__ = _operator("-")
+    __rsub__ = _operator("-", reflected=True)
+    __mul__ = _operator("*")
+    __rmul__ = _operator("*", reflected=True)
+    __truediv__ = _operator("/")
 
     def __neg__(self) -> Term:
         return Op("neg", (self,))
