@@ -37,15 +37,16 @@ ULPS = 8
 
 
 def fallback_acceleration(v: float, B: float, T: float) -> float:
-    """a = max(-B, -v / T) (docs/model.md "Fallback"), stepped toward zero until v + a T >= 0
-    holds exactly: brake as hard as allowed without reversing. 0 at v <= 0."""
+    """a = max(-B, -v / T) (docs/model.md "Fallback") with v + a T >= 0 exactly: brake as
+    hard as allowed without reversing; 0 at v <= 0. Derived here on its own: -v / T
+    rounded up to a float (the nearest float, or the next one above it when that lies
+    below), then the -B floor -- the engine steps the rounded quotient instead."""
     if v <= 0.0:
         return 0.0
-    candidate = max(-B, -v / T)
-    exact_v, exact_t = Fraction(v), Fraction(T)
-    while exact_v + Fraction(candidate) * exact_t < 0:
-        candidate = math.nextafter(candidate, 0.0)
-    return candidate
+    quotient = -Fraction(v) / Fraction(T)
+    nearest = float(quotient)  # correctly rounded
+    rounded_up = nearest if Fraction(nearest) >= quotient else math.nextafter(nearest, math.inf)
+    return max(-B, rounded_up)
 
 
 def steering_curvature(x: float, y: float) -> float:

@@ -421,3 +421,21 @@ def test_a_setpointless_brake_steer_is_checked_on_the_engines_box_or_the_audits(
     assert steered[0] >= 1
     assert run.commands.by_field.get("k", 0) >= steered[0], run.findings_total
     assert not run.ok
+
+
+def test_the_audits_fallback_acceleration_equals_the_models() -> None:
+    """Two derivations of the brake that does not reverse (the model's steps the rounded
+    quotient toward zero, the audit's rounds it up) give the same float."""
+    import math
+    import random
+
+    from roverguard.audit.commands import fallback_acceleration as audits
+    from roverguard.monitor.model import fallback_acceleration as models
+
+    rng = random.Random(8)
+    for _ in range(50000):
+        v = rng.choice([rng.uniform(0.0, 30.0), rng.uniform(0.0, 1e-6), 10 ** rng.uniform(-300, 3)])
+        T = rng.choice([0.1, 0.05, rng.uniform(1e-3, 1.0), 10 ** rng.uniform(-5, 1)])
+        B = rng.choice([1.5, rng.uniform(0.1, 10.0), v / T, math.nextafter(v / T, 0.0)])
+        assert repr(audits(v, B, T)) == repr(models(v, B, T)), (v, B, T)
+    assert audits(0.0, 1.5, 0.1) == models(0.0, 1.5, 0.1) == 0.0
