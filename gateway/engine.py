@@ -60,7 +60,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
-from typing import Literal, NamedTuple, Protocol
+from typing import Any, Literal, NamedTuple
 
 import msgspec
 from roverguard.gateway.execution_limits import execution_violation, tightest
@@ -126,25 +126,7 @@ together; monitor/admissible.py, Budget) before the policy brakes instead: it de
 under the gateway's lock, and the box it checks is aged only to the decision's start."""
 
 
-class SensedPose(Protocol):
-    """What the frame transform needs of a state sample (a StateSample, or the audit's
-    lighter decoding of one)."""
-
-    @property
-    def east(self) -> float: ...
-    @property
-    def north(self) -> float: ...
-    @property
-    def psi(self) -> float: ...
-    @property
-    def v(self) -> float: ...
-    @property
-    def pos_err(self) -> float: ...
-    @property
-    def v_err(self) -> float: ...
-
-
-def relative_box(plan: Plan, sample: SensedPose, waypoint_id: str) -> RelativeBox:
+def relative_box(plan: Plan, sample: StateSample, waypoint_id: str) -> RelativeBox:
     """The waypoint in the robot frame (docs/model.md), with the half-widths that make the
     monitor's verdict sound: the frame transform's rounding and the sensing error."""
     wp = plan.waypoint(waypoint_id)
@@ -518,16 +500,7 @@ class Engine:
         self._state_seq += 1
         reason = self._screen_state(sample, now)
         if reason is not None:
-            record = StateRecord(
-                seq=self._state_seq,
-                vehicle=self.config.vehicle,
-                received_mono_ns=now.mono_ns,
-                received_wall_ns=now.wall_ns,
-                sample=sample,
-                rejected=reason,
-                current_waypoint=self._current,
-            )
-            return StateOutcome(record, advanced=False)
+            return StateOutcome(self._state_record(sample, now, rejected=reason), advanced=False)
         previous = self._sensed
         self._sensed = _Sensed(sample, now)
         if self._state == "waiting":
@@ -568,22 +541,30 @@ class Engine:
         ):
             # After the plan's progress: the fallback heads for the waypoint now current.
             decision = self._reject(now, kind="plant", reasons=("plant",))
-        record = StateRecord(
-            seq=self._state_seq,
-            vehicle=self.config.vehicle,
-            received_mono_ns=now.mono_ns,
-            received_wall_ns=now.wall_ns,
-            sample=sample,
+        record = self._state_record(
+            sample,
+            now,
             decision_seq=None if in_force is None else in_force.seq,
             t=t,
             relative=relative,
             k=None if in_force is None else in_force.k,
             a=None if in_force is None else in_force.a,
             plant=plant,
-            current_waypoint=self._current,
             advanced_to=advanced_to,
         )
         return StateOutcome(record, advanced=advanced_to is not None, decision=decision)
+
+    def _state_record(self, sample: StateSample, now: Clock, **checked: Any) -> StateRecord:
+        """The record of a state received now, toward the waypoint now current."""
+        return StateRecord(
+            seq=self._state_seq,
+            vehicle=self.config.vehicle,
+            received_mono_ns=now.mono_ns,
+            received_wall_ns=now.wall_ns,
+            sample=sample,
+            current_waypoint=self._current,
+            **checked,
+        )
 
     def set_vehicle_limits(self, limits: ExecutionLimits | None) -> None:
         """The execution limits the vehicle reports (rule 7a): from now on the tighter of

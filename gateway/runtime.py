@@ -12,7 +12,6 @@ import base64
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import msgspec
@@ -54,40 +53,23 @@ LOG_TOPICS: dict[str, type[msgspec.Struct]] = {
 }
 
 
-@dataclass(frozen=True)
 class LogTopics:
     """One vehicle's record topics, ``/<vehicle>/decision`` and so on (schemas/log.py
     ``RECORD_KINDS``): a fleet's logs merged into one directory or file do not collide."""
 
-    vehicle: str
+    def __init__(self, vehicle: str) -> None:
+        self.vehicle = vehicle
+        topic = self.topic
+        self.decision = topic(DECISION_TOPIC)
+        self.state = topic(STATE_TOPIC)
+        self.setpoint = topic(SETPOINT_TOPIC)
+        self.plan = topic(PLAN_TOPIC)
+        self.rejected = topic(REJECTED_TOPIC)
+        self.execution_limits = topic(EXECUTION_LIMITS_TOPIC)
 
     def topic(self, kind_topic: str) -> str:
         """``/<vehicle>/decision`` for ``/decision`` (a ``LOG_TOPICS`` key)."""
         return vehicle_topic(self.vehicle, kind_topic.lstrip("/"))
-
-    @property
-    def decision(self) -> str:
-        return self.topic(DECISION_TOPIC)
-
-    @property
-    def state(self) -> str:
-        return self.topic(STATE_TOPIC)
-
-    @property
-    def setpoint(self) -> str:
-        return self.topic(SETPOINT_TOPIC)
-
-    @property
-    def plan(self) -> str:
-        return self.topic(PLAN_TOPIC)
-
-    @property
-    def rejected(self) -> str:
-        return self.topic(REJECTED_TOPIC)
-
-    @property
-    def execution_limits(self) -> str:
-        return self.topic(EXECUTION_LIMITS_TOPIC)
 
     def types(self) -> dict[str, type[msgspec.Struct]]:
         """Topic -> record type, for ``open_log`` and ``register``."""
@@ -161,6 +143,27 @@ class Gateway:
 
     # -- GatewayPort -------------------------------------------------------------------
     def on_setpoint(self, setpoint: Setpoint, *, transport: str, raw: bytes | None = None) -> None:
+        self._decide(
+            lambda now: self.engine.on_setpoint(setpoint, now), transport, raw, setpoint, None
+        )
+
+    def on_malformed_setpoint(
+        self, error: str, *, transport: str, raw: bytes | None = None
+    ) -> None:
+        described = f"{transport}: {error}"
+        self._decide(
+            lambda now: self.engine.on_malformed(described, now), transport, raw, None, error
+        )
+
+    def _decide(
+        self,
+        decide: Callable[[Clock], DecisionOutcome],
+        transport: str,
+        raw: bytes | None,
+        setpoint: Setpoint | None,
+        error: str | None,
+    ) -> None:
+        """One decision on what the controller sent: made, sent, then logged."""
         with self._lock:
             # The clock is read inside the lock: a decision that waited for it (behind
             # another's send) is aged to when it is made, not to when it arrived.
@@ -168,21 +171,9 @@ class Gateway:
             if self._closed:
                 self.after_shutdown += 1
                 return
-            outcome = self.engine.on_setpoint(setpoint, now)
+            outcome = decide(now)
             self._emit(outcome, now)
-            self._log_setpoint(now, transport, raw, setpoint, None, outcome.record.seq)
-
-    def on_malformed_setpoint(
-        self, error: str, *, transport: str, raw: bytes | None = None
-    ) -> None:
-        with self._lock:
-            now = self._clock()
-            if self._closed:
-                self.after_shutdown += 1
-                return
-            outcome = self.engine.on_malformed(f"{transport}: {error}", now)
-            self._emit(outcome, now)
-            self._log_setpoint(now, transport, raw, None, error, outcome.record.seq)
+            self._log_setpoint(now, transport, raw, setpoint, error, outcome.record.seq)
 
     def on_state(self, sample: StateSample, *, transport: str) -> None:
         with self._lock:

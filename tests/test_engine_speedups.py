@@ -39,13 +39,8 @@ def reference_pieces(
 ) -> list[Piece] | None:
     """``Engine._pieces`` as it was: ``_hull`` called on every stretch."""
     act = engine._actuation_ns
-    points = [t0, t1]
-    for decided in times:
-        if t0 < decided < t1:
-            points.append(decided)
-        if t0 < decided + act < t1:
-            points.append(decided + act)
-    points.sort()
+    switches = {p for decided in times for p in (decided, decided + act) if t0 < p < t1}
+    points = sorted({t0, t1} | switches)
     merged = merge_stretches(
         (end - begin, Engine._hull(engine, window, times, begin, end))
         for begin, end in itertools.pairwise(points)
@@ -65,6 +60,15 @@ class _Times:
         self._runs_memo = None
 
 
+def _random_times(rng: random.Random, count: int, steps: list[int]) -> tuple[_Times, list[int]]:
+    """An actuation bound and a period (awkward ones included) and ``count`` decision
+    times in order, each ``steps`` apart (equal times too)."""
+    times_of = _Times(rng.choice([0, 1, 3, 5 * MS]), rng.choice([7, 50, 100 * MS]))
+    start = rng.randint(0, 20)
+    times = list(itertools.accumulate((rng.choice(steps) for _ in range(count)), initial=start))
+    return times_of, times[1:]
+
+
 def _exact(pieces: list[Piece] | None) -> list[tuple[str, ...]] | None:
     return None if pieces is None else [tuple(map(repr, p)) for p in pieces]
 
@@ -75,12 +79,7 @@ def test_hull_by_slices_equals_the_walk() -> None:
     rng = random.Random(21)
     found = {"none": 0, "some": 0}
     for _ in range(3000):
-        times_of = _Times(rng.choice([0, 1, 3, 5 * MS]), rng.choice([7, 50, 100 * MS]))
-        t = rng.randint(0, 20)
-        times: list[int] = []
-        for _ in range(rng.randint(9, 40)):
-            t += rng.choice([0, 1, 2, MS, MS, MS, 4 * MS, 60 * MS])
-            times.append(t)
+        times_of, times = _random_times(rng, rng.randint(9, 40), [0, 1, 2, MS, MS, 4 * MS, 60 * MS])
         values = [0.0, -0.0, 1.0, -1.5, 0.25, 2.0**-40]
         window = [
             _InForce(
@@ -131,12 +130,7 @@ def test_pieces_equal_the_per_stretch_hulls() -> None:
     rng = random.Random(12)
     found = {"none": 0, "some": 0}
     for _ in range(3000):
-        times_of = _Times(rng.choice([0, 1, 3, 5 * MS]), rng.choice([7, 50, 100 * MS]))
-        t = rng.randint(0, 20)
-        times: list[int] = []
-        for _ in range(rng.randint(0, 12)):
-            t += rng.choice([0, 1, 2, 3, MS, 4 * MS, 60 * MS])
-            times.append(t)
+        times_of, times = _random_times(rng, rng.randint(0, 12), [0, 1, 2, 3, MS, 4 * MS, 60 * MS])
         if rng.random() < 0.1:
             rng.shuffle(times)
         values = [0.0, -0.0, 1.0, -1.5, 0.25, 2.0**-40]
