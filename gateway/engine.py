@@ -929,19 +929,24 @@ class Engine:
         actuator then brakes on its own, which is not a decision)."""
         newest = bisect.bisect_right(times, t1) - 1  # the newest made by t1
         act, T_ns = self._actuation_ns, self._T_ns
-        if newest < 8 or not all(itertools.starmap(operator.le, itertools.pairwise(times))):
+        oldest = bisect.bisect_right(times, t0 - act) - 1
+        if newest - oldest < 16 or not all(
+            itertools.starmap(operator.le, itertools.pairwise(times))
+        ):  # a short walk, or times out of order (where bisection means nothing)
             return _hull_walk(times, times, window, newest, t0, t1, act, T_ns)
         # The same walk's answer by slices (times in order): the oldest it reaches is the
         # newest made by t0 less the bound; none of the decisions from there on may have
         # expired before the next took effect (or t1); the hull keeps, among equal
         # values, the newest's, as the walk does.
-        oldest = bisect.bisect_right(times, t0 - act) - 1
         if oldest < 0:
             return None
         if t1 > times[newest] + T_ns:  # the next one takes effect after t1
             return None
         span = times[oldest : newest + 1]
-        if any(
+        # With no gap above T less the bound, none can have expired (the usual case,
+        # found without a step per decision); else each pair decides.
+        widest = max(map(operator.sub, span[1:], span[:-1]), default=0)
+        if widest > T_ns - act and any(
             min(t1, later + act) > earlier + T_ns for earlier, later in itertools.pairwise(span)
         ):
             return None
