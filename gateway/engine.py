@@ -60,7 +60,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
-from typing import Literal, NamedTuple, Protocol
+from typing import Any, Literal, NamedTuple
 
 import msgspec
 from roverguard.gateway.execution_limits import execution_violation, tightest
@@ -126,25 +126,7 @@ together; monitor/admissible.py, Budget) before the policy brakes instead: it de
 under the gateway's lock, and the box it checks is aged only to the decision's start."""
 
 
-class SensedPose(Protocol):
-    """What the frame transform needs of a state sample (a StateSample, or the audit's
-    lighter decoding of one)."""
-
-    @property
-    def east(self) -> float: ...
-    @property
-    def north(self) -> float: ...
-    @property
-    def psi(self) -> float: ...
-    @property
-    def v(self) -> float: ...
-    @property
-    def pos_err(self) -> float: ...
-    @property
-    def v_err(self) -> float: ...
-
-
-def relative_box(plan: Plan, sample: SensedPose, waypoint_id: str) -> RelativeBox:
+def relative_box(plan: Plan, sample: StateSample, waypoint_id: str) -> RelativeBox:
     """The waypoint in the robot frame (docs/model.md), with the half-widths that make the
     monitor's verdict sound: the frame transform's rounding and the sensing error."""
     wp = plan.waypoint(waypoint_id)
@@ -518,16 +500,7 @@ class Engine:
         self._state_seq += 1
         reason = self._screen_state(sample, now)
         if reason is not None:
-            record = StateRecord(
-                seq=self._state_seq,
-                vehicle=self.config.vehicle,
-                received_mono_ns=now.mono_ns,
-                received_wall_ns=now.wall_ns,
-                sample=sample,
-                rejected=reason,
-                current_waypoint=self._current,
-            )
-            return StateOutcome(record, advanced=False)
+            return StateOutcome(self._state_record(sample, now, rejected=reason), advanced=False)
         previous = self._sensed
         self._sensed = _Sensed(sample, now)
         if self._state == "waiting":
@@ -568,22 +541,30 @@ class Engine:
         ):
             # After the plan's progress: the fallback heads for the waypoint now current.
             decision = self._reject(now, kind="plant", reasons=("plant",))
-        record = StateRecord(
-            seq=self._state_seq,
-            vehicle=self.config.vehicle,
-            received_mono_ns=now.mono_ns,
-            received_wall_ns=now.wall_ns,
-            sample=sample,
+        record = self._state_record(
+            sample,
+            now,
             decision_seq=None if in_force is None else in_force.seq,
             t=t,
             relative=relative,
             k=None if in_force is None else in_force.k,
             a=None if in_force is None else in_force.a,
             plant=plant,
-            current_waypoint=self._current,
             advanced_to=advanced_to,
         )
         return StateOutcome(record, advanced=advanced_to is not None, decision=decision)
+
+    def _state_record(self, sample: StateSample, now: Clock, **checked: Any) -> StateRecord:
+        """The record of a state received now, toward the waypoint now current."""
+        return StateRecord(
+            seq=self._state_seq,
+            vehicle=self.config.vehicle,
+            received_mono_ns=now.mono_ns,
+            received_wall_ns=now.wall_ns,
+            sample=sample,
+            current_waypoint=self._current,
+            **checked,
+        )
 
     def set_vehicle_limits(self, limits: ExecutionLimits | None) -> None:
         """The execution limits the vehicle reports (rule 7a): from now on the tighter of
@@ -948,19 +929,24 @@ class Engine:
         actuator then brakes on its own, which is not a decision)."""
         newest = bisect.bisect_right(times, t1) - 1  # the newest made by t1
         act, T_ns = self._actuation_ns, self._T_ns
-        if newest < 8 or not all(itertools.starmap(operator.le, itertools.pairwise(times))):
+        oldest = bisect.bisect_right(times, t0 - act) - 1
+        if newest - oldest < 16 or not all(
+            itertools.starmap(operator.le, itertools.pairwise(times))
+        ):  # a short walk, or times out of order (where bisection means nothing)
             return _hull_walk(times, times, window, newest, t0, t1, act, T_ns)
         # The same walk's answer by slices (times in order): the oldest it reaches is the
         # newest made by t0 less the bound; none of the decisions from there on may have
         # expired before the next took effect (or t1); the hull keeps, among equal
         # values, the newest's, as the walk does.
-        oldest = bisect.bisect_right(times, t0 - act) - 1
         if oldest < 0:
             return None
         if t1 > times[newest] + T_ns:  # the next one takes effect after t1
             return None
         span = times[oldest : newest + 1]
-        if any(
+        # With no gap above T less the bound, none can have expired (the usual case,
+        # found without a step per decision); else each pair decides.
+        widest = max(map(operator.sub, span[1:], span[:-1]), default=0)
+        if widest > T_ns - act and any(
             min(t1, later + act) > earlier + T_ns for earlier, later in itertools.pairwise(span)
         ):
             return None

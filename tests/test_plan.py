@@ -5,11 +5,13 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
+import tomllib
 from pathlib import Path
 from typing import Any
 
 import pytest
-from plans import line_ab
+from plans import line_ab, make_plan, plan_data
 from roverguard.gateway.plan import (
     ArcBand,
     LineBand,
@@ -51,20 +53,11 @@ def write_toml(path: Path, data: dict[str, Any]) -> Path:
 
 def triangle() -> dict[str, Any]:
     """A small valid plan: a -> b -> c -> a, with integer coordinates."""
-    return {
-        "name": "triangle",
-        "start": "a",
-        "waypoints": [
-            {"id": "a", "east": 0, "north": 0, "vl": 0, "vh": 5},
-            {"id": "b", "east": 10, "north": 0, "vl": 1, "vh": 5},
-            {"id": "c", "east": 10, "north": 10, "vl": 0, "vh": 4},
-        ],
-        "segments": [
-            {"kind": "line", "from": "a", "to": "b"},
-            {"kind": "line", "from": "b", "to": "c"},
-            {"kind": "line", "from": "c", "to": "a"},
-        ],
-    }
+    return plan_data(
+        "triangle",
+        [("a", 0, 0, 0, 5), ("b", 10, 0, 1, 5), ("c", 10, 10, 0, 4)],
+        [("a", "b"), ("b", "c"), ("c", "a")],
+    )
 
 
 def load_error(tmp_path: Path, data: dict[str, Any], name: str = "bad.toml") -> str:
@@ -86,144 +79,39 @@ def test_valid_plan_loads_with_integer_numbers(tmp_path: Path) -> None:
     assert plan.successors("a") == ("b",)
 
 
-def test_bad_type(tmp_path: Path) -> None:
+PLAN_ERRORS = tomllib.loads((Path(__file__).parent / "data" / "plan_errors.toml").read_text())
+
+
+def _parent_and_key(data: dict[str, Any], path: str) -> tuple[Any, Any]:
+    """The container a path such as ``waypoints[2].vh`` ends in, and its last key."""
+    keys: list[Any] = [
+        int(part) if part.isdigit() else part for part in re.findall(r"[^.\[\]]+", path)
+    ]
+    container: Any = data
+    for key in keys[:-1]:
+        container = container[key]
+    return container, keys[-1]
+
+
+def edited(case: dict[str, Any]) -> dict[str, Any]:
+    """:func:`triangle` with the case's edits (tests/data/plan_errors.toml says how)."""
     data = triangle()
-    data["waypoints"][2]["vh"] = "fast"
-    assert load_error(tmp_path, data, "rect.toml") == (
-        "plan rect.toml: at $.waypoints[2].vh: Expected `float`, got `str`"
-    )
+    for path, value in case.get("set", {}).items():
+        container, key = _parent_and_key(data, path)
+        container[key] = value
+    for path in case.get("delete", []):
+        container, key = _parent_and_key(data, path)
+        del container[key]
+    for path, value in case.get("append", {}).items():
+        container, key = _parent_and_key(data, path)
+        container[key].append(value)
+    return data
 
 
-def test_missing_field(tmp_path: Path) -> None:
-    data = triangle()
-    del data["waypoints"][1]["north"]
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.waypoints[1]: Object missing required field `north`"
-    )
-
-
-def test_unknown_field(tmp_path: Path) -> None:
-    data = triangle()
-    data["segments"][0]["speed"] = 3.0
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.segments[0]: Object contains unknown field `speed`"
-    )
-
-
-def test_unknown_top_level_field(tmp_path: Path) -> None:
-    data = triangle()
-    data["author"] = "me"
-    assert (
-        load_error(tmp_path, data) == "plan bad.toml: at $: Object contains unknown field `author`"
-    )
-
-
-def test_unknown_waypoint_reference(tmp_path: Path) -> None:
-    data = triangle()
-    data["segments"][1]["to"] = "q"
-    assert load_error(tmp_path, data, "x.toml") == (
-        "plan x.toml: at $.segments[1].to: segment 1 refers to unknown waypoint 'q'"
-    )
-
-
-def test_unknown_start(tmp_path: Path) -> None:
-    data = triangle()
-    data["start"] = "z"
-    assert load_error(tmp_path, data) == "plan bad.toml: at $.start: unknown waypoint 'z'"
-
-
-@pytest.mark.parametrize("vl", [5, 6])
-def test_vl_not_below_vh(tmp_path: Path, vl: int) -> None:
-    data = triangle()
-    data["waypoints"][1]["vl"] = vl
-    assert load_error(tmp_path, data) == (
-        f"plan bad.toml: at $.waypoints[1]: speed limit of waypoint 'b' needs vl < vh, "
-        f"got vl={float(vl)} vh=5.0"
-    )
-
-
-def test_negative_speed(tmp_path: Path) -> None:
-    data = triangle()
-    data["waypoints"][0]["vl"] = -1
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.waypoints[0].vl: Expected `float` >= 0.0"
-    )
-
-
-@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
-def test_non_finite_number(tmp_path: Path, bad: float) -> None:
-    data = triangle()
-    data["waypoints"][1]["east"] = bad
-    assert load_error(tmp_path, data) == (
-        f"plan bad.toml: at $.waypoints[1].east: not a finite number ({bad})"
-    )
-
-
-def test_duplicate_ids(tmp_path: Path) -> None:
-    data = triangle()
-    data["waypoints"][2]["id"] = "a"
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.waypoints[2].id: duplicate waypoint id 'a' (first at $.waypoints[0])"
-    )
-
-
-def test_duplicate_segment(tmp_path: Path) -> None:
-    data = triangle()
-    data["segments"].append({"kind": "line", "from": "b", "to": "c"})
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.segments[3]: duplicate segment 'b' -> 'c' (first at $.segments[1])"
-    )
-
-
-def test_unreachable_waypoint(tmp_path: Path) -> None:
-    data = triangle()
-    data["waypoints"].append({"id": "far", "east": 50, "north": 50, "vl": 0, "vh": 5})
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.waypoints[3]: waypoint 'far' is not reachable from start 'a'"
-    )
-
-
-def test_bad_kind_and_missing_kind(tmp_path: Path) -> None:
-    data = triangle()
-    data["segments"][0]["kind"] = "spline"
-    assert (
-        load_error(tmp_path, data) == "plan bad.toml: at $.segments[0].kind: Invalid value 'spline'"
-    )
-    del data["segments"][0]["kind"]
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.segments[0]: Object missing required field `kind`"
-    )
-
-
-def test_arc_with_zero_curvature(tmp_path: Path) -> None:
-    data = triangle()
-    data["segments"][0] = {"kind": "arc", "from": "a", "to": "b", "k": 0.0}
-    assert load_error(tmp_path, data) == (
-        'plan bad.toml: at $.segments[0]: an arc needs k != 0; write kind = "line" for a '
-        "straight segment"
-    )
-
-
-def test_arc_too_tight_for_its_chord(tmp_path: Path) -> None:
-    data = triangle()
-    data["segments"][0] = {"kind": "arc", "from": "a", "to": "b", "k": 0.5}
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.segments[0]: arc with k = 0.5 1/m (radius 2.0 m) cannot join "
-        "points 10.0 m apart: the chord is longer than the diameter"
-    )
-
-
-def test_self_loop_and_coincident_points(tmp_path: Path) -> None:
-    data = triangle()
-    data["segments"][0]["to"] = "a"
-    assert (
-        load_error(tmp_path, data) == "plan bad.toml: at $.segments[0]: segment from 'a' to itself"
-    )
-    data = triangle()
-    data["waypoints"][1]["east"] = 0
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.segments[0]: waypoints 'a' and 'b' coincide"
-    )
+@pytest.mark.parametrize("case", PLAN_ERRORS["case"], ids=lambda case: case["id"])
+def test_plan_error(tmp_path: Path, case: dict[str, Any]) -> None:
+    """A plan file with one mistake is refused with its file, the field and the reason."""
+    assert load_error(tmp_path, edited(case), case.get("file", "bad.toml")) == case["error"]
 
 
 def test_json_plan_and_json_errors(tmp_path: Path) -> None:
@@ -267,24 +155,15 @@ def test_from_bytes_and_dict_name_their_source() -> None:
 
 def branching_plan() -> Plan:
     """a -> b, then b branches to c (left loop) or d (right loop), both back to a."""
-    return plan_from_dict(
-        {
-            "name": "branch",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "b", "east": 20.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-                {"id": "c", "east": 20.0, "north": 20.0, "vl": 0.0, "vh": 3.0},
-                {"id": "d", "east": 20.0, "north": -20.0, "vl": 0.0, "vh": 3.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "a", "to": "b"},
-                {"kind": "arc", "from": "b", "to": "c", "k": 0.1, "large": True},
-                {"kind": "arc", "from": "b", "to": "d", "k": -0.1, "large": True},
-                {"kind": "line", "from": "c", "to": "a"},
-                {"kind": "line", "from": "d", "to": "a"},
-            ],
-        }
+    return make_plan(
+        "branch",
+        [
+            ("a", 0.0, 0.0, 0.0, 5.0),
+            ("b", 20.0, 0.0, 0.0, 5.0),
+            ("c", 20.0, 20.0, 0.0, 3.0),
+            ("d", 20.0, -20.0, 0.0, 3.0),
+        ],
+        [("a", "b"), ("b", "c", 0.1, True), ("b", "d", -0.1, True), ("c", "a"), ("d", "a")],
     )
 
 
@@ -316,34 +195,16 @@ def test_dead_end_has_no_successors(tmp_path: Path) -> None:
     assert plan.successors("c") == ()
 
 
-def test_start_needs_a_leaving_segment(tmp_path: Path) -> None:
-    data = triangle()
-    data["start"] = "c"
-    del data["segments"][2]
-    assert load_error(tmp_path, data) == (
-        "plan bad.toml: at $.start: start waypoint 'c' has no segment leaving it"
-    )
-
-
 # --- subdivision and geometry -----------------------------------------------------------
 
 
 def three_quarter_circle() -> Plan:
     """a at the origin heading east; a 270-degree left arc of radius 10 around (0, 10)
     to b at (-10, 10); a line back to a."""
-    return plan_from_dict(
-        {
-            "name": "270",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 9.0},
-                {"id": "b", "east": -10.0, "north": 10.0, "vl": 1.0, "vh": 4.0},
-            ],
-            "segments": [
-                {"kind": "arc", "from": "a", "to": "b", "k": 0.1, "large": True},
-                {"kind": "line", "from": "b", "to": "a"},
-            ],
-        }
+    return make_plan(
+        "270",
+        [("a", 0.0, 0.0, 0.0, 9.0), ("b", -10.0, 10.0, 1.0, 4.0)],
+        [("a", "b", 0.1, True), ("b", "a")],
     )
 
 
@@ -394,16 +255,10 @@ def test_unsplit_arc_with_goal_behind_would_fail_x() -> None:
 
 def test_quarter_circle_is_not_split_and_just_over_is() -> None:
     def arc_plan(end_east: float, end_north: float, large: bool) -> Plan:
-        return plan_from_dict(
-            {
-                "name": "q",
-                "start": "a",
-                "waypoints": [
-                    {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 9.0},
-                    {"id": "b", "east": end_east, "north": end_north, "vl": 0.0, "vh": 9.0},
-                ],
-                "segments": [{"kind": "arc", "from": "a", "to": "b", "k": 0.1, "large": large}],
-            }
+        return make_plan(
+            "q",
+            [("a", 0.0, 0.0, 0.0, 9.0), ("b", end_east, end_north, 0.0, 9.0)],
+            [("a", "b", 0.1, large)],
         )
 
     assert arc_plan(10.0, 10.0, False).segment_count == 1
@@ -465,20 +320,10 @@ def test_check_limits_names_narrow_limits(tmp_path: Path) -> None:
 
 
 def test_speed_conflicts_find_impossible_braking_and_acceleration() -> None:
-    plan = plan_from_dict(
-        {
-            "name": "brake",
-            "start": "a",
-            "waypoints": [
-                {"id": "a", "east": 0.0, "north": 0.0, "vl": 0.0, "vh": 30.0},
-                {"id": "b", "east": 20.0, "north": 0.0, "vl": 10.0, "vh": 12.0},
-                {"id": "c", "east": 200.0, "north": 0.0, "vl": 0.0, "vh": 5.0},
-            ],
-            "segments": [
-                {"kind": "line", "from": "a", "to": "b"},
-                {"kind": "line", "from": "b", "to": "c"},
-            ],
-        }
+    plan = make_plan(
+        "brake",
+        [("a", 0.0, 0.0, 0.0, 30.0), ("b", 20.0, 0.0, 10.0, 12.0), ("c", 200.0, 0.0, 0.0, 5.0)],
+        [("a", "b"), ("b", "c")],
     )
     found = {(c.from_id, c.to_id, c.bound) for c in speed_conflicts(plan, A, B, EPS)}
     # a -> b: braking 30 -> 12 m/s needs 109 m of the 19 m; accelerating 0 -> 10 needs
