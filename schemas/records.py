@@ -9,7 +9,7 @@ removed, so old logs still decode.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 import msgspec
 from roverguard.schemas.execution import ExecutionLimits
@@ -31,15 +31,17 @@ class RelativeBox(msgspec.Struct, frozen=True):
     monitor is evaluated at the current state (docs/model.md), and the sample is older.
     """
 
-    x: float
-    y: float
-    vl: float
-    vh: float
-    v: float
-    dxy: float = 0.0
-    dv: float = 0.0
-    age_s: float = 0.0
-    kappa: float = 0.0
+    x: Annotated[float, msgspec.Meta(description="waypoint ahead of the robot (box centre), m")]
+    y: Annotated[float, msgspec.Meta(description="waypoint left of the robot (box centre), m")]
+    vl: Annotated[float, msgspec.Meta(description="lowest arrival speed at the waypoint, m/s")]
+    vh: Annotated[float, msgspec.Meta(description="highest arrival speed at the waypoint, m/s")]
+    v: Annotated[float, msgspec.Meta(description="forward speed at the box centre, m/s")]
+    dxy: Annotated[float, msgspec.Meta(description="half-width of x and y (max norm), m")] = 0.0
+    dv: Annotated[float, msgspec.Meta(description="half-width of v, m/s")] = 0.0
+    age_s: Annotated[float, msgspec.Meta(description="how long the box was aged for, s")] = 0.0
+    kappa: Annotated[
+        float, msgspec.Meta(description="largest |curvature| the box was aged with, 1/m")
+    ] = 0.0
     # How the box was aged: "aged" (any motion the plant allows, docs/model.md Plant with
     # any k up to kappa and any a in [-B, A]) or "predicted" (along the decisions in
     # force since the measurement, monitor/predict.py).
@@ -53,19 +55,30 @@ class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):
     """One decision: what was proposed, what the state was, what the monitor said,
     and what was sent (docs/model.md, "Controller monitor", "Fallback")."""
 
-    seq: int
+    seq: Annotated[int, msgspec.Meta(description="the decision's number (Command.decision_seq)")]
     vehicle: str
     kind: DecisionKind
-    decided_mono_ns: int
-    decided_wall_ns: int
+    decided_mono_ns: Annotated[int, msgspec.Meta(description="gateway monotonic clock, ns")]
+    decided_wall_ns: Annotated[int, msgspec.Meta(description="gateway wall clock, Unix ns")]
+    # The setpoint's receipt (kinds "setpoint" and "malformed"): the decision's clock reading.
     received_mono_ns: int | None = None
     received_wall_ns: int | None = None
     setpoint: Setpoint | None = None
-    setpoint_error: str | None = None
-    state: StateSample | None = None
-    state_received_mono_ns: int | None = None
-    current_waypoint: str
-    waypoint: str | None = None
+    setpoint_error: Annotated[
+        str | None, msgspec.Meta(description="why the setpoint did not decode (malformed)")
+    ] = None
+    state: Annotated[
+        StateSample | None, msgspec.Meta(description="the newest sensed state the decision used")
+    ] = None
+    state_received_mono_ns: Annotated[
+        int | None, msgspec.Meta(description="receipt of state, gateway monotonic clock, ns")
+    ] = None
+    current_waypoint: Annotated[
+        str, msgspec.Meta(description="the plan's current waypoint (a fallback heads for it)")
+    ]
+    waypoint: Annotated[str | None, msgspec.Meta(description="the waypoint the setpoint names")] = (
+        None
+    )
     params: ModelParams
     relative: RelativeBox | None = None
     # When the whole box was inconclusive: the boxes, each for a part of the uncertain
@@ -81,32 +94,43 @@ class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):
 class StateRecord(msgspec.Struct, frozen=True, kw_only=True):
     """A state sample with its plant-monitor verdict against the decision in force."""
 
-    seq: int
+    seq: Annotated[int, msgspec.Meta(description="the state's number, counted by the engine")]
     vehicle: str
-    received_mono_ns: int
-    received_wall_ns: int
+    received_mono_ns: Annotated[int, msgspec.Meta(description="gateway monotonic clock, ns")]
+    received_wall_ns: Annotated[int, msgspec.Meta(description="gateway wall clock, Unix ns")]
     sample: StateSample
+    # The decision in force at the sample's measurement (None: none was): its seq, the
+    # time since it t (docs/model.md "Plant monitor"), its waypoint in the robot frame,
+    # its k and a, and the plant monitor's verdict on the sample against it.
     decision_seq: int | None = None
-    t: float | None = None
+    t: Annotated[float | None, msgspec.Meta(description="time since the decision, s")] = None
     relative: RelativeBox | None = None
-    k: float | None = None
-    a: float | None = None
+    k: Annotated[float | None, msgspec.Meta(description="the decision's curvature, 1/m")] = None
+    a: Annotated[float | None, msgspec.Meta(description="the decision's acceleration, m/s^2")] = (
+        None
+    )
     plant: Verdict | None = None
-    rejected: str | None = None
+    rejected: Annotated[
+        str | None, msgspec.Meta(description="why the state was screened out before any check")
+    ] = None
     current_waypoint: str
-    advanced_to: str | None = None
+    advanced_to: Annotated[
+        str | None, msgspec.Meta(description="the waypoint plan progress moved on to")
+    ] = None
 
 
 class SetpointRecord(msgspec.Struct, frozen=True, kw_only=True):
     """A setpoint as it arrived, including malformed input and its error."""
 
-    received_mono_ns: int
-    received_wall_ns: int
+    received_mono_ns: Annotated[int, msgspec.Meta(description="gateway monotonic clock, ns")]
+    received_wall_ns: Annotated[int, msgspec.Meta(description="gateway wall clock, Unix ns")]
     transport: str
-    raw: str | None = None
+    raw: Annotated[
+        str | None, msgspec.Meta(description="the payload: UTF-8 text as is, else base64:...")
+    ] = None
     setpoint: Setpoint | None = None
     error: str | None = None
-    decision_seq: int | None = None
+    decision_seq: Annotated[int | None, msgspec.Meta(description="the decision it led to")] = None
 
 
 class PlanRecord(msgspec.Struct, frozen=True, kw_only=True):
@@ -115,9 +139,9 @@ class PlanRecord(msgspec.Struct, frozen=True, kw_only=True):
     (its JSON text), so the audit can recompute the fallbacks decided under it."""
 
     name: str
-    source: str
-    sha256: str
-    start: str
+    source: Annotated[str, msgspec.Meta(description="the plan file's path")]
+    sha256: Annotated[str, msgspec.Meta(description="of the plan file's bytes, hex")]
+    start: Annotated[str, msgspec.Meta(description="the start waypoint's id")]
     waypoints: int
     segments: int
     content: str | None = None
