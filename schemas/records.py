@@ -151,12 +151,16 @@ class RejectedInputRecord(msgspec.Struct, frozen=True, kw_only=True):
     """An input that never reached the engine (undecodable state or plan, a filtered
     MAVLink frame): what, where, and why."""
 
-    received_mono_ns: int
-    received_wall_ns: int
+    received_mono_ns: Annotated[int, msgspec.Meta(description="gateway monotonic clock, ns")]
+    received_wall_ns: Annotated[int, msgspec.Meta(description="gateway wall clock, Unix ns")]
     transport: str
-    channel: str
+    channel: Annotated[
+        str, msgspec.Meta(description="state, plan, or the MAVLink link: controller, vehicle")
+    ]
     error: str
-    raw: str | None = None
+    raw: Annotated[
+        str | None, msgspec.Meta(description="the payload: UTF-8 text as is, else base64:...")
+    ] = None
 
 
 class ExecutionLimitsRecord(msgspec.Struct, frozen=True, kw_only=True):
