@@ -127,19 +127,27 @@ class Status(msgspec.Struct, frozen=True):
 
     vehicle: str
     healthy: bool
-    state: str
+    state: Annotated[
+        str, msgspec.Meta(description="the engine's: waiting, running, fallback, stopped")
+    ]
     decisions: int
     accepted: int
     fallbacks: int
     rejected_setpoints: int
     malformed: int
     plant_failures: int
-    current_waypoint: str
+    current_waypoint: Annotated[str, msgspec.Meta(description="the plan waypoint being headed for")]
     waypoints_reached: int
-    config_hash: str
+    config_hash: Annotated[
+        str, msgspec.Meta(description="SHA-256 of the engine config's JSON, first 16 hex digits")
+    ]
+    # The decision log since the writer started: records written (gap records included)
+    # and records refused (the queue was full or the writer failed).
     log_records: int = 0
     log_dropped: int = 0
-    log_bytes: int = 0
+    log_bytes: Annotated[
+        int, msgspec.Meta(description="bytes in this run's log files, as of the last flush")
+    ] = 0
     # Commands or decisions a transport failed to send (the other transports still got
     # them), and inputs dropped before the engine (undecodable state, filtered frames).
     sink_errors: int = 0
@@ -149,7 +157,7 @@ class Status(msgspec.Struct, frozen=True):
     # Check-to-send time (the clock read for a decision to the return of the last
     # transport's send), measured on every command: the longest, and how many took
     # longer than the engine's actuation_bound_s (the box was aged by that bound).
-    send_max_us: float = 0.0
+    send_max_us: Annotated[float, msgspec.Meta(description="microseconds")] = 0.0
     send_overruns: int = 0
     # Records the live view (gateway/live_view.py) dropped rather than let a decision
     # wait for it; 0 without a live view.
