@@ -8,7 +8,7 @@ import glob as _glob
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import Annotated, Any, Generic, TypeVar
 
 import msgspec
 import numpy as np
@@ -27,7 +27,13 @@ from roverguard.schemas.log import (
     GapRecord,
     record_kind,
 )
-from roverguard.schemas.records import ExecutionLimitsRecord, PlanRecord, RelativeBox
+from roverguard.schemas.records import (
+    ExecutionLimitsRecord,
+    MonoNs,
+    PlanRecord,
+    RelativeBox,
+    WallNs,
+)
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -55,6 +61,11 @@ class AuditError(Exception):
 # Light views of the records: only the fields the audit reads. msgspec skips the others
 # while decoding, which is what makes the decode fast; unknown fields are allowed so
 # these views keep reading logs written by newer versions (schemas/records.py rules).
+# Each field means what it means in schemas/records.py and schemas/messages.py; the
+# aliases and descriptions say which clock each time is on. Enumerations are read as
+# str, not Literal: a log with a newer value still decodes, and the audit judges it.
+
+
 class _Env(msgspec.Struct, Generic[R], frozen=True):
     seq: int
     record: R
@@ -72,34 +83,37 @@ class _Params(msgspec.Struct, frozen=True):
 
 
 class _Setpoint(msgspec.Struct, frozen=True):
-    stamp_ns: int
+    stamp_ns: WallNs
     waypoint: str
     k: float
     a: float
 
 
 class _Sample(msgspec.Struct, frozen=True):
-    stamp_ns: int
+    stamp_ns: WallNs
     east: float
     north: float
-    psi: float
+    psi: Annotated[float, msgspec.Meta(description="heading, rad, counter-clockwise from east")]
     v: float
+    # Half-widths of the sensing error (0: exact), and of the stamp's.
     pos_err: float = 0.0
     v_err: float = 0.0
-    stamp_err_ns: int = 0
+    stamp_err_ns: Annotated[int, msgspec.Meta(description="ns")] = 0
 
 
 class _Command(msgspec.Struct, frozen=True):
-    source: str
+    source: Annotated[str, msgspec.Meta(description="a CommandSource: accepted, fallback")]
     reason: str
     waypoint: str
-    k: float
-    a: float
+    k: Annotated[float, msgspec.Meta(description="curvature, 1/m")]
+    a: Annotated[float, msgspec.Meta(description="acceleration, m/s^2")]
     v_target: float = 0.0
-    decided_ns: int | None = None
-    valid_until_ns: int | None = None
-    valid_until_wall_ns: int | None = None
-    v_basis: float | None = None  # None: a log from before the execution contract
+    decided_ns: MonoNs | None = None
+    valid_until_ns: MonoNs | None = None
+    valid_until_wall_ns: WallNs | None = None
+    v_basis: Annotated[
+        float | None, msgspec.Meta(description="None: a log from before the execution contract")
+    ] = None
 
 
 class _Verdict(msgspec.Struct, frozen=True):
@@ -110,15 +124,15 @@ class _Verdict(msgspec.Struct, frozen=True):
 class _Decision(msgspec.Struct, frozen=True):
     seq: int
     vehicle: str
-    kind: str
-    decided_mono_ns: int
-    decided_wall_ns: int
+    kind: Annotated[str, msgspec.Meta(description="a DecisionKind: setpoint, watchdog, ...")]
+    decided_mono_ns: MonoNs
+    decided_wall_ns: WallNs
     current_waypoint: str
     params: _Params
-    outcome: str
+    outcome: Annotated[str, msgspec.Meta(description="an Outcome: accepted, rejected")]
     setpoint: _Setpoint | None = None
     state: _Sample | None = None
-    state_received_mono_ns: int | None = None
+    state_received_mono_ns: MonoNs | None = None
     relative: RelativeBox | None = None
     relative_parts: tuple[RelativeBox, ...] = ()
     verdict: _Verdict | None = None
@@ -128,9 +142,9 @@ class _Decision(msgspec.Struct, frozen=True):
 
 class _State(msgspec.Struct, frozen=True):
     seq: int
-    received_mono_ns: int
+    received_mono_ns: MonoNs
     sample: _Sample
-    received_wall_ns: int = 0
+    received_wall_ns: WallNs = 0
     relative: RelativeBox | None = None
     plant: _Verdict | None = None
     rejected: str | None = None

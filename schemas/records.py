@@ -19,6 +19,9 @@ from roverguard.schemas.model import ModelParams, Verdict
 # "plant": the fallback a plant-monitor failure issued at once (on_plant_failure).
 DecisionKind = Literal["setpoint", "watchdog", "malformed", "shutdown", "plant"]
 Outcome = Literal["accepted", "rejected"]
+# The gateway host's two clocks (gateway/engine.py Clock), as every record's times are.
+MonoNs = Annotated[int, msgspec.Meta(description="the gateway host's monotonic clock, ns")]
+WallNs = Annotated[int, msgspec.Meta(description="the gateway host's wall clock, Unix-epoch ns")]
 
 
 class RelativeBox(msgspec.Struct, frozen=True):
@@ -57,28 +60,31 @@ class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):
 
     seq: Annotated[int, msgspec.Meta(description="the decision's number (Command.decision_seq)")]
     vehicle: str
-    kind: DecisionKind
-    decided_mono_ns: Annotated[int, msgspec.Meta(description="gateway monotonic clock, ns")]
-    decided_wall_ns: Annotated[int, msgspec.Meta(description="gateway wall clock, Unix ns")]
+    kind: Annotated[
+        DecisionKind,
+        msgspec.Meta(
+            description="what was decided on: a setpoint, the watchdog's silence, a malformed"
+            " setpoint, shutdown, a plant-monitor failure (plant)"
+        ),
+    ]
+    decided_mono_ns: MonoNs
+    decided_wall_ns: WallNs
     # The setpoint's receipt (kinds "setpoint" and "malformed"): the decision's clock reading.
-    received_mono_ns: int | None = None
-    received_wall_ns: int | None = None
-    setpoint: Setpoint | None = None
+    received_mono_ns: MonoNs | None = None
+    received_wall_ns: WallNs | None = None
+    setpoint: Annotated[Setpoint | None, msgspec.Meta(description="the setpoint decided on")] = None
     setpoint_error: Annotated[
         str | None, msgspec.Meta(description="why the setpoint did not decode (malformed)")
     ] = None
     state: Annotated[
         StateSample | None, msgspec.Meta(description="the newest sensed state the decision used")
     ] = None
-    state_received_mono_ns: Annotated[
-        int | None, msgspec.Meta(description="receipt of state, gateway monotonic clock, ns")
-    ] = None
+    # When ``state`` was received.
+    state_received_mono_ns: MonoNs | None = None
     current_waypoint: Annotated[
         str, msgspec.Meta(description="the plan's current waypoint (a fallback heads for it)")
     ]
-    waypoint: Annotated[str | None, msgspec.Meta(description="the waypoint the setpoint names")] = (
-        None
-    )
+    waypoint: Annotated[str | None, msgspec.Meta(description="the setpoint's waypoint")] = None
     params: ModelParams
     relative: RelativeBox | None = None
     # When the whole box was inconclusive: the boxes, each for a part of the uncertain
@@ -96,19 +102,17 @@ class StateRecord(msgspec.Struct, frozen=True, kw_only=True):
 
     seq: Annotated[int, msgspec.Meta(description="the state's number, counted by the engine")]
     vehicle: str
-    received_mono_ns: Annotated[int, msgspec.Meta(description="gateway monotonic clock, ns")]
-    received_wall_ns: Annotated[int, msgspec.Meta(description="gateway wall clock, Unix ns")]
+    received_mono_ns: MonoNs
+    received_wall_ns: WallNs
     sample: StateSample
     # The decision in force at the sample's measurement (None: none was): its seq, the
     # time since it t (docs/model.md "Plant monitor"), its waypoint in the robot frame,
-    # its k and a, and the plant monitor's verdict on the sample against it.
+    # its curvature k and acceleration a, and the plant monitor's verdict on the sample.
     decision_seq: int | None = None
     t: Annotated[float | None, msgspec.Meta(description="time since the decision, s")] = None
     relative: RelativeBox | None = None
-    k: Annotated[float | None, msgspec.Meta(description="the decision's curvature, 1/m")] = None
-    a: Annotated[float | None, msgspec.Meta(description="the decision's acceleration, m/s^2")] = (
-        None
-    )
+    k: Annotated[float | None, msgspec.Meta(description="1/m")] = None
+    a: Annotated[float | None, msgspec.Meta(description="m/s^2")] = None
     plant: Verdict | None = None
     rejected: Annotated[
         str | None, msgspec.Meta(description="why the state was screened out before any check")
@@ -122,8 +126,8 @@ class StateRecord(msgspec.Struct, frozen=True, kw_only=True):
 class SetpointRecord(msgspec.Struct, frozen=True, kw_only=True):
     """A setpoint as it arrived, including malformed input and its error."""
 
-    received_mono_ns: Annotated[int, msgspec.Meta(description="gateway monotonic clock, ns")]
-    received_wall_ns: Annotated[int, msgspec.Meta(description="gateway wall clock, Unix ns")]
+    received_mono_ns: MonoNs
+    received_wall_ns: WallNs
     transport: str
     raw: Annotated[
         str | None, msgspec.Meta(description="the payload: UTF-8 text as is, else base64:...")
@@ -151,8 +155,8 @@ class RejectedInputRecord(msgspec.Struct, frozen=True, kw_only=True):
     """An input that never reached the engine (undecodable state or plan, a filtered
     MAVLink frame): what, where, and why."""
 
-    received_mono_ns: Annotated[int, msgspec.Meta(description="gateway monotonic clock, ns")]
-    received_wall_ns: Annotated[int, msgspec.Meta(description="gateway wall clock, Unix ns")]
+    received_mono_ns: MonoNs
+    received_wall_ns: WallNs
     transport: str
     channel: Annotated[
         str, msgspec.Meta(description="state, plan, or the MAVLink link: controller, vehicle")
@@ -172,8 +176,8 @@ class ExecutionLimitsRecord(msgspec.Struct, frozen=True, kw_only=True):
     command against the limits in force at its decision: the latest of these records
     before it in the log, else the config's."""
 
-    changed_mono_ns: int
-    changed_wall_ns: int
+    changed_mono_ns: MonoNs
+    changed_wall_ns: WallNs
     # What changed them: "vehicle" (the limits a transport read from the vehicle).
     source: Literal["vehicle"] = "vehicle"
     # What the vehicle reported (None: nothing, or the report was withdrawn).
