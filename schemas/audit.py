@@ -178,12 +178,16 @@ class CommandReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
 class TimingReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """Intervals between decisions (monotonic), ages, watchdog and clock behaviour."""
 
-    T_s: float | None = None
+    T_s: Annotated[float | None, msgspec.Meta(description="the model's T (last decision)")] = None
     max_interval_s: float = 0.0
-    T_breaches: Count = 0
-    max_setpoint_age_s: float | None = None
-    max_state_age_s: float | None = None
+    T_breaches: Annotated[Count, msgspec.Meta(description="intervals longer than T")] = 0
+    max_setpoint_age_s: Annotated[
+        float | None, msgspec.Meta(description="decision wall time less the setpoint's stamp")
+    ] = None
+    max_state_age_s: Annotated[float | None, msgspec.Meta(description="since its receipt")] = None
     watchdog_fallbacks: Count = 0
+    # Intervals in which either clock went backwards, or the two clocks disagreed by more
+    # than 0.05 s (audit/reading.py CLOCK_DISAGREEMENT_S), and the largest disagreement.
     mono_backwards: Count = 0
     wall_backwards: Count = 0
     clock_disagreements: Count = 0
@@ -198,19 +202,24 @@ class Stats(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tru
     decisions: Count = 0
     accepted: Count = 0
     ctrl_failures: Count = 0
-    plant_checks: Count = 0
+    plant_checks: Annotated[Count, msgspec.Meta(description="states with a plant verdict")] = 0
     plant_failures: Count = 0
-    duration_s: float = 0.0
-    fallback_time_s: float = 0.0
+    duration_s: Annotated[float, msgspec.Meta(description="first to last record, monotonic")] = 0.0
+    fallback_time_s: Annotated[
+        float, msgspec.Meta(description="under a rejected outcome, each until the next or T")
+    ] = 0.0
+    # Of the states used (not screened out): their speeds summed, and how many.
     speed_sum: float = 0.0
     speed_samples: Count = 0
-    waypoints_reached: Count = 0
+    waypoints_reached: Annotated[
+        Count, msgspec.Meta(description="states that advanced the plan")
+    ] = 0
     clause_failures: dict[str, int] = msgspec.field(default_factory=dict)
     accepted_pct: Percent = 0.0
-    ctrl_failures_pct: Percent = 0.0
-    plant_failures_pct: Percent = 0.0
-    fallback_time_pct: Percent = 0.0
-    average_speed: float = 0.0
+    ctrl_failures_pct: Percent = 0.0  # of the decisions, as accepted_pct
+    plant_failures_pct: Annotated[Percent, msgspec.Meta(description="of plant_checks")] = 0.0
+    fallback_time_pct: Annotated[Percent, msgspec.Meta(description="of duration_s")] = 0.0
+    average_speed: Annotated[float, msgspec.Meta(description="speed_sum / speed_samples")] = 0.0
 
 
 class RunReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
