@@ -10,13 +10,14 @@ JSON: ``LinePrimitive.type`` 0 line strip, 1 line loop, 2 line list;
 ``SceneEntityDeletion.type`` 0 matching id, 1 all.
 
 Only the fields roverguard fills are declared; every one of them is Foxglove's, with
-Foxglove's meaning. Schema evolution: fields are only added.
+Foxglove's meaning (the descriptions are Foxglove's own, where a field's name does not
+say it). Schema evolution: fields are only added.
 """
 
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Annotated, Any
 
 import msgspec
 
@@ -62,15 +63,17 @@ class Quaternion(msgspec.Struct, frozen=True):
 
 
 class Pose(msgspec.Struct, frozen=True):
-    position: Vector3
-    orientation: Quaternion = Quaternion()
+    position: Annotated[Vector3, msgspec.Meta(description="Point denoting position in 3D space")]
+    orientation: Annotated[
+        Quaternion, msgspec.Meta(description="Quaternion denoting orientation in 3D space")
+    ] = Quaternion()
 
 
 class Color(msgspec.Struct, frozen=True):
-    r: float
-    g: float
-    b: float
-    a: float = 1.0
+    r: Annotated[float, msgspec.Meta(description="Red value between 0 and 1")]
+    g: Annotated[float, msgspec.Meta(description="Green value between 0 and 1")]
+    b: Annotated[float, msgspec.Meta(description="Blue value between 0 and 1")]
+    a: Annotated[float, msgspec.Meta(description="Alpha value between 0 and 1")] = 1.0
 
 
 class KeyValuePair(msgspec.Struct, frozen=True):
@@ -91,13 +94,15 @@ class LinePrimitive(msgspec.Struct, frozen=True):
 
 class SpherePrimitive(msgspec.Struct, frozen=True):
     pose: Pose
-    size: Vector3
+    size: Annotated[
+        Vector3, msgspec.Meta(description="Size (diameter) of the sphere along each axis")
+    ]
     color: Color
 
 
 class CubePrimitive(msgspec.Struct, frozen=True):
     pose: Pose
-    size: Vector3
+    size: Annotated[Vector3, msgspec.Meta(description="Size of the cube along each axis")]
     color: Color
 
 
@@ -121,10 +126,30 @@ class TextPrimitive(msgspec.Struct, frozen=True):
 
 class SceneEntity(msgspec.Struct, frozen=True):
     timestamp: Time
-    frame_id: str
-    id: str
-    lifetime: Duration
-    frame_locked: bool
+    frame_id: Annotated[str, msgspec.Meta(description="Frame of reference")]
+    id: Annotated[
+        str,
+        msgspec.Meta(
+            description="Identifier for the entity. A entity will replace any prior entity"
+            " on the same topic with the same `id`."
+        ),
+    ]
+    lifetime: Annotated[
+        Duration,
+        msgspec.Meta(
+            description="Length of time (relative to `timestamp`) after which the entity"
+            " should be automatically removed. Zero value indicates the entity should remain"
+            " visible until it is replaced or deleted."
+        ),
+    ]
+    frame_locked: Annotated[
+        bool,
+        msgspec.Meta(
+            description="Whether the entity should keep its location in the fixed frame"
+            " (false) or follow the frame specified in `frame_id` as it moves relative to the"
+            " fixed frame (true)"
+        ),
+    ]
     metadata: list[KeyValuePair] = msgspec.field(default_factory=list)
     arrows: list[ArrowPrimitive] = msgspec.field(default_factory=list)
     cubes: list[CubePrimitive] = msgspec.field(default_factory=list)
@@ -134,9 +159,17 @@ class SceneEntity(msgspec.Struct, frozen=True):
 
 
 class SceneEntityDeletion(msgspec.Struct, frozen=True):
-    timestamp: Time
-    type: int
-    id: str
+    timestamp: Annotated[
+        Time,
+        msgspec.Meta(
+            description="Timestamp of the deletion. Only matching entities earlier than this"
+            " timestamp will be deleted."
+        ),
+    ]
+    type: Annotated[int, msgspec.Meta(description="Type of deletion action to perform")]
+    id: Annotated[
+        str, msgspec.Meta(description="Identifier which must match if `type` is `MATCHING_ID`.")
+    ]
 
 
 class SceneUpdate(msgspec.Struct, frozen=True):
