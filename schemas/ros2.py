@@ -68,11 +68,11 @@ class Ros2Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     safe_type: VelocityType = "twist"
     # The robot's odometry (subscribed).
     odom_topic: RosTopic = "/odom"
-    # Odometry's header.frame_id must be this (the plan's frame), and its
-    # child_frame_id ``base_frame`` (the twist's frame; also the frame_id of
-    # TwistStamped commands, in and out; an empty frame_id in is accepted).
-    odom_frame: FrameId = "odom"
-    base_frame: FrameId = "base_link"
+    # Odometry's header.frame_id must be ``odom_frame``, and its child_frame_id
+    # ``base_frame`` (also the frame_id of TwistStamped commands, in and out; an empty
+    # frame_id in is accepted).
+    odom_frame: Annotated[FrameId, msgspec.Meta(description="the pose's: the plan's")] = "odom"
+    base_frame: Annotated[FrameId, msgspec.Meta(description="the twist's")] = "base_link"
     # Keys end in the RIHS01 type hash (rmw_zenoh on Iron and later); false: in
     # TypeHashNotSupported (older publishers).
     type_hashes: bool = True
@@ -83,19 +83,21 @@ class Ros2Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # odometry's own covariance (x, y variance for the position, the forward
     # velocity's for the speed). A covariance entry of -1 (unknown, REP-145-style) or
     # a non-finite one rejects the state when covariances are used.
-    pos_err_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3)] = 0.0
-    v_err_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e2)] = 0.0
-    covariance_sigmas: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
+    pos_err_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e3, description="m")] = 0.0
+    v_err_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e2, description="m/s")] = 0.0
+    covariance_sigmas: Annotated[
+        float, msgspec.Meta(ge=0.0, le=10.0, description="standard deviations; 0: not used")
+    ] = 0.0
     # A backward speed up to this is read as 0 with this much speed error (odometry
     # noise at standstill); a faster reverse motion rejects the state (the model's v is
     # never negative).
-    max_reverse_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05
+    max_reverse_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0, description="m/s")] = 0.05
     # How far an odometry header.stamp may be from the true measurement time on the
     # gateway's wall clock (clock sync between the robot's computer and this one).
-    odom_stamp_err_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    odom_stamp_err_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0, description="s")] = 0.0
     # The published speed is the command's profile this far ahead (as MAVLink's
     # command_lead_s: half the re-send gap centres the speed target's error).
-    command_lead_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.01
+    command_lead_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0, description="s")] = 0.01
 
     def __post_init__(self) -> None:
         topics = {
