@@ -91,10 +91,9 @@ class MavlinkConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # vehicle's clock), else with the nearest one at most this far from it in vehicle
     # time; the gap is added to the state's stamp uncertainty (stamp_err_ns).
     max_attitude_age_s: PositiveSeconds = 0.1
-    # Position sensing error bound written into each StateSample (half-width, m).
-    pos_err_m: NonNegative = 0.0
-    # Speed sensing error bound written into each StateSample (half-width, m/s).
-    v_err_mps: NonNegative = 0.0
+    # Position and speed sensing error bounds written into each StateSample.
+    pos_err_m: Annotated[NonNegative, msgspec.Meta(description="half-width, m")] = 0.0
+    v_err_mps: Annotated[NonNegative, msgspec.Meta(description="half-width, m/s")] = 0.0
     # The gateway's HEARTBEAT period on the vehicle link, s.
     heartbeat_period_s: PositiveSeconds = 1.0
     # Receive threads wake at least this often to notice close(), s.
