@@ -98,7 +98,7 @@ class _Sample(msgspec.Struct, frozen=True):
     # Half-widths of the sensing error (0: exact), and of the stamp's.
     pos_err: float = 0.0
     v_err: float = 0.0
-    stamp_err_ns: Annotated[int, msgspec.Meta(description="ns")] = 0
+    stamp_err_ns: Annotated[int, msgspec.Meta(description="beyond max_clock_skew_s")] = 0
 
 
 class _Command(msgspec.Struct, frozen=True):

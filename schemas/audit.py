@@ -206,7 +206,7 @@ class Stats(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tru
     plant_failures: Count = 0
     duration_s: Annotated[float, msgspec.Meta(description="first to last record, monotonic")] = 0.0
     fallback_time_s: Annotated[
-        float, msgspec.Meta(description="under a rejected outcome, each until the next or T")
+        float, msgspec.Meta(description="under fallbacks: each until the next decision or T")
     ] = 0.0
     # Of the states used (not screened out): their speeds summed, and how many.
     speed_sum: float = 0.0
@@ -215,11 +215,14 @@ class Stats(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tru
         Count, msgspec.Meta(description="states that advanced the plan")
     ] = 0
     clause_failures: dict[str, int] = msgspec.field(default_factory=dict)
+    # Shares: accepted_pct and ctrl_failures_pct of the decisions.
     accepted_pct: Percent = 0.0
-    ctrl_failures_pct: Percent = 0.0  # of the decisions, as accepted_pct
+    ctrl_failures_pct: Percent = 0.0
     plant_failures_pct: Annotated[Percent, msgspec.Meta(description="of plant_checks")] = 0.0
     fallback_time_pct: Annotated[Percent, msgspec.Meta(description="of duration_s")] = 0.0
-    average_speed: Annotated[float, msgspec.Meta(description="speed_sum / speed_samples")] = 0.0
+    average_speed: Annotated[float, msgspec.Meta(description="speed_sum / speed_samples, m/s")] = (
+        0.0
+    )
 
 
 class RunReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

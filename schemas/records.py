@@ -77,7 +77,7 @@ class DecisionRecord(msgspec.Struct, frozen=True, kw_only=True):
         str | None, msgspec.Meta(description="why the setpoint did not decode (malformed)")
     ] = None
     state: Annotated[
-        StateSample | None, msgspec.Meta(description="the newest sensed state the decision used")
+        StateSample | None, msgspec.Meta(description="the sensed state the decision used")
     ] = None
     # When ``state`` was received.
     state_received_mono_ns: MonoNs | None = None
