@@ -1385,13 +1385,15 @@ class Engine:
         reach = length + Fraction(before.pos_err) + Fraction(sample.pos_err)
         if chord2 > reach * reach:
             return False
-        t = (
-            Fraction(0)
-            if chord2 == 0
-            else min(Fraction(1), max(Fraction(0), (wx * ex + wy * ey) / chord2))
-        )
-        dx, dy = wx - t * ex, wy - t * ey
-        return dx * dx + dy * dy <= margin * margin
+        # The waypoint's squared distance to the chord: to its nearer end where its
+        # projection falls outside, else |w|^2 less the projection's square (exact).
+        along = wx * ex + wy * ey
+        if along <= 0 or along >= chord2:
+            end_x, end_y = (wx, wy) if along <= 0 else (wx - ex, wy - ey)
+            distance2 = end_x * end_x + end_y * end_y
+        else:
+            distance2 = wx * wx + wy * wy - along * along / chord2
+        return distance2 <= margin * margin
 
     # -- decisions -------------------------------------------------------------------
     def _reject(
@@ -1677,21 +1679,23 @@ class Engine:
             if self._decisions_out_of_order:
                 self._decisions_out_of_order -= 1
         self.counters.decisions += 1
+        # Who decided and why; for how long; then the motion (docs/model.md "The command
+        # as executed": the speed profile from v_basis at a over T).
         return Command(
             vehicle=self.config.vehicle,
             seq=self._command_seq,
             decision_seq=self._seq,
+            setpoint_seq=None if setpoint is None else setpoint.seq,
             source=source,
             reason=reason,
-            waypoint=waypoint,
-            k=k,
-            a=a,
-            v_target=max(0.0, v + a * self.params.T),
-            v_basis=max(0.0, v),
             decided_ns=now.mono_ns,
             valid_until_ns=now.mono_ns + self._T_ns,
             valid_until_wall_ns=now.wall_ns + self._T_ns,
-            setpoint_seq=None if setpoint is None else setpoint.seq,
+            waypoint=waypoint,
+            k=k,
+            a=a,
+            v_basis=max(0.0, v),
+            v_target=max(0.0, v + a * self.params.T),
         )
 
     def _record(
@@ -1713,28 +1717,31 @@ class Engine:
         """The record of the decision just made; ``at``: the engine's (seq, sensed,
         current waypoint) when it was made, for a record built later."""
         seq, sensed, current = (self._seq, self._sensed, self._current) if at is None else at
+        received = kind in ("setpoint", "malformed")  # what the controller sent, now
+        # What was decided and why; when; on what (the proposal, the state, the box the
+        # monitor was checked on); what went out.
         return DecisionRecord(
             seq=seq,
             vehicle=self.config.vehicle,
             kind=kind,
-            decided_mono_ns=now.mono_ns,
-            decided_wall_ns=now.wall_ns,
-            received_mono_ns=now.mono_ns if kind in ("setpoint", "malformed") else None,
-            received_wall_ns=now.wall_ns if kind in ("setpoint", "malformed") else None,
-            setpoint=setpoint,
-            setpoint_error=setpoint_error,
-            state=None if sensed is None else sensed.sample,
-            state_received_mono_ns=None if sensed is None else sensed.received.mono_ns,
-            current_waypoint=current,
-            waypoint=None if setpoint is None else setpoint.waypoint,
-            params=self.params,
-            relative=relative,
-            relative_parts=relative_parts,
-            verdict=verdict,
             outcome=outcome,
             reasons=reasons,
-            command=command,
+            decided_mono_ns=now.mono_ns,
+            decided_wall_ns=now.wall_ns,
+            received_mono_ns=now.mono_ns if received else None,
+            received_wall_ns=now.wall_ns if received else None,
+            setpoint=setpoint,
+            setpoint_error=setpoint_error,
+            waypoint=None if setpoint is None else setpoint.waypoint,
+            current_waypoint=current,
+            state=None if sensed is None else sensed.sample,
+            state_received_mono_ns=None if sensed is None else sensed.received.mono_ns,
+            relative=relative,
+            relative_parts=relative_parts,
+            params=self.params,
+            verdict=verdict,
             fallback_verdict=fallback_verdict,
+            command=command,
         )
 
 

@@ -385,10 +385,10 @@ class Gateway:
         log.write(
             self.topics.setpoint,
             SetpointRecord(
-                received_mono_ns=now.mono_ns,
-                received_wall_ns=now.wall_ns,
                 transport=transport,
                 raw=text,
+                received_mono_ns=now.mono_ns,
+                received_wall_ns=now.wall_ns,
                 setpoint=setpoint,
                 error=error,
                 decision_seq=decision_seq,
