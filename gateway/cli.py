@@ -890,12 +890,12 @@ def fleet_demo(
         result = run_fleet(
             out,
             rovers=rovers,
+            workers=workers,
+            progress=not quiet,
             worlds=world_names,
             controller=controller,
             time_scale=time_scale,
             budget_s=budget,
-            workers=workers,
-            progress=not quiet,
         )
     except KeyboardInterrupt:
         typer.echo(
