@@ -68,7 +68,7 @@ from roverguard.adapters.mavlink_mapping import (
     quaternion_yaw,
 )
 from roverguard.adapters.ros_wire import Attachment, RosTypes, RosWireError, gid_of, topic_key
-from roverguard.adapters.zenoh_bridge import open_session
+from roverguard.adapters.zenoh_bridge import AdapterSession
 from roverguard.monitor.frames import Pose, ned_to_enu_pose
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, StateSample
@@ -295,9 +295,7 @@ class Px4ZenohAdapter:
             drift_ppm=config.clock_drift_ppm,
             latency_bound_ns=round(config.link_latency_bound_s * 1e9),
         )
-        self._own_session = session is None
-        self._session = session
-        self._base_dir = base_dir
+        self._session = AdapterSession(config.session, session, base_dir)
         self._port: GatewayPort | None = None
         self._publishers: dict[str, Any] = {}
         self._subscriber: Any = None
@@ -318,9 +316,7 @@ class Px4ZenohAdapter:
     # -- Adapter ---------------------------------------------------------------------------
     def start(self, port: GatewayPort) -> None:
         self._port = port
-        if self._session is None:
-            self._session = open_session(self.config.session, base_dir=self._base_dir)
-        session = self._session
+        session = self._session.open()
         for typename in INPUTS:
             self._publishers[typename] = session.declare_publisher(
                 self.keys[typename],
@@ -346,9 +342,7 @@ class Px4ZenohAdapter:
                     entity.undeclare()
         self._publishers.clear()
         self._subscriber = None
-        if self._own_session and self._session is not None:
-            self._session.close()  # type: ignore[no-untyped-call]
-            self._session = None
+        self._session.close()
 
     def send_command(self, command: Command) -> None:
         """The command is in force from now on: sent at once, then streamed."""

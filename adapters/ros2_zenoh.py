@@ -96,7 +96,7 @@ from roverguard.adapters import ros_wire
 from roverguard.adapters.base import GatewayPort, resend_interval_ns
 from roverguard.adapters.mavlink_mapping import MavlinkError, Sensed, profile_speed
 from roverguard.adapters.mavlink_mapping import intent as model_intent
-from roverguard.adapters.zenoh_bridge import MAX_MESSAGE_BYTES, open_session
+from roverguard.adapters.zenoh_bridge import MAX_MESSAGE_BYTES, AdapterSession
 from roverguard.monitor.frames import wrap_pi, yaw_rate_from_curvature
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Command, Setpoint, StateSample
@@ -296,9 +296,7 @@ class Ros2Bridge:
         self.params = engine.params
         self._vehicle = engine.vehicle
         self._speed_cap = engine.speed_cap_mps
-        self._base_dir = Path(base_dir) if base_dir is not None else None
-        self._own_session = session is None
-        self._session = session
+        self._session = AdapterSession(config.zenoh, session, base_dir)
         self.types = types or ros_wire.RosTypes()
         self.cmd_type = VELOCITY_TYPES[config.cmd_type]
         self.safe_type = VELOCITY_TYPES[config.safe_type]
@@ -354,9 +352,7 @@ class Ros2Bridge:
         if self._thread is not None:
             raise Ros2Error("ros2: adapter already started")
         self._port = port
-        if self._session is None:
-            self._session = open_session(self.config.zenoh, base_dir=self._base_dir)
-        session = self._session
+        session = self._session.open()
         cfg = self.config
         zid = str(session.info.zid())
         qos = ros_wire.Qos(depth=cfg.qos_depth)
@@ -430,9 +426,7 @@ class Ros2Bridge:
                 entity.undeclare()
         self._declared.clear()
         self._publisher = None
-        if self._own_session and self._session is not None:
-            self._session.close()  # type: ignore[no-untyped-call]
-            self._session = None
+        self._session.close()
 
     def report(self) -> dict[str, object]:
         with self._counters_lock:

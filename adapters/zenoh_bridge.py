@@ -86,6 +86,32 @@ def open_session(config: ZenohConfig, *, base_dir: str | Path | None = None) -> 
     return zenoh.open(conf)
 
 
+class AdapterSession:
+    """An adapter's Zenoh session: the one it was given (several adapters may share it;
+    its giver closes it), or else one it opens from ``config`` on ``open`` and closes on
+    ``close``. ``base_dir``: what the config's relative paths (TLS files) are against."""
+
+    def __init__(
+        self, config: ZenohConfig, given: zenoh.Session | None, base_dir: str | Path | None
+    ) -> None:
+        self._config = config
+        self._owned = given is None
+        self._base_dir = base_dir
+        self._session = given
+
+    def open(self) -> zenoh.Session:
+        """The session, opened now if it is the adapter's own and not open yet."""
+        if self._session is None:
+            self._session = open_session(self._config, base_dir=self._base_dir)
+        return self._session
+
+    def close(self) -> None:
+        """Close the session if the adapter opened it (a given one stays open)."""
+        if self._owned and self._session is not None:
+            self._session.close()  # type: ignore[no-untyped-call]
+            self._session = None
+
+
 class Codec:
     """msgpack or JSON encoding of schema structs, one decoder per type."""
 
@@ -138,10 +164,8 @@ class ZenohBridge:
         self.vehicle = vehicle
         self.codec = Codec(config.encoding)
         self.keys = keys(config.prefix, vehicle)
-        self._own_session = session is None
-        self._session = session
+        self._session = AdapterSession(config, session, base_dir)
         self._on_plan = on_plan
-        self._base_dir = base_dir
         self._port: GatewayPort | None = None
         self._declared: list[Any] = []
         self._command_pub: Any = None
@@ -160,9 +184,7 @@ class ZenohBridge:
 
     def start(self, port: GatewayPort) -> None:
         self._port = port
-        if self._session is None:
-            self._session = open_session(self.config, base_dir=self._base_dir)
-        session = self._session
+        session = self._session.open()
         self._command_pub = session.declare_publisher(
             self.keys["command"],
             express=True,
@@ -308,6 +330,4 @@ class ZenohBridge:
                 entity.undeclare()
         self._declared.clear()
         self._command_pub = self._decision_pub = None
-        if self._own_session and self._session is not None:
-            self._session.close()  # type: ignore[no-untyped-call]
-            self._session = None
+        self._session.close()
