@@ -39,14 +39,10 @@ import time
 import uuid
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO
+from typing import IO, Unpack
 
 import msgspec
-from mcap.writer import CompressionType
 from roverguard.decisionlog.chain import (
-    DEFAULT_CHUNK_BYTES,
-    DEFAULT_FLUSH_INTERVAL_S,
-    DEFAULT_FSYNC_INTERVAL_S,
     DEFAULT_QUEUE_LIMIT,
     DecisionLogError,
     envelope_schema,
@@ -56,8 +52,8 @@ from roverguard.decisionlog.chain import (
     refuse_other_type,
     refuse_record,
 )
-from roverguard.decisionlog.writer import DecisionLogWriter
-from roverguard.schemas.log import GAP_TOPIC, GapRecord, LogCounters, SceneSource
+from roverguard.decisionlog.writer import DecisionLogWriter, FileOptions
+from roverguard.schemas.log import GAP_TOPIC, GapRecord, LogCounters
 
 __all__ = ["DecisionLogProcess", "main"]
 
@@ -79,23 +75,14 @@ _CHILD_QUEUE_LIMIT = 65_536
 
 
 class _Init(msgspec.Struct, frozen=True, kw_only=True):
-    """What the log process needs to open the run's files (first message on its stdin)."""
+    """What the log process needs to open the run's files (first message on its stdin):
+    the writer's arguments, ``started`` as ISO 8601 text."""
 
     directory: str
     stem: str
-    rotate_bytes: int | None
-    rotate_seconds: float | None
-    metadata: dict[str, str]
-    attachments: list[tuple[str, bytes]]
-    hmac_key: bytes | None
-    flush_interval_s: float
-    fsync_interval_s: float
-    chunk_bytes: int
-    compression: str
-    library: str
     run_id: str
     started_utc: str
-    scene: SceneSource | None = None
+    options: FileOptions
 
 
 class _Report(msgspec.Struct, frozen=True, kw_only=True):
@@ -119,20 +106,10 @@ class DecisionLogProcess:
         directory: Path,
         *,
         stem: str,
-        rotate_bytes: int | None = None,
-        rotate_seconds: float | None = None,
-        metadata: dict[str, str] | None = None,
-        attachments: list[tuple[str, bytes]] | None = None,
-        hmac_key: bytes | None = None,
         queue_limit: int = DEFAULT_QUEUE_LIMIT,
-        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
-        fsync_interval_s: float = DEFAULT_FSYNC_INTERVAL_S,
-        chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-        compression: CompressionType = CompressionType.ZSTD,
-        library: str = "roverguard",
         run_id: str | None = None,
         start_timeout_s: float = 30.0,
-        scene: SceneSource | None = None,
+        **options: Unpack[FileOptions],
     ) -> None:
         directory = Path(directory)
         if queue_limit < 1:
@@ -143,19 +120,9 @@ class DecisionLogProcess:
         init = _Init(
             directory=str(directory),
             stem=stem,
-            rotate_bytes=rotate_bytes,
-            rotate_seconds=rotate_seconds,
-            metadata=dict(metadata or {}),
-            attachments=list(attachments or []),
-            hmac_key=hmac_key,
-            flush_interval_s=flush_interval_s,
-            fsync_interval_s=fsync_interval_s,
-            chunk_bytes=chunk_bytes,
-            compression=compression.name,
-            library=library,
             run_id=self.run_id,
             started_utc=datetime.now(UTC).isoformat(),
-            scene=scene,
+            options=options,
         )
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "roverguard.decisionlog.process"],
@@ -432,12 +399,13 @@ def main() -> int:
         return 2
     try:
         init = msgspec.msgpack.decode(body, type=_Init)
-        # The writer's own keyword arguments, but for these three, which travel as text.
-        options = msgspec.structs.asdict(init)
-        directory = Path(options.pop("directory"))
-        options["compression"] = CompressionType[options["compression"]]
-        options["started"] = datetime.fromisoformat(options.pop("started_utc"))
-        writer = DecisionLogWriter(directory, **options)
+        writer = DecisionLogWriter(
+            Path(init.directory),
+            stem=init.stem,
+            run_id=init.run_id,
+            started=datetime.fromisoformat(init.started_utc),
+            **init.options,
+        )
     except (
         DecisionLogError,
         msgspec.DecodeError,

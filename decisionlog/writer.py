@@ -12,7 +12,7 @@ import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, TypedDict
 
 import msgspec
 from mcap.writer import CompressionType, Writer
@@ -201,6 +201,24 @@ class _SceneChannels:
         except Exception as error:  # the scene is a view: it must never cost a record
             self.error = f"{type(error).__name__}: {error}"
             return 0
+
+
+class FileOptions(TypedDict, total=False):
+    """How ``DecisionLogWriter`` writes a run's files: its keyword arguments of these
+    names (their defaults are its own), which ``DecisionLogProcess`` takes as they are
+    and hands whole to the writer in its log process."""
+
+    rotate_bytes: int | None
+    rotate_seconds: float | None
+    metadata: dict[str, str] | None
+    attachments: list[tuple[str, bytes]] | None
+    hmac_key: bytes | None
+    flush_interval_s: float
+    fsync_interval_s: float
+    chunk_bytes: int
+    compression: CompressionType
+    library: str
+    scene: SceneSource | None
 
 
 class DecisionLogWriter:

@@ -188,18 +188,9 @@ def test_the_log_process_ends_the_run_only_when_its_gateway_closed_it(
     init = log_process._Init(
         directory=str(tmp_path),
         stem="run",
-        rotate_bytes=None,
-        rotate_seconds=None,
-        metadata={},
-        attachments=[],
-        hmac_key=None,
-        flush_interval_s=0.2,
-        fsync_interval_s=1.0,
-        chunk_bytes=1 << 20,
-        compression="ZSTD",
-        library="test",
         run_id="r1",
         started_utc=datetime.now(UTC).isoformat(),
+        options={"library": "test"},
     )
     data = msgspec.msgpack.encode(init)
     stream = log_process._LENGTH.pack(len(data)) + data
