@@ -1,6 +1,6 @@
 """The decision log's hash chain and record framing (docs/model.md is not
 involved: this is the log's integrity): genesis and chain links, the run's start record
-that chains its metadata and attachments, gap records, the writer's type checks.
+that chains its metadata and attachments, each file's header, gap records, the writer's type checks.
 """
 
 from __future__ import annotations
@@ -12,8 +12,22 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import msgspec
+from mcap.records import Metadata
 from roverguard.schemas.log import (
+    CHAIN_KEYED,
     CHAIN_PERSON_PREFIX,
+    CHAIN_UNKEYED,
+    LOG_FORMAT,
+    META_CHAIN,
+    META_FILE_INDEX,
+    META_FILE_NAME,
+    META_FORMAT,
+    META_LOG,
+    META_NEXT_SEQ,
+    META_PREVIOUS_FILE,
+    META_PREVIOUS_LINK,
+    META_RUN_ID,
+    META_STARTED_UTC,
     AttachmentDigest,
     Envelope,
     GapRecord,
@@ -137,6 +151,46 @@ def metadata_mismatch(
     if sorted(want) != sorted(got):
         problems.append(f"attachments (name, sha256) are {got}, the start record chains {want}")
     return "; ".join(problems)
+
+
+def file_header(
+    *,
+    run_id: str,
+    index: int,
+    name: str,
+    previous_file: str,
+    previous_link: bytes,
+    keyed: bool,
+    next_seq: int,
+    started_utc: str,
+) -> dict[str, str]:
+    """A log file's ``META_LOG`` metadata: the format, and where the file stands in its
+    run (what ``log_header`` gives a reader to chain it to the file before it)."""
+    return {
+        META_FORMAT: LOG_FORMAT,
+        META_RUN_ID: run_id,
+        META_FILE_INDEX: str(index),
+        META_FILE_NAME: name,
+        META_PREVIOUS_FILE: previous_file,
+        META_PREVIOUS_LINK: previous_link.hex(),
+        META_CHAIN: CHAIN_KEYED if keyed else CHAIN_UNKEYED,
+        META_NEXT_SEQ: str(next_seq),
+        META_STARTED_UTC: started_utc,
+    }
+
+
+def log_header(path: Path, records: Sequence[object]) -> dict[str, str]:
+    """The ``META_LOG`` metadata (``file_header``) among a file's ``records``; a file
+    without it, or of another format, is not a decision log this code reads."""
+    for record in records:
+        if isinstance(record, Metadata) and record.name == META_LOG:
+            if record.metadata.get(META_FORMAT) != LOG_FORMAT:
+                raise DecisionLogError(
+                    f"{path}: unknown log format {record.metadata.get(META_FORMAT)!r}, "
+                    f"expected {LOG_FORMAT!r}"
+                )
+            return dict(record.metadata)
+    raise DecisionLogError(f"{path}: no {META_LOG!r} metadata; not a roverguard decision log")
 
 
 def note_dropped(gaps: list[list[int]], seq: int) -> None:

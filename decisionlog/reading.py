@@ -27,17 +27,15 @@ from roverguard.decisionlog.chain import (
     _frame,
     chain_link,
     genesis_link,
+    log_header,
     metadata_mismatch,
 )
 from roverguard.schemas.log import (
     DERIVED_CHANNEL_KEY,
     END_TOPIC,
     GAP_TOPIC,
-    LOG_FORMAT,
     META_FILE_INDEX,
     META_FILE_NAME,
-    META_FORMAT,
-    META_LOG,
     META_NEXT_SEQ,
     META_PREVIOUS_FILE,
     META_PREVIOUS_LINK,
@@ -211,18 +209,6 @@ def _require_whole(path: Path) -> None:
         )
 
 
-def _log_meta(path: Path, records: Sequence[object]) -> dict[str, str]:
-    for record in records:
-        if isinstance(record, Metadata) and record.name == META_LOG:
-            if record.metadata.get(META_FORMAT) != LOG_FORMAT:
-                raise DecisionLogError(
-                    f"{path}: unknown log format {record.metadata.get(META_FORMAT)!r}, "
-                    f"expected {LOG_FORMAT!r}"
-                )
-            return dict(record.metadata)
-    raise DecisionLogError(f"{path}: no {META_LOG!r} metadata; not a roverguard decision log")
-
-
 _RAW_ENVELOPE = msgspec.json.Decoder(Envelope[msgspec.Raw])
 
 
@@ -338,7 +324,7 @@ def _runs_of(paths: Sequence[Path]) -> list[list[Path]]:
         # records are read once, by _verify_run.
         with path.open("rb") as stream:
             metadata = list(make_reader(stream).iter_metadata())
-        meta = _log_meta(path, metadata)
+        meta = log_header(path, metadata)
         runs.setdefault(meta[META_RUN_ID], []).append(path)
     return list(runs.values())
 
@@ -375,7 +361,7 @@ def _verify_run(
                 f"the file is damaged: reading stopped after {messages} messages "
                 f"({scan.stopped_by})",
             )
-        meta = _log_meta(path, records)
+        meta = log_header(path, records)
         run_id = meta[META_RUN_ID]
         start = bytes.fromhex(meta[META_PREVIOUS_LINK])
         if meta[META_FILE_INDEX] == "0":

@@ -27,6 +27,7 @@ from roverguard.decisionlog.chain import (
     _frame,
     chain_link,
     envelope_schema,
+    file_header,
     frozen_struct_type,
     gap_record,
     genesis_link,
@@ -36,23 +37,11 @@ from roverguard.decisionlog.chain import (
     run_start_record,
 )
 from roverguard.schemas.log import (
-    CHAIN_KEYED,
-    CHAIN_UNKEYED,
     DERIVED_CHANNEL_KEY,
     END_TOPIC,
     GAP_TOPIC,
-    LOG_FORMAT,
-    META_CHAIN,
-    META_FILE_INDEX,
-    META_FILE_NAME,
-    META_FORMAT,
     META_LOG,
-    META_NEXT_SEQ,
-    META_PREVIOUS_FILE,
-    META_PREVIOUS_LINK,
     META_RUN,
-    META_RUN_ID,
-    META_STARTED_UTC,
     START_TOPIC,
     GapRecord,
     LogCounters,
@@ -434,20 +423,17 @@ class DecisionLogWriter:
             raise DecisionLogError(f"{path}: cannot create log file: {exc}") from exc
         writer = Writer(stream, chunk_size=self._chunk_bytes, compression=self._compression)
         writer.start(profile="", library=self._library)
-        writer.add_metadata(
-            META_LOG,
-            {
-                META_FORMAT: LOG_FORMAT,
-                META_RUN_ID: self.run_id,
-                META_FILE_INDEX: str(index),
-                META_FILE_NAME: path.name,
-                META_PREVIOUS_FILE: previous_file,
-                META_PREVIOUS_LINK: self._link.hex(),
-                META_CHAIN: CHAIN_KEYED if self._key else CHAIN_UNKEYED,
-                META_NEXT_SEQ: str(self._last_seq + 1),
-                META_STARTED_UTC: self._started_utc,
-            },
+        header = file_header(
+            run_id=self.run_id,
+            index=index,
+            name=path.name,
+            previous_file=previous_file,
+            previous_link=self._link,
+            keyed=bool(self._key),
+            next_seq=self._last_seq + 1,
+            started_utc=self._started_utc,
         )
+        writer.add_metadata(META_LOG, header)
         writer.add_metadata(META_RUN, self._metadata)
         now_ns = time.time_ns()
         for name, data in self._attachments:
