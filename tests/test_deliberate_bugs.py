@@ -51,7 +51,7 @@ import roverguard.monitor.predict as predict
 from roverguard.monitor.checks import check_ctrl
 from roverguard.monitor.expr import And, Cmp, Formula, Monitor, Or
 from roverguard.monitor.frames import Pose
-from roverguard.schemas.messages import Command, StateSample
+from roverguard.schemas.messages import Command
 from roverguard.schemas.model import ModelParams, RelativeWaypoint
 from roverguard.sim.ground_truth import ContractActuator
 from test_engine import PARAMS, Rig
@@ -230,19 +230,7 @@ def check_the_actuator_stops_after_the_gateway_dies() -> None:
         rig.advance(20)
         truck.advance_to(rig.mono)
         truth = truck.truth()
-        rig.seq += 1
-        rig.engine.on_state(
-            StateSample(
-                vehicle="r1",
-                seq=rig.seq,
-                stamp_ns=rig.wall,
-                east=truth.east,
-                north=truth.north,
-                psi=truth.psi,
-                v=truth.v,
-            ),
-            rig.now(),
-        )
+        rig.state(truth.east, truth.north, truth.psi, truth.v)
         if step % 2:
             out = rig.setpoint(k=0.0, a=0.0)
             assert out.command is not None
