@@ -111,6 +111,9 @@ class DecisionLogProcess:
         start_timeout_s: float = 30.0,
         **options: Unpack[FileOptions],
     ) -> None:
+        unknown = sorted(options.keys() - FileOptions.__optional_keys__)
+        if unknown:  # as a signature would: the log process's decoder drops unknown keys
+            raise TypeError(f"DecisionLogProcess got unexpected keyword arguments {unknown}")
         directory = Path(directory)
         if queue_limit < 1:
             raise DecisionLogError(f"{directory}: queue_limit must be >= 1, got {queue_limit}")

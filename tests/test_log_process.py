@@ -83,6 +83,12 @@ def test_a_bad_directory_or_record_is_a_clear_error(tmp_path: Path) -> None:
     missing = tmp_path / "nowhere"
     with pytest.raises(DecisionLogError, match=f"{missing}.*does not exist"):
         DecisionLogProcess(missing, stem="t")
+    # The writer's options reach the writer in the log process, which checks them there;
+    # a misspelt one is refused here, as a signature would refuse it.
+    with pytest.raises(DecisionLogError, match=r"log process: .*rotate_bytes must be >= 4096"):
+        DecisionLogProcess(tmp_path, stem="t", rotate_bytes=10)
+    with pytest.raises(TypeError, match=r"unexpected keyword arguments \['rotate_byte'\]"):
+        DecisionLogProcess(tmp_path, stem="t", rotate_byte=4096)  # type: ignore[call-arg]
     log = DecisionLogProcess(tmp_path, stem="t")
     try:
         register_log_topics(log)
