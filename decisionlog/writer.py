@@ -80,6 +80,13 @@ class _OpenFile:
         self.flushed_size = 0
 
 
+class _Outcome(msgspec.Struct):
+    outcome: str
+
+
+_OUTCOME_DECODER = msgspec.json.Decoder(_Outcome)
+
+
 class _SceneChannels:
     """The Foxglove scene of a run's records (decisionlog/scene.py), written beside them on
     derived channels: plain JSON (what Foxglove reads), outside the hash chain (views
@@ -165,9 +172,12 @@ class _SceneChannels:
         due = drawn is None or log_time_ns - drawn >= self._gap_ns
         try:
             if kind == "/decision":
-                record = msgspec.json.decode(data, type=DecisionRecord)
-                if not due and record.outcome == self._drawn_outcome:
+                # The outcome alone first (msgspec skips the rest): most decisions at
+                # 1 kHz are not drawn, and decoding each whole record was the log's cost.
+                outcome = _OUTCOME_DECODER.decode(data).outcome
+                if not due and outcome == self._drawn_outcome:
                     return 0
+                record = msgspec.json.decode(data, type=DecisionRecord)
                 self._drawn_outcome = record.outcome
                 self._drawn_ns[kind] = log_time_ns
                 messages = self.builder.decision(record, log_time_ns)
