@@ -411,6 +411,7 @@ class Engine:
         # Their decision times, for bisection while they are in order (a clock that went
         # back makes ``_window`` walk them instead, until those decisions are dropped).
         self._decision_times: deque[int] = deque()
+        self._k_abs: deque[float] = deque()  # their |k|, as _k_history's
         self._decisions_out_of_order = 0
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
@@ -798,7 +799,7 @@ class Engine:
             sample.stamp_err_ns,
             self._actuation_ns,
         )
-        kappa = curvature_bound(self._k_history, now.mono_ns - age_ns, self.params.eps)
+        kappa = self._curvature_since(now.mono_ns - age_ns)
         slack = 0.0
         if self._yaw_rate:
             # The largest turn-rate error over the decisions in force since then.
@@ -806,6 +807,18 @@ class Engine:
             rate = max(0.0, *map(_TURN_RATE_ERROR, window)) if window else 0.0
             slack = up(rate * (age_ns / 1e9))
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
+
+    def _curvature_since(self, since_ns: int) -> float:
+        """``curvature_bound(self._k_history, since_ns, eps)``: the decisions' |k| kept
+        beside their times (the same pruning), so while they are in order the one in
+        force at ``since_ns`` is found by bisection and the largest |k| from there on
+        without a step per decision."""
+        if self._decisions_out_of_order:
+            return curvature_bound(self._k_history, since_ns, self.params.eps)
+        start = bisect.bisect_right(self._decision_times, since_ns) - 1
+        if start < 0:  # none in force then: the largest Ann admits
+            return max(max(self._k_abs, default=0.0), 1.0 / self.params.eps)
+        return max(itertools.islice(self._k_abs, start, None))
 
     # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------
     def _yaw_rate_inputs(self, a: float, now: Clock) -> YawRateInputs:
@@ -1367,7 +1380,7 @@ class Engine:
         if _both_far(wp, before, sample, float(length) + eps):
             return False
         since = now.mono_ns - self._ages(previous, now)[1]
-        kappa = Fraction(curvature_bound(self._k_history, since, eps))
+        kappa = Fraction(self._curvature_since(since))
         margin = (
             Fraction(eps)
             - max(Fraction(before.pos_err), Fraction(sample.pos_err))
@@ -1673,9 +1686,11 @@ class Engine:
             self._decisions_out_of_order = max(self._decisions_out_of_order, len(decisions))
         decisions.append(in_force)
         decision_times.append(now.mono_ns)
+        self._k_abs.append(abs(k))
         while len(decisions) > 1 and decisions[1].decided_mono_ns <= horizon:
             decisions.popleft()
             decision_times.popleft()
+            self._k_abs.popleft()
             if self._decisions_out_of_order:
                 self._decisions_out_of_order -= 1
         self.counters.decisions += 1

@@ -21,7 +21,15 @@ from fractions import Fraction
 from typing import Any
 
 import pytest
-from roverguard.gateway.engine import Clock, Engine, _both_far, _hull_walk, _InForce, _Sensed
+from roverguard.gateway.engine import (
+    Clock,
+    Engine,
+    _both_far,
+    _hull_walk,
+    _InForce,
+    _Sensed,
+    curvature_bound,
+)
 from roverguard.monitor import checks as monitor
 from roverguard.monitor.predict import Piece, merge_stretches
 from roverguard.schemas.config import EngineConfig
@@ -338,3 +346,17 @@ def test_a_proposal_that_fails_where_the_rover_may_be_fails_every_split() -> Non
             assert quick == slow, (trial, k, a)
             found["steers" if slow is not None else "holds"] += 1
     assert min(found.values()) > 20, found
+
+
+def test_the_curvature_since_a_time_equals_the_walk_over_the_history() -> None:
+    """``Engine._curvature_since`` (bisection over the decisions' times) answers as
+    ``curvature_bound`` walking the (time, |k|) history, in order or not."""
+    for trial, stall_ms in enumerate([0, 5, 30, 70, 0, 30]):
+        engine, now = _engine_with_history(random.Random(trial), stall_ms)
+        assert list(engine._k_abs) == [m for _, m in engine._k_history]
+        for since in range(now.mono_ns - 200 * MS, now.mono_ns + 2 * MS, MS // 4):
+            expected = curvature_bound(engine._k_history, since, engine.params.eps)
+            assert repr(engine._curvature_since(since)) == repr(expected), (trial, since)
+            engine._decisions_out_of_order = 1
+            assert repr(engine._curvature_since(since)) == repr(expected)
+            engine._decisions_out_of_order = 0
