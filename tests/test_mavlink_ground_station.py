@@ -67,9 +67,21 @@ def test_mavproxy_session_gets_answers(tmp_path: Path) -> None:
         assert said("AP: roverguard: blocked FILE_TRANSFER_PROTOCOL")
         # velocity 1 0 0: BODY_NED, type mask 4039 (velocity only, force flag set):
         # mapped and accepted, not rejected as an acceleration target.
-        accepted = service.gateway.status().accepted
+        engine = service.gateway.engine
+        accepted = engine.counters.accepted
         type_in("velocity 1 0 0", "x:1.000000")
-        assert wait_for(lambda: service.gateway.status().accepted > accepted, timeout=10.0)
+        # The run's first setpoint is checked with no decision in force yet (any curvature
+        # up to 1/eps since the state was measured): with the waypoint 100 m ahead that
+        # box can miss the band by the state's age alone. The next one, with the first
+        # fallback in force, is checked on the curvature actually commanded.
+        if not wait_for(lambda: engine.counters.accepted > accepted, timeout=5.0):
+            assert engine.counters.rejected.get("monitor", 0) >= 1, engine.counters
+            type_in("velocity 1 0 0", "x:1.000000")
+        assert wait_for(lambda: engine.counters.accepted > accepted, timeout=10.0), (
+            engine.counters,
+            output.read_text()[-2000:],
+        )
+        assert engine.counters.malformed == 0  # mapped, not refused as an acceleration target
         # param set: blocked, answered with the current value (MAVProxy says so).
         type_in("param set WP_SPEED 5", "Failed to set WP_SPEED to 5 (invalid returned value 2.0)")
         assert sim.rover.WP_SPEED == 2.0
