@@ -401,17 +401,16 @@ class Engine:
         self._state_seq = 0
         self._command_seq = 0
         self._state: EngineState = "waiting"
-        # (decided_mono_ns, |k|) of recent decisions: the curvatures the robot may have
-        # driven since a state was measured (curvature_bound). Kept for as long as a state
-        # can be fresh, plus the decision in force before that.
-        self._k_history: deque[tuple[int, float]] = deque()
-        # The decisions themselves over the same horizon: which one was in force when a
-        # state was measured (the plant monitor), and the speed they allow (_speed_high).
+        # Recent decisions: which one was in force when a state was measured (the plant
+        # monitor), the speed they allow (_speed_high), the curvatures the robot may have
+        # driven since (curvature_bound). Kept for as long as a state can be fresh, plus
+        # the decision in force before that.
         self._decisions: deque[_InForce] = deque()
         # Their decision times, for bisection while they are in order (a clock that went
-        # back makes ``_window`` walk them instead, until those decisions are dropped).
+        # back makes ``_window`` walk them instead, until those decisions are dropped),
+        # and their |k|.
         self._decision_times: deque[int] = deque()
-        self._k_abs: deque[float] = deque()  # their |k|, as _k_history's
+        self._k_abs: deque[float] = deque()
         self._decisions_out_of_order = 0
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
@@ -808,11 +807,16 @@ class Engine:
             slack = up(rate * (age_ns / 1e9))
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
 
+    @property
+    def _k_history(self) -> list[tuple[int, float]]:
+        """(decided_mono_ns, |k|) of the decisions kept, oldest first: curvature_bound's
+        input."""
+        return list(zip(self._decision_times, self._k_abs, strict=True))
+
     def _curvature_since(self, since_ns: int) -> float:
-        """``curvature_bound(self._k_history, since_ns, eps)``: the decisions' |k| kept
-        beside their times (the same pruning), so while they are in order the one in
-        force at ``since_ns`` is found by bisection and the largest |k| from there on
-        without a step per decision."""
+        """``curvature_bound(self._k_history, since_ns, eps)``: while the decisions are
+        in order the one in force at ``since_ns`` is found by bisection and the largest
+        |k| from there on without a step per decision."""
         if self._decisions_out_of_order:
             return curvature_bound(self._k_history, since_ns, self.params.eps)
         start = bisect.bisect_right(self._decision_times, since_ns) - 1
@@ -1003,13 +1007,11 @@ class Engine:
                 motions.append(window[index])
                 index += count
         for decision, decided in zip(unnumbered, times[: len(unnumbered)], strict=True):
-            if previous is not None and (
-                decision.run == previous.run != 0  # numbered by ``_command``, as below
-                or (
-                    decided <= lasts[-1] + reach
-                    and (decision.run == 0 or previous.run == 0)
-                    and _same_motion(previous, decision)
-                )
+            # ``_command``'s numbering rule, applied here to a window it did not number.
+            if (
+                previous is not None
+                and decided <= lasts[-1] + reach
+                and _same_motion(previous, decision)
             ):
                 lasts[-1] = decided
             else:
@@ -1656,11 +1658,7 @@ class Engine:
         self._command_seq += 1
         self._seq += 1
         self._last_decision_mono = now.mono_ns
-        history = self._k_history
-        history.append((now.mono_ns, abs(k)))
         horizon = now.mono_ns - self._k_horizon_ns
-        while len(history) > 1 and history[1][0] <= horizon:
-            history.popleft()  # the next one was already in force at the horizon
         turn_rate_error = 0.0
         if self._yaw_rate and k != 0.0:
             turn_rate_error = yaw_rate_turn_error_rate(k, a, self._yaw_rate_inputs(a, now))
@@ -1688,7 +1686,7 @@ class Engine:
         decision_times.append(now.mono_ns)
         self._k_abs.append(abs(k))
         while len(decisions) > 1 and decisions[1].decided_mono_ns <= horizon:
-            decisions.popleft()
+            decisions.popleft()  # the next one was already in force at the horizon
             decision_times.popleft()
             self._k_abs.popleft()
             if self._decisions_out_of_order:

@@ -353,7 +353,7 @@ def test_the_curvature_since_a_time_equals_the_walk_over_the_history() -> None:
     ``curvature_bound`` walking the (time, |k|) history, in order or not."""
     for trial, stall_ms in enumerate([0, 5, 30, 70, 0, 30]):
         engine, now = _engine_with_history(random.Random(trial), stall_ms)
-        assert list(engine._k_abs) == [m for _, m in engine._k_history]
+        assert list(engine._k_abs) == [abs(d.k) for d in engine._decisions]
         for since in range(now.mono_ns - 200 * MS, now.mono_ns + 2 * MS, MS // 4):
             expected = curvature_bound(engine._k_history, since, engine.params.eps)
             assert repr(engine._curvature_since(since)) == repr(expected), (trial, since)
