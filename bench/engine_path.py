@@ -1,6 +1,7 @@
 """The gateway's per-setpoint work in process, as bench.gateway drives it, without sockets.
 
     python -m bench.engine_path [--setpoints N] [--rounds R] [--alt-tree DIR] [--profile]
+                                [--steering curvature|yaw-rate]
 
 The gateway of this tree (and, with ``--alt-tree DIR``, the one in DIR/roverguard, each
 in its own child process, interleaved round by round) is built from the same config as
@@ -14,7 +15,9 @@ decoding to the command encoded in the sink (``to_send``: the latency path), and
 whole ``Gateway.on_setpoint`` (engine, command sent, record built and handed to the
 log, the setpoint's record); the process's CPU over the run (the log process's own
 work not included) and its garbage collections. ``--profile``: cProfile of one run of
-this tree instead.
+this tree instead. ``--steering yaw-rate``: this tree's engine steers as the MAVLink
+bridge makes it (``[engine] steering``; the code before issue 12 had only curvature
+steering, so an alt tree keeps its default).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "sim" / "worlds" / "rect.toml"
 
 
-def child(setpoints: int, profile: bool) -> dict[str, Any]:
+def child(setpoints: int, profile: bool, steering: str = "") -> dict[str, Any]:
     """One run in this process (the roverguard on sys.path); per-setpoint times, ns."""
     import msgspec
     from roverguard.gateway.engine import Clock
@@ -50,6 +53,7 @@ def child(setpoints: int, profile: bool) -> dict[str, Any]:
 plan = "{PLAN}"
 [engine]
 vehicle = "rover1"
+{f'steering = "{steering}"' if steering else ""}
 {PARAMS_TOML}
 [log]
 enabled = true
@@ -192,10 +196,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--alt-tree", type=Path)
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--steering", choices=["curvature", "yaw-rate"], default="")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child or args.profile:
-        result = child(args.setpoints, args.profile)
+        result = child(args.setpoints, args.profile, args.steering)
         print(json.dumps(result))
         return 0
     trees: dict[str, str | None] = {"this": None}
@@ -218,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
                     "--child",
                     "--setpoints",
                     str(args.setpoints),
+                    *(["--steering", args.steering] if tree is None and args.steering else []),
                 ],
                 cwd=ROOT,
                 env=env,

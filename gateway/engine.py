@@ -408,9 +408,12 @@ class Engine:
         self._decisions: deque[_InForce] = deque()
         # Their decision times, for bisection while they are in order (a clock that went
         # back makes ``_window`` walk them instead, until those decisions are dropped),
-        # and their |k|.
+        # and their |k|, a and turn-rate error (the extremes over the newest few are
+        # read from the right, without a step per older decision: _in_order_since).
         self._decision_times: deque[int] = deque()
         self._k_abs: deque[float] = deque()
+        self._accels: deque[float] = deque()
+        self._turn_rate_errors: deque[float] = deque()
         self._decisions_out_of_order = 0
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
@@ -798,12 +801,19 @@ class Engine:
             sample.stamp_err_ns,
             self._actuation_ns,
         )
-        kappa = self._curvature_since(now.mono_ns - age_ns)
+        since = now.mono_ns - age_ns
+        kappa = self._curvature_since(since)
         slack = 0.0
         if self._yaw_rate:
-            # The largest turn-rate error over the decisions in force since then.
-            window, _ = self._window(now.mono_ns - age_ns)
-            rate = max(0.0, *map(_TURN_RATE_ERROR, window)) if window else 0.0
+            # The largest turn-rate error over the decisions in force since then
+            # (``_window(since)``'s, read from the right while they are in order).
+            count = self._in_order_since(since)
+            if count is None:
+                window, _ = self._window(since)
+                rate = max(0.0, *map(_TURN_RATE_ERROR, window)) if window else 0.0
+            else:
+                rate = max(itertools.islice(reversed(self._turn_rate_errors), count), default=0.0)
+                rate = max(0.0, rate)
             slack = up(rate * (age_ns / 1e9))
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
 
@@ -822,7 +832,16 @@ class Engine:
         start = bisect.bisect_right(self._decision_times, since_ns) - 1
         if start < 0:  # none in force then: the largest Ann admits
             return max(max(self._k_abs, default=0.0), 1.0 / self.params.eps)
-        return max(itertools.islice(self._k_abs, start, None))
+        return max(itertools.islice(reversed(self._k_abs), len(self._k_abs) - start))
+
+    def _in_order_since(self, since_ns: int) -> int | None:
+        """How many of the newest decisions ``_window(since_ns)`` holds, while the
+        decisions are in order (None otherwise: ask ``_window``)."""
+        if self._decisions_out_of_order:
+            return None
+        times = self._decision_times
+        start = max(0, bisect.bisect_right(times, since_ns - self._actuation_ns) - 1)
+        return len(times) - start
 
     # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------
     def _yaw_rate_inputs(self, a: float, now: Clock) -> YawRateInputs:
@@ -852,10 +871,16 @@ class Engine:
             return YawRateInputs(0.0, params.A + params.B, 0.0, 0.0, hold)
         oldest = self._ages(sensed, now)[1]
         since = now.mono_ns - oldest
-        window, _ = self._window(since)
-        if window and window[0].decided_mono_ns + self._actuation_ns <= since:
-            # |a_i - a| is largest at the extreme a_i (rounding is monotone).
+        count = self._in_order_since(since)
+        if count is None:
+            window, _ = self._window(since)
+            first = window[0].decided_mono_ns if window else None
             accels = list(map(_ACCEL, window))
+        else:  # the same window's, read from the right
+            first = self._decision_times[-count] if count else None
+            accels = list(itertools.islice(reversed(self._accels), count))
+        if first is not None and first + self._actuation_ns <= since:
+            # |a_i - a| is largest at the extreme a_i (rounding is monotone).
             a_change = max(abs(max(accels) - a), abs(min(accels) - a))
         else:
             a_change = params.A + params.B
@@ -923,8 +948,11 @@ class Engine:
         if not self._decisions_out_of_order:
             # In order, the newest made by ``since_ns`` less the bound is the oldest kept.
             start = max(0, bisect.bisect_right(self._decision_times, since_ns - act) - 1)
-            window = list(itertools.islice(decisions, start, None))
-            times = list(itertools.islice(self._decision_times, start, None))
+            count = len(decisions) - start  # the newest few: read from the right
+            window = list(itertools.islice(reversed(decisions), count))
+            window.reverse()
+            times = list(itertools.islice(reversed(self._decision_times), count))
+            times.reverse()
         else:
             window = []
             for decision in reversed(decisions):
@@ -1685,10 +1713,14 @@ class Engine:
         decisions.append(in_force)
         decision_times.append(now.mono_ns)
         self._k_abs.append(abs(k))
+        self._accels.append(a)
+        self._turn_rate_errors.append(turn_rate_error)
         while len(decisions) > 1 and decisions[1].decided_mono_ns <= horizon:
             decisions.popleft()  # the next one was already in force at the horizon
             decision_times.popleft()
             self._k_abs.popleft()
+            self._accels.popleft()
+            self._turn_rate_errors.popleft()
             if self._decisions_out_of_order:
                 self._decisions_out_of_order -= 1
         self.counters.decisions += 1

@@ -172,11 +172,16 @@ def test_pieces_equal_the_per_stretch_hulls() -> None:
     assert min(found.values()) > 300  # both outcomes were exercised
 
 
-def _engine_with_history(rng: random.Random, stall_ms: int) -> tuple[Engine, Clock]:
+def _engine_with_history(
+    rng: random.Random,
+    stall_ms: int,
+    config: EngineConfig | None = None,
+    accels: tuple[float, ...] = (0.1,),
+) -> tuple[Engine, Clock]:
     """An engine after a drive at 1 kHz with states at 100 Hz, then ``stall_ms`` with
     no state (its decisions fall back once the state is stale)."""
 
-    engine = Engine(engine_config(), PLAN)
+    engine = Engine(config or engine_config(), PLAN)
     mono, wall, seq = MONO0, WALL0, 0
     for cycle in range(12):
         sample = StateSample(
@@ -192,8 +197,9 @@ def _engine_with_history(rng: random.Random, stall_ms: int) -> tuple[Engine, Clo
         for _ in range(10 + (stall_ms if cycle == 11 else 0)):
             seq += 1
             k = rng.choice([0.0, seq * 2.0**-40, 0.01, -0.01])
+            a = rng.choice(accels)
             setpoint = Setpoint(
-                vehicle="rover1", seq=seq, stamp_ns=wall - 200_000, waypoint="b", k=k, a=0.1
+                vehicle="rover1", seq=seq, stamp_ns=wall - 200_000, waypoint="b", k=k, a=a
             )
             assert engine.on_setpoint(setpoint, Clock(mono, wall)).record.seq > 0
             mono += MS
@@ -360,3 +366,33 @@ def test_the_curvature_since_a_time_equals_the_walk_over_the_history() -> None:
             engine._decisions_out_of_order = 1
             assert repr(engine._curvature_since(since)) == repr(expected)
             engine._decisions_out_of_order = 0
+
+
+def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None:
+    """The accepted path reads the extremes of a, |k| and the turn-rate error over the
+    newest decisions from the right of the engine's deques (``_in_order_since``); it
+    answers as ``_window``'s list (and as the walk a clock that went back falls back
+    to): the count, the yaw-rate inputs and the aged box, exactly."""
+    config = EngineConfig(vehicle="rover1", params=PARAMS, steering="yaw-rate")
+    for trial, stall_ms in enumerate([0, 5, 30, 0, 70]):
+        engine, now = _engine_with_history(
+            random.Random(trial), stall_ms, config, accels=(0.1, 0.3, -0.2, 0.0)
+        )
+        sensed = engine._sensed
+        assert sensed is not None
+        assert list(engine._accels) == [d.a for d in engine._decisions]
+        assert list(engine._turn_rate_errors) == [d.turn_rate_error for d in engine._decisions]
+        assert any(engine._turn_rate_errors)  # the yaw-rate errors were exercised
+        for since in range(now.mono_ns - 200 * MS, now.mono_ns + 2 * MS, MS // 4):
+            engine._window_memo = None
+            assert engine._in_order_since(since) == len(engine._window(since)[0])
+        for step in range(-3 * MS, 40 * MS, MS // 3):
+            at = Clock(now.mono_ns + step, now.wall_ns + step)
+            for a in (0.1, -1.5, 0.3):
+                from_the_right = engine._yaw_rate_inputs_now(a, at)
+                aged = engine._aged_relative(sensed, "b", at)
+                engine._window_memo = None
+                engine._decisions_out_of_order = 1
+                assert engine._yaw_rate_inputs_now(a, at) == from_the_right, (trial, step, a)
+                assert engine._aged_relative(sensed, "b", at) == aged, (trial, step)
+                engine._decisions_out_of_order = 0
