@@ -134,9 +134,10 @@ from roverguard.adapters import px4_mavlink
 from roverguard.adapters.autopilot_profile import ProfileGate
 from roverguard.adapters.base import GatewayPort, resend_interval_ns
 from roverguard.adapters.mavlink_mapping import (
+    MASK_COMMAND,
+    MAV_FRAME_BODY_NED,
     MOTION_MESSAGES,
     SETPOINT_MESSAGES,
-    STOP_SETPOINT,
     AttitudePairer,
     MavlinkError,
     MessageFacts,
@@ -145,9 +146,8 @@ from roverguard.adapters.mavlink_mapping import (
     RoutePolicy,
     Sensed,
     VehicleClock,
-    VelocitySetpoint,
     Verdict,
-    actuation_setpoint,
+    actuation_target,
     map_attitude_target,
     map_position_target_local_ned,
     route_controller_message,
@@ -294,10 +294,20 @@ _CRC_EXTRA_BYTES = tuple(bytes((extra,)) for extra in range(256))
 _CRC = struct.Struct("<H")
 
 
+_MCRF4XX: Callable[[bytes, int], int] | None = mavlink2.mcrf4xx
+"""fastcrc's CRC-16/MCRF4XX, which pymavlink's ``x25crc`` calls (None without fastcrc)."""
+_CRC_INIT = 0xFFFF  # x25crc's initial value
+
+
 def _crc(header_and_payload: bytes, crc_extra: int) -> int:
     """MAVLink's checksum: the frame after the start byte, then the CRC extra byte, in
-    one call (pymavlink's ``x25crc``, accelerated by fastcrc)."""
-    return int(mavlink2.x25crc(header_and_payload[1:] + _CRC_EXTRA_BYTES[crc_extra]).crc)
+    one call -- fastcrc's function itself, as pymavlink's ``x25crc`` calls it from its
+    initial value, without the object and type checks around it (tests/test_mavlink_crc.py:
+    equal to ``x25crc``); pymavlink's ``x25crc`` where fastcrc is missing."""
+    data = header_and_payload[1:] + _CRC_EXTRA_BYTES[crc_extra]
+    if _MCRF4XX is not None:
+        return _MCRF4XX(data, _CRC_INIT)
+    return int(mavlink2.x25crc(data).crc)
 
 
 def reframe(buf: bytes | bytearray, signer: Signer | None) -> bytes:
@@ -367,6 +377,50 @@ def encode_frame(
     )
     frame = header + payload
     frame += _CRC.pack(_crc(frame, msg_type.crc_extra))
+    if signer is not None:
+        frame += signer.signature(frame)
+    return frame
+
+
+_SPTL_FRAME = struct.Struct(_HEADER_V2.format + _SPTL.unpacker.format.lstrip("<"))
+"""A SET_POSITION_TARGET_LOCAL_NED frame up to its checksum: the MAVLink 2 header
+(``_HEADER_V2``) and the payload (pymavlink's format for the message), in one pack."""
+_SPTL_LEN = _SPTL_FRAME.size - _HEADER_V2.size
+_SPTL_ID_LOW, _SPTL_ID_HIGH = _SPTL.id & 0xFFFF, _SPTL.id >> 16
+
+
+def encode_velocity_frame(
+    seq: int,
+    src_system: int,
+    src_component: int,
+    time_boot_ms: int,
+    vx: float,
+    vy: float,
+    yaw_rate: float,
+    type_mask: int,
+    target_system: int,
+    target_component: int,
+    coordinate_frame: int,
+    signer: Signer | None,
+) -> bytes:
+    """The SET_POSITION_TARGET_LOCAL_NED frame the gateway sends (position, vz,
+    accelerations and yaw 0): ``encode_frame(_SPTL, ...)`` of the payload packed with
+    ``_SPTL.unpacker``, byte for byte (tests/test_mavlink_fast_path.py), in one pack --
+    it goes out for every command. Its last payload byte is ``coordinate_frame``: when
+    that is 0 the payload is trimmed, and ``encode_frame`` does it."""
+    if coordinate_frame == 0:
+        payload = _SPTL.unpacker.pack(
+            time_boot_ms, 0.0, 0.0, 0.0, vx, vy, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate,
+            type_mask, target_system, target_component, coordinate_frame,
+        )  # fmt: skip
+        return encode_frame(_SPTL, seq, src_system, src_component, payload, signer)
+    frame = _SPTL_FRAME.pack(
+        MAVLINK_STX_V2, _SPTL_LEN, IFLAG_SIGNED if signer is not None else 0, 0,
+        seq, src_system, src_component, _SPTL_ID_LOW, _SPTL_ID_HIGH,
+        time_boot_ms, 0.0, 0.0, 0.0, vx, vy, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate,
+        type_mask, target_system, target_component, coordinate_frame,
+    )  # fmt: skip
+    frame += _CRC.pack(_crc(frame, _SPTL.crc_extra))
     if signer is not None:
         frame += signer.signature(frame)
     return frame
@@ -635,6 +689,8 @@ class MavlinkBridge:
         self._period_s = engine.params.T
         self._resend_ns = resend_interval_ns(engine)
         self._lead_ns = round(config.command_lead_s * 1e9)
+        self._wp_speed = config.wp_speed
+        self._vehicle_component_id = config.vehicle_component_id
         self._speed_cap_error = check_speed_cap(engine.speed_cap_mps, config.wp_speed)
         if engine.speed_cap_mps > 0.0 and self._speed_cap_error is not None:
             raise MavlinkError(self._speed_cap_error)
@@ -874,32 +930,24 @@ class MavlinkBridge:
             now = self._mono()
             if now >= command.valid_until_ns:  # arrived expired: the stop, as _actuate
                 self._expired = True
-                sp = STOP_SETPOINT
+                speed = yaw_rate = 0.0  # STOP_SETPOINT
             elif self._held_back(command):
-                sp = STOP_SETPOINT
+                speed = yaw_rate = 0.0
                 self._count(self._vehicle_counters, "resume_stops")
             else:
-                sp = self._setpoint_now(command, now)
+                speed, yaw_rate = actuation_target(
+                    command, now, self._lead_ns, self._period_s, self._v_sensed,
+                    self._wp_speed, self._v_sensed_ns,
+                )  # fmt: skip
             # The command echoes the setpoint's time_boot_ms so the vehicle side can correlate.
             answering = self._answering
             if answering is not None and command.setpoint_seq == answering[0]:
                 boot_ms = answering[1]
             else:
                 boot_ms = self._boot_ms()
-            self._write_setpoint(sp, boot_ms, target)
+            self._write_setpoint(speed, yaw_rate, boot_ms, target)
             self._last_actuation_ns = now
         self._count(self._vehicle_counters, "sent")
-
-    def _setpoint_now(self, command: Command, now: int) -> VelocitySetpoint:
-        return actuation_setpoint(
-            command,
-            now,
-            lead_ns=self._lead_ns,
-            period_s=self._period_s,
-            v_sensed=self._v_sensed,
-            wp_speed=self.config.wp_speed,
-            v_sensed_at_ns=self._v_sensed_ns,
-        )
 
     def _actuate(self) -> None:
         """Re-send the command in force as the actuator must execute it now: its
@@ -913,45 +961,37 @@ class MavlinkBridge:
                 return
             now = self._mono()
             if now < command.valid_until_ns and self._held_back(command):
-                sp, counter = STOP_SETPOINT, "resume_stops"
+                speed, yaw_rate, counter = 0.0, 0.0, "resume_stops"
             elif now < command.valid_until_ns:
-                sp, counter = self._setpoint_now(command, now), "resent"
+                speed, yaw_rate = actuation_target(
+                    command, now, self._lead_ns, self._period_s, self._v_sensed,
+                    self._wp_speed, self._v_sensed_ns,
+                )  # fmt: skip
+                counter = "resent"
             else:
                 self._expired = True
-                sp, counter = STOP_SETPOINT, "expired_stops"
-            self._write_setpoint(sp, self._boot_ms(), target)
+                speed, yaw_rate, counter = 0.0, 0.0, "expired_stops"
+            self._write_setpoint(speed, yaw_rate, self._boot_ms(), target)
             self._last_actuation_ns = now
         self._count(self._vehicle_counters, counter)
 
-    def _write_setpoint(self, sp: VelocitySetpoint, boot_ms: int, target: int) -> None:
-        if not (
-            abs(sp.vx) <= FLOAT32_MAX
-            and abs(sp.vy) <= FLOAT32_MAX
-            and abs(sp.yaw_rate) <= FLOAT32_MAX
-        ):
+    def _write_setpoint(self, speed: float, yaw_rate: float, boot_ms: int, target: int) -> None:
+        """``actuation_setpoint``'s frame (BODY_NED, mask 1479, vy = 0) with this forward
+        speed and clockwise yaw rate (0, 0: ``STOP_SETPOINT``) to the vehicle."""
+        if not (abs(speed) <= FLOAT32_MAX and abs(yaw_rate) <= FLOAT32_MAX):
             # A value MAVLink's float32 cannot carry (an absurd sensed speed times k):
             # the frame could not be packed and the vehicle would hold its last target;
             # stop instead.
             self.unpackable_setpoints += 1
-            sp = STOP_SETPOINT
-        payload = _SPTL.unpacker.pack(
-            boot_ms,
-            *(0.0, 0.0, 0.0),  # x, y, z: ignored (type mask)
-            *(sp.vx, sp.vy, 0.0),  # vz = 0, used (PX4 drops a partly ignored velocity)
-            *(0.0, 0.0, 0.0),  # accelerations: ignored
-            0.0,  # yaw: ignored
-            sp.yaw_rate,
-            sp.type_mask,
-            target,
-            self.config.vehicle_component_id,
-            sp.coordinate_frame,
-        )
+            speed = yaw_rate = 0.0
         # Our own frame, not a pymavlink message object: a third of the send's cost.
         mav = self._gateway_mav
         with self._vehicle_lock:
-            frame = encode_frame(
-                _SPTL, mav.seq, mav.srcSystem, mav.srcComponent, payload, self._vehicle_signer
-            )
+            frame = encode_velocity_frame(
+                mav.seq, mav.srcSystem, mav.srcComponent, boot_ms,
+                speed, 0.0, yaw_rate, MASK_COMMAND,  # vz = 0, used (PX4 drops a partial one)
+                target, self._vehicle_component_id, MAV_FRAME_BODY_NED, self._vehicle_signer,
+            )  # fmt: skip
             mav.seq = (mav.seq + 1) % 256
             self._vehicle_write(frame)
 
