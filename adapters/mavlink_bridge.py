@@ -611,14 +611,14 @@ def _facts(msg: Any, name: str) -> MessageFacts:
     if command is not None:
         params = tuple(float(getattr(msg, f"param{i}", math.nan)) for i in range(1, 5))
     custom_mode = int(msg.custom_mode) if name == "SET_MODE" else None
-    return MessageFacts(
-        name=name,
-        src_system=int(msg.get_srcSystem()),
-        target_system=None if target is None else int(target),
-        command=None if command is None else int(command),
-        params=params,
-        custom_mode=custom_mode,
-        src_component=int(msg.get_srcComponent()),
+    return MessageFacts(  # positional, in the field order (cheaper than keywords)
+        name,
+        int(msg.get_srcSystem()),
+        None if target is None else int(target),
+        None if command is None else int(command),
+        params,
+        custom_mode,
+        int(msg.get_srcComponent()),
     )
 
 
@@ -690,6 +690,7 @@ class MavlinkBridge:
         self._resend_ns = resend_interval_ns(engine)
         self._lead_ns = round(config.command_lead_s * 1e9)
         self._wp_speed = config.wp_speed
+        self._stamp_lag_ns = round(config.vehicle_stamp_lag_s * 1e9)
         self._vehicle_component_id = config.vehicle_component_id
         self._speed_cap_error = check_speed_cap(engine.speed_cap_mps, config.wp_speed)
         if engine.speed_cap_mps > 0.0 and self._speed_cap_error is not None:
@@ -1207,9 +1208,10 @@ class MavlinkBridge:
         if name == "BAD_DATA" or name.startswith("UNKNOWN"):
             self._count(self._vehicle_counters, "filtered")
             return
-        if not self._authenticated(
+        key = self._vehicle_key
+        if key is not None and not self._authenticated(
             msg,
-            self._vehicle_key,
+            key,
             self._vehicle_counters,
             lambda error, m: self._rejected_input("vehicle", error, m),
         ):
@@ -1368,7 +1370,7 @@ class MavlinkBridge:
             self._count(self._vehicle_counters, "untimed")
             return
         mono, error = mapped
-        lag_ns = round(self.config.vehicle_stamp_lag_s * 1e9)
+        lag_ns = self._stamp_lag_ns
         stamp_mono = mono + resolution_ns // 2 - lag_ns // 2
         error += (resolution_ns + 1) // 2 + (lag_ns + 1) // 2 + extra_err_ns
         if stamp_mono - error > now:

@@ -157,10 +157,18 @@ def _parsed(msg: Any, system: int, component: int) -> tuple[bytes, Any]:
     return buf, parsed[0]
 
 
+GAP_S = 0.0
+"""``--gap-us``: sleep between calls, as a 1 kHz stream does (the machine's other work
+then runs between them, and each call starts with colder caches, as in a gateway)."""
+
+
 def _median_us(fn: Callable[[], object], calls: int) -> float:
     clock = time.perf_counter_ns
     times = []
+    gap = GAP_S
     for _ in range(calls):
+        if gap:
+            time.sleep(gap)
         t0 = clock()
         fn()
         times.append(clock() - t0)
@@ -249,6 +257,8 @@ def measure(calls: int, batches: int) -> dict[str, float]:
         att_times, pos_times = [], []
         for _ in range(max(1, calls // 4)):
             att, pos = attitude_then_position()
+            if GAP_S:
+                time.sleep(GAP_S)
             t0 = clock()
             bridge._on_vehicle_message(att)
             t1 = clock()
@@ -265,7 +275,9 @@ def measure(calls: int, batches: int) -> dict[str, float]:
     return {name: statistics.median(values) for name, values in results.items()}
 
 
-def compare(new_tree: str, old_tree: str, rounds: int, calls: int, batches: int) -> None:
+def compare(
+    new_tree: str, old_tree: str, rounds: int, calls: int, batches: int, gap_us: float
+) -> None:
     """Alternate runs of this module under the two trees; paired medians."""
     runs: dict[str, list[dict[str, float]]] = {"new": [], "old": []}
     for i in range(rounds):
@@ -276,7 +288,7 @@ def compare(new_tree: str, old_tree: str, rounds: int, calls: int, batches: int)
             env = dict(os.environ, PYTHONPATH=f"{tree}:{os.getcwd()}")
             out = subprocess.run(
                 [sys.executable, "-m", "bench.mavlink_path", "--calls", str(calls),
-                 "--batches", str(batches), "--json"],
+                 "--batches", str(batches), "--gap-us", str(gap_us), "--json"],
                 env=env, check=True, capture_output=True, text=True,
             ).stdout  # fmt: skip
             runs[label].append(json.loads(out))
@@ -303,10 +315,13 @@ def main() -> None:
         "--new-tree", default=None, help="the tree to compare (default: PYTHONPATH's first)"
     )
     parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--gap-us", type=float, default=0.0, help="sleep between calls")
     args = parser.parse_args()
+    global GAP_S
+    GAP_S = args.gap_us / 1e6
     if args.compare:
         new_tree = args.new_tree or os.environ.get("PYTHONPATH", "").split(":")[0]
-        compare(new_tree, args.compare, args.rounds, args.calls, args.batches)
+        compare(new_tree, args.compare, args.rounds, args.calls, args.batches, args.gap_us)
         return
     medians = measure(args.calls, args.batches)
     if args.json:

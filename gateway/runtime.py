@@ -76,10 +76,23 @@ class LogTopics:
         return {self.topic(kind): struct_type for kind, struct_type in LOG_TOPICS.items()}
 
 
+def _never_utf8(first: int) -> bool:
+    """Whether a byte starts no UTF-8 sequence: a continuation byte (0x80-0xBF), an
+    overlong lead (0xC0, 0xC1) or above 0xF4 (MAVLink's start bytes 0xFD and 0xFE)."""
+    return 0x80 <= first < 0xC2 or first >= 0xF5
+
+
+_NEVER_UTF8_FIRST = tuple(_never_utf8(first) for first in range(256))
+
+
 def raw_text(raw: bytes | None) -> str | None:
-    """Raw input for the log: UTF-8 text as is, anything else as ``base64:...``."""
+    """Raw input for the log: UTF-8 text as is, anything else as ``base64:...``. A
+    MAVLink frame, whose first byte starts no UTF-8 sequence, is base64 at once: the
+    decode would fail on that byte (and raise, the dearer path, per setpoint)."""
     if raw is None:
         return None
+    if raw and _NEVER_UTF8_FIRST[raw[0]]:
+        return "base64:" + base64.b64encode(raw).decode("ascii")
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError:
