@@ -1105,31 +1105,44 @@ class MavlinkBridge:
         self._count(counters, "received", len(messages))
         return list(messages)
 
-    def _wait(self, timeout: float) -> None:
-        """Until either link has data (or ``timeout``); polls links without a file."""
+    def _wait(self, timeout: float) -> list[int] | None:
+        """Until either link has data (or ``timeout``): the descriptors that have data
+        (select's answer), or None when it cannot say (a link without a file, polled;
+        select failing) -- then both links are read."""
         fds = [fd for fd in (self._controller.fd, self._vehicle.fd) if fd is not None]
         if self._vehicle is LINK_DOWN and len(fds) == 1:
             fds = [self._controller.fd]  # the vehicle link is being reopened
         elif len(fds) < 2:
             time.sleep(min(timeout, POLL_WITHOUT_FD_S))
-            return
+            return None
         try:
-            select.select(fds, [], [], timeout)
+            readable: list[int] = select.select(fds, [], [], timeout)[0]
         except (OSError, ValueError):  # a link closed under us at shutdown
             time.sleep(min(timeout, POLL_WITHOUT_FD_S))
+            return None
+        return readable
 
     def _run(self) -> None:
+        """The receive loop: wait for either link (or the next timer), then read
+        what select says has data -- everything the controller has sent first, then
+        one read from the vehicle -- and again. A link select does not name is not
+        read: a read that finds nothing (EAGAIN, raised and caught in pymavlink) cost
+        each setpoint four extra system calls when every round read both links and
+        looked again before waiting; data that arrives meanwhile makes the next
+        select return at once. pymavlink keeps no bytes above the descriptor (its
+        UDP, TCP and serial reads take from the kernel's buffer only what they
+        return), so select sees all that is waiting."""
         timeout_ns = round(self.config.recv_timeout_s * 1e9)
-        busy = False  # the last round read something: look again before waiting
         while not self._stop.is_set():
             wake = self._timers(timeout_ns)
-            if not busy:
-                self._wait(max(0, wake - self._mono()) / 1e9)
-            busy = self._controller_burst()
+            readable = self._wait(max(0, wake - self._mono()) / 1e9)
+            if readable is None or self._controller.fd in readable:
+                self._controller_burst()
             vehicle = self._vehicle
-            messages = None if vehicle is LINK_DOWN else self._read(vehicle, self._vehicle_counters)
+            if vehicle is LINK_DOWN or (readable is not None and vehicle.fd not in readable):
+                continue
+            messages = self._read(vehicle, self._vehicle_counters)
             if messages is not None:
-                busy = True
                 for msg in messages:
                     try:
                         self._on_vehicle_message(msg)

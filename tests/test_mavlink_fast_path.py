@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import struct
+import threading
+import time
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -32,6 +35,7 @@ from roverguard.adapters.mavlink_bridge import (
     _Writer,
     encode_frame,
     encode_velocity_frame,
+    open_link,
 )
 from roverguard.adapters.mavlink_mapping import (
     MASK_COMMAND,
@@ -46,7 +50,7 @@ from roverguard.monitor.frames import yaw_rate_ccw_to_ned, yaw_rate_from_curvatu
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import MavlinkConfig
 from roverguard.schemas.messages import Command
-from test_mavlink_bridge import PARAMS, FakePort
+from test_mavlink_bridge import PARAMS, FakePort, wait_for
 
 _SPTL = mavlink2.MAVLink_set_position_target_local_ned_message
 
@@ -309,3 +313,73 @@ def test_bridge_frames_are_the_reference(steps: list[tuple[Command, int, Any, bo
         expected = reference_frame(sp, seq, 240, 191, boot_ms, 1, cfg.vehicle_component_id, None)
         assert link.frames[-1] == expected
     assert len(link.frames) == len(steps)
+
+
+# -- the receive loop reads what select says has data ---------------------------------------
+class CountingReads:
+    """Wraps a link's ``recv``: how many reads returned data and how many nothing."""
+
+    def __init__(self, link: Any) -> None:
+        self.recv = link.recv
+        self.full = 0
+        self.empty = 0
+        self.lock = threading.Lock()
+        link.recv = self
+
+    def __call__(self, n: int | None = None) -> Any:
+        data = self.recv() if n is None else self.recv(n)
+        with self.lock:
+            if data:
+                self.full += 1
+            else:
+                self.empty += 1
+        return data
+
+
+@pytest.mark.network
+def test_receive_loop_reads_only_links_with_data() -> None:
+    """Over UDP on 127.0.0.1: the vehicle link is read only when a datagram waits (no
+    read finds it empty), the controller link once more per burst; every frame on
+    either link is still handled, a controller flood included."""
+    vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle_sock.bind(("127.0.0.1", 0))
+    vehicle_sock.settimeout(3.0)
+    cfg = MavlinkConfig(
+        controller="udpin:127.0.0.1:0",
+        vehicle=f"udpout:127.0.0.1:{vehicle_sock.getsockname()[1]}",
+        vehicle_system_id=1,
+        autopilot="generic",
+    )
+    bridge = MavlinkBridge(
+        cfg, EngineConfig(vehicle="r1", params=PARAMS, speed_cap_mps=cfg.wp_speed)
+    )
+    controller = None
+    try:
+        bridge.start(FakePort())
+        vehicle_reads = CountingReads(bridge._vehicle)
+        controller_reads = CountingReads(bridge._controller)
+        _, bridge_addr = vehicle_sock.recvfrom(4096)  # its HEARTBEAT: where it listens
+        vehicle_mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        port = bridge.controller_port
+        assert port is not None
+        controller = open_link(f"udpout:127.0.0.1:{port}", source_system=245)
+        heartbeat = mavlink2.MAVLink_heartbeat_message(10, 3, 129, 15, 4, 3)
+        for round_ in range(20):
+            vehicle_sock.sendto(bytes(heartbeat.pack(vehicle_mav)), bridge_addr)
+            for _ in range(10 if round_ % 5 else 200):  # now and then a flood
+                controller.mav.send(mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+            time.sleep(0.002)
+        counts = bridge._controller_counters.values
+        assert wait_for(lambda: bridge._vehicle_counters.values["relayed"] >= 20, 10.0)
+        ok = wait_for(lambda: counts["relayed"] == 16 * 10 + 4 * 200, 10.0)
+        assert ok, (dict(counts), controller_reads.full, controller_reads.empty)
+        assert vehicle_reads.full >= 20
+        assert vehicle_reads.empty == 0
+        # The controller link: reads that found nothing end bursts (at most one each,
+        # and a state's burst: none here, the generic vehicle sends no state).
+        assert controller_reads.empty <= controller_reads.full + 1
+    finally:
+        bridge.close()
+        if controller is not None:
+            controller.close()
+        vehicle_sock.close()
