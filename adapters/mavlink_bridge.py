@@ -154,6 +154,7 @@ from roverguard.adapters.mavlink_mapping import (
     state_from_local_position,
     state_from_odometry,
 )
+from roverguard.adapters.mavlink_parse import parse_datagram
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import LinkCounters, MavlinkConfig, MavlinkStatus
 from roverguard.schemas.messages import Command, Setpoint, StateSample
@@ -1081,7 +1082,8 @@ class MavlinkBridge:
 
         pymavlink's own read (``link.recv``: the datagram, and for ``udpin`` the
         sender's address that replies go to) and parser (``link.mav.parse_buffer``:
-        CRC, signatures), without ``recv_match``: its per-message bookkeeping
+        CRC, signatures; ``parse_datagram`` for one plain frame, the same result,
+        adapters/mavlink_parse.py), without ``recv_match``: its per-message bookkeeping
         (``post_message``: per-system message tables, loss statistics, flight-mode
         decoding) is not used here and cost the setpoint path a fifth of its time."""
         try:
@@ -1090,7 +1092,7 @@ class MavlinkBridge:
                 return None
             if link.first_byte:
                 link.auto_mavlink_version(data)
-            messages = link.mav.parse_buffer(data)
+            messages = parse_datagram(link.mav, data)
         except (OSError, ValueError) as error:  # a closed socket at shutdown, a lost link
             if self._stop.is_set():
                 return []

@@ -12,7 +12,7 @@ import base64
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 import msgspec
 from roverguard.adapters.base import CommandSink
@@ -99,6 +99,10 @@ def raw_text(raw: bytes | None) -> str | None:
         return "base64:" + base64.b64encode(raw).decode("ascii")
 
 
+_Input = TypeVar("_Input", Setpoint, str)
+"""What a decision is made on: a setpoint, or a malformed one's description."""
+
+
 def system_clock() -> Clock:
     """The host's monotonic and wall clocks, read together."""
     return Clock(time.monotonic_ns(), time.time_ns())
@@ -132,6 +136,11 @@ class Gateway:
             register_log_topics(log, engine.config.vehicle)
         self.live: LiveFeed | None = None
         self._clock = clock
+        # The monotonic clock alone, for the check-to-send time after each send: the
+        # host's own without building a Clock (the injected clock's otherwise).
+        self._mono_ns: Callable[[], int] = (
+            time.monotonic_ns if clock is system_clock else lambda: clock().mono_ns
+        )
         self._lock = threading.Lock()
         self._sinks: list[CommandSink] = []
         self._latest_state: StateSample | None = None
@@ -156,27 +165,25 @@ class Gateway:
 
     # -- GatewayPort -------------------------------------------------------------------
     def on_setpoint(self, setpoint: Setpoint, *, transport: str, raw: bytes | None = None) -> None:
-        self._decide(
-            lambda now: self.engine.on_setpoint(setpoint, now), transport, raw, setpoint, None
-        )
+        self._decide(self.engine.on_setpoint, setpoint, transport, raw, setpoint, None)
 
     def on_malformed_setpoint(
         self, error: str, *, transport: str, raw: bytes | None = None
     ) -> None:
         described = f"{transport}: {error}"
-        self._decide(
-            lambda now: self.engine.on_malformed(described, now), transport, raw, None, error
-        )
+        self._decide(self.engine.on_malformed, described, transport, raw, None, error)
 
     def _decide(
         self,
-        decide: Callable[[Clock], DecisionOutcome],
+        decide: Callable[[_Input, Clock], DecisionOutcome],
+        what: _Input,
         transport: str,
         raw: bytes | None,
         setpoint: Setpoint | None,
         error: str | None,
     ) -> None:
-        """One decision on what the controller sent: made, sent, then logged."""
+        """One decision on what the controller sent (``decide(what, now)``: the
+        engine's on_setpoint or on_malformed): made, sent, then logged."""
         with self._lock:
             # The clock is read inside the lock: a decision that waited for it (behind
             # another's send) is aged to when it is made, not to when it arrived.
@@ -184,7 +191,7 @@ class Gateway:
             if self._closed:
                 self.after_shutdown += 1
                 return
-            outcome = decide(now)
+            outcome = decide(what, now)
             self._emit(outcome, now)
             self._log_setpoint(now, transport, raw, setpoint, error, outcome.record.seq)
 
@@ -365,7 +372,7 @@ class Gateway:
                 except Exception:  # a broken transport must not stop the others or the log
                     self.sink_errors += 1
             # The check-to-send time, against the bound the decision's box was aged by.
-            sent_ns = self._clock().mono_ns - now.mono_ns
+            sent_ns = self._mono_ns() - now.mono_ns
             if sent_ns > self.send_max_ns:
                 self.send_max_ns = sent_ns
             if sent_ns > self._actuation_bound_ns:
