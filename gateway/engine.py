@@ -178,34 +178,35 @@ class YawRateInputs(NamedTuple):
     hold_s: float
 
 
-def yaw_rate_speed_error(a: float, inputs: YawRateInputs, *, mean: bool) -> float:
+def yaw_rate_speed_errors(a: float, inputs: YawRateInputs) -> tuple[float, float]:
     """How far the speed a yaw-rate actuator's yaw rate stands for, v_est = v_sensed + a
     (t - t_measured) (adapters/mavlink_mapping.py ``actuation_setpoint``: the newest
     reading carried along the command in force), is from the true speed while the
     decision (a) is in force: the reading's error; since the reading (at least as new as
     the decision's sample), the accelerations in force before this decision's actuation
     that differ from a; the reading's stamp error times |a|; and the speed change over a
-    held yaw rate, |a| hold (``mean``: its average over the hold, |a| hold / 2).
+    held yaw rate, |a| hold. (The largest, the mean over the hold: with |a| hold / 2.)
     Rounded up."""
-    held = up(abs(a) * inputs.hold_s)
-    if mean:
-        held = up(0.5 * held)
-    stale = up(inputs.a_change * inputs.age_s)
-    stamp = up(abs(a) * inputs.stamp_err_s)
-    return up(up(up(inputs.v_err + stale) + stamp) + held)
+    nx, inf = math.nextafter, math.inf  # up(x) = nextafter(x, inf), without the call
+    held = nx(abs(a) * inputs.hold_s, inf)
+    stale = nx(inputs.a_change * inputs.age_s, inf)
+    stamp = nx(abs(a) * inputs.stamp_err_s, inf)
+    before_hold = nx(nx(inputs.v_err + stale, inf) + stamp, inf)
+    return nx(before_hold + held, inf), nx(before_hold + nx(0.5 * held, inf), inf)
 
 
-def yaw_rate_turn_error_rate(k: float, a: float, inputs: YawRateInputs) -> float:
+def yaw_rate_turn_error_rate(k: float, speed_error: float) -> float:
     """The largest |omega - k v| (rad/s) while a decision (k, a) is in force, for a
-    yaw-rate actuator (EngineConfig.steering): omega = k v_est. Rounded up."""
-    return up(abs(k) * yaw_rate_speed_error(a, inputs, mean=False))
+    yaw-rate actuator (EngineConfig.steering): omega = k v_est, ``speed_error`` the
+    largest of ``yaw_rate_speed_errors``. Rounded up."""
+    return up(abs(k) * speed_error)
 
 
-def yaw_rate_turn_error(k: float, a: float, inputs: YawRateInputs, T: float) -> float:
+def yaw_rate_turn_error(k: float, mean_speed_error: float, T: float) -> float:
     """How far the heading a yaw-rate actuator drives may differ from the plant's k s over
     one decision's life (rad): the integral over [0, T] of |omega - k v| <= T |k| times
-    the mean speed error (``yaw_rate_speed_error``). Rounded up."""
-    return up(up(abs(k) * T) * yaw_rate_speed_error(a, inputs, mean=True))
+    the mean speed error (``yaw_rate_speed_errors``). Rounded up."""
+    return up(up(abs(k) * T) * mean_speed_error)
 
 
 def annulus_drift(relative: RelativeBox, a: float, T: float, turn_error: float) -> float:
@@ -441,7 +442,9 @@ class Engine:
         self._runs_memo: (
             tuple[list[_InForce], tuple[list[int], list[int], list[_InForce], list[int]]] | None
         ) = None
-        self._yaw_rate_memo: tuple[int, _Sensed | None, Clock, float, YawRateInputs] | None = None
+        self._yaw_rate_memo: (
+            tuple[int, _Sensed | None, Clock, float, tuple[float, float]] | None
+        ) = None
         self._predicted_memo: tuple[
             tuple[_Sensed, RelativeBox, Clock, bool, int] | None,
             dict[tuple[int, int], list[RelativeBox] | None],
@@ -801,20 +804,10 @@ class Engine:
             sample.stamp_err_ns,
             self._actuation_ns,
         )
-        since = now.mono_ns - age_ns
-        kappa = self._curvature_since(since)
-        slack = 0.0
-        if self._yaw_rate:
-            # The largest turn-rate error over the decisions in force since then
-            # (``_window(since)``'s, read from the right while they are in order).
-            count = self._in_order_since(since)
-            if count is None:
-                window, _ = self._window(since)
-                rate = max(0.0, *map(_TURN_RATE_ERROR, window)) if window else 0.0
-            else:
-                rate = max(itertools.islice(reversed(self._turn_rate_errors), count), default=0.0)
-                rate = max(0.0, rate)
-            slack = up(rate * (age_ns / 1e9))
+        # The measurement less the actuation bound: the newest decision made by then was
+        # in force when the sample was measured.
+        kappa, rate = self._in_force_since(now.mono_ns - age_ns)
+        slack = up(rate * (age_ns / 1e9)) if rate > 0.0 else 0.0
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
 
     @property
@@ -824,15 +817,32 @@ class Engine:
         return list(zip(self._decision_times, self._k_abs, strict=True))
 
     def _curvature_since(self, since_ns: int) -> float:
-        """``curvature_bound(self._k_history, since_ns, eps)``: while the decisions are
-        in order the one in force at ``since_ns`` is found by bisection and the largest
-        |k| from there on without a step per decision."""
+        """``curvature_bound(self._k_history, since_ns, eps)``."""
+        return self._in_force_since(since_ns)[0]
+
+    def _in_force_since(self, since_ns: int) -> tuple[float, float]:
+        """Over the decisions in force at ``since_ns`` or later (the newest made by then
+        and every later one): the largest |k| (``curvature_bound``: at least 1/eps, the
+        largest Ann admits, when none was made by then) and, for a yaw-rate actuator,
+        the largest turn-rate error (else 0). While the decisions are in order the first
+        is found by bisection and the rest read from the right of the deques, without a
+        step per older decision; otherwise the walk."""
+        yaw_rate = self._yaw_rate
         if self._decisions_out_of_order:
-            return curvature_bound(self._k_history, since_ns, self.params.eps)
+            kappa = curvature_bound(self._k_history, since_ns, self.params.eps)
+            if not yaw_rate:
+                return kappa, 0.0
+            # _window(t) starts at the newest made by t less the actuation bound.
+            window, _ = self._window(since_ns + self._actuation_ns)
+            return kappa, max(map(_TURN_RATE_ERROR, window), default=0.0)
         start = bisect.bisect_right(self._decision_times, since_ns) - 1
+        count = len(self._k_abs) - max(0, start)
+        kappa = max(itertools.islice(reversed(self._k_abs), count), default=0.0)
         if start < 0:  # none in force then: the largest Ann admits
-            return max(max(self._k_abs, default=0.0), 1.0 / self.params.eps)
-        return max(itertools.islice(reversed(self._k_abs), len(self._k_abs) - start))
+            kappa = max(kappa, 1.0 / self.params.eps)
+        if not yaw_rate:
+            return kappa, 0.0
+        return kappa, max(itertools.islice(reversed(self._turn_rate_errors), count), default=0.0)
 
     def _in_order_since(self, since_ns: int) -> int | None:
         """How many of the newest decisions ``_window(since_ns)`` holds, while the
@@ -844,11 +854,10 @@ class Engine:
         return len(times) - start
 
     # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------
-    def _yaw_rate_inputs(self, a: float, now: Clock) -> YawRateInputs:
-        """``YawRateInputs`` for a decision with acceleration ``a`` made now: the largest
-        |a_i - a| over the decisions in force since its sample's measurement (A + B
-        where the history does not reach back). Remembered for the decision being made
-        (its Ann check and its command ask with the same a)."""
+    def _yaw_rate_errors(self, a: float, now: Clock) -> tuple[float, float]:
+        """``yaw_rate_speed_errors`` of a decision with acceleration ``a`` made now, on
+        its ``_yaw_rate_inputs_now``. Remembered for the decision being made (its Ann
+        check and its command ask with the same a)."""
         sensed = self._sensed
         memo = self._yaw_rate_memo
         if (
@@ -859,11 +868,14 @@ class Engine:
             and memo[3] == a
         ):
             return memo[4]
-        inputs = self._yaw_rate_inputs_now(a, now)
-        self._yaw_rate_memo = (self._predicted_version, sensed, now, a, inputs)
-        return inputs
+        errors = yaw_rate_speed_errors(a, self._yaw_rate_inputs_now(a, now))
+        self._yaw_rate_memo = (self._predicted_version, sensed, now, a, errors)
+        return errors
 
     def _yaw_rate_inputs_now(self, a: float, now: Clock) -> YawRateInputs:
+        """``YawRateInputs`` for a decision with acceleration ``a`` made now: the largest
+        |a_i - a| over the decisions in force since its sample's measurement (A + B
+        where the history does not reach back)."""
         sensed = self._sensed
         params = self.params
         hold = self.config.yaw_rate_hold_s
@@ -902,7 +914,7 @@ class Engine:
         if not self._yaw_rate:
             return True
         T, eps = self.params.T, self.params.eps
-        turn = yaw_rate_turn_error(k, a, self._yaw_rate_inputs(a, now), T)
+        turn = yaw_rate_turn_error(k, self._yaw_rate_errors(a, now)[1], T)
         for box in boxes:
             drift = annulus_drift(box, a, T, turn)
             if not check_annulus_drift_box(eps, box.x, box.y, box.dxy, k, drift).ok:
@@ -1689,7 +1701,7 @@ class Engine:
         horizon = now.mono_ns - self._k_horizon_ns
         turn_rate_error = 0.0
         if self._yaw_rate and k != 0.0:
-            turn_rate_error = yaw_rate_turn_error_rate(k, a, self._yaw_rate_inputs(a, now))
+            turn_rate_error = yaw_rate_turn_error_rate(k, self._yaw_rate_errors(a, now)[0])
         in_force = _InForce(
             self._seq, waypoint, k, a, now.mono_ns, source == "accepted", v_high, turn_rate_error
         )

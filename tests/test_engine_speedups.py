@@ -29,6 +29,7 @@ from roverguard.gateway.engine import (
     _InForce,
     _Sensed,
     curvature_bound,
+    yaw_rate_speed_errors,
 )
 from roverguard.monitor import checks as monitor
 from roverguard.monitor.predict import Piece, merge_stretches
@@ -312,13 +313,17 @@ def test_the_window_and_yaw_rate_memos_answer_as_fresh_computations() -> None:
         engine._decisions_out_of_order = 1
         assert bisected == engine._window(since)
         engine._decisions_out_of_order = 0
+
+    def fresh(a: float) -> tuple[float, float]:
+        return yaw_rate_speed_errors(a, engine._yaw_rate_inputs_now(a, now))
+
     for a in (0.1, -1.5, 0.1):
-        assert engine._yaw_rate_inputs(a, now) == engine._yaw_rate_inputs_now(a, now)
-    before = engine._yaw_rate_inputs(0.1, now)
+        assert engine._yaw_rate_errors(a, now) == fresh(a)
+    before = engine._yaw_rate_errors(0.1, now)
     engine._command(now, "fallback", "brake-stale", "b", 0.5, 0.1, 2.0)  # a new decision
-    assert engine._yaw_rate_inputs(0.1, now) == engine._yaw_rate_inputs_now(0.1, now)
+    assert engine._yaw_rate_errors(0.1, now) == fresh(0.1)
     assert engine._window(now.mono_ns - 5 * MS)[0][-1].k == 0.5
-    assert before.hold_s == engine.config.yaw_rate_hold_s
+    assert before[1] < before[0]  # the mean over a hold is below the largest (a != 0)
 
 
 def test_a_proposal_that_fails_where_the_rover_may_be_fails_every_split() -> None:
@@ -396,3 +401,33 @@ def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None
                 assert engine._yaw_rate_inputs_now(a, at) == from_the_right, (trial, step, a)
                 assert engine._aged_relative(sensed, "b", at) == aged, (trial, step)
                 engine._decisions_out_of_order = 0
+
+
+def test_the_speed_errors_in_one_pass_equal_the_two_separate_sums() -> None:
+    """``yaw_rate_speed_errors`` (both in one pass, nextafter inlined) rounds exactly as
+    the separate sums did: each term rounded up, then their sum in the same order."""
+    from roverguard.gateway.engine import YawRateInputs
+    from roverguard.monitor.arith import up
+
+    def separate(a: float, inputs: YawRateInputs, mean: bool) -> float:
+        held = up(abs(a) * inputs.hold_s)
+        if mean:
+            held = up(0.5 * held)
+        stale = up(inputs.a_change * inputs.age_s)
+        stamp = up(abs(a) * inputs.stamp_err_s)
+        return up(up(up(inputs.v_err + stale) + stamp) + held)
+
+    rng = random.Random(3)
+    special = [0.0, -0.0, 5e-324, 1e-300, 1.0, 3.5, 1e300]
+    for _ in range(20_000):
+        a = rng.choice([rng.uniform(-5, 5), rng.choice(special), -rng.choice(special)])
+        inputs = YawRateInputs(
+            *(
+                rng.choice([rng.uniform(0, 2), rng.expovariate(10.0), rng.choice(special)])
+                for _ in range(5)
+            )
+        )
+        assert yaw_rate_speed_errors(a, inputs) == (
+            separate(a, inputs, False),
+            separate(a, inputs, True),
+        ), (a, inputs)
