@@ -83,6 +83,7 @@ from roverguard.monitor.checks import (
     check_feasible,
     check_plant_box,
     ctrl_box_check,
+    ctrl_point_box_check,
 )
 from roverguard.monitor.frames import relative_waypoint
 from roverguard.monitor.model import fallback_acceleration, steering_curvature
@@ -623,13 +624,13 @@ class Engine:
         # then the prediction along the decisions in force, then its parts.
         relative = self._aged_relative(sensed, target, now)
         a, capped = self._as_executed(relative, setpoint.a)
-        check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
+        check = self._ctrl_check(relative, setpoint.k, a)
         if not check.ok:
             predicted = self._decision_relative(sensed, target, now)
             if predicted.rule == "predicted":
                 relative = predicted
                 a, capped = self._as_executed(relative, setpoint.a)
-                check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
+                check = self._ctrl_check(relative, setpoint.k, a)
         parts: tuple[RelativeBox, ...] = ()
         if (
             not check.ok
@@ -1332,6 +1333,13 @@ class Engine:
                 assert first is not None
                 return parts, first
         return None
+
+    def _ctrl_check(self, relative: RelativeBox, k: float, a: float) -> BoxCheck:
+        """``ctrl_box_check`` on ``_ctrl_boxes(relative, k, a)``, without the mapping."""
+        x_box, y_box = xy_boxes(relative)
+        return ctrl_point_box_check(
+            self.params, x_box, y_box, v_box(relative), k, a, relative.vl, relative.vh
+        )
 
     def _ctrl_boxes(self, relative: RelativeBox, k: float, a: float) -> dict[str, Box]:
         x_box, y_box = xy_boxes(relative)

@@ -335,6 +335,30 @@ def ctrl_box_check(params: ModelParams, boxes: Mapping[str, Box]) -> BoxCheck:
     return BoxCheck(_evaluate_bounds(CTRL, bounds, False), CTRL, bounds)
 
 
+def ctrl_point_box_check(
+    params: ModelParams,
+    x: Box,
+    y: Box,
+    v: Box,
+    k: float,
+    a: float,
+    vl: float,
+    vh: float,
+) -> BoxCheck:
+    """``ctrl_box_check`` with k, a, vl and vh points, the bounds laid out by position
+    (CTRL's input order, checked at import) instead of from a mapping: the accepted
+    path's check."""
+    A, B, T, eps = params.A, params.B, params.T, params.eps
+    bounds = [
+        *x, *y, *v, k, k, a, a, vl, vl, vh, vh, A, A, B, B, T, T, eps, eps
+    ]  # fmt: skip
+    return BoxCheck(_evaluate_bounds(CTRL, bounds, False), CTRL, bounds)
+
+
+if CTRL.inputs != ("x", "y", "v", "k", "a", "vl", "vh", "A", "B", "T", "eps"):
+    raise ImportError(f"ctrl_point_box_check lays out CTRL's inputs as they were: {CTRL.inputs}")
+
+
 def box_bounds(compiled: _Compiled, params: ModelParams, boxes: Mapping[str, Box]) -> list[float]:
     """lo, hi of every input of ``compiled`` in its order: parameters as points, the
     rest from ``boxes`` (a missing one is a KeyError naming it)."""

@@ -36,6 +36,7 @@ from roverguard.monitor.predict import Piece, merge_stretches
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.plan import Waypoint
+from roverguard.schemas.records import RelativeBox
 from test_predict import MONO0, MS, PARAMS, PLAN, WALL0
 
 
@@ -431,3 +432,29 @@ def test_the_speed_errors_in_one_pass_equal_the_two_separate_sums() -> None:
             separate(a, inputs, False),
             separate(a, inputs, True),
         ), (a, inputs)
+
+
+def test_the_ctrl_check_by_position_equals_the_check_from_the_boxes() -> None:
+    """``Engine._ctrl_check`` (bounds laid out by position) decides, and later reports
+    margins, exactly as ``ctrl_box_check`` on ``_ctrl_boxes``: accepted, rejected, NaN."""
+    engine = Engine(engine_config(), PLAN)
+    rng = random.Random(5)
+    seen = {True: 0, False: 0}
+    for _ in range(3000):
+        relative = RelativeBox(
+            x=rng.uniform(-30, 30),
+            y=rng.choice([rng.uniform(-5, 5), 0.0, -0.0, math.nan]),
+            vl=0.0,
+            vh=rng.uniform(1, 10),
+            v=rng.uniform(0, 8),
+            dxy=rng.choice([0.0, rng.expovariate(20.0), rng.expovariate(1.0)]),
+            dv=rng.choice([0.0, rng.expovariate(20.0)]),
+        )
+        k, a = rng.choice([0.0, rng.uniform(-0.5, 0.5)]), rng.uniform(-2, 4)
+        by_position = engine._ctrl_check(relative, k, a)
+        from_boxes = monitor.ctrl_box_check(engine.params, engine._ctrl_boxes(relative, k, a))
+        assert by_position.verdict == from_boxes.verdict
+        assert by_position.bounds == from_boxes.bounds or math.isnan(relative.y)
+        assert repr(by_position.with_margins()) == repr(from_boxes.with_margins())
+        seen[by_position.ok] += 1
+    assert min(seen.values()) > 200, seen
