@@ -411,11 +411,15 @@ class Engine:
         # Their decision times, for bisection while they are in order (a clock that went
         # back makes ``_window`` walk them instead, until those decisions are dropped),
         # and their |k|, a and turn-rate error (the extremes over the newest few are
-        # read from the right, without a step per older decision: _in_order_since).
+        # read from the right, without a step per older decision: _extremes_since).
         self._decision_times: deque[int] = deque()
         self._k_abs: deque[float] = deque()
         self._accels: deque[float] = deque()
         self._turn_rate_errors: deque[float] = deque()
+        self._dropped = 0  # decisions dropped from the left so far: index + this = ordinal
+        # The extremes over the newest decisions from one ordinal on, as last asked for
+        # (_extremes_since): the next decision on the same sample asks from there again.
+        self._extremes_memo: tuple[int, int, float, float, float, float] | None = None
         self._decisions_out_of_order = 0
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
@@ -836,23 +840,37 @@ class Engine:
             # _window(t) starts at the newest made by t less the actuation bound.
             window, _ = self._window(since_ns + self._actuation_ns)
             return kappa, max(map(_TURN_RATE_ERROR, window), default=0.0)
-        start = bisect.bisect_right(self._decision_times, since_ns) - 1
-        count = len(self._k_abs) - max(0, start)
-        kappa = max(itertools.islice(reversed(self._k_abs), count), default=0.0)
+        start, kappa, rate, _, _ = self._extremes_since(since_ns)
         if start < 0:  # none in force then: the largest Ann admits
             kappa = max(kappa, 1.0 / self.params.eps)
-        if not yaw_rate:
-            return kappa, 0.0
-        return kappa, max(itertools.islice(reversed(self._turn_rate_errors), count), default=0.0)
+        return kappa, rate if yaw_rate else 0.0
 
-    def _in_order_since(self, since_ns: int) -> int | None:
-        """How many of the newest decisions ``_window(since_ns)`` holds, while the
-        decisions are in order (None otherwise: ask ``_window``)."""
-        if self._decisions_out_of_order:
-            return None
+    def _extremes_since(self, since_ns: int) -> tuple[int, float, float, float, float]:
+        """While the decisions are in order: (start, the largest |k|, the largest
+        turn-rate error, the largest and the smallest a) over the newest made by
+        ``since_ns`` and every later one -- ``start`` its index, -1 when none was made by
+        then (over all kept; with none kept 0, 0, -inf, inf). Remembered for the first
+        decision's ordinal: asked again from there (the next decision on the same
+        sample), only the decisions made since are read."""
         times = self._decision_times
-        start = max(0, bisect.bisect_right(times, since_ns - self._actuation_ns) - 1)
-        return len(times) - start
+        start = bisect.bisect_right(times, since_ns) - 1
+        first = self._dropped + max(0, start)
+        end = self._dropped + len(times)
+        memo = self._extremes_memo
+        if memo is not None and memo[0] == first and memo[1] <= end:
+            _, seen, k_max, rate_max, a_max, a_min = memo
+            new = end - seen  # the decisions made since: the newest ``new``
+        else:
+            k_max, rate_max, a_max, a_min = 0.0, 0.0, -math.inf, math.inf
+            new = end - first
+        if new:
+            k_max = max(k_max, *itertools.islice(reversed(self._k_abs), new))
+            rate_max = max(rate_max, *itertools.islice(reversed(self._turn_rate_errors), new))
+            accels = list(itertools.islice(reversed(self._accels), new))
+            a_max = max(a_max, *accels)
+            a_min = min(a_min, *accels)
+        self._extremes_memo = (first, end, k_max, rate_max, a_max, a_min)
+        return start, k_max, rate_max, a_max, a_min
 
     # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------
     def _yaw_rate_errors(self, a: float, now: Clock) -> tuple[float, float]:
@@ -884,19 +902,19 @@ class Engine:
             return YawRateInputs(0.0, params.A + params.B, 0.0, 0.0, hold)
         oldest = self._ages(sensed, now)[1]
         since = now.mono_ns - oldest
-        count = self._in_order_since(since)
-        if count is None:
+        # Over _window(since): from the newest made by since less the actuation bound,
+        # which must exist (the history reaches back to the measurement).
+        if self._decisions_out_of_order:
             window, _ = self._window(since)
-            first = window[0].decided_mono_ns if window else None
+            reaches = bool(window) and window[0].decided_mono_ns + self._actuation_ns <= since
             accels = list(map(_ACCEL, window))
-        else:  # the same window's, read from the right
-            first = self._decision_times[-count] if count else None
-            accels = list(itertools.islice(reversed(self._accels), count))
-        if first is not None and first + self._actuation_ns <= since:
-            # |a_i - a| is largest at the extreme a_i (rounding is monotone).
-            a_change = max(abs(max(accels) - a), abs(min(accels) - a))
+            a_max, a_min = max(accels, default=0.0), min(accels, default=0.0)
         else:
-            a_change = params.A + params.B
+            start, _, _, a_max, a_min = self._extremes_since(since - self._actuation_ns)
+            reaches = start >= 0
+        # |a_i - a| is largest at the extreme a_i (rounding is monotone); A + B where the
+        # history does not reach back.
+        a_change = max(abs(a_max - a), abs(a_min - a)) if reaches else params.A + params.B
         sample = sensed.sample
         return YawRateInputs(
             sample.v_err,
@@ -1741,6 +1759,7 @@ class Engine:
             self._k_abs.popleft()
             self._accels.popleft()
             self._turn_rate_errors.popleft()
+            self._dropped += 1
             if self._decisions_out_of_order:
                 self._decisions_out_of_order -= 1
         self.counters.decisions += 1

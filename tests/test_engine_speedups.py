@@ -376,7 +376,8 @@ def test_the_curvature_since_a_time_equals_the_walk_over_the_history() -> None:
 
 def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None:
     """The accepted path reads the extremes of a, |k| and the turn-rate error over the
-    newest decisions from the right of the engine's deques (``_in_order_since``); it
+    newest decisions from the right of the engine's deques (``_extremes_since``,
+    remembered per first decision); it
     answers as ``_window``'s list (and as the walk a clock that went back falls back
     to): the count, the yaw-rate inputs and the aged box, exactly."""
     config = EngineConfig(vehicle="rover1", params=PARAMS, steering="yaw-rate")
@@ -389,9 +390,35 @@ def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None
         assert list(engine._accels) == [d.a for d in engine._decisions]
         assert list(engine._turn_rate_errors) == [d.turn_rate_error for d in engine._decisions]
         assert any(engine._turn_rate_errors)  # the yaw-rate errors were exercised
-        for since in range(now.mono_ns - 200 * MS, now.mono_ns + 2 * MS, MS // 4):
+        act = engine._actuation_ns
+        sinces = list(range(now.mono_ns - 200 * MS, now.mono_ns + 2 * MS, MS // 4))
+        for since in sinces + sinces[::-1]:  # the memo asked in both orders
             engine._window_memo = None
-            assert engine._in_order_since(since) == len(engine._window(since)[0])
+            window, _ = engine._window(since)
+            start, k_max, rate_max, a_max, a_min = engine._extremes_since(since - act)
+            assert (start >= 0) == (window[0].decided_mono_ns + act <= since)
+            assert k_max == max(abs(d.k) for d in window)
+            assert rate_max == max(d.turn_rate_error for d in window)
+            assert (a_max, a_min) == (max(d.a for d in window), min(d.a for d in window))
+            engine._extremes_memo = None
+            assert engine._extremes_since(since - act) == (start, k_max, rate_max, a_max, a_min)
+        # Decisions made after the memo: folded in (one at a time, as the accepted path
+        # asks) and answered as the window then.
+        since = now.mono_ns - 20 * MS
+        at = now
+        for k, a in [(0.3, -1.0), (-0.4, 2.5), (0.0, 0.0), (0.05, 3.0)]:
+            engine._extremes_since(since - act)  # remembered before the decision
+            remembered = engine._extremes_memo
+            at = Clock(at.mono_ns + MS, at.wall_ns + MS)
+            engine._command(at, "accepted", "accepted", "b", k, a, 2.0)
+            engine._extremes_memo = remembered  # (the decision's own inputs asked elsewhere)
+            window, _ = engine._window(since)
+            assert engine._extremes_since(since - act)[1:] == (
+                max(abs(d.k) for d in window),
+                max(d.turn_rate_error for d in window),
+                max(d.a for d in window),
+                min(d.a for d in window),
+            )
         for step in range(-3 * MS, 40 * MS, MS // 3):
             at = Clock(now.mono_ns + step, now.wall_ns + step)
             for a in (0.1, -1.5, 0.3):
