@@ -863,7 +863,12 @@ class Engine:
         else:
             k_max, rate_max, a_max, a_min = 0.0, 0.0, -math.inf, math.inf
             new = end - first
-        if new:
+        if new == 1:  # the usual case: the previous decision
+            k_max = max(k_max, self._k_abs[-1])
+            rate_max = max(rate_max, self._turn_rate_errors[-1])
+            a_new = self._accels[-1]
+            a_max, a_min = max(a_max, a_new), min(a_min, a_new)
+        elif new:
             k_max = max(k_max, *itertools.islice(reversed(self._k_abs), new))
             rate_max = max(rate_max, *itertools.islice(reversed(self._turn_rate_errors), new))
             accels = list(itertools.islice(reversed(self._accels), new))
