@@ -83,6 +83,7 @@ from roverguard.monitor.checks import (
     check_feasible,
     check_plant_box,
     ctrl_box_check,
+    ctrl_point_box_check,
 )
 from roverguard.monitor.frames import relative_waypoint
 from roverguard.monitor.model import fallback_acceleration, steering_curvature
@@ -178,34 +179,35 @@ class YawRateInputs(NamedTuple):
     hold_s: float
 
 
-def yaw_rate_speed_error(a: float, inputs: YawRateInputs, *, mean: bool) -> float:
+def yaw_rate_speed_errors(a: float, inputs: YawRateInputs) -> tuple[float, float]:
     """How far the speed a yaw-rate actuator's yaw rate stands for, v_est = v_sensed + a
     (t - t_measured) (adapters/mavlink_mapping.py ``actuation_setpoint``: the newest
     reading carried along the command in force), is from the true speed while the
     decision (a) is in force: the reading's error; since the reading (at least as new as
     the decision's sample), the accelerations in force before this decision's actuation
     that differ from a; the reading's stamp error times |a|; and the speed change over a
-    held yaw rate, |a| hold (``mean``: its average over the hold, |a| hold / 2).
+    held yaw rate, |a| hold. (The largest, the mean over the hold: with |a| hold / 2.)
     Rounded up."""
-    held = up(abs(a) * inputs.hold_s)
-    if mean:
-        held = up(0.5 * held)
-    stale = up(inputs.a_change * inputs.age_s)
-    stamp = up(abs(a) * inputs.stamp_err_s)
-    return up(up(up(inputs.v_err + stale) + stamp) + held)
+    nx, inf = math.nextafter, math.inf  # up(x) = nextafter(x, inf), without the call
+    held = nx(abs(a) * inputs.hold_s, inf)
+    stale = nx(inputs.a_change * inputs.age_s, inf)
+    stamp = nx(abs(a) * inputs.stamp_err_s, inf)
+    before_hold = nx(nx(inputs.v_err + stale, inf) + stamp, inf)
+    return nx(before_hold + held, inf), nx(before_hold + nx(0.5 * held, inf), inf)
 
 
-def yaw_rate_turn_error_rate(k: float, a: float, inputs: YawRateInputs) -> float:
+def yaw_rate_turn_error_rate(k: float, speed_error: float) -> float:
     """The largest |omega - k v| (rad/s) while a decision (k, a) is in force, for a
-    yaw-rate actuator (EngineConfig.steering): omega = k v_est. Rounded up."""
-    return up(abs(k) * yaw_rate_speed_error(a, inputs, mean=False))
+    yaw-rate actuator (EngineConfig.steering): omega = k v_est, ``speed_error`` the
+    largest of ``yaw_rate_speed_errors``. Rounded up."""
+    return up(abs(k) * speed_error)
 
 
-def yaw_rate_turn_error(k: float, a: float, inputs: YawRateInputs, T: float) -> float:
+def yaw_rate_turn_error(k: float, mean_speed_error: float, T: float) -> float:
     """How far the heading a yaw-rate actuator drives may differ from the plant's k s over
     one decision's life (rad): the integral over [0, T] of |omega - k v| <= T |k| times
-    the mean speed error (``yaw_rate_speed_error``). Rounded up."""
-    return up(up(abs(k) * T) * yaw_rate_speed_error(a, inputs, mean=True))
+    the mean speed error (``yaw_rate_speed_errors``). Rounded up."""
+    return up(up(abs(k) * T) * mean_speed_error)
 
 
 def annulus_drift(relative: RelativeBox, a: float, T: float, turn_error: float) -> float:
@@ -409,11 +411,15 @@ class Engine:
         # Their decision times, for bisection while they are in order (a clock that went
         # back makes ``_window`` walk them instead, until those decisions are dropped),
         # and their |k|, a and turn-rate error (the extremes over the newest few are
-        # read from the right, without a step per older decision: _in_order_since).
+        # read from the right, without a step per older decision: _extremes_since).
         self._decision_times: deque[int] = deque()
         self._k_abs: deque[float] = deque()
         self._accels: deque[float] = deque()
         self._turn_rate_errors: deque[float] = deque()
+        self._dropped = 0  # decisions dropped from the left so far: index + this = ordinal
+        # The extremes over the newest decisions from one ordinal on, as last asked for
+        # (_extremes_since): the next decision on the same sample asks from there again.
+        self._extremes_memo: tuple[int, int, float, float, float, float] | None = None
         self._decisions_out_of_order = 0
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
@@ -441,7 +447,9 @@ class Engine:
         self._runs_memo: (
             tuple[list[_InForce], tuple[list[int], list[int], list[_InForce], list[int]]] | None
         ) = None
-        self._yaw_rate_memo: tuple[int, _Sensed | None, Clock, float, YawRateInputs] | None = None
+        self._yaw_rate_memo: (
+            tuple[int, _Sensed | None, Clock, float, tuple[float, float]] | None
+        ) = None
         self._predicted_memo: tuple[
             tuple[_Sensed, RelativeBox, Clock, bool, int] | None,
             dict[tuple[int, int], list[RelativeBox] | None],
@@ -620,13 +628,13 @@ class Engine:
         # then the prediction along the decisions in force, then its parts.
         relative = self._aged_relative(sensed, target, now)
         a, capped = self._as_executed(relative, setpoint.a)
-        check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
+        check = self._ctrl_check(relative, setpoint.k, a)
         if not check.ok:
             predicted = self._decision_relative(sensed, target, now)
             if predicted.rule == "predicted":
                 relative = predicted
                 a, capped = self._as_executed(relative, setpoint.a)
-                check = ctrl_box_check(self.params, self._ctrl_boxes(relative, setpoint.k, a))
+                check = self._ctrl_check(relative, setpoint.k, a)
         parts: tuple[RelativeBox, ...] = ()
         if (
             not check.ok
@@ -801,20 +809,10 @@ class Engine:
             sample.stamp_err_ns,
             self._actuation_ns,
         )
-        since = now.mono_ns - age_ns
-        kappa = self._curvature_since(since)
-        slack = 0.0
-        if self._yaw_rate:
-            # The largest turn-rate error over the decisions in force since then
-            # (``_window(since)``'s, read from the right while they are in order).
-            count = self._in_order_since(since)
-            if count is None:
-                window, _ = self._window(since)
-                rate = max(0.0, *map(_TURN_RATE_ERROR, window)) if window else 0.0
-            else:
-                rate = max(itertools.islice(reversed(self._turn_rate_errors), count), default=0.0)
-                rate = max(0.0, rate)
-            slack = up(rate * (age_ns / 1e9))
+        # The measurement less the actuation bound: the newest decision made by then was
+        # in force when the sample was measured.
+        kappa, rate = self._in_force_since(now.mono_ns - age_ns)
+        slack = up(rate * (age_ns / 1e9)) if rate > 0.0 else 0.0
         return aged_box(base, self.params, age_ns / 1e9, kappa, slack)
 
     @property
@@ -824,31 +822,66 @@ class Engine:
         return list(zip(self._decision_times, self._k_abs, strict=True))
 
     def _curvature_since(self, since_ns: int) -> float:
-        """``curvature_bound(self._k_history, since_ns, eps)``: while the decisions are
-        in order the one in force at ``since_ns`` is found by bisection and the largest
-        |k| from there on without a step per decision."""
-        if self._decisions_out_of_order:
-            return curvature_bound(self._k_history, since_ns, self.params.eps)
-        start = bisect.bisect_right(self._decision_times, since_ns) - 1
-        if start < 0:  # none in force then: the largest Ann admits
-            return max(max(self._k_abs, default=0.0), 1.0 / self.params.eps)
-        return max(itertools.islice(reversed(self._k_abs), len(self._k_abs) - start))
+        """``curvature_bound(self._k_history, since_ns, eps)``."""
+        return self._in_force_since(since_ns)[0]
 
-    def _in_order_since(self, since_ns: int) -> int | None:
-        """How many of the newest decisions ``_window(since_ns)`` holds, while the
-        decisions are in order (None otherwise: ask ``_window``)."""
+    def _in_force_since(self, since_ns: int) -> tuple[float, float]:
+        """Over the decisions in force at ``since_ns`` or later (the newest made by then
+        and every later one): the largest |k| (``curvature_bound``: at least 1/eps, the
+        largest Ann admits, when none was made by then) and, for a yaw-rate actuator,
+        the largest turn-rate error (else 0). While the decisions are in order the first
+        is found by bisection and the rest read from the right of the deques, without a
+        step per older decision; otherwise the walk."""
+        yaw_rate = self._yaw_rate
         if self._decisions_out_of_order:
-            return None
+            kappa = curvature_bound(self._k_history, since_ns, self.params.eps)
+            if not yaw_rate:
+                return kappa, 0.0
+            # _window(t) starts at the newest made by t less the actuation bound.
+            window, _ = self._window(since_ns + self._actuation_ns)
+            return kappa, max(map(_TURN_RATE_ERROR, window), default=0.0)
+        start, kappa, rate, _, _ = self._extremes_since(since_ns)
+        if start < 0:  # none in force then: the largest Ann admits
+            kappa = max(kappa, 1.0 / self.params.eps)
+        return kappa, rate if yaw_rate else 0.0
+
+    def _extremes_since(self, since_ns: int) -> tuple[int, float, float, float, float]:
+        """While the decisions are in order: (start, the largest |k|, the largest
+        turn-rate error, the largest and the smallest a) over the newest made by
+        ``since_ns`` and every later one -- ``start`` its index, -1 when none was made by
+        then (over all kept; with none kept 0, 0, -inf, inf). Remembered for the first
+        decision's ordinal: asked again from there (the next decision on the same
+        sample), only the decisions made since are read."""
         times = self._decision_times
-        start = max(0, bisect.bisect_right(times, since_ns - self._actuation_ns) - 1)
-        return len(times) - start
+        start = bisect.bisect_right(times, since_ns) - 1
+        first = self._dropped + max(0, start)
+        end = self._dropped + len(times)
+        memo = self._extremes_memo
+        if memo is not None and memo[0] == first and memo[1] <= end:
+            _, seen, k_max, rate_max, a_max, a_min = memo
+            new = end - seen  # the decisions made since: the newest ``new``
+        else:
+            k_max, rate_max, a_max, a_min = 0.0, 0.0, -math.inf, math.inf
+            new = end - first
+        if new == 1:  # the usual case: the previous decision
+            k_max = max(k_max, self._k_abs[-1])
+            rate_max = max(rate_max, self._turn_rate_errors[-1])
+            a_new = self._accels[-1]
+            a_max, a_min = max(a_max, a_new), min(a_min, a_new)
+        elif new:
+            k_max = max(k_max, *itertools.islice(reversed(self._k_abs), new))
+            rate_max = max(rate_max, *itertools.islice(reversed(self._turn_rate_errors), new))
+            accels = list(itertools.islice(reversed(self._accels), new))
+            a_max = max(a_max, *accels)
+            a_min = min(a_min, *accels)
+        self._extremes_memo = (first, end, k_max, rate_max, a_max, a_min)
+        return start, k_max, rate_max, a_max, a_min
 
     # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------
-    def _yaw_rate_inputs(self, a: float, now: Clock) -> YawRateInputs:
-        """``YawRateInputs`` for a decision with acceleration ``a`` made now: the largest
-        |a_i - a| over the decisions in force since its sample's measurement (A + B
-        where the history does not reach back). Remembered for the decision being made
-        (its Ann check and its command ask with the same a)."""
+    def _yaw_rate_errors(self, a: float, now: Clock) -> tuple[float, float]:
+        """``yaw_rate_speed_errors`` of a decision with acceleration ``a`` made now, on
+        its ``_yaw_rate_inputs_now``. Remembered for the decision being made (its Ann
+        check and its command ask with the same a)."""
         sensed = self._sensed
         memo = self._yaw_rate_memo
         if (
@@ -859,11 +892,14 @@ class Engine:
             and memo[3] == a
         ):
             return memo[4]
-        inputs = self._yaw_rate_inputs_now(a, now)
-        self._yaw_rate_memo = (self._predicted_version, sensed, now, a, inputs)
-        return inputs
+        errors = yaw_rate_speed_errors(a, self._yaw_rate_inputs_now(a, now))
+        self._yaw_rate_memo = (self._predicted_version, sensed, now, a, errors)
+        return errors
 
     def _yaw_rate_inputs_now(self, a: float, now: Clock) -> YawRateInputs:
+        """``YawRateInputs`` for a decision with acceleration ``a`` made now: the largest
+        |a_i - a| over the decisions in force since its sample's measurement (A + B
+        where the history does not reach back)."""
         sensed = self._sensed
         params = self.params
         hold = self.config.yaw_rate_hold_s
@@ -871,19 +907,19 @@ class Engine:
             return YawRateInputs(0.0, params.A + params.B, 0.0, 0.0, hold)
         oldest = self._ages(sensed, now)[1]
         since = now.mono_ns - oldest
-        count = self._in_order_since(since)
-        if count is None:
+        # Over _window(since): from the newest made by since less the actuation bound,
+        # which must exist (the history reaches back to the measurement).
+        if self._decisions_out_of_order:
             window, _ = self._window(since)
-            first = window[0].decided_mono_ns if window else None
+            reaches = bool(window) and window[0].decided_mono_ns + self._actuation_ns <= since
             accels = list(map(_ACCEL, window))
-        else:  # the same window's, read from the right
-            first = self._decision_times[-count] if count else None
-            accels = list(itertools.islice(reversed(self._accels), count))
-        if first is not None and first + self._actuation_ns <= since:
-            # |a_i - a| is largest at the extreme a_i (rounding is monotone).
-            a_change = max(abs(max(accels) - a), abs(min(accels) - a))
+            a_max, a_min = max(accels, default=0.0), min(accels, default=0.0)
         else:
-            a_change = params.A + params.B
+            start, _, _, a_max, a_min = self._extremes_since(since - self._actuation_ns)
+            reaches = start >= 0
+        # |a_i - a| is largest at the extreme a_i (rounding is monotone); A + B where the
+        # history does not reach back.
+        a_change = max(abs(a_max - a), abs(a_min - a)) if reaches else params.A + params.B
         sample = sensed.sample
         return YawRateInputs(
             sample.v_err,
@@ -902,7 +938,7 @@ class Engine:
         if not self._yaw_rate:
             return True
         T, eps = self.params.T, self.params.eps
-        turn = yaw_rate_turn_error(k, a, self._yaw_rate_inputs(a, now), T)
+        turn = yaw_rate_turn_error(k, self._yaw_rate_errors(a, now)[1], T)
         for box in boxes:
             drift = annulus_drift(box, a, T, turn)
             if not check_annulus_drift_box(eps, box.x, box.y, box.dxy, k, drift).ok:
@@ -1321,6 +1357,13 @@ class Engine:
                 return parts, first
         return None
 
+    def _ctrl_check(self, relative: RelativeBox, k: float, a: float) -> BoxCheck:
+        """``ctrl_box_check`` on ``_ctrl_boxes(relative, k, a)``, without the mapping."""
+        x_box, y_box = xy_boxes(relative)
+        return ctrl_point_box_check(
+            self.params, x_box, y_box, v_box(relative), k, a, relative.vl, relative.vh
+        )
+
     def _ctrl_boxes(self, relative: RelativeBox, k: float, a: float) -> dict[str, Box]:
         x_box, y_box = xy_boxes(relative)
         return {
@@ -1689,7 +1732,7 @@ class Engine:
         horizon = now.mono_ns - self._k_horizon_ns
         turn_rate_error = 0.0
         if self._yaw_rate and k != 0.0:
-            turn_rate_error = yaw_rate_turn_error_rate(k, a, self._yaw_rate_inputs(a, now))
+            turn_rate_error = yaw_rate_turn_error_rate(k, self._yaw_rate_errors(a, now)[0])
         in_force = _InForce(
             self._seq, waypoint, k, a, now.mono_ns, source == "accepted", v_high, turn_rate_error
         )
@@ -1721,6 +1764,7 @@ class Engine:
             self._k_abs.popleft()
             self._accels.popleft()
             self._turn_rate_errors.popleft()
+            self._dropped += 1
             if self._decisions_out_of_order:
                 self._decisions_out_of_order -= 1
         self.counters.decisions += 1

@@ -29,12 +29,14 @@ from roverguard.gateway.engine import (
     _InForce,
     _Sensed,
     curvature_bound,
+    yaw_rate_speed_errors,
 )
 from roverguard.monitor import checks as monitor
 from roverguard.monitor.predict import Piece, merge_stretches
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.messages import Setpoint, StateSample
 from roverguard.schemas.plan import Waypoint
+from roverguard.schemas.records import RelativeBox
 from test_predict import MONO0, MS, PARAMS, PLAN, WALL0
 
 
@@ -312,13 +314,17 @@ def test_the_window_and_yaw_rate_memos_answer_as_fresh_computations() -> None:
         engine._decisions_out_of_order = 1
         assert bisected == engine._window(since)
         engine._decisions_out_of_order = 0
+
+    def fresh(a: float) -> tuple[float, float]:
+        return yaw_rate_speed_errors(a, engine._yaw_rate_inputs_now(a, now))
+
     for a in (0.1, -1.5, 0.1):
-        assert engine._yaw_rate_inputs(a, now) == engine._yaw_rate_inputs_now(a, now)
-    before = engine._yaw_rate_inputs(0.1, now)
+        assert engine._yaw_rate_errors(a, now) == fresh(a)
+    before = engine._yaw_rate_errors(0.1, now)
     engine._command(now, "fallback", "brake-stale", "b", 0.5, 0.1, 2.0)  # a new decision
-    assert engine._yaw_rate_inputs(0.1, now) == engine._yaw_rate_inputs_now(0.1, now)
+    assert engine._yaw_rate_errors(0.1, now) == fresh(0.1)
     assert engine._window(now.mono_ns - 5 * MS)[0][-1].k == 0.5
-    assert before.hold_s == engine.config.yaw_rate_hold_s
+    assert before[1] < before[0]  # the mean over a hold is below the largest (a != 0)
 
 
 def test_a_proposal_that_fails_where_the_rover_may_be_fails_every_split() -> None:
@@ -370,7 +376,8 @@ def test_the_curvature_since_a_time_equals_the_walk_over_the_history() -> None:
 
 def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None:
     """The accepted path reads the extremes of a, |k| and the turn-rate error over the
-    newest decisions from the right of the engine's deques (``_in_order_since``); it
+    newest decisions from the right of the engine's deques (``_extremes_since``,
+    remembered per first decision); it
     answers as ``_window``'s list (and as the walk a clock that went back falls back
     to): the count, the yaw-rate inputs and the aged box, exactly."""
     config = EngineConfig(vehicle="rover1", params=PARAMS, steering="yaw-rate")
@@ -383,9 +390,35 @@ def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None
         assert list(engine._accels) == [d.a for d in engine._decisions]
         assert list(engine._turn_rate_errors) == [d.turn_rate_error for d in engine._decisions]
         assert any(engine._turn_rate_errors)  # the yaw-rate errors were exercised
-        for since in range(now.mono_ns - 200 * MS, now.mono_ns + 2 * MS, MS // 4):
+        act = engine._actuation_ns
+        sinces = list(range(now.mono_ns - 200 * MS, now.mono_ns + 2 * MS, MS // 4))
+        for since in sinces + sinces[::-1]:  # the memo asked in both orders
             engine._window_memo = None
-            assert engine._in_order_since(since) == len(engine._window(since)[0])
+            window, _ = engine._window(since)
+            start, k_max, rate_max, a_max, a_min = engine._extremes_since(since - act)
+            assert (start >= 0) == (window[0].decided_mono_ns + act <= since)
+            assert k_max == max(abs(d.k) for d in window)
+            assert rate_max == max(d.turn_rate_error for d in window)
+            assert (a_max, a_min) == (max(d.a for d in window), min(d.a for d in window))
+            engine._extremes_memo = None
+            assert engine._extremes_since(since - act) == (start, k_max, rate_max, a_max, a_min)
+        # Decisions made after the memo: folded in (one at a time, as the accepted path
+        # asks) and answered as the window then.
+        since = now.mono_ns - 20 * MS
+        at = now
+        for k, a in [(0.3, -1.0), (-0.4, 2.5), (0.0, 0.0), (0.05, 3.0)]:
+            engine._extremes_since(since - act)  # remembered before the decision
+            remembered = engine._extremes_memo
+            at = Clock(at.mono_ns + MS, at.wall_ns + MS)
+            engine._command(at, "accepted", "accepted", "b", k, a, 2.0)
+            engine._extremes_memo = remembered  # (the decision's own inputs asked elsewhere)
+            window, _ = engine._window(since)
+            assert engine._extremes_since(since - act)[1:] == (
+                max(abs(d.k) for d in window),
+                max(d.turn_rate_error for d in window),
+                max(d.a for d in window),
+                min(d.a for d in window),
+            )
         for step in range(-3 * MS, 40 * MS, MS // 3):
             at = Clock(now.mono_ns + step, now.wall_ns + step)
             for a in (0.1, -1.5, 0.3):
@@ -396,3 +429,59 @@ def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None
                 assert engine._yaw_rate_inputs_now(a, at) == from_the_right, (trial, step, a)
                 assert engine._aged_relative(sensed, "b", at) == aged, (trial, step)
                 engine._decisions_out_of_order = 0
+
+
+def test_the_speed_errors_in_one_pass_equal_the_two_separate_sums() -> None:
+    """``yaw_rate_speed_errors`` (both in one pass, nextafter inlined) rounds exactly as
+    the separate sums did: each term rounded up, then their sum in the same order."""
+    from roverguard.gateway.engine import YawRateInputs
+    from roverguard.monitor.arith import up
+
+    def separate(a: float, inputs: YawRateInputs, mean: bool) -> float:
+        held = up(abs(a) * inputs.hold_s)
+        if mean:
+            held = up(0.5 * held)
+        stale = up(inputs.a_change * inputs.age_s)
+        stamp = up(abs(a) * inputs.stamp_err_s)
+        return up(up(up(inputs.v_err + stale) + stamp) + held)
+
+    rng = random.Random(3)
+    special = [0.0, -0.0, 5e-324, 1e-300, 1.0, 3.5, 1e300]
+    for _ in range(20_000):
+        a = rng.choice([rng.uniform(-5, 5), rng.choice(special), -rng.choice(special)])
+        inputs = YawRateInputs(
+            *(
+                rng.choice([rng.uniform(0, 2), rng.expovariate(10.0), rng.choice(special)])
+                for _ in range(5)
+            )
+        )
+        assert yaw_rate_speed_errors(a, inputs) == (
+            separate(a, inputs, False),
+            separate(a, inputs, True),
+        ), (a, inputs)
+
+
+def test_the_ctrl_check_by_position_equals_the_check_from_the_boxes() -> None:
+    """``Engine._ctrl_check`` (bounds laid out by position) decides, and later reports
+    margins, exactly as ``ctrl_box_check`` on ``_ctrl_boxes``: accepted, rejected, NaN."""
+    engine = Engine(engine_config(), PLAN)
+    rng = random.Random(5)
+    seen = {True: 0, False: 0}
+    for _ in range(3000):
+        relative = RelativeBox(
+            x=rng.uniform(-30, 30),
+            y=rng.choice([rng.uniform(-5, 5), 0.0, -0.0, math.nan]),
+            vl=0.0,
+            vh=rng.uniform(1, 10),
+            v=rng.uniform(0, 8),
+            dxy=rng.choice([0.0, rng.expovariate(20.0), rng.expovariate(1.0)]),
+            dv=rng.choice([0.0, rng.expovariate(20.0)]),
+        )
+        k, a = rng.choice([0.0, rng.uniform(-0.5, 0.5)]), rng.uniform(-2, 4)
+        by_position = engine._ctrl_check(relative, k, a)
+        from_boxes = monitor.ctrl_box_check(engine.params, engine._ctrl_boxes(relative, k, a))
+        assert by_position.verdict == from_boxes.verdict
+        assert by_position.bounds == from_boxes.bounds or math.isnan(relative.y)
+        assert repr(by_position.with_margins()) == repr(from_boxes.with_margins())
+        seen[by_position.ok] += 1
+    assert min(seen.values()) > 200, seen
