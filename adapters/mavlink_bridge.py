@@ -303,7 +303,7 @@ _CRC_INIT = 0xFFFF  # x25crc's initial value
 def _crc(header_and_payload: bytes, crc_extra: int) -> int:
     """MAVLink's checksum: the frame after the start byte, then the CRC extra byte, in
     one call -- fastcrc's function itself, as pymavlink's ``x25crc`` calls it from its
-    initial value, without the object and type checks around it (tests/test_mavlink_crc.py:
+    initial value, without the object and type checks around it (tests/test_mavlink_fast_path.py:
     equal to ``x25crc``); pymavlink's ``x25crc`` where fastcrc is missing."""
     data = header_and_payload[1:] + _CRC_EXTRA_BYTES[crc_extra]
     if _MCRF4XX is not None:
