@@ -101,9 +101,12 @@ class _SceneChannels:
         self._gap_ns = round(1e9 / max_hz) if max_hz > 0 else 0
         self._drawn_ns: dict[str, int] = {}
         self._drawn_outcome = ""
+        self._kinds: dict[str, str] = {}  # topic -> record_kind(topic), asked per record
         from roverguard.decisionlog.scene import SCHEMAS
+        from roverguard.schemas.records import DecisionRecord, PlanRecord, StateRecord
 
         self._schemas = SCHEMAS
+        self._decision, self._state, self._plan = DecisionRecord, StateRecord, PlanRecord
 
     @classmethod
     def make(
@@ -163,11 +166,11 @@ class _SceneChannels:
         """The scene messages of one record (bytes added), if it has any."""
         if self.error:
             return 0
-        kind = record_kind(topic)
+        kind = self._kinds.get(topic)
+        if kind is None:
+            kind = self._kinds[topic] = record_kind(topic)
         if kind not in ("/decision", "/state", "/plan"):
             return 0
-        from roverguard.schemas.records import DecisionRecord, PlanRecord, StateRecord
-
         drawn = self._drawn_ns.get(kind)
         due = drawn is None or log_time_ns - drawn >= self._gap_ns
         try:
@@ -177,7 +180,7 @@ class _SceneChannels:
                 outcome = _OUTCOME_DECODER.decode(data).outcome
                 if not due and outcome == self._drawn_outcome:
                     return 0
-                record = msgspec.json.decode(data, type=DecisionRecord)
+                record = msgspec.json.decode(data, type=self._decision)
                 self._drawn_outcome = record.outcome
                 self._drawn_ns[kind] = log_time_ns
                 messages = self.builder.decision(record, log_time_ns)
@@ -186,10 +189,10 @@ class _SceneChannels:
                     return 0
                 self._drawn_ns[kind] = log_time_ns
                 messages = self.builder.state(
-                    msgspec.json.decode(data, type=StateRecord), log_time_ns
+                    msgspec.json.decode(data, type=self._state), log_time_ns
                 )
             else:
-                plan = msgspec.json.decode(data, type=PlanRecord)
+                plan = msgspec.json.decode(data, type=self._plan)
                 if plan.content is None:
                     return 0  # the plan the run started with: already drawn
                 from roverguard.gateway.plan import plan_from_bytes
