@@ -456,7 +456,7 @@ def actuation_target(
     else:
         # The reading carried to now along the command in force (docs/model.md, Plant:
         # v' = a, v >= 0, never above the cap): its yaw rate then lags the speed only by
-        # what the engine's drift bound allows for (engine.yaw_rate_speed_error), not by
+        # what the engine's drift bound allows for (engine.yaw_rate_speed_errors), not by
         # the acceleration times the reading's age.
         age = now_ns - v_sensed_at_ns
         turn_speed = v_sensed + a * ((age if age > 0 else 0) / 1e9)
