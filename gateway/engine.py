@@ -420,6 +420,9 @@ class Engine:
         # The extremes over the newest decisions from one ordinal on, as last asked for
         # (_extremes_since): the next decision on the same sample asks from there again.
         self._extremes_memo: tuple[int, int, float, float, float, float] | None = None
+        # The last answer, for the same time asked again with no decision made since (a
+        # decision's box and then its yaw-rate inputs).
+        self._extremes_answer: tuple[int, int, tuple[int, float, float, float, float]] | None = None
         self._decisions_out_of_order = 0
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
@@ -853,9 +856,12 @@ class Engine:
         decision's ordinal: asked again from there (the next decision on the same
         sample), only the decisions made since are read."""
         times = self._decision_times
+        end = self._dropped + len(times)
+        answer = self._extremes_answer
+        if answer is not None and answer[0] == since_ns and answer[1] == end:
+            return answer[2]
         start = bisect.bisect_right(times, since_ns) - 1
         first = self._dropped + max(0, start)
-        end = self._dropped + len(times)
         memo = self._extremes_memo
         if memo is not None and memo[0] == first and memo[1] <= end:
             _, seen, k_max, rate_max, a_max, a_min = memo
@@ -875,7 +881,9 @@ class Engine:
             a_max = max(a_max, *accels)
             a_min = min(a_min, *accels)
         self._extremes_memo = (first, end, k_max, rate_max, a_max, a_min)
-        return start, k_max, rate_max, a_max, a_min
+        found = (start, k_max, rate_max, a_max, a_min)
+        self._extremes_answer = (since_ns, end, found)
+        return found
 
     # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------
     def _yaw_rate_errors(self, a: float, now: Clock) -> tuple[float, float]:

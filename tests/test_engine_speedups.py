@@ -400,7 +400,7 @@ def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None
             assert k_max == max(abs(d.k) for d in window)
             assert rate_max == max(d.turn_rate_error for d in window)
             assert (a_max, a_min) == (max(d.a for d in window), min(d.a for d in window))
-            engine._extremes_memo = None
+            engine._extremes_memo = engine._extremes_answer = None
             assert engine._extremes_since(since - act) == (start, k_max, rate_max, a_max, a_min)
         # Decisions made after the memo: folded in (one at a time, as the accepted path
         # asks) and answered as the window then.
