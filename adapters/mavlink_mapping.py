@@ -427,26 +427,10 @@ def actuation_target(
     v_sensed_at_ns: int | None,
 ) -> tuple[float, float]:
     """``actuation_setpoint``'s (forward speed, clockwise yaw rate), the rest of it
-    being constant (BODY_NED, mask 1479, vy = 0). It runs for every frame the bridge
-    sends, so ``profile_speed`` / ``profile_basis`` and the frame conversions are
-    written out here: the same operations on the same operands in the same order
-    (``max(0.0, x)`` as ``x if x > 0.0 else 0.0``, which picks the same value for
-    every float, NaN and -0.0 included), so the result is bit for bit theirs
-    (tests/test_mavlink_fast_path.py checks it against the composition)."""
-    a = command.a
-    v_target = command.v_target
-    # profile_basis
-    end = command.v_basis + a * period_s
-    end = end if end > 0.0 else 0.0
-    if v_target > end + PROFILE_TOLERANCE * (v_target if v_target > 1.0 else 1.0):
-        basis = v_target - a * period_s
-        basis = basis if basis > 0.0 else 0.0
-    else:
-        basis = command.v_basis
-    # profile_speed at now + lead, then the cap
-    since = now_ns + lead_ns - command.decided_ns
-    speed = basis + a * ((since if since > 0 else 0) / 1e9)
-    speed = speed if speed > 0.0 else 0.0
+    being constant (BODY_NED, mask 1479, vy = 0): what the bridge sends in every frame,
+    without building the setpoint. The profile and the frame conversion are the named
+    functions' (``profile_speed``, ``yaw_rate_from_curvature``, ``yaw_rate_ccw_to_ned``)."""
+    speed = profile_speed(command, now_ns + lead_ns, period_s)
     if wp_speed < speed:
         speed = wp_speed
     if v_sensed is None:
@@ -459,14 +443,13 @@ def actuation_target(
         # what the engine's drift bound allows for (engine.yaw_rate_speed_errors), not by
         # the acceleration times the reading's age.
         age = now_ns - v_sensed_at_ns
-        turn_speed = v_sensed + a * ((age if age > 0 else 0) / 1e9)
+        turn_speed = v_sensed + command.a * ((age if age > 0 else 0) / 1e9)
         turn_speed = turn_speed if turn_speed > 0.0 else 0.0
         ceiling = wp_speed if wp_speed > v_sensed else v_sensed
         if ceiling < turn_speed:
             turn_speed = ceiling
-    # yaw_rate_ccw_to_ned(yaw_rate_from_curvature(k, turn_speed)), never -0.0 on the wire
-    rate_cw = -(command.k * turn_speed)
-    return speed, (rate_cw if rate_cw != 0.0 else 0.0)
+    rate_cw = yaw_rate_ccw_to_ned(yaw_rate_from_curvature(command.k, turn_speed))
+    return speed, (rate_cw if rate_cw != 0.0 else 0.0)  # never -0.0 on the wire
 
 
 # -- vehicle time -------------------------------------------------------------------

@@ -349,10 +349,21 @@ def ctrl_point_box_check(
     (CTRL's input order, checked at import) instead of from a mapping: the accepted
     path's check."""
     A, B, T, eps = params.A, params.B, params.T, params.eps
+    x_lo, x_hi = x
+    y_lo, y_hi = y
+    v_lo, v_hi = v
     bounds = [
-        *x, *y, *v, k, k, a, a, vl, vl, vh, vh, A, A, B, B, T, T, eps, eps
+        x_lo, x_hi, y_lo, y_hi, v_lo, v_hi, k, k, a, a, vl, vl, vh, vh, A, A, B, B, T, T, eps, eps
     ]  # fmt: skip
-    return BoxCheck(_evaluate_bounds(CTRL, bounds, False), CTRL, bounds)
+    # _evaluate_bounds' lo <= hi test of every input, written out (false for NaN).
+    if not (
+        x_lo <= x_hi and y_lo <= y_hi and v_lo <= v_hi and k <= k and a <= a and vl <= vl
+        and vh <= vh and A <= A and B <= B and T <= T and eps <= eps
+    ):  # fmt: skip
+        return BoxCheck(_evaluate_bounds(CTRL, bounds, False), CTRL, bounds)
+    clauses, _states = CTRL.sound.function(*bounds)
+    verdict = _ACCEPTED if clauses == CTRL.all_true else _verdict(CTRL, clauses, None)
+    return BoxCheck(verdict, CTRL, bounds)
 
 
 if CTRL.inputs != ("x", "y", "v", "k", "a", "vl", "vh", "A", "B", "T", "eps"):

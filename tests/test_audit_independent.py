@@ -15,6 +15,7 @@ import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import pytest
@@ -85,7 +86,13 @@ def _engine_with_flipped(monkeypatch: pytest.MonkeyPatch, comparison: str) -> No
             monitor_module._evaluate_bounds(altered, bounds, False), altered, bounds
         )
 
+    def ctrl_point_box_check(params: Any, x: Any, y: Any, v: Any, *points: float) -> Any:
+        k, a, vl, vh = points
+        boxes = {"x": x, "y": y, "v": v, "k": (k, k), "a": (a, a), "vl": (vl, vl), "vh": (vh, vh)}
+        return ctrl_box_check(params, boxes)
+
     monkeypatch.setattr(engine_module, "ctrl_box_check", ctrl_box_check)
+    monkeypatch.setattr(engine_module, "ctrl_point_box_check", ctrl_point_box_check)
 
 
 def test_an_engine_whose_go_upper_is_flipped_is_caught(

@@ -20,6 +20,7 @@ import sys
 from fractions import Fraction
 from typing import Any
 
+import msgspec
 import pytest
 from roverguard.gateway.engine import (
     Clock,
@@ -478,10 +479,17 @@ def test_the_ctrl_check_by_position_equals_the_check_from_the_boxes() -> None:
             dv=rng.choice([0.0, rng.expovariate(20.0)]),
         )
         k, a = rng.choice([0.0, rng.uniform(-0.5, 0.5)]), rng.uniform(-2, 4)
+        if rng.random() < 0.1:  # the boxes that prove nothing: NaN, empty, infinite
+            odd = rng.choice([math.nan, math.inf, -1.0])
+            field = rng.choice(["dxy", "dv", "k", "a"])
+            if field in ("k", "a"):
+                k, a = (odd, a) if field == "k" else (k, odd)
+            else:
+                relative = msgspec.structs.replace(relative, **{field: odd})
         by_position = engine._ctrl_check(relative, k, a)
         from_boxes = monitor.ctrl_box_check(engine.params, engine._ctrl_boxes(relative, k, a))
         assert by_position.verdict == from_boxes.verdict
-        assert by_position.bounds == from_boxes.bounds or math.isnan(relative.y)
+        assert repr(by_position.bounds) == repr(from_boxes.bounds)
         assert repr(by_position.with_margins()) == repr(from_boxes.with_margins())
         seen[by_position.ok] += 1
     assert min(seen.values()) > 200, seen
