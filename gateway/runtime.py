@@ -136,11 +136,6 @@ class Gateway:
             register_log_topics(log, engine.config.vehicle)
         self.live: LiveFeed | None = None
         self._clock = clock
-        # The monotonic clock alone, for the check-to-send time after each send: the
-        # host's own without building a Clock (the injected clock's otherwise).
-        self._mono_ns: Callable[[], int] = (
-            time.monotonic_ns if clock is system_clock else lambda: clock().mono_ns
-        )
         self._lock = threading.Lock()
         self._sinks: list[CommandSink] = []
         self._latest_state: StateSample | None = None
@@ -372,7 +367,12 @@ class Gateway:
                 except Exception:  # a broken transport must not stop the others or the log
                     self.sink_errors += 1
             # The check-to-send time, against the bound the decision's box was aged by.
-            sent_ns = self._mono_ns() - now.mono_ns
+            # (The host's monotonic clock alone, without building a Clock; an injected
+            # clock, also one set after construction, is asked.)
+            clock = self._clock
+            sent_ns = (
+                time.monotonic_ns() if clock is system_clock else clock().mono_ns
+            ) - now.mono_ns
             if sent_ns > self.send_max_ns:
                 self.send_max_ns = sent_ns
             if sent_ns > self._actuation_bound_ns:
