@@ -280,17 +280,19 @@ def test_successor_naming_e2e(tmp_path: Path, follow: str) -> None:
 
 @pytest.mark.parametrize("follow", FOLLOW)
 def test_sensing_loss_e2e(tmp_path: Path, follow: str) -> None:
-    """States stop for 1 s, 4 s after the first command, while the controller keeps
-    proposing: the rover at 1 m/s must be at rest before they come back."""
+    """States stop for 1.5 s, 4 s after the first command, while the controller keeps
+    proposing: the rover at 1 m/s must be at rest before they come back. (Stale after
+    max_state_age_s, then braking at B = 1.5 m/s^2 takes 2/3 s: at rest about 0.9 s into
+    the gap; a 1 s gap, checked from 0.9 s on, left a loaded host no time.)"""
     plan = write_line_plan(tmp_path, 5.0, 150.0)
-    args = ("--contract-follow", follow, "--sensing-gap", "4.0", "1.0")
+    args = ("--contract-follow", follow, "--sensing-gap", "4.0", "1.5")
     with Run(tmp_path, plan, Straight("C", 1.0), vehicle_args=args) as run:
         run.wait_first_command()
         first_ns = run.actuated[0].time_ns
         run.drive(6.0)
         verdict = run.judgement()
         before = run.speeds_between(first_ns + 3_500_000_000, first_ns + 3_900_000_000)
-        late_in_gap = run.speeds_between(first_ns + 4_900_000_000, first_ns + 4_980_000_000)
+        late_in_gap = run.speeds_between(first_ns + 5_350_000_000, first_ns + 5_480_000_000)
     # Moving when the states stop (on a loaded host a few fallbacks before it slow the
     # rover below its 1 m/s: what matters is that it was moving and then came to rest).
     assert before and max(before) > 0.5, (before[:3], describe(run, verdict))
