@@ -651,7 +651,7 @@ class Engine:
         failed = None
         if not verdict.ok:
             failed = "monitor"
-        elif not self._drift_keeps_ann(parts or (relative,), setpoint.k, a, now):
+        elif self._yaw_rate and not self._drift_keeps_ann(parts or (relative,), setpoint.k, a, now):
             # The model accepts it, but the yaw rate the actuator holds would not drive
             # it: its drift leaves Ann's band within the cycle.
             failed = "annulus-drift"
@@ -664,7 +664,11 @@ class Engine:
                 relative=relative,
                 verdict=check,
             )
-        violation = self._execution_violation(setpoint.k, a, relative, now)
+        violation = (
+            None
+            if self._execution_limits is None
+            else self._execution_violation(setpoint.k, a, relative, now)
+        )
         if violation is not None:
             return self._reject(
                 now, kind="setpoint", reasons=("execution-limit", violation), setpoint=setpoint
@@ -852,7 +856,8 @@ class Engine:
         """While the decisions are in order: (start, the largest |k|, the largest
         turn-rate error, the largest and the smallest a) over the newest made by
         ``since_ns`` and every later one -- ``start`` its index, -1 when none was made by
-        then (over all kept; with none kept 0, 0, -inf, inf). Remembered for the first
+        then (over all kept; with none kept 0, 0, -inf, inf). For a curvature actuator
+        only |k| is read (the rest stays 0, -inf, inf: nothing asks). Remembered for the first
         decision's ordinal: asked again from there (the next decision on the same
         sample), only the decisions made since are read."""
         times = self._decision_times
@@ -869,17 +874,20 @@ class Engine:
         else:
             k_max, rate_max, a_max, a_min = 0.0, 0.0, -math.inf, math.inf
             new = end - first
+        yaw_rate = self._yaw_rate  # (else only |k| is asked for: the rest stays as it is)
         if new == 1:  # the usual case: the previous decision
             k_max = max(k_max, self._k_abs[-1])
-            rate_max = max(rate_max, self._turn_rate_errors[-1])
-            a_new = self._accels[-1]
-            a_max, a_min = max(a_max, a_new), min(a_min, a_new)
+            if yaw_rate:
+                rate_max = max(rate_max, self._turn_rate_errors[-1])
+                a_new = self._accels[-1]
+                a_max, a_min = max(a_max, a_new), min(a_min, a_new)
         elif new:
             k_max = max(k_max, *itertools.islice(reversed(self._k_abs), new))
-            rate_max = max(rate_max, *itertools.islice(reversed(self._turn_rate_errors), new))
-            accels = list(itertools.islice(reversed(self._accels), new))
-            a_max = max(a_max, *accels)
-            a_min = min(a_min, *accels)
+            if yaw_rate:
+                rate_max = max(rate_max, *itertools.islice(reversed(self._turn_rate_errors), new))
+                accels = list(itertools.islice(reversed(self._accels), new))
+                a_max = max(a_max, *accels)
+                a_min = min(a_min, *accels)
         self._extremes_memo = (first, end, k_max, rate_max, a_max, a_min)
         found = (start, k_max, rate_max, a_max, a_min)
         self._extremes_answer = (since_ns, end, found)

@@ -300,6 +300,7 @@ def test_passed_through_screens_only_what_the_exact_test_rejects() -> None:
 def test_the_window_and_yaw_rate_memos_answer_as_fresh_computations() -> None:
     engine, now = _engine_with_history(random.Random(9), 20)
     engine._yaw_rate = True  # as EngineConfig(steering="yaw-rate") sets it
+    engine._extremes_memo = engine._extremes_answer = None  # read as a curvature engine's
     for since in (now.mono_ns - 30 * MS, now.mono_ns - 5 * MS, now.mono_ns - 30 * MS):
         window, times = engine._window(since)
         engine._window_memo = None
