@@ -410,10 +410,11 @@ def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None
         at = now
         for k, a in [(0.3, -1.0), (-0.4, 2.5), (0.0, 0.0), (0.05, 3.0)]:
             engine._extremes_since(since - act)  # remembered before the decision
-            remembered = engine._extremes_memo
+            remembered = engine._extremes_memo, engine._extremes_answer
             at = Clock(at.mono_ns + MS, at.wall_ns + MS)
             engine._command(at, "accepted", "accepted", "b", k, a, 2.0)
-            engine._extremes_memo = remembered  # (the decision's own inputs asked elsewhere)
+            # (the decision's own inputs asked elsewhere meanwhile: as if they had not)
+            engine._extremes_memo, engine._extremes_answer = remembered
             window, _ = engine._window(since)
             assert engine._extremes_since(since - act)[1:] == (
                 max(abs(d.k) for d in window),
