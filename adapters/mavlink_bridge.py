@@ -154,7 +154,7 @@ from roverguard.adapters.mavlink_mapping import (
     state_from_local_position,
     state_from_odometry,
 )
-from roverguard.adapters.mavlink_parse import parse_datagram
+from roverguard.adapters.mavlink_parse import frame_crc, parse_datagram
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import LinkCounters, MavlinkConfig, MavlinkStatus
 from roverguard.schemas.messages import Command, Setpoint, StateSample
@@ -291,24 +291,7 @@ class Signer:
         return block + hashlib.sha256(self.key + frame + block).digest()[:6]
 
 
-_CRC_EXTRA_BYTES = tuple(bytes((extra,)) for extra in range(256))
 _CRC = struct.Struct("<H")
-
-
-_MCRF4XX: Callable[[bytes, int], int] | None = mavlink2.mcrf4xx
-"""fastcrc's CRC-16/MCRF4XX, which pymavlink's ``x25crc`` calls (None without fastcrc)."""
-_CRC_INIT = 0xFFFF  # x25crc's initial value
-
-
-def _crc(header_and_payload: bytes, crc_extra: int) -> int:
-    """MAVLink's checksum: the frame after the start byte, then the CRC extra byte, in
-    one call -- fastcrc's function itself, as pymavlink's ``x25crc`` calls it from its
-    initial value, without the object and type checks around it (tests/test_mavlink_fast_path.py:
-    equal to ``x25crc``); pymavlink's ``x25crc`` where fastcrc is missing."""
-    data = header_and_payload[1:] + _CRC_EXTRA_BYTES[crc_extra]
-    if _MCRF4XX is not None:
-        return _MCRF4XX(data, _CRC_INIT)
-    return int(mavlink2.x25crc(data).crc)
 
 
 def reframe(buf: bytes | bytearray, signer: Signer | None) -> bytes:
@@ -377,7 +360,7 @@ def encode_frame(
         msgid >> 16,
     )
     frame = header + payload
-    frame += _CRC.pack(_crc(frame, msg_type.crc_extra))
+    frame += _CRC.pack(frame_crc(frame, msg_type.crc_extra))
     if signer is not None:
         frame += signer.signature(frame)
     return frame
@@ -421,7 +404,7 @@ def encode_velocity_frame(
         time_boot_ms, 0.0, 0.0, 0.0, vx, vy, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate,
         type_mask, target_system, target_component, coordinate_frame,
     )  # fmt: skip
-    frame += _CRC.pack(_crc(frame, _SPTL.crc_extra))
+    frame += _CRC.pack(frame_crc(frame, _SPTL.crc_extra))
     if signer is not None:
         frame += signer.signature(frame)
     return frame

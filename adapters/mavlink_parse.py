@@ -18,27 +18,43 @@ the two give equal messages and equal parser state on random and corrupted strea
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-__all__ = ["parse_datagram"]
+__all__ = ["frame_crc", "parse_datagram"]
 
 _MARKER_V2 = mavlink2.PROTOCOL_MARKER_V2
 _HEADER_LEN = mavlink2.HEADER_LEN_V2  # 10
 _FRAME_OVERHEAD = _HEADER_LEN + 2  # header and checksum, unsigned
 _PAYLOAD_AT = 6  # pymavlink's ``_payload`` starts at byte 6 (sic) of the frame
-_CRC_INIT = 0xFFFF
-_MCRF4XX = mavlink2.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (None: no fastcrc, no shortcut)
+_CRC_INIT = 0xFFFF  # x25crc's initial value
+_MCRF4XX: Callable[[bytes, int], int] | None = mavlink2.mcrf4xx
+"""fastcrc's CRC-16/MCRF4XX, which pymavlink's ``x25crc`` calls (None without fastcrc:
+then no shortcut)."""
 _CRC_EXTRA_BYTES = tuple(bytes((extra,)) for extra in range(256))
 _NOT_PLAIN = object()
 
-_Plain = tuple[Any, struct.Struct, tuple[int, ...], int, bytes]
+
+def frame_crc(header_and_payload: bytes, crc_extra: int) -> int:
+    """The MAVLink checksum of a frame up to its checksum (the start byte is not
+    covered), with the message's CRC extra byte: pymavlink's ``x25crc`` in one call --
+    fastcrc's function itself, as ``x25crc`` calls it from its initial value, without
+    the object and type checks around it (tests/test_mavlink_fast_path.py: equal to
+    ``x25crc``); ``x25crc`` where fastcrc is missing."""
+    data = header_and_payload[1:] + _CRC_EXTRA_BYTES[crc_extra]
+    if _MCRF4XX is not None:
+        return _MCRF4XX(data, _CRC_INIT)
+    return int(mavlink2.x25crc(data).crc)
+
+
+_Plain = tuple[Any, struct.Struct, tuple[int, ...], int, int]
 _plain_types: dict[int, _Plain | object] = {}
 
 
 def _plain(msgid: int) -> _Plain | None:
-    """(class, unpacker, field order, payload size, CRC extra byte) of a message id whose
+    """(class, unpacker, field order, payload size, CRC extra) of a message id whose
     payload decodes without pymavlink's array and string handling (no array field, no
     char field); None for any other (or an unknown id)."""
     found = _plain_types.get(msgid)
@@ -54,7 +70,7 @@ def _plain(msgid: int) -> _Plain | None:
                     msgtype.unpacker,
                     tuple(msgtype.orders),
                     msgtype.unpacker.size,
-                    _CRC_EXTRA_BYTES[msgtype.crc_extra],
+                    msgtype.crc_extra,
                 )
         _plain_types[msgid] = found
     return None if found is _NOT_PLAIN else found  # type: ignore[return-value]
@@ -84,7 +100,7 @@ def parse_datagram(mav: Any, data: bytes) -> list[Any] | None:
     msgtype, unpacker, order, payload_size, crc_extra = plain
     end = size - 2
     crc = data[end] | (data[end + 1] << 8)
-    if crc != _MCRF4XX(data[1:end] + crc_extra, _CRC_INIT):
+    if crc != frame_crc(data[:end], crc_extra):
         return mav.parse_buffer(data)  # type: ignore[no-any-return]  # BAD_DATA, counted
     payload = data[_HEADER_LEN:end]
     if len(payload) < payload_size:  # MAVLink 2 trims trailing zeros: put them back

@@ -2,7 +2,7 @@
 
 ``actuation_target`` (the speed and yaw rate of every frame the bridge sends) is
 ``actuation_setpoint`` written out; ``encode_velocity_frame`` is ``encode_frame`` around
-the payload ``_SPTL.unpacker`` packs; ``_crc`` is pymavlink's ``x25crc``. Each is checked
+the payload ``_SPTL.unpacker`` packs; ``frame_crc`` (adapters/mavlink_parse.py) is pymavlink's ``x25crc``. Each is checked
 here against a copy of the code it replaced (the composition of ``profile_speed`` and
 the frame conversions; the generic pack and frame), on random inputs that include the
 edges (NaN, infinities, -0.0, values past float32, times before the decision), and the
@@ -31,7 +31,6 @@ from roverguard.adapters.mavlink_bridge import (
     FLOAT32_MAX,
     MavlinkBridge,
     Signer,
-    _crc,
     _Writer,
     encode_frame,
     encode_velocity_frame,
@@ -46,6 +45,7 @@ from roverguard.adapters.mavlink_mapping import (
     actuation_target,
     profile_speed,
 )
+from roverguard.adapters.mavlink_parse import frame_crc
 from roverguard.monitor.frames import yaw_rate_ccw_to_ned, yaw_rate_from_curvature
 from roverguard.schemas.config import EngineConfig
 from roverguard.schemas.mavlink import MavlinkConfig
@@ -240,8 +240,8 @@ def test_signed_velocity_frame_is_encode_frames(monkeypatch: pytest.MonkeyPatch)
 def test_crc_is_x25crc(data: bytes, extra: int) -> None:
     crc = mavlink2.x25crc(data[1:])
     crc.accumulate(bytes((extra,)))  # pymavlink's frame CRC: header and payload, then extra
-    assert _crc(data, extra) == crc.crc
-    assert _crc(data, extra) == mavlink2._x25crc_slow(data[1:] + bytes((extra,))).crc
+    assert frame_crc(data, extra) == crc.crc
+    assert frame_crc(data, extra) == mavlink2._x25crc_slow(data[1:] + bytes((extra,))).crc
 
 
 # -- the bridge sends what the replaced code sent ------------------------------------------------
