@@ -417,12 +417,13 @@ class Engine:
         self._accels: deque[float] = deque()
         self._turn_rate_errors: deque[float] = deque()
         self._dropped = 0  # decisions dropped from the left so far: index + this = ordinal
-        # The extremes over the newest decisions from one ordinal on, as last asked for
-        # (_extremes_since): the next decision on the same sample asks from there again.
-        self._extremes_memo: tuple[int, int, float, float, float, float] | None = None
-        # The last answer, for the same time asked again with no decision made since (a
-        # decision's box and then its yaw-rate inputs).
-        self._extremes_answer: tuple[int, int, tuple[int, float, float, float, float]] | None = None
+        # The last _extremes_since: (since_ns, first ordinal, end ordinal, its answer).
+        # The same time asked again with no decision made since (a decision's box, then
+        # its yaw-rate inputs) is answered from it; the next decision on the same sample
+        # asks from the same first decision, and only the ones made since are read.
+        self._extremes_memo: tuple[int, int, int, tuple[int, float, float, float, float]] | None = (
+            None
+        )
         self._decisions_out_of_order = 0
         self._k_horizon_ns = round(
             (config.max_state_age_s + config.max_clock_skew_s + self.params.T) * 1e9
@@ -862,15 +863,14 @@ class Engine:
         sample), only the decisions made since are read."""
         times = self._decision_times
         end = self._dropped + len(times)
-        answer = self._extremes_answer
-        if answer is not None and answer[0] == since_ns and answer[1] == end:
-            return answer[2]
+        memo = self._extremes_memo
+        if memo is not None and memo[0] == since_ns and memo[2] == end:
+            return memo[3]
         start = bisect.bisect_right(times, since_ns) - 1
         first = self._dropped + max(0, start)
-        memo = self._extremes_memo
-        if memo is not None and memo[0] == first and memo[1] <= end:
-            _, seen, k_max, rate_max, a_max, a_min = memo
-            new = end - seen  # the decisions made since: the newest ``new``
+        if memo is not None and memo[1] == first and memo[2] <= end:
+            _, k_max, rate_max, a_max, a_min = memo[3]
+            new = end - memo[2]  # the decisions made since: the newest ``new``
         else:
             k_max, rate_max, a_max, a_min = 0.0, 0.0, -math.inf, math.inf
             new = end - first
@@ -888,9 +888,8 @@ class Engine:
                 accels = list(itertools.islice(reversed(self._accels), new))
                 a_max = max(a_max, *accels)
                 a_min = min(a_min, *accels)
-        self._extremes_memo = (first, end, k_max, rate_max, a_max, a_min)
         found = (start, k_max, rate_max, a_max, a_min)
-        self._extremes_answer = (since_ns, end, found)
+        self._extremes_memo = (since_ns, first, end, found)
         return found
 
     # -- a yaw-rate actuator's turn (EngineConfig.steering) -----------------------------

@@ -300,7 +300,7 @@ def test_passed_through_screens_only_what_the_exact_test_rejects() -> None:
 def test_the_window_and_yaw_rate_memos_answer_as_fresh_computations() -> None:
     engine, now = _engine_with_history(random.Random(9), 20)
     engine._yaw_rate = True  # as EngineConfig(steering="yaw-rate") sets it
-    engine._extremes_memo = engine._extremes_answer = None  # read as a curvature engine's
+    engine._extremes_memo = None  # read as a curvature engine's
     for since in (now.mono_ns - 30 * MS, now.mono_ns - 5 * MS, now.mono_ns - 30 * MS):
         window, times = engine._window(since)
         engine._window_memo = None
@@ -402,7 +402,7 @@ def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None
             assert k_max == max(abs(d.k) for d in window)
             assert rate_max == max(d.turn_rate_error for d in window)
             assert (a_max, a_min) == (max(d.a for d in window), min(d.a for d in window))
-            engine._extremes_memo = engine._extremes_answer = None
+            engine._extremes_memo = None
             assert engine._extremes_since(since - act) == (start, k_max, rate_max, a_max, a_min)
         # Decisions made after the memo: folded in (one at a time, as the accepted path
         # asks) and answered as the window then.
@@ -410,11 +410,11 @@ def test_the_newest_decisions_read_from_the_right_answer_as_the_window() -> None
         at = now
         for k, a in [(0.3, -1.0), (-0.4, 2.5), (0.0, 0.0), (0.05, 3.0)]:
             engine._extremes_since(since - act)  # remembered before the decision
-            remembered = engine._extremes_memo, engine._extremes_answer
+            remembered = engine._extremes_memo
             at = Clock(at.mono_ns + MS, at.wall_ns + MS)
             engine._command(at, "accepted", "accepted", "b", k, a, 2.0)
             # (the decision's own inputs asked elsewhere meanwhile: as if they had not)
-            engine._extremes_memo, engine._extremes_answer = remembered
+            engine._extremes_memo = remembered
             window, _ = engine._window(since)
             assert engine._extremes_since(since - act)[1:] == (
                 max(abs(d.k) for d in window),
